@@ -1,0 +1,299 @@
+"""Tests for torchppm.metrics: values, invariances, gradients, masks, errors."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from torchppm.metrics import (
+    NCC,
+    SSD,
+    LocalNCC,
+    MutualInformation,
+    get_metric,
+    lncc,
+    lncc_similarity,
+    mi_similarity,
+    mutual_information,
+    ncc,
+    ncc_similarity,
+    ssd,
+)
+
+
+def _smooth_image(seed: int = 0, size: int = 64, blur: int = 5, dtype=torch.float64) -> torch.Tensor:
+    """Blurred noise rescaled to [0, 1], shape (1, 1, size, size)."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(1, 1, size + blur - 1, size + blur - 1, generator=g, dtype=dtype)
+    x = F.avg_pool2d(x, blur, stride=1)
+    return (x - x.min()) / (x.max() - x.min())
+
+
+@pytest.fixture
+def img() -> torch.Tensor:
+    return _smooth_image()
+
+
+@pytest.fixture
+def noise() -> torch.Tensor:
+    g = torch.Generator().manual_seed(1)
+    return torch.rand(2, 3, 32, 32, generator=g, dtype=torch.float64)
+
+
+# ----------------------------------------------------------------------------- values
+def test_identical_images_zero_loss(noise):
+    assert torch.equal(ssd(noise, noise), torch.zeros(2, dtype=torch.float64))
+    torch.testing.assert_close(ncc(noise, noise), torch.zeros(2, dtype=torch.float64),
+                               atol=1e-6, rtol=0)
+    torch.testing.assert_close(lncc(noise, noise, window=5), torch.zeros(2, dtype=torch.float64),
+                               atol=1e-3, rtol=0)
+    assert ssd(noise, noise).shape == (2,)
+    assert ncc(noise, noise).dtype == torch.float64
+
+
+def test_ssd_value():
+    a = torch.zeros(1, 1, 4, 4)
+    b = torch.full((1, 1, 4, 4), 2.0)
+    assert ssd(a, b).item() == pytest.approx(4.0)
+    b[..., :2, :] = 0.0
+    assert ssd(a, b).item() == pytest.approx(2.0)
+
+
+def test_rank_promotion(noise):
+    a, b = noise[0, 0], noise[1, 0]
+    for fn in (ssd, ncc, lncc, mutual_information):
+        v2 = fn(a, b)
+        v3 = fn(a[None], b[None])
+        v4 = fn(a[None, None], b[None, None])
+        assert v2.shape == v3.shape == v4.shape == (1,)
+        torch.testing.assert_close(v2, v4)
+        torch.testing.assert_close(v3, v4)
+
+
+def test_ncc_affine_intensity_invariance(img):
+    g = torch.Generator().manual_seed(2)
+    b = (img + 0.3 * torch.rand(img.shape, generator=g, dtype=img.dtype)).clamp(0, 1)
+    base = ncc(img, b)
+    assert 0.01 < base.item() < 0.5
+    for s, t in [(2.0, 1.0), (0.5, -3.0), (10.0, 0.0)]:
+        torch.testing.assert_close(ncc(s * img + t, b), base, atol=1e-6, rtol=0)
+        torch.testing.assert_close(ncc(img, s * b + t), base, atol=1e-6, rtol=0)
+    torch.testing.assert_close(ncc(img, 3.0 * img + 2.0), torch.zeros(1, dtype=img.dtype),
+                               atol=1e-6, rtol=0)
+
+
+def test_ncc_inverted_is_maximal(img):
+    torch.testing.assert_close(ncc(img, 1.0 - img), torch.full((1,), 2.0, dtype=img.dtype),
+                               atol=1e-6, rtol=0)
+    torch.testing.assert_close(ncc_similarity(img, -img), torch.full((1,), -1.0, dtype=img.dtype),
+                               atol=1e-6, rtol=0)
+    torch.testing.assert_close(lncc(img, 1.0 - img, window=7),
+                               torch.full((1,), 2.0, dtype=img.dtype), atol=1e-2, rtol=0)
+
+
+def test_ncc_constant_image_no_nan(img):
+    c = torch.full_like(img, 0.7)
+    for fn in (ncc, lncc, mutual_information):
+        c1 = c.clone().requires_grad_(True)
+        v = fn(c1, img)
+        assert torch.isfinite(v).all()
+        v.sum().backward()
+        assert torch.isfinite(c1.grad).all()
+    assert ncc(c, img).item() == pytest.approx(1.0, abs=1e-12)
+    assert lncc(c, c).item() == pytest.approx(1.0, abs=1e-12)
+    assert mi_similarity(c, img).item() == pytest.approx(0.0, abs=1e-9)
+
+
+def test_ncc_float32(img):
+    a = img.float()
+    assert ncc(a, a).dtype == torch.float32
+    assert ncc(a, a).item() == pytest.approx(0.0, abs=1e-5)
+    assert lncc(a, a).item() == pytest.approx(lncc(img, img).item(), abs=1e-4)
+
+
+def test_lncc_identical_near_zero_and_shift_worse(img):
+    same = lncc(img, img, window=9).item()
+    assert 0.0 <= same < 2e-3
+    shifted = torch.roll(img, shifts=(3, 3), dims=(2, 3))
+    assert lncc(img, shifted, window=9).item() > 0.3
+    # window larger than the image still works
+    assert lncc(img, img, window=(101, 3)).item() < 2e-3
+
+
+def test_lncc_similarity_consistent(noise):
+    torch.testing.assert_close(1.0 - lncc_similarity(noise, noise.flip(-1), window=3),
+                               lncc(noise, noise.flip(-1), window=3))
+
+
+def test_mi_aligned_vs_shifted(img):
+    shifted = torch.roll(img, shifts=(8, 8), dims=(2, 3))
+    aligned = mutual_information(img, img).item()
+    mis = mutual_information(img, shifted).item()
+    assert aligned < -1.0            # MI(img, img) = H(img) > 1 nat for 32 bins
+    assert mis > -0.5                # misaligned: little shared information
+    assert aligned < mis - 0.5
+    assert mi_similarity(img, img).item() == pytest.approx(-aligned)
+
+
+@pytest.mark.parametrize("kernel", ["gaussian", "bspline"])
+def test_mi_inverted_equals_identical(img, kernel):
+    shifted = torch.roll(img, shifts=(8, 8), dims=(2, 3))
+    same = mutual_information(img, img, kernel=kernel).item()
+    inv = mutual_information(img, 1.0 - img, kernel=kernel).item()
+    mis = mutual_information(img, shifted, kernel=kernel).item()
+    assert inv == pytest.approx(same, abs=1e-9)
+    assert inv < mis - 0.5
+    # NCC, by contrast, calls the inverted pair the worst possible match
+    assert ncc(img, 1.0 - img).item() > 1.99
+
+
+def test_mi_affine_intensity_invariance(img):
+    shifted = torch.roll(img, shifts=(2, 1), dims=(2, 3))
+    base = mutual_information(img, shifted, bins=16).item()
+    assert mutual_information(5.0 * img - 2.0, shifted, bins=16).item() == pytest.approx(base, abs=1e-9)
+
+
+def test_mi_bins_and_sigma(img):
+    coarse = mi_similarity(img, img, bins=8).item()
+    fine = mi_similarity(img, img, bins=64).item()
+    assert 0 < coarse < fine <= np.log(64)
+    wide = mi_similarity(img, img, bins=32, sigma=0.2).item()
+    assert wide < mi_similarity(img, img, bins=32).item()
+
+
+def test_batch_items_independent(noise):
+    for fn in (ssd, ncc, lncc, mutual_information):
+        full = fn(noise, noise.flip(-2))
+        one = fn(noise[1:], noise[1:].flip(-2))
+        torch.testing.assert_close(full[1:], one)
+
+
+# ----------------------------------------------------------------------------- gradients
+def _small(seed: int, shape=(1, 1, 5, 6)) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(shape, generator=g, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("name,kwargs", [
+    ("ssd", {}),
+    ("ncc", {}),
+    ("lncc", {"window": 3}),
+    ("mi", {"bins": 6}),
+    ("mi", {"bins": 6, "kernel": "bspline"}),
+])
+def test_gradcheck(name, kwargs):
+    fn = get_metric(name)
+    a = _small(10).requires_grad_(True)
+    b = _small(11).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: fn(x, b.detach(), **kwargs), (a,), eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(lambda y: fn(a.detach(), y, **kwargs), (b,), eps=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("name,kwargs", [("ncc", {}), ("lncc", {"window": 3}), ("mi", {"bins": 5})])
+def test_gradcheck_masked_multichannel(name, kwargs):
+    fn = get_metric(name)
+    a = _small(12, (2, 2, 4, 5)).requires_grad_(True)
+    b = _small(13, (2, 2, 4, 5))
+    mask = torch.ones(2, 1, 4, 5, dtype=torch.float64)
+    mask[0, :, :2] = 0.0
+    mask[1, :, :, 3:] = 0.5
+    assert torch.autograd.gradcheck(lambda x: fn(x, b, mask=mask, **kwargs), (a,),
+                                    eps=1e-6, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- masks
+@pytest.mark.parametrize("name", ["ssd", "ncc", "lncc", "mi"])
+def test_mask_ignores_masked_out_region(img, name):
+    fn = get_metric(name)
+    g = torch.Generator().manual_seed(3)
+    b = img.clone()
+    b[..., :, 40:] = torch.rand(b[..., :, 40:].shape, generator=g, dtype=img.dtype) * 5.0 - 2.0
+    mask = torch.zeros(64, 64, dtype=torch.bool)
+    mask[:, :40] = True
+    masked = fn(img, b, mask=mask)
+    ref = fn(img[..., :, :40], img[..., :, :40])  # same as comparing the kept region only
+    torch.testing.assert_close(masked, ref, atol=1e-9, rtol=0)
+    # and the unmasked comparison does see the difference
+    assert fn(img, b).item() > masked.item() + 1e-3
+
+
+def test_mask_forms_equivalent(noise):
+    m2 = torch.rand(32, 32, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    b = noise.flip(-1)
+    for fn in (ssd, ncc, lncc, mutual_information):
+        v2 = fn(noise, b, mask=m2)
+        v3 = fn(noise, b, mask=m2.expand(2, 32, 32))
+        v4 = fn(noise, b, mask=m2.expand(2, 1, 32, 32))
+        vn = fn(noise, b, mask=m2.numpy())
+        torch.testing.assert_close(v2, v3)
+        torch.testing.assert_close(v2, v4)
+        torch.testing.assert_close(v2, vn)
+
+
+def test_weighted_ssd_value():
+    a = torch.zeros(1, 1, 2, 2, dtype=torch.float64)
+    b = torch.tensor([[[[1.0, 2.0], [3.0, 4.0]]]], dtype=torch.float64)
+    w = torch.tensor([[1.0, 0.0], [0.0, 3.0]], dtype=torch.float64)
+    assert ssd(a, b, mask=w).item() == pytest.approx((1.0 + 3.0 * 16.0) / 4.0)
+
+
+# ----------------------------------------------------------------------------- modules, registry
+def test_modules_match_functionals(noise):
+    b = noise.flip(-1)
+    torch.testing.assert_close(SSD()(noise, b), ssd(noise, b).mean())
+    torch.testing.assert_close(NCC(reduction="none")(noise, b), ncc(noise, b))
+    torch.testing.assert_close(LocalNCC(window=5, reduction="sum")(noise, b),
+                               lncc(noise, b, window=5).sum())
+    torch.testing.assert_close(MutualInformation(bins=16)(noise, b),
+                               mutual_information(noise, b, bins=16).mean())
+    assert "window=(5, 5)" in repr(LocalNCC(window=5))
+
+
+def test_get_metric():
+    assert get_metric("ssd") is ssd
+    assert get_metric("NCC") is ncc
+    assert get_metric("lncc") is lncc
+    assert get_metric("mi") is mutual_information
+    with pytest.raises(ValueError, match="name"):
+        get_metric("cc")
+    with pytest.raises(ValueError, match="name"):
+        get_metric(3)  # type: ignore[arg-type]
+
+
+# ----------------------------------------------------------------------------- errors
+def test_bad_inputs(noise):
+    a = noise
+    with pytest.raises(ValueError, match="a, b"):
+        ssd(a, a[..., :-1])
+    with pytest.raises(ValueError, match="a:"):
+        ncc(a[None], a[None])
+    bad = a.clone()
+    bad[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="b:"):
+        ncc(a, bad)
+    bad[0, 0, 0, 0] = float("inf")
+    with pytest.raises(ValueError, match="a:"):
+        lncc(bad, a)
+    with pytest.raises(ValueError, match="window"):
+        lncc(a, a, window=4)
+    with pytest.raises(ValueError, match="window"):
+        lncc(a, a, window=0)
+    with pytest.raises(ValueError, match="window"):
+        LocalNCC(window=(3, -1))
+    with pytest.raises(ValueError, match="bins"):
+        mutual_information(a, a, bins=1)
+    with pytest.raises(ValueError, match="sigma"):
+        mutual_information(a, a, sigma=0.0)
+    with pytest.raises(ValueError, match="kernel"):
+        mutual_information(a, a, kernel="box")
+    with pytest.raises(ValueError, match="eps"):
+        ncc(a, a, eps=0.0)
+    with pytest.raises(ValueError, match="mask"):
+        ssd(a, a, mask=torch.ones(31, 32))
+    with pytest.raises(ValueError, match="mask"):
+        ssd(a, a, mask=torch.zeros(32, 32))
+    with pytest.raises(ValueError, match="mask"):
+        ssd(a, a, mask=-torch.ones(32, 32))
+    with pytest.raises(ValueError, match="reduction"):
+        SSD(reduction="max")

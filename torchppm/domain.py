@@ -1,0 +1,298 @@
+"""The model coordinate frame of an image and every coordinate conversion.
+
+This is the only module where coordinate conventions live:
+
+* points are ``(..., 2)`` tensors in ``(x, y)`` order, x to the right (column),
+  y down (row), origin at the centre of the top-left pixel;
+* one model unit is ``s = max(H, W) - 1`` pixels on both axes, so the model
+  domain of an ``H x W`` image is ``[0, (W-1)/s] x [0, (H-1)/s]``;
+* normalized coordinates are those of ``grid_sample(..., align_corners=True)``:
+  ``-1`` and ``+1`` are the centres of the first and last pixels.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Optional, Tuple
+
+import numpy as np
+import torch
+
+from ._checks import check_points, check_positive
+
+__all__ = ["Domain", "CollocationGrid"]
+
+
+@dataclass(frozen=True)
+class CollocationGrid:
+    """Collocation points of a domain and their (proved) fill distance.
+
+    Attributes:
+        points: ``(M, 2)`` float64 collocation points in model units.
+        fill_distance: ``h(Z, Omega)`` of paper eq. (5), in model units; an upper bound
+            for masked domains.
+        spacing: ``(dx, dy)`` grid spacing in model units.
+        shape: ``(ny, nx)`` of the surrounding regular grid.
+        index: ``(M,)`` long flat indices of the points into the ``ny * nx`` grid
+            (row-major, y outer); ``None`` when every grid point is used.
+    """
+
+    points: torch.Tensor
+    fill_distance: float
+    spacing: Tuple[float, float]
+    shape: Tuple[int, int]
+    index: Optional[torch.Tensor] = None
+
+    @property
+    def xs(self) -> torch.Tensor:
+        """``(nx,)`` x coordinates of the surrounding grid."""
+        return torch.arange(self.shape[1], dtype=torch.float64) * self.spacing[0] + self._origin[0]
+
+    @property
+    def ys(self) -> torch.Tensor:
+        """``(ny,)`` y coordinates of the surrounding grid."""
+        return torch.arange(self.shape[0], dtype=torch.float64) * self.spacing[1] + self._origin[1]
+
+    @property
+    def _origin(self) -> Tuple[float, float]:
+        if self.index is None:
+            return float(self.points[0, 0]), float(self.points[0, 1])
+        i = int(self.index[0])
+        iy, ix = divmod(i, self.shape[1])
+        return (float(self.points[0, 0]) - ix * self.spacing[0],
+                float(self.points[0, 1]) - iy * self.spacing[1])
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+@dataclass(frozen=True)
+class Domain:
+    """Image domain ``Omega`` with its model frame.
+
+    Build with :meth:`from_shape` (a full rectangle) or :meth:`from_mask` (a boolean
+    ``(H, W)`` mask; ``Omega`` is then the union of the closed pixel cells of the mask).
+    """
+
+    height: int
+    width: int
+    mask: Optional[torch.Tensor] = field(default=None, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        for name in ("height", "width"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or int(v) < 2:
+                raise ValueError(f"{name}: expected an integer >= 2, got {v!r}")
+        if self.mask is not None:
+            m = self.mask
+            if tuple(m.shape) != (self.height, self.width) or m.dtype != torch.bool:
+                raise ValueError(f"mask: expected a bool tensor of shape {(self.height, self.width)}")
+            if not bool(m.any()):
+                raise ValueError("mask: the mask is empty")
+
+    # ------------------------------------------------------------------ builders
+    @classmethod
+    def from_shape(cls, height: int, width: int) -> "Domain":
+        """Rectangular domain of an ``height x width`` image."""
+        return cls(int(height), int(width))
+
+    @classmethod
+    def from_mask(cls, mask: Any) -> "Domain":
+        """Domain of the ``True`` pixels of a boolean ``(H, W)`` mask (numpy or torch)."""
+        m = torch.as_tensor(np.asarray(mask.cpu() if isinstance(mask, torch.Tensor) else mask))
+        if m.ndim != 2:
+            raise ValueError(f"mask: expected a 2D (H, W) array, got shape {tuple(m.shape)}")
+        if m.dtype != torch.bool:
+            if m.is_floating_point() and not bool(torch.isfinite(m).all()):
+                raise ValueError("mask: contains NaN or inf")
+            m = m > 0.5 if m.is_floating_point() else m != 0
+        if not bool(m.any()):
+            raise ValueError("mask: the mask is empty")
+        return cls(int(m.shape[0]), int(m.shape[1]), m)
+
+    # ------------------------------------------------------------------ frame
+    @property
+    def shape(self) -> Tuple[int, int]:
+        """``(H, W)`` in pixels."""
+        return (self.height, self.width)
+
+    @property
+    def scale(self) -> float:
+        """Pixels per model unit, ``s = max(H, W) - 1``."""
+        return float(max(self.height, self.width) - 1)
+
+    @property
+    def extent(self) -> Tuple[float, float]:
+        """``(x_max, y_max)`` of the bounding rectangle ``[0, x_max] x [0, y_max]`` in model units."""
+        s = self.scale
+        return ((self.width - 1) / s, (self.height - 1) / s)
+
+    @property
+    def diameter(self) -> float:
+        """Diameter of the bounding rectangle in model units."""
+        return math.hypot(*self.extent)
+
+    def pixel_to_model(self, points: Any) -> torch.Tensor:
+        """``points: (..., 2)`` pixel coordinates (x, y) -> model units."""
+        return _as_pts(points, "points") / self.scale
+
+    def model_to_pixel(self, points: Any) -> torch.Tensor:
+        """``points: (..., 2)`` model units -> pixel coordinates (x, y)."""
+        return _as_pts(points, "points") * self.scale
+
+    def model_to_normalized(self, points: Any) -> torch.Tensor:
+        """``points: (..., 2)`` model units -> ``grid_sample`` coordinates (``align_corners=True``).
+
+        Valid at any resolution of the same image: the corner pixel centres are ``+-1``.
+        """
+        p = _as_pts(points, "points")
+        ext = torch.tensor(self.extent, dtype=p.dtype, device=p.device)
+        return 2.0 * p / ext - 1.0
+
+    def normalized_to_model(self, points: Any) -> torch.Tensor:
+        """Inverse of :meth:`model_to_normalized`."""
+        p = _as_pts(points, "points")
+        ext = torch.tensor(self.extent, dtype=p.dtype, device=p.device)
+        return (p + 1.0) * 0.5 * ext
+
+    # ------------------------------------------------------------------ grids
+    def grid_axes(self, nx: int, ny: int, dtype: torch.dtype = torch.float64,
+                  device: Optional[torch.device] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Axes ``xs: (nx,)``, ``ys: (ny,)`` of a regular grid spanning the bounding rectangle."""
+        for name, v in (("nx", nx), ("ny", ny)):
+            if int(v) < 2:
+                raise ValueError(f"{name}: a grid needs at least 2 points per side, got {v!r}")
+        xm, ym = self.extent
+        xs = torch.linspace(0.0, xm, int(nx), dtype=dtype, device=device)
+        ys = torch.linspace(0.0, ym, int(ny), dtype=dtype, device=device)
+        return xs, ys
+
+    def grid(self, nx: int, ny: Optional[int] = None, dtype: torch.dtype = torch.float64,
+             device: Optional[torch.device] = None) -> torch.Tensor:
+        """Regular grid of ``ny x nx`` points over the bounding rectangle.
+
+        Returns ``(ny * nx, 2)`` points in model units, row-major (y outer, x inner).
+        """
+        ny = nx if ny is None else ny
+        xs, ys = self.grid_axes(nx, ny, dtype=dtype, device=device)
+        return mesh(xs, ys)
+
+    def pixel_grid(self, shape: Optional[Tuple[int, int]] = None, dtype: torch.dtype = torch.float64,
+                   device: Optional[torch.device] = None) -> torch.Tensor:
+        """Pixel centres of the image at resolution ``shape = (h, w)`` (default: the domain's).
+
+        Returns ``(h * w, 2)`` model-unit points, row-major; at the native resolution they
+        are exactly ``pixel / s``.
+        """
+        h, w = self.shape if shape is None else (int(shape[0]), int(shape[1]))
+        return self.grid(w, h, dtype=dtype, device=device)
+
+    def contains(self, points: Any) -> torch.Tensor:
+        """``points: (..., 2)`` model units -> ``(...)`` bool, inside ``Omega`` (closed)."""
+        p = _as_pts(points, "points")
+        xm, ym = self.extent
+        eps = 1e-12
+        inside = (p[..., 0] >= -eps) & (p[..., 0] <= xm + eps) & (p[..., 1] >= -eps) & (p[..., 1] <= ym + eps)
+        if self.mask is None:
+            return inside
+        # union of closed pixel cells [i - 1/2, i + 1/2]^2 of the mask pixels
+        pix = p * self.scale
+        m = self.mask.to(p.device)
+        res = torch.zeros_like(inside)
+        for ox in (-1e-9, 1e-9):
+            for oy in (-1e-9, 1e-9):
+                ix = torch.floor(pix[..., 0] + 0.5 + ox).long()
+                iy = torch.floor(pix[..., 1] + 0.5 + oy).long()
+                ok = (ix >= 0) & (ix < self.width) & (iy >= 0) & (iy < self.height)
+                v = torch.zeros_like(ok)
+                v[ok] = m[iy[ok], ix[ok]]
+                res |= v
+        return res
+
+    def collocation_grid(self, n: Optional[int] = None, spacing: Optional[float] = None,
+                         dtype: torch.dtype = torch.float64,
+                         device: Optional[torch.device] = None) -> CollocationGrid:
+        """Collocation points ``Z`` covering ``Omega`` and their fill distance ``h`` (eq. 5).
+
+        Give either ``n`` (points along the longer side of the bounding rectangle) or the
+        ``spacing`` in model units. For a rectangle the grid spans it exactly and
+        ``h = sqrt(dx^2 + dy^2) / 2``. For a mask the points are those of a surrounding
+        uniform grid (spacing ``spacing``) that are corners of a grid cell meeting ``Omega``
+        (the mask dilated by one spacing); every point of ``Omega`` lies in a cell whose four
+        corners are in ``Z``, so ``h = spacing / sqrt(2)`` is proved, not assumed.
+        """
+        xm, ym = self.extent
+        if (n is None) == (spacing is None):
+            raise ValueError("collocation_grid: give exactly one of n or spacing")
+        if self.mask is None:
+            if n is not None:
+                if int(n) < 2:
+                    raise ValueError(f"n: at least 2 points per side, got {n!r}")
+                longest = max(xm, ym)
+                step = longest / (int(n) - 1)
+            else:
+                step = check_positive(spacing, "spacing")
+            nx = max(2, int(math.ceil(xm / step - 1e-9)) + 1)
+            ny = max(2, int(math.ceil(ym / step - 1e-9)) + 1)
+            xs, ys = self.grid_axes(nx, ny, dtype=dtype, device=device)
+            dx, dy = xm / (nx - 1), ym / (ny - 1)
+            h = 0.5 * math.hypot(dx, dy)
+            return CollocationGrid(mesh(xs, ys), h, (dx, dy), (ny, nx), None)
+        # masked domain: cells of a uniform grid anchored at (-1/2 px, -1/2 px)
+        if n is not None:
+            if int(n) < 2:
+                raise ValueError(f"n: at least 2 points per side, got {n!r}")
+            step = max(xm, ym) / (int(n) - 1)
+        else:
+            step = check_positive(spacing, "spacing")
+        half = 0.5 / self.scale
+        x0, y0 = -half, -half
+        nx = int(math.ceil((xm + 2 * half) / step - 1e-9)) + 1
+        ny = int(math.ceil((ym + 2 * half) / step - 1e-9)) + 1
+        # For each mask pixel cell [px-1/2, px+1/2] (pixel units) mark every grid cell it meets.
+        iy, ix = torch.nonzero(self.mask, as_tuple=True)
+        lo_x = ((ix.double() - 0.5) / self.scale - x0) / step
+        hi_x = ((ix.double() + 0.5) / self.scale - x0) / step
+        lo_y = ((iy.double() - 0.5) / self.scale - y0) / step
+        hi_y = ((iy.double() + 0.5) / self.scale - y0) / step
+        cells = torch.zeros(ny - 1 + 1, nx - 1 + 1, dtype=torch.bool)
+        # a pixel cell spans at most ceil(1px/step)+1 grid cells per axis
+        span = int(math.ceil((1.0 / self.scale) / step)) + 1
+        for a in range(span + 1):
+            cx = torch.floor(lo_x).long() + a
+            okx = (cx >= 0) & (cx < nx - 1) & (cx.double() <= hi_x)
+            for b in range(span + 1):
+                cy = torch.floor(lo_y).long() + b
+                ok = okx & (cy >= 0) & (cy < ny - 1) & (cy.double() <= hi_y)
+                cells[cy[ok], cx[ok]] = True
+        cells = cells[: ny - 1, : nx - 1]
+        corners = torch.zeros(ny, nx, dtype=torch.bool)
+        corners[:-1, :-1] |= cells
+        corners[1:, :-1] |= cells
+        corners[:-1, 1:] |= cells
+        corners[1:, 1:] |= cells
+        xs = x0 + step * torch.arange(nx, dtype=torch.float64)
+        ys = y0 + step * torch.arange(ny, dtype=torch.float64)
+        pts = mesh(xs, ys)
+        idx = torch.nonzero(corners.reshape(-1), as_tuple=True)[0]
+        return CollocationGrid(pts[idx].to(dtype=dtype, device=device), step / math.sqrt(2.0),
+                               (step, step), (ny, nx), idx.to(device))
+
+    def describe(self) -> dict:
+        """JSON-safe description (the mask is stored separately by :mod:`torchppm.mapping`)."""
+        return {"height": self.height, "width": self.width, "masked": self.mask is not None}
+
+
+def mesh(xs: torch.Tensor, ys: torch.Tensor) -> torch.Tensor:
+    """``xs: (nx,)``, ``ys: (ny,)`` -> ``(ny * nx, 2)`` points, row-major (y outer)."""
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1)
+
+
+def _as_pts(points: Any, name: str) -> torch.Tensor:
+    t = points if isinstance(points, torch.Tensor) else torch.as_tensor(np.asarray(points), dtype=torch.float64)
+    if t.ndim < 1 or t.shape[-1] != 2:
+        raise ValueError(f"{name}: expected shape (..., 2) in (x, y) order, got {tuple(t.shape)}")
+    if not t.is_floating_point():
+        t = t.to(torch.float64)
+    return t

@@ -1,0 +1,299 @@
+"""``PlanarMap``: ``f(x) = A x + b + sum_i c_i f_i(x)`` over a basis, batched.
+
+Functional core (:func:`evaluate`, :func:`evaluate_grid`, :func:`invert`) and a thin
+``nn.Module`` holding the coefficients ``coeffs: (B, n, 2)`` and ``affine: (B, 2, 3)``
+(``[A | b]``) as parameters, so optimisers and autograd reach them.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+from typing import Any, Dict, Optional, Tuple, Union
+
+import numpy as np
+import torch
+from torch import nn
+
+from ._checks import as_tensor, check_finite, check_points
+from .bases import Basis, from_description
+from .domain import Domain, mesh
+
+__all__ = ["PlanarMap", "evaluate", "evaluate_grid", "invert"]
+
+log = logging.getLogger(__name__)
+
+
+def evaluate(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, points: torch.Tensor,
+             jacobian: bool = True) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """Values and Jacobians of the map.
+
+    Args:
+        coeffs: ``(B, n, 2)``; affine: ``(B, 2, 3)`` as ``[A | b]``.
+        points: ``(N, 2)`` shared by the batch, or ``(B, N, 2)``.
+    Returns:
+        ``(B, N, 2)`` values and ``(B, N, 2, 2)`` Jacobians (``None`` if not asked).
+    """
+    A, b = affine[..., :2], affine[..., 2]
+    if points.ndim == 2:
+        v, J = basis.combine(coeffs, points, 1 if jacobian else 0)
+        v = v + torch.einsum("bij,nj->bni", A, points) + b.unsqueeze(1)
+    else:
+        parts = [basis.combine(coeffs[i:i + 1], points[i], 1 if jacobian else 0) for i in range(points.shape[0])]
+        v = torch.cat([p[0] for p in parts], 0) + torch.einsum("bij,bnj->bni", A, points) + b.unsqueeze(1)
+        J = torch.cat([p[1] for p in parts], 0) if jacobian else None
+    if jacobian:
+        J = J + A.unsqueeze(1)
+    return v, J
+
+
+def evaluate_grid(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, xs: torch.Tensor,
+                  ys: torch.Tensor, jacobian: bool = True) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """Map on the regular grid ``xs (nx,) x ys (ny,)``: ``(B, ny, nx, 2)`` and ``(B, ny, nx, 2, 2)``."""
+    v, J = basis.combine_grid(coeffs, xs, ys, 1 if jacobian else 0)
+    A, b = affine[..., :2], affine[..., 2]
+    gy, gx = torch.meshgrid(ys.to(v.dtype), xs.to(v.dtype), indexing="ij")
+    P = torch.stack([gx, gy], -1)  # (ny, nx, 2)
+    v = v + torch.einsum("bij,yxj->byxi", A, P) + b[:, None, None, :]
+    if jacobian:
+        J = J + A[:, None, None]
+    return v, J
+
+
+def invert(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, targets: torch.Tensor,
+           tol: float = 1e-10, max_iter: int = 50, coarse: int = 48) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Solve ``f(x) = y`` by damped Newton from a coarse-inverse starting guess.
+
+    Args:
+        targets: ``(B, N, 2)`` points ``y`` in model units.
+        tol: stop when ``|f(x) - y| <= tol`` (model units) at every point.
+        coarse: the forward map is tabulated on a ``coarse x coarse`` grid of the domain's
+            bounding rectangle; each ``y`` starts at the grid point whose image is nearest.
+    Returns:
+        ``x: (B, N, 2)`` and the residual norms ``(B, N)``. Points outside ``f(domain)``
+        converge to the extension of ``f`` where it is invertible, or keep a large residual.
+    """
+    B, N, _ = targets.shape
+    dom = basis.domain
+    with torch.no_grad():
+        c, a = coeffs.detach(), affine.detach()
+        xs, ys = dom.grid_axes(coarse, coarse, dtype=targets.dtype, device=targets.device)
+        G = mesh(xs, ys)
+        FG, _ = evaluate(basis, c, a, G, jacobian=False)  # (B, M, 2)
+        x = torch.empty_like(targets)
+        chunk = max(1, 2_000_000 // G.shape[0])
+        for bi in range(B):
+            for s in range(0, N, chunk):
+                d = torch.cdist(targets[bi, s:s + chunk], FG[bi])
+                x[bi, s:s + chunk] = G[d.argmin(dim=1)]
+        res = None
+        for _ in range(max_iter):
+            fx, J = evaluate(basis, c, a, x, jacobian=True)
+            r = fx - targets
+            res = torch.linalg.vector_norm(r, dim=-1)
+            if bool((res <= tol).all()):
+                break
+            det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+            ok = det.abs() > 1e-14
+            inv = torch.stack([torch.stack([J[..., 1, 1], -J[..., 0, 1]], -1),
+                               torch.stack([-J[..., 1, 0], J[..., 0, 0]], -1)], -2)
+            step = torch.einsum("bnij,bnj->bni", inv, r) / torch.where(ok, det, torch.ones_like(det)).unsqueeze(-1)
+            step = torch.where(ok.unsqueeze(-1), step, r)  # fall back to a fixed-point step
+            # damping: never move more than a tenth of the domain at once
+            lim = 0.1 * dom.diameter
+            sn = torch.linalg.vector_norm(step, dim=-1, keepdim=True)
+            step = step * torch.clamp(lim / sn.clamp_min(1e-300), max=1.0)
+            # backtracking: halve the step where it does not reduce the residual
+            t = torch.ones_like(res)
+            for _ in range(8):
+                xn = x - t.unsqueeze(-1) * step
+                fn, _ = evaluate(basis, c, a, xn, jacobian=False)
+                rn = torch.linalg.vector_norm(fn - targets, dim=-1)
+                bad = rn > res
+                if not bool(bad.any()):
+                    break
+                t = torch.where(bad, t * 0.5, t)
+            x = xn
+        fx, _ = evaluate(basis, c, a, x, jacobian=False)
+        res = torch.linalg.vector_norm(fx - targets, dim=-1)
+    return x, res
+
+
+class PlanarMap(nn.Module):
+    """A planar map over a basis; the identity when built without coefficients.
+
+    Args:
+        basis: any :class:`~torchppm.bases.Basis`.
+        coeffs: optional ``(B, n, 2)`` or ``(n, 2)`` initial coefficients.
+        affine: optional ``(B, 2, 3)`` or ``(2, 3)`` initial ``[A | b]``.
+        batch_size: ``B`` when neither is given.
+        dtype: parameter dtype (float64 by default: the maths runs in float64).
+
+    Unbatched points ``(N, 2)`` on a map with ``B = 1`` give ``(N, 2)`` outputs; otherwise
+    outputs are ``(B, N, 2)``.
+    """
+
+    def __init__(self, basis: Basis, coeffs: Any = None, affine: Any = None, batch_size: int = 1,
+                 dtype: torch.dtype = torch.float64, device: Optional[Union[str, torch.device]] = None) -> None:
+        super().__init__()
+        if not isinstance(basis, Basis):
+            raise ValueError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
+        if int(batch_size) < 1:
+            raise ValueError(f"batch_size: must be >= 1, got {batch_size!r}")
+        self.basis = basis
+        n = basis.n
+        if coeffs is not None:
+            c = check_finite(as_tensor(coeffs, "coeffs", dtype=dtype, device=device), "coeffs")
+            if c.ndim == 2:
+                c = c.unsqueeze(0)
+            if c.ndim != 3 or tuple(c.shape[1:]) != (n, 2):
+                raise ValueError(f"coeffs: expected shape (B, {n}, 2), got {tuple(c.shape)}")
+            batch_size = c.shape[0]
+        if affine is not None:
+            a = check_finite(as_tensor(affine, "affine", dtype=dtype, device=device), "affine")
+            if a.ndim == 2:
+                a = a.unsqueeze(0)
+            if a.ndim != 3 or tuple(a.shape[1:]) != (2, 3):
+                raise ValueError(f"affine: expected shape (B, 2, 3), got {tuple(a.shape)}")
+            if coeffs is not None and a.shape[0] != batch_size:
+                if a.shape[0] == 1:
+                    a = a.expand(batch_size, 2, 3)
+                else:
+                    raise ValueError("affine: batch size differs from coeffs")
+            batch_size = a.shape[0]
+        if coeffs is None:
+            c = torch.zeros(batch_size, n, 2, dtype=dtype, device=device)
+        elif c.shape[0] != batch_size:
+            if c.shape[0] == 1:
+                c = c.expand(batch_size, n, 2)
+            else:
+                raise ValueError("coeffs: batch size differs from affine")
+        if affine is None:
+            a = torch.zeros(batch_size, 2, 3, dtype=dtype, device=device)
+            a[:, 0, 0] = 1.0
+            a[:, 1, 1] = 1.0
+        self.coeffs = nn.Parameter(c.clone())
+        self.affine = nn.Parameter(a.clone())
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def domain(self) -> Domain:
+        return self.basis.domain
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.coeffs.shape[0])
+
+    def extra_repr(self) -> str:
+        return f"basis={self.basis!r}, batch_size={self.batch_size}"
+
+    # ------------------------------------------------------------------ evaluation
+    def _prep(self, points: Any) -> Tuple[torch.Tensor, bool]:
+        p = check_points(points, "points", dtype=self.coeffs.dtype, device=self.coeffs.device)
+        if p.ndim == 3 and p.shape[0] != self.batch_size:
+            raise ValueError(f"points: batch size {p.shape[0]} differs from the map's {self.batch_size}")
+        squeeze = p.ndim == 2 and self.batch_size == 1
+        return p, squeeze
+
+    def forward(self, points: Any) -> torch.Tensor:
+        """``points: (N, 2)`` or ``(B, N, 2)`` model units -> ``f(points)``, same layout."""
+        p, squeeze = self._prep(points)
+        v, _ = evaluate(self.basis, self.coeffs, self.affine, p, jacobian=False)
+        return v[0] if squeeze else v
+
+    def jacobian(self, points: Any) -> torch.Tensor:
+        """``points: (N, 2)`` or ``(B, N, 2)`` -> Jacobians ``(N, 2, 2)`` or ``(B, N, 2, 2)``.
+
+        Analytic (basis gradients), differentiable with respect to the coefficients.
+        """
+        p, squeeze = self._prep(points)
+        _, J = evaluate(self.basis, self.coeffs, self.affine, p, jacobian=True)
+        return J[0] if squeeze else J
+
+    def evaluate(self, points: Any) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Values and Jacobians in one pass, always batched: ``(B, N, 2)``, ``(B, N, 2, 2)``."""
+        p, _ = self._prep(points)
+        return evaluate(self.basis, self.coeffs, self.affine, p, jacobian=True)
+
+    def evaluate_grid(self, xs: torch.Tensor, ys: torch.Tensor, jacobian: bool = True):
+        """On the grid ``xs (nx,) x ys (ny,)``: ``(B, ny, nx, 2)`` and ``(B, ny, nx, 2, 2)``."""
+        dt, dev = self.coeffs.dtype, self.coeffs.device
+        return evaluate_grid(self.basis, self.coeffs, self.affine, xs.to(dt).to(dev), ys.to(dt).to(dev), jacobian)
+
+    def sampling_grid(self, shape: Optional[Tuple[int, int]] = None) -> torch.Tensor:
+        """``f`` at the pixel centres of an ``(h, w)`` image of the domain, normalized for
+        ``grid_sample(..., align_corners=True)``.
+
+        Returns ``(B, h, w, 2)``; the identity map gives the identity grid at any ``shape``.
+        """
+        h, w = self.domain.shape if shape is None else (int(shape[0]), int(shape[1]))
+        xs, ys = self.domain.grid_axes(w, h, dtype=self.coeffs.dtype, device=self.coeffs.device)
+        v, _ = self.evaluate_grid(xs, ys, jacobian=False)
+        return self.domain.model_to_normalized(v)
+
+    def displacement(self, shape: Optional[Tuple[int, int]] = None) -> torch.Tensor:
+        """``f(x) - x`` in pixels of the domain's image at the pixel centres, ``(B, h, w, 2)``."""
+        h, w = self.domain.shape if shape is None else (int(shape[0]), int(shape[1]))
+        xs, ys = self.domain.grid_axes(w, h, dtype=self.coeffs.dtype, device=self.coeffs.device)
+        v, _ = self.evaluate_grid(xs, ys, jacobian=False)
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        return (v - torch.stack([gx, gy], -1)) * self.domain.scale
+
+    def inverse(self, points: Any, tol: float = 1e-10, max_iter: int = 50,
+                return_residual: bool = False):
+        """Solve ``f(x) = points`` by Newton's method (see :func:`invert`).
+
+        ``points: (N, 2)`` or ``(B, N, 2)`` model units; returns the same layout (and the
+        residual norms when ``return_residual``).
+        """
+        p, squeeze = self._prep(points)
+        if p.ndim == 2:
+            p = p.unsqueeze(0).expand(self.batch_size, -1, -1)
+        x, res = invert(self.basis, self.coeffs, self.affine, p, tol=tol, max_iter=max_iter)
+        if squeeze:
+            x, res = x[0], res[0]
+        return (x, res) if return_residual else x
+
+    # ------------------------------------------------------------------ utilities
+    def theta(self) -> torch.Tensor:
+        """All linear parameters stacked: ``(B, n + 3, 2)`` for features ``[f_1..f_n, x, y, 1]``."""
+        return torch.cat([self.coeffs, self.affine.transpose(1, 2)], dim=1)
+
+    def set_theta(self, theta: torch.Tensor) -> None:
+        """In-place inverse of :meth:`theta` (no autograd)."""
+        n = self.basis.n
+        with torch.no_grad():
+            self.coeffs.copy_(theta[:, :n])
+            self.affine.copy_(theta[:, n:].transpose(1, 2))
+
+    def detached_copy(self) -> "PlanarMap":
+        """A new map with copies of the coefficients, cut from the autograd graph."""
+        return PlanarMap(self.basis, self.coeffs.detach().clone(), self.affine.detach().clone(),
+                         dtype=self.coeffs.dtype, device=self.coeffs.device)
+
+    def save(self, path: str) -> None:
+        """Save basis description, domain and coefficients (``torch.save``)."""
+        dom = self.domain
+        torch.save({
+            "format": "torchppm.PlanarMap/1",
+            "domain": dom.describe(),
+            "mask": None if dom.mask is None else dom.mask.cpu(),
+            "basis": self.basis.describe(),
+            "basis_state": getattr(self.basis, "state", lambda: None)(),
+            "coeffs": self.coeffs.detach().cpu(),
+            "affine": self.affine.detach().cpu(),
+        }, path)
+
+    @classmethod
+    def load(cls, path: str, map_location: Optional[Union[str, torch.device]] = None) -> "PlanarMap":
+        """Load a map written by :meth:`save`."""
+        try:
+            d = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as exc:
+            raise ValueError(f"path: cannot read a saved PlanarMap from {path!r}: {exc}") from exc
+        if not isinstance(d, dict) or d.get("format") != "torchppm.PlanarMap/1":
+            raise ValueError(f"path: {path!r} is not a saved torchppm PlanarMap")
+        dd = d["domain"]
+        dom = Domain.from_mask(d["mask"]) if d.get("mask") is not None else Domain.from_shape(dd["height"], dd["width"])
+        basis = from_description(d["basis"], dom, d.get("basis_state"))
+        return cls(basis, d["coeffs"], d["affine"], device=map_location)

@@ -1,0 +1,434 @@
+"""Differentiable image similarity measures for registration.
+
+Every functional metric takes two images ``a`` and ``b`` of shape ``(B, C, H, W)``
+(``(C, H, W)`` and ``(H, W)`` are promoted to a batch of one) and returns a
+per-batch **loss to minimise** of shape ``(B,)``:
+
+- :func:`ssd`: mean squared difference; 0 for identical images.
+- :func:`ncc`: ``1 - NCC`` in ``[0, 2]``; 0 for a perfect (positive affine)
+  intensity match, 1 for uncorrelated or constant images, 2 for inverted ones.
+- :func:`lncc`: ``1 - mean local NCC`` in ``[0, 2]``; about 0 for identical
+  textured images.
+- :func:`mutual_information`: ``-MI`` in nats (``<= 0``); smaller is better,
+  and ``b = a`` and ``b = 1 - a`` give exactly the same value.
+
+The raw similarities (larger is better) are available as :func:`ncc_similarity`,
+:func:`lncc_similarity` and :func:`mi_similarity`.
+
+Multi-channel images are handled channel by channel: the statistic is computed
+per channel and averaged over channels.
+
+An optional ``mask`` weights pixels: bool or non-negative float of shape
+``(H, W)``, ``(B, H, W)``, ``(B, 1, H, W)`` or ``(B, C, H, W)`` (a batch size of
+1 broadcasts).  Pixels of weight 0 do not influence the result at all.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any, Callable, Dict, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from torchppm._checks import as_tensor, check_finite
+
+__all__ = [
+    "ssd",
+    "ncc",
+    "ncc_similarity",
+    "lncc",
+    "lncc_similarity",
+    "mutual_information",
+    "mi_similarity",
+    "SSD",
+    "NCC",
+    "LocalNCC",
+    "MutualInformation",
+    "get_metric",
+]
+
+logger = logging.getLogger(__name__)
+
+Window = Union[int, Sequence[int]]
+
+_LOG_EPS = 1e-12  # added inside the logs of the entropy terms
+
+
+# --------------------------------------------------------------------------- checks
+def _as_image(x: Any, name: str) -> Tensor:
+    t = as_tensor(x, name)
+    if t.ndim == 2:
+        t = t[None, None]
+    elif t.ndim == 3:
+        t = t[None]
+    elif t.ndim != 4:
+        raise ValueError(f"{name}: expected shape (H, W), (C, H, W) or (B, C, H, W), "
+                         f"got {tuple(t.shape)}")
+    if t.numel() == 0:
+        raise ValueError(f"{name}: empty image of shape {tuple(t.shape)}")
+    return check_finite(t, name)
+
+
+def _as_mask(mask: Any, ref: Tensor) -> Optional[Tensor]:
+    """Return ``None`` or non-negative float weights broadcastable to ``ref`` (B, C', H, W)."""
+    if mask is None:
+        return None
+    if not isinstance(mask, Tensor):
+        mask = torch.as_tensor(np.asarray(mask))
+    shape = tuple(mask.shape)
+    m = mask if mask.dtype == torch.bool else as_tensor(mask, "mask")
+    m = m.to(ref.dtype)
+    B, C, H, W = ref.shape
+    if m.ndim == 2:
+        m = m[None, None]
+    elif m.ndim == 3:
+        m = m[:, None]
+    elif m.ndim != 4:
+        raise ValueError(f"mask: expected shape (H, W), (B, H, W), (B, 1, H, W) or (B, C, H, W), "
+                         f"got {shape}")
+    if (tuple(m.shape[-2:]) != (H, W) or m.shape[0] not in (1, B) or m.shape[1] not in (1, C)):
+        raise ValueError(f"mask: shape {shape} does not match images of shape "
+                         f"{tuple(ref.shape)}")
+    m = m.to(ref.device)
+    check_finite(m, "mask")
+    if bool((m < 0).any()):
+        raise ValueError("mask: weights must be >= 0")
+    m = m.expand(B, m.shape[1], H, W)
+    if not bool((m.sum(dim=(-2, -1)) > 0).all()):
+        raise ValueError("mask: selects no pixel for at least one batch item / channel")
+    return m
+
+
+def _prepare(a: Any, b: Any, mask: Any) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
+    a = _as_image(a, "a")
+    b = _as_image(b, "b")
+    if a.shape != b.shape:
+        raise ValueError(f"a, b: shapes differ after promotion to (B, C, H, W): "
+                         f"{tuple(a.shape)} vs {tuple(b.shape)}")
+    if a.device != b.device:
+        raise ValueError(f"a, b: on different devices ({a.device} vs {b.device})")
+    dtype = torch.promote_types(a.dtype, b.dtype)
+    a, b = a.to(dtype), b.to(dtype)
+    return a, b, _as_mask(mask, a)
+
+
+def _check_eps(eps: Any) -> float:
+    try:
+        v = float(eps)
+    except Exception as exc:
+        raise ValueError(f"eps: expected a positive number, got {eps!r}") from exc
+    if not math.isfinite(v) or v <= 0:
+        raise ValueError(f"eps: must be finite and > 0, got {eps!r}")
+    return v
+
+
+def _check_window(window: Any) -> Tuple[int, int]:
+    if isinstance(window, (int,)) and not isinstance(window, bool):
+        ks = (int(window), int(window))
+    elif (isinstance(window, (tuple, list)) and len(window) == 2
+          and all(isinstance(k, int) and not isinstance(k, bool) for k in window)):
+        ks = (int(window[0]), int(window[1]))
+    else:
+        raise ValueError(f"window: expected an odd int or a pair (wy, wx) of odd ints, got {window!r}")
+    if any(k < 1 or k % 2 == 0 for k in ks):
+        raise ValueError(f"window: sizes must be odd and >= 1, got {window!r}")
+    return ks
+
+
+def _check_bins(bins: Any) -> int:
+    if not isinstance(bins, int) or isinstance(bins, bool) or bins < 2:
+        raise ValueError(f"bins: expected an int >= 2, got {bins!r}")
+    return bins
+
+
+def _check_kernel(kernel: Any) -> str:
+    if kernel not in ("gaussian", "bspline"):
+        raise ValueError(f"kernel: expected 'gaussian' or 'bspline', got {kernel!r}")
+    return kernel
+
+
+def _check_sigma(sigma: Any) -> Optional[float]:
+    if sigma is None:
+        return None
+    try:
+        v = float(sigma)
+    except Exception as exc:
+        raise ValueError(f"sigma: expected None or a positive number, got {sigma!r}") from exc
+    if not math.isfinite(v) or v <= 0:
+        raise ValueError(f"sigma: must be finite and > 0, got {sigma!r}")
+    return v
+
+
+# --------------------------------------------------------------------------- helpers
+def _wmean(x: Tensor, w: Optional[Tensor]) -> Tensor:
+    """Weighted mean over (H, W): ``(B, C, H, W) -> (B, C)``."""
+    if w is None:
+        return x.mean(dim=(-2, -1))
+    w = w.expand_as(x)
+    return (x * w).sum(dim=(-2, -1)) / w.sum(dim=(-2, -1))
+
+
+# --------------------------------------------------------------------------- SSD
+def ssd(a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+    """Mean squared difference ``mean((a - b)^2)`` per batch item.
+
+    Args:
+        a, b: images ``(B, C, H, W)`` (or ``(C, H, W)``, ``(H, W)``), same shape.
+        mask: optional pixel weights (see module docstring).
+
+    Returns:
+        ``(B,)`` loss, 0 for identical images.  With a mask the mean is weighted.
+    """
+    a, b, w = _prepare(a, b, mask)
+    return _wmean((a - b) ** 2, w).mean(dim=1)
+
+
+# --------------------------------------------------------------------------- NCC
+def ncc_similarity(a: Tensor, b: Tensor, mask: Optional[Tensor] = None,
+                   eps: float = 1e-8) -> Tensor:
+    """Global normalised cross-correlation in ``[-1, 1]`` per batch item, ``(B,)``.
+
+    ``NCC = cov(a, b) / sqrt((var(a) + eps) * (var(b) + eps))`` with (weighted)
+    statistics over the pixels of each channel, averaged over channels.  It is
+    invariant to ``a -> s * a + t`` (``s > 0``) up to the effect of ``eps``,
+    which is an absolute regulariser on the variances (images should be roughly
+    of unit range).  NCC is undefined for a constant image; thanks to ``eps`` it
+    evaluates to 0 there (no NaN, finite gradients).
+    """
+    eps = _check_eps(eps)
+    a, b, w = _prepare(a, b, mask)
+    da = a - _wmean(a, w)[..., None, None]
+    db = b - _wmean(b, w)[..., None, None]
+    va = _wmean(da * da, w)
+    vb = _wmean(db * db, w)
+    cov = _wmean(da * db, w)
+    r = cov / torch.sqrt((va + eps) * (vb + eps))
+    return r.mean(dim=1)
+
+
+def ncc(a: Tensor, b: Tensor, mask: Optional[Tensor] = None, eps: float = 1e-8) -> Tensor:
+    """NCC loss ``1 - NCC`` per batch item, ``(B,)``: 0 for a perfect (affine
+    intensity) match, 1 for uncorrelated or constant images, 2 for ``b = -a``.
+    See :func:`ncc_similarity`."""
+    return 1.0 - ncc_similarity(a, b, mask=mask, eps=eps)
+
+
+# --------------------------------------------------------------------------- LNCC
+def lncc_similarity(a: Tensor, b: Tensor, window: Window = 9, mask: Optional[Tensor] = None,
+                    eps: float = 1e-5) -> Tensor:
+    """Mean local normalised cross-correlation in ``[-1, 1]``, ``(B,)``.
+
+    Local means, variances and covariance are computed with a ``window`` box
+    filter (odd int or ``(wy, wx)``).  Windows are truncated at the image border
+    and at the mask (statistics are weighted by the mask), so pixels of weight 0
+    never contribute.  The local coefficient is
+    ``cov / sqrt((var_a + eps) * (var_b + eps))`` (the signed NCC, not its
+    square); flat windows give 0 instead of NaN.  Local coefficients are
+    averaged over the (weighted) pixels and over channels.
+    """
+    eps = _check_eps(eps)
+    ky, kx = _check_window(window)
+    a, b, w = _prepare(a, b, mask)
+    B, C, H, W = a.shape
+    if w is None:
+        w = torch.ones((B, 1, H, W), dtype=a.dtype, device=a.device)
+    w = w.expand(B, C, H, W)
+    # Removing a constant per channel changes no local statistic but reduces
+    # cancellation in E[x^2] - E[x]^2; it is detached because the result is
+    # exactly invariant to it.
+    a = a - _wmean(a, w).detach()[..., None, None]
+    b = b - _wmean(b, w).detach()[..., None, None]
+    wa, wb = w * a, w * b
+    stack = torch.stack([w, wa, wb, wa * a, wb * b, wa * b], dim=2)  # (B, C, 6, H, W)
+    pooled = F.avg_pool2d(stack.reshape(B, C * 6, H, W), kernel_size=(ky, kx), stride=1,
+                          padding=(ky // 2, kx // 2), count_include_pad=True)
+    pooled = pooled.reshape(B, C, 6, H, W)
+    sw, sa, sb, saa, sbb, sab = pooled.unbind(dim=2)
+    den = torch.where(sw > 0, sw, torch.ones_like(sw))
+    ma, mb = sa / den, sb / den
+    va = (saa / den - ma * ma).clamp_min(0.0)
+    vb = (sbb / den - mb * mb).clamp_min(0.0)
+    cov = sab / den - ma * mb
+    cc = cov / torch.sqrt((va + eps) * (vb + eps))
+    return ((cc * w).sum(dim=(-2, -1)) / w.sum(dim=(-2, -1))).mean(dim=1)
+
+
+def lncc(a: Tensor, b: Tensor, window: Window = 9, mask: Optional[Tensor] = None,
+         eps: float = 1e-5) -> Tensor:
+    """Local NCC loss ``1 - mean local NCC`` per batch item, ``(B,)``; 0 for
+    identical textured images.  See :func:`lncc_similarity`."""
+    return 1.0 - lncc_similarity(a, b, window=window, mask=mask, eps=eps)
+
+
+# --------------------------------------------------------------------------- MI
+def _normalise01(x: Tensor, w: Optional[Tensor]) -> Tensor:
+    """Min-max normalise each (batch, channel) to [0, 1] over the selected pixels."""
+    if w is None:
+        lo = x.amin(dim=(-2, -1), keepdim=True)
+        hi = x.amax(dim=(-2, -1), keepdim=True)
+    else:
+        sel = w.expand_as(x) > 0
+        inf = torch.full_like(x, float("inf"))
+        lo = torch.where(sel, x, inf).amin(dim=(-2, -1), keepdim=True)
+        hi = torch.where(sel, x, -inf).amax(dim=(-2, -1), keepdim=True)
+    rng = hi - lo
+    rng = torch.where(rng > 0, rng, torch.ones_like(rng))  # constant image -> all zeros
+    out = (x - lo) / rng
+    if w is not None:  # masked-out pixels may lie outside [0, 1]; they have weight 0
+        out = torch.where(w.expand_as(x) > 0, out, torch.zeros_like(out))
+    return out
+
+
+def _parzen(x: Tensor, bins: int, kernel: str, sigma: Optional[float]) -> Tensor:
+    """Soft bin memberships ``(N, P) -> (N, P, bins)``, each row summing to 1."""
+    spacing = 1.0 / (bins - 1)
+    centres = torch.linspace(0.0, 1.0, bins, dtype=x.dtype, device=x.device)
+    u = x[..., None] - centres
+    if kernel == "gaussian":
+        s = 0.5 * spacing if sigma is None else sigma
+        k = torch.exp(-0.5 * (u / s) ** 2)
+    else:  # cubic B-spline of width 4 bins (Mattes et al.)
+        t = (u / (spacing if sigma is None else sigma)).abs()
+        k = torch.where(t < 1.0, 2.0 / 3.0 - t ** 2 + 0.5 * t ** 3,
+                        torch.where(t < 2.0, (2.0 - t).clamp_min(0.0) ** 3 / 6.0,
+                                    torch.zeros_like(t)))
+    return k / k.sum(dim=-1, keepdim=True)
+
+
+def _entropy(p: Tensor, dims: Tuple[int, ...]) -> Tensor:
+    return -(p * torch.log(p + _LOG_EPS)).sum(dim=dims)
+
+
+def mi_similarity(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] = None,
+                  sigma: Optional[float] = None, kernel: str = "gaussian") -> Tensor:
+    """Parzen-window mutual information ``H(a) + H(b) - H(a, b)`` in nats, ``(B,)``.
+
+    Intensities are min-max normalised to ``[0, 1]`` per batch item and channel
+    (over the masked pixels), then softly assigned to ``bins`` bins centred at
+    ``k / (bins - 1)`` with a Gaussian kernel (``sigma`` in normalised
+    intensity units, default half the bin spacing) or a cubic B-spline kernel
+    (Mattes-style; ``sigma`` is then its scale, default one bin spacing).  The
+    (weighted) joint histogram is a batched matrix product, so MI is
+    differentiable w.r.t. both images.  Memory is ``O(B * C * H * W * bins)``.
+    MI is invariant to any increasing or decreasing affine intensity change;
+    a constant image gives MI = 0.
+    """
+    bins = _check_bins(bins)
+    sigma = _check_sigma(sigma)
+    kernel = _check_kernel(kernel)
+    a, b, w = _prepare(a, b, mask)
+    B, C, H, W = a.shape
+    n = B * C
+    pa = _parzen(_normalise01(a, w).reshape(n, H * W), bins, kernel, sigma)
+    pb = _parzen(_normalise01(b, w).reshape(n, H * W), bins, kernel, sigma)
+    if w is None:
+        pw = torch.full((n, H * W), 1.0 / (H * W), dtype=a.dtype, device=a.device)
+    else:
+        wf = w.expand(B, C, H, W).reshape(n, H * W)
+        pw = wf / wf.sum(dim=1, keepdim=True)
+    joint = torch.bmm((pa * pw[..., None]).transpose(1, 2), pb)  # (n, bins, bins), sums to 1
+    mi = (_entropy(joint.sum(dim=2), (1,)) + _entropy(joint.sum(dim=1), (1,))
+          - _entropy(joint, (1, 2)))
+    return mi.reshape(B, C).mean(dim=1)
+
+
+def mutual_information(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] = None,
+                       sigma: Optional[float] = None, kernel: str = "gaussian") -> Tensor:
+    """MI loss ``-MI`` (nats) per batch item, ``(B,)``: smaller is better.
+    See :func:`mi_similarity`."""
+    return -mi_similarity(a, b, bins=bins, mask=mask, sigma=sigma, kernel=kernel)
+
+
+# --------------------------------------------------------------------------- modules
+_REDUCTIONS = ("mean", "sum", "none")
+
+
+class _MetricModule(nn.Module):
+    def __init__(self, reduction: str = "mean") -> None:
+        super().__init__()
+        if reduction not in _REDUCTIONS:
+            raise ValueError(f"reduction: expected one of {_REDUCTIONS}, got {reduction!r}")
+        self.reduction = reduction
+
+    def _reduce(self, loss: Tensor) -> Tensor:
+        if self.reduction == "mean":
+            return loss.mean()
+        if self.reduction == "sum":
+            return loss.sum()
+        return loss
+
+    def extra_repr(self) -> str:
+        return f"reduction={self.reduction!r}"
+
+
+class SSD(_MetricModule):
+    """Module form of :func:`ssd`; ``forward(a, b, mask=None)`` returns the loss
+    reduced over the batch (``reduction='mean'|'sum'|'none'``)."""
+
+    def forward(self, a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+        return self._reduce(ssd(a, b, mask=mask))
+
+
+class NCC(_MetricModule):
+    """Module form of :func:`ncc` (loss ``1 - NCC``)."""
+
+    def __init__(self, eps: float = 1e-8, reduction: str = "mean") -> None:
+        super().__init__(reduction)
+        self.eps = _check_eps(eps)
+
+    def forward(self, a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+        return self._reduce(ncc(a, b, mask=mask, eps=self.eps))
+
+
+class LocalNCC(_MetricModule):
+    """Module form of :func:`lncc` (loss ``1 - mean local NCC``)."""
+
+    def __init__(self, window: Window = 9, eps: float = 1e-5, reduction: str = "mean") -> None:
+        super().__init__(reduction)
+        self.window = _check_window(window)
+        self.eps = _check_eps(eps)
+
+    def forward(self, a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+        return self._reduce(lncc(a, b, window=self.window, mask=mask, eps=self.eps))
+
+    def extra_repr(self) -> str:
+        return f"window={self.window}, eps={self.eps}, " + super().extra_repr()
+
+
+class MutualInformation(_MetricModule):
+    """Module form of :func:`mutual_information` (loss ``-MI``)."""
+
+    def __init__(self, bins: int = 32, sigma: Optional[float] = None, kernel: str = "gaussian",
+                 reduction: str = "mean") -> None:
+        super().__init__(reduction)
+        self.bins = _check_bins(bins)
+        self.sigma = _check_sigma(sigma)
+        self.kernel = _check_kernel(kernel)
+
+    def forward(self, a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+        return self._reduce(mutual_information(a, b, bins=self.bins, mask=mask,
+                                               sigma=self.sigma, kernel=self.kernel))
+
+    def extra_repr(self) -> str:
+        return (f"bins={self.bins}, sigma={self.sigma}, kernel={self.kernel!r}, "
+                + super().extra_repr())
+
+
+# --------------------------------------------------------------------------- registry
+_REGISTRY: Dict[str, Callable[..., Tensor]] = {
+    "ssd": ssd,
+    "ncc": ncc,
+    "lncc": lncc,
+    "mi": mutual_information,
+}
+
+
+def get_metric(name: str) -> Callable[..., Tensor]:
+    """Functional loss for ``name`` in ``'ssd' | 'ncc' | 'lncc' | 'mi'``
+    (case-insensitive); each returns a ``(B,)`` loss to minimise."""
+    if not isinstance(name, str) or name.strip().lower() not in _REGISTRY:
+        raise ValueError(f"name: unknown metric {name!r}; expected one of {sorted(_REGISTRY)}")
+    return _REGISTRY[name.strip().lower()]

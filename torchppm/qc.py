@@ -1,0 +1,304 @@
+"""Quality control of any dense displacement field.
+
+A displacement field ``d`` is ``(B, H, W, 2)`` or ``(H, W, 2)`` in pixels,
+(x, y) order, with ``f(p) = p + d(p)`` mapping fixed-image coordinates to
+moving-image coordinates (x = column, y = row).  Torch tensors and numpy arrays
+are accepted; all maths is done in float64.
+
+The Jacobian ``J[..., i, j] = d f_i / d x_j`` (``i, j`` over (x, y)) is
+estimated with ``np.gradient``-style finite differences: central in the
+interior, one-sided at the borders.  These are exact for affine fields.
+
+Distortions use the closed form of the singular values of a 2x2 matrix
+``J = [[a, b], [c, d]]``: with ``J_S = ((a + d)/2, (b - c)/2)`` and
+``J_A = ((a - d)/2, (b + c)/2)``, ``Sigma = |J_S| + |J_A|`` and
+``sigma = ||J_S| - |J_A||``.  Isometric distortion is ``max(Sigma, 1/sigma)``,
+conformal distortion ``Sigma / sigma``; both are ``inf`` where ``sigma = 0``.
+They measure the magnitude of the deformation only (a reflection has distortion
+1); orientation reversal is reported separately as folds (``det J <= 0``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+from typing import Any, Dict, Optional, Tuple, Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchppm._checks import as_tensor, check_finite
+
+__all__ = [
+    "QCReport",
+    "jacobian_from_displacement",
+    "jacobian_determinant",
+    "singular_values_2x2",
+    "distortion_from_jacobian",
+    "qc_report",
+    "load_field",
+]
+
+logger = logging.getLogger(__name__)
+
+ArrayLike = Union[Tensor, np.ndarray]
+
+_PERCENTILES = (50.0, 95.0, 99.0)
+
+
+# --------------------------------------------------------------------------- checks
+def _as_field(displacement: Any, name: str = "displacement") -> Tensor:
+    """Validate and return a float64 ``(B, H, W, 2)`` tensor."""
+    d = as_tensor(displacement, name)
+    if d.ndim == 3:
+        d = d[None]
+    if d.ndim != 4 or d.shape[-1] != 2:
+        raise ValueError(f"{name}: expected shape (H, W, 2) or (B, H, W, 2) in (x, y) order, "
+                         f"got {tuple(d.shape)}")
+    if d.shape[0] < 1 or d.shape[1] < 2 or d.shape[2] < 2:
+        raise ValueError(f"{name}: need B >= 1 and H, W >= 2 for finite differences, "
+                         f"got {tuple(d.shape)}")
+    return check_finite(d.to(torch.float64), name)
+
+
+def _as_mask(mask: Any, shape: Tuple[int, int, int], device: torch.device) -> Tensor:
+    """``mask`` (H, W) or (B, H, W); nonzero/True selects a pixel. Returns bool (B, H, W)."""
+    if not isinstance(mask, Tensor):
+        mask = torch.as_tensor(np.asarray(mask))
+    if mask.dtype != torch.bool:
+        mask = check_finite(as_tensor(mask, "mask"), "mask") != 0
+    B, H, W = shape
+    m = mask.to(device)
+    if m.ndim == 2:
+        m = m[None]
+    if m.ndim != 3 or tuple(m.shape[1:]) != (H, W) or m.shape[0] not in (1, B):
+        raise ValueError(f"mask: expected shape ({H}, {W}) or ({B}, {H}, {W}), "
+                         f"got {tuple(mask.shape)}")
+    m = m.expand(B, H, W)
+    if not bool(m.any()):
+        raise ValueError("mask: selects no pixel")
+    return m
+
+
+# --------------------------------------------------------------------------- Jacobian
+def _gradient(t: Tensor, dim: int) -> Tensor:
+    """``np.gradient`` with unit spacing along ``dim`` (size >= 2)."""
+    n = t.shape[dim]
+    first = t.narrow(dim, 1, 1) - t.narrow(dim, 0, 1)
+    last = t.narrow(dim, n - 1, 1) - t.narrow(dim, n - 2, 1)
+    inner = (t.narrow(dim, 2, n - 2) - t.narrow(dim, 0, n - 2)) * 0.5
+    return torch.cat([first, inner, last], dim=dim)
+
+
+def jacobian_from_displacement(displacement: ArrayLike) -> Tensor:
+    """Jacobian of ``f(p) = p + d(p)``.
+
+    Args:
+        displacement: ``(B, H, W, 2)`` or ``(H, W, 2)`` in pixels, (x, y) order.
+
+    Returns:
+        float64 tensor ``(B, H, W, 2, 2)`` with ``J[..., i, j] = d f_i / d x_j``
+        (``x_0 = x`` along W, ``x_1 = y`` along H).  Differentiable for tensor
+        input.
+    """
+    d = _as_field(displacement)
+    dx = _gradient(d, dim=2)  # d/dx (columns), (B, H, W, 2): components (d_x, d_y)
+    dy = _gradient(d, dim=1)  # d/dy (rows)
+    J = torch.stack([dx, dy], dim=-1)  # (B, H, W, i, j)
+    return J + torch.eye(2, dtype=J.dtype, device=J.device)
+
+
+def jacobian_determinant(displacement: ArrayLike) -> Tensor:
+    """``det J`` of ``f(p) = p + d(p)``: float64 ``(B, H, W)`` (see
+    :func:`jacobian_from_displacement`).  Exactly 1 for a zero field."""
+    J = jacobian_from_displacement(displacement)
+    return J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+
+
+def singular_values_2x2(J: ArrayLike) -> Tensor:
+    """Closed-form singular values of 2x2 matrices.
+
+    Args:
+        J: ``(..., 2, 2)``.
+
+    Returns:
+        float64 ``(..., 2)``: ``[..., 0] = Sigma`` (largest),
+        ``[..., 1] = sigma`` (smallest).
+    """
+    J = check_finite(as_tensor(J, "J", dtype=torch.float64), "J")
+    if J.ndim < 2 or tuple(J.shape[-2:]) != (2, 2):
+        raise ValueError(f"J: expected shape (..., 2, 2), got {tuple(J.shape)}")
+    a, b, c, d = J[..., 0, 0], J[..., 0, 1], J[..., 1, 0], J[..., 1, 1]
+    ns = torch.hypot((a + d) * 0.5, (b - c) * 0.5)
+    na = torch.hypot((a - d) * 0.5, (b + c) * 0.5)
+    return torch.stack([ns + na, (ns - na).abs()], dim=-1)
+
+
+def distortion_from_jacobian(J: ArrayLike) -> Tuple[Tensor, Tensor]:
+    """Isometric ``max(Sigma, 1/sigma)`` and conformal ``Sigma/sigma`` distortion.
+
+    Args:
+        J: ``(..., 2, 2)``.
+
+    Returns:
+        two float64 tensors ``(...)``; ``inf`` where ``sigma == 0``.
+    """
+    sv = singular_values_2x2(J)
+    big, small = sv[..., 0], sv[..., 1]
+    pos = small > 0
+    inf = torch.full_like(small, math.inf)
+    safe = torch.where(pos, small, torch.ones_like(small))
+    iso = torch.where(pos, torch.maximum(big, 1.0 / safe), inf)
+    conf = torch.where(pos, big / safe, inf)
+    return iso, conf
+
+
+# --------------------------------------------------------------------------- report
+@dataclasses.dataclass(frozen=True)
+class QCReport:
+    """Summary statistics of a displacement field over the selected pixels
+    (all batch items pooled).  ``folds`` counts pixels with ``det J <= 0``.
+    Percentiles use linear interpolation (``np.percentile`` default); distortion
+    values may be ``inf`` (see module docstring)."""
+
+    num_pixels: int
+    min_det: float
+    max_det: float
+    mean_det: float
+    folds: int
+    fold_fraction: float
+    isometric_p50: float
+    isometric_p95: float
+    isometric_p99: float
+    isometric_max: float
+    conformal_p50: float
+    conformal_p95: float
+    conformal_p99: float
+    conformal_max: float
+
+    def as_dict(self) -> Dict[str, Union[int, float, str, None]]:
+        """JSON-safe dict: ``inf`` -> ``"inf"``, ``-inf`` -> ``"-inf"``, NaN -> ``None``."""
+        out: Dict[str, Union[int, float, str, None]] = {}
+        for field in dataclasses.fields(self):
+            v = getattr(self, field.name)
+            if isinstance(v, float):
+                if math.isnan(v):
+                    v = None
+                elif math.isinf(v):
+                    v = "inf" if v > 0 else "-inf"
+            out[field.name] = v
+        return out
+
+
+def _percentiles(sorted_v: Tensor, qs: Tuple[float, ...]) -> Tuple[float, ...]:
+    """Linear-interpolation percentiles of an ascending 1-D tensor that may end in ``inf``."""
+    n = sorted_v.numel()
+    out = []
+    for q in qs:
+        pos = q / 100.0 * (n - 1)
+        lo = int(math.floor(pos))
+        hi = min(lo + 1, n - 1)
+        frac = pos - lo
+        vlo, vhi = float(sorted_v[lo]), float(sorted_v[hi])
+        if frac == 0.0 or vlo == vhi:
+            out.append(vlo)
+        elif math.isinf(vhi):
+            out.append(math.inf)
+        else:
+            out.append(vlo + frac * (vhi - vlo))
+    return tuple(out)
+
+
+def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCReport:
+    """Quality-control summary of a displacement field.
+
+    Args:
+        displacement: ``(B, H, W, 2)`` or ``(H, W, 2)`` in pixels, (x, y) order
+            (tensor or numpy array).
+        mask: optional ``(H, W)`` or ``(B, H, W)`` bool / numeric (nonzero
+            selects) restricting the statistics to a region.
+
+    Returns:
+        :class:`QCReport` over the selected pixels of all batch items.
+    """
+    with torch.no_grad():
+        J = jacobian_from_displacement(displacement)
+        det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+        iso, conf = distortion_from_jacobian(J)
+        if mask is not None:
+            m = _as_mask(mask, tuple(det.shape), det.device)
+            det, iso, conf = det[m], iso[m], conf[m]
+        det, iso, conf = det.reshape(-1), iso.reshape(-1), conf.reshape(-1)
+        n = det.numel()
+        folds = int((det <= 0).sum())
+        iso_s, conf_s = torch.sort(iso).values, torch.sort(conf).values
+        ip = _percentiles(iso_s, _PERCENTILES)
+        cp = _percentiles(conf_s, _PERCENTILES)
+        report = QCReport(
+            num_pixels=n,
+            min_det=float(det.min()),
+            max_det=float(det.max()),
+            mean_det=float(det.mean()),
+            folds=folds,
+            fold_fraction=folds / n,
+            isometric_p50=ip[0], isometric_p95=ip[1], isometric_p99=ip[2],
+            isometric_max=float(iso_s[-1]),
+            conformal_p50=cp[0], conformal_p95=cp[1], conformal_p99=cp[2],
+            conformal_max=float(conf_s[-1]),
+        )
+    if folds:
+        logger.info("qc_report: %d of %d pixels folded (det J <= 0), min det %.3g",
+                    folds, n, report.min_det)
+    return report
+
+
+# --------------------------------------------------------------------------- I/O
+def load_field(path: Union[str, "os.PathLike[str]"], layout: str = "hw2") -> Tensor:
+    """Load a displacement field (pixels, (x, y) order) from a ``.npy`` file.
+
+    Args:
+        path: ``.npy`` file.
+        layout: ``'hw2'`` (default) for ``(H, W, 2)`` / ``(B, H, W, 2)`` arrays,
+            ``'2hw'`` for channel-first ``(2, H, W)`` / ``(B, 2, H, W)`` arrays
+            (channel 0 = x displacement, channel 1 = y displacement).
+
+    Returns:
+        float64 tensor ``(H, W, 2)`` or ``(B, H, W, 2)`` (rank preserved).
+
+    Raises:
+        ValueError: unknown layout, non-numeric data, wrong shape, NaN/inf.
+    """
+    if layout not in ("hw2", "2hw"):
+        raise ValueError(f"layout: expected 'hw2' or '2hw', got {layout!r}")
+    try:
+        arr = np.load(os.fspath(path), allow_pickle=False)
+    except OSError:
+        raise
+    except Exception as exc:
+        raise ValueError(f"path: cannot read a .npy array from {os.fspath(path)!r}: {exc}") from exc
+    if not isinstance(arr, np.ndarray):
+        raise ValueError(f"path: {os.fspath(path)!r} does not hold a single .npy array")
+    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating)
+                                     or np.issubdtype(arr.dtype, np.integer)):
+        raise ValueError(f"path: field must be real numeric, got dtype {arr.dtype}")
+    if layout == "hw2":
+        ok = arr.ndim in (3, 4) and arr.shape[-1] == 2
+        if not ok:
+            hint = (" (it looks channel-first: pass layout='2hw')"
+                    if arr.ndim in (3, 4) and arr.shape[-3] == 2 else "")
+            raise ValueError(f"path: expected a (H, W, 2) or (B, H, W, 2) field for layout='hw2', "
+                             f"got shape {arr.shape}{hint}")
+    else:
+        ok = arr.ndim in (3, 4) and arr.shape[-3] == 2
+        if not ok:
+            raise ValueError(f"path: expected a (2, H, W) or (B, 2, H, W) field for layout='2hw', "
+                             f"got shape {arr.shape}")
+        arr = np.moveaxis(arr, -3, -1)
+    if arr.shape[-3] < 2 or arr.shape[-2] < 2 or (arr.ndim == 4 and arr.shape[0] < 1):
+        raise ValueError(f"path: field needs H, W >= 2, got shape {arr.shape}")
+    field = np.ascontiguousarray(arr, dtype=np.float64)
+    if not np.isfinite(field).all():
+        raise ValueError(f"path: field in {os.fspath(path)!r} contains NaN or inf values")
+    return torch.from_numpy(field)
