@@ -93,8 +93,8 @@ class Domain:
     # ------------------------------------------------------------------ builders
     @classmethod
     def from_shape(cls, height: int, width: int) -> "Domain":
-        """Rectangular domain of an ``height x width`` image."""
-        return cls(int(height), int(width))
+        """Rectangular domain of an ``height x width`` image (integers ``>= 2``)."""
+        return cls(_as_size(height, "height"), _as_size(width, "width"))
 
     @classmethod
     def from_mask(cls, mask: Any) -> "Domain":
@@ -182,7 +182,7 @@ class Domain:
         """Pixel centres of the image at resolution ``shape = (h, w)`` (default: the domain's).
 
         Returns ``(h * w, 2)`` model-unit points, row-major; at the native resolution they
-        are exactly ``pixel / s``.
+        are ``pixel / s`` (to within one rounding of float64).
         """
         h, w = self.shape if shape is None else (int(shape[0]), int(shape[1]))
         return self.grid(w, h, dtype=dtype, device=device)
@@ -287,6 +287,17 @@ def mesh(xs: torch.Tensor, ys: torch.Tensor) -> torch.Tensor:
     """``xs: (nx,)``, ``ys: (ny,)`` -> ``(ny * nx, 2)`` points, row-major (y outer)."""
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
     return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1)
+
+
+def _as_size(value: Any, name: str) -> int:
+    """An integral image size (int, numpy integer or integral float); anything else raises."""
+    try:
+        v = float(value)
+    except Exception as exc:
+        raise ValueError(f"{name}: expected an integer >= 2, got {value!r}") from exc
+    if not math.isfinite(v) or v != int(v):
+        raise ValueError(f"{name}: expected an integer >= 2, got {value!r}")
+    return int(v)
 
 
 def _as_pts(points: Any, name: str) -> torch.Tensor:

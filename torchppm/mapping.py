@@ -158,7 +158,7 @@ class PlanarMap(nn.Module):
             if coeffs is not None and a.shape[0] != batch_size:
                 if a.shape[0] == 1:
                     a = a.expand(batch_size, 2, 3)
-                else:
+                elif batch_size != 1:  # coeffs of batch 1 are broadcast below
                     raise ValueError("affine: batch size differs from coeffs")
             batch_size = a.shape[0]
         if coeffs is None:
@@ -260,8 +260,12 @@ class PlanarMap(nn.Module):
         return torch.cat([self.coeffs, self.affine.transpose(1, 2)], dim=1)
 
     def set_theta(self, theta: torch.Tensor) -> None:
-        """In-place inverse of :meth:`theta` (no autograd)."""
+        """In-place inverse of :meth:`theta` (no autograd); ``theta: (B, n + 3, 2)``."""
         n = self.basis.n
+        if not isinstance(theta, torch.Tensor) or tuple(theta.shape) != (self.batch_size, n + 3, 2):
+            shape = tuple(theta.shape) if isinstance(theta, torch.Tensor) else type(theta).__name__
+            raise ValueError(f"theta: expected shape {(self.batch_size, n + 3, 2)}, got {shape}")
+        check_finite(theta, "theta")
         with torch.no_grad():
             self.coeffs.copy_(theta[:, :n])
             self.affine.copy_(theta[:, n:].transpose(1, 2))
@@ -296,4 +300,4 @@ class PlanarMap(nn.Module):
         dd = d["domain"]
         dom = Domain.from_mask(d["mask"]) if d.get("mask") is not None else Domain.from_shape(dd["height"], dd["width"])
         basis = from_description(d["basis"], dom, d.get("basis_state"))
-        return cls(basis, d["coeffs"], d["affine"], device=map_location)
+        return cls(basis, d["coeffs"], d["affine"], dtype=d["coeffs"].dtype, device=map_location)

@@ -1,0 +1,198 @@
+"""Gaussian radial basis functions (paper Table 1).
+
+``f_i(x) = exp(-|x - x_i|^2 / (2 s^2))`` with centres ``x_i`` (model units) and width ``s``.
+The gradient modulus is ``omega_gradF(t) = t / s^2`` (Appendix A: ``||H f_i||_2 <= 1/s^2``,
+attained at the centre, then Lemma 3).
+
+Centres are either given explicitly or placed on a ``gx x gy`` lattice spanning the bounding
+rectangle of the domain (corners included). Because a Gaussian factorises,
+``exp(-((x - a)^2 + (y - b)^2) / 2s^2) = g_a(x) g_b(y)``, sums on a regular grid are two
+matrix products with inner dimension ``n`` for *any* centres (:meth:`GaussianBasis.iter_grid_planes`).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Dict, Iterator, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+
+from .._checks import as_tensor, check_finite, check_positive
+from ..domain import Domain
+from .base import Basis, as_t
+
+__all__ = ["GaussianBasis", "resolve_centers", "domain_area", "check_modulus_t"]
+
+
+def domain_area(domain: Domain) -> float:
+    """Area of ``Omega`` in model units^2 (mask pixel count / s^2 for a masked domain)."""
+    if domain.mask is None:
+        xm, ym = domain.extent
+        return xm * ym
+    return float(domain.mask.sum()) / domain.scale ** 2
+
+
+def _lattice(domain: Domain, grid: Union[int, Sequence[int]]) -> Tuple[Tuple[int, int], torch.Tensor,
+                                                                         Tuple[float, float]]:
+    """``grid = (gx, gy)`` -> (grid, centres ``(gx*gy, 2)`` row-major (y outer), spacing ``(dx, dy)``)."""
+    if isinstance(grid, (int, np.integer)):
+        g = (int(grid), int(grid))
+    else:
+        try:
+            g = tuple(int(v) for v in grid)
+        except Exception as exc:
+            raise ValueError(f"grid: expected (gx, gy) integers, got {grid!r}") from exc
+    if len(g) != 2 or min(g) < 2:
+        raise ValueError(f"grid: expected (gx, gy) with at least 2 centres per axis, got {grid!r}")
+    xm, ym = domain.extent
+    xs = torch.linspace(0.0, xm, g[0], dtype=torch.float64)
+    ys = torch.linspace(0.0, ym, g[1], dtype=torch.float64)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    centers = torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1)
+    return g, centers, (xm / (g[0] - 1), ym / (g[1] - 1))
+
+
+def resolve_centers(domain: Domain, centers: Any, grid: Any, default_grid: Tuple[int, int]
+                    ) -> Tuple[torch.Tensor, Optional[Tuple[int, int]], Optional[Tuple[float, float]]]:
+    """Centres from exactly one of ``centers`` (``(n, 2)`` model units) or ``grid = (gx, gy)``.
+
+    With neither, ``grid = default_grid``. Returns ``(centres (n, 2) float64 CPU, grid | None,
+    lattice spacing (dx, dy) | None)``.
+    """
+    if centers is not None and grid is not None:
+        raise ValueError("centers: give either centers or grid, not both")
+    if centers is None:
+        g, c, spacing = _lattice(domain, default_grid if grid is None else grid)
+        return c, g, spacing
+    c = check_finite(as_tensor(centers, "centers", dtype=torch.float64), "centers").detach().cpu()
+    if c.ndim != 2 or c.shape[1] != 2 or c.shape[0] < 1:
+        raise ValueError(f"centers: expected shape (n, 2) with n >= 1 in (x, y) model units, got {tuple(c.shape)}")
+    return c.contiguous().clone(), None, None
+
+
+def check_modulus_t(t: Any) -> torch.Tensor:
+    """``t`` (scalar or array, model units) -> float64 tensor; ``ValueError`` if negative or NaN."""
+    tt = as_t(t)
+    if bool(torch.isnan(tt).any()) or bool((tt < 0).any()):
+        raise ValueError(f"t: a modulus argument must be >= 0 and not NaN, got {t!r}")
+    return tt
+
+
+class GaussianBasis(Basis):
+    """Gaussians ``f_i(x) = exp(-|x - x_i|^2 / (2 s^2))`` (Table 1).
+
+    Args:
+        domain: the image domain.
+        centers: ``(n, 2)`` centres in (x, y) model units (any finite positions).
+        grid: ``(gx, gy)`` (or an int for both), ``>= 2`` per axis: ``gx * gy`` centres on the
+            lattice ``linspace(0, x_max, gx) x linspace(0, y_max, gy)``, index ``k = j * gx + i``
+            (row-major, y outer). Give at most one of ``centers`` / ``grid``; with neither,
+            ``grid = (8, 8)``.
+        width: ``s > 0`` in model units. Default: on a lattice, the larger lattice spacing
+            ``max(dx, dy)``; for free centres ``sqrt(area(Omega) / n)`` (the spacing of a square
+            lattice with ``n`` points covering the domain's area).
+    """
+
+    name = "gaussian"
+
+    def __init__(self, domain: Domain, centers: Any = None, grid: Any = None,
+                 width: Optional[float] = None) -> None:
+        super().__init__(domain)
+        c, g, spacing = resolve_centers(domain, centers, grid, (8, 8))
+        if width is None:
+            width = max(spacing) if spacing is not None else math.sqrt(domain_area(domain) / c.shape[0])
+        self.width = check_positive(width, "width")
+        self.centers = c
+        self.grid = g
+
+    @property
+    def n(self) -> int:
+        return int(self.centers.shape[0])
+
+    # ------------------------------------------------------------------ serialisation
+    def describe(self) -> Dict[str, Any]:
+        return {"type": self.name, "width": self.width, "grid": None if self.grid is None else list(self.grid)}
+
+    def state(self) -> torch.Tensor:
+        """The centres ``(n, 2)`` float64 (model units)."""
+        return self.centers.clone()
+
+    @classmethod
+    def _from_description(cls, desc: Dict[str, Any], domain: Domain, state: Optional[Any] = None) -> "GaussianBasis":
+        if state is not None:
+            return cls(domain, centers=state, width=desc["width"])
+        if desc.get("grid") is None:
+            raise ValueError("desc: a Gaussian basis with free centres needs its state (the centres)")
+        return cls(domain, grid=desc["grid"], width=desc["width"])
+
+    # ------------------------------------------------------------------ evaluation
+    def _eval(self, points: torch.Tensor, order: int):
+        """``points: (N, 2)`` -> values ``(N, n)``, gradients ``(N, n, 2)``, Hessians ``(N, n, 2, 2)``."""
+        c = self.centers.to(dtype=points.dtype, device=points.device)
+        inv = 1.0 / self.width ** 2
+        d = points.unsqueeze(1) - c.unsqueeze(0)  # (N, n, 2): x - x_i
+        v = torch.exp(-0.5 * inv * (d * d).sum(-1))  # Table 1
+        g = h = None
+        if order >= 1:
+            g = -inv * d * v.unsqueeze(-1)  # grad f_i = -(x - x_i) / s^2 f_i
+        if order >= 2:
+            eye = torch.eye(2, dtype=points.dtype, device=points.device)
+            # H f_i = (d d^T / s^4 - I / s^2) f_i
+            h = (inv * inv * d.unsqueeze(-1) * d.unsqueeze(-2) - inv * eye) * v[..., None, None]
+        return v, g, h
+
+    def axis_factors(self, coord: torch.Tensor, axis: int, order: int = 1) -> Tuple[torch.Tensor, ...]:
+        """1D factors ``g_i(u) = exp(-(u - x_i[axis])^2 / 2s^2)`` for ``coord: (m,)``.
+
+        Returns ``(m, n)`` matrices: the factor and, for ``order >= 1``, its derivative
+        ``-(u - x_i[axis]) / s^2 g_i(u)``.
+        """
+        c = self.centers[:, axis].to(dtype=coord.dtype, device=coord.device)
+        inv = 1.0 / self.width ** 2
+        du = coord.unsqueeze(1) - c.unsqueeze(0)  # (m, n)
+        g = torch.exp(-0.5 * inv * du * du)
+        if order < 1:
+            return (g,)
+        return g, -inv * du * g
+
+    # ------------------------------------------------------------------ fast grid path
+    def grid_planes(self, coeffs: torch.Tensor, xs: torch.Tensor, ys: torch.Tensor, order: int = 1,
+                    values: bool = True) -> Tuple[Optional[torch.Tensor], Optional[torch.Tensor]]:
+        """Separable path on the grid ``xs (nx,) x ys (ny,)``: value planes ``(B, 2, ny, nx)``
+        (``None`` unless ``values``) and Jacobian planes ``(B, 2, 2, ny, nx)`` (``None`` for order 0)."""
+        for _, v, J in self.iter_grid_planes(coeffs, xs, ys, ys.shape[0], order, values):
+            return v, J
+        return None, None  # pragma: no cover - ys is never empty
+
+    def iter_grid_planes(self, coeffs: torch.Tensor, xs: torch.Tensor, ys: torch.Tensor, rows: int,
+                         order: int = 1, values: bool = False) -> Iterator[Tuple[slice, Any, Any]]:
+        """Tiles of ``rows`` grid rows: ``plane_l = (G_y diag(c_l)) G_x^T`` (inner dimension ``n``).
+
+        The x factors ``G_x, G_x' : (nx, n)`` are built once per call; per tile the y factors
+        ``(r, n)`` are scaled by the coefficients and multiplied. Yields
+        ``(row_slice, values (B, 2, r, nx) | None, jacobian (B, 2, 2, r, nx) | None)``.
+        """
+        dt, dev = coeffs.dtype, coeffs.device
+        xs = xs.to(dtype=dt, device=dev)
+        ys = ys.to(dtype=dt, device=dev)
+        fx = [m.transpose(0, 1).contiguous() for m in self.axis_factors(xs, 0, min(order, 1))]  # (n, nx)
+        C = coeffs.transpose(1, 2).unsqueeze(2)  # (B, 2, 1, n)
+        ny = ys.shape[0]
+        step = max(1, int(rows))
+        for s in range(0, ny, step):
+            sl = slice(s, min(ny, s + step))
+            fy = self.axis_factors(ys[sl], 1, min(order, 1))  # (r, n) each
+            L0 = fy[0] * C  # (B, 2, r, n): G_y diag(c_l)
+            v = torch.matmul(L0, fx[0]) if values else None
+            J = None
+            if order >= 1:
+                J = torch.stack([torch.matmul(L0, fx[1]), torch.matmul(fy[1] * C, fx[0])], dim=2)
+            yield sl, v, J
+
+    # ------------------------------------------------------------------ modulus
+    def grad_modulus(self, t: Any) -> torch.Tensor:
+        """Table 1: ``omega_gradF(t) = t / s^2`` for ``t >= 0`` (model units)."""
+        return check_modulus_t(t) / self.width ** 2
+
+    def __repr__(self) -> str:
+        return f"GaussianBasis(n={self.n}, width={self.width:.4g}, domain={self.domain.shape})"

@@ -1,0 +1,339 @@
+"""Quadratic and cone energies of paper Sec. 5 over the stacked linear parameters ``theta``.
+
+A map ``f(x) = A x + b + sum_i c_i f_i(x)`` is linear in ``theta: (n + 3, 2)`` (see
+:meth:`torchppm.mapping.PlanarMap.theta`): with the *features*
+``phi(x) = [f_1(x) .. f_n(x), x, y, 1]`` (``p = n + 3`` of them),
+``f(x) = phi(x)^T theta``, column 0 of ``theta`` giving ``u`` and column 1 giving ``v``.
+
+Everything here is built once per basis / point set (scipy sparse, float64) and consumed by
+:mod:`torchppm.socp`:
+
+* :func:`feature_design` -- value and derivative rows ``(N, p)`` of the features;
+* :func:`biharmonic_form` -- ``Q`` with ``E_bh = sum_k theta[:, k]^T Q theta[:, k]`` (eq. 31);
+* :func:`l2_form` -- the Gram matrix ``M`` with ``int |f - f_hat|^2 dA = sum_k d_k^T M d_k``;
+* :func:`arap_terms` -- derivative rows at the spread points ``r_s`` of eq. (33);
+* evaluators :func:`positional_energy` (eq. 29 or quadratic), :func:`arap_energy` (eq. 33),
+  :func:`biharmonic_energy` (eq. 31) used by tests and diagnostics.
+
+Quadrature: composite Gauss-Legendre on a tensor grid of panels over the bounding rectangle
+of the domain. For a :class:`~torchppm.bases.BSplineBasis` the default panels are the knot
+spans and 4 nodes per panel axis integrate every product of the (piecewise polynomial) basis
+functions and their derivatives *exactly* (degree <= 7 per axis). For a masked domain the
+quadrature weights are multiplied by ``domain.contains`` at the nodes (a midpoint-type
+approximation of the integral over ``Omega``, not exact).
+"""
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any, Optional, Tuple
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from ._checks import as_tensor, check_finite, check_points
+from .bases.base import Basis
+from .domain import Domain, mesh
+
+__all__ = [
+    "feature_design",
+    "quadrature",
+    "biharmonic_form",
+    "l2_form",
+    "arap_terms",
+    "spread_points",
+    "positional_energy",
+    "arap_energy",
+    "biharmonic_energy",
+    "theta_to_numpy",
+]
+
+log = logging.getLogger(__name__)
+
+#: dense elements per chunk when Hessians / values are evaluated for quadrature
+_CHUNK_ELEMS = 4_000_000
+#: Gauss-Legendre nodes per panel axis (exact to polynomial degree 7)
+_GAUSS = 4
+
+
+# ---------------------------------------------------------------------- helpers
+def _check_basis(basis: Any) -> Basis:
+    if not isinstance(basis, Basis):
+        raise ValueError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
+    return basis
+
+
+def theta_to_numpy(theta: Any, p: int, name: str = "theta") -> np.ndarray:
+    """Validate ``theta: (p, 2)`` (tensor or array) and return a float64 numpy copy."""
+    t = check_finite(as_tensor(theta, name, dtype=torch.float64), name)
+    if t.ndim == 3 and t.shape[0] == 1:
+        t = t[0]
+    if tuple(t.shape) != (p, 2):
+        raise ValueError(f"{name}: expected shape ({p}, 2) (n + 3 stacked parameters), got {tuple(t.shape)}")
+    return t.detach().cpu().numpy().astype(np.float64, copy=True)
+
+
+def feature_design(basis: Basis, points: Any) -> Tuple[sp.csr_matrix, sp.csr_matrix, sp.csr_matrix]:
+    """Design rows of the features ``phi = [f_1..f_n, x, y, 1]`` at points.
+
+    Args:
+        basis: any basis with ``n`` functions.
+        points: ``(N, 2)`` in (x, y) model units.
+    Returns:
+        ``(Phi, Dx, Dy)``, each a ``(N, n + 3)`` float64 CSR matrix: ``Phi @ theta`` is
+        ``f(points)`` ``(N, 2)``, ``Dx @ theta`` is ``(u_x, v_x)`` and ``Dy @ theta`` is
+        ``(u_y, v_y)``. The affine columns are ``(x, y, 1)``, ``(1, 0, 0)``, ``(0, 1, 0)``.
+    """
+    basis = _check_basis(basis)
+    p = check_points(points, "points", allow_batch=False)
+    N = p.shape[0]
+    if N == 0:
+        z = sp.csr_matrix((0, basis.n + 3))
+        return z, z.copy(), z.copy()
+    Phi, Gx, Gy = basis.design(p, order=1)
+    pn = p.cpu().numpy()
+    ones, zeros = np.ones((N, 1)), np.zeros((N, 1))
+    aff_v = sp.csr_matrix(np.hstack([pn, ones]))
+    aff_x = sp.csr_matrix(np.hstack([ones, zeros, zeros]))
+    aff_y = sp.csr_matrix(np.hstack([zeros, ones, zeros]))
+    out = tuple(sp.hstack([sp.csr_matrix(M, dtype=np.float64), a], format="csr")
+                for M, a in ((Phi, aff_v), (Gx, aff_x), (Gy, aff_y)))
+    return out  # type: ignore[return-value]
+
+
+# ---------------------------------------------------------------------- quadrature
+def _gauss_1d(lo: float, hi: float, panels: int, order: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Composite Gauss-Legendre nodes and weights on ``[lo, hi]`` (``panels * order`` each)."""
+    xg, wg = np.polynomial.legendre.leggauss(order)
+    edges = np.linspace(lo, hi, panels + 1)
+    half = 0.5 * np.diff(edges)  # (panels,)
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    nodes = (mid[:, None] + half[:, None] * xg[None, :]).reshape(-1)
+    weights = (half[:, None] * wg[None, :]).reshape(-1)
+    return nodes, weights
+
+
+def quadrature(basis: Basis, n_quad: Optional[int] = None, order: int = _GAUSS
+               ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Quadrature nodes and weights over the domain of ``basis``.
+
+    Args:
+        n_quad: panels along the longer side of the bounding rectangle (the other side gets
+            a proportional count, at least 1). Default: the knot spans of a B-spline basis
+            (exact), otherwise 32.
+        order: Gauss-Legendre nodes per panel and axis (exact to degree ``2 order - 1``).
+    Returns:
+        nodes ``(Q, 2)`` model units and weights ``(Q,)`` (summing to the area of ``Omega``
+        for a rectangle; masked domains zero the weights of nodes outside the mask).
+    """
+    basis = _check_basis(basis)
+    dom: Domain = basis.domain
+    xm, ym = dom.extent
+    if int(order) < 1:
+        raise ValueError(f"order: expected >= 1 Gauss nodes per panel, got {order!r}")
+    if n_quad is None:
+        grid = getattr(basis, "grid", None)
+        if basis.name == "bspline" and grid is not None:
+            px, py = int(grid[0]) - 3, int(grid[1]) - 3  # knot spans cover the rectangle exactly
+        else:
+            n_quad = 32
+    if n_quad is not None:
+        if int(n_quad) < 1:
+            raise ValueError(f"n_quad: expected >= 1 panels, got {n_quad!r}")
+        longest = max(xm, ym)
+        px = max(1, int(round(int(n_quad) * xm / longest)))
+        py = max(1, int(round(int(n_quad) * ym / longest)))
+    nx_, wx = _gauss_1d(0.0, xm, px, int(order))
+    ny_, wy = _gauss_1d(0.0, ym, py, int(order))
+    pts = mesh(torch.from_numpy(nx_), torch.from_numpy(ny_))
+    w = torch.from_numpy((wy[:, None] * wx[None, :]).reshape(-1))
+    if dom.mask is not None:
+        w = w * dom.contains(pts).to(w.dtype)
+    return pts, w
+
+
+def _sparse_rows(dense: torch.Tensor) -> sp.csr_matrix:
+    """Dense ``(N, n)`` tensor -> CSR dropping exact zeros (compact supports stay sparse)."""
+    a = dense.detach().cpu().numpy()
+    r, c = np.nonzero(a)
+    return sp.csr_matrix((a[r, c], (r, c)), shape=a.shape)
+
+
+def _chunks(N: int, n: int, per_point: int):
+    step = max(1, _CHUNK_ELEMS // max(1, n * per_point))
+    for s in range(0, N, step):
+        yield slice(s, min(N, s + step))
+
+
+def biharmonic_form(basis: Basis, n_quad: Optional[int] = None, order: int = _GAUSS) -> sp.csr_matrix:
+    """The biharmonic energy (eq. 31) as a sparse PSD form ``Q: (n + 3, n + 3)``.
+
+    ``E_bh(f) = int ||H_u||_F^2 + ||H_v||_F^2 dA = sum_k theta[:, k]^T Q theta[:, k]`` with
+    ``Q = sum_q w_q (Hxx^T Hxx + 2 Hxy^T Hxy + Hyy^T Hyy)`` over the quadrature nodes of
+    :func:`quadrature` (exact for B-splines by default). The affine feature rows/columns
+    are zero (an affine map has no Hessian).
+    """
+    basis = _check_basis(basis)
+    pts, w = quadrature(basis, n_quad, order)
+    n, p = basis.n, basis.n + 3
+    Q = sp.csr_matrix((n, n))
+    for sl in _chunks(pts.shape[0], n, 4):
+        H = basis.hessians(pts[sl])  # (c, n, 2, 2)
+        W = sp.diags(w[sl].numpy())
+        for (i, j), fac in (((0, 0), 1.0), ((0, 1), 2.0), ((1, 1), 1.0)):
+            G = _sparse_rows(H[:, :, i, j])
+            Q = Q + fac * (G.T @ W @ G)
+    Q = 0.5 * (Q + Q.T)  # exact symmetry
+    out = sp.block_diag([Q, sp.csr_matrix((3, 3))], format="csr")
+    out.eliminate_zeros()
+    return out if out.shape == (p, p) else sp.csr_matrix(out, shape=(p, p))
+
+
+def l2_form(basis: Basis, n_quad: Optional[int] = None, order: int = _GAUSS,
+            ridge: float = 1e-9) -> sp.csr_matrix:
+    """The ``L2(Omega)`` Gram matrix of the features, ``M: (n + 3, n + 3)`` sparse PD.
+
+    ``||theta - theta_hat||_M^2 = sum_k (theta - theta_hat)[:, k]^T M (theta - theta_hat)[:, k]
+    = int |f(x) - f_hat(x)|^2 dA`` (up to the ridge), the metric of the projection step of
+    registration (``prox`` of :meth:`torchppm.socp.DistortionSOCP.solve`).
+
+    The features ``[f_1..f_n, x, y, 1]`` are linearly dependent for bases that reproduce
+    affine maps (B-splines: the Gram matrix is singular, only ``f`` is determined, not
+    ``theta``). A ridge ``ridge * mean(diag M) * I`` is therefore always added (default
+    relative ``1e-9``): it makes ``M`` positive definite, so the projection has a unique
+    ``theta``, and changes the metric by a relative ``1e-9`` only. ``ridge=0`` disables it.
+    """
+    basis = _check_basis(basis)
+    if not np.isfinite(ridge) or ridge < 0:
+        raise ValueError(f"ridge: expected a finite value >= 0, got {ridge!r}")
+    pts, w = quadrature(basis, n_quad, order)
+    n, p = basis.n, basis.n + 3
+    M = sp.csr_matrix((p, p))
+    for sl in _chunks(pts.shape[0], p, 1):
+        V = basis.values(pts[sl])
+        q = pts[sl]
+        F = torch.cat([V, q, torch.ones_like(q[:, :1])], dim=1)  # (c, p)
+        G = _sparse_rows(F)
+        M = M + G.T @ sp.diags(w[sl].numpy()) @ G
+    M = 0.5 * (M + M.T)
+    if ridge > 0:
+        M = M + ridge * float(M.diagonal().mean()) * sp.identity(p, format="csr")
+    M = sp.csr_matrix(M)
+    M.eliminate_zeros()
+    return M
+
+
+def arap_terms(basis: Basis, points: Any) -> Tuple[sp.csr_matrix, sp.csr_matrix]:
+    """Derivative rows ``(Dx, Dy)``, each ``(R, n + 3)`` CSR, at the ARAP points ``r_s`` (eq. 33).
+
+    ``points: (R, 2)`` model units. ``Dx @ theta = (u_x, v_x)`` and ``Dy @ theta = (u_y, v_y)``.
+    """
+    _, Dx, Dy = feature_design(basis, points)
+    return Dx, Dy
+
+
+def spread_points(domain: Domain, count: int = 100) -> torch.Tensor:
+    """About ``count`` equally spread points of the domain, ``(R, 2)`` model units.
+
+    A rectangle gets the cell centres of a regular grid with the aspect ratio of the domain
+    (``R`` close to ``count``); a masked domain gets ``count`` farthest-point samples of a
+    fine grid of its inside points (deterministic: the first is the point nearest the
+    centroid).
+    """
+    if not isinstance(domain, Domain):
+        raise ValueError(f"domain: expected a torchppm.Domain, got {type(domain).__name__}")
+    if int(count) < 1:
+        raise ValueError(f"count: expected >= 1, got {count!r}")
+    xm, ym = domain.extent
+    if domain.mask is None:
+        nx = max(1, int(round(math.sqrt(count * xm / ym))))
+        ny = max(1, int(round(count / nx)))
+        xs = (torch.arange(nx, dtype=torch.float64) + 0.5) * (xm / nx)
+        ys = (torch.arange(ny, dtype=torch.float64) + 0.5) * (ym / ny)
+        return mesh(xs, ys)
+    cand = domain.grid(96, 96)
+    cand = cand[domain.contains(cand)]
+    if cand.shape[0] <= count:
+        return cand
+    first = int(torch.linalg.vector_norm(cand - cand.mean(0), dim=1).argmin())
+    chosen = [first]
+    dmin = torch.linalg.vector_norm(cand - cand[first], dim=1)
+    for _ in range(int(count) - 1):  # count iterations, each vectorised over candidates
+        k = int(dmin.argmax())
+        chosen.append(k)
+        dmin = torch.minimum(dmin, torch.linalg.vector_norm(cand - cand[k], dim=1))
+    return cand[torch.tensor(chosen)]
+
+
+# ---------------------------------------------------------------------- evaluators
+def positional_energy(basis: Basis, theta: Any, src: Any, dst: Any, kind: str = "norm",
+                      weights: Optional[Any] = None) -> float:
+    """Positional energy of the handles ``src -> dst`` (both ``(L, 2)`` model units).
+
+    ``kind="norm"``: eq. (29), ``sum_l w_l |f(p_l) - q_l|``; ``kind="quadratic"``:
+    ``sum_l w_l |f(p_l) - q_l|^2``. ``theta: (n + 3, 2)``; ``weights: (L,)`` (default 1).
+    """
+    basis = _check_basis(basis)
+    th = theta_to_numpy(theta, basis.n + 3)
+    s = check_points(src, "src", allow_batch=False)
+    d = check_points(dst, "dst", allow_batch=False)
+    if s.shape != d.shape:
+        raise ValueError(f"dst: expected the shape of src {tuple(s.shape)}, got {tuple(d.shape)}")
+    w = np.ones(s.shape[0]) if weights is None else _weights(weights, s.shape[0])
+    Phi, _, _ = feature_design(basis, s)
+    r = np.linalg.norm(Phi @ th - d.numpy(), axis=1)
+    if kind == "norm":
+        return float(w @ r)
+    if kind == "quadratic":
+        return float(w @ r ** 2)
+    raise ValueError(f"kind: expected 'norm' or 'quadratic', got {kind!r}")
+
+
+def _weights(weights: Any, L: int) -> np.ndarray:
+    w = check_finite(as_tensor(weights, "weights", dtype=torch.float64), "weights").reshape(-1)
+    if w.shape[0] != L:
+        raise ValueError(f"weights: expected {L} handle weights, got {w.shape[0]}")
+    if bool((w < 0).any()):
+        raise ValueError("weights: handle weights must be >= 0")
+    return w.numpy().astype(np.float64)
+
+
+def arap_energy(theta: Any, Dx: sp.spmatrix, Dy: sp.spmatrix, frames: Optional[Any] = None) -> float:
+    """ARAP energy with frames, eq. (33): ``sum_s |J_A(r_s)|^2 + |J_S(r_s) - d_s|^2``.
+
+    Args:
+        theta: ``(n + 3, 2)``; Dx, Dy: ``(R, n + 3)`` from :func:`arap_terms`;
+        frames: ``(R, 2)`` unit frames ``d_s`` (default ``(1, 0)``).
+    ``J_S``, ``J_A`` follow eq. (19) as in :func:`torchppm.distortion.similarity_parts`. This
+    equals ``1/2 sum_s ||J - Q_s||_F^2`` with ``Q_s`` the rotation of frame ``d_s``.
+    """
+    if not (sp.issparse(Dx) or isinstance(Dx, np.ndarray)) or Dx.shape != Dy.shape:
+        raise ValueError("Dx: expected matching (R, n + 3) matrices Dx and Dy")
+    th = theta_to_numpy(theta, Dx.shape[1])
+    R = Dx.shape[0]
+    d = _frames(frames, R, "frames")
+    gx, gy = Dx @ th, Dy @ th  # (R, 2): (u_x, v_x), (u_y, v_y)
+    ux, vx, uy, vy = gx[:, 0], gx[:, 1], gy[:, 0], gy[:, 1]
+    JS = np.stack([(ux + vy) / 2, (uy - vx) / 2], 1)  # eq. (19)
+    JA = np.stack([(ux - vy) / 2, (uy + vx) / 2], 1)
+    return float((JA ** 2).sum() + ((JS - d) ** 2).sum())
+
+
+def _frames(frames: Optional[Any], m: int, name: str) -> np.ndarray:
+    if frames is None:
+        d = np.zeros((m, 2))
+        d[:, 0] = 1.0
+        return d
+    f = check_finite(as_tensor(frames, name, dtype=torch.float64), name)
+    if tuple(f.shape) != (m, 2):
+        raise ValueError(f"{name}: expected shape ({m}, 2), got {tuple(f.shape)}")
+    return f.detach().cpu().numpy().astype(np.float64)
+
+
+def biharmonic_energy(theta: Any, Q: sp.spmatrix) -> float:
+    """``E_bh = sum_k theta[:, k]^T Q theta[:, k]`` (eq. 31) for ``Q`` of :func:`biharmonic_form`."""
+    if not (sp.issparse(Q) or isinstance(Q, np.ndarray)) or Q.ndim != 2 or Q.shape[0] != Q.shape[1]:
+        raise ValueError("Q: expected a square (n + 3, n + 3) matrix")
+    th = theta_to_numpy(theta, Q.shape[0])
+    return float(np.einsum("ik,ik->", th, Q @ th))

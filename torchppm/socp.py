@@ -1,0 +1,762 @@
+"""The cone program of paper eq. (18) / Algorithm 1, assembled directly for Clarabel.
+
+``min_theta  E_pos(f) + lam E_reg(f) [+ w ||theta - theta_hat||_M^2]``
+``s.t.       D(f; z_i) <= K  at the constrained points z_i``
+
+over the stacked linear parameters ``theta: (p, 2)``, ``p = n + 3`` (rows
+``[c_1..c_n, A^T row x, A^T row y, b]``, features ``phi = [f_1..f_n, x, y, 1]``, see
+:mod:`torchppm.energies`). ``J_S``, ``J_A`` (eq. 19) are linear in ``theta`` through the
+derivative rows ``Dx``, ``Dy`` of the features at ``z_i``:
+``J_S = ((u_x + v_y)/2, (u_y - v_x)/2)``, ``J_A = ((u_x - v_y)/2, (u_y + v_x)/2)``.
+
+Constraints per point (frames ``d_i``, unit vectors):
+
+* ``kind="iso"``: (23a) ``|J_S| <= t_i``, (23b) ``|J_A| <= s_i``, (23c) ``t_i + s_i <= K``,
+  (26) ``J_S . d_i - s_i >= 1/K`` -- together ``Sigma <= K`` and ``sigma >= 1/K`` with
+  ``det J > 0``;
+* ``kind="conf"``: (28a) ``|J_A| <= (K-1)/(K+1) J_S . d_i`` (``Sigma / sigma <= K``),
+  (28b) ``|J_A| <= J_S . d_i - delta`` (``sigma >= delta > 0``, so ``det J > 0``).
+
+Positional terms: ``"soft"`` with ``positional_energy="norm"`` (eq. 29 via the cones of
+eq. 30, ``|f(p_l) - q_l| <= r_l``, minimise ``sum w_l r_l``) or ``"quadratic"``
+(``sum w_l |f(p_l) - q_l|^2``); ``"hard"``: ``f(p_l) = q_l`` (zero cone). Regularisers:
+ARAP with frames (eq. 33) and/or biharmonic (eq. 31), built once in ``__init__``.
+
+Variables of the Clarabel problem: the free entries of ``theta`` (component-major: all of
+``u``'s column, then ``v``'s) followed by the auxiliaries ``t (m)``, ``s (m)`` (iso) and
+``r (L)`` (norm positional energy). Cones, in order: zero (hard handles), non-negative
+((23c), (26)), then one ``SecondOrderConeT(3)`` per (23a), (23b) / (28a), (28b) and (30)
+block. Every block is built with vectorised sparse operations (no loop over points).
+
+Reuse of design rows: :meth:`DistortionSOCP.prepare` evaluates the basis derivatives at a
+point set once and returns a :class:`PreparedPoints`; ``prepared.subset(index)`` slices
+rows without re-evaluating the basis (the collocation module prepares the whole grid ``Z``
+once and passes ``Z.subset(active)`` each step). Raw point tensors are also accepted and
+go through a small cache keyed by their bytes.
+
+``optimise_affine=False`` fixes the affine rows of ``theta`` at the identity and removes
+them from the variables. B-splines reproduce affine maps, so with a free affine part the
+optimum is unique in ``f`` but not in ``theta``: compare maps, not coefficients.
+
+:meth:`DistortionSOCP.reference` formulates the same problem independently in cvxpy
+(solved with CLARABEL through cvxpy) as the reference the tests compare against.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from ._checks import as_tensor, check_finite, check_K, check_points
+from .bases.base import Basis
+from .energies import (arap_terms, biharmonic_form, feature_design, spread_points,
+                       theta_to_numpy)
+
+__all__ = [
+    "InfeasibleError",
+    "SolveResult",
+    "PreparedPoints",
+    "DistortionSOCP",
+    "update_frames",
+    "similarity_rows",
+]
+
+log = logging.getLogger(__name__)
+
+_KINDS = ("iso", "conf")
+_ENERGIES = (None, "arap", "biharmonic", "arap+biharmonic")
+_CACHE_SIZE = 16
+
+_CLARABEL_STATUS = {
+    "Solved": "solved",
+    "AlmostSolved": "almost_solved",
+    "PrimalInfeasible": "infeasible",
+    "AlmostPrimalInfeasible": "infeasible",
+    "DualInfeasible": "unbounded",
+    "AlmostDualInfeasible": "unbounded",
+    "MaxIterations": "max_iterations",
+    "MaxTime": "max_time",
+    "NumericalError": "numerical_error",
+    "InsufficientProgress": "insufficient_progress",
+    "CallbackTerminated": "terminated",
+    "Unsolved": "unsolved",
+}
+_CVXPY_STATUS = {
+    "optimal": "solved",
+    "optimal_inaccurate": "almost_solved",
+    "infeasible": "infeasible",
+    "infeasible_inaccurate": "infeasible",
+    "unbounded": "unbounded",
+    "unbounded_inaccurate": "unbounded",
+    "user_limit": "max_iterations",
+    "solver_error": "numerical_error",
+}
+
+
+class InfeasibleError(RuntimeError):
+    """Hard positional constraints and the distortion constraints admit no common solution."""
+
+
+@dataclass
+class SolveResult:
+    """Outcome of one cone program.
+
+    Attributes:
+        theta: ``(n + 3, 2)`` float64 stacked parameters (see :meth:`PlanarMap.set_theta`);
+            NaN when the problem was reported infeasible (a certificate, not a point).
+            Use it only when ``ok``.
+        status: ``'solved'``, ``'almost_solved'`` (reduced accuracy), ``'infeasible'``,
+            ``'unbounded'``, ``'max_iterations'``, ``'max_time'``, ``'numerical_error'``, ...
+        ok: ``status == 'solved'`` (or ``'almost_solved'`` with ``accept_almost=True``) and
+            the constraints hold at the points to the solver tolerance.
+        iterations: interior-point iterations.
+        seconds: solver time; setup_seconds: assembly + solver setup time.
+        objective: the full objective (constants included), ``nan`` if not solved.
+        n_constraints: rows of the cone program (all cones).
+        violation: largest constraint violation of ``theta`` at the constrained points,
+            measured directly on ``J_S``, ``J_A`` (0 if feasible).
+    """
+
+    theta: torch.Tensor
+    status: str
+    ok: bool
+    iterations: int
+    seconds: float
+    setup_seconds: float
+    objective: float
+    n_constraints: int
+    violation: float = float("nan")
+    info: Dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PreparedPoints:
+    """Feature derivative rows of a point set, reusable across solves.
+
+    Attributes:
+        points: ``(m, 2)`` float64 model units.
+        Dx, Dy: ``(m, n + 3)`` CSR; ``Dx @ theta = (u_x, v_x)``, ``Dy @ theta = (u_y, v_y)``.
+    """
+
+    points: torch.Tensor
+    Dx: sp.csr_matrix
+    Dy: sp.csr_matrix
+
+    def subset(self, index: Any) -> "PreparedPoints":
+        """Rows ``index`` (``(k,)`` long indices or a bool mask of length ``m``)."""
+        idx = torch.as_tensor(np.asarray(index.cpu() if isinstance(index, torch.Tensor) else index))
+        if idx.dtype == torch.bool:
+            if idx.shape != (len(self),):
+                raise ValueError(f"index: a mask must have shape ({len(self)},), got {tuple(idx.shape)}")
+            idx = torch.nonzero(idx, as_tuple=True)[0]
+        if idx.ndim != 1 or idx.is_floating_point():
+            raise ValueError("index: expected 1D integer indices or a bool mask")
+        if idx.numel() and (int(idx.min()) < -len(self) or int(idx.max()) >= len(self)):
+            raise ValueError(f"index: out of range for {len(self)} points")
+        ii = idx.long().numpy()
+        return PreparedPoints(self.points[idx.long()], self.Dx[ii], self.Dy[ii])
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+def update_frames(JS: Any, eps: float = 1e-12) -> torch.Tensor:
+    """Frames of eq. (27): ``d = J_S / |J_S|``; ``(1, 0)`` where ``|J_S| <= eps``.
+
+    ``JS: (m, 2)`` similarity parts (eq. 19) at the points -> ``(m, 2)`` float64 unit frames.
+    """
+    t = check_finite(as_tensor(JS, "JS", dtype=torch.float64), "JS")
+    if t.ndim != 2 or t.shape[-1] != 2:
+        raise ValueError(f"JS: expected shape (m, 2), got {tuple(t.shape)}")
+    nrm = torch.linalg.vector_norm(t, dim=-1, keepdim=True)
+    ok = nrm > eps
+    d = t / torch.where(ok, nrm, torch.ones_like(nrm))
+    rest = torch.zeros_like(t)
+    rest[:, 0] = 1.0
+    return torch.where(ok, d, rest)
+
+
+def similarity_rows(Dx: sp.spmatrix, Dy: sp.spmatrix) -> Tuple[sp.csr_matrix, ...]:
+    """Linear maps of eq. (19) on the flat ``theta`` (``[theta[:, 0]; theta[:, 1]]``, ``2p``).
+
+    ``Dx, Dy: (m, p)`` -> ``(JS1, JS2, JA1, JA2)``, each ``(m, 2p)`` CSR, with
+    ``J_S = (JS1, JS2) @ flat`` and ``J_A = (JA1, JA2) @ flat``.
+    """
+    hx, hy = 0.5 * sp.csr_matrix(Dx), 0.5 * sp.csr_matrix(Dy)
+    JS1 = sp.hstack([hx, hy], format="csr")    # (u_x + v_y) / 2
+    JS2 = sp.hstack([hy, -hx], format="csr")   # (u_y - v_x) / 2
+    JA1 = sp.hstack([hx, -hy], format="csr")   # (u_x - v_y) / 2
+    JA2 = sp.hstack([hy, hx], format="csr")    # (u_y + v_x) / 2
+    return JS1, JS2, JA1, JA2
+
+
+class _Rows:
+    """Constraint rows as COO triplets, appended block by block (slack ``b - A z``)."""
+
+    def __init__(self) -> None:
+        self.r: List[np.ndarray] = []
+        self.c: List[np.ndarray] = []
+        self.v: List[np.ndarray] = []
+        self.b: List[np.ndarray] = []
+        self.n = 0
+
+    def add(self, rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, b: np.ndarray) -> None:
+        """``k = len(b)`` rows; ``rows`` are local indices ``0..k-1``."""
+        self.r.append(np.asarray(rows, dtype=np.int64) + self.n)
+        self.c.append(np.asarray(cols, dtype=np.int64))
+        self.v.append(np.asarray(vals, dtype=np.float64))
+        self.b.append(np.asarray(b, dtype=np.float64))
+        self.n += int(len(b))
+
+    def add_soc3(self, k: int, parts: Sequence[Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> None:
+        """``k`` cones of size 3; ``parts[j] = (cone index, cols, vals, b (k,))`` for row ``j``."""
+        rows, cols, vals = [], [], []
+        for j, (ri, ci, vi, _) in enumerate(parts):
+            rows.append(3 * np.asarray(ri, dtype=np.int64) + j)
+            cols.append(ci)
+            vals.append(vi)
+        b = np.stack([p[3] for p in parts], axis=1).reshape(-1)
+        self.add(np.concatenate(rows), np.concatenate(cols), np.concatenate(vals), b)
+
+    def matrix(self, ncols: int) -> Tuple[sp.csc_matrix, np.ndarray]:
+        if not self.r:
+            return sp.csc_matrix((0, ncols)), np.zeros(0)
+        A = sp.coo_matrix((np.concatenate(self.v), (np.concatenate(self.r), np.concatenate(self.c))),
+                          shape=(self.n, ncols)).tocsc()
+        return A, np.concatenate(self.b)
+
+
+def _split(D: sp.spmatrix, colmap: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Entries of ``D: (k, p)`` on free columns: ``(row, variable index, value)``."""
+    C = sp.coo_matrix(D)
+    vi = colmap[C.col]
+    keep = vi >= 0
+    return C.row[keep].astype(np.int64), vi[keep], C.data[keep]
+
+
+def _rep(k: int, *cols_vals: Tuple[np.ndarray, Any]) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triplets ``(i, col_i, val_i)`` for ``i < k`` from pairs of ``(cols (k,), vals)``."""
+    i = np.arange(k)
+    rows = np.concatenate([i] * len(cols_vals)) if cols_vals else np.zeros(0, np.int64)
+    cols = np.concatenate([c for c, _ in cols_vals]) if cols_vals else np.zeros(0, np.int64)
+    vals = np.concatenate([np.broadcast_to(np.asarray(v, dtype=np.float64), (k,)) for _, v in cols_vals]) \
+        if cols_vals else np.zeros(0)
+    return rows, cols, vals
+
+
+class DistortionSOCP:
+    """The SOCP of eq. (18) for one basis, built once, solved per step.
+
+    Args:
+        basis: the basis of the map.
+        kind: ``"iso"`` (isometric, eqs. 23 and 26) or ``"conf"`` (conformal, eq. 28).
+        K: distortion bound at the points, ``>= 1``.
+        delta: conformal lower bound on the smallest singular value (28b), ``> 0``; default
+            0.1 (ignored for ``kind="iso"``, where (26) bounds ``sigma >= 1/K``).
+        energy: regulariser ``None``, ``"arap"`` (eq. 33), ``"biharmonic"`` (eq. 31) or
+            ``"arap+biharmonic"``; weighted by ``lam`` (the biharmonic part by ``lam_bh``,
+            default ``lam``). ARAP is the plain sum of eq. (33) over the ARAP points.
+        lam: regulariser weight ``>= 0``.
+        arap_points: ``(R, 2)`` points ``r_s`` of eq. (33); default about 100 equally spread
+            points (:func:`torchppm.energies.spread_points`).
+        positional: ``"soft"`` (energy) or ``"hard"`` (equalities ``f(p_l) = q_l``).
+        positional_energy: ``"norm"`` (eq. 29/30) or ``"quadratic"``; soft only.
+        optimise_affine: if ``False`` the affine part is fixed at the identity.
+        solver_settings: Clarabel settings overriding the defaults (``verbose=False``), e.g.
+            ``{"tol_gap_rel": 1e-9, "max_iter": 100}``.
+        lam_bh: biharmonic weight in ``"arap+biharmonic"`` (default ``lam``).
+        n_quad: quadrature panels for the biharmonic form (see :func:`biharmonic_form`).
+        Q: a precomputed biharmonic form ``(n + 3, n + 3)`` (skips the quadrature).
+        accept_almost: also report ``ok=True`` on Clarabel's reduced-accuracy ``AlmostSolved``.
+    """
+
+    def __init__(self, basis: Basis, kind: str = "iso", K: float = 3.0, delta: Optional[float] = None,
+                 energy: Optional[str] = "arap", lam: float = 1e-2, arap_points: Optional[Any] = None,
+                 positional: str = "soft", positional_energy: str = "norm",
+                 optimise_affine: bool = True, solver_settings: Optional[Dict[str, Any]] = None,
+                 lam_bh: Optional[float] = None, n_quad: Optional[int] = None,
+                 Q: Optional[sp.spmatrix] = None, accept_almost: bool = False) -> None:
+        if not isinstance(basis, Basis):
+            raise ValueError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
+        if kind not in _KINDS:
+            raise ValueError(f"kind: expected 'iso' or 'conf', got {kind!r}")
+        if energy not in _ENERGIES:
+            raise ValueError(f"energy: expected one of {_ENERGIES}, got {energy!r}")
+        if positional not in ("soft", "hard"):
+            raise ValueError(f"positional: expected 'soft' or 'hard', got {positional!r}")
+        if positional_energy not in ("norm", "quadratic"):
+            raise ValueError(f"positional_energy: expected 'norm' or 'quadratic', got {positional_energy!r}")
+        self.basis = basis
+        self.kind = kind
+        self.K = check_K(K, "K")
+        d = 0.1 if delta is None else delta
+        try:
+            d = float(d)
+        except Exception as exc:
+            raise ValueError(f"delta: expected a positive number, got {delta!r}") from exc
+        if not math.isfinite(d) or d <= 0:
+            raise ValueError(f"delta: the conformal sigma bound must be finite and > 0, got {delta!r}")
+        self.delta = d
+        self.lam = _nonneg(lam, "lam")
+        self.lam_bh = self.lam if lam_bh is None else _nonneg(lam_bh, "lam_bh")
+        self.energy = energy
+        self.positional = positional
+        self.positional_energy = positional_energy
+        self.optimise_affine = bool(optimise_affine)
+        self.accept_almost = bool(accept_almost)
+        self.solver_settings = dict(solver_settings or {})
+        self._settings = self._make_settings(self.solver_settings)
+        n = basis.n
+        self.n, self.p = n, n + 3
+        p = self.p
+        # free entries of flat theta = [theta[:, 0]; theta[:, 1]] and the fixed part theta0
+        if self.optimise_affine:
+            self._free = np.arange(2 * p)
+        else:
+            self._free = np.concatenate([np.arange(n), p + np.arange(n)])
+        self._theta0 = np.zeros(2 * p)
+        if not self.optimise_affine:
+            self._theta0[n] = 1.0          # u = x  (A00)
+            self._theta0[p + n + 1] = 1.0  # v = y  (A11)
+        self.nf = int(self._free.shape[0])
+        # fixed objective parts, in flat theta space (2p)
+        self._H_fixed = sp.csr_matrix((2 * p, 2 * p))
+        self.arap_points: Optional[torch.Tensor] = None
+        self._arap_rows: Optional[Tuple[sp.csr_matrix, ...]] = None
+        self.Q: Optional[sp.csr_matrix] = None
+        if energy in ("arap", "arap+biharmonic"):
+            ap = spread_points(basis.domain, 100) if arap_points is None else \
+                check_points(arap_points, "arap_points", allow_batch=False)
+            if ap.shape[0] == 0:
+                raise ValueError("arap_points: need at least one point")
+            self.arap_points = ap
+            Dx, Dy = arap_terms(basis, ap)
+            rows = similarity_rows(Dx, Dy)
+            self._arap_rows = rows
+            G = sp.vstack(rows, format="csr")  # (4R, 2p): [JS1; JS2; JA1; JA2]
+            self._H_fixed = self._H_fixed + self.lam * (G.T @ G)  # eq. (33), quadratic part
+        if energy in ("biharmonic", "arap+biharmonic"):
+            if Q is None:
+                Q = biharmonic_form(basis, n_quad)
+            if not sp.issparse(Q) and not isinstance(Q, np.ndarray):
+                raise ValueError("Q: expected a sparse (n + 3, n + 3) matrix")
+            if Q.shape != (p, p):
+                raise ValueError(f"Q: expected shape ({p}, {p}), got {Q.shape}")
+            self.Q = sp.csr_matrix(Q)
+            self._H_fixed = self._H_fixed + self.lam_bh * sp.block_diag([self.Q, self.Q], format="csr")  # eq. (31)
+        self._H_fixed = sp.csr_matrix(self._H_fixed)
+        self._cache: "OrderedDict[bytes, PreparedPoints]" = OrderedDict()
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _make_settings(overrides: Dict[str, Any]) -> Any:
+        s = clarabel.DefaultSettings()
+        s.verbose = False
+        for k, v in overrides.items():
+            if not hasattr(s, k):
+                raise ValueError(f"solver_settings: unknown Clarabel setting {k!r}")
+            setattr(s, k, v)
+        return s
+
+    def prepare(self, points: Any) -> PreparedPoints:
+        """Evaluate the feature derivative rows at ``points: (m, 2)`` once (see module doc)."""
+        if isinstance(points, PreparedPoints):
+            if points.Dx.shape[1] != self.p:
+                raise ValueError(f"points: prepared for {points.Dx.shape[1] - 3} basis functions, not {self.n}")
+            return points
+        pts = check_points(points, "points", allow_batch=False)
+        key = hashlib.sha1(pts.cpu().numpy().tobytes()).digest() + bytes(str(tuple(pts.shape)), "ascii")
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            return hit
+        _, Dx, Dy = feature_design(self.basis, pts)
+        out = PreparedPoints(pts.clone(), Dx, Dy)
+        self._cache[key] = out
+        if len(self._cache) > _CACHE_SIZE:
+            self._cache.popitem(last=False)
+        return out
+
+    def similarity(self, theta: Any, points: Any) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``J_S``, ``J_A`` (eq. 19) of ``theta: (n + 3, 2)`` at ``points`` -> ``(m, 2)`` each."""
+        pp = self.prepare(points)
+        flat = theta_to_numpy(theta, self.p).T.reshape(-1)
+        JS1, JS2, JA1, JA2 = similarity_rows(pp.Dx, pp.Dy)
+        JS = np.stack([JS1 @ flat, JS2 @ flat], 1)
+        JA = np.stack([JA1 @ flat, JA2 @ flat], 1)
+        return torch.from_numpy(JS), torch.from_numpy(JA)
+
+    def violation(self, theta: Any, points: Any, frames: Optional[Any] = None) -> float:
+        """Largest violation of the distortion constraints of ``theta`` at ``points`` (0 if
+        feasible), measured on ``|J_S|``, ``|J_A|`` directly (auxiliaries eliminated)."""
+        pp = self.prepare(points)
+        d = _frames(frames, len(pp), "frames")
+        JS, JA = (t.numpy() for t in self.similarity(theta, pp))
+        return _violation(self.kind, self.K, self.delta, JS, JA, d)
+
+    def _inputs(self, points: Any, frames: Any, src: Any, dst: Any, arap_frames: Any, prox: Any,
+                weights: Any):
+        pp = self.prepare(points)
+        m = len(pp)
+        d = _frames(frames, m, "frames")
+        if (src is None) != (dst is None):
+            raise ValueError("src: give both src and dst handles, or neither")
+        if src is not None:
+            s = check_points(src, "src", allow_batch=False)
+            q = check_points(dst, "dst", allow_batch=False)
+            if s.shape != q.shape:
+                raise ValueError(f"dst: expected the shape of src {tuple(s.shape)}, got {tuple(q.shape)}")
+            L = s.shape[0]
+        else:
+            s = q = torch.zeros(0, 2, dtype=torch.float64)
+            L = 0
+        if weights is not None and L == 0:
+            raise ValueError("weights: given without handles")
+        w = np.ones(L) if weights is None else _handle_weights(weights, L)
+        R = 0 if self.arap_points is None else self.arap_points.shape[0]
+        ad = _frames(arap_frames, R, "arap_frames") if R else None
+        if arap_frames is not None and R == 0:
+            raise ValueError("arap_frames: given but the energy has no ARAP term")
+        px = None
+        if prox is not None:
+            if not isinstance(prox, (tuple, list)) or len(prox) != 3:
+                raise ValueError("prox: expected a tuple (theta_hat (n+3, 2), M (n+3, n+3), weight)")
+            th_hat = theta_to_numpy(prox[0], self.p, "prox theta_hat")
+            M = prox[1]
+            if not (sp.issparse(M) or isinstance(M, np.ndarray)) or M.shape != (self.p, self.p):
+                raise ValueError(f"prox: M must be a ({self.p}, {self.p}) PSD matrix")
+            M = sp.csr_matrix(M, dtype=np.float64)
+            if not np.isfinite(M.data).all():
+                raise ValueError("prox: M contains NaN or inf")
+            pw = _nonneg(prox[2], "prox weight")
+            px = (th_hat, M, pw)
+        if self.positional == "soft" and L == 0 and self.energy is None and px is None:
+            log.debug("DistortionSOCP: empty objective (feasibility problem)")
+        return pp, d, s.numpy(), q.numpy(), w, ad, px
+
+    def _objective(self, Phi: sp.csr_matrix, q: np.ndarray, w: np.ndarray, ad: Optional[np.ndarray],
+                   px) -> Tuple[sp.csr_matrix, np.ndarray, float]:
+        """``theta^T H theta + g^T theta + c`` over flat theta (``2p``)."""
+        p = self.p
+        H = self._H_fixed
+        g = np.zeros(2 * p)
+        c = 0.0
+        if self._arap_rows is not None:  # linear part of eq. (33): -2 lam d . J_S + lam |d|^2
+            JS1, JS2 = self._arap_rows[0], self._arap_rows[1]
+            g = g - 2.0 * self.lam * (JS1.T @ ad[:, 0] + JS2.T @ ad[:, 1])
+            c += self.lam * float((ad ** 2).sum())
+        if self.positional == "soft" and self.positional_energy == "quadratic" and q.shape[0]:
+            PW = Phi.T @ sp.diags(w)
+            G = PW @ Phi
+            H = H + sp.block_diag([G, G], format="csr")
+            g = g - 2.0 * np.concatenate([PW @ q[:, 0], PW @ q[:, 1]])
+            c += float(w @ (q ** 2).sum(1))
+        if px is not None:
+            th_hat, M, pw = px
+            M2 = sp.block_diag([M, M], format="csr")
+            flat_hat = th_hat.T.reshape(-1)
+            H = H + pw * M2
+            g = g - 2.0 * pw * (M2 @ flat_hat)
+            c += pw * float(flat_hat @ (M2 @ flat_hat))
+        return sp.csr_matrix(H), g, c
+
+    # ------------------------------------------------------------------ direct Clarabel path
+    def solve(self, points: Any, frames: Any = None, src: Any = None, dst: Any = None,
+              arap_frames: Any = None, prox: Any = None, weights: Any = None) -> SolveResult:
+        """Solve one step with Clarabel.
+
+        Args:
+            points: ``(m, 2)`` constrained points (the active set ``Z' u Z''``) or a
+                :class:`PreparedPoints`; ``m`` may be 0.
+            frames: ``(m, 2)`` unit frames ``d_i`` of (26) / (28); default ``(1, 0)``.
+            src, dst: ``(L, 2)`` handle sources ``p_l`` and targets ``q_l`` (model units).
+            arap_frames: ``(R, 2)`` frames ``d_s`` at the ARAP points (default ``(1, 0)``).
+            prox: ``(theta_hat (n+3, 2), M (n+3, n+3) PSD, weight)``: adds
+                ``weight * sum_k (theta - theta_hat)[:, k]^T M (theta - theta_hat)[:, k]``.
+            weights: ``(L,)`` non-negative per-handle weights (default 1).
+        Returns:
+            :class:`SolveResult`; ``ok=False`` with the status on anything but success.
+        Raises:
+            InfeasibleError: hard positional constraints and the distortion bound conflict.
+        """
+        t0 = time.perf_counter()
+        pp, d, s, q, w, ad, px = self._inputs(points, frames, src, dst, arap_frames, prox, weights)
+        P, qv, A, b, cones, c, layout = self._assemble(pp, d, s, q, w, ad, px)
+        solver = clarabel.DefaultSolver(P, qv, A, b, cones, self._settings)
+        t1 = time.perf_counter()
+        sol = solver.solve()
+        t2 = time.perf_counter()
+        status = _CLARABEL_STATUS.get(str(sol.status), str(sol.status).lower())
+        x = np.asarray(sol.x, dtype=np.float64)
+        flat = self._theta0.copy()
+        flat[self._free] = x[: self.nf]
+        obj = float(sol.obj_val) + c if status in ("solved", "almost_solved") else float("nan")
+        return self._finish(flat, status, int(sol.iterations), t2 - t1, t1 - t0, obj, A.shape[0],
+                            pp, d, s, q, "clarabel", layout)
+
+    def _finish(self, flat: np.ndarray, status: str, iters: int, secs: float, setup: float, obj: float,
+                ncons: int, pp: PreparedPoints, d: np.ndarray, s: np.ndarray, q: np.ndarray,
+                backend: str, layout: Dict[str, int]) -> SolveResult:
+        if status == "infeasible" and self.positional == "hard" and s.shape[0]:
+            raise InfeasibleError(
+                f"hard positional constraints are infeasible with the {self.kind} distortion bound "
+                f"K={self.K:g} at {len(pp)} constrained points ({backend}). The convexified problem "
+                "uses frames d_i, so one cannot tell whether the handles ask for more distortion "
+                "than K allows or the frames are badly chosen (paper Sec. 7); use soft positional "
+                "constraints, move the handles back, or update the frames.")
+        theta = flat.reshape(2, self.p).T.copy()
+        if status == "infeasible":
+            theta[:] = np.nan
+        viol = float("nan")
+        if np.isfinite(theta).all():
+            JS1, JS2, JA1, JA2 = similarity_rows(pp.Dx, pp.Dy)
+            JS = np.stack([JS1 @ flat, JS2 @ flat], 1)
+            JA = np.stack([JA1 @ flat, JA2 @ flat], 1)
+            viol = _violation(self.kind, self.K, self.delta, JS, JA, d)
+            if self.positional == "hard" and s.shape[0]:
+                Phi, _, _ = feature_design(self.basis, torch.from_numpy(s))
+                viol = max(viol, float(np.abs(Phi @ theta - q).max()))
+        good = status == "solved" or (status == "almost_solved" and self.accept_almost)
+        tol = 1e-6 * max(1.0, self.K)
+        if good and not viol <= tol:
+            log.warning("DistortionSOCP: %s reported %s but the constraints are violated by %.3g",
+                        backend, status, viol)
+            good = False
+        if not good:
+            log.info("DistortionSOCP: %s status %s (violation %.3g)", backend, status, viol)
+        return SolveResult(torch.from_numpy(theta), status, bool(good), iters, float(secs), float(setup),
+                           obj, int(ncons), viol, {"backend": backend, **layout})
+
+    def _assemble(self, pp: PreparedPoints, d: np.ndarray, src: np.ndarray, q: np.ndarray,
+                  w: np.ndarray, ad: Optional[np.ndarray], px):
+        """Clarabel data ``(P, q, A, b, cones, constant, layout)`` (see module doc)."""
+        m, L, nf = len(pp), src.shape[0], self.nf
+        free, th0 = self._free, self._theta0
+        iso = self.kind == "iso"
+        soft_norm = self.positional == "soft" and self.positional_energy == "norm"
+        n_t = m if iso else 0
+        n_r = L if soft_norm else 0
+        col_t, col_s, col_r = nf, nf + n_t, nf + 2 * n_t
+        nz = nf + 2 * n_t + n_r
+        Phi = feature_design(self.basis, torch.from_numpy(src))[0] if L else sp.csr_matrix((0, self.p))
+        # ---- objective
+        H, g, c = self._objective(Phi, q, w, ad, px)
+        Hf = H[free][:, free]
+        gf = (2.0 * (H @ th0) + g)[free]
+        c = c + float(th0 @ (H @ th0)) + float(g @ th0)
+        P = sp.block_diag([2.0 * Hf, sp.csr_matrix((nz - nf, nz - nf))], format="csc")
+        P = sp.triu(P, format="csc")
+        qv = np.zeros(nz)
+        qv[:nf] = gf
+        if n_r:
+            qv[col_r:col_r + n_r] = w
+        # ---- rows: each block is (A, b) with slack b - A z in its cone
+        blocks_zero: List[Tuple[sp.spmatrix, np.ndarray]] = []
+        blocks_nn: List[Tuple[sp.spmatrix, np.ndarray]] = []
+        blocks_soc: List[Tuple[sp.spmatrix, np.ndarray]] = []
+
+        def pad(Mx: sp.spmatrix) -> sp.csr_matrix:  # x-part -> full width
+            return sp.hstack([Mx, sp.csr_matrix((Mx.shape[0], nz - nf))], format="csr")
+
+        if L:
+            Z = sp.csr_matrix((L, self.p))
+            PU = sp.hstack([Phi, Z], format="csr")
+            PV = sp.hstack([Z, Phi], format="csr")
+            cu, cv = PU @ th0, PV @ th0
+            if self.positional == "hard":  # f(p_l) = q_l
+                Ah = sp.vstack([PU[:, free], PV[:, free]], format="csr")
+                blocks_zero.append((pad(Ah), np.concatenate([q[:, 0] - cu, q[:, 1] - cv])))
+            elif soft_norm:  # eq. (30): |f(p_l) - q_l| <= r_l
+                head = _aux(L, col_r, nz, -1.0)
+                Au = pad(-PU[:, free])
+                Av = pad(-PV[:, free])
+                blocks_soc.append((_interleave3(head, Au, Av),
+                                   _interleave3_vec(np.zeros(L), cu - q[:, 0], cv - q[:, 1])))
+        if m:
+            JS1, JS2, JA1, JA2 = similarity_rows(pp.Dx, pp.Dy)
+            cS1, cS2, cA1, cA2 = JS1 @ th0, JS2 @ th0, JA1 @ th0, JA2 @ th0
+            JS1f, JS2f, JA1f, JA2f = JS1[:, free], JS2[:, free], JA1[:, free], JA2[:, free]
+            D1, D2 = sp.diags(d[:, 0]), sp.diags(d[:, 1])
+            dJS = D1 @ JS1f + D2 @ JS2f          # J_S . d_i, x-part
+            cdS = d[:, 0] * cS1 + d[:, 1] * cS2  # J_S . d_i, constant part
+            A_JA1, A_JA2 = pad(-JA1f), pad(-JA2f)
+            if iso:
+                # (23c) t_i + s_i <= K
+                blocks_nn.append((_aux(m, col_t, nz) + _aux(m, col_s, nz), np.full(m, self.K)))
+                # (26) J_S . d_i - s_i >= 1/K
+                blocks_nn.append((pad(-dJS) + _aux(m, col_s, nz), cdS - 1.0 / self.K))
+                # (23a) |J_S| <= t_i
+                blocks_soc.append((_interleave3(_aux(m, col_t, nz, -1.0), pad(-JS1f), pad(-JS2f)),
+                                   _interleave3_vec(np.zeros(m), cS1, cS2)))
+                # (23b) |J_A| <= s_i
+                blocks_soc.append((_interleave3(_aux(m, col_s, nz, -1.0), A_JA1, A_JA2),
+                                   _interleave3_vec(np.zeros(m), cA1, cA2)))
+            else:
+                k = (self.K - 1.0) / (self.K + 1.0)
+                # (28a) |J_A| <= k J_S . d_i
+                blocks_soc.append((_interleave3(pad(-k * dJS), A_JA1, A_JA2),
+                                   _interleave3_vec(k * cdS, cA1, cA2)))
+                # (28b) |J_A| <= J_S . d_i - delta
+                blocks_soc.append((_interleave3(pad(-dJS), A_JA1, A_JA2),
+                                   _interleave3_vec(cdS - self.delta, cA1, cA2)))
+        cones: List[Any] = []
+        mats: List[sp.spmatrix] = []
+        vecs: List[np.ndarray] = []
+        n_zero = sum(a.shape[0] for a, _ in blocks_zero)
+        n_nn = sum(a.shape[0] for a, _ in blocks_nn)
+        n_soc = sum(a.shape[0] for a, _ in blocks_soc) // 3
+        if n_zero:
+            cones.append(clarabel.ZeroConeT(n_zero))
+        if n_nn:
+            cones.append(clarabel.NonnegativeConeT(n_nn))
+        cones.extend(clarabel.SecondOrderConeT(3) for _ in range(n_soc))
+        for a, v in blocks_zero + blocks_nn + blocks_soc:
+            mats.append(a)
+            vecs.append(v)
+        if mats:
+            A = sp.vstack(mats, format="csc")
+            b = np.concatenate(vecs)
+        else:  # unconstrained: one trivial non-negative row keeps the solver interface happy
+            A = sp.csc_matrix((1, nz))
+            b = np.ones(1)
+            cones = [clarabel.NonnegativeConeT(1)]
+        layout = {"n_variables": nz, "n_zero": n_zero, "n_nonneg": n_nn, "n_soc": n_soc}
+        return P, qv, A, b, cones, c, layout
+
+    # ------------------------------------------------------------------ cvxpy reference
+    def reference(self, points: Any, frames: Any = None, src: Any = None, dst: Any = None,
+                  arap_frames: Any = None, prox: Any = None, weights: Any = None,
+                  **solve_kwargs: Any) -> SolveResult:
+        """The same problem written independently in cvxpy and solved with CLARABEL.
+
+        Same arguments and result semantics as :meth:`solve` (the test reference; rebuilt
+        and re-canonicalised at every call). ``solve_kwargs`` go to ``Problem.solve``.
+        """
+        import cvxpy as cp
+
+        t0 = time.perf_counter()
+        pp, d, s, q, w, ad, px = self._inputs(points, frames, src, dst, arap_frames, prox, weights)
+        p, n, m, L = self.p, self.n, len(pp), s.shape[0]
+        Tu, Tv = cp.Variable(p), cp.Variable(p)
+        cons: List[Any] = []
+        if not self.optimise_affine:
+            cons += [Tu[n:] == np.array([1.0, 0.0, 0.0]), Tv[n:] == np.array([0.0, 1.0, 0.0])]
+
+        def parts(Dx, Dy):  # eq. (19)
+            ux, uy, vx, vy = Dx @ Tu, Dy @ Tu, Dx @ Tv, Dy @ Tv
+            return (ux + vy) / 2, (uy - vx) / 2, (ux - vy) / 2, (uy + vx) / 2
+
+        obj: Any = 0.0
+        if m:
+            S1, S2, A1, A2 = parts(pp.Dx, pp.Dy)
+            dS = cp.multiply(d[:, 0], S1) + cp.multiply(d[:, 1], S2)
+            JA = cp.vstack([A1, A2])
+            if self.kind == "iso":
+                t, sv = cp.Variable(m), cp.Variable(m)
+                cons += [cp.SOC(t, cp.vstack([S1, S2]), axis=0),  # (23a)
+                         cp.SOC(sv, JA, axis=0),                  # (23b)
+                         t + sv <= self.K,                        # (23c)
+                         dS - sv >= 1.0 / self.K]                 # (26)
+            else:
+                k = (self.K - 1.0) / (self.K + 1.0)
+                cons += [cp.SOC(k * dS, JA, axis=0),              # (28a)
+                         cp.SOC(dS - self.delta, JA, axis=0)]     # (28b)
+        if L:
+            Phi = feature_design(self.basis, torch.from_numpy(s))[0]
+            ru, rv = Phi @ Tu - q[:, 0], Phi @ Tv - q[:, 1]
+            if self.positional == "hard":
+                cons += [ru == 0, rv == 0]
+            elif self.positional_energy == "norm":
+                obj = obj + w @ cp.norm(cp.vstack([ru, rv]), 2, axis=0)  # eq. (29)
+            else:
+                obj = obj + cp.sum(cp.multiply(w, cp.square(ru) + cp.square(rv)))
+        if self._arap_rows is not None:  # eq. (33)
+            Dx, Dy = arap_terms(self.basis, self.arap_points)
+            S1, S2, A1, A2 = parts(Dx, Dy)
+            obj = obj + self.lam * (cp.sum_squares(A1) + cp.sum_squares(A2)
+                                    + cp.sum_squares(S1 - ad[:, 0]) + cp.sum_squares(S2 - ad[:, 1]))
+        if self.Q is not None:  # eq. (31)
+            obj = obj + self.lam_bh * (cp.quad_form(Tu, self.Q, assume_PSD=True)
+                                       + cp.quad_form(Tv, self.Q, assume_PSD=True))
+        if px is not None:
+            th_hat, M, pw = px
+            obj = obj + pw * (cp.quad_form(Tu - th_hat[:, 0], M, assume_PSD=True)
+                              + cp.quad_form(Tv - th_hat[:, 1], M, assume_PSD=True))
+        prob = cp.Problem(cp.Minimize(obj), cons)
+        try:
+            prob.solve(solver=cp.CLARABEL, **solve_kwargs)
+            raw = prob.status
+        except cp.error.SolverError as exc:
+            log.info("DistortionSOCP.reference: cvxpy solver error %s", exc)
+            raw = "solver_error"
+        t1 = time.perf_counter()
+        status = _CVXPY_STATUS.get(raw, raw)
+        stats = prob.solver_stats
+        secs = float(stats.solve_time) if stats is not None and stats.solve_time is not None else float("nan")
+        iters = int(stats.num_iters) if stats is not None and stats.num_iters is not None else -1
+        if Tu.value is not None and Tv.value is not None:
+            flat = np.concatenate([np.asarray(Tu.value), np.asarray(Tv.value)])
+        else:
+            flat = np.full(2 * p, np.nan)
+        val = prob.value
+        obj_v = float(val) if status in ("solved", "almost_solved") and val is not None else float("nan")
+        ncons = int(sum(int(np.prod(cn.shape)) if cn.shape else 1 for cn in cons))
+        setup = (t1 - t0) - secs if math.isfinite(secs) else t1 - t0
+        return self._finish(flat, status, iters, secs, setup, obj_v, ncons, pp, d, s, q, "cvxpy", {})
+
+
+# ---------------------------------------------------------------------- module helpers
+def _nonneg(v: Any, name: str) -> float:
+    try:
+        x = float(v)
+    except Exception as exc:
+        raise ValueError(f"{name}: expected a number >= 0, got {v!r}") from exc
+    if not math.isfinite(x) or x < 0:
+        raise ValueError(f"{name}: must be finite and >= 0, got {v!r}")
+    return x
+
+
+def _handle_weights(weights: Any, L: int) -> np.ndarray:
+    t = check_finite(as_tensor(weights, "weights", dtype=torch.float64), "weights")
+    if t.ndim != 1 or t.shape[0] != L:
+        raise ValueError(f"weights: expected shape ({L},), got {tuple(t.shape)}")
+    if bool((t < 0).any()):
+        raise ValueError("weights: handle weights must be >= 0")
+    return t.numpy().astype(np.float64)
+
+
+def _frames(frames: Any, m: int, name: str) -> np.ndarray:
+    """``(m, 2)`` unit frames (default ``(1, 0)``); non-unit frames raise ``ValueError``."""
+    if frames is None:
+        d = np.zeros((m, 2))
+        d[:, 0] = 1.0
+        return d
+    f = check_finite(as_tensor(frames, name, dtype=torch.float64), name)
+    if tuple(f.shape) != (m, 2):
+        raise ValueError(f"{name}: expected shape ({m}, 2), got {tuple(f.shape)}")
+    a = f.detach().cpu().numpy().astype(np.float64)
+    if m and not np.allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-6):
+        raise ValueError(f"{name}: frames must be unit vectors (use update_frames)")
+    return a
+
+
+def _violation(kind: str, K: float, delta: float, JS: np.ndarray, JA: np.ndarray, d: np.ndarray) -> float:
+    """Largest violation of (23)+(26) or (28) with the auxiliaries eliminated."""
+    if JS.shape[0] == 0:
+        return 0.0
+    ns, na = np.linalg.norm(JS, axis=1), np.linalg.norm(JA, axis=1)
+    dS = (JS * d).sum(1)
+    if kind == "iso":
+        v = np.maximum(ns + na - K, 1.0 / K - (dS - na))
+    else:
+        v = np.maximum(na - (K - 1.0) / (K + 1.0) * dS, na - dS + delta)
+    return float(max(0.0, v.max()))
