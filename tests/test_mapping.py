@@ -266,7 +266,7 @@ def test_detached_copy(basis):
     torch.testing.assert_close(c(p), m(p), rtol=0, atol=0)
     with torch.no_grad():
         c.coeffs.zero_()
-    assert float(m.coeffs.abs().sum()) > 0
+    assert float(m.coeffs.detach().abs().sum()) > 0
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])

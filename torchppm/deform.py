@@ -147,7 +147,8 @@ class Deformer:
             ``D <= K`` on ``Z`` passes despite interior-point tolerances.
         tol: :meth:`solve` stops once a step that satisfies the bound moves the map by at most
             ``tol`` (model units, max over ``Z``): the frames (eq. 27) and the ARAP frames make
-            the steps a local-global iteration that keeps improving the map.
+            the steps a local-global iteration that keeps improving the map. ``tol=inf`` stops
+            at the first step whose map satisfies the bound on ``Z``.
         pmap: optional starting map (default the identity); must use ``basis``.
         seed: seed of the farthest-point set.
         **socp_kwargs: passed to :class:`~torchppm.socp.DistortionSOCP` (e.g. ``arap_points``,
@@ -177,8 +178,8 @@ class Deformer:
             raise ValueError(f"max_steps: expected an integer >= 1, got {max_steps!r}")
         if not (0.0 <= float(margin) < 1.0):
             raise ValueError(f"margin: expected 0 <= margin < 1, got {margin!r}")
-        if not (math.isfinite(float(tol)) and float(tol) > 0):
-            raise ValueError(f"tol: expected a finite number > 0, got {tol!r}")
+        if not float(tol) >= 0.0:
+            raise ValueError(f"tol: expected a number >= 0 (inf: stop at the first map within the bound), got {tol!r}")
         self.basis = basis
         self.kind = kind
         self.max_steps = int(max_steps)
@@ -401,20 +402,31 @@ class Deformer:
         return float(np.linalg.norm(v, axis=1).max())
 
     # ------------------------------------------------------------------ certification
-    def certify(self, K_max: Optional[float] = None, strategy: Optional[int] = None, **kw: Any):
-        """Certify the current map (paper Sec. 4) with :mod:`torchppm.certificate`.
+    def certify(self, K_max: Optional[float] = None, strategy: Optional[int] = None,
+                method: str = "local", max_rounds: int = 3, **kw: Any):
+        """Certify the current map on the whole domain (paper Sec. 4, :mod:`torchppm.certificate`).
 
         Args:
-            K_max: the distortion bound wanted everywhere in the domain (strategies 2, 3).
-            strategy: 1 -- certify the current map at the current ``K`` on the collocation
-                grid (bound (11) / (13)); 2 -- compute the fill distance needed for ``K_max``
-                (eq. 14 / 15) and certify on that grid; 3 -- compute the bound ``K`` on the
-                points needed for ``K_max`` at the current collocation fill distance (eq. 16 /
-                17), set :attr:`K` to it, re-solve with the last handles, then certify.
+            K_max: the distortion bound wanted everywhere (strategies 2 and 3).
+            strategy: 1 -- certify the current map at the current ``K`` on a dense grid
+                (automatic fill distance, or ``h=`` in ``kw``; bound (11) / (13));
+                2 -- compute the fill distance that certifies ``K_max`` from ``K`` (eq. 14 / 15)
+                with the current map's modulus, and certify on that grid;
+                3 -- compute the bound ``K`` to enforce on the points for ``K_max`` at the
+                collocation fill distance (eq. 16 / 17), set :attr:`K` to it, re-solve with the
+                last handles and certify at that fill distance. The modulus depends on the
+                coefficients, so this repeats (up to ``max_rounds``) while the re-solved map's
+                modulus asks for a smaller ``K``.
                 Default: 1 without ``K_max``, 2 with it.
-            **kw: passed to :func:`torchppm.certificate.certify`.
+            method: ``"local"`` (B-spline local bound, fallback to the paper's) or ``"paper"``
+                (eq. 9); used for the modulus of strategies 2 and 3 and by ``certify``.
+            **kw: passed to :func:`torchppm.certificate.certify` (``h``, ``max_points``,
+                ``device``, ``boundary``).
         Returns:
-            a :class:`torchppm.certificate.Certificate`.
+            a :class:`torchppm.certificate.Certificate` (``certified`` says whether a bound was
+            proven; with ``K_max``, compare ``k_max <= K_max``).
+        Raises:
+            ValueError: bad arguments, or a strategy that cannot reach ``K_max`` (the reason).
         """
         from . import certificate as C
 
@@ -422,48 +434,77 @@ class Deformer:
             strategy = 1 if K_max is None else 2
         if strategy not in (1, 2, 3):
             raise ValueError(f"strategy: expected 1, 2 or 3, got {strategy!r}")
+        if method not in ("local", "paper"):
+            raise ValueError(f"method: expected 'local' or 'paper', got {method!r}")
         if strategy in (2, 3):
             if K_max is None:
                 raise ValueError(f"K_max: strategy {strategy} needs the wanted global bound K_max")
             K_max = check_K(K_max, "K_max")
-        K = self._K
-        if K is None and strategy != 3:
-            # unconstrained map: certify against the distortion actually seen on Z
-            K = float(self._eval()[1].max())
-            if not math.isfinite(K):
-                raise ValueError("K: the unconstrained map folds on the collocation points; nothing to certify")
-        dom = self.basis.domain
-        h = self.collocation.fill_distance
-        kind_kw = dict(kind=self.kind)
+        kind_kw: Dict[str, Any] = dict(kind=self.kind, method=method)
         if self.kind == "conf":
             kind_kw["delta"] = self.delta
+        if strategy == 3:
+            return self._certify_strategy3(C, K_max, int(max_rounds), kind_kw, kw)
+        K = self._certify_K()
+        dom = self.basis.domain
         if strategy == 1:
-            return C.certify(self.pmap, dom, K=K, h=h, **kind_kw, **kw)
-        if strategy == 2:
-            return _certify_strategy2(C, self.pmap, dom, K, K_max, kind_kw, kw)
-        return self._certify_strategy3(C, K_max, kind_kw, kw)
+            return C.certify(self.pmap, dom, K=K, **kind_kw, **kw)
+        if "h" in kw:
+            raise ValueError("h: strategy 2 computes the fill distance itself; use strategy 1 to give h")
+        mod = self._modulus(C, method)
+        r = C.strategy2(K, K_max, mod, kind=self.kind, delta=self.delta if self.kind == "conf" else None)
+        if not r.ok:
+            raise ValueError(f"K_max: strategy 2 cannot reach {K_max:g} from K={K:g}: {r.reason}")
+        h = float(r.value)
+        if not math.isfinite(h):  # affine map: any grid certifies
+            h = self.collocation.fill_distance
+        log.info("certify: strategy 2, K=%g, K_max=%g -> h=%.4g", K, K_max, h)
+        return C.certify(self.pmap, dom, K=K, h=h, **kind_kw, **kw)
 
-    def _certify_strategy3(self, C, K_max: float, kind_kw: Dict[str, Any], kw: Dict[str, Any]):
-        h = self.collocation.fill_distance
-        K_pts = C.strategy3(self.pmap, self.basis.domain, K_max=K_max, h=h, **kind_kw)
-        K_pts = getattr(K_pts, "K", K_pts)
-        if K_pts is None or not math.isfinite(float(K_pts)) or float(K_pts) < 1.0:
-            raise ValueError(f"K_max: cannot reach {K_max:g} at fill distance {h:.3g}; refine the collocation grid")
+    def _certify_K(self) -> float:
+        """``K`` for the certificate: the enforced bound, or for ``K=None`` the measured maximum."""
+        if self._K is not None:
+            return self._K
+        D = float(self._eval()[1].max())
+        return D if math.isfinite(D) else 1.0
+
+    def _modulus(self, C: Any, method: str):
+        """The modulus of ``Sigma``, ``sigma`` of the current map (local or eq. 9)."""
+        from .bases import BSplineBasis
+
+        c = self.pmap.coeffs.detach().to(torch.float64)
+        if method == "local" and isinstance(self.basis, BSplineBasis):
+            return C.local_modulus(self.basis, c)[0]
+        if not self.basis.has_modulus:
+            raise ValueError(f"basis: no gradient modulus is known for basis {self.basis.name!r}")
+        return C.paper_modulus(self.basis, c)[0]
+
+    def _certify_strategy3(self, C: Any, K_max: float, max_rounds: int, kind_kw: Dict[str, Any],
+                           kw: Dict[str, Any]):
         if self._last_handles is None:
             raise ValueError("src: strategy 3 re-solves with the last handles; call solve() first")
-        self.K = float(K_pts)
-        self.solve(*self._last_handles)
-        return C.certify(self.pmap, self.basis.domain, K=self.K, h=h, **kind_kw, **kw)
+        if "h" in kw:
+            raise ValueError("h: strategy 3 certifies at the collocation fill distance")
+        h = self.collocation.fill_distance
+        delta = self.delta if self.kind == "conf" else None
+        cert = None
+        for rnd in range(max(1, max_rounds)):
+            r = C.strategy3(K_max, h, self._modulus(C, kind_kw["method"]), kind=self.kind, delta=delta)
+            if not r.ok:
+                raise ValueError(f"K_max: strategy 3 cannot reach {K_max:g} at the collocation fill "
+                                 f"distance h={h:.4g}: {r.reason}; use a finer collocation grid")
+            K_pts = float(r.value)
+            if cert is not None and not K_pts < self._K:
+                break  # the modulus of the re-solved map asks for no smaller K: no progress
+            log.info("certify: strategy 3 round %d, K_max=%g, h=%.4g -> K=%.6g", rnd + 1, K_max, h, K_pts)
+            self.K = K_pts
+            self.solve(*self._last_handles)
+            cert = C.certify(self.pmap, self.basis.domain, K=self._K, h=h, **kind_kw, **kw)
+            if cert.certified and cert.k_max <= K_max:
+                break
+        return cert
 
     _last_handles: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
-
-
-def _certify_strategy2(C, pmap, dom, K, K_max, kind_kw, kw):
-    h = C.strategy2(pmap, dom, K=K, K_max=K_max, **kind_kw)
-    h = getattr(h, "h", h)
-    if h is None or not math.isfinite(float(h)) or float(h) <= 0:
-        raise ValueError(f"K_max: {K_max:g} cannot be reached from K={K:g} (no fill distance suffices)")
-    return C.certify(pmap, dom, K=K, h=float(h), **kind_kw, **kw)
 
 
 # ============================================================================ images

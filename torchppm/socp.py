@@ -314,7 +314,10 @@ class DistortionSOCP:
         self.optimise_affine = bool(optimise_affine)
         self.accept_almost = bool(accept_almost)
         self.solver_settings = dict(solver_settings or {})
-        self._settings = self._make_settings(self.solver_settings)
+        fast = {} if "iterative_refinement_enable" in self.solver_settings else {"iterative_refinement_enable": False}
+        self._settings = self._make_settings({**fast, **self.solver_settings})
+        # careful settings for a second attempt (None when the user chose refinement himself)
+        self._robust = self._make_settings(self.solver_settings) if fast else None
         n = basis.n
         self.n, self.p = n, n + 3
         p = self.p
@@ -328,6 +331,8 @@ class DistortionSOCP:
             self._theta0[n] = 1.0          # u = x  (A00)
             self._theta0[p + n + 1] = 1.0  # v = y  (A11)
         self.nf = int(self._free.shape[0])
+        self._colmap = np.full(2 * p, -1, dtype=np.int64)  # flat theta index -> variable index
+        self._colmap[self._free] = np.arange(self.nf)
         # fixed objective parts, in flat theta space (2p)
         self._H_fixed = sp.csr_matrix((2 * p, 2 * p))
         self.arap_points: Optional[torch.Tensor] = None
@@ -340,10 +345,11 @@ class DistortionSOCP:
                 raise ValueError("arap_points: need at least one point")
             self.arap_points = ap
             Dx, Dy = arap_terms(basis, ap)
-            rows = similarity_rows(Dx, Dy)
-            self._arap_rows = rows
-            G = sp.vstack(rows, format="csr")  # (4R, 2p): [JS1; JS2; JA1; JA2]
-            self._H_fixed = self._H_fixed + self.lam * (G.T @ G)  # eq. (33), quadratic part
+            self._arap_rows = similarity_rows(Dx, Dy)
+            # eq. (33): |J_A|^2 + |J_S - d|^2 = (|grad u|^2 + |grad v|^2) / 2 - 2 d . J_S + |d|^2;
+            # the quadratic part is separable in u and v (kept exactly block diagonal).
+            Ga = 0.5 * (Dx.T @ Dx + Dy.T @ Dy)
+            self._H_fixed = self._H_fixed + self.lam * sp.block_diag([Ga, Ga], format="csr")
         if energy in ("biharmonic", "arap+biharmonic"):
             if Q is None:
                 Q = biharmonic_form(basis, n_quad)
@@ -355,12 +361,15 @@ class DistortionSOCP:
             self._H_fixed = self._H_fixed + self.lam_bh * sp.block_diag([self.Q, self.Q], format="csr")  # eq. (31)
         self._H_fixed = sp.csr_matrix(self._H_fixed)
         self._cache: "OrderedDict[bytes, PreparedPoints]" = OrderedDict()
+        self.reuse_solver = True
+        self._solver: Optional[Tuple[Tuple[Any, ...], Any]] = None
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
     def _make_settings(overrides: Dict[str, Any]) -> Any:
         s = clarabel.DefaultSettings()
         s.verbose = False
+        s.presolve_enable = False  # nothing to presolve here, and it forbids data updates
         for k, v in overrides.items():
             if not hasattr(s, k):
                 raise ValueError(f"solver_settings: unknown Clarabel setting {k!r}")
@@ -491,17 +500,51 @@ class DistortionSOCP:
         t0 = time.perf_counter()
         pp, d, s, q, w, ad, px = self._inputs(points, frames, src, dst, arap_frames, prox, weights)
         P, qv, A, b, cones, c, layout = self._assemble(pp, d, s, q, w, ad, px)
-        solver = clarabel.DefaultSolver(P, qv, A, b, cones, self._settings)
+        solver = self._get_solver(P, qv, A, b, cones, layout)
         t1 = time.perf_counter()
         sol = solver.solve()
         t2 = time.perf_counter()
         status = _CLARABEL_STATUS.get(str(sol.status), str(sol.status).lower())
+        iters, secs = int(sol.iterations), t2 - t1
+        if status != "solved" and self._robust is not None:
+            # fast settings (no iterative refinement) did not succeed: confirm or fix the
+            # verdict with Clarabel's careful defaults on a fresh solver
+            log.info("DistortionSOCP: status %s with fast settings; re-solving with iterative refinement", status)
+            t3 = time.perf_counter()
+            solver = clarabel.DefaultSolver(P, qv, A, b, cones, self._robust)
+            sol = solver.solve()
+            t4 = time.perf_counter()
+            status = _CLARABEL_STATUS.get(str(sol.status), str(sol.status).lower())
+            iters, secs = iters + int(sol.iterations), secs + (t4 - t3)
+            layout["retried"] = 1
+            self._solver = None
         x = np.asarray(sol.x, dtype=np.float64)
         flat = self._theta0.copy()
         flat[self._free] = x[: self.nf]
         obj = float(sol.obj_val) + c if status in ("solved", "almost_solved") else float("nan")
-        return self._finish(flat, status, int(sol.iterations), t2 - t1, t1 - t0, obj, A.shape[0],
+        return self._finish(flat, status, iters, secs, t1 - t0, obj, A.shape[0],
                             pp, d, s, q, "clarabel", layout)
+
+    def _get_solver(self, P: sp.csc_matrix, qv: np.ndarray, A: sp.csc_matrix, b: np.ndarray,
+                    cones: List[Any], layout: Dict[str, int]) -> Any:
+        """A Clarabel solver for the data: the previous one updated in place when the sparsity
+        pattern and cones are unchanged (skips the symbolic KKT setup), else a new one."""
+        key = (layout["n_variables"], layout["n_zero"], layout["n_nonneg"], layout["n_soc"], A.shape)
+        if self.reuse_solver and self._solver is not None:
+            old_key, oP, oA, solver = self._solver
+            if (old_key == key and np.array_equal(oP.indptr, P.indptr) and np.array_equal(oP.indices, P.indices)
+                    and np.array_equal(oA.indptr, A.indptr) and np.array_equal(oA.indices, A.indices)):
+                try:
+                    solver.update(P=P.data.copy(), q=qv, A=A.data.copy(), b=b)
+                    layout["reused_solver"] = 1
+                    return solver
+                except Exception as exc:  # pragma: no cover - depends on the Clarabel build
+                    log.debug("DistortionSOCP: Clarabel data update failed (%s); rebuilding", exc)
+        solver = clarabel.DefaultSolver(P, qv, A, b, cones, self._settings)
+        layout["reused_solver"] = 0
+        if self.reuse_solver and solver.is_data_update_allowed():
+            self._solver = (key, P, A, solver)
+        return solver
 
     def _finish(self, flat: np.ndarray, status: str, iters: int, secs: float, setup: float, obj: float,
                 ncons: int, pp: PreparedPoints, d: np.ndarray, s: np.ndarray, q: np.ndarray,
@@ -538,98 +581,99 @@ class DistortionSOCP:
 
     def _assemble(self, pp: PreparedPoints, d: np.ndarray, src: np.ndarray, q: np.ndarray,
                   w: np.ndarray, ad: Optional[np.ndarray], px):
-        """Clarabel data ``(P, q, A, b, cones, constant, layout)`` (see module doc)."""
-        m, L, nf = len(pp), src.shape[0], self.nf
-        free, th0 = self._free, self._theta0
+        """Clarabel data ``(P, q, A, b, cones, constant, layout)`` (see module doc).
+
+        Variables ``z = [x (nf) | g (4m) | s (m, iso) | r (L, norm)]`` where
+        ``g_i = (u_x, u_y, v_x, v_y)(z_i)`` are lifted gradients tied to ``x`` by equality
+        rows, so every cone touches a handful of local variables only.
+        """
+        m, L, nf, p = len(pp), src.shape[0], self.nf, self.p
+        free, th0, cmap = self._free, self._theta0, self._colmap
+        cu, cv = cmap[:p], cmap[p:]
+        th0u, th0v = th0[:p], th0[p:]
         iso = self.kind == "iso"
         soft_norm = self.positional == "soft" and self.positional_energy == "norm"
-        n_t = m if iso else 0
-        n_r = L if soft_norm else 0
-        col_t, col_s, col_r = nf, nf + n_t, nf + 2 * n_t
-        nz = nf + 2 * n_t + n_r
-        Phi = feature_design(self.basis, torch.from_numpy(src))[0] if L else sp.csr_matrix((0, self.p))
-        # ---- objective
+        col_g = nf
+        col_s = col_g + 4 * m
+        col_r = col_s + (m if iso else 0)
+        nz = col_r + (L if soft_norm else 0)
+        Phi = feature_design(self.basis, torch.from_numpy(src))[0] if L else sp.csr_matrix((0, p))
+        # ---- objective: x^T Hf x + gf^T x + c  ->  1/2 z^T P z + qv^T z
         H, g, c = self._objective(Phi, q, w, ad, px)
-        Hf = H[free][:, free]
+        Hf = (H[free][:, free]).tocoo()
         gf = (2.0 * (H @ th0) + g)[free]
         c = c + float(th0 @ (H @ th0)) + float(g @ th0)
-        P = sp.block_diag([2.0 * Hf, sp.csr_matrix((nz - nf, nz - nf))], format="csc")
-        P = sp.triu(P, format="csc")
+        up = Hf.row <= Hf.col
+        P = sp.coo_matrix((2.0 * Hf.data[up], (Hf.row[up], Hf.col[up])), shape=(nz, nz)).tocsc()
         qv = np.zeros(nz)
         qv[:nf] = gf
-        if n_r:
-            qv[col_r:col_r + n_r] = w
-        # ---- rows: each block is (A, b) with slack b - A z in its cone
-        blocks_zero: List[Tuple[sp.spmatrix, np.ndarray]] = []
-        blocks_nn: List[Tuple[sp.spmatrix, np.ndarray]] = []
-        blocks_soc: List[Tuple[sp.spmatrix, np.ndarray]] = []
-
-        def pad(Mx: sp.spmatrix) -> sp.csr_matrix:  # x-part -> full width
-            return sp.hstack([Mx, sp.csr_matrix((Mx.shape[0], nz - nf))], format="csr")
-
-        if L:
-            Z = sp.csr_matrix((L, self.p))
-            PU = sp.hstack([Phi, Z], format="csr")
-            PV = sp.hstack([Z, Phi], format="csr")
-            cu, cv = PU @ th0, PV @ th0
-            if self.positional == "hard":  # f(p_l) = q_l
-                Ah = sp.vstack([PU[:, free], PV[:, free]], format="csr")
-                blocks_zero.append((pad(Ah), np.concatenate([q[:, 0] - cu, q[:, 1] - cv])))
-            elif soft_norm:  # eq. (30): |f(p_l) - q_l| <= r_l
-                head = _aux(L, col_r, nz, -1.0)
-                Au = pad(-PU[:, free])
-                Av = pad(-PV[:, free])
-                blocks_soc.append((_interleave3(head, Au, Av),
-                                   _interleave3_vec(np.zeros(L), cu - q[:, 0], cv - q[:, 1])))
+        if soft_norm and L:
+            qv[col_r:col_r + L] = w                                   # eq. (30): sum w_l r_l
+        zero, nonneg, soc = _Rows(), _Rows(), _Rows()
         if m:
-            JS1, JS2, JA1, JA2 = similarity_rows(pp.Dx, pp.Dy)
-            cS1, cS2, cA1, cA2 = JS1 @ th0, JS2 @ th0, JA1 @ th0, JA2 @ th0
-            JS1f, JS2f, JA1f, JA2f = JS1[:, free], JS2[:, free], JA1[:, free], JA2[:, free]
-            D1, D2 = sp.diags(d[:, 0]), sp.diags(d[:, 1])
-            dJS = D1 @ JS1f + D2 @ JS2f          # J_S . d_i, x-part
-            cdS = d[:, 0] * cS1 + d[:, 1] * cS2  # J_S . d_i, constant part
-            A_JA1, A_JA2 = pad(-JA1f), pad(-JA2f)
+            i = np.arange(m)
+            gcol = col_g + 4 * i  # g_i0 = u_x, g_i1 = u_y, g_i2 = v_x, g_i3 = v_y
+            # gradient definitions: D x - g = -D theta0  (rows 4 i + j)
+            gr, gc, gv = [4 * i, 4 * i + 1, 4 * i + 2, 4 * i + 3], [gcol, gcol + 1, gcol + 2, gcol + 3], \
+                [-np.ones(m)] * 4
+            gb = np.zeros(4 * m)
+            for j, (D, cm, t0) in enumerate(((pp.Dx, cu, th0u), (pp.Dy, cu, th0u),
+                                             (pp.Dx, cv, th0v), (pp.Dy, cv, th0v))):
+                r, cc, vv = _split(D, cm)
+                gr.append(4 * r + j)
+                gc.append(cc)
+                gv.append(vv)
+                gb[j::4] = -(D @ t0)
+            zero.add(np.concatenate(gr), np.concatenate(gc), np.concatenate(gv), gb)
+            # eq. (19) on g: J_S = ((g0 + g3)/2, (g1 - g2)/2), J_A = ((g0 - g3)/2, (g1 + g2)/2)
+            d1, d2 = d[:, 0], d[:, 1]
+            dS = ((gcol, 0.5 * d1), (gcol + 1, 0.5 * d2), (gcol + 2, -0.5 * d2), (gcol + 3, 0.5 * d1))
+            neg = lambda pairs, f=1.0: tuple((cc, -f * vv) for cc, vv in pairs)  # noqa: E731
+            JA1 = _rep(m, (gcol, -0.5), (gcol + 3, 0.5))   # slack (u_x - v_y)/2
+            JA2 = _rep(m, (gcol + 1, -0.5), (gcol + 2, -0.5))  # slack (u_y + v_x)/2
+            zm = np.zeros(m)
             if iso:
-                # (23c) t_i + s_i <= K
-                blocks_nn.append((_aux(m, col_t, nz) + _aux(m, col_s, nz), np.full(m, self.K)))
+                scol = col_s + i
                 # (26) J_S . d_i - s_i >= 1/K
-                blocks_nn.append((pad(-dJS) + _aux(m, col_s, nz), cdS - 1.0 / self.K))
-                # (23a) |J_S| <= t_i
-                blocks_soc.append((_interleave3(_aux(m, col_t, nz, -1.0), pad(-JS1f), pad(-JS2f)),
-                                   _interleave3_vec(np.zeros(m), cS1, cS2)))
+                nonneg.add(*_rep(m, *neg(dS), (scol, 1.0)), np.full(m, -1.0 / self.K))
+                # (23a) + (23c) with t_i = K - s_i eliminated: |J_S| <= K - s_i
+                soc.add_soc3(m, [(*_rep(m, (scol, 1.0)), np.full(m, self.K)),
+                                 (*_rep(m, (gcol, -0.5), (gcol + 3, -0.5)), zm),
+                                 (*_rep(m, (gcol + 1, -0.5), (gcol + 2, 0.5)), zm)])
                 # (23b) |J_A| <= s_i
-                blocks_soc.append((_interleave3(_aux(m, col_s, nz, -1.0), A_JA1, A_JA2),
-                                   _interleave3_vec(np.zeros(m), cA1, cA2)))
+                soc.add_soc3(m, [(*_rep(m, (scol, -1.0)), zm), (*JA1, zm), (*JA2, zm)])
             else:
                 k = (self.K - 1.0) / (self.K + 1.0)
-                # (28a) |J_A| <= k J_S . d_i
-                blocks_soc.append((_interleave3(pad(-k * dJS), A_JA1, A_JA2),
-                                   _interleave3_vec(k * cdS, cA1, cA2)))
+                # (28a) |J_A| <= (K-1)/(K+1) J_S . d_i
+                soc.add_soc3(m, [(*_rep(m, *neg(dS, k)), zm), (*JA1, zm), (*JA2, zm)])
                 # (28b) |J_A| <= J_S . d_i - delta
-                blocks_soc.append((_interleave3(pad(-dJS), A_JA1, A_JA2),
-                                   _interleave3_vec(cdS - self.delta, cA1, cA2)))
+                soc.add_soc3(m, [(*_rep(m, *neg(dS)), np.full(m, -self.delta)), (*JA1, zm), (*JA2, zm)])
+        if L:
+            ru, cuu, vu = _split(Phi, cu)
+            rv, cvv, vv_ = _split(Phi, cv)
+            fu, fv = Phi @ th0u, Phi @ th0v
+            if self.positional == "hard":  # f(p_l) = q_l
+                zero.add(np.concatenate([2 * ru, 2 * rv + 1]), np.concatenate([cuu, cvv]),
+                         np.concatenate([vu, vv_]), np.stack([q[:, 0] - fu, q[:, 1] - fv], 1).reshape(-1))
+            elif soft_norm:  # eq. (30): |f(p_l) - q_l| <= r_l
+                soc.add_soc3(L, [(*_rep(L, (col_r + np.arange(L), -1.0)), np.zeros(L)),
+                                 (ru, cuu, -vu, fu - q[:, 0]),
+                                 (rv, cvv, -vv_, fv - q[:, 1])])
         cones: List[Any] = []
-        mats: List[sp.spmatrix] = []
-        vecs: List[np.ndarray] = []
-        n_zero = sum(a.shape[0] for a, _ in blocks_zero)
-        n_nn = sum(a.shape[0] for a, _ in blocks_nn)
-        n_soc = sum(a.shape[0] for a, _ in blocks_soc) // 3
-        if n_zero:
-            cones.append(clarabel.ZeroConeT(n_zero))
-        if n_nn:
-            cones.append(clarabel.NonnegativeConeT(n_nn))
-        cones.extend(clarabel.SecondOrderConeT(3) for _ in range(n_soc))
-        for a, v in blocks_zero + blocks_nn + blocks_soc:
-            mats.append(a)
-            vecs.append(v)
-        if mats:
-            A = sp.vstack(mats, format="csc")
-            b = np.concatenate(vecs)
+        if zero.n:
+            cones.append(clarabel.ZeroConeT(zero.n))
+        if nonneg.n:
+            cones.append(clarabel.NonnegativeConeT(nonneg.n))
+        cones.extend(clarabel.SecondOrderConeT(3) for _ in range(soc.n // 3))
+        blocks = [blk.matrix(nz) for blk in (zero, nonneg, soc) if blk.n]
+        if blocks:
+            A = sp.vstack([a for a, _ in blocks], format="csc")
+            b = np.concatenate([v for _, v in blocks])
         else:  # unconstrained: one trivial non-negative row keeps the solver interface happy
-            A = sp.csc_matrix((1, nz))
+            A = sp.csc_matrix((np.zeros(1), (np.zeros(1, np.int64), np.zeros(1, np.int64))), shape=(1, nz))
             b = np.ones(1)
             cones = [clarabel.NonnegativeConeT(1)]
-        layout = {"n_variables": nz, "n_zero": n_zero, "n_nonneg": n_nn, "n_soc": n_soc}
+        layout = {"n_variables": nz, "n_zero": zero.n, "n_nonneg": nonneg.n, "n_soc": soc.n // 3}
         return P, qv, A, b, cones, c, layout
 
     # ------------------------------------------------------------------ cvxpy reference

@@ -3,30 +3,39 @@
 ``f_i(x) = exp(-d_i(x)^2 / (2 s^2))`` where ``d_i`` is the *interior* shortest-path distance
 from centre ``x_i`` inside the mask (model units), instead of the Euclidean ``|x - x_i|``.
 
-Scheme (all tabulated once, at construction):
+Scheme (all tabulated once, at construction; functional helpers below the imports):
 
-1. **Geodesic distance** per centre on the pixel grid: :class:`skimage.graph.MCP_Geometric`
-   with cost 1 on mask pixels and ``inf`` elsewhere (8-connected steps of length 1 and
-   ``sqrt 2``). Such a chamfer distance ``D`` over-estimates the Euclidean one by up to
-   ``1/cos(22.5 deg) - 1 = 8.2 %`` and has creases along 8 rays from the centre, which would
-   put jumps of up to ``0.8 |grad f|`` into the gradients.
-2. **Detour-ratio correction**: ``d = |x - x_i| * D / D_free`` where ``D_free`` is the same
-   chamfer distance without obstacles (closed form ``max(|a|, |b|) + (sqrt 2 - 1) min(|a|, |b|)``
-   for a pixel offset ``(a, b)``). Wherever a shortest chamfer path is unobstructed (everywhere
-   in a convex mask, and in the part of any mask seen from the centre) ``D = D_free`` and ``d``
-   is the *exact* Euclidean distance; in the shadow of reflex corners ``d > |x - x_i|`` is
-   continuous and carries the chamfer's anisotropy (within 8.2 %) only through the detour ratio.
-3. **Extension** outside the mask (``Omega`` is the union of closed pixel cells and collocation
-   grids reach beyond it): an outside pixel takes the ratio ``D / D_free`` of its nearest mask
-   pixel (Euclidean distance transform), so a convex mask extends exactly. The table covers the
-   image plus ``pad`` pixels per side; beyond, coordinates are clamped (values frozen, the
-   derivative along a clamped axis is 0).
-4. ``f_i = exp(-d^2 / 2 s^2)`` is tabulated and **interpolated by a C^2 cubic B-spline**
+1. **Interior distance** per centre on the pixel grid (``distance=``):
+
+   * ``"eikonal"`` (default): the first-order Godunov upwind solution ``T`` of ``|grad T| = 1``
+     inside the mask (``T = inf`` outside), by fast sweeping -- Gauss-Seidel over anti-diagonals,
+     vectorised over the diagonal and over all centres -- started from exact Euclidean values
+     within ``init_radius`` pixels of the centre. Its characteristics are straight rays that bend
+     only around reflex corners (true geodesics), but a first-order scheme is ~1-3 % long.
+     Hence the **detour ratio**: ``d = |x - x_i| * T(x) / T_free(x)`` with ``T_free`` the same
+     scheme without obstacles. Where the rays from the centre are unobstructed (all of a convex
+     mask, the part of any mask seen from the centre) ``T = T_free`` and ``d`` is the *exact*
+     Euclidean distance; in the shadow of reflex corners the ratio carries the detour.
+   * ``"mcp"``: the 8-connected shortest-path distance of :class:`skimage.graph.MCP_Geometric`
+     (cost 1 on mask pixels, ``inf`` elsewhere). A chamfer metric: up to ``8.2 %`` long, with
+     creases along 8 rays from the centre (jumps of up to ``0.8 |grad f|`` in the gradients),
+     and blind to a notch whenever some 8-connected staircase of the same length avoids it.
+     Kept as the literal "shortest path on the pixel graph"; farthest-point sampling uses it too.
+2. **Extension** outside the mask (``Omega`` is the union of closed pixel cells and collocation
+   grids reach beyond it): an outside pixel ``p`` takes the ratio ``d / |x - x_i|`` of its
+   nearest mask pixel (Euclidean distance transform), times ``|p - x_i|``; a convex mask
+   therefore extends exactly. The table covers the image plus ``pad`` pixels per side; beyond,
+   coordinates are clamped (values frozen, the derivative along a clamped axis is 0).
+3. ``f_i = exp(-d^2 / 2 s^2)`` is tabulated and **interpolated by a C^2 cubic B-spline**
    (``scipy.ndimage`` prefilter, mirror boundary) with a 4 x 4 stencil per point: the
    interpolant passes through the tabulated values, and gradients / Hessians are the exact
-   derivatives of the interpolant (they agree with autograd of the values to rounding).
-   Accuracy against Euclidean Gaussians on a full 64 x 64 mask, ``s = 0.2``: see the tests
-   (max value error ~1e-5, gradient error ~1e-3 relative to the largest gradient).
+   derivatives of the interpolant (so they agree with autograd of the values to rounding).
+
+Accuracy (measured, full 64 x 64 mask, ``s = 0.2`` = 12.6 px, ``pad = 8``, eikonal): against the
+Euclidean :class:`~torchppm.bases.gaussian.GaussianBasis`, values within ``1e-6``, gradients
+within ``1e-4`` (largest gradient ``3.0``), Hessians within ``0.04`` (largest ``25``): the
+B-spline interpolation error. On non-convex masks the error is that of the distance in the
+shadows (a few percent of the detour). Centres sit on pixel centres.
 
 There is no known gradient modulus (the paper defers it), so :attr:`has_modulus` is ``False``
 and :meth:`ShapeAwareGaussianBasis.grad_modulus` raises ``NotImplementedError``; certificates
@@ -48,7 +57,14 @@ from ..domain import Domain
 from .base import Basis
 from .bspline import cubic_bspline
 
-__all__ = ["ShapeAwareGaussianBasis", "geodesic_distances", "farthest_point_pixels", "corrected_distances"]
+__all__ = [
+    "ShapeAwareGaussianBasis",
+    "detour_ratio",
+    "eikonal_distances",
+    "extended_distances",
+    "farthest_point_pixels",
+    "geodesic_distances",
+]
 
 log = logging.getLogger(__name__)
 
@@ -64,39 +80,147 @@ def _mask_np(domain: Domain) -> np.ndarray:
     return domain.mask.cpu().numpy().astype(bool)
 
 
-def _mcp(mask: np.ndarray) -> MCP_Geometric:
-    """8-connected geometric path finder on ``mask (H, W)`` (cost 1 inside, ``inf`` outside)."""
-    return MCP_Geometric(np.where(mask, 1.0, np.inf), fully_connected=True)
+def _sources(sources: Any) -> np.ndarray:
+    return np.asarray(sources, dtype=np.int64).reshape(-1, 2)
 
 
-def geodesic_distances(mask: np.ndarray, sources: np.ndarray) -> np.ndarray:
-    """Interior 8-connected shortest-path (chamfer) distances in pixels.
+def geodesic_distances(mask: np.ndarray, sources: Any) -> np.ndarray:
+    """8-connected interior shortest-path (chamfer) distances, :class:`MCP_Geometric`.
 
     Args:
         mask: ``(H, W)`` bool, the pixels paths may use.
         sources: ``(n, 2)`` int ``(row, col)`` pixels inside the mask.
     Returns:
-        ``(n, H, W)`` float64 distances (pixel units), ``inf`` where unreachable (outside the
-        mask or in another component).
+        ``(n, H, W)`` float64 distances in pixels, ``inf`` where unreachable (outside the mask
+        or in another component).
     """
-    finder = _mcp(mask)
-    out = np.empty((len(sources),) + mask.shape, dtype=np.float64)
-    for k, (r, c) in enumerate(np.asarray(sources, dtype=np.int64)):  # one Dijkstra per centre
+    finder = MCP_Geometric(np.where(mask, 1.0, np.inf), fully_connected=True)
+    src = _sources(sources)
+    out = np.empty((len(src),) + mask.shape, dtype=np.float64)
+    for k, (r, c) in enumerate(src):  # one Dijkstra per centre
         out[k], _ = finder.find_costs([(int(r), int(c))])
     out[:, ~mask] = np.inf
     return out
 
 
-def farthest_point_pixels(mask: np.ndarray, n: int, seed: int = 0) -> Tuple[np.ndarray, np.ndarray]:
-    """Geodesic farthest-point sampling of ``n`` mask pixels, started at a seeded random pixel.
+def _sweep_orders(H: int, W: int, Wp: int):
+    """Flat indices (grid padded by one pixel, row length ``Wp``) of the anti-diagonals and
+    diagonals of an ``H x W`` grid, in the four Gauss-Seidel sweep orders."""
+    I, J = np.mgrid[1:H + 1, 1:W + 1]
+    flat = (I * Wp + J).ravel()
+    orders = []
+    for key in ((I + J).ravel(), (I - J).ravel()):
+        srt = np.argsort(key, kind="stable")
+        groups = np.split(flat[srt], np.flatnonzero(np.diff(key[srt])) + 1)
+        orders += [groups, groups[::-1]]
+    return orders
 
-    Each new pixel maximises the interior distance (:func:`geodesic_distances`) to those already
-    chosen (ties: lowest flat index); unreachable components are visited first. Returns
-    ``(pixels (n, 2) int (row, col), distances (n, H, W))``.
+
+def eikonal_distances(mask: np.ndarray, sources: Any, init_radius: float = 4.0, tol: float = 1e-9,
+                      max_rounds: int = 200) -> np.ndarray:
+    """First-order upwind solution of ``|grad T| = 1`` inside ``mask`` by fast sweeping.
+
+    Godunov update at a pixel with smallest axis neighbours ``a <= b``: ``T = a + 1`` if
+    ``b - a >= 1``, else ``(a + b + sqrt(2 - (b - a)^2)) / 2``. Mask pixels within
+    ``init_radius`` pixels of a source and seen from it start (and stay) at their Euclidean
+    distance. Rounds of four sweeps run until no value changes by more than ``tol``.
+
+    Args:
+        mask: ``(H, W)`` bool; sources: ``(n, 2)`` int ``(row, col)`` mask pixels.
+    Returns:
+        ``(n, H, W)`` float64 distances in pixels, ``inf`` outside the mask / unreachable.
+    """
+    src = _sources(sources)
+    H, W = mask.shape
+    n, Hp, Wp = len(src), H + 2, W + 2
+    rr, cc = np.mgrid[0:H, 0:W]
+    dr = rr[None] - src[:, 0, None, None]
+    dc = cc[None] - src[:, 1, None, None]
+    euclid = np.sqrt(dr * dr + dc * dc)  # (n, H, W)
+    init = (euclid <= init_radius) & mask[None]
+    steps = max(2, int(math.ceil(4 * init_radius)))
+    for t in np.linspace(0.0, 1.0, steps + 1)[1:-1]:  # the segment to the source stays in the mask
+        pr = np.clip(np.rint(src[:, 0, None, None] + t * dr), 0, H - 1).astype(np.int64)
+        pc = np.clip(np.rint(src[:, 1, None, None] + t * dc), 0, W - 1).astype(np.int64)
+        init &= mask[pr, pc]
+    T = np.full((n, Hp, Wp), np.inf)
+    T[:, 1:-1, 1:-1] = np.where(init, euclid, np.inf)
+    free = np.zeros((n, Hp, Wp), dtype=bool)
+    free[:, 1:-1, 1:-1] = mask[None] & ~init
+    T, free = T.reshape(n, -1), free.reshape(n, -1)
+    orders = _sweep_orders(H, W, Wp)
+    with np.errstate(invalid="ignore"):
+        for _ in range(max_rounds):
+            before = T.copy()
+            for groups in orders:
+                for idx in groups:  # one (anti-)diagonal, vectorised over its pixels and the centres
+                    a = np.minimum(T[:, idx - Wp], T[:, idx + Wp])
+                    b = np.minimum(T[:, idx - 1], T[:, idx + 1])
+                    lo, hi = np.minimum(a, b), np.maximum(a, b)
+                    gap = hi - lo
+                    two = 0.5 * (lo + hi + np.sqrt(np.maximum(2.0 - gap * gap, 0.0)))
+                    new = np.where((gap >= 1.0) | np.isinf(hi), lo + 1.0, two)
+                    cur = T[:, idx]
+                    T[:, idx] = np.where(free[:, idx] & (new < cur), new, cur)
+            change = np.where(np.isinf(before), np.where(np.isinf(T), 0.0, np.inf), before - T)
+            if float(change.max(initial=0.0)) <= tol:
+                break
+        else:
+            log.warning("eikonal_distances: not converged after %d rounds", max_rounds)
+    return T.reshape(n, Hp, Wp)[:, 1:-1, 1:-1].copy()
+
+
+def detour_ratio(mask: np.ndarray, sources: Any, distance: str = "eikonal",
+                 dist: Optional[np.ndarray] = None) -> np.ndarray:
+    """``d / |x - x_i|`` on the mask pixels (``1`` at the centre, ``inf`` unreachable / outside).
+
+    ``distance="eikonal"``: ``T / T_free`` (module docstring); ``"mcp"``: chamfer distance over
+    Euclidean (``dist`` may pass precomputed :func:`geodesic_distances`). Returns ``(n, H, W)``.
+    """
+    src = _sources(sources)
+    H, W = mask.shape
+    if distance == "eikonal":
+        T = eikonal_distances(mask, src)
+        Tf = eikonal_distances(np.ones((2 * H - 1, 2 * W - 1), dtype=bool), [(H - 1, W - 1)])[0]
+        r0, c0 = H - 1 - src[:, 0], W - 1 - src[:, 1]  # translate the free field onto each source
+        ref = Tf[(r0[:, None, None] + np.arange(H)[None, :, None]), (c0[:, None, None] + np.arange(W)[None, None, :])]
+    elif distance == "mcp":
+        T = geodesic_distances(mask, src) if dist is None else dist
+        rr, cc = np.mgrid[0:H, 0:W]
+        ref = np.hypot(rr[None] - src[:, 0, None, None], cc[None] - src[:, 1, None, None])
+    else:
+        raise ValueError(f"distance: expected 'eikonal' or 'mcp', got {distance!r}")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(ref > 0, T / np.where(ref > 0, ref, 1.0), 1.0)
+    ratio[:, ~mask] = np.inf
+    return ratio
+
+
+def extended_distances(mask: np.ndarray, sources: Any, ratio: np.ndarray, pad: int) -> np.ndarray:
+    """Pixel distances on the grid padded by ``pad``: ``|p - x_i| * ratio(q)``, ``q`` = ``p`` on
+    the mask, else its nearest mask pixel. ``ratio: (n, H, W)`` -> ``(n, H + 2 pad, W + 2 pad)``."""
+    src = _sources(sources).astype(np.float64)
+    H, W = mask.shape
+    mp = np.pad(mask, pad, constant_values=False)
+    _, (ir, ic) = ndimage.distance_transform_edt(~mp, return_indices=True)  # nearest mask pixel
+    ext = np.pad(ratio, ((0, 0), (pad, pad), (pad, pad)), constant_values=np.inf)[:, ir, ic]
+    rp = np.arange(-pad, H + pad, dtype=np.float64)[None, :, None] - src[:, 0, None, None]
+    cp = np.arange(-pad, W + pad, dtype=np.float64)[None, None, :] - src[:, 1, None, None]
+    with np.errstate(invalid="ignore"):
+        out = np.sqrt(rp * rp + cp * cp) * ext
+    return np.where(np.isnan(out), np.inf, out)  # 0 * inf: only at an unreachable centre
+
+
+def farthest_point_pixels(mask: np.ndarray, n: int, seed: int = 0) -> Tuple[np.ndarray, np.ndarray]:
+    """Farthest-point sampling of ``n`` mask pixels in the interior (MCP) distance.
+
+    Starts at a mask pixel drawn by ``numpy.random.default_rng(seed)``; each next pixel maximises
+    the distance to those chosen (ties: lowest flat index); unreachable components come first.
+    Returns ``(pixels (n, 2) int (row, col), distances (n, H, W))``.
     """
     rows, cols = np.nonzero(mask)
     first = int(np.random.default_rng(seed).integers(len(rows)))
-    finder = _mcp(mask)
+    finder = MCP_Geometric(np.where(mask, 1.0, np.inf), fully_connected=True)
     picks = [(int(rows[first]), int(cols[first]))]
     dists = np.empty((n,) + mask.shape, dtype=np.float64)
     nearest = np.full(mask.shape, np.inf)
@@ -112,37 +236,8 @@ def farthest_point_pixels(mask: np.ndarray, n: int, seed: int = 0) -> Tuple[np.n
     return np.asarray(picks, dtype=np.int64), dists
 
 
-def corrected_distances(mask: np.ndarray, sources: np.ndarray, dist: np.ndarray, pad: int) -> np.ndarray:
-    """Detour-ratio corrected distances on the padded pixel grid (module docstring, steps 2-3).
-
-    Args:
-        mask: ``(H, W)`` bool; sources: ``(n, 2)`` int ``(row, col)``;
-        dist: ``(n, H, W)`` from :func:`geodesic_distances`; pad: pixels added per side.
-    Returns:
-        ``(n, H + 2 pad, W + 2 pad)`` float64 pixel distances ``|p - x_i| * D(q) / D_free(q)``,
-        ``q`` = ``p`` on the mask, else the nearest mask pixel; ``inf`` where unreachable.
-    """
-    H, W = mask.shape
-    src = np.asarray(sources, dtype=np.float64)
-    r = np.arange(H, dtype=np.float64)[None, :, None] - src[:, 0, None, None]  # (n, H, 1)
-    c = np.arange(W, dtype=np.float64)[None, None, :] - src[:, 1, None, None]  # (n, 1, W)
-    ar, ac = np.abs(r), np.abs(c)
-    free = np.maximum(ar, ac) + (math.sqrt(2.0) - 1.0) * np.minimum(ar, ac)  # 8-chamfer, no obstacles
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = np.where(free > 0, dist / np.where(free > 0, free, 1.0), 1.0)
-    mp = np.pad(mask, pad, constant_values=False)
-    _, (ir, ic) = ndimage.distance_transform_edt(~mp, return_indices=True)  # nearest mask pixel
-    ratio = np.pad(ratio, ((0, 0), (pad, pad), (pad, pad)), constant_values=np.inf)[:, ir, ic]
-    rp = np.arange(-pad, H + pad, dtype=np.float64)[None, :, None] - src[:, 0, None, None]
-    cp = np.arange(-pad, W + pad, dtype=np.float64)[None, None, :] - src[:, 1, None, None]
-    euclid = np.sqrt(rp * rp + cp * cp)
-    with np.errstate(invalid="ignore"):
-        out = euclid * ratio
-    return np.where(np.isnan(out), np.inf, out)  # 0 * inf cannot happen at a (reachable) centre
-
-
 class ShapeAwareGaussianBasis(Basis):
-    """Gaussians of the interior (geodesic) distance inside a mask, tabulated on the pixel grid.
+    """Gaussians of the interior distance inside a mask, tabulated on the pixel grid.
 
     Args:
         domain: a :class:`Domain`; its mask (``Domain.from_mask``) bounds the paths (a domain
@@ -150,18 +245,21 @@ class ShapeAwareGaussianBasis(Basis):
         centers: ``(n, 2)`` centres in (x, y) model units; each is snapped to its nearest pixel
             centre, which must be a mask pixel (:attr:`centers` holds the snapped positions).
         width: ``s > 0`` (model units); default ``sqrt(area(Omega) / n)``.
+        distance: ``"eikonal"`` (default) or ``"mcp"`` (module docstring).
         pad: pixels of tabulated field beyond the image on each side (integer ``>= 2``).
 
-    Construction runs one Dijkstra per centre on the ``H x W`` grid and keeps ``n`` spline
-    tables of ``(H + 2 pad) (W + 2 pad)`` float64 values.
+    Construction costs ``O(rounds * (H + W))`` vectorised sweeps over all centres at once
+    (``"eikonal"``) or one Dijkstra per centre (``"mcp"``), and keeps ``n`` spline tables of
+    ``(H + 2 pad)(W + 2 pad)`` float64 values.
     """
 
     name = "shape_aware_gaussian"
     has_modulus = False
 
-    def __init__(self, domain: Domain, centers: Any, width: Optional[float] = None, pad: int = _PAD) -> None:
+    def __init__(self, domain: Domain, centers: Any, width: Optional[float] = None,
+                 distance: str = "eikonal", pad: int = _PAD) -> None:
         super().__init__(domain)
-        pd = self._check_pad(pad)
+        pd = self._check_options(distance, pad, width)
         c = check_finite(as_tensor(centers, "centers", dtype=torch.float64), "centers").detach().cpu()
         if c.ndim != 2 or c.shape[1] != 2 or c.shape[0] < 1:
             raise ValueError(f"centers: expected shape (n, 2) with n >= 1 in (x, y) model units, got {tuple(c.shape)}")
@@ -173,26 +271,33 @@ class ShapeAwareGaussianBasis(Basis):
         if not ok.all():
             k = int(np.nonzero(~ok)[0][0])
             raise ValueError(f"centers: centre {k} at {c[k].tolist()} (model units) does not lie on a mask pixel")
-        rc = np.stack([pix[:, 1], pix[:, 0]], axis=1)
-        self._setup(rc, geodesic_distances(mask, rc), width, pd)
+        self._setup(np.stack([pix[:, 1], pix[:, 0]], axis=1), width, distance, pd, None)
 
     @staticmethod
-    def _check_pad(pad: Any) -> int:
+    def _check_options(distance: Any, pad: Any, width: Any) -> int:
+        if distance not in ("eikonal", "mcp"):
+            raise ValueError(f"distance: expected 'eikonal' or 'mcp', got {distance!r}")
         if isinstance(pad, bool) or not isinstance(pad, (int, np.integer)) or int(pad) < 2:
             raise ValueError(f"pad: expected an integer >= 2, got {pad!r}")
+        if width is not None:
+            check_positive(width, "width")
         return int(pad)
 
-    def _setup(self, rc: np.ndarray, dist: np.ndarray, width: Optional[float], pad: int) -> None:
-        """Tabulate ``f_i`` from centre pixels ``rc (n, 2)`` (row, col) and distances ``(n, H, W)``."""
+    def _setup(self, rc: np.ndarray, width: Optional[float], distance: str, pad: int,
+               dist: Optional[np.ndarray]) -> None:
+        """Tabulate ``f_i`` for centre pixels ``rc (n, 2)`` (row, col); ``dist``: optional MCP
+        distances already computed for them."""
         dom = self.domain
         mask = _mask_np(dom)
         n = rc.shape[0]
         if width is None:
             width = math.sqrt(float(mask.sum()) / dom.scale ** 2 / n)
         self.width = check_positive(width, "width")
+        self.distance = distance
         self.pad = pad
         self.centers = torch.as_tensor(np.stack([rc[:, 1], rc[:, 0]], 1), dtype=torch.float64) / dom.scale
-        d = corrected_distances(mask, rc, dist, pad) / dom.scale  # model units
+        ratio = detour_ratio(mask, rc, distance, dist)
+        d = extended_distances(mask, rc, ratio, pad) / dom.scale  # model units
         f = np.exp(-0.5 * d * d / self.width ** 2)
         for ax in (1, 2):  # C^2 cubic spline coefficients of each field
             f = ndimage.spline_filter1d(f, order=3, axis=ax, mode="mirror")
@@ -201,26 +306,22 @@ class ShapeAwareGaussianBasis(Basis):
 
     @classmethod
     def from_mask(cls, domain: Domain, n_centers: int = 40, width: Optional[float] = None, seed: int = 0,
-                  pad: int = _PAD) -> "ShapeAwareGaussianBasis":
-        """``n_centers`` centres by geodesic farthest-point sampling inside the mask (seeded).
+                  distance: str = "eikonal", pad: int = _PAD) -> "ShapeAwareGaussianBasis":
+        """``n_centers`` centres by farthest-point sampling in the interior distance (seeded).
 
-        The first centre is a mask pixel drawn with ``numpy.random.default_rng(seed)``; each next
-        one is the mask pixel farthest (in interior distance) from those chosen. The distance
-        fields computed on the way are reused for the basis.
+        See :func:`farthest_point_pixels`; with ``distance="mcp"`` its distance fields are reused.
         """
         if not isinstance(domain, Domain):
             raise ValueError(f"domain: expected a torchppm.Domain, got {type(domain).__name__}")
-        pd = cls._check_pad(pad)
+        pd = cls._check_options(distance, pad, width)
         mask = _mask_np(domain)
         if isinstance(n_centers, bool) or not isinstance(n_centers, (int, np.integer)) \
                 or not 1 <= int(n_centers) <= int(mask.sum()):
             raise ValueError(f"n_centers: expected an integer in [1, {int(mask.sum())}] (mask pixels), got {n_centers!r}")
-        if width is not None:
-            check_positive(width, "width")
-        rc, dist = farthest_point_pixels(mask, int(n_centers), seed)
+        rc, dist = farthest_point_pixels(mask, int(n_centers), int(seed))
         self = cls.__new__(cls)
         Basis.__init__(self, domain)
-        self._setup(rc, dist, width, pd)
+        self._setup(rc, width, distance, pd, dist if distance == "mcp" else None)
         log.debug("shape-aware basis: %d centres by farthest-point sampling (seed %d)", n_centers, seed)
         return self
 
@@ -230,7 +331,7 @@ class ShapeAwareGaussianBasis(Basis):
 
     # ------------------------------------------------------------------ serialisation
     def describe(self) -> Dict[str, Any]:
-        return {"type": self.name, "width": self.width, "pad": self.pad}
+        return {"type": self.name, "width": self.width, "distance": self.distance, "pad": self.pad}
 
     def state(self) -> torch.Tensor:
         """The (snapped) centres ``(n, 2)`` float64 in model units."""
@@ -241,7 +342,8 @@ class ShapeAwareGaussianBasis(Basis):
                           state: Optional[Any] = None) -> "ShapeAwareGaussianBasis":
         if state is None:
             raise ValueError("state: a shape-aware basis needs its state (the centres) to be rebuilt")
-        return cls(domain, centers=state, width=desc["width"], pad=desc.get("pad", _PAD))
+        return cls(domain, centers=state, width=desc["width"], distance=desc.get("distance", "eikonal"),
+                   pad=desc.get("pad", _PAD))
 
     # ------------------------------------------------------------------ interpolation
     def _stencil(self, points: torch.Tensor, order: int):

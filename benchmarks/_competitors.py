@@ -1,0 +1,230 @@
+"""Competitor registration methods, wrapped to torchppm's displacement convention.
+
+Every wrapper takes two 2D float images ``fixed`` and ``moving`` ``(H, W)`` (intensities
+roughly in ``[0, 1]``) and returns a :class:`CompetitorResult` whose ``displacement`` is
+``(H, W, 2)`` float64 in **pixels**, **(x, y)** order, ``d(x) = f(x) - x`` with ``f``
+mapping FIXED pixel coordinates to MOVING pixel coordinates, so that
+``moving(x + d(x)) ~ fixed(x)`` (the convention of ``data/README.md`` and
+:func:`torchppm.register`).  ``seconds`` is the wall time of the method call alone
+(conversion of inputs and outputs excluded).
+
+Conventions of the wrapped tools (verified in ``tests/test_competitors.py`` on a known
+translation and by ``benchmarks/registration.py`` against the ground truth of the bundled
+pairs):
+
+* ``skimage.registration.optical_flow_tvl1`` / ``optical_flow_ilk`` return a flow
+  ``(2, H, W)`` = ``(v_row, u_col)`` such that ``moving(row + v, col + u) ~ fixed(row, col)``.
+  So ``d = (u, v) = (flow[1], flow[0])`` -- only the component order changes.
+* SimpleITK registers ``fixed`` to ``moving`` with a transform ``T`` from fixed physical
+  points to moving physical points (``moving(T(x)) ~ fixed(x)``).  The images are built
+  with spacing 1, origin 0 and identity direction, so physical = pixel (x, y).
+  ``sitk.TransformToDisplacementField`` on the fixed grid gives ``T(x) - x`` and
+  ``sitk.GetArrayFromImage`` returns it as ``(H, W, 2)`` with components in (x, y) order:
+  already our convention.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any, Callable, Dict, Tuple
+
+import numpy as np
+
+__all__ = [
+    "CompetitorResult",
+    "flow_to_displacement",
+    "tvl1",
+    "ilk",
+    "sitk_available",
+    "sitk_bspline",
+    "COMPETITORS",
+]
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class CompetitorResult:
+    """Output of a competitor.
+
+    Attributes:
+        name: method name (``"tvl1"``, ``"ilk"``, ``"sitk_bspline"``).
+        displacement: ``(H, W, 2)`` float64, pixels, (x, y) order, fixed -> moving.
+        seconds: wall time of the registration call itself.
+        info: JSON-safe settings and diagnostics of the run.
+    """
+
+    name: str
+    displacement: np.ndarray
+    seconds: float
+    info: Dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+def _check_pair(fixed: Any, moving: Any) -> Tuple[np.ndarray, np.ndarray]:
+    """Validate two 2D images of equal shape; return float32 copies ``(H, W)``."""
+    out = []
+    for name, im in (("fixed", fixed), ("moving", moving)):
+        a = np.asarray(im)
+        if a.ndim != 2:
+            raise ValueError(f"{name}: expected a 2D (H, W) grey image, got shape {a.shape}")
+        if a.shape[0] < 8 or a.shape[1] < 8:
+            raise ValueError(f"{name}: image must be at least 8x8, got {a.shape}")
+        if not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
+            raise ValueError(f"{name}: expected a real numeric image, got dtype {a.dtype}")
+        a = a.astype(np.float32)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}: contains NaN or inf")
+        out.append(a)
+    if out[0].shape != out[1].shape:
+        raise ValueError(f"moving: shape {out[1].shape} does not match fixed {out[0].shape}")
+    return out[0], out[1]
+
+
+def flow_to_displacement(flow: np.ndarray) -> np.ndarray:
+    """skimage flow ``(2, H, W)`` = ``(v_row, u_col)`` -> displacement ``(H, W, 2)`` in (x, y).
+
+    Both describe ``moving(p + d(p)) ~ fixed(p)``; only the component order differs.
+    """
+    flow = np.asarray(flow)
+    if flow.ndim != 3 or flow.shape[0] != 2:
+        raise ValueError(f"flow: expected shape (2, H, W) as (v_row, u_col), got {flow.shape}")
+    return np.stack([flow[1], flow[0]], axis=-1).astype(np.float64)
+
+
+def tvl1(fixed: Any, moving: Any, **kwargs: Any) -> CompetitorResult:
+    """``skimage.registration.optical_flow_tvl1(fixed, moving, **kwargs)`` (scikit-image
+    defaults: attachment 15, tightness 0.3, 5 warps, 10 iterations, coarse-to-fine pyramid).
+
+    Args:
+        fixed, moving: ``(H, W)`` float images of the same shape.
+    Returns:
+        :class:`CompetitorResult` with an ``(H, W, 2)`` (x, y) pixel displacement.
+    """
+    from skimage.registration import optical_flow_tvl1
+
+    f, m = _check_pair(fixed, moving)
+    t0 = time.perf_counter()
+    flow = optical_flow_tvl1(f, m, **kwargs)
+    seconds = time.perf_counter() - t0
+    return CompetitorResult("tvl1", flow_to_displacement(flow), seconds,
+                            {"settings": {"defaults": "skimage", **_jsonable(kwargs)}})
+
+
+def ilk(fixed: Any, moving: Any, **kwargs: Any) -> CompetitorResult:
+    """``skimage.registration.optical_flow_ilk(fixed, moving, **kwargs)`` (iterative
+    Lucas-Kanade; scikit-image defaults: radius 7, 10 warps, uniform window).
+
+    Args:
+        fixed, moving: ``(H, W)`` float images of the same shape.
+    Returns:
+        :class:`CompetitorResult` with an ``(H, W, 2)`` (x, y) pixel displacement.
+    """
+    from skimage.registration import optical_flow_ilk
+
+    f, m = _check_pair(fixed, moving)
+    t0 = time.perf_counter()
+    flow = optical_flow_ilk(f, m, **kwargs)
+    seconds = time.perf_counter() - t0
+    return CompetitorResult("ilk", flow_to_displacement(flow), seconds,
+                            {"settings": {"defaults": "skimage", **_jsonable(kwargs)}})
+
+
+def sitk_available() -> bool:
+    """True when SimpleITK can be imported."""
+    try:
+        import SimpleITK  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+_SITK_METRICS = ("correlation", "ants_ncc", "mattes_mi")
+
+
+def sitk_bspline(fixed: Any, moving: Any, metric: str = "correlation", mesh: int = 8,
+                 iterations: int = 100, shrink: Tuple[int, ...] = (4, 2, 1),
+                 smoothing: Tuple[float, ...] = (2.0, 1.0, 0.0), bins: int = 32,
+                 threads: int = 0) -> CompetitorResult:
+    """SimpleITK cubic B-spline free-form registration.
+
+    Setup: ``BSplineTransformInitializer`` on the fixed image with a transform-domain mesh of
+    ``mesh x mesh`` cells (``mesh + 3`` control points per axis, i.e. 11 x 11 for the
+    default 8), starting from the identity; metric ``"correlation"`` (global NCC,
+    mono-modal), ``"ants_ncc"`` (ANTS neighbourhood correlation, radius 2) or
+    ``"mattes_mi"`` (Mattes mutual information, ``bins`` bins, multi-modal); linear
+    interpolation; L-BFGS-B (``iterations`` per level, gradient tolerance 1e-5, 5
+    corrections, cost convergence factor 1e7); a multi-resolution pyramid with shrink
+    factors ``shrink`` and Gaussian smoothing ``smoothing`` (in pixels of each level).
+    The metric is evaluated on **all** fixed pixels (sampling strategy NONE), so the
+    result is deterministic (no random sampling, no seed needed).
+
+    Args:
+        fixed, moving: ``(H, W)`` float images of the same shape.
+        threads: ITK worker threads for this run; 0 keeps SimpleITK's global default.
+    Returns:
+        :class:`CompetitorResult` with an ``(H, W, 2)`` (x, y) pixel displacement; ``info``
+        holds the settings, the optimizer's stop condition, final metric value and iterations.
+    """
+    import SimpleITK as sitk
+
+    if metric not in _SITK_METRICS:
+        raise ValueError(f"metric: expected one of {_SITK_METRICS}, got {metric!r}")
+    if int(mesh) < 1:
+        raise ValueError(f"mesh: must be >= 1, got {mesh!r}")
+    if int(iterations) < 1:
+        raise ValueError(f"iterations: must be >= 1, got {iterations!r}")
+    if len(shrink) != len(smoothing) or len(shrink) < 1:
+        raise ValueError(f"smoothing: needs one value per shrink level {tuple(shrink)}, got {tuple(smoothing)}")
+    f_np, m_np = _check_pair(fixed, moving)
+    f = sitk.GetImageFromArray(f_np)  # spacing 1, origin 0, identity direction
+    m = sitk.GetImageFromArray(m_np)
+    settings = dict(metric=metric, mesh=[int(mesh), int(mesh)], order=3, iterations=int(iterations),
+                    optimizer="LBFGSB", shrink=list(shrink), smoothing=list(smoothing),
+                    sampling="NONE (all pixels)", interpolator="linear",
+                    bins=int(bins) if metric == "mattes_mi" else None)
+
+    t0 = time.perf_counter()
+    tx = sitk.BSplineTransformInitializer(f, [int(mesh), int(mesh)], 3)
+    R = sitk.ImageRegistrationMethod()
+    if metric == "correlation":
+        R.SetMetricAsCorrelation()
+    elif metric == "ants_ncc":
+        R.SetMetricAsANTSNeighborhoodCorrelation(2)
+    else:
+        R.SetMetricAsMattesMutualInformation(numberOfHistogramBins=int(bins))
+    R.SetMetricSamplingStrategy(R.NONE)
+    R.SetInterpolator(sitk.sitkLinear)
+    R.SetOptimizerAsLBFGSB(gradientConvergenceTolerance=1e-5, numberOfIterations=int(iterations),
+                           maximumNumberOfCorrections=5, maximumNumberOfFunctionEvaluations=1000,
+                           costFunctionConvergenceFactor=1e7)
+    R.SetShrinkFactorsPerLevel([int(s) for s in shrink])
+    R.SetSmoothingSigmasPerLevel([float(s) for s in smoothing])
+    R.SmoothingSigmasAreSpecifiedInPhysicalUnitsOff()
+    R.SetInitialTransform(tx, inPlace=True)
+    if int(threads) > 0:
+        R.SetNumberOfThreads(int(threads))
+    out_tx = R.Execute(f, m)
+    field = sitk.TransformToDisplacementField(out_tx, sitk.sitkVectorFloat64, f.GetSize(),
+                                              f.GetOrigin(), f.GetSpacing(), f.GetDirection())
+    seconds = time.perf_counter() - t0
+    disp = sitk.GetArrayFromImage(field).astype(np.float64)  # (H, W, 2), (x, y)
+    info = {"settings": settings,
+            "stop": R.GetOptimizerStopConditionDescription(),
+            "final_metric": float(R.GetMetricValue()),
+            "iterations_last_level": int(R.GetOptimizerIteration())}
+    log.debug("sitk_bspline: %s", info)
+    return CompetitorResult("sitk_bspline", disp, seconds, info)
+
+
+def _jsonable(d: Dict[str, Any]) -> Dict[str, Any]:
+    return {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in d.items()}
+
+
+#: name -> callable(fixed, moving, multimodal: bool) -> CompetitorResult
+COMPETITORS: Dict[str, Callable[..., CompetitorResult]] = {
+    "tvl1": lambda fixed, moving, multimodal=False: tvl1(fixed, moving),
+    "ilk": lambda fixed, moving, multimodal=False: ilk(fixed, moving),
+    "sitk_bspline": lambda fixed, moving, multimodal=False: sitk_bspline(
+        fixed, moving, metric="mattes_mi" if multimodal else "correlation"),
+}
