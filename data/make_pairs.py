@@ -60,6 +60,8 @@ CREDITS = {
     "from CC0Textures (https://cc0textures.com/view.php?tex=Bricks25), "
     "Creative Commons CC0 License; perspective-transformed, rotated, cropped "
     "and scaled by scikit-image.",
+    "chelsea": "skimage.data.chelsea(): Chelsea the cat. No copyright "
+    "restrictions. CC0 by the photographer (Stefan van der Walt).",
     "astronaut": "skimage.data.astronaut(): photograph of astronaut Eileen "
     "Collins, from the NASA Great Images database (https://flic.kr/p/r9qvLn). "
     "No known copyright restrictions, released into the public domain.",
@@ -391,7 +393,7 @@ PAIRS = [
     ),
     dict(
         name="swirl",
-        image="brick",
+        image="chelsea",
         deform=lambda: Swirl(theta0_deg=100.0, radius_frac=0.35),
         remap=None,
         description="large rotational (swirl) diffeomorphism: 100 deg at the "

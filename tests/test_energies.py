@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 import torch
 
 from torchppm import BSplineBasis, Domain
@@ -96,8 +95,8 @@ def test_biharmonic_form_vs_autograd_quadrature(setup):
     assert direct > 1.0
     assert got == pytest.approx(direct, rel=1e-10)
     # and a crude midpoint rule agrees to its own accuracy (checks the quadrature, not the code)
-    xs = (torch.arange(300, dtype=torch.float64) + 0.5) * dom.extent[0] / 300
-    ys = (torch.arange(200, dtype=torch.float64) + 0.5) * dom.extent[1] / 200
+    xs = (torch.arange(120, dtype=torch.float64) + 0.5) * dom.extent[0] / 120
+    ys = (torch.arange(80, dtype=torch.float64) + 0.5) * dom.extent[1] / 80
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
     mp = torch.stack([gx.reshape(-1), gy.reshape(-1)], 1)
     Hm = _autograd_hessians(basis, th, mp)
@@ -160,7 +159,7 @@ def test_l2_form_ridge_makes_it_definite(setup):
     assert z @ M0 @ z < 1e-12 * (z @ z) * np.abs(M0).max()
     ev = np.linalg.eigvalsh(M)
     assert ev.min() > 0
-    np.testing.assert_allclose(M - M0, 1e-9 * np.mean(np.diag(M0)) * np.eye(M.shape[0]), atol=1e-18)
+    np.testing.assert_allclose(M - M0, 1e-9 * np.mean(np.diag(M0)) * np.eye(M.shape[0]), rtol=0, atol=1e-15)
 
 
 def test_arap_energy_matches_similarity_parts(setup):

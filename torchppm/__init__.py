@@ -5,21 +5,46 @@ Smooth image warps certified injective with bounded distortion
 """
 from __future__ import annotations
 
-from . import distortion
-from .bases import Basis, BSplineBasis
+from . import distortion, metrics, qc
+from .bases import Basis, BSplineBasis, GaussianBasis, ShapeAwareGaussianBasis, TPSBasis
+from .certificate import Certificate, certify
+from .collocation import ActiveSet, Collocation
+from .deform import Deformer, StepReport, deform_image
 from .domain import CollocationGrid, Domain
 from .mapping import PlanarMap
+from .projection import Projector, project_
+from .register import Registration, RegistrationResult, register
+from .socp import DistortionSOCP, InfeasibleError
 from .warp import remap_fields, warp_image
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "ActiveSet",
     "Basis",
     "BSplineBasis",
+    "Certificate",
+    "Collocation",
     "CollocationGrid",
+    "Deformer",
+    "DistortionSOCP",
     "Domain",
+    "GaussianBasis",
+    "InfeasibleError",
     "PlanarMap",
+    "Projector",
+    "Registration",
+    "RegistrationResult",
+    "ShapeAwareGaussianBasis",
+    "StepReport",
+    "TPSBasis",
+    "certify",
+    "deform_image",
     "distortion",
+    "metrics",
+    "project_",
+    "qc",
+    "register",
     "remap_fields",
     "warp_image",
     "__version__",

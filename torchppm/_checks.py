@@ -37,8 +37,12 @@ def as_tensor(value: Any, name: str, dtype: Optional[torch.dtype] = None,
 
 def check_finite(t: torch.Tensor, name: str) -> torch.Tensor:
     """Raise ``ValueError`` if ``t`` holds NaN or inf."""
-    if t.is_floating_point() and not bool(torch.isfinite(t).all()):
-        raise ValueError(f"{name}: contains NaN or inf values")
+    if t.is_floating_point() and t.numel():
+        # one reduction first (cheap); the element-wise test only when the sum is not finite
+        with torch.no_grad():
+            s = t.detach().sum()
+        if not bool(torch.isfinite(s)) and not bool(torch.isfinite(t.detach()).all()):
+            raise ValueError(f"{name}: contains NaN or inf values")
     return t
 
 

@@ -358,6 +358,8 @@ def bspline_cell_lipschitz(basis: BSplineBasis, coeffs: Any, pad: int = 0) -> Ce
     ``l in {r-2..r}``; ``u_yy``: ``i in {k-3..k}``, ``l in {r-1, r}``). The Hessian norm is
     bounded by :func:`_spectral_bound` of these entry bounds (Lemma 3: Lipschitz constant of
     ``grad u`` on the convex cell). An affine ``u`` has zero second differences, hence ``L = 0``.
+    Each cell also takes the minimum with eq. (8) restricted to the 16 functions supported on it,
+    ``sum_cell |c_i| * 4/(3 Delta^2)``, so the local constant never exceeds the paper's.
 
     Args:
         basis: a :class:`BSplineBasis`.
@@ -386,6 +388,9 @@ def bspline_cell_lipschitz(basis: BSplineBasis, coeffs: Any, pad: int = 0) -> Ce
     ayy = F.max_pool2d(d2y, kernel_size=(2, 4), stride=1) / dy ** 2
     axy = F.max_pool2d(dxy, kernel_size=(3, 3), stride=1) / (dx * dy)
     L = _spectral_bound(axx, axy, ayy)  # (B, 2, Ky, Kx): Lemma 3 per component
+    # eq. (8) restricted to the 16 functions supported on the cell: sum |c_i| * omega_gradF(1)
+    win = F.avg_pool2d(C.abs(), kernel_size=4, stride=1) * 16.0
+    L = torch.minimum(L, win * float(basis.grad_modulus(1.0)))
     ox, oy = basis.origin
     return CellLipschitz(L[:, 0].contiguous(), L[:, 1].contiguous(),
                          ox + (3 - P) * dx, oy + (3 - P) * dy, dx, dy, P)
@@ -742,23 +747,28 @@ def _build_grid(domain: Domain, step: float, device: torch.device) -> _Grid:
 # ---------------------------------------------------------------------------- local field
 class _LocalField:
     """Per collocation point ``2 h L_z``, ``L_z`` = max of ``Lu + Lv`` over the knot cells meeting
-    the (up to four) grid cells around ``z``; served row tile by row tile.
+    the (up to four) grid cells around ``z``; served as runs of grid rows sharing one row profile.
 
     Why per point: every domain point ``x`` lies in a grid cell ``C`` whose nearest corner ``z`` is
     within ``h``; the segment ``[x, z]`` lies in ``C``, on which ``Sigma`` and ``sigma`` are
     ``L_C``-Lipschitz with ``L_C <= L_z``. The maximum over ``z`` of the per-point bound equals the
     maximum over cells of the per-cell bound (each side dominates the other).
+
+    ``L_z`` depends on the row only through the knot-row range of its star, so consecutive rows
+    with the same range form a run whose values are one ``(B, 1, nx)`` profile (broadcast, never
+    expanded to a per-point array).
     """
 
     def __init__(self, cells: CellLipschitz, grid: _Grid) -> None:
         L = cells.total  # (B, Ky, Kx)
-        dev = L.device
         B, Ky, Kx = L.shape
-        self.L_max = L.reshape(B, -1).amax(dim=1)
+        dev = L.device
+        self.L_max = cells.total[:, cells.domain_cells()[0], cells.domain_cells()[1]].reshape(B, -1).amax(dim=1)
         xs, ys = grid.xs.to(torch.float64), grid.ys.to(torch.float64)
         sx, sy = grid.spacing
 
         def ranges(c: torch.Tensor, s: float, o: float, d: float, K: int) -> Tuple[torch.Tensor, torch.Tensor]:
+            # knot cells [o + k d, o + (k+1) d] meeting [c - s, c + s] clipped to the grid
             lo_c = torch.clamp(c - s, min=float(c[0]))
             hi_c = torch.clamp(c + s, max=float(c[-1]))
             lo = torch.ceil((lo_c - o) / d - 1.0 - 1e-9).long().clamp(0, K - 1)
@@ -767,21 +777,30 @@ class _LocalField:
 
         plo, phi = ranges(xs, sx, cells.x_left, cells.dx, Kx)
         qlo, qhi = ranges(ys, sy, cells.y_top, cells.dy, Ky)
-        Ly = L.index_select(1, qlo)  # (B, ny, Kx): max over the knot rows of each grid row's star
-        for o in range(1, int((qhi - qlo).max()) + 1):
-            Ly = torch.maximum(Ly, L.index_select(1, torch.minimum(qlo + o, qhi)))
-        key = plo * Kx + phi
-        uniq, colidx = torch.unique(key, return_inverse=True)
-        ulo, uhi = uniq // Kx, uniq % Kx
-        LyU = Ly.index_select(2, ulo)  # (B, ny, U): max over each distinct column range
-        for o in range(1, int((uhi - ulo).max()) + 1):
-            LyU = torch.maximum(LyU, Ly.index_select(2, torch.minimum(ulo + o, uhi)))
-        self._w2 = (2.0 * grid.h) * LyU.to(dev)
-        self._colidx = colidx.to(dev)
+        # distinct knot-row ranges (runs of consecutive grid rows) and column ranges
+        rkey = (qlo * Ky + qhi).cpu()
+        change = torch.ones_like(rkey, dtype=torch.bool)
+        change[1:] = rkey[1:] != rkey[:-1]
+        starts = torch.nonzero(change).reshape(-1).tolist() + [int(rkey.shape[0])]
+        self._runs = list(zip(starts[:-1], starts[1:]))  # [start, stop) of each run
+        rq_lo = qlo[torch.tensor(starts[:-1], device=qlo.device)]
+        rq_hi = qhi[torch.tensor(starts[:-1], device=qhi.device)]
+        Lr = L.index_select(1, rq_lo)  # (B, R, Kx): max over each run's knot rows
+        for o in range(1, int((rq_hi - rq_lo).max()) + 1):
+            Lr = torch.maximum(Lr, L.index_select(1, torch.minimum(rq_lo + o, rq_hi)))
+        Lc = Lr.index_select(2, plo)  # (B, R, nx): max over each column's knot columns
+        for o in range(1, int((phi - plo).max()) + 1):
+            Lc = torch.maximum(Lc, Lr.index_select(2, torch.minimum(plo + o, phi)))
+        self._w2 = ((2.0 * grid.h) * Lc).to(dev)  # (B, R, nx)
 
-    def tile(self, sl: slice) -> torch.Tensor:
-        """``(B, r, nx)``: ``2 h L_z`` on the rows ``sl``."""
-        return self._w2[:, sl].index_select(2, self._colidx)
+    def runs(self, sl: slice) -> List[Tuple[slice, torch.Tensor]]:
+        """For the grid rows ``sl``: ``(local row slice, 2 h L_z profile (B, 1, nx))`` per run."""
+        out = []
+        for r, (a, b) in enumerate(self._runs):
+            lo, hi = max(a, sl.start), min(b, sl.stop)
+            if lo < hi:
+                out.append((slice(lo - sl.start, hi - sl.start), self._w2[:, r:r + 1]))
+        return out
 
 
 def _cells_for_grid(basis: BSplineBasis, coeffs: torch.Tensor, grid: _Grid) -> CellLipschitz:
@@ -811,76 +830,84 @@ def _scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, kind
     B = coeffs.shape[0]
     dev = coeffs.device
     inf = math.inf
-    acc = {
-        "S2max": torch.full((B,), -inf, dtype=torch.float64, device=dev),
-        "s2min": torch.full((B,), inf, dtype=torch.float64, device=dev),
-        "s2max": torch.full((B,), -inf, dtype=torch.float64, device=dev),
-        "sig2min": torch.full((B,), inf, dtype=torch.float64, device=dev),
-        "det4min": torch.full((B,), inf, dtype=torch.float64, device=dev),
-        "nonpos": torch.zeros((B,), dtype=torch.int64, device=dev),
-        "confmax": torch.full((B,), -inf, dtype=torch.float64, device=dev),
-        "up2max": torch.full((B,), -inf, dtype=torch.float64, device=dev),
-        "lo2min": torch.full((B,), inf, dtype=torch.float64, device=dev),
-        "confloc": torch.full((B,), -inf, dtype=torch.float64, device=dev),
-    }
-    # affine part: constant Jacobian A, folded into J_S and J_A (eq. 19)
+
+    def full(v: float) -> torch.Tensor:
+        return torch.full((B,), v, dtype=torch.float64, device=dev)
+
+    acc = {"S2max": full(-inf), "s2min": full(inf), "sig2min": full(inf),
+           "det4min": full(inf), "nonpos": torch.zeros((B,), dtype=torch.int64, device=dev),
+           "confmax": full(-inf), "up2max": full(-inf), "lo2min": full(inf), "confloc": full(-inf)}
+
+    def red(t: torch.Tensor, m: Optional[torch.Tensor], op: str) -> torch.Tensor:
+        """Max / min over the collocation points of a ``(B, r, nx)`` tile (mask ``m`` (r, nx))."""
+        if m is not None:
+            t = t.masked_fill(~m, -inf if op == "max" else inf)
+        t = t.reshape(B, -1)
+        return t.amax(dim=1) if op == "max" else t.amin(dim=1)
+
+    # affine part: constant Jacobian A, folded into 2 J_S and 2 J_A (eq. 19)
     a00, a01, a10, a11 = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
-    consts = [(a00 + a11), (a01 - a10), (a00 - a11), (a01 + a10)]
-    consts = [(c.reshape(B, 1, 1), bool((c != 0).any())) for c in consts]
+    consts = [(c.reshape(B, 1, 1), bool((c != 0).any())) for c in (a00 + a11, a01 - a10, a00 - a11, a01 + a10)]
     rows = _tile_rows(B, grid.shape[1])
-    xs, ys = grid.xs, grid.ys
-    for sl, _, J in basis.iter_grid_planes(coeffs, xs, ys, rows, 1, False):
+    for sl, _, J in basis.iter_grid_planes(coeffs, grid.xs, grid.ys, rows, 1, False):
         km = None
         if grid.keep is not None:
             km = grid.keep[sl]
             if not bool(km.any()):
                 continue
         ux, uy, vx, vy = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]  # (B, r, nx) each
-        parts = [ux + vy, uy - vx, ux - vy, uy + vx]  # 2 J_S, 2 J_A without the affine part
+        parts = [ux + vy, uy - vx, ux - vy, uy + vx]  # 2 J_S, 2 J_A of the non-affine part
         for t, (c, nz) in zip(parts, consts):
             if nz:
                 t.add_(c)
         nS = torch.hypot(parts[0], parts[1], out=parts[0])  # 2 |J_S|
         nA = torch.hypot(parts[2], parts[3], out=parts[2])  # 2 |J_A|
-        S2 = nS + nA  # 2 Sigma  (eq. 20)
-        s2 = nS.sub_(nA)  # 2 (|J_S| - |J_A|): sigma = |s2|/2, sign = sign(det J)
-        w2 = local.tile(sl) if local is not None else None
-        if km is not None:
-            S2, s2 = S2[:, km], s2[:, km]
-            w2 = w2[:, km] if w2 is not None else None
-        else:
-            S2, s2 = S2.reshape(B, -1), s2.reshape(B, -1)
-            w2 = w2.reshape(B, -1) if w2 is not None else None
-        smin, smax = torch.aminmax(s2, dim=1)
+        S2 = nS + nA  # 2 Sigma (eq. 20)
+        s2 = nS.sub_(nA)  # 2 (|J_S| - |J_A|): sigma = |s2| / 2, sign(s2) = sign(det J)
+        # column extremes per run of rows: the local profile w_z is constant along a run's
+        # columns, so max_z (Sigma_z + w_z) = max_columns (max_rows Sigma + w) exactly
+        runs = local.runs(sl) if local is not None else [(slice(0, S2.shape[1]), None)]
+        smin = full(inf)
+        for rs, w2 in runs:
+            kr = km[rs] if km is not None else None
+            St, st = S2[:, rs], s2[:, rs]
+            if kr is not None:
+                St, st = St.masked_fill(~kr, -inf), st.masked_fill(~kr, inf)
+            cmax, cmin = St.amax(dim=1), st.amin(dim=1)  # (B, nx)
+            acc["S2max"] = torch.maximum(acc["S2max"], cmax.amax(dim=1))
+            smin = torch.minimum(smin, cmin.amin(dim=1))
+            if w2 is not None:
+                acc["up2max"] = torch.maximum(acc["up2max"], (cmax + w2[:, 0]).amax(dim=1))
+                acc["lo2min"] = torch.minimum(acc["lo2min"], (cmin - w2[:, 0]).amin(dim=1))
         acc["s2min"] = torch.minimum(acc["s2min"], smin)
-        acc["s2max"] = torch.maximum(acc["s2max"], smax)
-        acc["S2max"] = torch.maximum(acc["S2max"], S2.amax(dim=1))
-        acc["det4min"] = torch.minimum(acc["det4min"], (S2 * s2).amin(dim=1))
+        acc["det4min"] = torch.minimum(acc["det4min"], red(S2 * s2, km, "min"))
         folded = bool((smin <= 0).any())
         if folded:
-            acc["nonpos"] += (s2 <= 0).sum(dim=1)
-            acc["sig2min"] = torch.minimum(acc["sig2min"], s2.abs().amin(dim=1))
+            bad = s2 <= 0 if km is None else (s2 <= 0) & km
+            acc["nonpos"] += bad.reshape(B, -1).sum(dim=1)
+            acc["sig2min"] = torch.minimum(acc["sig2min"], red(s2.abs(), km, "min"))
         else:
             acc["sig2min"] = torch.minimum(acc["sig2min"], smin)
-        if kind == "conf":
-            if folded:
-                ratio = torch.where(s2 > 0, S2 / s2.clamp_min(1e-300), torch.full_like(s2, inf))
+        if kind != "conf":
+            continue
+        if folded:
+            ratio = torch.where(s2 > 0, S2 / s2.clamp_min(1e-300), torch.full_like(s2, inf))
+        else:
+            ratio = S2 / s2
+        acc["confmax"] = torch.maximum(acc["confmax"], red(ratio, km, "max"))
+        if local is None:
+            continue
+        for rs, w2 in runs:  # per point (Sigma_z + w_z) / (sigma_z - w_z)
+            kr = km[rs] if km is not None else None
+            up_t = torch.add(S2[:, rs], w2)
+            lo_t = torch.sub(s2[:, rs], w2)
+            lo = red(lo_t, kr, "min")
+            if bool((lo > 0).all()):
+                r = red(up_t.div_(lo_t), kr, "max")
             else:
-                ratio = S2 / s2
-            acc["confmax"] = torch.maximum(acc["confmax"], ratio.amax(dim=1))
-        if w2 is not None:
-            up = torch.add(S2, w2).amax(dim=1)
-            lo_t = torch.sub(s2, w2)
-            lo = lo_t.amin(dim=1)
-            acc["up2max"] = torch.maximum(acc["up2max"], up)
-            acc["lo2min"] = torch.minimum(acc["lo2min"], lo)
-            if kind == "conf":
-                if bool((lo > 0).all()):
-                    r = (S2 + w2).div_(lo_t).amax(dim=1)
-                else:
-                    r = torch.where(lo > 0, (S2 + w2).div_(lo_t.clamp_min(1e-300)).amax(dim=1),
-                                    torch.full_like(lo, inf))
-                acc["confloc"] = torch.maximum(acc["confloc"], r)
+                r = torch.where(lo > 0, red(up_t.div_(lo_t.clamp_min(1e-300)), kr, "max"),
+                                torch.full_like(lo, inf))
+            acc["confloc"] = torch.maximum(acc["confloc"], r)
     return {k: v.cpu() for k, v in acc.items()}
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, replace
-from typing import Any, Optional, Tuple, Union
+from typing import Any, Optional, Tuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -30,6 +30,7 @@ from .bases import Basis
 from .distortion import distortion as _distortion
 from .distortion import similarity_parts
 from .domain import CollocationGrid
+from .energies import feature_design
 
 __all__ = [
     "ActiveSet",
@@ -138,18 +139,17 @@ def farthest_point_sampling(points: torch.Tensor, k: int, seed: int = 0) -> torc
     M = int(points.shape[0])
     k = max(0, min(int(k), M))
     if k == 0:
-        return torch.zeros(0, dtype=torch.long, device=points.device)
-    g = torch.Generator().manual_seed(int(seed))
-    first = int(torch.randint(M, (1,), generator=g))
-    P = points.to(torch.float64)
-    chosen = torch.empty(k, dtype=torch.long, device=points.device)
+        return torch.zeros(0, dtype=torch.long)
+    first = int(np.random.default_rng(int(seed)).integers(M))
+    P = points.detach().to(torch.float64).cpu().numpy()
+    chosen = np.empty(k, dtype=np.int64)
     chosen[0] = first
-    dist = torch.linalg.vector_norm(P - P[first], dim=-1)
+    d2 = ((P - P[first]) ** 2).sum(axis=1)
     for t in range(1, k):  # k iterations, each vectorised over all M points
-        nxt = int(torch.argmax(dist))
+        nxt = int(np.argmax(d2))
         chosen[t] = nxt
-        dist = torch.minimum(dist, torch.linalg.vector_norm(P - P[nxt], dim=-1))
-    return chosen
+        np.minimum(d2, ((P - P[nxt]) ** 2).sum(axis=1), out=d2)
+    return torch.from_numpy(chosen)
 
 
 # ============================================================================ state
@@ -192,6 +192,9 @@ class Collocation:
         points: ``(M, 2)`` float64 model-unit points of ``Z``.
         grid: the :class:`CollocationGrid` (fill distance ``grid.fill_distance``).
         Dx, Dy: ``(M, n)`` scipy CSR, ``d f_i / dx`` and ``d f_i / dy`` at ``Z``.
+        features: ``(Phi, Fx, Fy)``, each ``(M, n + 3)`` CSR, the same rows for the features
+            ``[f_1..f_n, x, y, 1]`` of ``theta`` (:func:`torchppm.energies.feature_design`):
+            ``Fx @ theta = (u_x, v_x)``, ``Fy @ theta = (u_y, v_y)``.
         always: ``(n_always,)`` long indices of ``Z''`` into ``Z``.
     """
 
@@ -219,9 +222,13 @@ class Collocation:
         self.K_high = None if K_high is None else float(K_high)
         self.K_low = None if K_low is None else float(K_low)
         self.seed = int(seed)
-        _, self.Dx, self.Dy = basis.design(self.points, order=1)
-        # stacked [Dx; Dy] (2M, n): one sparse matmul per evaluation
-        self._D = sp.vstack([self.Dx, self.Dy]).tocsr()
+        # basis rows evaluated once at all of Z, with the affine feature columns appended
+        self.features = feature_design(basis, self.points)
+        n = basis.n
+        self.Dx = self.features[1][:, :n]
+        self.Dy = self.features[2][:, :n]
+        # stacked [Fx; Fy] (2M, n + 3): one sparse matmul per evaluation
+        self._D = sp.vstack([self.features[1], self.features[2]]).tocsr()
         self.always = farthest_point_sampling(self.points, int(n_always), self.seed).sort().values
 
     # ------------------------------------------------------------------ sizes
@@ -271,13 +278,11 @@ class Collocation:
             ``J[..., i, j] = d f_i / d x_j``.
         """
         theta, squeeze = self._theta(x)
-        B, n = theta.shape[0], self.basis.n
-        C = theta[:, :n].permute(1, 0, 2).reshape(n, B * 2)  # (n, B*2): columns (b, u|v)
-        G = torch.from_numpy(np.asarray(self._D @ C.numpy())).reshape(2, self.M, B, 2)  # [d/dx | d/dy], point, batch, component
-        # J[b, m, i, j] = d f_i / d x_j = sum_k c_k^i df_k/dx_j + A_ij      (eq. 3)
+        B, p = theta.shape[0], self.basis.n + 3
+        C = theta.permute(1, 0, 2).reshape(p, B * 2).numpy()  # (p, B*2): columns (b, u|v)
+        # J[b, m, i, j] = d f_i / d x_j = sum_k c_k^i d f_k / d x_j + A_ij      (eq. 3)
+        G = torch.from_numpy(np.asarray(self._D @ C)).reshape(2, self.M, B, 2)  # (j, m, b, i)
         J = G.permute(2, 1, 3, 0)  # (B, M, i, j)
-        A = theta[:, n:n + 2].transpose(1, 2)  # theta rows n, n+1 are A^T rows -> A (B, 2, 2)
-        J = J + A.unsqueeze(1)
         return J[0] if squeeze else J
 
     def distortion(self, x: Any, kind: str = "iso") -> torch.Tensor:

@@ -35,8 +35,8 @@ from .distortion import similarity_parts
 from .domain import CollocationGrid
 from .energies import feature_design
 from .images import as_image_batch
-from .mapping import PlanarMap
-from .socp import DistortionSOCP, InfeasibleError, SolveResult
+from .mapping import PlanarMap, evaluate
+from .socp import DistortionSOCP, InfeasibleError, PreparedPoints, SolveResult
 
 __all__ = ["Deformer", "StepReport", "InfeasibleError", "deform_image", "check_handles"]
 
@@ -149,7 +149,8 @@ class Deformer:
             ``tol`` (model units, max over ``Z``): the frames (eq. 27) and the ARAP frames make
             the steps a local-global iteration that keeps improving the map. ``tol=inf`` stops
             at the first step whose map satisfies the bound on ``Z``.
-        pmap: optional starting map (default the identity); must use ``basis``.
+        pmap: optional starting map (default the identity) over ``basis``, ``B = 1``; it is
+            updated in place by every step.
         seed: seed of the farthest-point set.
         **socp_kwargs: passed to :class:`~torchppm.socp.DistortionSOCP` (e.g. ``arap_points``,
             ``optimise_affine``, ``solver_settings``, ``lam_bh``).
@@ -160,7 +161,10 @@ class Deformer:
         state: the current :class:`ActiveSet` (active indices and frames on ``Z``).
         arap_frames: ``(R, 2)`` frames at the ARAP points (or ``None``).
         reports: :class:`StepReport` list of the last :meth:`solve`.
-        converged: whether the last :meth:`solve` ended with ``D <= K`` on all of ``Z``.
+        converged: the last :meth:`solve` returned a map it computed with ``D <= K`` on all
+            of ``Z`` (see :meth:`solve`).
+        stationary: its last step moved the map by at most ``tol``.
+        kept_previous: it restored an earlier map that satisfied the bound.
     """
 
     def __init__(self, basis: Basis, K: Optional[float] = 3.0, kind: str = "iso",
@@ -200,8 +204,11 @@ class Deformer:
                                positional_energy=positional_energy, **socp_kwargs)
         self.socp = self._make_socp()
         self.delta = self.socp.delta
-        self._Zp = self.socp.prepare(self.collocation.points)  # feature rows at all of Z, once
-        self._Phi_Z = feature_design(basis, self.collocation.points)[0]  # values at Z (motion test)
+        # feature rows at all of Z, evaluated once by the collocation
+        Phi, Fx, Fy = self.collocation.features
+        self._Zp = PreparedPoints(self.collocation.points, Fx, Fy)
+        self._Phi_Z = Phi
+        self._arap_F = None if self.socp.arap_points is None else feature_design(basis, self.socp.arap_points)
         if pmap is None:
             pmap = PlanarMap(basis)
         elif not isinstance(pmap, PlanarMap) or pmap.basis is not basis or pmap.batch_size != 1:
@@ -218,8 +225,8 @@ class Deformer:
         self.stationary = False
         self.kept_previous = False
         self._cache: Optional[Tuple[torch.Tensor, torch.Tensor]] = None  # (J, D) of pmap on Z
-        if pmap is not None and bool((pmap.theta().detach() != PlanarMap(basis).theta()).any()):
-            self._reset_frames_from_map()
+        if bool((pmap.theta().detach() != PlanarMap(basis).theta()).any()):
+            self._reset_frames_from_map()  # eq. (27) from the given starting map
 
     # ------------------------------------------------------------------ configuration
     @property
@@ -232,8 +239,13 @@ class Deformer:
         new = None if value is None else check_K(value, "K")
         if new != self._K:
             self._K = new
+            old = self.socp
+            # reuse what does not depend on K (the biharmonic quadrature, the ARAP points)
+            if old.Q is not None:
+                self._socp_args["Q"] = old.Q
+            if old.arap_points is not None:
+                self._socp_args["arap_points"] = old.arap_points
             self.socp = self._make_socp()
-            self._Zp = self.socp.prepare(self.collocation.points)
 
     @property
     def K_solver(self) -> float:
@@ -257,6 +269,14 @@ class Deformer:
             self._cache = (J, D)
         return J, D
 
+    def _arap_JS(self, theta: torch.Tensor) -> torch.Tensor:
+        """``J_S`` (eq. 19) of ``theta: (n + 3, 2)`` at the ARAP points, ``(R, 2)``."""
+        _, Fx, Fy = self._arap_F
+        th = theta.detach().to(torch.float64).cpu().numpy()
+        gx, gy = Fx @ th, Fy @ th  # (u_x, v_x), (u_y, v_y)
+        JS = np.stack([0.5 * (gx[:, 0] + gy[:, 1]), 0.5 * (gy[:, 0] - gx[:, 1])], axis=1)
+        return torch.from_numpy(JS)
+
     def distortion(self) -> torch.Tensor:
         """``(M,)`` distortion of the current map on ``Z`` (``inf`` at folds)."""
         return self._eval()[1].clone()
@@ -272,8 +292,7 @@ class Deformer:
         JS, _ = similarity_parts(J)
         self.state = self.collocation.with_frames(self.state, JS)
         if self.arap_frames is not None:
-            JSa, _ = self.socp.similarity(self.pmap.theta().detach()[0], self.socp.arap_points)
-            self.arap_frames = normalized_frames(JSa, self.arap_frames)
+            self.arap_frames = normalized_frames(self._arap_JS(self.pmap.theta().detach()[0]), self.arap_frames)
 
     # ------------------------------------------------------------------ Algorithm 1
     def passes(self, D: Optional[torch.Tensor] = None) -> bool:
@@ -325,8 +344,7 @@ class Deformer:
                 JSn, _ = similarity_parts(Jn)
                 state = coll.with_frames(state, JSn)  # eq. (27) on all of Z
             if self.arap_frames is not None:
-                JSa, _ = self.socp.similarity(theta, self.socp.arap_points)
-                self.arap_frames = normalized_frames(JSa, self.arap_frames)  # eq. (27) at r_s
+                self.arap_frames = normalized_frames(self._arap_JS(theta), self.arap_frames)  # eq. (27) at r_s
             moved = self._max_motion(theta - self.pmap.theta().detach()[0].to(torch.float64))
             self.pmap.set_theta(theta.unsqueeze(0).to(self.pmap.coeffs.dtype))
             self._cache = (Jn, Dn)
@@ -353,12 +371,19 @@ class Deformer:
 
         Warm start: the active set, the frames and the map carry over from previous calls.
         With ``K=None`` only the motion criterion applies (the ARAP frames make the steps a
-        local-global iteration). Sets :attr:`reports`, :attr:`converged` (the returned map
-        satisfies ``D <= K`` on ``Z``; always ``True`` for ``K=None``) and :attr:`stationary`
-        (the last step moved the map by at most ``tol``). If the steps end with a map that
-        violates the bound on ``Z`` (``max_steps`` or a solver failure), the last map that
-        satisfied it is restored (:attr:`kept_previous`), so a returned map never breaks the
-        bound on ``Z`` without ``converged`` being ``False``.
+        local-global iteration). Sets :attr:`reports`, :attr:`converged` and
+        :attr:`stationary` (the last step moved the map by at most ``tol``).
+
+        If the steps end with a map that violates the bound on ``Z`` (``max_steps`` reached or a
+        solver failure), the last map that satisfied it is restored (:attr:`kept_previous`):
+        a step of this call if one passed (then ``converged`` is ``True``), else the map from
+        before the call (``converged`` is ``False``; the grown active set is kept, so calling
+        again continues). ``converged`` is ``True`` only for a map computed by this call that
+        satisfies ``D <= K`` on all of ``Z`` (always, for ``K=None``, unless the solver failed).
+
+        Raises:
+            InfeasibleError: hard positional constraints conflict with the bound (in any step);
+                the map, the active set and the frames are restored to those before the call.
         """
         s, q = check_handles(src, dst, self.basis.domain)
         self._last_handles = (s, q)
@@ -367,28 +392,45 @@ class Deformer:
         self.stationary = False
         self.kept_previous = False
         good = self.pmap.theta().detach()[0].clone() if self.passes() else None
+        good_here = False  # whether ``good`` comes from a step of this call
+        snapshot = self._snapshot()
         for k in range(1, self.max_steps + 1):
-            _, rep = self.step(s, q, _index=k)
+            try:
+                _, rep = self.step(s, q, _index=k)
+            except InfeasibleError:
+                self._restore(snapshot)  # the map, active set and frames from before this call
+                raise
             self.reports.append(rep)
             if not rep.ok:
                 break
             ok = self._K is None or rep.violations == 0
             if ok:
-                good = self.pmap.theta().detach()[0].clone()
+                good, good_here = self.pmap.theta().detach()[0].clone(), True
             if ok and rep.moved <= self.tol:
                 self.stationary = True
                 break
-        self.converged = self.passes()
-        if not self.converged and good is not None:
+        self.converged = self.passes() and any(r.ok for r in self.reports)
+        if not self.passes() and good is not None:
             log.warning("Deformer.solve: the last map violates D <= %s on Z (max %.4g); restoring the last "
-                        "map that satisfied it", self._K, float(self._eval()[1].max()))
+                        "map that satisfied it%s", self._K, float(self._eval()[1].max()),
+                        "" if good_here else " (from before this call)")
             self._set(good)
             self.kept_previous = True
-            self.converged = self.passes()
+            self.converged = good_here and self.passes()
         if not self.converged:
             log.warning("Deformer.solve: not converged after %d steps (max D on Z %.4g, K %s, status %s)",
                         len(self.reports), float(self._eval()[1].max()), self._K, self.reports[-1].status)
         return self.pmap
+
+    def _snapshot(self) -> Tuple[Any, ...]:
+        th = self.pmap.theta().detach().clone()
+        af = None if self.arap_frames is None else self.arap_frames.clone()
+        return th, self.state, af, self._cache
+
+    def _restore(self, snap: Tuple[Any, ...]) -> None:
+        th, state, af, cache = snap
+        self.pmap.set_theta(th)
+        self.state, self.arap_frames, self._cache = state, af, cache
 
     def _set(self, theta: torch.Tensor) -> None:
         """Set the map to ``theta: (n + 3, 2)`` and refresh the cache and frames (eq. 27)."""
@@ -508,6 +550,57 @@ class Deformer:
 
 
 # ============================================================================ images
+def _inverse(pmap: PlanarMap, pts: torch.Tensor, tol: float, quick: int = 2, max_iter: int = 60
+             ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``f^-1`` of ``pts: (B, N, 2)`` -> ``(x (B, N, 2), residual (B, N))`` float64.
+
+    A short run of :meth:`PlanarMap.inverse` on every point (its coarse-grid start), then damped
+    Newton steps on the points that have not converged only, so the cost follows the hard
+    points (mostly those outside ``f(Omega)``, which never converge) instead of ``max_iter``
+    passes over the whole image.
+    """
+    dt = pmap.coeffs.dtype
+    with torch.no_grad():
+        x, res = pmap.inverse(pts.to(dt), max_iter=quick, return_residual=True)
+        x, res = x.to(torch.float64).clone(), res.to(torch.float64).clone()
+        c = pmap.coeffs.detach().to(torch.float64)
+        a = pmap.affine.detach().to(torch.float64)
+        lim = 0.1 * pmap.domain.diameter
+        for b in range(x.shape[0]):
+            act = torch.nonzero(~(res[b] <= tol), as_tuple=True)[0]
+            for _ in range(max_iter):
+                if act.numel() == 0:
+                    break
+                xb, yb = x[b, act], pts[b, act].to(torch.float64)
+                fx, J = evaluate(pmap.basis, c[b:b + 1], a[b:b + 1], xb, jacobian=True)
+                r, J = fx[0] - yb, J[0]
+                det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+                ok = det.abs() > 1e-14
+                adj = torch.stack([torch.stack([J[:, 1, 1], -J[:, 0, 1]], -1),
+                                   torch.stack([-J[:, 1, 0], J[:, 0, 0]], -1)], -2)
+                step = torch.einsum("nij,nj->ni", adj, r) / torch.where(ok, det, torch.ones_like(det)).unsqueeze(-1)
+                step = torch.where(ok.unsqueeze(-1), step, r)
+                sn = torch.linalg.vector_norm(step, dim=-1, keepdim=True)
+                step = step * torch.clamp(lim / sn.clamp_min(1e-300), max=1.0)
+                r0 = torch.linalg.vector_norm(r, dim=-1)
+                t = torch.ones_like(r0)
+                for _ in range(6):  # backtracking where the residual does not decrease
+                    xn = xb - t.unsqueeze(-1) * step
+                    fn, _ = evaluate(pmap.basis, c[b:b + 1], a[b:b + 1], xn, jacobian=False)
+                    rn = torch.linalg.vector_norm(fn[0] - yb, dim=-1)
+                    worse = rn > r0
+                    if not bool(worse.any()):
+                        break
+                    t = torch.where(worse, 0.5 * t, t)
+                keep = rn <= r0
+                x[b, act] = torch.where(keep.unsqueeze(-1), xn, xb)
+                res[b, act] = torch.where(keep, rn, r0)
+                # stop on the points that converged or stalled
+                moving = (res[b, act] > tol) & (keep | (t > 1.0 / 64))
+                act = act[moving]
+    return x, res
+
+
 def deform_image(image: Any, pmap: PlanarMap, background: float = 0.0, mask: Any = None,
                  alpha: Optional[bool] = None, mode: str = "bilinear", tol_px: float = 1e-2
                  ) -> torch.Tensor:
@@ -547,6 +640,8 @@ def deform_image(image: Any, pmap: PlanarMap, background: float = 0.0, mask: Any
         raise ValueError(f"background: expected a finite number, got {background!r}")
     if not (math.isfinite(float(tol_px)) and float(tol_px) > 0):
         raise ValueError(f"tol_px: expected a finite number > 0, got {tol_px!r}")
+    if mode not in ("bilinear", "nearest", "bicubic"):
+        raise ValueError(f"mode: expected 'bilinear', 'nearest' or 'bicubic', got {mode!r}")
     if alpha is None:
         alpha = C in (2, 4)
     if alpha and C < 2:
@@ -568,10 +663,8 @@ def deform_image(image: Any, pmap: PlanarMap, background: float = 0.0, mask: Any
     with torch.no_grad():
         y = dom.pixel_grid((h, w), dtype=torch.float64, device=pmap.coeffs.device)  # (h*w, 2)
         pts = y.unsqueeze(0).expand(Bm, -1, -1)
-        x, res = pmap.inverse(pts.to(pmap.coeffs.dtype), return_residual=True)  # (Bm, h*w, 2), (Bm, h*w)
-        x = x.to(torch.float64)
-        res = res.to(torch.float64)
         scale_px = (max(h, w) - 1)  # pixels per model unit at the output resolution
+        x, res = _inverse(pmap, pts, float(tol_px) / scale_px)  # (Bm, h*w, 2), (Bm, h*w)
         ok = torch.isfinite(res) & (res * scale_px <= float(tol_px)) & torch.isfinite(x).all(-1)
         ok = ok & dom.contains(torch.nan_to_num(x, nan=-1.0))
         grid = dom.model_to_normalized(torch.nan_to_num(x, nan=-2.0)).reshape(Bm, h, w, 2)

@@ -160,6 +160,33 @@ def _sparse_rows(dense: torch.Tensor) -> sp.csr_matrix:
     return sp.csr_matrix((a[r, c], (r, c)), shape=a.shape)
 
 
+class _Gram:
+    """Accumulates ``sum_q w_q g_q g_q^T`` from chunks of rows ``G: (c, n)``: dense BLAS for
+    dense rows (global bases), sparse products for compactly supported ones."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.dense: Optional[torch.Tensor] = None
+        self.sparse = sp.csr_matrix((n, n))
+
+    def add(self, G: torch.Tensor, w: torch.Tensor, factor: float = 1.0) -> None:
+        density = float((G != 0).sum()) / max(1, G.numel())
+        if density > 0.1:
+            upd = (G * (factor * w).unsqueeze(1)).T @ G
+            self.dense = upd if self.dense is None else self.dense + upd
+        else:
+            S = _sparse_rows(G)
+            self.sparse = self.sparse + factor * (S.T @ sp.diags(w.numpy()) @ S)
+
+    def result(self) -> sp.csr_matrix:
+        out = self.sparse
+        if self.dense is not None:
+            out = out + sp.csr_matrix(self.dense.numpy())
+        out = sp.csr_matrix(0.5 * (out + out.T))  # exact symmetry
+        out.eliminate_zeros()
+        return out
+
+
 def _chunks(N: int, n: int, per_point: int):
     step = max(1, _CHUNK_ELEMS // max(1, n * per_point))
     for s in range(0, N, step):
@@ -177,15 +204,12 @@ def biharmonic_form(basis: Basis, n_quad: Optional[int] = None, order: int = _GA
     basis = _check_basis(basis)
     pts, w = quadrature(basis, n_quad, order)
     n, p = basis.n, basis.n + 3
-    Q = sp.csr_matrix((n, n))
+    acc = _Gram(n)
     for sl in _chunks(pts.shape[0], n, 4):
         H = basis.hessians(pts[sl])  # (c, n, 2, 2)
-        W = sp.diags(w[sl].numpy())
-        for (i, j), fac in (((0, 0), 1.0), ((0, 1), 2.0), ((1, 1), 1.0)):
-            G = _sparse_rows(H[:, :, i, j])
-            Q = Q + fac * (G.T @ W @ G)
-    Q = 0.5 * (Q + Q.T)  # exact symmetry
-    out = sp.block_diag([Q, sp.csr_matrix((3, 3))], format="csr")
+        for (i, j), fac in (((0, 0), 1.0), ((0, 1), 2.0), ((1, 1), 1.0)):  # ||H||_F^2
+            acc.add(H[:, :, i, j], w[sl], fac)
+    out = sp.block_diag([acc.result(), sp.csr_matrix((3, 3))], format="csr")
     out.eliminate_zeros()
     return out if out.shape == (p, p) else sp.csr_matrix(out, shape=(p, p))
 
@@ -208,15 +232,13 @@ def l2_form(basis: Basis, n_quad: Optional[int] = None, order: int = _GAUSS,
     if not np.isfinite(ridge) or ridge < 0:
         raise ValueError(f"ridge: expected a finite value >= 0, got {ridge!r}")
     pts, w = quadrature(basis, n_quad, order)
-    n, p = basis.n, basis.n + 3
-    M = sp.csr_matrix((p, p))
+    p = basis.n + 3
+    acc = _Gram(p)
     for sl in _chunks(pts.shape[0], p, 1):
         V = basis.values(pts[sl])
         q = pts[sl]
-        F = torch.cat([V, q, torch.ones_like(q[:, :1])], dim=1)  # (c, p)
-        G = _sparse_rows(F)
-        M = M + G.T @ sp.diags(w[sl].numpy()) @ G
-    M = 0.5 * (M + M.T)
+        acc.add(torch.cat([V, q, torch.ones_like(q[:, :1])], dim=1), w[sl])  # features (c, p)
+    M = acc.result()
     if ridge > 0:
         M = M + ridge * float(M.diagonal().mean()) * sp.identity(p, format="csr")
     M = sp.csr_matrix(M)

@@ -86,36 +86,44 @@ def invert(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, targets: to
             for s in range(0, N, chunk):
                 d = torch.cdist(targets[bi, s:s + chunk], FG[bi])
                 x[bi, s:s + chunk] = G[d.argmin(dim=1)]
-        res = None
-        for _ in range(max_iter):
-            fx, J = evaluate(basis, c, a, x, jacobian=True)
-            r = fx - targets
-            res = torch.linalg.vector_norm(r, dim=-1)
-            if bool((res <= tol).all()):
-                break
-            det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-            ok = det.abs() > 1e-14
-            inv = torch.stack([torch.stack([J[..., 1, 1], -J[..., 0, 1]], -1),
-                               torch.stack([-J[..., 1, 0], J[..., 0, 0]], -1)], -2)
-            step = torch.einsum("bnij,bnj->bni", inv, r) / torch.where(ok, det, torch.ones_like(det)).unsqueeze(-1)
-            step = torch.where(ok.unsqueeze(-1), step, r)  # fall back to a fixed-point step
-            # damping: never move more than a tenth of the domain at once
-            lim = 0.1 * dom.diameter
-            sn = torch.linalg.vector_norm(step, dim=-1, keepdim=True)
-            step = step * torch.clamp(lim / sn.clamp_min(1e-300), max=1.0)
-            # backtracking: halve the step where it does not reduce the residual
-            t = torch.ones_like(res)
-            for _ in range(8):
-                xn = x - t.unsqueeze(-1) * step
-                fn, _ = evaluate(basis, c, a, xn, jacobian=False)
-                rn = torch.linalg.vector_norm(fn - targets, dim=-1)
-                bad = rn > res
-                if not bool(bad.any()):
+        res = torch.empty(B, N, dtype=targets.dtype, device=targets.device)
+        lim = 0.1 * dom.diameter  # damping: never move more than a tenth of the domain at once
+        for bi in range(B):
+            cb, ab = c[bi:bi + 1], a[bi:bi + 1]
+            xb, yb = x[bi], targets[bi]
+            act = torch.arange(N, device=targets.device)  # Newton runs only on unconverged points
+            for _ in range(max_iter):
+                if act.numel() == 0:
                     break
-                t = torch.where(bad, t * 0.5, t)
-            x = xn
-        fx, _ = evaluate(basis, c, a, x, jacobian=False)
-        res = torch.linalg.vector_norm(fx - targets, dim=-1)
+                xa, ya = xb[act], yb[act]
+                fx, J = evaluate(basis, cb, ab, xa, jacobian=True)
+                r = fx[0] - ya
+                rn = torch.linalg.vector_norm(r, dim=-1)
+                done = rn <= tol
+                if bool(done.all()):
+                    break
+                J = J[0]
+                det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+                ok = det.abs() > 1e-14
+                inv = torch.stack([torch.stack([J[:, 1, 1], -J[:, 0, 1]], -1),
+                                   torch.stack([-J[:, 1, 0], J[:, 0, 0]], -1)], -2)
+                step = torch.einsum("nij,nj->ni", inv, r) / torch.where(ok, det, torch.ones_like(det)).unsqueeze(-1)
+                step = torch.where(ok.unsqueeze(-1), step, r)  # fixed-point step where J is singular
+                sn = torch.linalg.vector_norm(step, dim=-1, keepdim=True)
+                step = step * torch.clamp(lim / sn.clamp_min(1e-300), max=1.0)
+                t = torch.ones_like(rn)
+                xn = xa - step
+                for _ in range(8):  # backtracking where the residual does not decrease
+                    fn, _ = evaluate(basis, cb, ab, xn, jacobian=False)
+                    bad = torch.linalg.vector_norm(fn[0] - ya, dim=-1) > rn
+                    if not bool(bad.any()):
+                        break
+                    t = torch.where(bad, t * 0.5, t)
+                    xn = xa - t.unsqueeze(-1) * step
+                xb[act] = torch.where(done.unsqueeze(-1), xa, xn)
+                act = act[~done]
+            fx, _ = evaluate(basis, cb, ab, xb, jacobian=False)
+            res[bi] = torch.linalg.vector_norm(fx[0] - yb, dim=-1)
     return x, res
 
 

@@ -155,6 +155,40 @@ def _transfer(theta: torch.Tensor, old: Basis, new: Basis) -> torch.Tensor:
     return torch.cat([sol, theta[:, n0:]], 1)
 
 
+class _FieldEvaluator:
+    """The map on a fixed pixel lattice, built once per level: for B-splines the separable
+    factors ``By (h, gy)`` and ``Bx (w, gx)``, so each iteration is two small float32 matrix
+    products (the maths of certificates stays in float64)."""
+
+    def __init__(self, pmap: PlanarMap, shape: Tuple[int, int]) -> None:
+        dom = pmap.domain
+        h, w = shape
+        dev = pmap.coeffs.device
+        xs, ys = dom.grid_axes(w, h, dtype=torch.float64, device=dev)
+        self.basis = pmap.basis
+        self.shape = shape
+        self.ext = torch.tensor(dom.extent, dtype=torch.float32, device=dev)
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        self.P = torch.stack([gx, gy], -1).to(torch.float32)  # (h, w, 2)
+        if isinstance(self.basis, BSplineBasis):
+            self.Bx = self.basis.axis_matrices(xs, 0, 0)[0].to(torch.float32).T.contiguous()  # (gx, w)
+            self.By = self.basis.axis_matrices(ys, 1, 0)[0].to(torch.float32)  # (h, gy)
+        else:
+            self.Bx = self.By = None
+
+    def normalized(self, pmap: PlanarMap) -> torch.Tensor:
+        """``(B, h, w, 2)`` float32 sampling grid (``align_corners=True``), differentiable."""
+        if self.Bx is None:
+            return pmap.sampling_grid(self.shape).to(torch.float32)
+        B = pmap.coeffs.shape[0]
+        gxn, gyn = self.basis.grid
+        C = pmap.coeffs.to(torch.float32).reshape(B, gyn, gxn, 2).permute(0, 3, 1, 2)
+        v = torch.matmul(torch.matmul(self.By, C), self.Bx).permute(0, 2, 3, 1)  # (B, h, w, 2)
+        a = pmap.affine.to(torch.float32)
+        v = v + torch.einsum("bij,hwj->bhwi", a[..., :2], self.P) + a[:, None, None, :, 2]
+        return 2.0 * v / self.ext - 1.0
+
+
 class Registration:
     """Step-wise certified registration (for custom loops); :func:`register` runs it to the end.
 
@@ -201,7 +235,7 @@ class Registration:
         self.device = torch.device(device) if device is not None else fx.device
         self.fixed = fx.to(self.device, torch.float32)
         self.moving = mv.to(self.device, torch.float32)
-        self.K = check_K(K)
+        self.K = None if K is None else check_K(K)  # None: unconstrained (no projection)
         if kind not in ("iso", "conf"):
             raise ValueError(f"kind: expected 'iso' or 'conf', got {kind!r}")
         self.kind = kind
@@ -267,9 +301,12 @@ class Registration:
         self.pmap = PlanarMap(basis, batch_size=self.B, device=self.device)
         self.pmap.set_theta(theta.to(self.device))
         self.optimise_affine = basis.name != "bspline"
-        self.projector = Projector(basis, K=self.K, kind=self.kind, collocation=self.collocation,
-                                   delta=self.delta, optimise_affine=self.optimise_affine)
-        self.states = [self.projector.new_state(theta[b].cpu()) for b in range(self.B)]
+        self.projector = None
+        self.states = []
+        if self.K is not None:
+            self.projector = Projector(basis, K=self.K, kind=self.kind, collocation=self.collocation,
+                                       delta=self.delta, optimise_affine=self.optimise_affine)
+            self.states = [self.projector.new_state(theta[b].cpu()) for b in range(self.B)]
         Q = biharmonic_form(basis)
         self.Q = torch.as_tensor(Q.toarray() if hasattr(Q, "toarray") else np.asarray(Q),
                                  dtype=torch.float64, device=self.device)
@@ -289,11 +326,12 @@ class Registration:
         self._best = [math.inf] * self.B
         self._since = [0] * self.B
         self._it = 0
+        self._field = _FieldEvaluator(self.pmap, spec.shape)
 
     # ------------------------------------------------------------------ the loop
     def loss(self) -> torch.Tensor:
         """Per-item loss ``(B,)`` at the current level (similarity + bending)."""
-        grid = self.pmap.sampling_grid(self.levels[self.level].shape).to(torch.float32)
+        grid = self._field.normalized(self.pmap)
         warped = F.grid_sample(self.moving_l, grid, mode="bilinear", padding_mode="border",
                                align_corners=ALIGN_CORNERS)
         sim = self.metric(warped, self.fixed_l, mask=self.mask_l) if self.mask_l is not None \
@@ -312,7 +350,7 @@ class Registration:
         loss = self.loss()
         loss.sum().backward()
         self._t += 1
-        b1, b2, eps = 0.9, 0.999, 1e-12
+        b1, b2, eps = 0.9, 0.999, 1e-8
         act = self.active.to(torch.float64)
         with torch.no_grad():
             for p, m, v in zip(self._params, self._m, self._v):
@@ -328,7 +366,7 @@ class Registration:
         theta = self.pmap.theta().detach().cpu()
         reps, new = [], []
         for b in range(self.B):
-            if not bool(self.active[b]):
+            if not bool(self.active[b]) or self.projector is None:
                 new.append(theta[b])
                 reps.append(None)
                 continue
@@ -382,7 +420,8 @@ class Registration:
         certs = []
         for b in range(self.B):
             one = PlanarMap(pmap.basis, pmap.coeffs[b:b + 1], pmap.affine[b:b + 1])
-            kw = dict(K=self.K, kind=self.kind)
+            # unconstrained runs (K=None) are still certified; K only plans the check grid there
+            kw = dict(K=self.K if self.K is not None else 10.0, kind=self.kind)
             if self.delta is not None:
                 kw["delta"] = self.delta
             kw.update(self.certify_kwargs)

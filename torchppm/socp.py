@@ -22,11 +22,20 @@ eq. 30, ``|f(p_l) - q_l| <= r_l``, minimise ``sum w_l r_l``) or ``"quadratic"``
 (``sum w_l |f(p_l) - q_l|^2``); ``"hard"``: ``f(p_l) = q_l`` (zero cone). Regularisers:
 ARAP with frames (eq. 33) and/or biharmonic (eq. 31), built once in ``__init__``.
 
-Variables of the Clarabel problem: the free entries of ``theta`` (component-major: all of
-``u``'s column, then ``v``'s) followed by the auxiliaries ``t (m)``, ``s (m)`` (iso) and
-``r (L)`` (norm positional energy). Cones, in order: zero (hard handles), non-negative
-((23c), (26)), then one ``SecondOrderConeT(3)`` per (23a), (23b) / (28a), (28b) and (30)
-block. Every block is built with vectorised sparse operations (no loop over points).
+Variables of the Clarabel problem: the free entries ``x`` of ``theta`` (component-major:
+``u``'s column, then ``v``'s), the lifted gradients ``g_i = (u_x, u_y, v_x, v_y)(z_i)`` (4 per
+point, tied to ``x`` by equality rows ``D x - g_i = 0``), ``s_i`` (iso) and ``r_l`` (norm
+positional energy). ``t_i`` of (23a)/(23c) is eliminated exactly: ``|J_S| <= t_i <= K - s_i``
+is the single cone ``|J_S| <= K - s_i``. Lifting keeps every cone on 4-5 local variables, so
+each point couples its basis coefficients once (in the equality rows) instead of in five
+dense rows; the KKT factorisation is about 1.5-2x cheaper. Cones, in order: zero (gradient
+definitions, hard handles), non-negative ((26)), then one ``SecondOrderConeT(3)`` per
+(23a+c), (23b) / (28a), (28b) and (30) block. Every block is built from COO index arithmetic
+(no loop over points). When the sparsity pattern is unchanged from the previous call (same
+active set, moving handles, new frames), the Clarabel solver is updated in place instead of
+rebuilt (no new symbolic factorisation). Clarabel runs first without iterative refinement
+(about 25% faster); any status other than ``solved`` is re-checked with Clarabel's careful
+defaults before it is reported.
 
 Reuse of design rows: :meth:`DistortionSOCP.prepare` evaluates the basis derivatives at a
 point set once and returns a :class:`PreparedPoints`; ``prepared.subset(index)`` slices
@@ -36,7 +45,10 @@ go through a small cache keyed by their bytes.
 
 ``optimise_affine=False`` fixes the affine rows of ``theta`` at the identity and removes
 them from the variables. B-splines reproduce affine maps, so with a free affine part the
-optimum is unique in ``f`` but not in ``theta``: compare maps, not coefficients.
+optimum would be unique in ``f`` but not in ``theta`` (and the KKT system singular): for such a
+basis (:func:`reproduces_affine`) the affine part is fixed at the identity even with
+``optimise_affine=True`` -- the set of maps is the same -- and ``affine_free`` says which
+case applies. Compare maps, not coefficients, across formulations.
 
 :meth:`DistortionSOCP.reference` formulates the same problem independently in cvxpy
 (solved with CLARABEL through cvxpy) as the reference the tests compare against.
@@ -49,7 +61,7 @@ import math
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import clarabel
 import numpy as np
@@ -68,6 +80,7 @@ __all__ = [
     "DistortionSOCP",
     "update_frames",
     "similarity_rows",
+    "reproduces_affine",
 ]
 
 log = logging.getLogger(__name__)
@@ -227,20 +240,25 @@ class _Rows:
         b = np.stack([p[3] for p in parts], axis=1).reshape(-1)
         self.add(np.concatenate(rows), np.concatenate(cols), np.concatenate(vals), b)
 
-    def matrix(self, ncols: int) -> Tuple[sp.csc_matrix, np.ndarray]:
+    def triplets(self, offset: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All entries with rows shifted by ``offset``."""
         if not self.r:
-            return sp.csc_matrix((0, ncols)), np.zeros(0)
-        A = sp.coo_matrix((np.concatenate(self.v), (np.concatenate(self.r), np.concatenate(self.c))),
-                          shape=(self.n, ncols)).tocsc()
-        return A, np.concatenate(self.b)
+            z = np.zeros(0, np.int64)
+            return z, z, np.zeros(0)
+        return np.concatenate(self.r) + offset, np.concatenate(self.c), np.concatenate(self.v)
 
 
-def _split(D: sp.spmatrix, colmap: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Entries of ``D: (k, p)`` on free columns: ``(row, variable index, value)``."""
-    C = sp.coo_matrix(D)
-    vi = colmap[C.col]
+def _split(D: sp.csr_matrix, colmap: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Entries of the CSR ``D: (k, p)`` on free columns: ``(row, variable index, value)``."""
+    rows = np.repeat(np.arange(D.shape[0], dtype=np.int64), np.diff(D.indptr))
+    vi = colmap[D.indices]
     keep = vi >= 0
-    return C.row[keep].astype(np.int64), vi[keep], C.data[keep]
+    return rows[keep], vi[keep], D.data[keep]
+
+
+def _scaled(pairs: Sequence[Tuple[np.ndarray, Any]], f: float) -> Tuple[Tuple[np.ndarray, Any], ...]:
+    """``(cols, vals)`` pairs with the values multiplied by ``f``."""
+    return tuple((c, f * np.asarray(v)) for c, v in pairs)
 
 
 def _rep(k: int, *cols_vals: Tuple[np.ndarray, Any]) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -270,7 +288,8 @@ class DistortionSOCP:
             points (:func:`torchppm.energies.spread_points`).
         positional: ``"soft"`` (energy) or ``"hard"`` (equalities ``f(p_l) = q_l``).
         positional_energy: ``"norm"`` (eq. 29/30) or ``"quadratic"``; soft only.
-        optimise_affine: if ``False`` the affine part is fixed at the identity.
+        optimise_affine: if ``False`` the affine part is fixed at the identity. With a basis
+            that reproduces affine maps it is fixed anyway (same maps, unique ``theta``).
         solver_settings: Clarabel settings overriding the defaults (``verbose=False``), e.g.
             ``{"tol_gap_rel": 1e-9, "max_iter": 100}``.
         lam_bh: biharmonic weight in ``"arap+biharmonic"`` (default ``lam``).
@@ -321,13 +340,17 @@ class DistortionSOCP:
         n = basis.n
         self.n, self.p = n, n + 3
         p = self.p
-        # free entries of flat theta = [theta[:, 0]; theta[:, 1]] and the fixed part theta0
-        if self.optimise_affine:
+        # free entries of flat theta = [theta[:, 0]; theta[:, 1]] and the fixed part theta0.
+        # A basis that reproduces affine maps (B-splines) makes the affine columns redundant:
+        # the optimum is then unique in f only and the KKT system singular, so the affine part
+        # is fixed at the identity -- the same set of maps, a unique theta (``affine_free``).
+        self.affine_free = self.optimise_affine and not reproduces_affine(basis)
+        if self.affine_free:
             self._free = np.arange(2 * p)
         else:
             self._free = np.concatenate([np.arange(n), p + np.arange(n)])
         self._theta0 = np.zeros(2 * p)
-        if not self.optimise_affine:
+        if not self.affine_free:
             self._theta0[n] = 1.0          # u = x  (A00)
             self._theta0[p + n + 1] = 1.0  # v = y  (A11)
         self.nf = int(self._free.shape[0])
@@ -360,9 +383,16 @@ class DistortionSOCP:
             self.Q = sp.csr_matrix(Q)
             self._H_fixed = self._H_fixed + self.lam_bh * sp.block_diag([self.Q, self.Q], format="csr")  # eq. (31)
         self._H_fixed = sp.csr_matrix(self._H_fixed)
+        # the fixed regularisers restricted to the free variables (theta = S x + theta0)
+        free, th0 = self._free, self._theta0
+        self._fixed_Hf_csr = sp.csr_matrix(self._H_fixed[free][:, free])
+        self._fixed_Hf = self._fixed_Hf_csr.tocoo()
+        self._fixed_g = 2.0 * (self._H_fixed @ th0)[free]
+        self._fixed_c = float(th0 @ (self._H_fixed @ th0))
         self._cache: "OrderedDict[bytes, PreparedPoints]" = OrderedDict()
         self.reuse_solver = True
-        self._solver: Optional[Tuple[Tuple[Any, ...], Any]] = None
+        self._handles: Optional[Tuple[bytes, sp.csr_matrix]] = None
+        self._solver: Optional[Tuple[Any, ...]] = None  # (key, P, A, clarabel solver)
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -394,6 +424,17 @@ class DistortionSOCP:
         if len(self._cache) > _CACHE_SIZE:
             self._cache.popitem(last=False)
         return out
+
+    def _handle_rows(self, src: np.ndarray) -> sp.csr_matrix:
+        """Feature values ``Phi: (L, p)`` at the handle sources (cached: handles rarely move)."""
+        if src.shape[0] == 0:
+            return sp.csr_matrix((0, self.p))
+        key = src.tobytes()
+        if self._handles is not None and self._handles[0] == key:
+            return self._handles[1]
+        Phi = sp.csr_matrix(feature_design(self.basis, torch.from_numpy(src))[0])
+        self._handles = (key, Phi)
+        return Phi
 
     def similarity(self, theta: Any, points: Any) -> Tuple[torch.Tensor, torch.Tensor]:
         """``J_S``, ``J_A`` (eq. 19) of ``theta: (n + 3, 2)`` at ``points`` -> ``(m, 2)`` each."""
@@ -453,10 +494,11 @@ class DistortionSOCP:
         return pp, d, s.numpy(), q.numpy(), w, ad, px
 
     def _objective(self, Phi: sp.csr_matrix, q: np.ndarray, w: np.ndarray, ad: Optional[np.ndarray],
-                   px) -> Tuple[sp.csr_matrix, np.ndarray, float]:
-        """``theta^T H theta + g^T theta + c`` over flat theta (``2p``)."""
+                   px) -> Tuple[Optional[sp.csr_matrix], np.ndarray, float]:
+        """Per-solve part of ``theta^T H theta + g^T theta + c`` over flat theta (``2p``);
+        ``H`` excludes the fixed regularisers (``None`` when there is no per-solve part)."""
         p = self.p
-        H = self._H_fixed
+        H: Optional[sp.csr_matrix] = None
         g = np.zeros(2 * p)
         c = 0.0
         if self._arap_rows is not None:  # linear part of eq. (33): -2 lam d . J_S + lam |d|^2
@@ -466,17 +508,31 @@ class DistortionSOCP:
         if self.positional == "soft" and self.positional_energy == "quadratic" and q.shape[0]:
             PW = Phi.T @ sp.diags(w)
             G = PW @ Phi
-            H = H + sp.block_diag([G, G], format="csr")
+            H = sp.block_diag([G, G], format="csr")
             g = g - 2.0 * np.concatenate([PW @ q[:, 0], PW @ q[:, 1]])
             c += float(w @ (q ** 2).sum(1))
         if px is not None:
             th_hat, M, pw = px
             M2 = sp.block_diag([M, M], format="csr")
             flat_hat = th_hat.T.reshape(-1)
-            H = H + pw * M2
+            H = pw * M2 if H is None else H + pw * M2
             g = g - 2.0 * pw * (M2 @ flat_hat)
             c += pw * float(flat_hat @ (M2 @ flat_hat))
-        return sp.csr_matrix(H), g, c
+        return H, g, c
+
+    def _reduced_objective(self, Phi: sp.csr_matrix, q: np.ndarray, w: np.ndarray, ad: Optional[np.ndarray],
+                           px) -> Tuple[sp.coo_matrix, np.ndarray, float]:
+        """Objective over the free variables ``x``: ``x^T Hf x + gf^T x + c`` (fixed parts cached)."""
+        free, th0 = self._free, self._theta0
+        Hv, g, c = self._objective(Phi, q, w, ad, px)
+        gf = self._fixed_g + g[free]
+        c = c + self._fixed_c + float(g @ th0)
+        if Hv is None:
+            return self._fixed_Hf, gf, c
+        gf = gf + 2.0 * (Hv @ th0)[free]
+        c = c + float(th0 @ (Hv @ th0))
+        Hf = (self._fixed_Hf_csr + Hv[free][:, free]).tocoo()
+        return Hf, gf, c
 
     # ------------------------------------------------------------------ direct Clarabel path
     def solve(self, points: Any, frames: Any = None, src: Any = None, dst: Any = None,
@@ -566,8 +622,7 @@ class DistortionSOCP:
             JA = np.stack([JA1 @ flat, JA2 @ flat], 1)
             viol = _violation(self.kind, self.K, self.delta, JS, JA, d)
             if self.positional == "hard" and s.shape[0]:
-                Phi, _, _ = feature_design(self.basis, torch.from_numpy(s))
-                viol = max(viol, float(np.abs(Phi @ theta - q).max()))
+                viol = max(viol, float(np.abs(self._handle_rows(s) @ theta - q).max()))
         good = status == "solved" or (status == "almost_solved" and self.accept_almost)
         tol = 1e-6 * max(1.0, self.K)
         if good and not viol <= tol:
@@ -597,12 +652,9 @@ class DistortionSOCP:
         col_s = col_g + 4 * m
         col_r = col_s + (m if iso else 0)
         nz = col_r + (L if soft_norm else 0)
-        Phi = feature_design(self.basis, torch.from_numpy(src))[0] if L else sp.csr_matrix((0, p))
+        Phi = self._handle_rows(src)
         # ---- objective: x^T Hf x + gf^T x + c  ->  1/2 z^T P z + qv^T z
-        H, g, c = self._objective(Phi, q, w, ad, px)
-        Hf = (H[free][:, free]).tocoo()
-        gf = (2.0 * (H @ th0) + g)[free]
-        c = c + float(th0 @ (H @ th0)) + float(g @ th0)
+        Hf, gf, c = self._reduced_objective(Phi, q, w, ad, px)
         up = Hf.row <= Hf.col
         P = sp.coo_matrix((2.0 * Hf.data[up], (Hf.row[up], Hf.col[up])), shape=(nz, nz)).tocsc()
         qv = np.zeros(nz)
@@ -628,14 +680,13 @@ class DistortionSOCP:
             # eq. (19) on g: J_S = ((g0 + g3)/2, (g1 - g2)/2), J_A = ((g0 - g3)/2, (g1 + g2)/2)
             d1, d2 = d[:, 0], d[:, 1]
             dS = ((gcol, 0.5 * d1), (gcol + 1, 0.5 * d2), (gcol + 2, -0.5 * d2), (gcol + 3, 0.5 * d1))
-            neg = lambda pairs, f=1.0: tuple((cc, -f * vv) for cc, vv in pairs)  # noqa: E731
             JA1 = _rep(m, (gcol, -0.5), (gcol + 3, 0.5))   # slack (u_x - v_y)/2
             JA2 = _rep(m, (gcol + 1, -0.5), (gcol + 2, -0.5))  # slack (u_y + v_x)/2
             zm = np.zeros(m)
             if iso:
                 scol = col_s + i
                 # (26) J_S . d_i - s_i >= 1/K
-                nonneg.add(*_rep(m, *neg(dS), (scol, 1.0)), np.full(m, -1.0 / self.K))
+                nonneg.add(*_rep(m, *_scaled(dS, -1.0), (scol, 1.0)), np.full(m, -1.0 / self.K))
                 # (23a) + (23c) with t_i = K - s_i eliminated: |J_S| <= K - s_i
                 soc.add_soc3(m, [(*_rep(m, (scol, 1.0)), np.full(m, self.K)),
                                  (*_rep(m, (gcol, -0.5), (gcol + 3, -0.5)), zm),
@@ -645,9 +696,9 @@ class DistortionSOCP:
             else:
                 k = (self.K - 1.0) / (self.K + 1.0)
                 # (28a) |J_A| <= (K-1)/(K+1) J_S . d_i
-                soc.add_soc3(m, [(*_rep(m, *neg(dS, k)), zm), (*JA1, zm), (*JA2, zm)])
+                soc.add_soc3(m, [(*_rep(m, *_scaled(dS, -k)), zm), (*JA1, zm), (*JA2, zm)])
                 # (28b) |J_A| <= J_S . d_i - delta
-                soc.add_soc3(m, [(*_rep(m, *neg(dS)), np.full(m, -self.delta)), (*JA1, zm), (*JA2, zm)])
+                soc.add_soc3(m, [(*_rep(m, *_scaled(dS, -1.0)), np.full(m, -self.delta)), (*JA1, zm), (*JA2, zm)])
         if L:
             ru, cuu, vu = _split(Phi, cu)
             rv, cvv, vv_ = _split(Phi, cv)
@@ -665,10 +716,13 @@ class DistortionSOCP:
         if nonneg.n:
             cones.append(clarabel.NonnegativeConeT(nonneg.n))
         cones.extend(clarabel.SecondOrderConeT(3) for _ in range(soc.n // 3))
-        blocks = [blk.matrix(nz) for blk in (zero, nonneg, soc) if blk.n]
-        if blocks:
-            A = sp.vstack([a for a, _ in blocks], format="csc")
-            b = np.concatenate([v for _, v in blocks])
+        nrows = zero.n + nonneg.n + soc.n
+        if nrows:
+            parts = [zero.triplets(0), nonneg.triplets(zero.n), soc.triplets(zero.n + nonneg.n)]
+            A = sp.csc_matrix((np.concatenate([t[2] for t in parts]),
+                               (np.concatenate([t[0] for t in parts]), np.concatenate([t[1] for t in parts]))),
+                              shape=(nrows, nz))
+            b = np.concatenate(zero.b + nonneg.b + soc.b)
         else:  # unconstrained: one trivial non-negative row keeps the solver interface happy
             A = sp.csc_matrix((np.zeros(1), (np.zeros(1, np.int64), np.zeros(1, np.int64))), shape=(1, nz))
             b = np.ones(1)
@@ -692,7 +746,7 @@ class DistortionSOCP:
         p, n, m, L = self.p, self.n, len(pp), s.shape[0]
         Tu, Tv = cp.Variable(p), cp.Variable(p)
         cons: List[Any] = []
-        if not self.optimise_affine:
+        if not self.affine_free:
             cons += [Tu[n:] == np.array([1.0, 0.0, 0.0]), Tv[n:] == np.array([0.0, 1.0, 0.0])]
 
         def parts(Dx, Dy):  # eq. (19)
@@ -753,12 +807,23 @@ class DistortionSOCP:
             flat = np.full(2 * p, np.nan)
         val = prob.value
         obj_v = float(val) if status in ("solved", "almost_solved") and val is not None else float("nan")
-        ncons = int(sum(int(np.prod(cn.shape)) if cn.shape else 1 for cn in cons))
+        ncons = int(sum(int(getattr(cn, "size", 1)) for cn in cons))
         setup = (t1 - t0) - secs if math.isfinite(secs) else t1 - t0
         return self._finish(flat, status, iters, secs, setup, obj_v, ncons, pp, d, s, q, "cvxpy", {})
 
 
 # ---------------------------------------------------------------------- module helpers
+def reproduces_affine(basis: Basis) -> bool:
+    """Whether ``span{f_i}`` contains ``x``, ``y`` and ``1`` on the domain (the affine part of
+    ``theta`` is then redundant). True for :class:`~torchppm.bases.BSplineBasis` (partition of
+    unity and linear precision on the whole rectangle); a basis may declare it with a
+    ``reproduces_affine`` attribute."""
+    flag = getattr(basis, "reproduces_affine", None)
+    if flag is not None:
+        return bool(flag)
+    return basis.name == "bspline"
+
+
 def _nonneg(v: Any, name: str) -> float:
     try:
         x = float(v)

@@ -6,11 +6,18 @@ from typing import Any, Dict, Optional
 from ..domain import Domain
 from .base import Basis
 from .bspline import BSplineBasis
+from .gaussian import GaussianBasis
+from .shape_aware import ShapeAwareGaussianBasis
+from .tps import TPSBasis
 
 __all__ = ["Basis", "BSplineBasis", "from_description", "REGISTRY"]
+__all__ += ["GaussianBasis", "ShapeAwareGaussianBasis", "TPSBasis"]
 
 #: basis ``name`` -> class; each class rebuilds itself with ``_from_description``.
 REGISTRY: Dict[str, type] = {BSplineBasis.name: BSplineBasis}
+REGISTRY[GaussianBasis.name] = GaussianBasis
+REGISTRY[TPSBasis.name] = TPSBasis
+REGISTRY[ShapeAwareGaussianBasis.name] = ShapeAwareGaussianBasis
 
 
 def from_description(desc: Dict[str, Any], domain: Domain, state: Optional[Any] = None) -> Basis:

@@ -21,7 +21,10 @@ from .._checks import as_tensor, check_finite, check_positive
 from ..domain import Domain
 from .base import Basis, as_t
 
-__all__ = ["GaussianBasis", "resolve_centers", "domain_area", "check_modulus_t"]
+__all__ = ["GaussianBasis", "check_modulus_t", "domain_area", "radial_combine", "resolve_centers"]
+
+#: elements of the ``(N, n)`` temporaries per chunk of points in :meth:`GaussianBasis.combine`
+_CHUNK_ELEMS = 1 << 15
 
 
 def domain_area(domain: Domain) -> float:
@@ -76,6 +79,39 @@ def check_modulus_t(t: Any) -> torch.Tensor:
     if bool(torch.isnan(tt).any()) or bool((tt < 0).any()):
         raise ValueError(f"t: a modulus argument must be >= 0 and not NaN, got {t!r}")
     return tt
+
+
+def radial_combine(basis: Basis, coeffs: torch.Tensor, points: torch.Tensor, order: int, planes
+                    ) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """Shared point path of the radial bases: ``planes(basis, dx, dy, order)`` maps the
+    ``(N, n)`` offsets ``x - x_i``, ``y - y_i`` to ``(f, df/dx, df/dy)`` planes (or ``(f,)``),
+    which are contracted with ``coeffs: (B, n, 2)``. Returns ``(B, N, 2)``, ``(B, N, 2, 2) | None``."""
+    B, n = coeffs.shape[0], basis.n
+    dt, dev = coeffs.dtype, coeffs.device
+    pts = points.to(dtype=dt, device=dev)
+    c = basis.centers.to(dtype=dt, device=dev)
+    C = coeffs.permute(1, 0, 2).reshape(n, 2 * B)  # column b*2 + l
+    chunk = max(1, _CHUNK_ELEMS // max(1, n))
+    vs, Js = [], []
+    for s in range(0, pts.shape[0], chunk):
+        p = pts[s:s + chunk]
+        out = planes(basis, p[:, :1] - c[:, 0], p[:, 1:] - c[:, 1], order)
+        vs.append((out[0] @ C).reshape(-1, B, 2))
+        if order >= 1:
+            Js.append(torch.stack([out[1] @ C, out[2] @ C], -1).reshape(-1, B, 2, 2))
+    v = torch.cat(vs, 0).permute(1, 0, 2) if vs else coeffs.new_zeros(B, 0, 2)
+    if order < 1:
+        return v, None
+    J = torch.cat(Js, 0).permute(1, 0, 2, 3) if Js else coeffs.new_zeros(B, 0, 2, 2)
+    return v, J
+
+
+def _gaussian_planes(basis: "GaussianBasis", dx: torch.Tensor, dy: torch.Tensor, order: int):
+    inv = 1.0 / basis.width ** 2
+    f = torch.exp(-0.5 * inv * (dx * dx + dy * dy))  # Table 1
+    if order < 1:
+        return (f,)
+    return f, -inv * dx * f, -inv * dy * f
 
 
 class GaussianBasis(Basis):
@@ -154,6 +190,17 @@ class GaussianBasis(Basis):
         if order < 1:
             return (g,)
         return g, -inv * du * g
+
+    # ------------------------------------------------------------------ fast point path
+    def combine(self, coeffs: torch.Tensor, points: torch.Tensor, order: int = 1
+                ) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+        """``sum_i c_i f_i`` at ``points: (N, 2)``: values ``(B, N, 2)``, Jacobians ``(B, N, 2, 2)``
+        (``None`` for order 0); differentiable in ``coeffs``.
+
+        Per chunk of points: ``(N, n)`` planes ``f``, ``-(x - x_i) f / s^2``, ``-(y - y_i) f / s^2``
+        times ``C: (n, 2B)`` (three matrix products; no ``(N, n, 2)`` temporaries).
+        """
+        return radial_combine(self, coeffs, points, order, _gaussian_planes)
 
     # ------------------------------------------------------------------ fast grid path
     def grid_planes(self, coeffs: torch.Tensor, xs: torch.Tensor, ys: torch.Tensor, order: int = 1,

@@ -55,7 +55,6 @@ from skimage.graph import MCP_Geometric
 from .._checks import as_tensor, check_finite, check_positive
 from ..domain import Domain
 from .base import Basis
-from .bspline import cubic_bspline
 
 __all__ = [
     "ShapeAwareGaussianBasis",
@@ -70,8 +69,8 @@ log = logging.getLogger(__name__)
 
 #: pixels of tabulated field beyond the image on every side
 _PAD = 8
-#: bytes budget of the ``(N, n)`` temporaries per chunk of points in evaluation
-_CHUNK_ELEMS = 2_000_000
+#: elements of the ``(N, n)`` temporaries per chunk of points in evaluation (cache-sized)
+_CHUNK_ELEMS = 1 << 16
 
 
 def _mask_np(domain: Domain) -> np.ndarray:
@@ -116,14 +115,38 @@ def _sweep_orders(H: int, W: int, Wp: int):
     return orders
 
 
+def _init_exact(mask: np.ndarray, src: np.ndarray, radius: float):
+    """Mask pixels within ``radius`` of each source whose segment to it stays in the mask.
+
+    Returns ``(source index, row, col, Euclidean distance)``, four ``(K,)`` arrays: the exact
+    start values of :func:`eikonal_distances`."""
+    H, W = mask.shape
+    R = int(math.floor(radius))
+    oy, ox = np.mgrid[-R:R + 1, -R:R + 1]
+    keep = oy * oy + ox * ox <= radius * radius
+    oy, ox = oy[keep], ox[keep]  # (K,) offsets of the disc
+    r = src[:, 0, None] + oy[None]  # (n, K)
+    c = src[:, 1, None] + ox[None]
+    ok = (r >= 0) & (r < H) & (c >= 0) & (c < W)
+    rc_, cc_ = np.clip(r, 0, H - 1), np.clip(c, 0, W - 1)
+    ok &= mask[rc_, cc_]
+    for t in np.linspace(0.0, 1.0, 4 * R + 3)[1:-1]:  # sample the segment to the source
+        pr = np.clip(np.rint(src[:, 0, None] + t * oy[None]), 0, H - 1).astype(np.int64)
+        pc = np.clip(np.rint(src[:, 1, None] + t * ox[None]), 0, W - 1).astype(np.int64)
+        ok &= mask[pr, pc]
+    k, j = np.nonzero(ok)
+    return k, rc_[k, j], cc_[k, j], np.hypot(oy[j], ox[j]).astype(np.float64)
+
+
 def eikonal_distances(mask: np.ndarray, sources: Any, init_radius: float = 4.0, tol: float = 1e-9,
                       max_rounds: int = 200) -> np.ndarray:
     """First-order upwind solution of ``|grad T| = 1`` inside ``mask`` by fast sweeping.
 
-    Godunov update at a pixel with smallest axis neighbours ``a <= b``: ``T = a + 1`` if
-    ``b - a >= 1``, else ``(a + b + sqrt(2 - (b - a)^2)) / 2``. Mask pixels within
+    Godunov update at a pixel whose smallest axis neighbours are ``lo <= hi``: ``T = lo + 1`` if
+    ``hi - lo >= 1``, else ``(lo + hi + sqrt(2 - (hi - lo)^2)) / 2``. Mask pixels within
     ``init_radius`` pixels of a source and seen from it start (and stay) at their Euclidean
-    distance. Rounds of four sweeps run until no value changes by more than ``tol``.
+    distance. Rounds of four sweeps (each over the ``H + W - 1`` (anti-)diagonals, vectorised
+    over a diagonal's pixels and all sources) run until no value changes by more than ``tol``.
 
     Args:
         mask: ``(H, W)`` bool; sources: ``(n, 2)`` int ``(row, col)`` mask pixels.
@@ -133,41 +156,35 @@ def eikonal_distances(mask: np.ndarray, sources: Any, init_radius: float = 4.0, 
     src = _sources(sources)
     H, W = mask.shape
     n, Hp, Wp = len(src), H + 2, W + 2
-    rr, cc = np.mgrid[0:H, 0:W]
-    dr = rr[None] - src[:, 0, None, None]
-    dc = cc[None] - src[:, 1, None, None]
-    euclid = np.sqrt(dr * dr + dc * dc)  # (n, H, W)
-    init = (euclid <= init_radius) & mask[None]
-    steps = max(2, int(math.ceil(4 * init_radius)))
-    for t in np.linspace(0.0, 1.0, steps + 1)[1:-1]:  # the segment to the source stays in the mask
-        pr = np.clip(np.rint(src[:, 0, None, None] + t * dr), 0, H - 1).astype(np.int64)
-        pc = np.clip(np.rint(src[:, 1, None, None] + t * dc), 0, W - 1).astype(np.int64)
-        init &= mask[pr, pc]
-    T = np.full((n, Hp, Wp), np.inf)
-    T[:, 1:-1, 1:-1] = np.where(init, euclid, np.inf)
-    free = np.zeros((n, Hp, Wp), dtype=bool)
-    free[:, 1:-1, 1:-1] = mask[None] & ~init
-    T, free = T.reshape(n, -1), free.reshape(n, -1)
-    orders = _sweep_orders(H, W, Wp)
+    T = np.full((Hp * Wp, n), np.inf)  # pixel-major: a diagonal's gather reads whole rows
+    pen = np.full((Hp * Wp, n), np.inf)  # 0 where a pixel may be updated, inf where fixed
+    inner = (np.arange(1, H + 1)[:, None] * Wp + np.arange(1, W + 1)[None, :]).ravel()
+    pen[inner[mask.ravel()]] = 0.0
+    k, r, c, dist = _init_exact(mask, src, init_radius)
+    flat = (r + 1) * Wp + (c + 1)
+    T[flat, k] = dist
+    pen[flat, k] = np.inf
+    steps = [[(idx, idx - Wp, idx + Wp, idx - 1, idx + 1) for idx in groups]
+             for groups in _sweep_orders(H, W, Wp)]
     with np.errstate(invalid="ignore"):
         for _ in range(max_rounds):
             before = T.copy()
-            for groups in orders:
-                for idx in groups:  # one (anti-)diagonal, vectorised over its pixels and the centres
-                    a = np.minimum(T[:, idx - Wp], T[:, idx + Wp])
-                    b = np.minimum(T[:, idx - 1], T[:, idx + 1])
-                    lo, hi = np.minimum(a, b), np.maximum(a, b)
-                    gap = hi - lo
-                    two = 0.5 * (lo + hi + np.sqrt(np.maximum(2.0 - gap * gap, 0.0)))
-                    new = np.where((gap >= 1.0) | np.isinf(hi), lo + 1.0, two)
-                    cur = T[:, idx]
-                    T[:, idx] = np.where(free[:, idx] & (new < cur), new, cur)
-            change = np.where(np.isinf(before), np.where(np.isinf(T), 0.0, np.inf), before - T)
-            if float(change.max(initial=0.0)) <= tol:
+            for order in steps:
+                for idx, up, down, left, right in order:  # one diagonal, all its pixels and sources
+                    a = np.minimum(T[up], T[down])
+                    b = np.minimum(T[left], T[right])
+                    lo = np.minimum(a, b)
+                    gap = np.abs(a - b)
+                    two = 0.5 * (a + b + np.sqrt(np.maximum(2.0 - gap * gap, 0.0)))
+                    new = np.where(gap < 1.0, two, lo + 1.0) + pen[idx]
+                    T[idx] = np.minimum(T[idx], new)
+            finite = np.isfinite(before)
+            if np.array_equal(finite, np.isfinite(T)) and \
+                    float(np.max(before[finite] - T[finite], initial=0.0)) <= tol:
                 break
         else:
             log.warning("eikonal_distances: not converged after %d rounds", max_rounds)
-    return T.reshape(n, Hp, Wp)[:, 1:-1, 1:-1].copy()
+    return np.ascontiguousarray(T[inner].T.reshape(n, H, W))
 
 
 def detour_ratio(mask: np.ndarray, sources: Any, distance: str = "eikonal",
@@ -181,9 +198,11 @@ def detour_ratio(mask: np.ndarray, sources: Any, distance: str = "eikonal",
     H, W = mask.shape
     if distance == "eikonal":
         T = eikonal_distances(mask, src)
-        Tf = eikonal_distances(np.ones((2 * H - 1, 2 * W - 1), dtype=bool), [(H - 1, W - 1)])[0]
-        r0, c0 = H - 1 - src[:, 0], W - 1 - src[:, 1]  # translate the free field onto each source
-        ref = Tf[(r0[:, None, None] + np.arange(H)[None, :, None]), (c0[:, None, None] + np.arange(W)[None, None, :])]
+        # free field of a corner source: by the reflection symmetry of the scheme it is the free
+        # solution at offset (|dr|, |dc|) for any source
+        Tf = eikonal_distances(np.ones((H, W), dtype=bool), [(0, 0)])[0]
+        ref = Tf[np.abs(np.arange(H)[None, :, None] - src[:, 0, None, None]),
+                 np.abs(np.arange(W)[None, None, :] - src[:, 1, None, None])]
     elif distance == "mcp":
         T = geodesic_distances(mask, src) if dist is None else dist
         rr, cc = np.mgrid[0:H, 0:W]
@@ -234,6 +253,18 @@ def farthest_point_pixels(mask: np.ndarray, n: int, seed: int = 0) -> Tuple[np.n
             score = np.where(mask, np.where(np.isinf(nearest), big, nearest), -1.0)
             picks.append(tuple(int(v) for v in np.unravel_index(int(np.argmax(score)), mask.shape)))
     return np.asarray(picks, dtype=np.int64), dists
+
+
+def _bspline_weights(t: torch.Tensor, order: int):
+    """Uniform cubic B-spline weights of the taps ``k-1 .. k+2`` for ``t = u - k in [0, 1)``:
+    ``[(N, 4)]`` for derivatives ``0 .. order`` with respect to ``u``."""
+    t2, t3, m = t * t, t * t * t, 1.0 - t
+    w = [torch.stack([m * m * m, 3.0 * t3 - 6.0 * t2 + 4.0, -3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0, t3], -1) / 6.0]
+    if order >= 1:
+        w.append(torch.stack([-0.5 * m * m, 1.5 * t2 - 2.0 * t, -1.5 * t2 + t + 0.5, 0.5 * t2], -1))
+    if order >= 2:
+        w.append(torch.stack([m, 3.0 * t - 2.0, 1.0 - 3.0 * t, t], -1))
+    return w
 
 
 class ShapeAwareGaussianBasis(Basis):
@@ -317,7 +348,8 @@ class ShapeAwareGaussianBasis(Basis):
         mask = _mask_np(domain)
         if isinstance(n_centers, bool) or not isinstance(n_centers, (int, np.integer)) \
                 or not 1 <= int(n_centers) <= int(mask.sum()):
-            raise ValueError(f"n_centers: expected an integer in [1, {int(mask.sum())}] (mask pixels), got {n_centers!r}")
+            raise ValueError(f"n_centers: expected an integer in [1, {int(mask.sum())}] (the mask pixels), "
+                             f"got {n_centers!r}")
         rc, dist = farthest_point_pixels(mask, int(n_centers), int(seed))
         self = cls.__new__(cls)
         Basis.__init__(self, domain)
@@ -357,17 +389,14 @@ class ShapeAwareGaussianBasis(Basis):
         out = []
         for coord, size in ((points[:, 0], Wp), (points[:, 1], Hp)):
             u = coord * s + self.pad  # table index coordinate
-            uc = u.clamp(1.0, size - 2.0 - 1e-9)
-            k0 = torch.floor(uc).long() - 1
-            offs = torch.arange(4, device=points.device)
-            t = uc.unsqueeze(-1) - (k0.unsqueeze(-1) + offs).to(u.dtype) + 2.0  # in (0, 4)
-            inside = ((u >= 1.0) & (u <= size - 2.0 - 1e-9)).to(u.dtype).unsqueeze(-1)
-            w = [cubic_bspline(t, 0)]
+            hi = size - 2.0 - 1e-9
+            uc = u.clamp(1.0, hi)
+            k = torch.floor(uc)
+            w = _bspline_weights(uc - k, order)
             if order >= 1:
-                w.append(cubic_bspline(t, 1) * s * inside)
-            if order >= 2:
-                w.append(cubic_bspline(t, 2) * s * s * inside)
-            out.append((k0, w))
+                inside = ((u >= 1.0) & (u <= hi)).to(u.dtype).unsqueeze(-1)  # clamped: derivative 0
+                w = [w[0]] + [wd * (inside * s ** d) for d, wd in enumerate(w[1:], start=1)]
+            out.append((k.long() - 1, w))
         (kx, wx), (ky, wy) = out
         offs = torch.arange(4, device=points.device)
         idx = (ky.unsqueeze(-1) + offs).unsqueeze(-1) * Wp + (kx.unsqueeze(-1) + offs).unsqueeze(-2)

@@ -22,7 +22,7 @@ import torch
 
 from ..domain import Domain
 from .base import Basis
-from .gaussian import check_modulus_t, resolve_centers
+from .gaussian import radial_combine, check_modulus_t, resolve_centers
 
 __all__ = ["TPSBasis", "TPS_MODULUS_RANGE"]
 
@@ -30,7 +30,17 @@ __all__ = ["TPSBasis", "TPS_MODULUS_RANGE"]
 TPS_MODULUS_RANGE = 1.0 / (1.25 * math.e)
 
 #: elements of the per-sub-tile temporaries ``(n, rows, nx)`` of the grid path (cache-sized)
-_SUBTILE_ELEMS = 1 << 16
+_SUBTILE_ELEMS = 1 << 15
+
+
+def _tps_planes(basis: "TPSBasis", dx: torch.Tensor, dy: torch.Tensor, order: int):
+    r2 = dx * dx + dy * dy
+    L = torch.log(r2.clamp_min(torch.finfo(r2.dtype).tiny))  # ln r^2
+    f = 0.5 * r2 * L  # Table 1
+    if order < 1:
+        return (f,)
+    g = 1.0 + L
+    return f, dx * g, dy * g  # Appendix A: (x - x_i)(1 + ln r^2)
 
 
 class TPSBasis(Basis):
@@ -100,6 +110,14 @@ class TPSBasis(Basis):
             h = torch.where(ok[..., None, None], h, at_centre.expand_as(h))
         return v, g, h
 
+    # ------------------------------------------------------------------ fast point path
+    def combine(self, coeffs: torch.Tensor, points: torch.Tensor, order: int = 1
+                ) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+        """``sum_i c_i f_i`` at ``points: (N, 2)``: values ``(B, N, 2)``, Jacobians ``(B, N, 2, 2)``
+        (``None`` for order 0); differentiable in ``coeffs``. ``ln r^2`` once per (point, centre),
+        then three ``(N, n) @ (n, 2B)`` products."""
+        return radial_combine(self, coeffs, points, order, _tps_planes)
+
     # ------------------------------------------------------------------ fast grid path
     def grid_planes(self, coeffs: torch.Tensor, xs: torch.Tensor, ys: torch.Tensor, order: int = 1,
                     values: bool = True) -> Tuple[Optional[torch.Tensor], Optional[torch.Tensor]]:
@@ -139,7 +157,8 @@ class TPSBasis(Basis):
                 b = min(e, a + sub)
                 DY = (ys[a:b].unsqueeze(0) - c[:, 1:]).unsqueeze(2)  # (n, q, 1)
                 r2 = DY * DY + DX2  # (n, q, nx)
-                L = torch.log(r2.clamp_min(tiny))  # ln r^2, once per centre and point
+                # ln r^2, once per centre and point (in place when r^2 is not needed for values)
+                L = torch.log(r2.clamp_min(tiny)) if values else r2.clamp_min_(tiny).log_()
                 q = b - a
                 if values:
                     f = r2.mul_(L).mul_(0.5)  # Table 1: 1/2 r^2 ln r^2 (r2 is not needed afterwards)

@@ -1,0 +1,397 @@
+"""Registration benchmark: torchppm vs TV-L1, iterative Lucas-Kanade and SimpleITK B-splines.
+
+For every bundled pair in ``data/<name>/`` (``identity``, ``smooth``, ``swirl``,
+``multimodal``, ``affine``; see ``data/README.md``) all methods run in the same process,
+one after the other, and one JSON line per (pair, method) goes to stdout:
+
+* ``similarity``: NCC between the fixed image and the warped moving image (MI in nats,
+  32-bin Parzen histogram, for ``multimodal``), computed the same way for every method:
+  ``moving`` is warped by the method's displacement with bilinear ``grid_sample``
+  (``align_corners=True``, border padding) over the whole image;
+  ``similarity_before`` (identity) and ``similarity_ground_truth`` (warped by the true
+  field) give the scale.
+* ``epe_mean_px``, ``epe_p95_px``: end-point error ``|d - d_gt|`` in pixels over the pixels
+  whose ground-truth ``f(x) = x + d_gt(x)`` lies inside the image (``epe_region``,
+  ``epe_fraction``), which excludes the corners of ``affine`` that have no true
+  correspondence.
+* ``folds``, ``min_det``: pixels with ``det J <= 0`` and the minimum of ``det J`` of
+  ``f = x + d`` by central differences (:func:`torchppm.qc.qc_report`);
+  ``folds_in_epe_region``: the folds among the ``epe_region`` pixels (the others have no
+  true correspondence).
+* ``seconds``: wall time of the registration call; ``time_ratio_vs_sitk_bspline`` and
+  ``time_ratio_vs_tvl1``: ``seconds / seconds of that method on the same pair in this run``
+  (> 1 = slower). ``loadavg_1min_before``: the machine's 1-minute load average when the
+  method started (other processes compete for the CPUs and inflate wall times).
+* torchppm only: ``certified``, ``locally_injective``, ``globally_injective``, ``k_max``
+  from the certificate of the returned map.
+
+Before anything is timed, every method runs once on a tiny synthetic 48 x 48 pair
+(warm-up), so imports, allocator warm-up and solver set-up are not timed.
+
+Usage::
+
+    .venv/bin/python benchmarks/registration.py                   # all five pairs
+    .venv/bin/python benchmarks/registration.py --pairs smooth affine
+    .venv/bin/python benchmarks/registration.py --quick           # identity + smooth, fewer iterations
+    .venv/bin/python benchmarks/registration.py --table out/registration.md --jsonl out/registration.jsonl
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import _competitors as C  # noqa: E402
+
+__all__ = [
+    "PAIRS",
+    "METHODS",
+    "load_pair",
+    "inside_mask",
+    "warp_moving",
+    "similarity",
+    "endpoint_error",
+    "run_torchppm",
+    "run_method",
+    "benchmark_pair",
+    "markdown_table",
+    "main",
+]
+
+log = logging.getLogger("benchmarks.registration")
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DATA = os.path.join(ROOT, "data")
+PAIRS: Tuple[str, ...] = ("identity", "smooth", "swirl", "multimodal", "affine")
+QUICK_PAIRS: Tuple[str, ...] = ("identity", "smooth")
+METHODS: Tuple[str, ...] = ("torchppm", "tvl1", "ilk", "sitk_bspline")
+MULTIMODAL: Tuple[str, ...] = ("multimodal",)
+EPE_REGION = "pixels whose ground-truth f(x) = x + d_gt(x) lies inside the image [0, W-1] x [0, H-1]"
+SIM_REGION = "whole image; moving warped by bilinear grid_sample (align_corners=True, border padding)"
+
+
+# --------------------------------------------------------------------------- data
+def load_pair(name: str, data_dir: str = DATA) -> Tuple[np.ndarray, np.ndarray, np.ndarray, Dict[str, Any]]:
+    """Read ``data/<name>/``: fixed, moving ``(H, W)`` float64 in [0, 1], ground-truth
+    displacement ``(H, W, 2)`` float64 (pixels, (x, y), fixed -> moving) and ``meta.json``."""
+    from skimage import io
+
+    d = os.path.join(data_dir, name)
+    if not os.path.isdir(d):
+        raise ValueError(f"name: no pair {name!r} in {data_dir} (expected one of {PAIRS})")
+    fixed = io.imread(os.path.join(d, "fixed.png")).astype(np.float64) / 255.0
+    moving = io.imread(os.path.join(d, "moving.png")).astype(np.float64) / 255.0
+    gt = np.load(os.path.join(d, "displacement.npy")).astype(np.float64)
+    with open(os.path.join(d, "meta.json")) as fh:
+        meta = json.load(fh)
+    if fixed.shape != moving.shape or gt.shape != fixed.shape + (2,):
+        raise ValueError(f"name: inconsistent shapes in {d}: {fixed.shape}, {moving.shape}, {gt.shape}")
+    return fixed, moving, gt, meta
+
+
+def _identity_xy(H: int, W: int) -> np.ndarray:
+    """``(H, W, 2)`` pixel centres in (x, y)."""
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    return np.stack([xs, ys], axis=-1)
+
+
+def inside_mask(gt: np.ndarray) -> np.ndarray:
+    """``(H, W)`` bool: ground-truth ``f(x) = x + gt(x)`` inside ``[0, W-1] x [0, H-1]``.
+
+    Args:
+        gt: ``(H, W, 2)`` displacement in pixels, (x, y).
+    """
+    H, W = gt.shape[:2]
+    f = _identity_xy(H, W) + gt
+    return (f[..., 0] >= 0) & (f[..., 0] <= W - 1) & (f[..., 1] >= 0) & (f[..., 1] <= H - 1)
+
+
+def warp_moving(moving: np.ndarray, displacement: np.ndarray) -> np.ndarray:
+    """``moving(x + d(x))`` by bilinear ``grid_sample`` (align_corners=True, border padding).
+
+    Args:
+        moving: ``(H, W)`` image; displacement: ``(H, W, 2)`` pixels, (x, y).
+    Returns:
+        ``(H, W)`` float64 warped image.
+    """
+    H, W = moving.shape
+    if displacement.shape != (H, W, 2):
+        raise ValueError(f"displacement: expected shape {(H, W, 2)}, got {displacement.shape}")
+    f = _identity_xy(H, W) + displacement
+    grid = np.stack([2.0 * f[..., 0] / (W - 1) - 1.0, 2.0 * f[..., 1] / (H - 1) - 1.0], axis=-1)
+    out = F.grid_sample(torch.from_numpy(np.ascontiguousarray(moving, dtype=np.float64))[None, None],
+                        torch.from_numpy(grid)[None], mode="bilinear", padding_mode="border",
+                        align_corners=True)
+    return out[0, 0].numpy()
+
+
+def similarity(fixed: np.ndarray, warped: np.ndarray, metric: str) -> float:
+    """``"ncc"``: global NCC in [-1, 1]; ``"mi"``: mutual information (nats, 32 bins)."""
+    from torchppm.metrics import mi_similarity, ncc_similarity
+
+    a = torch.from_numpy(np.ascontiguousarray(fixed, dtype=np.float64))[None, None]
+    b = torch.from_numpy(np.ascontiguousarray(warped, dtype=np.float64))[None, None]
+    if metric == "ncc":
+        return float(ncc_similarity(a, b)[0])
+    if metric == "mi":
+        return float(mi_similarity(a, b, bins=32)[0])
+    raise ValueError(f"metric: expected 'ncc' or 'mi', got {metric!r}")
+
+
+def endpoint_error(displacement: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> Dict[str, float]:
+    """Mean, median, p95 and max of ``|d - gt|`` (px) over ``mask`` ``(H, W)``."""
+    e = np.linalg.norm(displacement - gt, axis=-1)[mask]
+    return {"epe_mean_px": float(e.mean()), "epe_median_px": float(np.median(e)),
+            "epe_p95_px": float(np.percentile(e, 95)), "epe_max_px": float(e.max())}
+
+
+# --------------------------------------------------------------------------- methods
+def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False,
+                 **kwargs: Any) -> C.CompetitorResult:
+    """``torchppm.register`` (metric ``mi`` if ``multimodal`` else ``ncc``; ``kwargs`` go to it).
+
+    Returns the displacement ``(H, W, 2)`` (pixels, (x, y)), the wall time and the
+    certificate fields in ``info``.
+    """
+    from torchppm.register import register
+
+    settings = dict(metric="mi" if multimodal else "ncc", K=3.0, kind="iso", grid=19, levels=3)
+    settings.update(kwargs)
+    t0 = time.perf_counter()
+    res = register(fixed, moving, **settings)
+    seconds = time.perf_counter() - t0
+    disp = res.displacement[0].detach().cpu().numpy().astype(np.float64)
+    cert = res.certificate
+    cd = cert.as_dict() if hasattr(cert, "as_dict") else dict(cert)
+    info = {
+        "settings": {k: v for k, v in settings.items()},
+        "certified": bool(cd.get("certified", cd.get("k_max") is not None)),
+        "locally_injective": cd.get("locally_injective"),
+        "globally_injective": cd.get("globally_injective"),
+        "k_max": cd.get("k_max"),
+        "certificate_method": cd.get("method"),
+        "certificate_reason": cd.get("reason"),
+        "iterations": len(res.history),
+        "register_seconds": float(res.seconds),
+    }
+    return C.CompetitorResult("torchppm", disp, seconds, info)
+
+
+_RUNNERS: Dict[str, Callable[..., C.CompetitorResult]] = {"torchppm": run_torchppm, **C.COMPETITORS}
+
+
+def run_method(method: str, fixed: np.ndarray, moving: np.ndarray, multimodal: bool,
+               options: Optional[Dict[str, Dict[str, Any]]] = None) -> C.CompetitorResult:
+    """Run one method by name (``options[method]`` are extra keyword arguments)."""
+    if method not in _RUNNERS:
+        raise ValueError(f"method: expected one of {tuple(_RUNNERS)}, got {method!r}")
+    kw = dict((options or {}).get(method, {}))
+    if method == "sitk_bspline" and kw:
+        return C.sitk_bspline(fixed, moving, metric="mattes_mi" if multimodal else "correlation", **kw)
+    if method == "torchppm":
+        return run_torchppm(fixed, moving, multimodal=multimodal, **kw)
+    return _RUNNERS[method](fixed, moving, multimodal=multimodal)
+
+
+def _tiny_pair() -> Tuple[np.ndarray, np.ndarray]:
+    """48 x 48 smooth texture and its 1.5 px diagonal shift (for warm-up only)."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(0)
+    canvas = ndimage.gaussian_filter(rng.random((64, 64)), 2.0)
+    canvas = (canvas - canvas.min()) / (canvas.max() - canvas.min())
+    moved = ndimage.shift(canvas, (1.5, 1.5), order=3, mode="mirror")
+    return canvas[8:56, 8:56].copy(), moved[8:56, 8:56].copy()
+
+
+def warm_up(methods: Sequence[str]) -> Dict[str, float]:
+    """Run every method once on a tiny pair (imports, allocators, solver set-up); returns
+    the warm-up seconds per method (not part of any result)."""
+    fixed, moving = _tiny_pair()
+    small = {"torchppm": dict(grid=7, levels=2, max_iter=5),
+             "sitk_bspline": dict(mesh=4, iterations=5, shrink=(2, 1), smoothing=(1.0, 0.0))}
+    out = {}
+    for m in methods:
+        for mm in (False, True) if m in ("torchppm", "sitk_bspline") else (False,):
+            t0 = time.perf_counter()
+            run_method(m, fixed, moving, multimodal=mm, options=small)
+            out[m + ("_mi" if mm else "")] = time.perf_counter() - t0
+    return out
+
+
+# --------------------------------------------------------------------------- benchmark
+def _finite(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str, Dict[str, Any]]] = None,
+                   data_dir: str = DATA) -> List[Dict[str, Any]]:
+    """All ``methods`` on one pair; one JSON-safe record per method (ratios within this run)."""
+    from torchppm.qc import qc_report
+
+    fixed, moving, gt, _meta = load_pair(pair, data_dir)
+    multimodal = pair in MULTIMODAL
+    metric = "mi" if multimodal else "ncc"
+    mask = inside_mask(gt)
+    sim_before = similarity(fixed, moving, metric)
+    sim_gt = similarity(fixed, warp_moving(moving, gt), metric)
+    zero = endpoint_error(np.zeros_like(gt), gt, mask)["epe_mean_px"]
+    records: List[Dict[str, Any]] = []
+    for m in methods:
+        log.info("pair %s: running %s", pair, m)
+        rec: Dict[str, Any] = {"pair": pair, "method": m, "similarity_metric": metric,
+                               "loadavg_1min_before": round(os.getloadavg()[0], 2)}
+        try:
+            r = run_method(m, fixed, moving, multimodal, options)
+        except Exception as exc:  # report, do not hide, a failing method
+            log.exception("pair %s: %s failed", pair, m)
+            rec.update(error=f"{type(exc).__name__}: {exc}")
+            records.append(rec)
+            continue
+        q = qc_report(r.displacement).as_dict()
+        q_in = qc_report(r.displacement, mask=mask).as_dict()
+        rec.update(
+            similarity=similarity(fixed, warp_moving(moving, r.displacement), metric),
+            similarity_before=sim_before,
+            similarity_ground_truth=sim_gt,
+            similarity_region=SIM_REGION,
+            **endpoint_error(r.displacement, gt, mask),
+            epe_identity_mean_px=zero,
+            epe_region=EPE_REGION,
+            epe_fraction=float(mask.mean()),
+            folds=int(q["folds"]),
+            fold_fraction=float(q["fold_fraction"]),
+            folds_in_epe_region=int(q_in["folds"]),
+            min_det=float(q["min_det"]),
+            isometric_max=_finite(q.get("isometric_max")),
+            seconds=r.seconds,
+        )
+        if m == "torchppm":
+            for k in ("certified", "locally_injective", "globally_injective", "k_max",
+                      "certificate_method", "certificate_reason", "iterations"):
+                rec[k] = r.info.get(k)
+        else:
+            if "stop" in r.info:
+                rec["optimizer_stop"] = r.info["stop"]
+        rec["settings"] = r.info.get("settings")
+        records.append(rec)
+    times = {rec["method"]: rec.get("seconds") for rec in records}
+    for rec in records:
+        for ref in ("sitk_bspline", "tvl1"):
+            t, t_ref = rec.get("seconds"), times.get(ref)
+            rec[f"time_ratio_vs_{ref}"] = (t / t_ref) if (t is not None and t_ref) else None
+        rec["torch_threads"] = torch.get_num_threads()
+    return records
+
+
+def _fmt(x: Any, spec: str) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    return format(x, spec)
+
+
+def markdown_table(records: Sequence[Dict[str, Any]], header: str = "") -> str:
+    """Markdown summary, one row per (pair, method)."""
+    lines = []
+    if header:
+        lines += [header, ""]
+    lines += ["| pair | method | similarity | sim. before / truth | EPE mean (px) | EPE p95 (px) | folds (in region) | "
+              "min det J | time (s) | x SITK | x TV-L1 | certificate |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for r in records:
+        if "error" in r:
+            lines.append(f"| {r['pair']} | {r['method']} | failed: {r['error'][:60]} |" + " |" * 10)
+            continue
+        cert = "-"
+        if r["method"] == "torchppm":
+            if r.get("certified"):
+                cert = (f"K_max {r['k_max']:.3g}, local {_fmt(r.get('locally_injective'), '')}, "
+                        f"global {_fmt(r.get('globally_injective'), '')}")
+            else:
+                cert = f"not certified ({r.get('certificate_reason') or 'no reason given'})"
+        lines.append(
+            f"| {r['pair']} | {r['method']} | {r['similarity_metric'].upper()} {r['similarity']:.4f} | "
+            f"{r['similarity_before']:.3f} / {r['similarity_ground_truth']:.3f} | "
+            f"{r['epe_mean_px']:.3f} | {r['epe_p95_px']:.3f} | {r['folds']} ({r['folds_in_epe_region']}) | "
+            f"{r['min_det']:.3f} | "
+            f"{r['seconds']:.2f} | {_fmt(r.get('time_ratio_vs_sitk_bspline'), '.2f')} | "
+            f"{_fmt(r.get('time_ratio_vs_tvl1'), '.1f')} | {cert} |")
+    lines += ["", f"EPE over {EPE_REGION}. Similarity: NCC (MI in nats for `multimodal`), {SIM_REGION}. "
+              "Folds: pixels with det J <= 0 (central differences, torchppm.qc); in brackets those inside the EPE region. "
+              "x SITK / x TV-L1: wall time divided by that method's on the same pair in this run. "
+              "Every method was warmed up on a tiny pair first (not timed)."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--pairs", nargs="+", choices=PAIRS, default=None, help="pairs to run (default: all)")
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    p.add_argument("--quick", action="store_true",
+                   help=f"pairs {QUICK_PAIRS} (unless --pairs), torchppm max_iter 40, SITK 30 iterations/level")
+    p.add_argument("--K", type=float, default=3.0, help="torchppm distortion bound")
+    p.add_argument("--grid", type=int, default=19, help="torchppm control points per axis (finest level)")
+    p.add_argument("--levels", type=int, default=3, help="torchppm pyramid levels")
+    p.add_argument("--max-iter", type=int, default=None, help="torchppm iterations per level")
+    p.add_argument("--table", default=None, help="write the markdown table here (default: stderr)")
+    p.add_argument("--jsonl", default=None, help="also write the JSON lines to this file")
+    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(message)s")
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    pairs = a.pairs or (list(QUICK_PAIRS) if a.quick else list(PAIRS))
+    tpp = dict(K=a.K, grid=a.grid, levels=a.levels)
+    options: Dict[str, Dict[str, Any]] = {"torchppm": tpp}
+    if a.max_iter is not None:
+        tpp["max_iter"] = a.max_iter
+    if a.quick:
+        tpp.setdefault("max_iter", 40)
+        options["sitk_bspline"] = dict(iterations=30)
+    warm = warm_up(a.methods)
+    log.info("warm-up seconds (not timed): %s", warm)
+    records: List[Dict[str, Any]] = []
+    jl = open(a.jsonl, "w") if a.jsonl else None
+    try:
+        for pair in pairs:
+            for rec in benchmark_pair(pair, a.methods, options):
+                line = json.dumps(rec, sort_keys=False)
+                print(line, flush=True)
+                if jl:
+                    jl.write(line + "\n")
+                records.append(rec)
+    finally:
+        if jl:
+            jl.close()
+    header = (f"Registration benchmark ({'quick' if a.quick else 'full'}; torch {torch.__version__}, "
+              f"{torch.get_num_threads()} threads, {os.cpu_count()} CPUs; torchppm {tpp})")
+    table = markdown_table(records, header)
+    if a.table:
+        d = os.path.dirname(os.path.abspath(a.table))
+        os.makedirs(d, exist_ok=True)
+        with open(a.table, "w") as fh:
+            fh.write(table)
+    else:
+        sys.stderr.write("\n" + table)
+    return 0 if all("error" not in r for r in records) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,198 @@
+"""Time per interactive step of the cone program (paper eq. 18): direct Clarabel vs cvxpy.
+
+For each basis size ``n`` and active-set size ``m`` the script simulates ``--steps`` steps of
+handle dragging (Algorithm 1 with a fixed active set): the targets move a little each step
+and the frames are updated from the previous solution (eq. 27). Every step is solved
+
+* by the direct path, :meth:`torchppm.socp.DistortionSOCP.solve` (assembly with vectorised
+  sparse operations, Clarabel data update when the structure is unchanged), and
+* by rebuilding the same problem in cvxpy each step, :meth:`DistortionSOCP.reference`
+  (canonicalisation + Clarabel through cvxpy),
+
+in the same run, so ``speedup`` is a ratio measured under the same machine load. One JSON
+line per configuration on stdout (``median`` over the warm steps; ``direct_cold_ms`` is the
+first step, which also pays Clarabel's symbolic KKT setup)::
+
+    .venv/bin/python benchmarks/solver.py --quick
+    .venv/bin/python benchmarks/solver.py --jsonl benchmarks/results/solver.jsonl --table out.md
+
+The constrained points are a random subset (seeded) of a dense collocation grid; the problem
+is iso, ``K = 2``, ARAP + biharmonic regulariser, four soft handles (eq. 30) stretching the
+domain beyond ``K`` so that constraints are active.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import statistics
+import sys
+import time
+from typing import Any, Dict, List, Optional
+
+import torch
+
+from torchppm import BSplineBasis, Domain
+from torchppm.socp import DistortionSOCP, InfeasibleError, update_frames
+
+log = logging.getLogger("benchmarks.solver")
+
+BSPLINE_GRIDS = {36: 6, 64: 8, 144: 12, 256: 16, 1024: 32}
+GAUSS_GRIDS = {36: 6, 64: 8, 144: 12, 256: 16}
+ACTIVE = (20, 50, 100, 200, 400, 800)
+
+
+def make_basis(kind: str, n: int, dom: Domain):
+    if kind == "bspline":
+        g = BSPLINE_GRIDS[n]
+        return BSplineBasis(dom, (g, g))
+    from torchppm.bases.gaussian import GaussianBasis  # written by another engineer
+    g = GAUSS_GRIDS[n]
+    return GaussianBasis(dom, grid=(g, g))
+
+
+def handles(step: int):
+    src = torch.tensor([[0.25, 0.25], [0.75, 0.25], [0.5, 0.75], [0.3, 0.6]], dtype=torch.float64)
+    t = 0.02 * step
+    dst = torch.tensor([[0.05 - t, 0.22], [0.95 + t, 0.28], [0.52, 0.85 + t], [0.3, 0.6]], dtype=torch.float64)
+    return src, dst
+
+
+def run_config(kind: str, n: int, m: int, steps: int, cvxpy_steps: int, dom: Domain, Zall: torch.Tensor,
+               seed: int = 0) -> Dict[str, Any]:
+    basis = make_basis(kind, n, dom)
+    t0 = time.perf_counter()
+    sc = DistortionSOCP(basis, kind="iso", K=2.0, energy="arap+biharmonic", lam=1e-2)
+    build_s = time.perf_counter() - t0
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randperm(Zall.shape[0], generator=g)[:m]
+    Zp = sc.prepare(Zall)  # the whole collocation grid, once (Algorithm 1: precompute)
+    pts = Zp.subset(idx)
+    frames = torch.zeros(m, 2, dtype=torch.float64)
+    frames[:, 0] = 1.0
+    direct_ms: List[float] = []
+    solve_ms: List[float] = []
+    setup_ms: List[float] = []
+    iters: List[int] = []
+    statuses: List[str] = []
+    ref_ms: List[float] = []
+    rel_obj: List[float] = []
+    f_diff: List[float] = []
+    G = dom.grid(12, 12)
+    from torchppm.mapping import evaluate
+
+    def fvals(theta):
+        v, _ = evaluate(basis, theta[None, :basis.n], theta[None, basis.n:].transpose(1, 2), G, jacobian=False)
+        return v[0]
+
+    for k in range(steps):
+        src, dst = handles(k)
+        t = time.perf_counter()
+        res = sc.solve(pts, frames, src, dst)
+        direct_ms.append(1e3 * (time.perf_counter() - t))
+        solve_ms.append(1e3 * res.seconds)
+        setup_ms.append(1e3 * res.setup_seconds)
+        iters.append(res.iterations)
+        statuses.append(res.status)
+        if k < cvxpy_steps:
+            t = time.perf_counter()
+            try:
+                ref = sc.reference(pts, frames, src, dst)
+                ref_ms.append(1e3 * (time.perf_counter() - t))
+                if res.ok and ref.ok:
+                    rel_obj.append(abs(res.objective - ref.objective) / max(1e-12, abs(ref.objective)))
+                    f_diff.append(float((fvals(res.theta) - fvals(ref.theta)).abs().max()))
+            except InfeasibleError:  # pragma: no cover - soft handles are always feasible
+                ref_ms.append(float("nan"))
+        if res.ok:  # eq. (27) frames for the next step
+            JS, _ = sc.similarity(res.theta, pts)
+            frames = update_frames(JS)
+    warm = direct_ms[1:] if len(direct_ms) > 1 else direct_ms
+    med = statistics.median(warm)
+    ref_med = statistics.median(ref_ms) if ref_ms else float("nan")
+    # compare like with like: cvxpy steps against the direct steps they were run beside
+    direct_same = statistics.median(direct_ms[:len(ref_ms)]) if ref_ms else float("nan")
+    out = {
+        "bench": "socp_step",
+        "basis": kind,
+        "n": n,
+        "m": m,
+        "steps": steps,
+        "direct_ms_median": round(med, 2),
+        "direct_cold_ms": round(direct_ms[0], 2),
+        "direct_clarabel_solve_ms_median": round(statistics.median(solve_ms[1:] or solve_ms), 2),
+        "direct_setup_ms_median": round(statistics.median(setup_ms[1:] or setup_ms), 2),
+        "iterations_median": statistics.median(iters),
+        "statuses": sorted(set(statuses)),
+        "cvxpy_steps": len(ref_ms),
+        "cvxpy_ms_median": round(ref_med, 2),
+        "speedup_vs_cvxpy": round(ref_med / direct_same, 2) if ref_ms else None,
+        "objective_rel_diff_max": max(rel_obj) if rel_obj else None,
+        "map_abs_diff_max": max(f_diff) if f_diff else None,
+        "socp_build_s": round(build_s, 3),
+        "loadavg_1min": round(os.getloadavg()[0], 2),
+    }
+    return out
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="few configurations and steps (about a minute)")
+    ap.add_argument("--steps", type=int, default=None, help="steps per configuration")
+    ap.add_argument("--cvxpy-steps", type=int, default=None, help="steps also solved by the cvxpy rebuild")
+    ap.add_argument("--jsonl", default=None, help="also append the JSON lines to this file")
+    ap.add_argument("--table", default=None, help="write a markdown table here")
+    ap.add_argument("--no-gaussian", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    if args.quick:
+        configs = [("bspline", n, m) for n in (36, 256) for m in (20, 100, 400)] + [("gaussian", 64, 100)]
+        steps, cv_steps = args.steps or 4, args.cvxpy_steps or 3
+    else:
+        configs = [("bspline", n, m) for n in BSPLINE_GRIDS for m in ACTIVE]
+        configs += [("gaussian", n, m) for n in GAUSS_GRIDS for m in ACTIVE]
+        steps, cv_steps = args.steps or 8, args.cvxpy_steps or 5
+    if args.no_gaussian:
+        configs = [c for c in configs if c[0] != "gaussian"]
+    dom = Domain.from_shape(257, 257)
+    Zall = dom.collocation_grid(n=40).points  # 1600 collocation points
+    header = {"bench": "socp_step_env", "python": platform.python_version(), "torch": torch.__version__,
+              "cpus": os.cpu_count(), "machine": platform.machine(), "quick": bool(args.quick)}
+    try:
+        import clarabel
+        import cvxpy
+        header.update(clarabel=clarabel.__version__, cvxpy=cvxpy.__version__)
+    except Exception:  # pragma: no cover
+        pass
+    lines = [header]
+    print(json.dumps(header), flush=True)
+    for kind, n, m in configs:
+        try:
+            rec = run_config(kind, n, m, steps, cv_steps, dom, Zall)
+        except ImportError as exc:
+            rec = {"bench": "socp_step", "basis": kind, "n": n, "m": m, "skipped": str(exc)}
+        lines.append(rec)
+        print(json.dumps(rec), flush=True)
+    if args.jsonl:
+        with open(args.jsonl, "a") as fh:
+            for rec in lines:
+                fh.write(json.dumps(rec) + "\n")
+    if args.table:
+        rows = ["| basis | n | m | direct ms (median) | cold ms | Clarabel ms | iters | cvxpy ms | speedup |",
+                "|---|---|---|---|---|---|---|---|---|"]
+        for r in lines[1:]:
+            if "skipped" in r:
+                continue
+            rows.append(f"| {r['basis']} | {r['n']} | {r['m']} | {r['direct_ms_median']} | {r['direct_cold_ms']} | "
+                        f"{r['direct_clarabel_solve_ms_median']} | {r['iterations_median']} | {r['cvxpy_ms_median']} | "
+                        f"{r['speedup_vs_cvxpy']} |")
+        with open(args.table, "w") as fh:
+            fh.write("\n".join(rows) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,102 @@
+"""The ``torchppm`` command end to end: outputs written, errors leave nothing behind."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from skimage import io
+
+from torchppm.cli import main
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+def _texture(size=48, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    base = torch.rand(1, 1, size // 4, size // 4, generator=g, dtype=torch.float64)
+    return F.interpolate(base, size=(size, size), mode="bicubic", align_corners=True).clamp(0, 1)[0, 0].numpy()
+
+
+def _write_pair(tmp_path, shift=1.5):
+    f = _texture()
+    from scipy.ndimage import shift as nd_shift
+
+    m = nd_shift(f, (0.0, shift), order=3, mode="nearest")
+    pf, pm = tmp_path / "fixed.png", tmp_path / "moving.png"
+    io.imsave(pf, (f * 255).astype(np.uint8), check_contrast=False)
+    io.imsave(pm, (np.clip(m, 0, 1) * 255).astype(np.uint8), check_contrast=False)
+    return pf, pm
+
+
+def test_register_writes_all_outputs(tmp_path, capsys):
+    pf, pm = _write_pair(tmp_path)
+    out = tmp_path / "o"
+    rc = main(["register", str(pf), str(pm), "--out", str(out / "w.png"), "--report", str(out / "r.json"),
+               "--figure", str(out / "f.png"), "--field", str(out / "d.npy"), "--save-map", str(out / "m.pt"),
+               "--grid", "7", "--levels", "1", "--max-iter", "40", "--quiet"])
+    assert rc == 0
+    for name in ("w.png", "r.json", "f.png", "d.npy", "m.pt"):
+        assert (out / name).is_file(), name
+    rep = json.loads((out / "r.json").read_text())
+    cert = rep["certificates"][0]
+    assert cert["locally_injective"] is True and cert["k_max"] is not None
+    d = np.load(out / "d.npy")
+    assert d.shape == (48, 48, 2)
+    # moving is fixed shifted right by 1.5 px: f(x) = x - 1.5 in x (interior)
+    assert float(np.median(d[8:-8, 8:-8, 0])) == pytest.approx(-1.5, abs=0.3)
+    # the saved map re-certifies
+    rc = main(["certify", str(out / "m.pt"), "--K", "3", "--K-max", "100", "--report", str(out / "c.json")])
+    assert rc == 0
+    assert json.loads((out / "c.json").read_text())["meets_K_max"] is True
+    # qc of the written field
+    rc = main(["qc", str(out / "d.npy"), "--report", str(out / "q.json"), "--figure", str(out / "q.png")])
+    assert rc == 0
+    q = json.loads((out / "q.json").read_text())
+    assert q["folds"] == 0 and q["min_det"] > 0
+
+
+def test_register_unreadable_file_leaves_nothing(tmp_path, capsys):
+    pf, _ = _write_pair(tmp_path)
+    bad = tmp_path / "bad.png"
+    bad.write_text("not an image")
+    out = tmp_path / "o"
+    rc = main(["register", str(pf), str(bad), "--out", str(out / "w.png"), "--report", str(out / "r.json"),
+               "--quiet"])
+    assert rc == 2
+    assert "error" in capsys.readouterr().err
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_qc_detects_folds_and_rejects_bad_fields(tmp_path, capsys):
+    H = W = 32
+    d = np.zeros((H, W, 2), np.float32)
+    d[:, 10:20, 0] = -2.0 * (np.arange(10) - 4.5)  # reverses x order in a strip: folds
+    p = tmp_path / "fold.npy"
+    np.save(p, d)
+    assert main(["qc", str(p), "--report", str(tmp_path / "q.json")]) == 0
+    assert json.loads((tmp_path / "q.json").read_text())["folds"] > 0
+    np.save(tmp_path / "bad.npy", np.zeros((3, 4, 5)))
+    assert main(["qc", str(tmp_path / "bad.npy"), "--report", str(tmp_path / "b.json")]) == 2
+    assert not (tmp_path / "b.json").exists()
+
+
+def test_certify_rejects_non_map(tmp_path):
+    p = tmp_path / "x.pt"
+    torch.save({"a": 1}, p)
+    assert main(["certify", str(p)]) == 2
+
+
+def test_demo_writes_outputs(tmp_path):
+    out = tmp_path / "demo"
+    rc = main(["demo", "--out", str(out), "--data", str(DATA), "--levels", "1", "--max-iter", "5", "--grid", "7",
+               "--quiet"])
+    assert rc == 0
+    for name in ("warped.png", "report.json", "registration.png", "certificate.png", "displacement.npy", "map.pt"):
+        assert (out / name).is_file(), name
+    rep = json.loads((out / "report.json").read_text())
+    assert "end_point_error_px" in rep and rep["certificates"][0]["locally_injective"] in (True, False)

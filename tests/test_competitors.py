@@ -1,0 +1,84 @@
+"""Conventions of the competitor wrappers in benchmarks/_competitors.py.
+
+A smooth random texture shifted by a known translation t = (2, 1) px: moving(y) =
+fixed(y - t), so f(x) = x + t maps fixed to moving coordinates and every wrapper must
+return d ~ (2, 1) in (x, y) order (a swapped or negated convention gives (1, 2) or
+(-2, -1)).
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks"))
+
+import _competitors as C  # noqa: E402
+
+SHIFT_XY = (2.0, 1.0)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    rng = np.random.default_rng(0)
+    canvas = ndimage.gaussian_filter(rng.random((96, 96)), 2.0)
+    canvas = (canvas - canvas.min()) / (canvas.max() - canvas.min())
+    # ndimage.shift(a, s)(p) = a(p - s), s in (row, col): moving(y) = fixed(y - t)
+    moved = ndimage.shift(canvas, (SHIFT_XY[1], SHIFT_XY[0]), order=3, mode="mirror")
+    return canvas[16:80, 16:80].copy(), moved[16:80, 16:80].copy()
+
+
+def _interior_median(d: np.ndarray, margin: int = 12) -> np.ndarray:
+    assert d.shape == (64, 64, 2) and d.dtype == np.float64
+    return np.median(d[margin:-margin, margin:-margin].reshape(-1, 2), axis=0)
+
+
+def test_flow_to_displacement_swaps_components():
+    flow = np.zeros((2, 3, 4))
+    flow[0] = 1.5   # v (rows, y)
+    flow[1] = -0.5  # u (cols, x)
+    d = C.flow_to_displacement(flow)
+    assert d.shape == (3, 4, 2)
+    np.testing.assert_array_equal(d[..., 0], -0.5)
+    np.testing.assert_array_equal(d[..., 1], 1.5)
+    with pytest.raises(ValueError, match="flow"):
+        C.flow_to_displacement(np.zeros((3, 4, 2)))
+
+
+@pytest.mark.parametrize("name", ["tvl1", "ilk"])
+def test_skimage_translation(pair, name):
+    fixed, moving = pair
+    res = getattr(C, name)(fixed, moving)
+    np.testing.assert_allclose(_interior_median(res.displacement), SHIFT_XY, atol=0.1)
+    assert res.seconds > 0
+
+
+@pytest.mark.skipif(not C.sitk_available(), reason="SimpleITK is not importable")
+@pytest.mark.parametrize("metric", ["correlation", "mattes_mi"])
+def test_sitk_bspline_translation(pair, metric):
+    fixed, moving = pair
+    res = C.sitk_bspline(fixed, moving, metric=metric, mesh=4, iterations=50,
+                         shrink=(2, 1), smoothing=(1.0, 0.0))
+    np.testing.assert_allclose(_interior_median(res.displacement), SHIFT_XY, atol=0.15)
+    # deterministic: all pixels are sampled
+    again = C.sitk_bspline(fixed, moving, metric=metric, mesh=4, iterations=50,
+                           shrink=(2, 1), smoothing=(1.0, 0.0))
+    np.testing.assert_allclose(again.displacement, res.displacement, atol=1e-9)
+
+
+def test_bad_inputs(pair):
+    fixed, moving = pair
+    with pytest.raises(ValueError, match="moving"):
+        C.tvl1(fixed, moving[:-1])
+    with pytest.raises(ValueError, match="fixed"):
+        C.ilk(fixed[None], moving)
+    with pytest.raises(ValueError, match="moving"):
+        bad = moving.copy()
+        bad[0, 0] = np.nan
+        C.tvl1(fixed, bad)
+    if C.sitk_available():
+        with pytest.raises(ValueError, match="metric"):
+            C.sitk_bspline(fixed, moving, metric="nope")

@@ -1,0 +1,167 @@
+"""Certified registration: known deformations, identity, folds, batches, MI, bad input."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import torchppm as ppm
+from torchppm.images import read_image
+from torchppm.qc import qc_report
+from torchppm.register import Registration, register
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+def _pair(name):
+    f = read_image(str(DATA / name / "fixed.png"))
+    m = read_image(str(DATA / name / "moving.png"))
+    gt = np.load(DATA / name / "displacement.npy").astype(np.float64)
+    return f, m, gt
+
+
+def _epe(res, gt, b=0):
+    d = res.displacement[b].detach().cpu().numpy()
+    return float(np.linalg.norm(d - gt, axis=-1).mean())
+
+
+def _swirl_pair(size=64, angle_deg=240.0, radius=0.45, seed=0):
+    """A textured image and its swirl (fixed -> moving map f known analytically)."""
+    g = torch.Generator().manual_seed(seed)
+    base = torch.rand(1, 1, size // 4, size // 4, generator=g, dtype=torch.float64)
+    fixed = F.interpolate(base, size=(size, size), mode="bicubic", align_corners=True).clamp(0, 1)
+    c = (size - 1) / 2.0
+    ys, xs = torch.meshgrid(torch.arange(size, dtype=torch.float64), torch.arange(size, dtype=torch.float64),
+                            indexing="ij")
+    dx, dy = xs - c, ys - c
+    r = torch.sqrt(dx ** 2 + dy ** 2)
+    R = radius * size
+    w = torch.clamp(1 - r / R, min=0) ** 2
+    th = math.radians(angle_deg) * w
+    # moving(y) = fixed(g(y)) with g the inverse swirl (rotation by -theta(r), radius preserved)
+    gx = c + torch.cos(-th) * dx - torch.sin(-th) * dy
+    gy = c + torch.sin(-th) * dx + torch.cos(-th) * dy
+    grid = torch.stack([2 * gx / (size - 1) - 1, 2 * gy / (size - 1) - 1], -1)[None]
+    moving = F.grid_sample(fixed, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return fixed[0].float(), moving[0].float()
+
+
+def test_recovers_known_smooth_deformation():
+    f, m, gt = _pair("smooth")
+    res = register(f, m, metric="ncc", K=3.0)
+    assert _epe(res, gt) < 0.5
+    assert res.qc.folds == 0
+    assert res.certificate.locally_injective
+    assert res.certificate.k_max is not None and res.certificate.k_max >= res.certificate.max_distortion_on_points
+    # the warped image is moving(f(x)) and is closer to fixed than moving was
+    assert float((res.warped[0] - f).abs().mean()) < 0.5 * float((m - f).abs().mean())
+    assert res.displacement.shape == (1, 256, 256, 2)
+    # history: the loss went down; iterations are recorded
+    losses = [h["loss"][0] for h in res.history]
+    assert losses[-1] < losses[0]
+
+
+def test_no_motion_returns_identity():
+    f, m, _ = _pair("identity")
+    res = register(f, m, metric="ncc", K=3.0)
+    assert float(res.displacement.abs().max()) < 0.05
+    assert res.certificate.locally_injective
+    assert res.certificate.globally_injective is True
+    assert res.certificate.k_max == pytest.approx(1.0, abs=0.05)
+
+
+def test_swirl_unconstrained_folds_constrained_certified():
+    f, m = _swirl_pair()
+    kw = dict(metric="ssd", grid=11, levels=1, alpha=0.0, lr=4.0, max_iter=200, collocation=48)
+    free = Registration(f, m, K=None, **kw).run()
+    assert free.qc.folds > 0, "the unconstrained run should fold on this swirl"
+    con = Registration(f, m, K=3.0, **kw).run()
+    assert con.qc.folds == 0
+    assert con.certificate.locally_injective
+    assert con.certificate.k_max is not None
+
+
+def test_gradients_reach_coefficients():
+    f, m = _swirl_pair(size=48, angle_deg=30)
+    reg = Registration(f, m, metric="ssd", grid=7, levels=1, max_iter=5)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        reg.pmap.coeffs.normal_(0, 1e-3)
+    loss = reg.loss().sum()
+    loss.backward()
+    g = reg.pmap.coeffs.grad.clone()
+    assert float(g.abs().max()) > 0
+    # central finite differences on a few coefficients
+    idx = [(0, 20, 0), (0, 24, 1), (0, 30, 0)]
+    for b, k, i in idx:
+        eps = 1e-5
+        with torch.no_grad():
+            reg.pmap.coeffs[b, k, i] += eps
+            lp = float(reg.loss().sum())
+            reg.pmap.coeffs[b, k, i] -= 2 * eps
+            lm = float(reg.loss().sum())
+            reg.pmap.coeffs[b, k, i] += eps
+        fd = (lp - lm) / (2 * eps)
+        assert fd == pytest.approx(float(g[b, k, i]), rel=2e-2, abs=1e-6)
+
+
+def test_batch_of_two_equals_two_single_runs():
+    f1, m1 = _swirl_pair(size=48, angle_deg=40, seed=1)
+    f2, m2 = _swirl_pair(size=48, angle_deg=90, seed=2)
+    kw = dict(metric="ncc", grid=7, levels=2, max_iter=40, K=2.0)
+    r1 = register(f1, m1, **kw)
+    r2 = register(f2, m2, **kw)
+    rb = register(torch.stack([f1, f2]), torch.stack([m1, m2]), **kw)
+    assert torch.allclose(rb.displacement[0], r1.displacement[0], atol=1e-5)
+    assert torch.allclose(rb.displacement[1], r2.displacement[0], atol=1e-5)
+    assert len(rb.certificates) == 2
+    assert rb.certificates[1].k_max == pytest.approx(r2.certificate.k_max, rel=1e-6)
+
+
+def test_intensity_inverted_pair_registers_with_mi():
+    f, m, gt = _pair("multimodal")
+    before = float(np.linalg.norm(gt, axis=-1).mean())
+    res = register(f, m, metric="mi", K=3.0)
+    assert _epe(res, gt) < 0.5 * before
+    assert res.qc.folds == 0
+    assert res.certificate.locally_injective
+
+
+def test_project_after_own_step():
+    dom = ppm.Domain.from_shape(64, 64)
+    basis = ppm.BSplineBasis(dom, (7, 7))
+    torch.manual_seed(3)
+    pmap = ppm.PlanarMap(basis)
+    with torch.no_grad():
+        pmap.coeffs.normal_(0, 0.15)  # a network's prediction that folds
+    from torchppm.projection import Projector
+
+    proj = Projector(basis, K=3.0, collocation=48)
+    before = float(proj.distortion(pmap.theta()[0].detach()).max())
+    assert before > 3.0
+    reps = ppm.project_(pmap, projector=proj)
+    after = float(proj.distortion(pmap.theta()[0].detach()).max())
+    assert reps[0].solved and after <= 3.0 + 1e-9
+
+
+@pytest.mark.parametrize("bad", ["shape", "nan", "constant", "small"])
+def test_bad_input(bad):
+    f, m = _swirl_pair(size=32, angle_deg=10)
+    if bad == "shape":
+        with pytest.raises(ValueError, match="moving"):
+            register(f, m[:, :20])
+    elif bad == "nan":
+        m2 = m.clone()
+        m2[0, 3, 3] = float("nan")
+        with pytest.raises(ValueError, match="NaN"):
+            register(f, m2)
+    elif bad == "constant":
+        with pytest.raises(ValueError, match="constant"):
+            register(torch.ones(32, 32), m)
+    else:
+        with pytest.raises(ValueError, match="smaller than"):
+            register(f[:, :12, :12], m[:, :12, :12], grid=19)
