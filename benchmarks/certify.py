@@ -12,6 +12,9 @@ Prints one JSON line per measurement:
   (a quarter-circle bend, the centre line keeps its length). For the same ``K_max`` it reports
   the grid resolution per (long) side that the paper bound (eq. 9) and the local bound need:
   from strategy 2 (eq. 14, closed form) and by bisection on the grid size with ``certify``.
+* ``{"bench": "adaptive", ...}``: a B-spline 16x16 map with a localized twist (one corner): the
+  points a uniform local-bound grid needs for ``K_max = 1.02 K_points`` (bisection on the grid
+  size) against :func:`certify_adaptive` (refines only the knot cells that miss the target).
 
 Usage: ``python benchmarks/certify.py [--quick] [--threads N]``.
 """
@@ -30,7 +33,7 @@ from typing import Any, Callable, Dict, List, Optional
 import torch
 
 from torchppm import BSplineBasis, Domain, PlanarMap
-from torchppm.certificate import certify, local_modulus, paper_modulus, strategy2
+from torchppm.certificate import certify, certify_adaptive, local_modulus, paper_modulus, strategy2
 
 SEED = 1234
 BASES = ("bspline", "gaussian", "tps")
@@ -174,6 +177,40 @@ def bar_lines(quick: bool) -> List[Dict[str, Any]]:
     return out
 
 
+# ---------------------------------------------------------------------------- adaptive
+def twist_map() -> PlanarMap:
+    """B-spline 16x16 on 1024 x 1024: small random coefficients plus a strong local twist."""
+    dom = Domain.from_shape(1024, 1024)
+    b = BSplineBasis(dom, (16, 16))
+    g = torch.Generator().manual_seed(SEED)
+    c = 0.0005 * torch.randn(16, 16, 2, generator=g, dtype=torch.float64)
+    c[3:6, 3:6] += 0.012 * torch.randn(3, 3, 2, generator=g, dtype=torch.float64)
+    return PlanarMap(b, c.reshape(-1, 2))
+
+
+def adaptive_line() -> Dict[str, Any]:
+    pmap = twist_map()
+    ref = certify(pmap, h=_h_for(2001), boundary=False)
+    K0 = ref.max_distortion_on_points
+    K_max = 1.02 * K0
+
+    def passes(n: int) -> bool:
+        c = certify(pmap, h=_h_for(n), boundary=False, max_points=10 ** 9)
+        return c.k_max is not None and c.k_max <= K_max
+
+    t = time.perf_counter()
+    n_uni = _bisect_n(passes, 16, 6000)
+    t_uni = time.perf_counter() - t
+    t = time.perf_counter()
+    a = certify_adaptive(pmap, K_max)
+    t_ad = time.perf_counter() - t
+    return {"bench": "adaptive", "basis": "bspline 16x16", "K_points": K0, "K_max": K_max,
+            "uniform_n_per_side": n_uni, "uniform_points": None if n_uni is None else n_uni * n_uni,
+            "adaptive_points": a.points_evaluated, "adaptive_k_max": a.k_max, "adaptive_notes": list(a.notes),
+            "points_ratio": None if n_uni is None else round(n_uni * n_uni / a.points_evaluated, 1),
+            "adaptive_seconds": round(t_ad, 3), "uniform_bisection_seconds": round(t_uni, 2)}
+
+
 # ---------------------------------------------------------------------------- driver
 def main(argv: Optional[List[str]] = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -208,6 +245,7 @@ def main(argv: Optional[List[str]] = None) -> None:
             print(res.stdout.strip().splitlines()[-1], flush=True)
     for line in bar_lines(args.quick):
         print(json.dumps(line), flush=True)
+    print(json.dumps(adaptive_line()), flush=True)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from torchppm.certificate import (
     Modulus,
     bspline_cell_lipschitz,
     certify,
+    certify_adaptive,
     conf_bound,
     iso_bound,
     local_modulus,
@@ -25,7 +26,7 @@ from torchppm.certificate import (
     strategy2,
     strategy3,
 )
-from torchppm.certificate import _build_grid, _segment_distance
+from torchppm.certificate import _LocalField, _build_grid, _cells_for_grid, _scan, _segment_distance
 from torchppm.distortion import conformal, isometric, singular_values
 
 
@@ -332,6 +333,26 @@ def test_grid_mirrors_collocation_grid(dom):
         torch.testing.assert_close(g.ys, cg.ys)
 
 
+@pytest.mark.parametrize("masked", [False, True])
+def test_fast_bspline_path_matches_generic(dom, masked):
+    """The single-product B-spline tiles give the same reductions as ``basis.iter_grid_planes``."""
+    d = dom
+    if masked:
+        yy, xx = np.mgrid[0:dom.height, 0:dom.width]
+        d = Domain.from_mask((xx - 60) ** 2 + (yy - 50) ** 2 <= 45 ** 2)
+    b = BSplineBasis(d, (9, 7))
+    c = _smooth_coeffs(b, 0.01, 30, batch=2)
+    A = torch.tensor([[[1.1, 0.2, 0.3], [-0.1, 0.9, 0.1]], [[0.8, -0.3, 0.0], [0.25, 1.2, 0.0]]],
+                     dtype=torch.float64)
+    grid = _build_grid(d, 0.013, torch.device("cpu"))
+    field = _LocalField(_cells_for_grid(b, c, grid), grid)
+    fast = _scan(b, c, A, grid, "conf", field, fast=True)
+    slow = _scan(b, c, A, grid, "conf", field, fast=False)
+    for k in fast:
+        torch.testing.assert_close(fast[k], slow[k], rtol=1e-12, atol=1e-13)
+    assert bool(torch.isfinite(fast["confloc"]).all())
+
+
 def test_measured_extremes_match_svdvals(bs):
     c = _smooth_coeffs(bs, 0.01, 12)
     A = torch.tensor([[1.1, 0.2, 0.0], [-0.1, 0.9, 0.1]], dtype=torch.float64)
@@ -355,7 +376,7 @@ def test_measured_extremes_match_svdvals(bs):
 def test_certificate_bounds_hold_off_grid(bs, method):
     """k_max really bounds the distortion at random points between the collocation points."""
     c = _smooth_coeffs(bs, 0.008, 13)
-    m = PlanarMap(bs, c)
+    m = PlanarMap(bs, c).requires_grad_(False)
     cert = certify(m, K=2.0, method=method, h=0.004)
     assert cert.certified and cert.locally_injective
     gen = torch.Generator().manual_seed(14)
@@ -417,7 +438,7 @@ def _folded_map(basis: BSplineBasis) -> PlanarMap:
     gx, gy = basis.grid
     c = torch.zeros(gy, gx, 2, dtype=torch.float64)
     c[:, gx // 2, 0] = 0.6 * basis.spacing[0] * 3  # a column of big x-displacements
-    return PlanarMap(basis, c.reshape(-1, 2))
+    return PlanarMap(basis, c.reshape(-1, 2)).requires_grad_(False)
 
 
 @pytest.mark.parametrize("method", ["local", "paper"])
@@ -468,19 +489,30 @@ def test_batched_maps_match_individual(bs):
         assert certs[b].min_sigma_on_points == pytest.approx(one.min_sigma_on_points, rel=1e-14)
 
 
+def test_batch_chunks_match(bs, monkeypatch):
+    import torchppm.certificate as tc
+
+    c = _smooth_coeffs(bs, 0.006, 32, batch=3)
+    whole = certify(PlanarMap(bs, c), h=0.004, boundary=False)
+    monkeypatch.setattr(tc, "_BATCH_ELEMS", 1)  # one map per chunk
+    chunked = certify(PlanarMap(bs, c), h=0.004, boundary=False)
+    for a, b in zip(whole, chunked):
+        assert a.k_max == b.k_max and a.min_det_on_points == b.min_det_on_points
+
+
 def test_masked_domain(dom):
     yy, xx = np.mgrid[0:dom.height, 0:dom.width]
     mask = (xx - 64) ** 2 / 50 ** 2 + (yy - 48) ** 2 / 35 ** 2 <= 1.0
     mdom = Domain.from_mask(mask)
     bsm = BSplineBasis(mdom, (12, 10))
-    touch = torch.zeros(bsm.n, dtype=torch.bool)
     from torchppm.certificate import _boundary_touching_bspline
+
     touch = _boundary_touching_bspline(bsm, mdom)
     assert 0 < int(touch.sum()) < bsm.n
     gen = torch.Generator().manual_seed(19)
     c = 0.004 * torch.randn(bsm.n, 2, generator=gen, dtype=torch.float64)
     c[touch] = 0.0  # identity on the boundary: global injectivity is provable
-    m = PlanarMap(bsm, c)
+    m = PlanarMap(bsm, c).requires_grad_(False)
     cert = certify(m, h=0.004)
     cg = mdom.collocation_grid(spacing=0.004 * math.sqrt(2))
     assert cert.points_evaluated == len(cg) and cert.grid_shape == cg.shape
@@ -499,6 +531,26 @@ def test_masked_domain(dom):
     assert "masked" in cert2.injectivity_reason
 
 
+def test_rectangle_interior_coefficients_affine_boundary(bs):
+    """Coefficients only on functions vanishing on the boundary: f = A x + b there, proven exactly."""
+    gx, gy = bs.grid
+    c = torch.zeros(gy, gx, 2, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(31)
+    c[3:gy - 3, 3:gx - 3] = 0.01 * torch.randn(gy - 6, gx - 6, 2, generator=gen, dtype=torch.float64)
+    A = torch.tensor([[1.1, 0.1, 0.2], [0.0, 0.95, -0.1]], dtype=torch.float64)
+    m = PlanarMap(bs, c.reshape(-1, 2), A).requires_grad_(False)
+    cert = certify(m, h=0.004)
+    assert cert.certified and cert.globally_injective is True and "affine" in cert.injectivity_reason
+    xm, ym = bs.domain.extent
+    t = torch.linspace(0, 1, 101, dtype=torch.float64)
+    edge = torch.cat([torch.stack([t * xm, 0 * t], -1), torch.stack([t * xm, 0 * t + ym], -1),
+                      torch.stack([0 * t, t * ym], -1), torch.stack([0 * t + xm, t * ym], -1)])
+    torch.testing.assert_close(m(edge), edge @ A[:, :2].T + A[:, 2], rtol=0, atol=1e-15)
+    c[2, 4, 0] = 1e-6  # one boundary-touching coefficient: the exact test no longer applies
+    cert2 = certify(PlanarMap(bs, c.reshape(-1, 2), A), h=0.004)
+    assert cert2.globally_injective is True and "simple closed curve" in cert2.injectivity_reason
+
+
 def _arc_map(basis: BSplineBasis, turns: float) -> PlanarMap:
     """Control points of the bar bent along a circular arc of total angle 2 pi turns."""
     xm, ym = basis.domain.extent
@@ -508,7 +560,7 @@ def _arc_map(basis: BSplineBasis, turns: float) -> PlanarMap:
     th = (g[:, 0] - 0.5 * xm) * phi
     rad = R + 0.5 * ym - g[:, 1]
     P = torch.stack([0.5 * xm + rad * torch.sin(th), R + 0.5 * ym - rad * torch.cos(th)], -1)
-    return PlanarMap(basis, P - g)
+    return PlanarMap(basis, P - g).requires_grad_(False)
 
 
 def test_boundary_curve_certificate_detects_overlap():
@@ -586,6 +638,43 @@ def test_as_dict_and_summary(bs):
     s = good.summary()
     assert f"{good.k_max:.6g}" in s and "injective" in s
     assert isinstance(good, Certificate) and good.seconds > 0
+
+
+def _local_twist_map() -> PlanarMap:
+    dom = Domain.from_shape(256, 256)
+    b = BSplineBasis(dom, (16, 16))
+    g = torch.Generator().manual_seed(40)
+    c = 0.0005 * torch.randn(16, 16, 2, generator=g, dtype=torch.float64)
+    c[3:6, 3:6] += 0.012 * torch.randn(3, 3, 2, generator=g, dtype=torch.float64)
+    return PlanarMap(b, c.reshape(-1, 2)).requires_grad_(False)
+
+
+def test_adaptive_refines_only_where_needed():
+    m = _local_twist_map()
+    K_max = 1.23
+    a = certify_adaptive(m, K_max)
+    assert a.certified and a.k_max <= K_max and a.globally_injective is True
+    assert a.method == "local (adaptive)" and "blocks per level" in a.notes[0]
+    gen = torch.Generator().manual_seed(41)
+    x = torch.rand(20000, 2, generator=gen, dtype=torch.float64) * torch.tensor(m.domain.extent)
+    assert float(isometric(m.jacobian(x)).max()) <= a.k_max
+    u = certify(m, h=1 / 399 / math.sqrt(2), boundary=False)  # a uniform grid with more points ...
+    assert u.points_evaluated > 2 * a.points_evaluated
+    assert u.k_max > K_max  # ... still misses the target the adaptive grid reached
+    p = certify_adaptive(m, K_max, method="paper", max_level=1, boundary=False)
+    assert p.method == "paper (adaptive)" and (p.k_max is None or p.k_max > a.k_max)
+
+
+def test_adaptive_folded_and_bad_inputs(bs):
+    f = certify_adaptive(_folded_map(bs), 2.0, max_level=3)
+    assert f.k_max is None and not f.locally_injective and f.globally_injective is False
+    with pytest.raises(ValueError, match="K_max"):
+        certify_adaptive(PlanarMap(bs), 0.5)
+    with pytest.raises(ValueError, match="points_per_block"):
+        certify_adaptive(PlanarMap(bs), 2.0, points_per_block=1)
+    mdom = Domain.from_mask(np.ones((20, 20), dtype=bool))
+    with pytest.raises(ValueError, match="rectangular"):
+        certify_adaptive(PlanarMap(BSplineBasis(mdom, 6)), 2.0)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

@@ -95,18 +95,27 @@ def test_gradients_reach_coefficients():
     loss.backward()
     g = reg.pmap.coeffs.grad.clone()
     assert float(g.abs().max()) > 0
-    # central finite differences on a few coefficients
-    idx = [(0, 20, 0), (0, 24, 1), (0, 30, 0)]
-    for b, k, i in idx:
-        eps = 1e-5
+    # central finite differences of the same loss evaluated entirely in float64
+    mov = reg.moving_l.double()
+    fix = reg.fixed_l.double()
+
+    def loss64():
+        w = F.grid_sample(mov, reg.pmap.sampling_grid(), mode="bicubic", padding_mode="border",
+                          align_corners=True)
+        th = reg.pmap.theta()
+        return float(((w - fix) ** 2).mean() + reg.alpha * torch.einsum("bki,kl,bli->b", th, reg.Q, th).sum())
+
+    assert loss64() == pytest.approx(float(loss), rel=1e-5)
+    for b, k, i in [(0, 20, 0), (0, 24, 1), (0, 30, 0)]:
+        eps = 1e-6
         with torch.no_grad():
             reg.pmap.coeffs[b, k, i] += eps
-            lp = float(reg.loss().sum())
+            lp = loss64()
             reg.pmap.coeffs[b, k, i] -= 2 * eps
-            lm = float(reg.loss().sum())
+            lm = loss64()
             reg.pmap.coeffs[b, k, i] += eps
         fd = (lp - lm) / (2 * eps)
-        assert fd == pytest.approx(float(g[b, k, i]), rel=2e-2, abs=1e-6)
+        assert fd == pytest.approx(float(g[b, k, i]), rel=1e-3, abs=1e-8)
 
 
 def test_batch_of_two_equals_two_single_runs():

@@ -40,7 +40,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -68,6 +68,7 @@ __all__ = [
     "strategy2",
     "strategy3",
     "certify",
+    "certify_adaptive",
 ]
 
 log = logging.getLogger(__name__)
@@ -82,6 +83,8 @@ ROUND_MARGIN = 1e-12
 MAX_BOUNDARY_SAMPLES = 400_000
 #: tile budget: elements of one (B, rows, nx) plane
 _TILE_ELEMS = 1 << 22
+#: batch-chunk budget: elements of the per-chunk factor matrices (B-spline: 8 gy B nx)
+_BATCH_ELEMS = 1 << 24
 
 _KINDS = ("iso", "conf")
 _METHODS = ("local", "paper")
@@ -803,8 +806,10 @@ class _LocalField:
         return out
 
 
-def _cells_for_grid(basis: BSplineBasis, coeffs: torch.Tensor, grid: _Grid) -> CellLipschitz:
-    """Knot-cell bounds padded far enough to cover the grid (masked grids overhang by 1/2 px)."""
+def _cells_for_grid(basis: BSplineBasis, coeffs: torch.Tensor, grid: _Grid,
+                    unpadded: Optional[CellLipschitz] = None) -> CellLipschitz:
+    """Knot-cell bounds padded far enough to cover the grid (masked grids overhang by 1/2 px);
+    ``unpadded`` is returned as is when no padding is needed."""
     xm, ym = basis.domain.extent
     dx, dy = basis.spacing
     over = max(0.0, -float(grid.xs[0]), float(grid.xs[-1]) - xm)
@@ -812,6 +817,8 @@ def _cells_for_grid(basis: BSplineBasis, coeffs: torch.Tensor, grid: _Grid) -> C
     pad = 0
     if over > 0 or overy > 0:
         pad = int(math.ceil(max(over / dx, overy / dy))) + 1
+    if pad == 0 and unpadded is not None:
+        return unpadded
     return bspline_cell_lipschitz(basis, coeffs, pad)
 
 
@@ -823,10 +830,98 @@ def _tile_rows(B: int, nx: int) -> int:
     return max(1, min(rows, cap))
 
 
+def _generic_part_tiles(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, rows: int):
+    """Row tiles of ``(2 J_S, 2 J_A)`` components ``[p, q, a, b]``, each ``(B, r, nx)``, through
+    ``basis.iter_grid_planes`` plus the constant Jacobian ``A`` of the affine part (eq. 19)."""
+    B = coeffs.shape[0]
+    a00, a01, a10, a11 = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
+    consts = [(c.reshape(B, 1, 1), bool((c != 0).any())) for c in (a00 + a11, a01 - a10, a00 - a11, a01 + a10)]
+    for sl, _, J in basis.iter_grid_planes(coeffs, grid.xs, grid.ys, rows, 1, False):
+        ux, uy, vx, vy = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]  # (B, r, nx) each
+        parts = [ux + vy, uy - vx, ux - vy, uy + vx]  # 2 J_S, 2 J_A of the non-affine part
+        for t, (c, nz) in zip(parts, consts):
+            if nz:
+                t.add_(c)
+        yield sl, parts
+
+
+def _bspline_part_tiles(basis: BSplineBasis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, rows: int):
+    """Same tiles as :func:`_generic_part_tiles` for B-splines, one matrix product per tile.
+
+    ``2 J_S`` and ``2 J_A`` are linear in the coefficients: with the 1D factor matrices
+    ``By0, By1 (ny, gy)`` and ``CXd = C Bxd^T (gy, nx)`` per component,
+    ``u_x + v_y = [By0 | By1] [CX1_u; CX0_v]``, ``u_y - v_x = [By0 | By1] [-CX1_v; CX0_u]``,
+    ``u_x - v_y = [By0 | By1] [CX1_u; -CX0_v]``, ``u_y + v_x = [By0 | By1] [CX1_v; CX0_u]``:
+    all four planes of a tile come from one ``(r, 2 gy) @ (2 gy, 4 B nx)`` product. On a grid inside
+    the bounding rectangle the affine part is added in coefficient space (the Greville abscissae
+    ``g_i`` reproduce ``x`` there: ``sum_i (A g_i) f_i = A x``), so it costs nothing per point.
+    """
+    B = coeffs.shape[0]
+    gx, gy = basis.grid
+    xs, ys = grid.xs.to(torch.float64), grid.ys.to(torch.float64)
+    xm, ym = basis.domain.extent
+    inside = (float(xs[0]) >= 0.0 and float(xs[-1]) <= xm * (1 + 1e-15)
+              and float(ys[0]) >= 0.0 and float(ys[-1]) <= ym * (1 + 1e-15))
+    c = coeffs
+    if inside:
+        (dx, dy), (ox, oy) = basis.spacing, basis.origin
+        X = ox + (torch.arange(gx, dtype=torch.float64, device=c.device) + 2.0) * dx
+        Y = oy + (torch.arange(gy, dtype=torch.float64, device=c.device) + 2.0) * dy
+        G = torch.stack(torch.broadcast_tensors(X.unsqueeze(0), Y.unsqueeze(1)), -1).reshape(-1, 2)  # (n, 2)
+        c = c + torch.einsum("nj,bij->bni", G, A[:, :, :2])  # Greville: sum (A g_i) f_i = A x
+    Bx0, Bx1 = (m.transpose(0, 1) for m in basis.axis_matrices(xs, 0, 1))  # (gx, nx)
+    By0, By1 = basis.axis_matrices(ys, 1, 1)  # (ny, gy)
+    C = c.reshape(B, gy, gx, 2).permute(0, 3, 1, 2)  # (B, 2, gy, gx)
+    CX0, CX1 = torch.matmul(C, Bx0), torch.matmul(C, Bx1)  # (B, 2, gy, nx)
+    M = torch.stack([torch.cat([CX1[:, 0], CX0[:, 1]], 1), torch.cat([-CX1[:, 1], CX0[:, 0]], 1),
+                     torch.cat([CX1[:, 0], -CX0[:, 1]], 1), torch.cat([CX1[:, 1], CX0[:, 0]], 1)], 1)
+    nx = xs.shape[0]
+    M = M.permute(2, 0, 1, 3).reshape(2 * gy, B * 4 * nx)  # (2 gy, B * 4 * nx)
+    Yf = torch.cat([By0, By1], 1)  # (ny, 2 gy)
+    consts = None
+    if not inside:
+        a00, a01, a10, a11 = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
+        consts = [cc.reshape(B, 1, 1) for cc in (a00 + a11, a01 - a10, a00 - a11, a01 + a10)]
+    # banded rows: grid row y touches the 4 functions j0(y)..j0(y)+3 only (the clamp of
+    # BSplineBasis._axis); rows sharing j0 use an (r, 8) @ (8, 4 B nx) product
+    ny = ys.shape[0]
+    oy_b, dy_b = basis.origin[1], basis.spacing[1]
+    j0: Optional[torch.Tensor] = (torch.clamp(torch.floor((ys - oy_b) / dy_b), 3, gy - 1) - 3).long()
+    win = j0.unsqueeze(1) + torch.arange(4, device=j0.device)  # (ny, 4)
+    outside = By0.abs().sum() + By1.abs().sum() - By0.gather(1, win).abs().sum() - By1.gather(1, win).abs().sum()
+    if float(outside) != 0.0:  # pragma: no cover - the window misses a nonzero: use the dense product
+        j0 = None
+    if j0 is None:
+        segs = [(0, ny, None)]
+    else:
+        jc = j0.cpu()
+        cut = (torch.nonzero(jc[1:] != jc[:-1]).reshape(-1) + 1).tolist()
+        bounds = [0] + cut + [ny]
+        segs = [(a, b, int(jc[a])) for a, b in zip(bounds[:-1], bounds[1:])]
+    cache: Dict[int, Tuple[torch.Tensor, torch.Tensor]] = {}
+    for a, b, j in segs:
+        if j is None:
+            cols, Ms = None, M
+        else:
+            if j not in cache:
+                cols = torch.cat([torch.arange(j, j + 4), torch.arange(gy + j, gy + j + 4)]).to(M.device)
+                cache = {j: (cols, M.index_select(0, cols))}
+            cols, Ms = cache[j]
+        for s0 in range(a, b, rows):
+            sl = slice(s0, min(b, s0 + rows))
+            Ys = Yf[sl] if cols is None else Yf[sl].index_select(1, cols)
+            P = torch.matmul(Ys, Ms).view(-1, B, 4, nx).permute(1, 2, 0, 3)  # (B, 4, r, nx) view
+            parts = [P[:, k] for k in range(4)]
+            if consts is not None:
+                parts = [t + cc for t, cc in zip(parts, consts)]
+            yield sl, parts
+
+
 def _scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, kind: str,
-          local: Optional[_LocalField]) -> Dict[str, torch.Tensor]:
+          local: Optional[_LocalField], fast: bool = True) -> Dict[str, torch.Tensor]:
     """One tiled pass over the grid; returns per-batch ``(B,)`` reductions (doubled quantities:
-    ``S2 = 2 Sigma``, ``s2 = 2 (|J_S| - |J_A|)``, signed, ``s2 > 0 <=> det J > 0``)."""
+    ``S2 = 2 Sigma``, ``s2 = 2 (|J_S| - |J_A|)``, signed, ``s2 > 0 <=> det J > 0``).
+    ``fast`` uses the single-product B-spline path (:func:`_bspline_part_tiles`)."""
     B = coeffs.shape[0]
     dev = coeffs.device
     inf = math.inf
@@ -845,23 +940,16 @@ def _scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, kind
         t = t.reshape(B, -1)
         return t.amax(dim=1) if op == "max" else t.amin(dim=1)
 
-    # affine part: constant Jacobian A, folded into 2 J_S and 2 J_A (eq. 19)
-    a00, a01, a10, a11 = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
-    consts = [(c.reshape(B, 1, 1), bool((c != 0).any())) for c in (a00 + a11, a01 - a10, a00 - a11, a01 + a10)]
     rows = _tile_rows(B, grid.shape[1])
-    for sl, _, J in basis.iter_grid_planes(coeffs, grid.xs, grid.ys, rows, 1, False):
+    tiles = _bspline_part_tiles if (fast and isinstance(basis, BSplineBasis)) else _generic_part_tiles
+    for sl, parts in tiles(basis, coeffs, A, grid, rows):
         km = None
         if grid.keep is not None:
             km = grid.keep[sl]
             if not bool(km.any()):
                 continue
-        ux, uy, vx, vy = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]  # (B, r, nx) each
-        parts = [ux + vy, uy - vx, ux - vy, uy + vx]  # 2 J_S, 2 J_A of the non-affine part
-        for t, (c, nz) in zip(parts, consts):
-            if nz:
-                t.add_(c)
-        nS = torch.hypot(parts[0], parts[1], out=parts[0])  # 2 |J_S|
-        nA = torch.hypot(parts[2], parts[3], out=parts[2])  # 2 |J_A|
+        nS = (parts[0] * parts[0]).addcmul_(parts[1], parts[1]).sqrt_()  # 2 |J_S|
+        nA = (parts[2] * parts[2]).addcmul_(parts[3], parts[3]).sqrt_()  # 2 |J_A|
         S2 = nS + nA  # 2 Sigma (eq. 20)
         s2 = nS.sub_(nA)  # 2 (|J_S| - |J_A|): sigma = |s2| / 2, sign(s2) = sign(det J)
         # column extremes per run of rows: the local profile w_z is constant along a run's
@@ -1032,7 +1120,8 @@ def _boundary_curve_rectangle(basis: Basis, c: torch.Tensor, a: torch.Tensor, do
     g = val[0].cpu().numpy()
     g1 = np.roll(g, -1, axis=0)
     mids, clen = 0.5 * (g + g1), np.linalg.norm(g1 - g, axis=1)
-    r = float(clen.max()) + 2.0 * rho + 1e-12 * (1.0 + float(np.abs(g).max()))
+    eps = 1e-12 * (1.0 + float(np.abs(g).max()))  # float64 rounding of the sampled curve
+    r = float(clen.max()) + 2.0 * rho + 2.0 * eps
     pairs = cKDTree(mids).query_pairs(r, output_type="ndarray")
     if pairs.size:
         i, j = pairs[:, 0], pairs[:, 1]
@@ -1042,7 +1131,7 @@ def _boundary_curve_rectangle(basis: Basis, c: torch.Tensor, a: torch.Tensor, do
         i, j = i[sel], j[sel]
         if i.size:
             d = _segment_distance(g[i], g1[i], g[j], g1[j])
-            if not bool((d > 2.0 * rho).all()):
+            if not bool((d > 2.0 * rho + eps).all()):
                 k = int(np.argmin(d))
                 return None, (f"boundary curve certificate failed: boundary pieces {int(i[k])} and {int(j[k])} "
                               f"come within {float(d[k]):.3g} (tube 2 rho = {2 * rho:.3g})")
@@ -1189,7 +1278,11 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
     else:
         method_used = "paper"
     paper_mods = paper_modulus(basis, coeffs) if basis.has_modulus else None
-    local_mods = local_modulus(basis, coeffs) if use_local else None
+    cells_dom = bspline_cell_lipschitz(basis, coeffs) if use_local else None
+    local_mods = None
+    if cells_dom is not None:  # same as local_modulus(basis, coeffs), computed once
+        tot = cells_dom.total.reshape(B, -1).amax(dim=1).cpu()
+        local_mods = [Modulus.linear(float(v), math.inf, "local B-spline (Lu + Lv) t") for v in tot]
     plan_mods = local_mods if use_local else paper_mods
 
     # ------------------------------------------------------------------ grid plan
@@ -1211,10 +1304,23 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
             step = min(coarse, _step_for_h(dom, min(hs))) if min(hs) > 0 else coarse
         step, capped = _capped_step(dom, step, cap)
 
-    def run(step_: float) -> Tuple[_Grid, Dict[str, torch.Tensor], Optional[_LocalField]]:
+    def run(step_: float) -> Tuple[_Grid, Dict[str, torch.Tensor], Optional[torch.Tensor]]:
+        """Scan the grid of spacing ``step_``, a chunk of batch items at a time (bounded memory)."""
         grid_ = _build_grid(dom, step_, dev)
-        field_ = _LocalField(_cells_for_grid(basis, coeffs, grid_), grid_) if use_local else None
-        return grid_, _scan(basis, coeffs, aff, grid_, kind, field_), field_
+        nx_ = grid_.shape[1]
+        width = 8 * basis.grid[1] if isinstance(basis, BSplineBasis) else 64
+        bchunk = max(1, _BATCH_ELEMS // max(1, width * nx_))
+        raws, lmax = [], []
+        for b0 in range(0, B, bchunk):
+            bs_ = slice(b0, min(B, b0 + bchunk))
+            field_ = None
+            if use_local:
+                sub = dataclasses.replace(cells_dom, Lu=cells_dom.Lu[bs_], Lv=cells_dom.Lv[bs_])
+                field_ = _LocalField(_cells_for_grid(basis, coeffs[bs_], grid_, sub), grid_)
+                lmax.append(field_.L_max.cpu())
+            raws.append(_scan(basis, coeffs[bs_], aff[bs_], grid_, kind, field_))
+        raw_ = {k: torch.cat([r[k] for r in raws]) for k in raws[0]}
+        return grid_, raw_, (torch.cat(lmax) if use_local else None)
 
     grid, raw, lfield = run(step)
     results = [_bounds(b, raw, grid, kind, dv, paper_mods, lfield) for b in range(B)]
@@ -1234,15 +1340,12 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
 
     # ------------------------------------------------------------------ certificates
     certs: List[Certificate] = []
-    cells_dom = None
     for b in range(B):
         r = results[b]
         bnd, glob, why = None, None, "boundary proof skipped (boundary=False)"
         if boundary:
             omega_J = None
             if use_local:
-                if cells_dom is None:
-                    cells_dom = bspline_cell_lipschitz(basis, coeffs)
                 Lu = float(cells_dom.Lu[b].max())
                 Lv = float(cells_dom.Lv[b].max())
                 omega_J = Modulus.linear(math.hypot(Lu, Lv), math.inf, "local |J| modulus")
@@ -1267,8 +1370,10 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
 
 
 def _bounds(b: int, raw: Dict[str, torch.Tensor], grid: _Grid, kind: str, delta: Optional[float],
-            paper_mods: Optional[List[Modulus]], lfield: Optional[_LocalField]) -> Dict[str, Any]:
-    """Turn the scan's reductions for map ``b`` into the bounds (see :func:`certify`)."""
+            paper_mods: Optional[List[Modulus]], lfield: Optional[torch.Tensor]) -> Dict[str, Any]:
+    """Turn the scan's reductions for map ``b`` into the bounds (see :func:`certify`).
+
+    ``lfield``: ``(B,)`` largest local Lipschitz constant per map (local method) or ``None``."""
     v = {k: (float(t[b]) if t.dtype.is_floating_point else int(t[b])) for k, t in raw.items()}
     S_max, s_min = 0.5 * v["S2max"], 0.5 * v["s2min"]
     sigma_min = 0.5 * v["sig2min"]
@@ -1294,7 +1399,7 @@ def _bounds(b: int, raw: Dict[str, torch.Tensor], grid: _Grid, kind: str, delta:
 
     k_paper = paper_k(w_paper) if paper_mods is not None else None
     if lfield is not None:
-        w = h * float(lfield.L_max[b])
+        w = h * float(lfield[b])
         Sigma_upper = 0.5 * v["up2max"] + margin
         sigma_lower = 0.5 * v["lo2min"] - margin
         if oriented and sigma_lower > 0:
@@ -1323,9 +1428,12 @@ def _bounds(b: int, raw: Dict[str, torch.Tensor], grid: _Grid, kind: str, delta:
         reason = f"h = {h:.4g} exceeds the modulus' validity range"
         k = None
     elif k is None:
-        if kind == "iso" or sigma_lower <= 0:
-            reason = (f"sigma_min on the points ({sigma_min:.4g}) <= omega(h) ({sigma_min - sigma_lower:.4g}): "
-                      "1/K <= omega(h), cannot bound (eq. 11); use a finer grid (smaller h)")
+        if lfield is not None:
+            reason = (f"min over the points of sigma_z - L_z h is {sigma_lower:.4g} <= 0: sigma > 0 is not "
+                      "proven (local bound); use a finer grid (smaller h)")
+        elif kind == "iso" or sigma_lower <= 0:
+            reason = (f"sigma_min on the points ({sigma_min:.4g}) <= omega(h) ({w + margin:.4g}): "
+                      "cannot bound (eq. 11, 1/K <= omega(h)); use a finer grid (smaller h)")
         else:
             d = s_min if delta is None else min(s_min, delta)
             reason = f"delta ({d:.4g}) <= omega(h) ({w + margin:.4g}): cannot bound (eq. 13)"
@@ -1333,3 +1441,141 @@ def _bounds(b: int, raw: Dict[str, torch.Tensor], grid: _Grid, kind: str, delta:
     out.update(k_max=k, k_max_paper=k_paper, sigma_lower=sigma_lower, Sigma_upper=Sigma_upper,
                omega_h=w, reason=reason, locally=locally)
     return out
+
+
+# ---------------------------------------------------------------------------- adaptive certification
+def certify_adaptive(pmap: PlanarMap, K_max: float, kind: str = "iso", method: str = "local",
+                     delta: Optional[float] = None, points_per_block: int = 9, max_level: int = 6,
+                     blocks: Tuple[int, int] = (16, 16), device: Optional[Union[str, torch.device]] = None,
+                     boundary: bool = True) -> Union[Certificate, List[Certificate]]:
+    """Certify block by block, refining only the blocks whose bound exceeds ``K_max`` (quadtree-like).
+
+    The rectangle is split into blocks (the knot cells for a B-spline basis, else a uniform
+    ``blocks = (bx, by)`` partition). Each closed block gets its own uniform grid with
+    ``points_per_block`` points along its longer side at level 0, doubled per level; a block whose
+    proven bound is ``None`` or above ``K_max`` is re-evaluated one level finer, up to
+    ``max_level`` (blocks with ``det J <= 0`` on their points are not refined: no grid can help).
+    Every domain point lies in a block and within the block's fill distance of a point of its grid
+    (the segment to it stays in the block), so the maximum of the per-block bounds (same bounds as
+    :func:`certify`, with the block's own ``h``) bounds the distortion on the whole domain.
+
+    Returns a :class:`Certificate` (a list for ``B > 1``) whose ``k_max`` is the proven maximum of
+    the block bounds (it may exceed ``K_max`` when ``max_level`` is reached; ``notes`` says so),
+    ``fill_distance`` the largest block fill distance, ``points_evaluated`` the total over blocks,
+    and ``grid_shape`` the block layout ``(rows, columns)``. Rectangular domains only.
+    """
+    t0 = time.perf_counter()
+    if not isinstance(pmap, PlanarMap):
+        raise ValueError(f"pmap: expected a torchppm PlanarMap, got {type(pmap).__name__}")
+    Km = _check_Kv(K_max, "K_max")
+    kind = _check_kind(kind)
+    if method not in _METHODS:
+        raise ValueError(f"method: expected 'local' or 'paper', got {method!r}")
+    dv = None if delta is None else _check_pos(delta, "delta")
+    for name, v, lo in (("points_per_block", points_per_block, 2), ("max_level", max_level, 0)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < lo:
+            raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
+    try:
+        bx, by = (int(blocks[0]), int(blocks[1]))
+    except Exception as exc:
+        raise ValueError(f"blocks: expected (bx, by) integers, got {blocks!r}") from exc
+    if bx < 1 or by < 1:
+        raise ValueError(f"blocks: expected (bx, by) >= 1, got {blocks!r}")
+    basis = pmap.basis
+    dom = basis.domain
+    if dom.mask is not None:
+        raise ValueError("pmap: adaptive certification supports rectangular domains only; use certify")
+    if not basis.has_modulus:
+        raise ValueError(f"pmap: no gradient modulus is known for basis {basis.name!r}")
+    if pmap.batch_size > 1:
+        out = []
+        for b in range(pmap.batch_size):
+            one = PlanarMap(basis, pmap.coeffs.detach()[b:b + 1], pmap.affine.detach()[b:b + 1],
+                            dtype=torch.float64, device=pmap.coeffs.device)
+            c = certify_adaptive(one, Km, kind, method, dv, points_per_block, max_level, blocks, device, boundary)
+            out.append(dataclasses.replace(c, batch_index=b, batch_size=pmap.batch_size))
+        return out
+    try:
+        dev = torch.device(device) if device is not None else pmap.coeffs.device
+    except Exception as exc:
+        raise ValueError(f"device: not a torch device: {device!r}") from exc
+    coeffs = pmap.coeffs.detach().to(device=dev, dtype=torch.float64)
+    aff = pmap.affine.detach().to(device=dev, dtype=torch.float64)
+    use_local = method == "local" and isinstance(basis, BSplineBasis)
+    method_used = ("local" if use_local else ("paper" if method == "paper" else
+                   f"paper (fallback: no local bound for basis {basis.name!r})")) + " (adaptive)"
+    xm, ym = dom.extent
+    cells = bspline_cell_lipschitz(basis, coeffs) if use_local else None
+    if isinstance(basis, BSplineBasis):
+        Ky, Kx = basis.grid[1] - 3, basis.grid[0] - 3
+        xe = [xm * p / Kx for p in range(Kx + 1)]
+        ye = [ym * q / Ky for q in range(Ky + 1)]
+    else:
+        xe = [xm * p / bx for p in range(bx + 1)]
+        ye = [ym * q / by for q in range(by + 1)]
+    pmod = paper_modulus(basis, coeffs)
+    pending = [(i, j) for i in range(len(ye) - 1) for j in range(len(xe) - 1)]
+    final: Dict[Tuple[int, int], Tuple[Dict[str, Any], _Grid, int]] = {}
+    for level in range(int(max_level) + 1):
+        nxt = []
+        for (i, j) in pending:
+            x0, x1, y0, y1 = xe[j], xe[j + 1], ye[i], ye[i + 1]
+            step = max(x1 - x0, y1 - y0) / ((int(points_per_block) - 1) * 2 ** level)
+            nx = max(2, int(math.ceil((x1 - x0) / step - 1e-9)) + 1)
+            ny = max(2, int(math.ceil((y1 - y0) / step - 1e-9)) + 1)
+            xs = torch.linspace(x0, x1, nx, dtype=torch.float64, device=dev)
+            ys = torch.linspace(y0, y1, ny, dtype=torch.float64, device=dev)
+            dxb, dyb = (x1 - x0) / (nx - 1), (y1 - y0) / (ny - 1)
+            grid = _Grid(xs, ys, 0.5 * math.hypot(dxb, dyb), (dxb, dyb), None, nx * ny)
+            field = _LocalField(cells, grid) if use_local else None
+            raw = _scan(basis, coeffs, aff, grid, kind, field)
+            L_blk = None
+            if field is not None:
+                L_blk = (field._w2.reshape(1, -1).amax(dim=1) / (2.0 * grid.h)).cpu()
+            r = _bounds(0, raw, grid, kind, dv, pmod, L_blk)
+            final[(i, j)] = (r, grid, level)
+            if (r["k_max"] is None or r["k_max"] > Km) and r["s2min"] > 0 and level < int(max_level):
+                nxt.append((i, j))
+        pending = nxt
+        if not pending:
+            break
+    rs = [v[0] for v in final.values()]
+    grids = [v[1] for v in final.values()]
+    levels: Dict[int, int] = {}
+    for v in final.values():
+        levels[v[2]] = levels.get(v[2], 0) + 1
+    npts = sum(g.npoints for g in grids)
+    stats = {"s2min": min(r["s2min"] for r in rs), "nonpos": sum(r["nonpos"] for r in rs), "npoints": npts}
+    locally = all(r["locally"] for r in rs)
+    ks = [r["k_max"] for r in rs]
+    k = max(ks) if all(v is not None for v in ks) else None
+    kps = [r["k_max_paper"] for r in rs]
+    kp = max(kps) if all(v is not None for v in kps) else None
+    failing = [r for r in rs if r["k_max"] is None]
+    reason = None
+    if k is None:
+        worst = failing[0]["reason"]
+        reason = f"{len(failing)} of {len(rs)} blocks not certified at level {max_level} (e.g. {worst})"
+    notes = [f"adaptive: blocks per level {dict(sorted(levels.items()))}, target K_max = {Km:.6g}"]
+    if k is not None and k > Km:
+        notes.append(f"target K_max not reached within max_level = {max_level}")
+    sigma_lower = min(r["sigma_lower"] for r in rs)
+    bnd, glob, why = None, None, "boundary proof skipped (boundary=False)"
+    if boundary:
+        if use_local:
+            omega_J = Modulus.linear(math.hypot(float(cells.Lu.max()), float(cells.Lv.max())), math.inf,
+                                     "local |J| modulus")
+        else:
+            omega_J = _gradient_jacobian_modulus(basis, coeffs)[0]
+        bnd, glob, why = _global_injectivity(basis, dom, coeffs[0], aff[0], stats, locally, sigma_lower, omega_J)
+    D_max = max(r["D_max"] for r in rs)
+    hmax = max(g.h for g in grids)
+    return Certificate(
+        kind=kind, K=Km, delta=dv, method=method_used, k_max=k, k_max_paper=kp, max_distortion_on_points=D_max,
+        min_sigma_on_points=min(r["sigma_min"] for r in rs), max_Sigma_on_points=max(r["Sigma_max"] for r in rs),
+        min_det_on_points=min(r["det_min"] for r in rs), sigma_lower=sigma_lower,
+        Sigma_upper=max(r["Sigma_upper"] for r in rs), fill_distance=hmax,
+        omega_h=max(r["omega_h"] for r in rs), omega_h_paper=pmod[0](hmax), points_within_K=bool(D_max <= Km),
+        locally_injective=locally, boundary_injective=bnd, globally_injective=glob, reason=reason,
+        injectivity_reason=why, points_evaluated=npts, grid_shape=(len(ye) - 1, len(xe) - 1),
+        seconds=time.perf_counter() - t0, batch_index=0, batch_size=1, notes=tuple(notes))

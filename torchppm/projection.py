@@ -24,7 +24,7 @@ import torch
 
 from ._checks import check_K
 from .bases import Basis
-from .distortion import similarity_parts
+from .distortion import distortion, similarity_parts
 from .domain import CollocationGrid
 from .energies import l2_form
 from .mapping import PlanarMap
@@ -115,11 +115,10 @@ class Projector:
         J = torch.stack([gx, gy], dim=-1) + A  # (M, 2 [i], 2 [j])
         return J
 
-    def distortion(self, theta: torch.Tensor) -> torch.Tensor:
-        """Distortion ``(M,)`` of the map ``theta`` at every collocation point (inf at folds)."""
-        from .distortion import distortion
-
-        return distortion(self.jacobians(theta), self.kind)
+    def distortion(self, theta: torch.Tensor, J: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Distortion ``(M,)`` of the map ``theta`` at every collocation point (inf at folds);
+        pass its Jacobians ``J`` when already computed."""
+        return distortion(self.jacobians(theta) if J is None else J, self.kind)
 
     def new_state(self, theta: Optional[torch.Tensor] = None) -> _ItemState:
         """Fresh per-map state: frames from ``theta`` (eq. 27) or ``(1, 0)``, empty active set."""
@@ -131,8 +130,8 @@ class Projector:
             self._accept(st, theta)
         return st
 
-    def _accept(self, st: _ItemState, theta: torch.Tensor) -> None:
-        JS, _ = similarity_parts(self.jacobians(theta))
+    def _accept(self, st: _ItemState, theta: torch.Tensor, J: Optional[torch.Tensor] = None) -> None:
+        JS, _ = similarity_parts(self.jacobians(theta) if J is None else J)
         st.frames = update_frames(JS)
         st.theta_good = theta.detach().clone().to(torch.float64).cpu()
 
@@ -144,10 +143,11 @@ class Projector:
         """
         t0 = time.perf_counter()
         th = theta_hat.detach().to(torch.float64).cpu()
-        D = self.distortion(th)
+        J = self.jacobians(th)
+        D = self.distortion(th, J)
         before = float(D.max())
         if before <= self.K:
-            self._accept(state, th)
+            self._accept(state, th, J)
             return th, ProjectionReport(True, "skipped", 0, int(state.active.sum()), before, before,
                                         time.perf_counter() - t0)
         K_high = 0.1 + 0.9 * self.K
@@ -165,7 +165,9 @@ class Projector:
             if not res.ok:
                 break
             theta = res.theta.detach().to(torch.float64).cpu()
-            D2 = self.distortion(theta).numpy()
+            J2 = self.jacobians(theta)
+            D2t = self.distortion(theta, J2)
+            D2 = D2t.numpy()
             after = float(D2.max())
             if after <= self.K:
                 ok = True
@@ -173,10 +175,10 @@ class Projector:
             state.active |= (D2 > self.K) | (_local_maxima(D2, self.grid) & (D2 > K_high))
         secs = time.perf_counter() - t0
         if ok:
-            self._accept(state, theta)
+            self._accept(state, theta, J2)
             # drop points far below the bound (paper: K_low = 0.5 + 0.5 K)
             K_low = 0.5 + 0.5 * self.K
-            state.active &= ~(self.distortion(theta).numpy() < K_low)
+            state.active &= ~(D2 < K_low)
             return theta, ProjectionReport(True, status, rounds, int(idx.size), before, after, secs)
         log.warning("projection failed (status %s, max distortion %.4g); keeping the last good map",
                     status, after)

@@ -35,7 +35,7 @@ from .bases import Basis, BSplineBasis
 from .domain import Domain
 from .energies import biharmonic_form
 from .images import as_image_batch
-from .mapping import PlanarMap
+from .mapping import PlanarMap, evaluate_grid
 from .metrics import get_metric
 from .projection import Projector
 from .qc import QCReport, qc_report
@@ -165,6 +165,7 @@ class _FieldEvaluator:
         h, w = shape
         dev = pmap.coeffs.device
         xs, ys = dom.grid_axes(w, h, dtype=torch.float64, device=dev)
+        self.axes = (xs, ys)
         self.basis = pmap.basis
         self.shape = shape
         self.ext = torch.tensor(dom.extent, dtype=torch.float32, device=dev)
@@ -176,15 +177,18 @@ class _FieldEvaluator:
         else:
             self.Bx = self.By = None
 
-    def normalized(self, pmap: PlanarMap) -> torch.Tensor:
-        """``(B, h, w, 2)`` float32 sampling grid (``align_corners=True``), differentiable."""
+    def normalized(self, coeffs: torch.Tensor, affine: torch.Tensor) -> torch.Tensor:
+        """``coeffs (B, n, 2)``, ``affine (B, 2, 3)`` -> ``(B, h, w, 2)`` float32 sampling grid
+        (``align_corners=True``), differentiable."""
+        B = coeffs.shape[0]
         if self.Bx is None:
-            return pmap.sampling_grid(self.shape).to(torch.float32)
-        B = pmap.coeffs.shape[0]
+            xs, ys = self.axes
+            v, _ = evaluate_grid(self.basis, coeffs, affine, xs, ys, jacobian=False)
+            return (2.0 * v / self.ext.to(v.dtype) - 1.0).to(torch.float32)
         gxn, gyn = self.basis.grid
-        C = pmap.coeffs.to(torch.float32).reshape(B, gyn, gxn, 2).permute(0, 3, 1, 2)
+        C = coeffs.to(torch.float32).reshape(B, gyn, gxn, 2).permute(0, 3, 1, 2)
         v = torch.matmul(torch.matmul(self.By, C), self.Bx).permute(0, 2, 3, 1)  # (B, h, w, 2)
-        a = pmap.affine.to(torch.float32)
+        a = affine.to(torch.float32)
         v = v + torch.einsum("bij,hwj->bhwi", a[..., :2], self.P) + a[:, None, None, :, 2]
         return 2.0 * v / self.ext - 1.0
 
@@ -214,6 +218,7 @@ class Registration:
                  basis: str = "bspline", grid: int = 19, levels: int = 3, alpha: float = 1e-4,
                  lr: float = 0.5, max_iter: int = 150, tol: float = 1e-4, patience: int = 10,
                  collocation: int = 64, delta: Optional[float] = None, mask: Any = None,
+                 optimizer: str = "adam", adam_eps: float = 1e-4,
                  certify_kwargs: Optional[Dict[str, Any]] = None,
                  callback: Optional[Callable[[Dict[str, Any]], None]] = None,
                  device: Optional[Union[str, torch.device]] = None) -> None:
@@ -251,6 +256,15 @@ class Registration:
         if min(H, W) < grid:
             raise ValueError(f"fixed: image {H}x{W} is smaller than the {grid}x{grid} control grid")
         self.alpha = float(alpha)
+        # Adam's eps in loss units per model unit: gradients below it (float32 resampling noise
+        # is ~1e-6 for unit-range images) do not produce full-size steps
+        self.adam_eps = float(adam_eps)
+        if optimizer not in ("lbfgs", "adam"):
+            raise ValueError(f"optimizer: expected 'lbfgs' or 'adam', got {optimizer!r}")
+        self.optimizer = optimizer
+        # the similarity is sampled with a C1 interpolant: bilinear sampling has kinks at the pixel
+        # centres, exactly where the identity sits, and Adam turns kinks into full-size steps
+        self.interp = "bicubic"
         self.lr_px = check_positive(lr, "lr")
         self.max_iter = int(max_iter)
         self.tol = float(tol)
@@ -266,7 +280,7 @@ class Registration:
                 m = m.unsqueeze(0)
             self.mask = m.to(self.device)
         self.settings = dict(metric=metric, K=self.K, kind=kind, basis=basis, grid=grid, levels=int(levels),
-                             alpha=self.alpha, lr=self.lr_px, max_iter=self.max_iter, tol=self.tol,
+                             alpha=self.alpha, lr=self.lr_px, optimizer=optimizer, max_iter=self.max_iter, tol=self.tol,
                              collocation=self.collocation)
         # ---- pyramid and bases, coarse to fine
         gs = _grids(grid, int(levels), basis)
@@ -315,77 +329,125 @@ class Registration:
         self.mask_l = None
         if self.mask is not None:
             self.mask_l = F.interpolate(self.mask, size=spec.shape, mode="bilinear", align_corners=True)
-        # Adam state (vectorised, per item; frozen items do not move)
+        # per-pair optimisation variables and optimisers (pairs are independent)
         f = 2 ** (len(self.levels) - 1 - self.level)
         self.lr = self.lr_px * f / self.domain.scale
-        self._params = [self.pmap.coeffs] + ([self.pmap.affine] if self.optimise_affine else [])
-        self._m = [torch.zeros_like(p) for p in self._params]
-        self._v = [torch.zeros_like(p) for p in self._params]
-        self._t = 0
-        self.active = torch.ones(self.B, dtype=torch.bool, device=self.device)
+        self._affine = [self.pmap.affine[b].detach().clone() for b in range(self.B)]
+        self._leaves = []
+        for b in range(self.B):
+            lv = [self.pmap.coeffs[b].detach().clone().requires_grad_(True)]
+            if self.optimise_affine:
+                lv.append(self.pmap.affine[b].detach().clone().requires_grad_(True))
+            self._leaves.append(lv)
+        self._opts = [self._make_optimizer(b) for b in range(self.B)]
+        # Adam: halve the step when the loss stalls (a fixed step never settles)
+        self._scheds = [torch.optim.lr_scheduler.ReduceLROnPlateau(o, factor=0.5, patience=3, threshold=self.tol)
+                        if self.optimizer == "adam" else None for o in self._opts]
+        self.active = torch.ones(self.B, dtype=torch.bool)
         self._best = [math.inf] * self.B
+        self._best_theta: List[Optional[torch.Tensor]] = [None] * self.B
+        self._min = [math.inf] * self.B
         self._since = [0] * self.B
         self._it = 0
         self._field = _FieldEvaluator(self.pmap, spec.shape)
 
     # ------------------------------------------------------------------ the loop
     def loss(self) -> torch.Tensor:
-        """Per-item loss ``(B,)`` at the current level (similarity + bending)."""
-        grid = self._field.normalized(self.pmap)
-        warped = F.grid_sample(self.moving_l, grid, mode="bilinear", padding_mode="border",
+        """Per-item loss ``(B,)`` of the current map at the current level (similarity + bending)."""
+        return self._loss(self.pmap.coeffs, self.pmap.affine, slice(None))
+
+    def _loss(self, coeffs: torch.Tensor, affine: torch.Tensor, items) -> torch.Tensor:
+        """Loss ``(b,)`` of the maps ``coeffs (b, n, 2)``, ``affine (b, 2, 3)`` for the pairs ``items``."""
+        grid = self._field.normalized(coeffs, affine)
+        warped = F.grid_sample(self.moving_l[items], grid, mode=self.interp, padding_mode="border",
                                align_corners=ALIGN_CORNERS)
-        sim = self.metric(warped, self.fixed_l, mask=self.mask_l) if self.mask_l is not None \
-            else self.metric(warped, self.fixed_l)
-        th = self.pmap.theta()
-        bend = torch.einsum("bki,kl,bli->b", th, self.Q, th)
+        warped, fixed = warped.to(torch.float64), self.fixed_l[items].to(torch.float64)  # metric in float64
+        if self.mask_l is not None:
+            m = self.mask_l if self.mask_l.shape[0] == 1 else self.mask_l[items]
+            sim = self.metric(warped, fixed, mask=m)
+        else:
+            sim = self.metric(warped, fixed)
+        th = torch.cat([coeffs, affine.transpose(1, 2)], dim=1)
+        bend = torch.einsum("bki,kl,bli->b", th.to(torch.float64), self.Q, th.to(torch.float64))
         return sim.to(torch.float64) + self.alpha * bend
 
+    def _make_optimizer(self, b: int):
+        leaves = self._leaves[b]
+        if self.optimizer == "lbfgs":
+            return torch.optim.LBFGS(leaves, lr=1.0, max_iter=1, max_eval=8, history_size=10,
+                                     line_search_fn="strong_wolfe", tolerance_grad=1e-9,
+                                     tolerance_change=1e-12)
+        return torch.optim.Adam(leaves, lr=self.lr, eps=self.adam_eps)
+
+    def _restore_best(self, b: int) -> None:
+        """End of a level for pair ``b``: keep the best map seen (each was projected, so feasible)."""
+        th = self._best_theta[b]
+        if th is None:
+            return
+        n = self.pmap.basis.n
+        with torch.no_grad():
+            self._leaves[b][0].copy_(th[:n].to(self._leaves[b][0]))
+            if self.optimise_affine:
+                self._leaves[b][1].copy_(th[n:].T.to(self._leaves[b][1]))
+
+    def _theta_of(self, b: int) -> torch.Tensor:
+        c, a = self._leaves[b][0], (self._leaves[b][1] if self.optimise_affine else self._affine[b])
+        return torch.cat([c.detach(), a.detach().T], dim=0)
+
     def step(self) -> Dict[str, Any]:
-        """One iteration (gradient, Adam step, projection, active-set update); returns its record."""
+        """One iteration for every unconverged pair: optimiser step on the similarity (L-BFGS with
+        a strong-Wolfe line search by default, or Adam), projection onto the certified-distortion
+        set, active-set and frame update. Returns the iteration's record."""
         if self.done:
             raise RuntimeError("registration has finished; read result()")
         t0 = time.perf_counter()
-        for p in self._params:
-            p.grad = None
-        loss = self.loss()
-        loss.sum().backward()
-        self._t += 1
-        b1, b2, eps = 0.9, 0.999, 1e-8
-        act = self.active.to(torch.float64)
-        with torch.no_grad():
-            for p, m, v in zip(self._params, self._m, self._v):
-                g = p.grad if p.grad is not None else torch.zeros_like(p)
-                shape = (-1,) + (1,) * (p.ndim - 1)
-                a = act.view(shape)
-                m.mul_(1 - (1 - b1) * a).add_((1 - b1) * a * g)
-                v.mul_(1 - (1 - b2) * a).add_((1 - b2) * a * g * g)
-                mh = m / (1 - b1 ** self._t)
-                vh = v / (1 - b2 ** self._t)
-                p.sub_(a * self.lr * mh / (vh.sqrt() + eps))
-        # projection onto the certified-distortion set
-        theta = self.pmap.theta().detach().cpu()
-        reps, new = [], []
-        for b in range(self.B):
-            if not bool(self.active[b]) or self.projector is None:
-                new.append(theta[b])
-                reps.append(None)
-                continue
-            t, r = self.projector.project(theta[b], self.states[b])
-            new.append(t)
-            reps.append(r)
-        self.pmap.set_theta(torch.stack(new).to(self.pmap.coeffs))
-        # convergence per item
-        lv = loss.detach().cpu().tolist()
+        lv: List[Optional[float]] = [None] * self.B
+        reps: List[Any] = [None] * self.B
         for b in range(self.B):
             if not bool(self.active[b]):
                 continue
-            if lv[b] < self._best[b] - self.tol * max(abs(self._best[b]), 1e-12) or not math.isfinite(self._best[b]):
+            opt, leaves = self._opts[b], self._leaves[b]
+            aff = (lambda: leaves[1][None]) if self.optimise_affine else (lambda: self._affine[b][None])
+
+            def closure():
+                opt.zero_grad()
+                loss = self._loss(leaves[0][None], aff(), slice(b, b + 1)).sum()
+                loss.backward()
+                return loss
+
+            before = self._theta_of(b)
+            lv[b] = float(opt.step(closure).detach())
+            if lv[b] < self._min[b]:
+                self._min[b] = lv[b]
+                self._best_theta[b] = before  # the loss was measured at the map before the step
+            if self.projector is not None:
+                theta = self._theta_of(b).cpu()
+                t, r = self.projector.project(theta, self.states[b])
+                reps[b] = r
+                if r.status != "skipped":
+                    n = self.pmap.basis.n
+                    with torch.no_grad():
+                        leaves[0].copy_(t[:n].to(leaves[0]))
+                        if self.optimise_affine:
+                            leaves[1].copy_(t[n:].T.to(leaves[1]))
+                    if self.optimizer == "lbfgs":  # curvature pairs are stale after a projection
+                        self._opts[b] = self._make_optimizer(b)
+        # convergence per item (on the loss before this iteration's step)
+        for b in range(self.B):
+            if not bool(self.active[b]):
+                continue
+            if not math.isfinite(self._best[b]) or lv[b] < self._best[b] - self.tol * max(abs(self._best[b]), 1e-12):
                 self._best[b] = lv[b]
                 self._since[b] = 0
             else:
                 self._since[b] += 1
-            if self._since[b] >= self.patience or self._it + 1 >= self.max_iter:
+            if self._scheds[b] is not None:
+                self._scheds[b].step(lv[b])
+            small = self._opts[b].param_groups[0]["lr"] < self.lr / 32
+            if self._since[b] >= self.patience or small or self._it + 1 >= self.max_iter:
                 self.active[b] = False
+                self._restore_best(b)
+        self.pmap.set_theta(torch.stack([self._theta_of(b) for b in range(self.B)]).to(self.pmap.coeffs))
         self._it += 1
         rec = {
             "level": self.level, "iteration": self._it, "loss": lv,
