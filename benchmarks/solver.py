@@ -9,7 +9,8 @@ and the frames are updated from the previous solution (eq. 27). Every step is so
 * by rebuilding the same problem in cvxpy each step, :meth:`DistortionSOCP.reference`
   (canonicalisation + Clarabel through cvxpy),
 
-in the same run, so ``speedup`` is a ratio measured under the same machine load. One JSON
+in the same run, so ``speedup`` is a ratio measured under the same machine load (wall time,
+and process CPU time, which is insensitive to other processes on a shared machine). One JSON
 line per configuration on stdout (``median`` over the warm steps; ``direct_cold_ms`` is the
 first step, which also pays Clarabel's symbolic KKT setup)::
 
@@ -73,6 +74,8 @@ def run_config(kind: str, n: int, m: int, steps: int, cvxpy_steps: int, dom: Dom
     frames = torch.zeros(m, 2, dtype=torch.float64)
     frames[:, 0] = 1.0
     direct_ms: List[float] = []
+    direct_cpu: List[float] = []
+    ref_cpu: List[float] = []
     solve_ms: List[float] = []
     setup_ms: List[float] = []
     iters: List[int] = []
@@ -89,18 +92,20 @@ def run_config(kind: str, n: int, m: int, steps: int, cvxpy_steps: int, dom: Dom
 
     for k in range(steps):
         src, dst = handles(k)
-        t = time.perf_counter()
+        t, tc = time.perf_counter(), time.process_time()
         res = sc.solve(pts, frames, src, dst)
         direct_ms.append(1e3 * (time.perf_counter() - t))
+        direct_cpu.append(1e3 * (time.process_time() - tc))
         solve_ms.append(1e3 * res.seconds)
         setup_ms.append(1e3 * res.setup_seconds)
         iters.append(res.iterations)
         statuses.append(res.status)
         if k < cvxpy_steps:
-            t = time.perf_counter()
+            t, tc = time.perf_counter(), time.process_time()
             try:
                 ref = sc.reference(pts, frames, src, dst)
                 ref_ms.append(1e3 * (time.perf_counter() - t))
+                ref_cpu.append(1e3 * (time.process_time() - tc))
                 if res.ok and ref.ok:
                     rel_obj.append(abs(res.objective - ref.objective) / max(1e-12, abs(ref.objective)))
                     f_diff.append(float((fvals(res.theta) - fvals(ref.theta)).abs().max()))
@@ -121,6 +126,7 @@ def run_config(kind: str, n: int, m: int, steps: int, cvxpy_steps: int, dom: Dom
         "m": m,
         "steps": steps,
         "direct_ms_median": round(med, 2),
+        "direct_cpu_ms_median": round(statistics.median(direct_cpu[1:] or direct_cpu), 2),
         "direct_cold_ms": round(direct_ms[0], 2),
         "direct_clarabel_solve_ms_median": round(statistics.median(solve_ms[1:] or solve_ms), 2),
         "direct_setup_ms_median": round(statistics.median(setup_ms[1:] or setup_ms), 2),
@@ -128,7 +134,10 @@ def run_config(kind: str, n: int, m: int, steps: int, cvxpy_steps: int, dom: Dom
         "statuses": sorted(set(statuses)),
         "cvxpy_steps": len(ref_ms),
         "cvxpy_ms_median": round(ref_med, 2),
+        "cvxpy_cpu_ms_median": round(statistics.median(ref_cpu), 2) if ref_cpu else None,
         "speedup_vs_cvxpy": round(ref_med / direct_same, 2) if ref_ms else None,
+        "speedup_vs_cvxpy_cpu": round(statistics.median(ref_cpu) / statistics.median(direct_cpu[:len(ref_cpu)]), 2)
+        if ref_cpu else None,
         "objective_rel_diff_max": max(rel_obj) if rel_obj else None,
         "map_abs_diff_max": max(f_diff) if f_diff else None,
         "socp_build_s": round(build_s, 3),
@@ -181,14 +190,15 @@ def main(argv: Optional[List[str]] = None) -> int:
             for rec in lines:
                 fh.write(json.dumps(rec) + "\n")
     if args.table:
-        rows = ["| basis | n | m | direct ms (median) | cold ms | Clarabel ms | iters | cvxpy ms | speedup |",
-                "|---|---|---|---|---|---|---|---|---|"]
+        rows = ["| basis | n | m | direct ms (median) | direct CPU ms | cold ms | Clarabel ms | iters | cvxpy ms | "
+                "speedup (wall) | speedup (CPU) |",
+                "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in lines[1:]:
             if "skipped" in r:
                 continue
-            rows.append(f"| {r['basis']} | {r['n']} | {r['m']} | {r['direct_ms_median']} | {r['direct_cold_ms']} | "
-                        f"{r['direct_clarabel_solve_ms_median']} | {r['iterations_median']} | {r['cvxpy_ms_median']} | "
-                        f"{r['speedup_vs_cvxpy']} |")
+            rows.append(f"| {r['basis']} | {r['n']} | {r['m']} | {r['direct_ms_median']} | {r['direct_cpu_ms_median']} | "
+                        f"{r['direct_cold_ms']} | {r['direct_clarabel_solve_ms_median']} | {r['iterations_median']} | "
+                        f"{r['cvxpy_ms_median']} | {r['speedup_vs_cvxpy']} | {r['speedup_vs_cvxpy_cpu']} |")
         with open(args.table, "w") as fh:
             fh.write("\n".join(rows) + "\n")
     return 0

@@ -47,8 +47,9 @@ def test_register_writes_all_outputs(tmp_path, capsys):
     assert cert["locally_injective"] is True and cert["k_max"] is not None
     d = np.load(out / "d.npy")
     assert d.shape == (48, 48, 2)
-    # moving is fixed shifted right by 1.5 px: f(x) = x - 1.5 in x (interior)
-    assert float(np.median(d[8:-8, 8:-8, 0])) == pytest.approx(-1.5, abs=0.3)
+    # moving(x) = fixed(x - 1.5): content shifted right, so f(x) = x + 1.5 in x (interior)
+    assert float(np.median(d[8:-8, 8:-8, 0])) == pytest.approx(1.5, abs=0.3)
+    assert float(np.median(np.abs(d[8:-8, 8:-8, 1]))) < 0.3
     # the saved map re-certifies
     rc = main(["certify", str(out / "m.pt"), "--K", "3", "--K-max", "100", "--report", str(out / "c.json")])
     assert rc == 0

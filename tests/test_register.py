@@ -102,7 +102,7 @@ def test_gradients_reach_coefficients():
     def loss64():
         w = F.grid_sample(mov, reg.pmap.sampling_grid(), mode="bicubic", padding_mode="border",
                           align_corners=True)
-        th = reg.pmap.theta()
+        th = reg.pmap.theta().detach()
         return float(((w - fix) ** 2).mean() + reg.alpha * torch.einsum("bki,kl,bli->b", th, reg.Q, th).sum())
 
     assert loss64() == pytest.approx(float(loss), rel=1e-5)

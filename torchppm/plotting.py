@@ -34,7 +34,13 @@ def _img(t: Any) -> np.ndarray:
     while a.ndim > 3:
         a = a[0]
     if a.ndim == 3:
-        a = a[0] if a.shape[0] == 1 else np.moveaxis(a[:3], 0, -1)
+        if a.shape[0] == 1:
+            a = a[0]
+        elif a.shape[0] == 2:  # grey + alpha -> RGBA
+            a = np.stack([a[0], a[0], a[0], a[1]], -1)
+        else:
+            a = np.moveaxis(a[:4], 0, -1)
+        a = np.clip(a, 0.0, 1.0) if a.ndim == 3 else a
     return a
 
 
