@@ -103,6 +103,8 @@ PAPER_REPORTED = {
 MAX_POINTS = C.DEFAULT_MAX_POINTS
 #: rendering colours (RGB in [0, 1])
 LIGHT, DARK, RED = (0.93, 0.93, 0.88), (0.35, 0.45, 0.62), (0.85, 0.2, 0.15)
+#: colour of the image of the folded region (det J <= 0)
+FOLD = (1.0, 0.0, 1.0)
 
 
 # ============================================================================ set-ups
@@ -496,9 +498,9 @@ def deformed_window(pmaps: Sequence[PlanarMap], pad: float = 0.04, samples: int 
 
 def _draw(ax, pmap: PlanarMap, window, px: float, texture: Callable[[np.ndarray, np.ndarray], np.ndarray],
           src: Optional[torch.Tensor], dst: Optional[torch.Tensor], title: str, folds: bool = True,
-          points: Optional[np.ndarray] = None) -> None:
+          points: Optional[np.ndarray] = None, points_color: str = "yellow") -> None:
     """One panel: the deformed texture on a white canvas, the image of the boundary, the folded
-    region (red), handles (yellow = where they went, red x = targets) and optional ``points``."""
+    region (magenta), handles (yellow = where they went, red x = targets) and optional ``points``."""
     pre, alpha, extent = preimages(pmap, window, px)
     rgb = texture(pre, alpha)
     a = np.clip(alpha, 0, 1)[..., None]
@@ -506,7 +508,7 @@ def _draw(ax, pmap: PlanarMap, window, px: float, texture: Callable[[np.ndarray,
     if folds:
         fp = fold_image_points(pmap)
         if len(fp):
-            ax.scatter(fp[:, 0], fp[:, 1], s=0.3, c=[RED], alpha=0.5, linewidths=0, rasterized=True)
+            ax.scatter(fp[:, 0], fp[:, 1], s=1.5, c=[FOLD], alpha=0.6, linewidths=0, rasterized=True, zorder=3)
     dom = pmap.domain
     if dom.mask is None:  # image of the rectangle's boundary
         xm, ym = dom.extent
@@ -518,7 +520,7 @@ def _draw(ax, pmap: PlanarMap, window, px: float, texture: Callable[[np.ndarray,
             b = pmap(loop).reshape(-1, 2).numpy()
         ax.plot(b[:, 0], b[:, 1], color="k", lw=0.8)
     if points is not None and len(points):
-        ax.scatter(points[:, 0], points[:, 1], s=7, c="yellow", edgecolors="k", linewidths=0.3, zorder=4)
+        ax.scatter(points[:, 0], points[:, 1], s=7, c=points_color, edgecolors="k", linewidths=0.3, zorder=4)
     if src is not None:
         with torch.no_grad():
             got = pmap(src).reshape(-1, 2).numpy()
@@ -562,8 +564,10 @@ def _panel_title(label: str, rec: Dict[str, Any]) -> str:
         line3 = f"certified D <= {_fmt(k)}, injective" if cert["globally_injective"] else f"certified D <= {_fmt(k)}"
     elif cert["globally_injective"] is False:
         line3 = "fold proven: not injective"
+    elif "modulus" in str(cert["reason"]):
+        line3 = "no certificate (no modulus known)"
     else:
-        line3 = "no certificate"
+        line3 = f"not certified on {cert['grid_shape'][0]}x{cert['grid_shape'][1]} ({cert['method'].split()[0]} bound)"
     return f"{label}\n{line2}\n{line3}"
 
 
@@ -614,7 +618,7 @@ def run_fig5(out: str, quick: bool = False, emit: Callable[[Dict[str, Any]], Non
         rec = recs[cases.index((kind, K))]
         label = "No constraints" if K is None else f"{'Conformal' if kind == 'conf' else 'Isometric'} K={K:g}"
         _draw(axs[r, c], dfs[(kind, K)].pmap, window, px, tex, src, dst, _panel_title(label, rec))
-    fig.suptitle("Fig. 5: bar, 6x6 cubic B-splines, E_pos + 1e-2 E_arap (red: det J <= 0)")
+    fig.suptitle("Fig. 5: bar, 6x6 cubic B-splines, E_pos + 1e-2 E_arap (magenta: det J <= 0)")
     path = _save(fig, os.path.join(out, "fig5_bar.png"))
     for rec in recs:
         rec["figure"] = path
@@ -667,7 +671,7 @@ def run_fig3_6(out: str, quick: bool = False, unconstrained: Optional[Deformer] 
               f"(max D on Z {rec['collocation']['max_distortion']:.3f})", points=fz)
     heat_u = lambda pre, alpha: _heat_rgb(unconstrained.pmap, pre, alpha, "iso", K)  # noqa: E731
     _draw(axs.flat[3], unconstrained.pmap, window, px, heat_u, None, None,
-          "without distortion constraints: folds (red, det J <= 0)")
+          "without distortion constraints: folds (magenta, det J <= 0)")
     fig.suptitle("Figs. 3 / 6: active set Z' u Z'' (yellow, drawn at f(z)) over the isometric distortion "
                  "(viridis, 1 .. K)")
     path = _save(fig, os.path.join(out, "fig3_6_active_set.png"))
@@ -744,7 +748,8 @@ def run_shape_aware(out: str, quick: bool = False, emit: Callable[[Dict[str, Any
     tex = lambda pre, alpha: checker_rgb(pre, cell)  # noqa: E731
     centers = basis.centers.numpy()
     _draw(axs[0, 0], PlanarMap(basis), window, px, tex, src, dst,
-          "Source: 40 shape-aware Gaussian centres (yellow dots), handles", folds=False, points=centers)
+          "Source: 40 shape-aware Gaussian centres (cyan), handles", folds=False, points=centers,
+          points_color="cyan")
     _draw(axs[0, 1], dfs[None].pmap, window, px, tex, src, dst, _panel_title("No constraints", recs[0]))
     _draw(axs[1, 0], dfs[3.0].pmap, window, px, tex, src, dst, _panel_title("Isometric K=3", recs[1]))
     heat = lambda pre, alpha: _heat_rgb(dfs[3.0].pmap, pre, alpha, "iso", 3.0)  # noqa: E731

@@ -15,7 +15,8 @@ This module provides
   :func:`strategy3` (eq. 16 / 17), each returning a :class:`StrategyResult` whose ``value`` is
   ``None`` (with a ``reason``) whenever nothing can be certified;
 * :func:`certify`, a tiled dense evaluation of the Jacobian on a collocation grid that turns the
-  MEASURED extremes into a :class:`Certificate` (``k_max``, local and global injectivity).
+  MEASURED extremes into a :class:`Certificate` (``k_max``, local and global injectivity), and
+  :func:`certify_adaptive`, which refines only the blocks whose bound misses a target.
 
 What ``certify`` proves (see its docstring for the exact quantities):
 
@@ -1208,7 +1209,10 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
     * ``method="local"`` (B-spline bases): the same Lemma per collocation point with its own
       ``w_z = L_z h`` (:class:`_LocalField`, :func:`bspline_cell_lipschitz`):
       iso ``k_max = max(max_z (Sigma_z + w_z), 1/min_z (sigma_z - w_z))``,
-      conf ``k_max = max_z (Sigma_z + w_z)/(sigma_z - w_z)`` (<= eq. 13 at every point).
+      conf ``k_max = max_z (Sigma_z + w_z)/(sigma_z - w_z)`` (<= eq. 13 at every point; a
+      given ``delta`` does not enter: each point uses its own measured ``sigma_z``).
+      ``w_z <= h * (local modulus)`` and the local constant never exceeds eq. (9)'s, so the local
+      ``k_max`` is never worse than the paper's on the same grid (``k_max_paper`` reports both).
       For other bases it falls back to the paper bound and says so in ``method``.
 
     ``k_max`` is ``None`` (with ``reason``) unless ``sigma`` is proven positive everywhere and

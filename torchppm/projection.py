@@ -24,6 +24,7 @@ import torch
 
 from ._checks import check_K
 from .bases import Basis
+from .collocation import Collocation, grid_local_maxima
 from .distortion import distortion, similarity_parts
 from .domain import CollocationGrid
 from .energies import l2_form
@@ -85,11 +86,9 @@ class Projector:
         self.max_rounds = int(max_rounds)
         grid = collocation if isinstance(collocation, CollocationGrid) else basis.domain.collocation_grid(n=int(collocation))
         self.grid = grid
+        # basis gradients at every collocation point, precomputed once (sparse), and Z''
+        self.colloc = Collocation(basis, grid=grid, n_always=int(n_always))
         self.points = grid.points
-        _, Dx, Dy = basis.design(grid.points, 1)
-        self._Dx = torch.from_numpy(Dx.toarray()) if Dx.shape[1] * Dx.shape[0] <= 4_000_000 else None
-        self._Dx_sp, self._Dy_sp = Dx.tocsr(), Dy.tocsr()
-        self._Dy = torch.from_numpy(Dy.toarray()) if self._Dx is not None else None
         if optimise_affine is None:
             optimise_affine = basis.name != "bspline"
         self.optimise_affine = bool(optimise_affine)
@@ -99,21 +98,13 @@ class Projector:
         self.delta = self.socp.delta
         M = l2_form(basis, n_quad=quad)
         self.M = M
-        self.always = _farthest_points(self.points, int(n_always))
+        self.always = np.zeros(self.points.shape[0], dtype=bool)
+        self.always[self.colloc.always.numpy()] = True
 
     # ------------------------------------------------------------------ evaluation on Z
     def jacobians(self, theta: torch.Tensor) -> torch.Tensor:
         """``theta: (n + 3, 2)`` -> Jacobians ``(M, 2, 2)`` at every collocation point."""
-        n = self.basis.n
-        c = theta[:n].detach().to(torch.float64).cpu()
-        A = theta[n:n + 2].detach().to(torch.float64).cpu().T  # (2, 2): A[i, j] = d f_i / d x_j
-        if self._Dx is not None:
-            gx, gy = self._Dx @ c, self._Dy @ c  # (M, 2): [u_x, v_x], [u_y, v_y]
-        else:
-            cn = c.numpy()
-            gx, gy = torch.from_numpy(self._Dx_sp @ cn), torch.from_numpy(self._Dy_sp @ cn)
-        J = torch.stack([gx, gy], dim=-1) + A  # (M, 2 [i], 2 [j])
-        return J
+        return self.colloc.jacobians(theta.detach().to(torch.float64).cpu())
 
     def distortion(self, theta: torch.Tensor, J: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Distortion ``(M,)`` of the map ``theta`` at every collocation point (inf at folds);
@@ -222,32 +213,5 @@ def project_(pmap: PlanarMap, K: float = 3.0, kind: str = "iso", collocation=64,
 
 
 def _local_maxima(D: np.ndarray, grid: CollocationGrid) -> np.ndarray:
-    """``D: (M,)`` on the collocation grid -> ``(M,)`` bool, 3x3 local maxima (vectorised)."""
-    ny, nx = grid.shape
-    full = np.full(ny * nx, -np.inf)
-    if grid.index is None:
-        full[:] = D
-    else:
-        full[grid.index.cpu().numpy()] = D
-    F = full.reshape(ny, nx)
-    P = np.pad(F, 1, constant_values=-np.inf)
-    neigh = np.max(np.stack([P[dy:dy + ny, dx:dx + nx] for dy in range(3) for dx in range(3)
-                             if not (dy == 1 and dx == 1)]), axis=0)
-    is_max = (F >= neigh).reshape(-1)
-    return is_max if grid.index is None else is_max[grid.index.cpu().numpy()]
-
-
-def _farthest_points(points: torch.Tensor, k: int) -> np.ndarray:
-    """Boolean ``(M,)`` mask of ``k`` farthest-point samples (deterministic start at index 0)."""
-    m = points.shape[0]
-    mask = np.zeros(m, dtype=bool)
-    if k <= 0:
-        return mask
-    P = points.cpu().numpy()
-    d = np.full(m, np.inf)
-    i = 0
-    for _ in range(min(k, m)):  # k iterations, each vectorised over all points
-        mask[i] = True
-        d = np.minimum(d, np.sum((P - P[i]) ** 2, axis=1))
-        i = int(np.argmax(d))
-    return mask
+    """``D: (M,)`` on the collocation grid -> ``(M,)`` bool, 3x3 local maxima."""
+    return grid_local_maxima(torch.from_numpy(D), grid.shape, grid.index).cpu().numpy()
