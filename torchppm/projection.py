@@ -96,6 +96,7 @@ class Projector:
         self.socp = DistortionSOCP(basis, kind=kind, K=max(1.0, K_in), delta=delta, energy=None,
                                    optimise_affine=self.optimise_affine)
         self.delta = self.socp.delta
+        self._prepared = self.socp.prepare(self.points)  # design rows of all of Z, once
         M = l2_form(basis, n_quad=quad)
         self.M = M
         self.always = np.zeros(self.points.shape[0], dtype=bool)
@@ -151,7 +152,7 @@ class Projector:
         after = before
         for rounds in range(1, self.max_rounds + 1):
             idx = np.flatnonzero(state.active | self.always)
-            res = self.socp.solve(self.points[idx], state.frames[idx], prox=prox)
+            res = self.socp.solve(self._prepared.subset(idx), state.frames[idx], prox=prox)
             status = res.status
             if not res.ok:
                 break
