@@ -216,7 +216,7 @@ class Registration:
 
     def __init__(self, fixed: Any, moving: Any, metric: str = "ncc", K: float = 3.0, kind: str = "iso",
                  basis: str = "bspline", grid: int = 19, levels: int = 3, alpha: float = 1e-4,
-                 lr: float = 0.5, max_iter: int = 150, tol: float = 1e-4, patience: int = 10,
+                 lr: float = 0.5, max_iter: int = 150, tol: float = 1e-3, patience: int = 10,
                  collocation: int = 64, delta: Optional[float] = None, mask: Any = None,
                  optimizer: str = "adam", adam_eps: float = 1e-4,
                  certify_kwargs: Optional[Dict[str, Any]] = None,
@@ -341,13 +341,12 @@ class Registration:
             self._leaves.append(lv)
         self._opts = [self._make_optimizer(b) for b in range(self.B)]
         # Adam: halve the step when the loss stalls (a fixed step never settles)
-        self._scheds = [torch.optim.lr_scheduler.ReduceLROnPlateau(o, factor=0.5, patience=3, threshold=self.tol)
+        self._scheds = [torch.optim.lr_scheduler.ReduceLROnPlateau(o, factor=0.5, patience=3, threshold=1e-4)
                         if self.optimizer == "adam" else None for o in self._opts]
         self.active = torch.ones(self.B, dtype=torch.bool)
-        self._best = [math.inf] * self.B
+        self._losses: List[List[float]] = [[] for _ in range(self.B)]
         self._best_theta: List[Optional[torch.Tensor]] = [None] * self.B
         self._min = [math.inf] * self.B
-        self._since = [0] * self.B
         self._it = 0
         self._field = _FieldEvaluator(self.pmap, spec.shape)
 
@@ -432,19 +431,19 @@ class Registration:
                             leaves[1].copy_(t[n:].T.to(leaves[1]))
                     if self.optimizer == "lbfgs":  # curvature pairs are stale after a projection
                         self._opts[b] = self._make_optimizer(b)
-        # convergence per item (on the loss before this iteration's step)
+        # convergence per item (on the loss before this iteration's step): stop a level when the
+        # loss improved by less than ``tol`` (relative) over the last ``patience`` iterations
         for b in range(self.B):
             if not bool(self.active[b]):
                 continue
-            if not math.isfinite(self._best[b]) or lv[b] < self._best[b] - self.tol * max(abs(self._best[b]), 1e-12):
-                self._best[b] = lv[b]
-                self._since[b] = 0
-            else:
-                self._since[b] += 1
+            L = self._losses[b]
+            L.append(lv[b])
             if self._scheds[b] is not None:
                 self._scheds[b].step(lv[b])
             small = self._opts[b].param_groups[0]["lr"] < self.lr / 32
-            if self._since[b] >= self.patience or small or self._it + 1 >= self.max_iter:
+            stalled = len(L) > self.patience and \
+                L[-self.patience - 1] - min(L[-self.patience:]) < self.tol * max(abs(L[-self.patience - 1]), 1e-12)
+            if stalled or small or self._it + 1 >= self.max_iter:
                 self.active[b] = False
                 self._restore_best(b)
         self.pmap.set_theta(torch.stack([self._theta_of(b) for b in range(self.B)]).to(self.pmap.coeffs))
