@@ -72,6 +72,8 @@ from ._checks import as_tensor, check_finite, check_K, check_points
 from .bases.base import Basis
 from .energies import (arap_terms, biharmonic_form, feature_design, spread_points,
                        theta_to_numpy)
+from .energies import _frames as _energy_frames
+from .energies import _weights as _energy_weights
 
 __all__ = [
     "InfeasibleError",
@@ -835,25 +837,14 @@ def _nonneg(v: Any, name: str) -> float:
 
 
 def _handle_weights(weights: Any, L: int) -> np.ndarray:
-    t = check_finite(as_tensor(weights, "weights", dtype=torch.float64), "weights")
-    if t.ndim != 1 or t.shape[0] != L:
-        raise ValueError(f"weights: expected shape ({L},), got {tuple(t.shape)}")
-    if bool((t < 0).any()):
-        raise ValueError("weights: handle weights must be >= 0")
-    return t.numpy().astype(np.float64)
+    """``(L,)`` non-negative handle weights (shared with :mod:`torchppm.energies`)."""
+    return _energy_weights(weights, L)
 
 
 def _frames(frames: Any, m: int, name: str) -> np.ndarray:
     """``(m, 2)`` unit frames (default ``(1, 0)``); non-unit frames raise ``ValueError``."""
-    if frames is None:
-        d = np.zeros((m, 2))
-        d[:, 0] = 1.0
-        return d
-    f = check_finite(as_tensor(frames, name, dtype=torch.float64), name)
-    if tuple(f.shape) != (m, 2):
-        raise ValueError(f"{name}: expected shape ({m}, 2), got {tuple(f.shape)}")
-    a = f.detach().cpu().numpy().astype(np.float64)
-    if m and not np.allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-6):
+    a = _energy_frames(frames, m, name)
+    if m and frames is not None and not np.allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-6):
         raise ValueError(f"{name}: frames must be unit vectors (use update_frames)")
     return a
 
