@@ -6,9 +6,10 @@ Experiments (one JSON line per map on stdout, PNG figures under ``--out``):
   fixed and the right end is turned by 180 degrees back over the bar (a U). Isometric and
   conformal bounds ``K = 2, 3, 4`` and no bound. The unconstrained map folds; the bounded ones
   are certified injective.
-* ``fig3_6``: the active set ``Z' u Z''`` (yellow) over the distortion of the bar (iso, K = 3)
-  at three stages of an interactive session (warm-started solves), and the unconstrained map
-  with its fold (red) for comparison (paper Figs. 3 and 6).
+* ``fig3_6``: the active set ``Z' u Z''`` (yellow) over the distortion of the bar (iso, K = 2)
+  at three stages of an interactive session -- the right end turned rigidly by 60, 120 and 180
+  degrees, each solve warm-started from the last -- and the unconstrained map with its fold
+  (magenta) for comparison (paper Figs. 3 and 6).
 * ``fig8``: a square, 25 thin-plate splines on a 5 x 5 lattice, two middle points rotated by
   150 degrees about the centre, eight boundary points fixed, ``E_pos + lam E_bh`` with
   ``lam = 1e-3``: in our model units (1 unit = the image side) the paper's ``1e-1`` makes the
@@ -31,17 +32,19 @@ per (long) side that strategy 2 (eq. 14 / 15) needs for ``K_max = 2 K`` with the
 on the grid the paper reports (3000 per side for Fig. 5, 6000 for Fig. 8) with both bounds,
 next to the numbers the paper gives for it.
 
-Usage: ``python benchmarks/paper_figures.py [--quick] [--out DIR] [--threads N]``.
+Usage: ``python benchmarks/paper_figures.py [--quick] [--out DIR] [--threads N] [--only NAME ...]``.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
 import os
 import time
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from dataclasses import dataclass
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -56,6 +59,7 @@ __all__ = [
     "SQUARE_SHAPE",
     "TPS_LAM",
     "PAPER_LAM_BH",
+    "ACCEPT_ALMOST",
     "rotation",
     "bar_handles",
     "tps_handles",
@@ -74,6 +78,9 @@ __all__ = [
     "checker_rgb",
     "fold_image_points",
     "deformed_window",
+    "Settings",
+    "FULL",
+    "QUICK",
     "run_fig5",
     "run_fig3_6",
     "run_fig8",
@@ -99,6 +106,11 @@ PAPER_REPORTED = {
     ("fig5", "conf", 2.0): 14.0, ("fig5", "conf", 3.0): 35.0, ("fig5", "conf", 4.0): 33.0,
     ("fig8", "iso", 3.0): 7.0,
 }
+#: accept Clarabel's reduced-accuracy "AlmostSolved" steps (``DistortionSOCP(accept_almost=True)``):
+#: every step's map is still checked against ``D <= K`` on all of ``Z`` and the deformer keeps the
+#: last map that passed, and every reported number is measured or certified on the final map;
+#: without it one such step ends the solve (at low collocation resolutions often in the rest pose)
+ACCEPT_ALMOST = True
 #: certify never evaluates more grid points than this (6000^2, the library default)
 MAX_POINTS = C.DEFAULT_MAX_POINTS
 #: rendering colours (RGB in [0, 1])
@@ -114,16 +126,23 @@ def rotation(angle: float) -> torch.Tensor:
     return torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
 
 
-def bar_handles(domain: Domain) -> Tuple[torch.Tensor, torch.Tensor]:
+def bar_handles(domain: Domain, t: float = 1.0) -> Tuple[torch.Tensor, torch.Tensor]:
     """Fig. 5 handles ``src, dst: (4, 2)`` model units: the left corners fixed, the right corners
-    turned by 180 degrees about the right end's centre and brought back over the bar (a U)."""
+    turned by 180 degrees about the right end's centre ``c`` and brought back over the bar (a U).
+
+    ``t`` in ``[0, 1]`` moves the right end rigidly part of the way, as a user dragging it would:
+    ``dst(t) = c + t (shift - c) + R(-t pi) (src - c)`` with ``shift = (0.1, -0.35)``, so
+    ``dst(0) = src`` and ``dst(1) = shift + R(pi) (src - c)`` (the end swings up and over, as in the U).
+    """
+    if not 0.0 <= float(t) <= 1.0:
+        raise ValueError(f"t: expected a number in [0, 1], got {t!r}")
     xm, ym = domain.extent
     e = 0.02
     src = torch.tensor([[e, e], [e, ym - e], [xm - e, e], [xm - e, ym - e]], dtype=torch.float64)
     dst = src.clone()
     centre = torch.tensor([xm, ym / 2], dtype=torch.float64)
     shift = torch.tensor([0.1, -0.35], dtype=torch.float64)
-    dst[2:] = shift + (src[2:] - centre) @ rotation(math.pi).T
+    dst[2:] = centre + float(t) * (shift - centre) + (src[2:] - centre) @ rotation(-float(t) * math.pi).T
     return src, dst
 
 
@@ -182,15 +201,32 @@ def horse_handles(mask: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
 
 
 # ============================================================================ solve and measure
+@contextlib.contextmanager
+def _num_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads (restored afterwards)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 def solve_case(basis: Any, K: Optional[float], kind: str, energy: str, lam: float,
                src: torch.Tensor, dst: torch.Tensor, **kw: Any) -> Tuple[Deformer, float]:
     """Build a :class:`Deformer` and solve ``src -> dst`` (``(L, 2)`` model units).
 
-    Returns the deformer and the wall seconds of :meth:`Deformer.solve`."""
-    d = Deformer(basis, K=K, kind=kind, energy=energy, lam=lam, **kw)
-    t = time.perf_counter()
-    d.solve(src, dst)
-    return d, time.perf_counter() - t
+    ``kw`` go to :class:`Deformer` (``accept_almost`` defaults to :data:`ACCEPT_ALMOST`).
+    The solve runs with one torch thread (many small operations: thread hand-offs cost more than
+    they save on a small machine). Returns the deformer and the wall seconds of
+    :meth:`Deformer.solve`."""
+    kw.setdefault("accept_almost", ACCEPT_ALMOST)
+    with _num_threads(1):
+        d = Deformer(basis, K=K, kind=kind, energy=energy, lam=lam, **kw)
+        t = time.perf_counter()
+        d.solve(src, dst)
+        secs = time.perf_counter() - t
+    return d, secs
 
 
 def _grid_for(domain: Domain, points: int) -> Tuple[int, int]:
@@ -206,15 +242,22 @@ def dense_stats(pmap: PlanarMap, kind: str = "iso", points: int = 1_000_000,
     """Distortion and ``det J`` of ``pmap`` (``B = 1``) on a dense regular grid of the domain.
 
     The Jacobian planes come from ``basis.iter_grid_planes`` in tiles of at least 64 rows, plus
-    the affine part ``A``; a masked domain keeps only the grid points inside it.
+    the affine part ``A``; a masked ``domain`` (default the map's) keeps only the grid points
+    inside it (it must share the map's model frame).
 
     Returns ``grid: [ny, nx]``, ``points`` (inside the domain), ``max_distortion`` (``inf`` at a
-    fold), ``max_distortion_unfolded`` (over points with ``det J > 0``), ``min_det`` and
-    ``folds`` (points with ``det J <= 0``).
+    fold), ``max_distortion_unfolded`` (over points with ``det J > 0``), ``min_det``, ``folds``
+    (points with ``det J <= 0``) and ``fold_regions`` (8-connected components of those points).
     """
+    from scipy import ndimage
+
     if not isinstance(pmap, PlanarMap) or pmap.batch_size != 1:
         raise ValueError("pmap: expected a PlanarMap with batch size 1")
     dom = pmap.domain if domain is None else domain
+    if not isinstance(dom, Domain) or dom.shape != pmap.domain.shape:
+        raise ValueError("domain: expected a Domain with the map's model frame (same (H, W))")
+    if isinstance(points, bool) or not isinstance(points, (int, np.integer)) or int(points) < 4:
+        raise ValueError(f"points: expected an integer >= 4, got {points!r}")
     nx, ny = _grid_for(dom, int(points))
     xs, ys = dom.grid_axes(nx, ny)
     keep = None
@@ -224,25 +267,26 @@ def dense_stats(pmap: PlanarMap, kind: str = "iso", points: int = 1_000_000,
     c = pmap.coeffs.detach().to(torch.float64)
     A = pmap.affine.detach().to(torch.float64)[0, :, :2]
     rows = max(64, (1 << 20) // nx)
-    dmax, dmax_ok, det_min, folds, n_in = -math.inf, -math.inf, math.inf, 0, 0
+    folded = np.zeros((ny, nx), dtype=bool)
+    dmax, dmax_ok, det_min, n_in = -math.inf, -math.inf, math.inf, 0
     with torch.no_grad():
         for sl, _, Jp in pmap.basis.iter_grid_planes(c, xs, ys, rows, order=1, values=False):
             J = Jp[0].permute(2, 3, 0, 1) + A  # (r, nx, 2, 2), J[..., i, j] = d f_i / d x_j
             D, det = distortion(J, kind), determinant(J)
-            if keep is not None:
-                k = keep[sl]
-                D, det = D[k], det[k]
-            if D.numel() == 0:
+            k = torch.ones_like(det, dtype=torch.bool) if keep is None else keep[sl]
+            if not bool(k.any()):
                 continue
+            folded[sl] = ((det <= 0) & k).numpy()
+            D, det = D[k], det[k]
             n_in += int(D.numel())
             dmax = max(dmax, float(D.max()))
             det_min = min(det_min, float(det.min()))
-            folds += int((det <= 0).sum())
             ok = det > 0
             if bool(ok.any()):
                 dmax_ok = max(dmax_ok, float(D[ok].max()))
+    regions = int(ndimage.label(folded, structure=np.ones((3, 3), dtype=bool))[1])
     return {"grid": [ny, nx], "points": n_in, "max_distortion": dmax, "max_distortion_unfolded": dmax_ok,
-            "min_det": det_min, "folds": folds}
+            "min_det": det_min, "folds": int(folded.sum()), "fold_regions": regions}
 
 
 def collocation_stats(deformer: Deformer) -> Dict[str, Any]:
@@ -326,11 +370,11 @@ def certificate_summary(cert: Any, how: str) -> Dict[str, Any]:
     return out
 
 
-def certify_case(deformer: Deformer, K_max: Optional[float]) -> Tuple[Any, str]:
+def certify_case(deformer: Deformer, K_max: Optional[float], max_points: int = MAX_POINTS) -> Tuple[Any, str]:
     """Certificate of the deformer's map.
 
     ``K`` enforced: strategy 2 for ``K_max`` with the local modulus when its grid fits in
-    :data:`MAX_POINTS`, else strategy 1 on the automatic grid (capped at :data:`MAX_POINTS`).
+    ``max_points``, else strategy 1 on the automatic grid (capped at ``max_points``).
     Unconstrained (``K_max=None``): strategy 1 on the collocation fill distance, which proves a fold.
     Returns ``(certificate, description of the grid)``.
     """
@@ -339,9 +383,11 @@ def certify_case(deformer: Deformer, K_max: Optional[float]) -> Tuple[Any, str]:
         return deformer.certify(strategy=1, h=h), f"strategy 1 at the collocation fill distance h={h:.4g}"
     need = grid_needed(deformer.pmap, deformer.K, K_max, deformer.kind,
                        deformer.delta if deformer.kind == "conf" else None)["local"]
-    if need.get("points") is not None and need["points"] <= MAX_POINTS:
-        return deformer.certify(K_max=K_max, strategy=2), f"strategy 2, K_max={K_max:g}, local modulus"
-    return deformer.certify(strategy=1), "strategy 1, automatic grid (the strategy-2 grid exceeds 6000^2)"
+    if need.get("points") is not None and need["points"] <= max_points:
+        return (deformer.certify(K_max=K_max, strategy=2, max_points=max_points),
+                f"strategy 2, K_max={K_max:g}, local modulus")
+    return (deformer.certify(strategy=1, max_points=max_points),
+            f"strategy 1, automatic grid (the strategy-2 grid exceeds max_points={max_points})")
 
 
 def at_paper_grid(deformer: Deformer, n: int, experiment: str) -> Dict[str, Any]:
@@ -360,7 +406,8 @@ def at_paper_grid(deformer: Deformer, n: int, experiment: str) -> Dict[str, Any]
 
 def case_record(experiment: str, basis_label: str, deformer: Deformer, seconds: float,
                 src: torch.Tensor, dst: torch.Tensor, dense_points: int, K_max_factor: float = 2.0,
-                paper_n: Optional[int] = None, extra: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+                paper_n: Optional[int] = None, max_points: int = MAX_POINTS,
+                extra: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
     """Everything one JSON line reports for a solved case (see the module docstring)."""
     K, kind, pm = deformer.K, deformer.kind, deformer.pmap
     rec: Dict[str, Any] = {"experiment": experiment, "basis": basis_label, "n_basis": deformer.basis.n,
@@ -374,10 +421,10 @@ def case_record(experiment: str, basis_label: str, deformer: Deformer, seconds: 
     rec["dense"] = dense_stats(pm, kind, dense_points)
     K_max = None if K is None else K_max_factor * K
     if pm.basis.has_modulus:
-        cert, how = certify_case(deformer, K_max)
+        cert, how = certify_case(deformer, K_max, max_points)
         rec["certificate"] = certificate_summary(cert, how)
     else:
-        cert = C.certify(pm, pm.basis.domain, K=3.0 if K is None else K, kind=kind)
+        cert = C.certify(pm, pm.basis.domain, K=3.0 if K is None else K, kind=kind, max_points=max_points)
         rec["certificate"] = certificate_summary(cert, "none: the basis has no known gradient modulus")
     if K is None:
         rec["grid_needed"] = {"K_max": None, "reason": "unconstrained: det J <= 0 on the collocation points, "
@@ -392,13 +439,14 @@ def case_record(experiment: str, basis_label: str, deformer: Deformer, seconds: 
 
 
 # ============================================================================ rendering
-def _scaled_map(pmap: PlanarMap, origin: Sequence[float], scale: float) -> PlanarMap:
-    """``g = scale (f - origin)``: the same basis with coefficients ``scale c`` and affine part
-    ``[scale A | scale (b - origin)]`` (exact)."""
-    c = pmap.coeffs.detach().to(torch.float64) * scale
+def _scaled_map(pmap: PlanarMap, origin: Sequence[float], scale: Sequence[float]) -> PlanarMap:
+    """``g = S (f - origin)`` with ``S = diag(scale)``: the same basis with coefficient columns
+    scaled by ``S`` and affine part ``S [A | b - origin]`` (exact)."""
+    S = torch.as_tensor(scale, dtype=torch.float64).reshape(1, 1, 2)
+    c = pmap.coeffs.detach().to(torch.float64) * S
     a = pmap.affine.detach().to(torch.float64).clone()
     a[:, :, 2] -= torch.as_tensor(origin, dtype=torch.float64)
-    return PlanarMap(pmap.basis, c, a * scale)
+    return PlanarMap(pmap.basis, c, a * S.reshape(1, 2, 1))
 
 
 def preimages(pmap: PlanarMap, window: Sequence[float], px_per_unit: float
@@ -406,12 +454,14 @@ def preimages(pmap: PlanarMap, window: Sequence[float], px_per_unit: float
     """``f^-1`` of the pixel centres of a canvas covering ``window = (x0, y0, x1, y1)`` (model
     units of the deformed plane), through :func:`torchppm.deform_image`.
 
-    :func:`deform_image` draws on the frame of the map's own domain, so the map is composed with
-    ``y -> s (y - o)`` (exactly representable, :func:`_scaled_map`) to bring the window into it,
-    and the "image" is the source coordinate field (linear, so bilinear sampling returns
-    ``f^-1(y)`` exactly). Returns ``pre: (h, w, 2)`` source points (model units), ``alpha:
-    (h, w)`` (1 inside ``f(Omega)``) and the canvas extent ``(left, right, bottom, top)`` for
-    ``imshow``.
+    :func:`deform_image` draws on the frame ``[0, x_max] x [0, y_max]`` of the map's own domain,
+    so the map is composed with ``y -> S (y - o)``, ``o = (x0, y0)``, ``S = diag(x_max / (x1 - x0),
+    y_max / (y1 - y0))`` (exactly representable, :func:`_scaled_map`), which sends the window
+    onto the frame; the output resolution ``(h, w)`` is chosen for square canvas pixels of
+    ``1 / px_per_unit``. The "image" is the source coordinate field (linear, so bilinear sampling
+    returns ``f^-1(y)`` exactly). Returns ``pre: (h, w, 2)`` source points (model units),
+    ``alpha: (h, w)`` (1 inside ``f(Omega)``, 0 outside) and the canvas extent
+    ``(left, right, bottom, top)`` for ``imshow``.
     """
     x0, y0, x1, y1 = (float(v) for v in window)
     if not (x1 > x0 and y1 > y0):
@@ -420,20 +470,18 @@ def preimages(pmap: PlanarMap, window: Sequence[float], px_per_unit: float
         raise ValueError(f"px_per_unit: expected a positive number, got {px_per_unit!r}")
     dom = pmap.domain
     xm, ym = dom.extent
-    s = min(xm / (x1 - x0), ym / (y1 - y0))
-    w = max(8, int(round(px_per_unit * xm / s)) + 1)
-    h = max(8, int(round((w - 1) * ym / xm)) + 1)
+    w = max(8, int(round(px_per_unit * (x1 - x0))) + 1)
+    h = max(8, int(round(px_per_unit * (y1 - y0))) + 1)
     xs, ys = dom.grid_axes(w, h)
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
     coords = torch.stack([gx, gy], 0)  # (2, h, w): the source point of each texture pixel
-    out = deform_image(coords, _scaled_map(pmap, (x0, y0), s), alpha=False)[0]  # (3, h, w)
-    # output pixel (i, j) shows the canvas point o + (j xm/(w-1), i ym/(h-1)) / s
-    cw = int(math.floor((x1 - x0) * s / xm * (w - 1))) + 1
-    ch = int(math.floor((y1 - y0) * s / ym * (h - 1))) + 1
-    pre = out[:2, :ch, :cw].permute(1, 2, 0).numpy()
-    alpha = out[2, :ch, :cw].numpy()
-    px = xm / (w - 1) / s  # canvas units per output pixel
-    extent = (x0 - 0.5 * px, x0 + (cw - 0.5) * px, y0 + (ch - 0.5) * px, y0 - 0.5 * px)
+    g = _scaled_map(pmap, (x0, y0), (xm / (x1 - x0), ym / (y1 - y0)))
+    out = deform_image(coords, g, alpha=False)[0]  # (3, h, w)
+    # output pixel (i, j) shows the canvas point (x0 + j (x1 - x0)/(w - 1), y0 + i (y1 - y0)/(h - 1))
+    pre = out[:2].permute(1, 2, 0).numpy()
+    alpha = out[2].numpy()
+    px, py = (x1 - x0) / (w - 1), (y1 - y0) / (h - 1)
+    extent = (x0 - 0.5 * px, x1 + 0.5 * px, y1 + 0.5 * py, y0 - 0.5 * py)
     return pre, alpha, extent
 
 
@@ -588,36 +636,67 @@ def _json_safe(v: Any) -> Any:
     return v
 
 
-def run_fig5(out: str, quick: bool = False, emit: Callable[[Dict[str, Any]], None] = _emit
+@dataclass(frozen=True)
+class Settings:
+    """Resolutions of a run.
+
+    Attributes:
+        collocation: collocation points per long side of ``Z`` (paper: 200).
+        dense_points: points of the dense evaluation grid (about; square cells).
+        px: canvas pixels per model unit of the figures.
+        paper_n_cap: cap on the paper's grid (3000 / 6000 per side) for ``at_paper_grid``.
+        max_points: cap on the certificate grid (:func:`certify_case`).
+        horse_width: width of the horse mask in pixels.
+    """
+
+    collocation: int = 200
+    dense_points: int = 1_000_000
+    px: int = 400
+    paper_n_cap: Optional[int] = None
+    max_points: int = MAX_POINTS
+    horse_width: int = 128
+
+    def paper_n(self, experiment: str) -> int:
+        n = PAPER_GRID[experiment]
+        return n if self.paper_n_cap is None else min(n, int(self.paper_n_cap))
+
+
+#: the full run (the paper's resolutions)
+FULL = Settings()
+#: a smoke run (``--quick``)
+QUICK = Settings(collocation=80, dense_points=40_000, px=90, paper_n_cap=600, max_points=1_000_000,
+                 horse_width=64)
+
+
+def run_fig5(out: str, settings: Settings = FULL, emit: Callable[[Dict[str, Any]], None] = _emit
              ) -> Tuple[List[Dict[str, Any]], Dict[Tuple[str, Optional[float]], Deformer]]:
     """Fig. 5: the bar with iso / conf bounds K = 2, 3, 4 and without bound. Returns the records
     and the deformers keyed by ``(kind, K)``."""
     dom = Domain.from_shape(*BAR_SHAPE)
     src, dst = bar_handles(dom)
-    coll = 80 if quick else 200
-    dense = 40_000 if quick else 1_000_000
-    paper_n = 600 if quick else PAPER_GRID["fig5"]
     cases = [("iso", None)] + [(k, K) for k in ("conf", "iso") for K in (2.0, 3.0, 4.0)]
     recs, dfs = [], {}
     for kind, K in cases:
-        d, secs = solve_case(BSplineBasis(dom, (6, 6)), K, kind, "arap", BAR_LAM, src, dst, collocation=coll)
-        rec = case_record("fig5", "bspline 6x6", d, secs, src, dst, dense, paper_n=paper_n,
+        d, secs = solve_case(BSplineBasis(dom, (6, 6)), K, kind, "arap", BAR_LAM, src, dst,
+                             collocation=settings.collocation)
+        rec = case_record("fig5", "bspline 6x6", d, secs, src, dst, settings.dense_points,
+                          paper_n=settings.paper_n("fig5"), max_points=settings.max_points,
                           extra={"energy": "E_pos + 1e-2 E_arap", "lam": BAR_LAM})
         dfs[(kind, K)] = d
         recs.append(rec)
     plt = _plt()
-    fig, axs = plt.subplots(2, 4, figsize=(17, 6.2))
+    fig, axs = plt.subplots(2, 4, figsize=(17, 7.4), gridspec_kw={"hspace": 0.45, "wspace": 0.06})
     window = deformed_window([d.pmap for d in dfs.values()])
-    px = 90 if quick else 450
     cell = dom.extent[1] / 4
     tex = lambda pre, alpha: checker_rgb(pre, cell)  # noqa: E731
-    _draw(axs[0, 0], PlanarMap(dfs[("iso", None)].basis), window, px, tex, src, dst, "Source", folds=False)
+    _draw(axs[0, 0], PlanarMap(dfs[("iso", None)].basis), window, settings.px, tex, src, dst,
+          "Source (yellow: handles, red x: targets)", folds=False)
     order = [(0, 1, "conf", 2.0), (0, 2, "conf", 3.0), (0, 3, "conf", 4.0),
              (1, 0, "iso", None), (1, 1, "iso", 2.0), (1, 2, "iso", 3.0), (1, 3, "iso", 4.0)]
     for r, c, kind, K in order:
         rec = recs[cases.index((kind, K))]
         label = "No constraints" if K is None else f"{'Conformal' if kind == 'conf' else 'Isometric'} K={K:g}"
-        _draw(axs[r, c], dfs[(kind, K)].pmap, window, px, tex, src, dst, _panel_title(label, rec))
+        _draw(axs[r, c], dfs[(kind, K)].pmap, window, settings.px, tex, src, dst, _panel_title(label, rec))
     fig.suptitle("Fig. 5: bar, 6x6 cubic B-splines, E_pos + 1e-2 E_arap (magenta: det J <= 0)")
     path = _save(fig, os.path.join(out, "fig5_bar.png"))
     for rec in recs:
@@ -626,20 +705,22 @@ def run_fig5(out: str, quick: bool = False, emit: Callable[[Dict[str, Any]], Non
     return recs, dfs
 
 
-def run_fig3_6(out: str, quick: bool = False, unconstrained: Optional[Deformer] = None,
+def run_fig3_6(out: str, settings: Settings = FULL, unconstrained: Optional[Deformer] = None,
                emit: Callable[[Dict[str, Any]], None] = _emit) -> List[Dict[str, Any]]:
-    """Figs. 3 / 6: the active set of the iso K = 3 bar at three stages of an interactive session
-    (the handles moved a third of the way each time, warm-started), over the distortion."""
+    """Figs. 3 / 6: the active set of the iso K = 2 bar at three stages of an interactive session
+    (the right end turned rigidly a third of the way each time, :func:`bar_handles` with
+    ``t = 1/3, 2/3, 1``, warm-started), over the distortion."""
     dom = Domain.from_shape(*BAR_SHAPE)
     src, dst = bar_handles(dom)
-    coll = 80 if quick else 200
-    K = 3.0
-    d = Deformer(BSplineBasis(dom, (6, 6)), K=K, kind="iso", energy="arap", lam=BAR_LAM, collocation=coll)
+    K = 2.0
+    d = Deformer(BSplineBasis(dom, (6, 6)), K=K, kind="iso", energy="arap", lam=BAR_LAM,
+                 collocation=settings.collocation, accept_almost=ACCEPT_ALMOST)
     stages, maps, actives, recs = (1 / 3, 2 / 3, 1.0), [], [], []
     for t in stages:
-        q = src + t * (dst - src)
+        q = bar_handles(dom, t)[1]
         t0 = time.perf_counter()
-        d.solve(src, q)
+        with _num_threads(1):
+            d.solve(src, q)
         secs = time.perf_counter() - t0
         z = d.active_points()
         with torch.no_grad():
@@ -655,22 +736,23 @@ def run_fig3_6(out: str, quick: bool = False, unconstrained: Optional[Deformer] 
                "removed": int(sum(r.removed for r in d.reports)),
                "K_high": K_high, "K_low": K_low,
                "collocation": collocation_stats(d),
-               "dense": dense_stats(d.pmap, "iso", 40_000 if quick else 1_000_000)}
+               "dense": dense_stats(d.pmap, "iso", settings.dense_points)}
+        cert, how = certify_case(d, 2.0 * K, settings.max_points)
+        rec["certificate"] = certificate_summary(cert, how)
         recs.append(rec)
     if unconstrained is None:
         unconstrained, _ = solve_case(BSplineBasis(dom, (6, 6)), None, "iso", "arap", BAR_LAM, src, dst,
-                                      collocation=coll)
+                                      collocation=settings.collocation)
     plt = _plt()
     fig, axs = plt.subplots(2, 2, figsize=(12, 7))
     window = deformed_window(maps + [unconstrained.pmap])
-    px = 90 if quick else 450
     for ax, pm, fz, t, rec in zip(axs.flat, maps, actives, stages, recs):
         heat = lambda pre, alpha, _pm=pm: _heat_rgb(_pm, pre, alpha, "iso", K)  # noqa: E731
-        _draw(ax, pm, window, px, heat, None, None,
-              f"iso K=3, handles {t:.0%} of the way: {rec['active']} active points "
+        _draw(ax, pm, window, settings.px, heat, None, None,
+              f"iso K={K:g}, right end turned {180 * t:.0f} deg: {rec['active']} active points "
               f"(max D on Z {rec['collocation']['max_distortion']:.3f})", points=fz)
     heat_u = lambda pre, alpha: _heat_rgb(unconstrained.pmap, pre, alpha, "iso", K)  # noqa: E731
-    _draw(axs.flat[3], unconstrained.pmap, window, px, heat_u, None, None,
+    _draw(axs.flat[3], unconstrained.pmap, window, settings.px, heat_u, None, None,
           "without distortion constraints: folds (magenta, det J <= 0)")
     fig.suptitle("Figs. 3 / 6: active set Z' u Z'' (yellow, drawn at f(z)) over the isometric distortion "
                  "(viridis, 1 .. K)")
@@ -681,19 +763,17 @@ def run_fig3_6(out: str, quick: bool = False, unconstrained: Optional[Deformer] 
     return recs
 
 
-def run_fig8(out: str, quick: bool = False, emit: Callable[[Dict[str, Any]], None] = _emit
+def run_fig8(out: str, settings: Settings = FULL, emit: Callable[[Dict[str, Any]], None] = _emit
              ) -> List[Dict[str, Any]]:
     """Fig. 8: the TPS square without bound and with iso K = 3, 5."""
     dom = Domain.from_shape(*SQUARE_SHAPE)
     src, dst = tps_handles()
-    coll = 80 if quick else 200
-    dense = 40_000 if quick else 1_000_000
-    paper_n = 600 if quick else PAPER_GRID["fig8"]
     recs, dfs = [], {}
     for K in (None, 3.0, 5.0):
         d, secs = solve_case(TPSBasis(dom, grid=(5, 5)), K, "iso", "biharmonic", TPS_LAM, src, dst,
-                             collocation=coll)
-        rec = case_record("fig8", "tps 5x5", d, secs, src, dst, dense, paper_n=paper_n,
+                             collocation=settings.collocation)
+        rec = case_record("fig8", "tps 5x5", d, secs, src, dst, settings.dense_points,
+                          paper_n=settings.paper_n("fig8"), max_points=settings.max_points,
                           extra={"energy": f"E_pos + {TPS_LAM:g} E_bh", "lam": TPS_LAM, "lam_paper": PAPER_LAM_BH,
                                  "rotation_deg": 150.0})
         dfs[K] = d
@@ -701,13 +781,15 @@ def run_fig8(out: str, quick: bool = False, emit: Callable[[Dict[str, Any]], Non
     plt = _plt()
     fig, axs = plt.subplots(2, 2, figsize=(9, 9.6))
     window = deformed_window([d.pmap for d in dfs.values()])
-    px = 120 if quick else 600
     tex = lambda pre, alpha: checker_rgb(pre, 0.125, special=(0.375, 0.375, 0.625, 0.625))  # noqa: E731
-    _draw(axs[0, 0], PlanarMap(dfs[None].basis), window, px, tex, src, dst, "Source", folds=False)
+    _draw(axs[0, 0], PlanarMap(dfs[None].basis), window, settings.px, tex, src, dst,
+          "Source (yellow: handles, red x: targets)", folds=False)
     for ax, K in ((axs[0, 1], 5.0), (axs[1, 0], None), (axs[1, 1], 3.0)):
         label = "No bounds" if K is None else f"Isometric distortion = {K:g}"
-        _draw(ax, dfs[K].pmap, window, px, tex, src, dst, _panel_title(label, recs[(None, 3.0, 5.0).index(K)]))
-    fig.suptitle(f"Fig. 8: square, 25 TPS (5x5), E_pos + {TPS_LAM:g} E_bh (paper: 1e-1 in its units)")
+        _draw(ax, dfs[K].pmap, window, settings.px, tex, src, dst,
+              _panel_title(label, recs[(None, 3.0, 5.0).index(K)]))
+    fig.suptitle(f"Fig. 8: square, 25 TPS (5x5), E_pos + {TPS_LAM:g} E_bh (paper: 1e-1 in its units); "
+                 "magenta: det J <= 0")
     path = _save(fig, os.path.join(out, "fig8_tps_square.png"))
     for rec in recs:
         rec["figure"] = path
@@ -715,11 +797,12 @@ def run_fig8(out: str, quick: bool = False, emit: Callable[[Dict[str, Any]], Non
     return recs
 
 
-def run_shape_aware(out: str, quick: bool = False, emit: Callable[[Dict[str, Any]], None] = _emit
+def run_shape_aware(out: str, settings: Settings = FULL, emit: Callable[[Dict[str, Any]], None] = _emit
                     ) -> List[Dict[str, Any]]:
     """40 shape-aware Gaussians on the horse silhouette, iso K = 3 and without bound."""
-    width = 64 if quick else 128
-    mask = horse_mask(width)
+    from scipy import ndimage
+
+    mask = horse_mask(settings.horse_width)
     dom = Domain.from_mask(torch.from_numpy(mask))
     t0 = time.perf_counter()
     basis = ShapeAwareGaussianBasis.from_mask(dom, n_centers=40)
@@ -727,14 +810,16 @@ def run_shape_aware(out: str, quick: bool = False, emit: Callable[[Dict[str, Any
     src_px, dst_px = horse_handles(mask)
     src = dom.pixel_to_model(torch.from_numpy(src_px))
     dst = dom.pixel_to_model(torch.from_numpy(dst_px))
-    coll = 100 if quick else 200
-    dense = 40_000 if quick else 1_000_000
+    # the shape less its outer 2 pixels: where the distortion between collocation points stays near K
+    inner = Domain.from_mask(torch.from_numpy(ndimage.binary_erosion(mask, iterations=2)))
     recs, dfs = [], {}
     for K in (None, 3.0):
-        d, secs = solve_case(basis, K, "iso", "arap", 1e-2, src, dst, collocation=coll)
-        rec = case_record("shape_aware", "shape-aware gaussian 40", d, secs, src, dst, dense,
+        d, secs = solve_case(basis, K, "iso", "arap", 1e-2, src, dst, collocation=settings.collocation)
+        rec = case_record("shape_aware", "shape-aware gaussian 40", d, secs, src, dst, settings.dense_points,
+                          max_points=settings.max_points,
                           extra={"energy": "E_pos + 1e-2 E_arap", "lam": 1e-2, "mask_px": int(mask.sum()),
                                  "basis_seconds": round(basis_secs, 3), "width": basis.width,
+                                 "dense_inner_2px": dense_stats(d.pmap, "iso", settings.dense_points, inner),
                                  "certificate_note": "no gradient modulus is known for shape-aware Gaussians "
                                                      "(paper Sec. 6 defers it): the certificate cannot give "
                                                      "a number; distortion is only measured (collocation, dense)"})
@@ -743,20 +828,20 @@ def run_shape_aware(out: str, quick: bool = False, emit: Callable[[Dict[str, Any
     plt = _plt()
     fig, axs = plt.subplots(2, 2, figsize=(11, 9.5))
     window = deformed_window([d.pmap for d in dfs.values()])
-    px = 100 if quick else 420
-    cell = 8.0 / dom.scale
+    cell = 8.0 / dom.scale * settings.horse_width / 128
     tex = lambda pre, alpha: checker_rgb(pre, cell)  # noqa: E731
-    centers = basis.centers.numpy()
-    _draw(axs[0, 0], PlanarMap(basis), window, px, tex, src, dst,
-          "Source: 40 shape-aware Gaussian centres (cyan), handles", folds=False, points=centers,
-          points_color="cyan")
-    _draw(axs[0, 1], dfs[None].pmap, window, px, tex, src, dst, _panel_title("No constraints", recs[0]))
-    _draw(axs[1, 0], dfs[3.0].pmap, window, px, tex, src, dst, _panel_title("Isometric K=3", recs[1]))
+    _draw(axs[0, 0], PlanarMap(basis), window, settings.px, tex, src, dst,
+          "Source: 40 shape-aware Gaussian centres (cyan), handles", folds=False,
+          points=basis.centers.numpy(), points_color="cyan")
+    _draw(axs[0, 1], dfs[None].pmap, window, settings.px, tex, src, dst, _panel_title("No constraints", recs[0]))
+    _draw(axs[1, 0], dfs[3.0].pmap, window, settings.px, tex, src, dst, _panel_title("Isometric K=3", recs[1]))
     heat = lambda pre, alpha: _heat_rgb(dfs[3.0].pmap, pre, alpha, "iso", 3.0)  # noqa: E731
-    _draw(axs[1, 1], dfs[3.0].pmap, window, px, heat, None, None,
+    r1 = recs[1]
+    _draw(axs[1, 1], dfs[3.0].pmap, window, settings.px, heat, None, None,
           f"Isometric K=3: distortion (viridis 1 .. 3, yellow beyond)\n"
-          f"max on Z {recs[1]['collocation']['max_distortion']:.3f}, dense {recs[1]['dense']['max_distortion']:.3f}")
-    fig.suptitle("Shape-aware Gaussians (paper Fig. 11 setting) on skimage's horse")
+          f"max on Z {r1['collocation']['max_distortion']:.3f}, dense {r1['dense']['max_distortion']:.3f}, "
+          f">= 2 px inside {r1['dense_inner_2px']['max_distortion']:.3f}")
+    fig.suptitle("Shape-aware Gaussians (paper Fig. 11 setting) on skimage's horse (magenta: det J <= 0)")
     path = _save(fig, os.path.join(out, "shape_aware_horse.png"))
     for rec in recs:
         rec["figure"] = path
@@ -768,25 +853,32 @@ def main(argv: Optional[List[str]] = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="low resolution, small grids (a smoke run)")
     ap.add_argument("--out", default=os.path.join("out", "paper"), help="figure directory")
-    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    ap.add_argument("--threads", type=int, default=2,
+                    help="torch intra-op threads for evaluation and drawing (the solves use 1)")
     ap.add_argument("--only", nargs="*", default=None, choices=("fig5", "fig3_6", "fig8", "shape_aware"),
                     help="run only these experiments")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(max(1, args.threads))
+    settings = QUICK if args.quick else FULL
     want = set(args.only or ("fig5", "fig3_6", "fig8", "shape_aware"))
     t0 = time.perf_counter()
+    seconds: Dict[str, float] = {}
     unconstrained = None
-    if "fig5" in want:
-        _, dfs = run_fig5(args.out, args.quick)
-        unconstrained = dfs[("iso", None)]
-    if "fig3_6" in want:
-        run_fig3_6(args.out, args.quick, unconstrained)
-    if "fig8" in want:
-        run_fig8(args.out, args.quick)
-    if "shape_aware" in want:
-        run_shape_aware(args.out, args.quick)
-    _emit({"experiment": "total", "seconds": round(time.perf_counter() - t0, 2),
+    for name in ("fig5", "fig3_6", "fig8", "shape_aware"):
+        if name not in want:
+            continue
+        t = time.perf_counter()
+        if name == "fig5":
+            unconstrained = run_fig5(args.out, settings)[1][("iso", None)]
+        elif name == "fig3_6":
+            run_fig3_6(args.out, settings, unconstrained)
+        elif name == "fig8":
+            run_fig8(args.out, settings)
+        else:
+            run_shape_aware(args.out, settings)
+        seconds[name] = round(time.perf_counter() - t, 2)
+    _emit({"experiment": "total", "seconds": round(time.perf_counter() - t0, 2), "per_experiment": seconds,
            "threads": torch.get_num_threads(), "quick": bool(args.quick)})
 
 
