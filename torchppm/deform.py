@@ -200,6 +200,9 @@ class Deformer:
             self.collocation = Collocation(basis, n=collocation, K_high=K_high, K_low=K_low,
                                            n_always=n_always, seed=seed)
         self._K: Optional[float] = None if K is None else check_K(K, "K")
+        # Clarabel's reduced-accuracy "almost solved" is accepted by default: every step is
+        # checked against D <= K on all of Z afterwards, so an inaccurate solve cannot pass
+        socp_kwargs.setdefault("accept_almost", True)
         self._socp_args = dict(kind=kind, delta=delta, energy=energy, lam=lam, positional=positional,
                                positional_energy=positional_energy, **socp_kwargs)
         self.socp = self._make_socp()

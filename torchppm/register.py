@@ -206,7 +206,8 @@ class Registration:
             spacing exactly when ``grid + 3`` is even, e.g. 19 -> 11 -> 7).
         levels: pyramid levels (each halves the resolution).
         alpha: weight of the biharmonic bending energy (model units; resolution independent).
-        lr: Adam step in pixels of the finest image (scaled by the level's downsampling).
+        lr: Adam step in pixels of the finest image (scaled by the level's downsampling);
+            default 0.5 px, 0.25 px for ``metric="mi"``.
         max_iter: iterations per level; ``tol``: stop a level when the loss improved by less
             than ``tol`` (relative) over ``patience`` iterations.
         collocation: collocation points per side for the distortion check during the loop.
@@ -216,7 +217,7 @@ class Registration:
 
     def __init__(self, fixed: Any, moving: Any, metric: str = "ncc", K: float = 3.0, kind: str = "iso",
                  basis: str = "bspline", grid: int = 19, levels: int = 3, alpha: float = 1e-4,
-                 lr: float = 0.5, max_iter: int = 150, tol: float = 1e-3, patience: int = 10,
+                 lr: Optional[float] = None, max_iter: int = 150, tol: float = 1e-3, patience: int = 10,
                  collocation: int = 64, delta: Optional[float] = None, mask: Any = None,
                  optimizer: str = "adam", adam_eps: float = 1e-4,
                  certify_kwargs: Optional[Dict[str, Any]] = None,
@@ -265,7 +266,9 @@ class Registration:
         # the similarity is sampled with a C1 interpolant: bilinear sampling has kinks at the pixel
         # centres, exactly where the identity sits, and Adam turns kinks into full-size steps
         self.interp = "bicubic"
-        self.lr_px = check_positive(lr, "lr")
+        # Adam step in pixels of the finest level; mutual information (a Parzen histogram) is a
+        # rougher landscape and takes half the step (measured on the bundled pairs)
+        self.lr_px = check_positive(lr if lr is not None else (0.25 if metric == "mi" else 0.5), "lr")
         self.max_iter = int(max_iter)
         self.tol = float(tol)
         self.patience = int(patience)
