@@ -490,7 +490,7 @@ def test_batched_maps_match_individual(bs):
 
 
 def test_batch_chunks_match(bs, monkeypatch):
-    import torchppm.certificate as tc
+    import torchppm.certificate.certifier as tc  # the module that reads _BATCH_ELEMS
 
     c = _smooth_coeffs(bs, 0.006, 32, batch=3)
     whole = certify(PlanarMap(bs, c), h=0.004, boundary=False)

@@ -1,0 +1,432 @@
+"""The :class:`Certificate` and :func:`certify`: a dense evaluation of the Jacobian on one
+collocation grid turned into proven bounds (:func:`_bounds`) and injectivity.
+
+(Not named ``certify.py``: the package re-exports the function :func:`certify`, which would
+shadow a submodule of the same name.)
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Tuple, Union
+
+import numpy as np
+import torch
+
+from ..bases.bspline import BSplineBasis
+from ..domain import Domain
+from ..mapping import PlanarMap
+from ._validation import _METHODS, _check_kind, _check_Kv, _check_pos
+from .bounds import conf_bound, iso_bound, strategy2
+from .grid import _Grid, _LocalField, _build_grid, _capped_step, _cells_for_grid, _mask_counts, _rect_counts
+from .injectivity import _global_injectivity
+from .local_bound import bspline_cell_lipschitz
+from .moduli import Modulus, _gradient_jacobian_modulus, paper_modulus
+from .scan import _scan
+
+__all__ = [
+    "Certificate",
+    "certify",
+    "DEFAULT_MAX_POINTS",
+    "MIN_POINTS_PER_SIDE",
+    "ROUND_MARGIN",
+    "_BATCH_ELEMS",
+    "_json_safe",
+    "_planning_h",
+    "_step_for_h",
+    "_bounds",
+]
+
+log = logging.getLogger(__name__)
+
+
+#: default cap on the number of evaluated grid points (6000 x 6000)
+DEFAULT_MAX_POINTS = 36_000_000
+#: points per side of the grid when the modulus vanishes (affine maps) or is very small
+MIN_POINTS_PER_SIDE = 65
+#: relative floating-point margin added to omega(h) inside ``certify``
+ROUND_MARGIN = 1e-12
+#: batch-chunk budget: elements of the per-chunk factor matrices (B-spline: 8 gy B nx)
+_BATCH_ELEMS = 1 << 24
+
+
+# ============================================================================ certificate
+def _json_safe(v: Any) -> Any:
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return v
+    if isinstance(v, (tuple, list)):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (np.floating, np.integer)):
+        return _json_safe(v.item())
+    return v
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """What :func:`certify` proved about one map (one batch item).
+
+    Measured on the collocation points ``Z`` (the ``*_on_points`` fields) and proven on the
+    whole domain (``k_max``, ``Sigma_upper``, ``sigma_lower``, injectivity).
+
+    Attributes:
+        kind: ``"iso"`` or ``"conf"``.
+        K: the bound the points were expected to satisfy (used to plan the grid);
+            ``points_within_K`` says whether they do.
+        delta: the ``sigma`` lower bound given for ``kind="conf"`` (``None`` if not given).
+        method: ``"local"`` (B-spline second-difference bound), ``"paper"`` (eq. 9), or
+            ``"paper (fallback: ...)"`` when the local bound is unavailable for the basis.
+        k_max: proven bound of the distortion on the whole domain; ``None`` if not certified.
+        k_max_paper: the same measured values with the paper modulus (eq. 9), for comparison.
+        max_distortion_on_points: ``max_z D(z)`` (``inf`` if ``det J <= 0`` somewhere on ``Z``).
+        min_sigma_on_points, max_Sigma_on_points, min_det_on_points: extremes on ``Z``.
+        sigma_lower, Sigma_upper: proven bounds of ``sigma`` / ``Sigma`` on the domain
+            (``sigma_lower <= 0`` means ``sigma > 0`` is not proven).
+        fill_distance: ``h`` of ``Z`` (eq. 5, model units).
+        omega_h: the modulus at ``h`` that was used: paper ``omega(h)``, local
+            ``h * max_cells (Lu + Lv)`` (the largest per-point value).
+        omega_h_paper: eq. (9) at ``h`` (``inf`` beyond the modulus' range, ``nan`` if unknown).
+        points_within_K: ``max_distortion_on_points <= K``.
+        locally_injective: ``sigma > 0`` proven everywhere and ``det J > 0`` on ``Z``.
+        boundary_injective: ``True`` if proven, ``None`` if not proven.
+        globally_injective: ``True`` (proven), ``False`` (a fold is proven), ``None`` (unknown).
+        reason: why ``k_max`` is ``None`` (else ``None``).
+        injectivity_reason: how global injectivity was proven, or why not.
+        points_evaluated: collocation points used; grid_shape: ``(ny, nx)`` evaluated grid.
+        seconds: wall time of the whole :func:`certify` call (shared by a batch).
+        batch_index, batch_size: position of this map in the batch.
+        notes: extra remarks (grid capped, fallbacks, passes).
+    """
+
+    kind: str
+    K: float
+    delta: Optional[float]
+    method: str
+    k_max: Optional[float]
+    k_max_paper: Optional[float]
+    max_distortion_on_points: float
+    min_sigma_on_points: float
+    max_Sigma_on_points: float
+    min_det_on_points: float
+    sigma_lower: float
+    Sigma_upper: float
+    fill_distance: float
+    omega_h: float
+    omega_h_paper: float
+    points_within_K: bool
+    locally_injective: bool
+    boundary_injective: Optional[bool]
+    globally_injective: Optional[bool]
+    reason: Optional[str]
+    injectivity_reason: Optional[str]
+    points_evaluated: int
+    grid_shape: Tuple[int, int]
+    seconds: float
+    batch_index: int = 0
+    batch_size: int = 1
+    notes: Tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def certified(self) -> bool:
+        """``k_max`` was proven (which includes local injectivity)."""
+        return self.k_max is not None and self.locally_injective
+
+    def as_dict(self) -> Dict[str, Any]:
+        """JSON-safe dict (non-finite floats become the strings ``"inf"``, ``"-inf"``, ``"nan"``)."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["certified"] = self.certified
+        return _json_safe(d)
+
+    def summary(self) -> str:
+        """One line: what was proven, with the grid and the time."""
+        head = f"{self.kind} certificate [{self.method}]"
+        if self.batch_size > 1:
+            head += f" (map {self.batch_index + 1}/{self.batch_size})"
+        grid = f"{self.points_evaluated:,} points, h={self.fill_distance:.3g}, {self.seconds:.2f} s"
+        if self.k_max is None:
+            return (f"{head}: NOT certified ({self.reason}); max distortion on points "
+                    f"{self.max_distortion_on_points:.4g}; {grid}")
+        inj = "globally injective" if self.globally_injective else (
+            "locally injective" + ("" if self.globally_injective is None else ", NOT globally injective"))
+        return f"{head}: distortion <= {self.k_max:.6g} everywhere; {inj}; {grid}"
+
+
+# ---------------------------------------------------------------------------- certify
+def _planning_h(mod: Modulus, K: float, kind: str, delta: Optional[float]) -> float:
+    """Fill distance of strategy 2 for ``K_max = 2 K``: iso ``omega^-1(1/(2K))`` (eq. 14),
+    conf ``omega^-1(delta / 3)`` with ``delta`` given or ``1/K`` (eq. 15)."""
+    if kind == "iso":
+        r = strategy2(K, 2.0 * K, mod, "iso")
+    else:
+        r = strategy2(K, 2.0 * K, mod, "conf", delta if delta is not None else 1.0 / K)
+    return r.value if r.value is not None else 0.0
+
+
+def _step_for_h(domain: Domain, h: float) -> float:
+    """Grid spacing whose fill distance is at most ``h`` (rectangle: ``h = |(dx, dy)|/2``)."""
+    return h * math.sqrt(2.0)
+
+
+def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, kind: str = "iso",
+            delta: Optional[float] = None, h: Optional[float] = None, method: str = "local",
+            max_points: Optional[int] = None, device: Optional[Union[str, torch.device]] = None,
+            boundary: bool = True) -> Union[Certificate, List[Certificate]]:
+    """Prove a distortion bound and injectivity of a map on its whole domain.
+
+    The Jacobian is evaluated densely on a collocation grid ``Z`` of the domain (tiles of rows
+    through ``basis.iter_grid_planes`` plus the affine part ``A``; memory stays bounded, no array
+    of all Jacobians is held; runs on the map's device or ``device``). From the MEASURED values:
+
+    * ``method="paper"``: Lemma 1 with eq. (9), ``w = omega(h)``:
+      iso ``k_max = max(Sigma_max + w, 1/(sigma_min - w))`` (:func:`iso_bound`), with
+      ``Sigma_max = max_Z Sigma``, ``sigma_min = min_Z sigma``;
+      conf ``k_max = K_Z (delta + w)/(delta - w)`` (eq. 13, :func:`conf_bound`) with
+      ``K_Z = max_Z Sigma/sigma`` and ``delta = min_Z sigma`` -- or the given ``delta`` if it is
+      smaller (a given delta can only loosen the bound, never assume more than was measured).
+    * ``method="local"`` (B-spline bases): the same Lemma per collocation point with its own
+      ``w_z = L_z h`` (:class:`_LocalField`, :func:`bspline_cell_lipschitz`):
+      iso ``k_max = max(max_z (Sigma_z + w_z), 1/min_z (sigma_z - w_z))``,
+      conf ``k_max = max_z (Sigma_z + w_z)/(sigma_z - w_z)`` (<= eq. 13 at every point; a
+      given ``delta`` does not enter: each point uses its own measured ``sigma_z``).
+      ``w_z <= h * (local modulus)`` and the local constant never exceeds eq. (9)'s, so the local
+      ``k_max`` is never worse than the paper's on the same grid (``k_max_paper`` reports both).
+      For other bases it falls back to the paper bound and says so in ``method``.
+
+    ``k_max`` is ``None`` (with ``reason``) unless ``sigma`` is proven positive everywhere and
+    ``det J > 0`` on every collocation point (a map with a fold is never certified).
+
+    Grid: ``h`` given -> spacing ``sqrt(2) h`` (fill distance ``<= h``; ``ValueError`` if the grid
+    exceeds ``max_points``). ``h=None`` -> the strategy-2 fill distance for ``K_max = 2 K``
+    (eq. 14/15 with the method's global modulus), clamped to ``[65 points per side, max_points]``;
+    if that does not certify, one more pass at ``omega^-1(sigma_min / 2)`` from the measured
+    ``sigma_min`` (capped by ``max_points``).
+
+    Args:
+        pmap: the map; ``B > 1`` maps are certified together (one grid, the finest any needs).
+        domain: the domain to certify (default the basis' domain; must share its ``(H, W)``
+            model frame, e.g. a mask of it).
+        K: distortion bound the points are expected to satisfy (``>= 1``): plans the grid and
+            sets ``points_within_K``.
+        kind: ``"iso"`` or ``"conf"``; delta: optional ``sigma`` bound of eq. (12) (> 0).
+        h: fill distance (> 0, model units) or ``None`` for automatic.
+        method: ``"local"`` or ``"paper"``.
+        max_points: cap on evaluated grid points (default 36e6 = 6000^2).
+        device: evaluation device (default: the map's).
+        boundary: run the boundary-injectivity proof (global injectivity); ``False`` skips it.
+    Returns:
+        a :class:`Certificate` for ``B == 1``, else a list of ``B`` certificates
+        (``batch_index`` says which).
+    """
+    t0 = time.perf_counter()
+    if not isinstance(pmap, PlanarMap):
+        raise ValueError(f"pmap: expected a torchppm PlanarMap, got {type(pmap).__name__}")
+    basis = pmap.basis
+    dom = basis.domain if domain is None else domain
+    if not isinstance(dom, Domain):
+        raise ValueError(f"domain: expected a torchppm Domain, got {type(dom).__name__}")
+    if dom.shape != basis.domain.shape:
+        raise ValueError(f"domain: shape {dom.shape} differs from the map's model frame {basis.domain.shape}")
+    Kv = _check_Kv(K, "K")
+    kind = _check_kind(kind)
+    if method not in _METHODS:
+        raise ValueError(f"method: expected 'local' or 'paper', got {method!r}")
+    dv = None if delta is None else _check_pos(delta, "delta")
+    hv = None if h is None else _check_pos(h, "h")
+    if max_points is None:
+        cap = DEFAULT_MAX_POINTS
+    else:
+        if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) or int(max_points) < 4:
+            raise ValueError(f"max_points: expected an integer >= 4, got {max_points!r}")
+        cap = int(max_points)
+    if not isinstance(boundary, bool):
+        raise ValueError(f"boundary: expected a bool, got {boundary!r}")
+    try:
+        dev = torch.device(device) if device is not None else pmap.coeffs.device
+    except Exception as exc:
+        raise ValueError(f"device: not a torch device: {device!r}") from exc
+
+    coeffs = pmap.coeffs.detach().to(device=dev, dtype=torch.float64)
+    aff = pmap.affine.detach().to(device=dev, dtype=torch.float64)
+    if not (bool(torch.isfinite(coeffs).all()) and bool(torch.isfinite(aff).all())):
+        raise ValueError("pmap: coefficients contain NaN or inf")
+    B = coeffs.shape[0]
+    notes: List[str] = []
+    use_local = method == "local" and isinstance(basis, BSplineBasis)
+    if use_local:
+        method_used = "local"
+    elif method == "local":
+        method_used = f"paper (fallback: no local bound for basis {basis.name!r})"
+    else:
+        method_used = "paper"
+    paper_mods = paper_modulus(basis, coeffs) if basis.has_modulus else None
+    cells_dom = bspline_cell_lipschitz(basis, coeffs) if use_local else None
+    local_mods = None
+    if cells_dom is not None:  # same as local_modulus(basis, coeffs), computed once
+        tot = cells_dom.total.reshape(B, -1).amax(dim=1).cpu()
+        local_mods = [Modulus.linear(float(v), math.inf, "local B-spline (Lu + Lv) t") for v in tot]
+    plan_mods = local_mods if use_local else paper_mods
+
+    # ------------------------------------------------------------------ grid plan
+    capped = False
+    if hv is not None:
+        step = _step_for_h(dom, hv)
+        counts = _rect_counts if dom.mask is None else _mask_counts
+        nx, ny = counts(dom, step)
+        if nx * ny > cap:
+            raise ValueError(f"h: a fill distance of {hv:.4g} needs a {ny} x {nx} grid, more than "
+                             f"max_points = {cap}")
+    else:
+        longest = max(dom.extent)
+        coarse = longest / (MIN_POINTS_PER_SIDE - 1)
+        if plan_mods is None:
+            step = coarse
+        else:
+            hs = [_planning_h(m, Kv, kind, dv) for m in plan_mods]
+            step = min(coarse, _step_for_h(dom, min(hs))) if min(hs) > 0 else coarse
+        step, capped = _capped_step(dom, step, cap)
+
+    def run(step_: float) -> Tuple[_Grid, Dict[str, torch.Tensor], Optional[torch.Tensor]]:
+        """Scan the grid of spacing ``step_``, a chunk of batch items at a time (bounded memory)."""
+        grid_ = _build_grid(dom, step_, dev)
+        nx_ = grid_.shape[1]
+        width = 8 * basis.grid[1] if isinstance(basis, BSplineBasis) else 64
+        bchunk = max(1, _BATCH_ELEMS // max(1, width * nx_))
+        raws, lmax = [], []
+        for b0 in range(0, B, bchunk):
+            bs_ = slice(b0, min(B, b0 + bchunk))
+            field_ = None
+            if use_local:
+                sub = dataclasses.replace(cells_dom, Lu=cells_dom.Lu[bs_], Lv=cells_dom.Lv[bs_])
+                field_ = _LocalField(_cells_for_grid(basis, coeffs[bs_], grid_, sub), grid_)
+                lmax.append(field_.L_max.cpu())
+            raws.append(_scan(basis, coeffs[bs_], aff[bs_], grid_, kind, field_))
+        raw_ = {k: torch.cat([r[k] for r in raws]) for k in raws[0]}
+        return grid_, raw_, (torch.cat(lmax) if use_local else None)
+
+    grid, raw, lfield = run(step)
+    results = [_bounds(b, raw, grid, kind, dv, paper_mods, lfield) for b in range(B)]
+    if hv is None and plan_mods is not None and not all(r["k_max"] is not None for r in results):
+        h2s = [m.inverse(0.5 * r["sigma_min"]) for m, r in zip(plan_mods, results)
+               if r["s2min"] > 0 and r["k_max"] is None]
+        if h2s:
+            h2 = min(h2s)
+            step2, capped2 = _capped_step(dom, _step_for_h(dom, h2), cap) if h2 > 0 else (step, capped)
+            if step2 < step * (1.0 - 1e-9):
+                notes.append(f"second pass: grid refined from h={grid.h:.3g} using the measured sigma_min")
+                step, capped = step2, capped2
+                grid, raw, lfield = run(step)
+                results = [_bounds(b, raw, grid, kind, dv, paper_mods, lfield) for b in range(B)]
+    if capped:
+        notes.append(f"grid capped at max_points = {cap}")
+
+    # ------------------------------------------------------------------ certificates
+    certs: List[Certificate] = []
+    for b in range(B):
+        r = results[b]
+        bnd, glob, why = None, None, "boundary proof skipped (boundary=False)"
+        if boundary:
+            omega_J = None
+            if use_local:
+                Lu = float(cells_dom.Lu[b].max())
+                Lv = float(cells_dom.Lv[b].max())
+                omega_J = Modulus.linear(math.hypot(Lu, Lv), math.inf, "local |J| modulus")
+            elif basis.has_modulus:
+                omega_J = _gradient_jacobian_modulus(basis, coeffs[b:b + 1])[0]
+            bnd, glob, why = _global_injectivity(basis, dom, coeffs[b], aff[b], r, r["locally"],
+                                                 r["sigma_lower"], omega_J)
+        certs.append(Certificate(
+            kind=kind, K=Kv, delta=dv, method=method_used, k_max=r["k_max"], k_max_paper=r["k_max_paper"],
+            max_distortion_on_points=r["D_max"], min_sigma_on_points=r["sigma_min"],
+            max_Sigma_on_points=r["Sigma_max"], min_det_on_points=r["det_min"],
+            sigma_lower=r["sigma_lower"], Sigma_upper=r["Sigma_upper"], fill_distance=grid.h,
+            omega_h=r["omega_h"], omega_h_paper=r["omega_h_paper"],
+            points_within_K=bool(r["D_max"] <= Kv), locally_injective=r["locally"],
+            boundary_injective=bnd, globally_injective=glob, reason=r["reason"], injectivity_reason=why,
+            points_evaluated=grid.npoints, grid_shape=grid.shape, seconds=0.0, batch_index=b,
+            batch_size=B, notes=tuple(notes)))
+    secs = time.perf_counter() - t0
+    certs = [dataclasses.replace(c, seconds=secs) for c in certs]
+    log.debug("certify: %d map(s), grid %s, %.3f s", B, grid.shape, secs)
+    return certs[0] if B == 1 else certs
+
+
+def _bounds(b: int, raw: Dict[str, torch.Tensor], grid: _Grid, kind: str, delta: Optional[float],
+            paper_mods: Optional[List[Modulus]], lfield: Optional[torch.Tensor]) -> Dict[str, Any]:
+    """Turn the scan's reductions for map ``b`` into the bounds (see :func:`certify`).
+
+    ``lfield``: ``(B,)`` largest local Lipschitz constant per map (local method) or ``None``."""
+    v = {k: (float(t[b]) if t.dtype.is_floating_point else int(t[b])) for k, t in raw.items()}
+    S_max, s_min = 0.5 * v["S2max"], 0.5 * v["s2min"]
+    sigma_min = 0.5 * v["sig2min"]
+    det_min = 0.25 * v["det4min"]
+    oriented = s_min > 0  # det J > 0 at every collocation point
+    if kind == "iso":
+        D_max = max(S_max, 1.0 / s_min) if oriented else math.inf
+    else:
+        D_max = v["confmax"] if oriented else math.inf
+    margin = ROUND_MARGIN * max(1.0, S_max)
+    h = grid.h
+    w_paper = paper_mods[b](h) if paper_mods is not None else math.nan
+    out: Dict[str, Any] = dict(s2min=v["s2min"], nonpos=v["nonpos"], npoints=grid.npoints, Sigma_max=S_max,
+                               sigma_min=sigma_min, det_min=det_min, D_max=D_max, omega_h_paper=w_paper)
+
+    def paper_k(w: float) -> Optional[float]:
+        if not oriented or not math.isfinite(w):
+            return None
+        if kind == "iso":
+            return iso_bound(S_max, s_min, w + margin)
+        d = s_min if delta is None else min(s_min, delta)
+        return conf_bound(max(1.0, D_max), d, w + margin)
+
+    k_paper = paper_k(w_paper) if paper_mods is not None else None
+    if lfield is not None:
+        w = h * float(lfield[b])
+        Sigma_upper = 0.5 * v["up2max"] + margin
+        sigma_lower = 0.5 * v["lo2min"] - margin
+        if oriented and sigma_lower > 0:
+            if kind == "iso":
+                k = max(Sigma_upper, 1.0 / sigma_lower)
+            else:
+                # max_z (S + w + m)/(s - w - m) <= r (1 + m/lo)/(1 - m/lo), lo = min_z (s - w) <= S + w
+                lo = 0.5 * v["lo2min"]
+                k = v["confloc"] * (1.0 + margin / lo) / (1.0 - margin / lo)
+        else:
+            k = None
+    else:
+        w = w_paper
+        Sigma_upper = S_max + w + margin if math.isfinite(w) else math.inf
+        sigma_lower = sigma_min - w - margin if math.isfinite(w) else -math.inf
+        k = k_paper
+    reason = None
+    if paper_mods is None and lfield is None:
+        reason = "no gradient modulus is known for this basis"
+        k = None
+    elif not oriented:
+        reason = (f"det J <= 0 at {v['nonpos']} of {grid.npoints} collocation points "
+                  "(fold or orientation reversal)")
+        k = None
+    elif not math.isfinite(w):
+        reason = f"h = {h:.4g} exceeds the modulus' validity range"
+        k = None
+    elif k is None:
+        if lfield is not None:
+            reason = (f"min over the points of sigma_z - L_z h is {sigma_lower:.4g} <= 0: sigma > 0 is not "
+                      "proven (local bound); use a finer grid (smaller h)")
+        elif kind == "iso" or sigma_lower <= 0:
+            reason = (f"sigma_min on the points ({sigma_min:.4g}) <= omega(h) ({w + margin:.4g}): "
+                      "cannot bound (eq. 11, 1/K <= omega(h)); use a finer grid (smaller h)")
+        else:
+            d = s_min if delta is None else min(s_min, delta)
+            reason = f"delta ({d:.4g}) <= omega(h) ({w + margin:.4g}): cannot bound (eq. 13)"
+    locally = bool(oriented and sigma_lower > 0)
+    out.update(k_max=k, k_max_paper=k_paper, sigma_lower=sigma_lower, Sigma_upper=Sigma_upper,
+               omega_h=w, reason=reason, locally=locally)
+    return out

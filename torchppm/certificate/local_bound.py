@@ -1,0 +1,135 @@
+"""The B-spline local bound (beyond the paper): per knot cell Lipschitz constants of the
+gradients from second differences of the coefficients (:func:`bspline_cell_lipschitz`) and
+the Lipschitz modulus they give (:func:`local_modulus`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, List, Tuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..bases.bspline import BSplineBasis
+from .moduli import Modulus, _check_coeffs
+
+__all__ = [
+    "CellLipschitz",
+    "bspline_cell_lipschitz",
+    "local_modulus",
+    "_spectral_bound",
+]
+
+# ============================================================================ B-spline local bound
+@dataclass(frozen=True)
+class CellLipschitz:
+    """Per knot cell Lipschitz constants of ``grad u`` and ``grad v`` for a uniform cubic B-spline map.
+
+    Knot cell ``(q, p)`` (row ``q``, column ``p``) is the closed rectangle
+    ``[x_left + p dx, x_left + (p + 1) dx] x [y_top + q dy, y_top + (q + 1) dy]``; on it
+    ``|grad u(x) - grad u(y)| <= Lu[b, q, p] |x - y|`` for ``x, y`` in the cell (Lemma 3).
+
+    Attributes:
+        Lu, Lv: ``(B, Ky, Kx)`` float64 (same device as the coefficients).
+        x_left, y_top: model coordinates of the corner of cell ``(0, 0)``.
+        dx, dy: knot spacing (model units).
+        pad: cells added beyond the basis' domain on each side (coefficients there are zero).
+    """
+
+    Lu: torch.Tensor
+    Lv: torch.Tensor
+    x_left: float
+    y_top: float
+    dx: float
+    dy: float
+    pad: int
+
+    @property
+    def total(self) -> torch.Tensor:
+        """``(B, Ky, Kx)``: ``Lu + Lv``, a Lipschitz constant of ``Sigma`` and ``sigma`` per cell."""
+        return self.Lu + self.Lv
+
+    def domain_cells(self) -> Tuple[slice, slice]:
+        """Row and column slices of the cells covering the basis' bounding rectangle."""
+        P = self.pad
+        Ky, Kx = self.Lu.shape[1:]
+        return slice(P, Ky - P), slice(P, Kx - P)
+
+
+def _spectral_bound(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """Largest ``||H||_2`` over symmetric ``H`` with ``|H_xx| <= a``, ``|H_xy| <= b``, ``|H_yy| <= c``.
+
+    ``||H||_2 <= || |H| ||_2 <= ||M||_2`` for the entrywise bound ``M = [[a, b], [b, c]] >= 0``
+    (the spectral norm is monotone on nonnegative matrices), and ``||M||_2`` is its Perron
+    eigenvalue ``(a + c)/2 + sqrt(((a - c)/2)^2 + b^2)``; this is <= the Frobenius norm of ``M``.
+    """
+    return 0.5 * (a + c) + torch.sqrt((0.5 * (a - c)) ** 2 + b * b)
+
+
+def bspline_cell_lipschitz(basis: BSplineBasis, coeffs: Any, pad: int = 0) -> CellLipschitz:
+    """Local Lipschitz constants of the gradients from second differences of the coefficients.
+
+    For ``u = sum_ij c_ij B(X - i) B(Y - j)`` (``X = (x - x0)/dx``) the cardinal B-spline identities
+    ``B3' (t) = B2(t) - B2(t - 1)`` and ``B3''(t) = B1(t) - 2 B1(t - 1) + B1(t - 2)`` give
+
+    * ``u_xx = dx^-2 sum_{m,j} (c_{m,j} - 2 c_{m-1,j} + c_{m-2,j}) B1(X - m) B3(Y - j)``,
+    * ``u_xy = (dx dy)^-1 sum_{m,l} (c_{m,l} - c_{m-1,l} - c_{m,l-1} + c_{m-1,l-1}) B2(X - m) B2(Y - l)``,
+    * ``u_yy = dy^-2 sum_{i,l} (c_{i,l} - 2 c_{i,l-1} + c_{i,l-2}) B3(X - i) B1(Y - l)``.
+
+    On the knot cell ``X in [k, k+1]``, ``Y in [r, r+1]`` the lower-degree B-splines are
+    nonnegative and sum to one, so ``|u_xx|`` is at most the largest ``|second difference|`` among
+    ``m in {k-1, k}``, ``j in {r-3..r}`` (similarly for ``u_xy``: ``m in {k-2..k}``,
+    ``l in {r-2..r}``; ``u_yy``: ``i in {k-3..k}``, ``l in {r-1, r}``). The Hessian norm is
+    bounded by :func:`_spectral_bound` of these entry bounds (Lemma 3: Lipschitz constant of
+    ``grad u`` on the convex cell). An affine ``u`` has zero second differences, hence ``L = 0``.
+    Each cell also takes the minimum with eq. (8) restricted to the 16 functions supported on it,
+    ``sum_cell |c_i| * 4/(3 Delta^2)``, so the local constant never exceeds the paper's.
+
+    Args:
+        basis: a :class:`BSplineBasis`.
+        coeffs: ``(B, n, 2)`` or ``(n, 2)`` coefficients (``k = j * gx + i``).
+        pad: extra cells on each side beyond the bounding rectangle (coefficients beyond the
+            lattice are zero, exactly how the basis evaluates there).
+    Returns:
+        :class:`CellLipschitz` with ``(B, gy - 3 + 2 pad, gx - 3 + 2 pad)`` arrays.
+    """
+    if not isinstance(basis, BSplineBasis):
+        raise ValueError(f"basis: expected a BSplineBasis, got {type(basis).__name__}")
+    if isinstance(pad, bool) or not isinstance(pad, (int, np.integer)) or int(pad) < 0:
+        raise ValueError(f"pad: expected an integer >= 0, got {pad!r}")
+    c = _check_coeffs(basis, coeffs)
+    gx, gy = basis.grid
+    B = c.shape[0]
+    dx, dy = basis.spacing
+    P = int(pad)
+    C = c.reshape(B, gy, gx, 2).permute(0, 3, 1, 2)  # (B, 2, gy, gx): [b, l, j, i]
+    if P:
+        C = F.pad(C, (P, P, P, P))  # zero coefficients beyond the lattice
+    d2x = (C[..., 2:] - 2.0 * C[..., 1:-1] + C[..., :-2]).abs()  # (B, 2, Gy, Gx - 2)
+    d2y = (C[..., 2:, :] - 2.0 * C[..., 1:-1, :] + C[..., :-2, :]).abs()  # (B, 2, Gy - 2, Gx)
+    dxy = (C[..., 1:, 1:] - C[..., 1:, :-1] - C[..., :-1, 1:] + C[..., :-1, :-1]).abs()  # (B, 2, Gy-1, Gx-1)
+    axx = F.max_pool2d(d2x, kernel_size=(4, 2), stride=1) / dx ** 2  # (B, 2, Gy - 3, Gx - 3)
+    ayy = F.max_pool2d(d2y, kernel_size=(2, 4), stride=1) / dy ** 2
+    axy = F.max_pool2d(dxy, kernel_size=(3, 3), stride=1) / (dx * dy)
+    L = _spectral_bound(axx, axy, ayy)  # (B, 2, Ky, Kx): Lemma 3 per component
+    # eq. (8) restricted to the 16 functions supported on the cell: sum |c_i| * omega_gradF(1)
+    win = F.avg_pool2d(C.abs(), kernel_size=4, stride=1) * 16.0
+    L = torch.minimum(L, win * float(basis.grad_modulus(1.0)))
+    ox, oy = basis.origin
+    return CellLipschitz(L[:, 0].contiguous(), L[:, 1].contiguous(),
+                         ox + (3 - P) * dx, oy + (3 - P) * dy, dx, dy, P)
+
+
+def local_modulus(basis: BSplineBasis, coeffs: Any) -> List[Modulus]:
+    """Per batch item, the Lipschitz modulus ``max_cells (Lu + Lv) t`` of ``Sigma`` and ``sigma``
+    over the basis' domain (from :func:`bspline_cell_lipschitz`).
+
+    Lemma 2 (Appendix B) with separate moduli: ``|J_S(x) - J_S(y)| <= (w_u + w_v)/2`` and the
+    same for ``J_A``, so ``Sigma = |J_S| + |J_A|`` and ``sigma = ||J_S| - |J_A||`` are
+    ``(w_u + w_v)``-continuous; ``w_u + w_v <= 2 max(w_u, w_v)`` is the paper's form.
+    """
+    cells = bspline_cell_lipschitz(basis, coeffs)
+    tot = cells.total.reshape(cells.Lu.shape[0], -1).amax(dim=1).cpu()
+    return [Modulus.linear(float(v), math.inf, "local B-spline (Lu + Lv) t") for v in tot]

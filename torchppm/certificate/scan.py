@@ -1,0 +1,201 @@
+"""The dense tiled scan: one pass of the Jacobian over a collocation grid in row tiles (bounded
+memory, no array of all Jacobians held), reduced to per-map extremes (:func:`_scan`).
+"""
+from __future__ import annotations
+
+import math
+from typing import Dict, Optional, Tuple
+
+import torch
+
+from ..bases.base import Basis
+from ..bases.bspline import BSplineBasis
+from .grid import _Grid, _LocalField
+
+__all__ = [
+    "_TILE_ELEMS",
+    "_tile_rows",
+    "_generic_part_tiles",
+    "_bspline_part_tiles",
+    "_scan",
+]
+
+#: tile budget: elements of one (B, rows, nx) plane
+_TILE_ELEMS = 1 << 22
+
+
+# ---------------------------------------------------------------------------- dense scan
+def _tile_rows(B: int, nx: int) -> int:
+    """Rows per tile: >= 64 (the separable B-spline path is slow on thinner tiles), bounded memory."""
+    rows = max(64, int(math.ceil(262_144 / max(nx, 1))))
+    cap = max(8, _TILE_ELEMS // max(1, B * nx))
+    return max(1, min(rows, cap))
+
+
+def _generic_part_tiles(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, rows: int):
+    """Row tiles of ``(2 J_S, 2 J_A)`` components ``[p, q, a, b]``, each ``(B, r, nx)``, through
+    ``basis.iter_grid_planes`` plus the constant Jacobian ``A`` of the affine part (eq. 19)."""
+    B = coeffs.shape[0]
+    a00, a01, a10, a11 = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
+    consts = [(c.reshape(B, 1, 1), bool((c != 0).any())) for c in (a00 + a11, a01 - a10, a00 - a11, a01 + a10)]
+    for sl, _, J in basis.iter_grid_planes(coeffs, grid.xs, grid.ys, rows, 1, False):
+        ux, uy, vx, vy = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]  # (B, r, nx) each
+        parts = [ux + vy, uy - vx, ux - vy, uy + vx]  # 2 J_S, 2 J_A of the non-affine part
+        for t, (c, nz) in zip(parts, consts):
+            if nz:
+                t.add_(c)
+        yield sl, parts
+
+
+def _bspline_part_tiles(basis: BSplineBasis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, rows: int):
+    """Same tiles as :func:`_generic_part_tiles` for B-splines, one matrix product per tile.
+
+    ``2 J_S`` and ``2 J_A`` are linear in the coefficients: with the 1D factor matrices
+    ``By0, By1 (ny, gy)`` and ``CXd = C Bxd^T (gy, nx)`` per component,
+    ``u_x + v_y = [By0 | By1] [CX1_u; CX0_v]``, ``u_y - v_x = [By0 | By1] [-CX1_v; CX0_u]``,
+    ``u_x - v_y = [By0 | By1] [CX1_u; -CX0_v]``, ``u_y + v_x = [By0 | By1] [CX1_v; CX0_u]``:
+    all four planes of a tile come from one ``(r, 2 gy) @ (2 gy, 4 B nx)`` product. On a grid inside
+    the bounding rectangle the affine part is added in coefficient space (the Greville abscissae
+    ``g_i`` reproduce ``x`` there: ``sum_i (A g_i) f_i = A x``), so it costs nothing per point.
+    """
+    B = coeffs.shape[0]
+    gx, gy = basis.grid
+    xs, ys = grid.xs.to(torch.float64), grid.ys.to(torch.float64)
+    xm, ym = basis.domain.extent
+    inside = (float(xs[0]) >= 0.0 and float(xs[-1]) <= xm * (1 + 1e-15)
+              and float(ys[0]) >= 0.0 and float(ys[-1]) <= ym * (1 + 1e-15))
+    c = coeffs
+    if inside:
+        (dx, dy), (ox, oy) = basis.spacing, basis.origin
+        X = ox + (torch.arange(gx, dtype=torch.float64, device=c.device) + 2.0) * dx
+        Y = oy + (torch.arange(gy, dtype=torch.float64, device=c.device) + 2.0) * dy
+        G = torch.stack(torch.broadcast_tensors(X.unsqueeze(0), Y.unsqueeze(1)), -1).reshape(-1, 2)  # (n, 2)
+        c = c + torch.einsum("nj,bij->bni", G, A[:, :, :2])  # Greville: sum (A g_i) f_i = A x
+    Bx0, Bx1 = (m.transpose(0, 1) for m in basis.axis_matrices(xs, 0, 1))  # (gx, nx)
+    By0, By1 = basis.axis_matrices(ys, 1, 1)  # (ny, gy)
+    C = c.reshape(B, gy, gx, 2).permute(0, 3, 1, 2)  # (B, 2, gy, gx)
+    CX0, CX1 = torch.matmul(C, Bx0), torch.matmul(C, Bx1)  # (B, 2, gy, nx)
+    M = torch.stack([torch.cat([CX1[:, 0], CX0[:, 1]], 1), torch.cat([-CX1[:, 1], CX0[:, 0]], 1),
+                     torch.cat([CX1[:, 0], -CX0[:, 1]], 1), torch.cat([CX1[:, 1], CX0[:, 0]], 1)], 1)
+    nx = xs.shape[0]
+    M = M.permute(2, 0, 1, 3).reshape(2 * gy, B * 4 * nx)  # (2 gy, B * 4 * nx)
+    Yf = torch.cat([By0, By1], 1)  # (ny, 2 gy)
+    consts = None
+    if not inside:
+        a00, a01, a10, a11 = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
+        consts = [cc.reshape(B, 1, 1) for cc in (a00 + a11, a01 - a10, a00 - a11, a01 + a10)]
+    # banded rows: grid row y touches the 4 functions j0(y)..j0(y)+3 only (the clamp of
+    # BSplineBasis._axis); rows sharing j0 use an (r, 8) @ (8, 4 B nx) product
+    ny = ys.shape[0]
+    oy_b, dy_b = basis.origin[1], basis.spacing[1]
+    j0: Optional[torch.Tensor] = (torch.clamp(torch.floor((ys - oy_b) / dy_b), 3, gy - 1) - 3).long()
+    win = j0.unsqueeze(1) + torch.arange(4, device=j0.device)  # (ny, 4)
+    outside = By0.abs().sum() + By1.abs().sum() - By0.gather(1, win).abs().sum() - By1.gather(1, win).abs().sum()
+    if float(outside) != 0.0:  # pragma: no cover - the window misses a nonzero: use the dense product
+        j0 = None
+    if j0 is None:
+        segs = [(0, ny, None)]
+    else:
+        jc = j0.cpu()
+        cut = (torch.nonzero(jc[1:] != jc[:-1]).reshape(-1) + 1).tolist()
+        bounds = [0] + cut + [ny]
+        segs = [(a, b, int(jc[a])) for a, b in zip(bounds[:-1], bounds[1:])]
+    cache: Dict[int, Tuple[torch.Tensor, torch.Tensor]] = {}
+    for a, b, j in segs:
+        if j is None:
+            cols, Ms = None, M
+        else:
+            if j not in cache:
+                cols = torch.cat([torch.arange(j, j + 4), torch.arange(gy + j, gy + j + 4)]).to(M.device)
+                cache = {j: (cols, M.index_select(0, cols))}
+            cols, Ms = cache[j]
+        for s0 in range(a, b, rows):
+            sl = slice(s0, min(b, s0 + rows))
+            Ys = Yf[sl] if cols is None else Yf[sl].index_select(1, cols)
+            P = torch.matmul(Ys, Ms).view(-1, B, 4, nx).permute(1, 2, 0, 3)  # (B, 4, r, nx) view
+            parts = [P[:, k] for k in range(4)]
+            if consts is not None:
+                parts = [t + cc for t, cc in zip(parts, consts)]
+            yield sl, parts
+
+
+def _scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, kind: str,
+          local: Optional[_LocalField], fast: bool = True) -> Dict[str, torch.Tensor]:
+    """One tiled pass over the grid; returns per-batch ``(B,)`` reductions (doubled quantities:
+    ``S2 = 2 Sigma``, ``s2 = 2 (|J_S| - |J_A|)``, signed, ``s2 > 0 <=> det J > 0``).
+    ``fast`` uses the single-product B-spline path (:func:`_bspline_part_tiles`)."""
+    B = coeffs.shape[0]
+    dev = coeffs.device
+    inf = math.inf
+
+    def full(v: float) -> torch.Tensor:
+        return torch.full((B,), v, dtype=torch.float64, device=dev)
+
+    acc = {"S2max": full(-inf), "s2min": full(inf), "sig2min": full(inf),
+           "det4min": full(inf), "nonpos": torch.zeros((B,), dtype=torch.int64, device=dev),
+           "confmax": full(-inf), "up2max": full(-inf), "lo2min": full(inf), "confloc": full(-inf)}
+
+    def red(t: torch.Tensor, m: Optional[torch.Tensor], op: str) -> torch.Tensor:
+        """Max / min over the collocation points of a ``(B, r, nx)`` tile (mask ``m`` (r, nx))."""
+        if m is not None:
+            t = t.masked_fill(~m, -inf if op == "max" else inf)
+        t = t.reshape(B, -1)
+        return t.amax(dim=1) if op == "max" else t.amin(dim=1)
+
+    rows = _tile_rows(B, grid.shape[1])
+    tiles = _bspline_part_tiles if (fast and isinstance(basis, BSplineBasis)) else _generic_part_tiles
+    for sl, parts in tiles(basis, coeffs, A, grid, rows):
+        km = None
+        if grid.keep is not None:
+            km = grid.keep[sl]
+            if not bool(km.any()):
+                continue
+        nS = (parts[0] * parts[0]).addcmul_(parts[1], parts[1]).sqrt_()  # 2 |J_S|
+        nA = (parts[2] * parts[2]).addcmul_(parts[3], parts[3]).sqrt_()  # 2 |J_A|
+        S2 = nS + nA  # 2 Sigma (eq. 20)
+        s2 = nS.sub_(nA)  # 2 (|J_S| - |J_A|): sigma = |s2| / 2, sign(s2) = sign(det J)
+        # column extremes per run of rows: the local profile w_z is constant along a run's
+        # columns, so max_z (Sigma_z + w_z) = max_columns (max_rows Sigma + w) exactly
+        runs = local.runs(sl) if local is not None else [(slice(0, S2.shape[1]), None)]
+        smin = full(inf)
+        for rs, w2 in runs:
+            kr = km[rs] if km is not None else None
+            St, st = S2[:, rs], s2[:, rs]
+            if kr is not None:
+                St, st = St.masked_fill(~kr, -inf), st.masked_fill(~kr, inf)
+            cmax, cmin = St.amax(dim=1), st.amin(dim=1)  # (B, nx)
+            acc["S2max"] = torch.maximum(acc["S2max"], cmax.amax(dim=1))
+            smin = torch.minimum(smin, cmin.amin(dim=1))
+            if w2 is not None:
+                acc["up2max"] = torch.maximum(acc["up2max"], (cmax + w2[:, 0]).amax(dim=1))
+                acc["lo2min"] = torch.minimum(acc["lo2min"], (cmin - w2[:, 0]).amin(dim=1))
+        acc["s2min"] = torch.minimum(acc["s2min"], smin)
+        acc["det4min"] = torch.minimum(acc["det4min"], red(S2 * s2, km, "min"))
+        folded = bool((smin <= 0).any())
+        if folded:
+            bad = s2 <= 0 if km is None else (s2 <= 0) & km
+            acc["nonpos"] += bad.reshape(B, -1).sum(dim=1)
+            acc["sig2min"] = torch.minimum(acc["sig2min"], red(s2.abs(), km, "min"))
+        else:
+            acc["sig2min"] = torch.minimum(acc["sig2min"], smin)
+        if kind != "conf":
+            continue
+        if folded:
+            ratio = torch.where(s2 > 0, S2 / s2.clamp_min(1e-300), torch.full_like(s2, inf))
+        else:
+            ratio = S2 / s2
+        acc["confmax"] = torch.maximum(acc["confmax"], red(ratio, km, "max"))
+        if local is None:
+            continue
+        for rs, w2 in runs:  # per point (Sigma_z + w_z) / (sigma_z - w_z)
+            kr = km[rs] if km is not None else None
+            up_t = torch.add(S2[:, rs], w2)
+            lo_t = torch.sub(s2[:, rs], w2)
+            lo = red(lo_t, kr, "min")
+            if bool((lo > 0).all()):
+                r = red(up_t.div_(lo_t), kr, "max")
+            else:
+                r = torch.where(lo > 0, red(up_t.div_(lo_t.clamp_min(1e-300)), kr, "max"),
+                                torch.full_like(lo, inf))
+            acc["confloc"] = torch.maximum(acc["confloc"], r)
+    return {k: v.cpu() for k, v in acc.items()}
