@@ -389,6 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="torchppm", description="Provably good planar maps: certified "
                                  "injective, bounded-distortion image registration and deformation.")
     ap.add_argument("-v", "--verbose", action="store_true")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch intra-op threads (1 is faster on a busy 2-core machine)")
     sub = ap.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("demo", help="register a bundled pair and write the warped image, certificate and figures")
@@ -448,6 +450,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
+    if args.threads is not None:
+        if args.threads < 1:
+            print("torchppm: error: --threads must be >= 1", file=sys.stderr)
+            return 2
+        torch.set_num_threads(args.threads)
     try:
         return int(args.func(args) or 0)
     except CLIError as exc:
