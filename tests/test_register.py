@@ -174,3 +174,12 @@ def test_bad_input(bad):
     else:
         with pytest.raises(ValueError, match="smaller than"):
             register(f[:, :12, :12], m[:, :12, :12], grid=19)
+
+
+def test_gaussian_basis_registers():
+    """Bases whose functions overlap (sum |f_i| > 1) take displacement-sized steps too."""
+    f, m, gt = _pair("smooth")
+    res = register(f, m, metric="ncc", basis="gaussian", grid=10)
+    before = float(np.linalg.norm(gt, axis=-1).mean())
+    assert _epe(res, gt) < 0.4 * before
+    assert res.qc.folds == 0 and res.certificate.locally_injective

@@ -342,6 +342,9 @@ class Registration:
             if self.optimise_affine:
                 lv.append(self.pmap.affine[b].detach().clone().requires_grad_(True))
             self._leaves.append(lv)
+        with torch.no_grad():
+            probe = basis.values(self.domain.grid(33, 33)).abs().sum(1)
+        self._gain = max(1.0, float(probe.max()))
         self._opts = [self._make_optimizer(b) for b in range(self.B)]
         # Adam: halve the step when the loss stalls (a fixed step never settles)
         self._scheds = [torch.optim.lr_scheduler.ReduceLROnPlateau(o, factor=0.5, patience=3, threshold=1e-4)
@@ -379,7 +382,12 @@ class Registration:
             return torch.optim.LBFGS(leaves, lr=1.0, max_iter=1, max_eval=8, history_size=10,
                                      line_search_fn="strong_wolfe", tolerance_grad=1e-9,
                                      tolerance_change=1e-12)
-        return torch.optim.Adam(leaves, lr=self.lr, eps=self.adam_eps)
+        # a coefficient step moves f by up to ``gain`` times as much (sum_i |f_i| <= gain); scale it
+        # so that every basis takes steps of about ``lr`` in displacement (B-splines: gain 1)
+        groups = [{"params": [leaves[0]], "lr": self.lr / self._gain}]
+        if len(leaves) > 1:
+            groups.append({"params": leaves[1:], "lr": self.lr})
+        return torch.optim.Adam(groups, lr=self.lr, eps=self.adam_eps)
 
     def _restore_best(self, b: int) -> None:
         """End of a level for pair ``b``: keep the best map seen (each was projected, so feasible)."""
@@ -443,7 +451,7 @@ class Registration:
             L.append(lv[b])
             if self._scheds[b] is not None:
                 self._scheds[b].step(lv[b])
-            small = self._opts[b].param_groups[0]["lr"] < self.lr / 32
+            small = self._opts[b].param_groups[0]["lr"] < self.lr / self._gain / 32
             stalled = len(L) > self.patience and \
                 L[-self.patience - 1] - min(L[-self.patience:]) < self.tol * max(abs(L[-self.patience - 1]), 1e-12)
             if stalled or small or self._it + 1 >= self.max_iter:
