@@ -193,6 +193,41 @@ def _chunks(N: int, n: int, per_point: int):
         yield slice(s, min(N, s + step))
 
 
+def _separable_grams(basis: Basis, order: int) -> Optional[Tuple[np.ndarray, ...]]:
+    """Tensor-product fast path (B-splines on a rectangle, default quadrature).
+
+    Per axis, the 1D features are ``[B_0 .. B_{g-1}, t, 1]`` and every 2D feature of
+    ``[f_1..f_n, x, y, 1]`` is a product of one x- and one y-feature, so each Gram entry is a
+    product of 1D Gram entries ``G_d[a, b] = int d^d phi_a d^d phi_b`` (Gauss-Legendre on the
+    knot spans: exact). Returns ``(ix, iy, Gx0, Gx1, Gx2, Gy0, Gy1, Gy2)`` or ``None``.
+    """
+    if basis.name != "bspline" or basis.domain.mask is not None or not hasattr(basis, "axis_matrices"):
+        return None
+    xm, ym = basis.domain.extent
+    gx, gy = basis.grid
+    out = []
+    for axis, length, g in ((0, xm, gx), (1, ym, gy)):
+        t, w = _gauss_1d(0.0, length, g - 3, int(order))
+        tt = torch.from_numpy(t)
+        F0, F1, F2 = basis.axis_matrices(tt, axis, 2)  # (q, g) values / d / d2 per axis
+        one, zero = torch.ones_like(tt)[:, None], torch.zeros_like(tt)[:, None]
+        feats = [torch.cat([F0, tt[:, None], one], 1), torch.cat([F1, one, zero], 1),
+                 torch.cat([F2, zero, zero], 1)]
+        W = torch.from_numpy(w)[:, None]
+        out.append([(f * W).T @ f for f in feats])  # (g + 2, g + 2) each
+    n = basis.n
+    k = np.arange(n)
+    ix = np.concatenate([k % gx, [gx, gx + 1, gx + 1]])  # x-feature of each 2D feature
+    iy = np.concatenate([k // gx, [gy + 1, gy, gy + 1]])  # y-feature: x -> 1, y -> t, 1 -> 1
+    return (ix, iy, *[m.numpy() for m in out[0]], *[m.numpy() for m in out[1]])
+
+
+def _csr(M: np.ndarray) -> sp.csr_matrix:
+    out = sp.csr_matrix(np.where(np.abs(M) > 0, M, 0.0))
+    out.eliminate_zeros()
+    return out
+
+
 def biharmonic_form(basis: Basis, n_quad: Optional[int] = None, order: int = _GAUSS) -> sp.csr_matrix:
     """The biharmonic energy (eq. 31) as a sparse PSD form ``Q: (n + 3, n + 3)``.
 
@@ -202,6 +237,15 @@ def biharmonic_form(basis: Basis, n_quad: Optional[int] = None, order: int = _GA
     are zero (an affine map has no Hessian).
     """
     basis = _check_basis(basis)
+    sep = _separable_grams(basis, order) if n_quad is None else None
+    if sep is not None:  # exact tensor-product path: Q = G2x G0y + 2 G1x G1y + G0x G2y
+        ix, iy, X0, X1, X2, Y0, Y1, Y2 = sep
+        n = basis.n
+        Q = np.zeros((n + 3, n + 3))
+        a, b = ix[:n], iy[:n]
+        Q[:n, :n] = (X2[np.ix_(a, a)] * Y0[np.ix_(b, b)] + 2.0 * X1[np.ix_(a, a)] * Y1[np.ix_(b, b)]
+                     + X0[np.ix_(a, a)] * Y2[np.ix_(b, b)])
+        return _csr(0.5 * (Q + Q.T))
     pts, w = quadrature(basis, n_quad, order)
     n, p = basis.n, basis.n + 3
     acc = _Gram(n)
@@ -231,8 +275,16 @@ def l2_form(basis: Basis, n_quad: Optional[int] = None, order: int = _GAUSS,
     basis = _check_basis(basis)
     if not np.isfinite(ridge) or ridge < 0:
         raise ValueError(f"ridge: expected a finite value >= 0, got {ridge!r}")
-    pts, w = quadrature(basis, n_quad, order)
     p = basis.n + 3
+    sep = _separable_grams(basis, order) if n_quad is None else None
+    if sep is not None:  # exact tensor-product path: M = G0x G0y over the product features
+        ix, iy, X0, _, _, Y0, _, _ = sep
+        M = X0[np.ix_(ix, ix)] * Y0[np.ix_(iy, iy)]
+        M = _csr(0.5 * (M + M.T))
+        if ridge > 0:
+            M = sp.csr_matrix(M + ridge * float(M.diagonal().mean()) * sp.identity(p, format="csr"))
+        return M
+    pts, w = quadrature(basis, n_quad, order)
     acc = _Gram(p)
     for sl in _chunks(pts.shape[0], p, 1):
         V = basis.values(pts[sl])
