@@ -253,3 +253,17 @@ def test_bad_inputs(setup):
         arap_energy(th, Dx, Dy, torch.zeros(3, 2))
     with pytest.raises(ValueError, match="count"):
         spread_points(dom, 0)
+
+
+@pytest.mark.parametrize("shape,grid", [((64, 256), (6, 6)), ((100, 80), (7, 9)), ((48, 48), (11, 11))])
+def test_separable_bspline_forms_equal_generic_quadrature(shape, grid, monkeypatch):
+    """The tensor-product fast path gives the same biharmonic and L2 forms as 2D quadrature."""
+    from torchppm import energies as E
+
+    b = BSplineBasis(Domain.from_shape(*shape), grid)
+    Qf, Mf = E.biharmonic_form(b), E.l2_form(b)
+    monkeypatch.setattr(E, "_separable_grams", lambda *a, **k: None)
+    Qg, Mg = E.biharmonic_form(b), E.l2_form(b)
+    assert abs(Qf - Qg).max() <= 1e-12 * abs(Qg).max()
+    assert abs(Mf - Mg).max() <= 1e-12 * abs(Mg).max()
+    assert Qf.shape == Qg.shape == (b.n + 3, b.n + 3)
