@@ -351,6 +351,7 @@ class Registration:
                         if self.optimizer == "adam" else None for o in self._opts]
         self.active = torch.ones(self.B, dtype=torch.bool)
         self._losses: List[List[float]] = [[] for _ in range(self.B)]
+        self._stationary = [False] * self.B
         self._best_theta: List[Optional[torch.Tensor]] = [None] * self.B
         self._min = [math.inf] * self.B
         self._it = 0
@@ -427,6 +428,9 @@ class Registration:
 
             before = self._theta_of(b)
             lv[b] = float(opt.step(closure).detach())
+            # a gradient below Adam's eps is resampling noise: the pair is at a stationary point
+            grads = [p.grad for p in leaves if p.grad is not None]
+            self._stationary[b] = bool(grads) and max(float(g.abs().max()) for g in grads) < self.adam_eps
             if lv[b] < self._min[b]:
                 self._min[b] = lv[b]
                 self._best_theta[b] = before  # the loss was measured at the map before the step
@@ -454,7 +458,7 @@ class Registration:
             small = self._opts[b].param_groups[0]["lr"] < self.lr / self._gain / 32
             stalled = len(L) > self.patience and \
                 L[-self.patience - 1] - min(L[-self.patience:]) < self.tol * max(abs(L[-self.patience - 1]), 1e-12)
-            if stalled or small or self._it + 1 >= self.max_iter:
+            if stalled or small or self._stationary[b] or self._it + 1 >= self.max_iter:
                 self.active[b] = False
                 self._restore_best(b)
         self.pmap.set_theta(torch.stack([self._theta_of(b) for b in range(self.B)]).to(self.pmap.coeffs))
