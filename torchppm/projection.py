@@ -76,7 +76,7 @@ class Projector:
 
     def __init__(self, basis: Basis, K: float = 3.0, kind: str = "iso", collocation=64,
                  delta: Optional[float] = None, margin: float = 1e-3, max_rounds: int = 6,
-                 n_always: int = 16, optimise_affine: Optional[bool] = None, quad: int = 64) -> None:
+                 n_always: int = 16, optimise_affine: Optional[bool] = None, quad: Optional[int] = None) -> None:
         self.K = check_K(K)
         if kind not in ("iso", "conf"):
             raise ValueError(f"kind: expected 'iso' or 'conf', got {kind!r}")
