@@ -367,7 +367,10 @@ class Registration:
         grid = self._field.normalized(coeffs, affine)
         warped = F.grid_sample(self.moving_l[items], grid, mode=self.interp, padding_mode="border",
                                align_corners=ALIGN_CORNERS)
-        warped, fixed = warped.to(torch.float64), self.fixed_l[items].to(torch.float64)  # metric in float64
+        # the metric in float64 (float32 rounding is the noise floor at the identity), except
+        # the mutual information, whose Parzen histogram is far coarser than float32 rounding
+        mdt = torch.float32 if self.metric_name == "mi" else torch.float64
+        warped, fixed = warped.to(mdt), self.fixed_l[items].to(mdt)
         if self.mask_l is not None:
             m = self.mask_l if self.mask_l.shape[0] == 1 else self.mask_l[items]
             sim = self.metric(warped, fixed, mask=m)
