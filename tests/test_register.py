@@ -11,7 +11,6 @@ import torch.nn.functional as F
 
 import torchppm as ppm
 from torchppm.images import read_image
-from torchppm.qc import qc_report
 from torchppm.register import Registration, register
 
 DATA = Path(__file__).resolve().parents[1] / "data"

@@ -11,7 +11,6 @@ import logging
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
@@ -255,13 +254,7 @@ def cmd_certify(args) -> int:
     if args.h is not None:
         kw["h"] = args.h
     try:
-        if args.K_max is not None:
-            from .certificate import strategy2
-
-            kw["K"] = args.K if args.K is not None else args.K_max
-            cert = certify(pmap, pmap.domain, **kw)
-        else:
-            cert = certify(pmap, pmap.domain, **kw)
+        cert = certify(pmap, pmap.domain, **kw)
     except ValueError as exc:
         raise CLIError(str(exc)) from exc
     d = cert.as_dict()

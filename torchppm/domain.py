@@ -18,7 +18,7 @@ from typing import Any, Optional, Tuple
 import numpy as np
 import torch
 
-from ._checks import check_points, check_positive
+from ._checks import check_positive
 
 __all__ = ["Domain", "CollocationGrid"]
 

@@ -6,12 +6,9 @@ Functional core (:func:`evaluate`, :func:`evaluate_grid`, :func:`invert`) and a 
 """
 from __future__ import annotations
 
-import json
 import logging
-import math
-from typing import Any, Dict, Optional, Tuple, Union
+from typing import Any, Optional, Tuple, Union
 
-import numpy as np
 import torch
 from torch import nn
 

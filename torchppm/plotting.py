@@ -4,7 +4,7 @@ nothing; the figure is closed afterwards."""
 from __future__ import annotations
 
 import os
-from typing import Any, Optional, Sequence
+from typing import Any, Optional
 
 import numpy as np
 import torch

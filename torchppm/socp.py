@@ -645,7 +645,7 @@ class DistortionSOCP:
         rows, so every cone touches a handful of local variables only.
         """
         m, L, nf, p = len(pp), src.shape[0], self.nf, self.p
-        free, th0, cmap = self._free, self._theta0, self._colmap
+        th0, cmap = self._theta0, self._colmap
         cu, cv = cmap[:p], cmap[p:]
         th0u, th0v = th0[:p], th0[p:]
         iso = self.kind == "iso"

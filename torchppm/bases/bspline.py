@@ -7,7 +7,7 @@ bounding rectangle of the domain: ``x0 = -3 dx``, ``dx = x_max / (gx - 3)``.
 """
 from __future__ import annotations
 
-from typing import Any, Dict, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Sequence, Tuple, Union
 
 import numpy as np
 import scipy.sparse as sp
