@@ -1,7 +1,6 @@
 """The README's Python example runs as written (from the repository root)."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
