@@ -182,3 +182,11 @@ def test_gaussian_basis_registers():
     before = float(np.linalg.norm(gt, axis=-1).mean())
     assert _epe(res, gt) < 0.4 * before
     assert res.qc.folds == 0 and res.certificate.locally_injective
+
+
+def test_metric_kwargs_are_checked_and_used():
+    f, m = _swirl_pair(size=32, angle_deg=10)
+    with pytest.raises(ValueError, match="metric_kwargs"):
+        register(f, m, metric="ncc", metric_kwargs={"bins": 8})
+    r = register(f, 1 - m, metric="mi", metric_kwargs={"bins": 16}, grid=7, levels=1, max_iter=10)
+    assert r.settings["metric_kwargs"] == {"bins": 16}

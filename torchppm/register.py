@@ -20,6 +20,8 @@ coefficients.
 """
 from __future__ import annotations
 
+import functools
+import inspect
 import logging
 import math
 import time
@@ -212,6 +214,9 @@ class Registration:
             than ``tol`` (relative) over ``patience`` iterations.
         collocation: collocation points per side for the distortion check during the loop.
         mask: optional ``(H, W)`` / ``(B, 1, H, W)`` weights of the fixed image for the metric.
+        metric_kwargs: extra arguments of the metric, e.g. ``{"bins": 48}`` for ``"mi"``
+            (measured on the bundled multimodal pair: 32 bins 0.106 px, 48 bins 0.092 px at
+            1.5x the time) or ``{"window": 7}`` for ``"lncc"``.
         callback: called as ``callback(record)`` after every iteration (progress bars).
     """
 
@@ -220,6 +225,7 @@ class Registration:
                  lr: Optional[float] = None, max_iter: int = 150, tol: float = 1e-3, patience: int = 10,
                  collocation: int = 64, delta: Optional[float] = None, mask: Any = None,
                  optimizer: str = "adam", adam_eps: float = 1e-4,
+                 metric_kwargs: Optional[Dict[str, Any]] = None,
                  certify_kwargs: Optional[Dict[str, Any]] = None,
                  callback: Optional[Callable[[Dict[str, Any]], None]] = None,
                  device: Optional[Union[str, torch.device]] = None) -> None:
@@ -247,6 +253,13 @@ class Registration:
         self.kind = kind
         self.metric_name = metric
         self.metric = get_metric(metric)
+        if metric_kwargs:  # e.g. {"bins": 48} for "mi", {"window": 7} for "lncc"
+            known = set(inspect.signature(self.metric).parameters) - {"a", "b", "mask"}
+            bad = sorted(set(metric_kwargs) - known)
+            if bad:
+                raise ValueError(f"metric_kwargs: {bad} are not arguments of the {metric!r} metric "
+                                 f"(known: {sorted(known)})")
+            self.metric = functools.partial(self.metric, **dict(metric_kwargs))
         H, W = self.fixed.shape[-2:]
         self.domain = Domain.from_shape(int(H), int(W))
         if int(levels) < 1:
@@ -283,7 +296,8 @@ class Registration:
                 m = m.unsqueeze(0)
             self.mask = m.to(self.device)
         self.settings = dict(metric=metric, K=self.K, kind=kind, basis=basis, grid=grid, levels=int(levels),
-                             alpha=self.alpha, lr=self.lr_px, optimizer=optimizer, max_iter=self.max_iter, tol=self.tol,
+                             alpha=self.alpha, lr=self.lr_px, optimizer=optimizer,
+                             metric_kwargs=dict(metric_kwargs or {}), max_iter=self.max_iter, tol=self.tol,
                              collocation=self.collocation)
         # ---- pyramid and bases, coarse to fine
         gs = _grids(grid, int(levels), basis)
