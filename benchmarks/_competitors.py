@@ -103,12 +103,7 @@ def tvl1(fixed: Any, moving: Any, **kwargs: Any) -> CompetitorResult:
     """
     from skimage.registration import optical_flow_tvl1
 
-    f, m = _check_pair(fixed, moving)
-    t0 = time.perf_counter()
-    flow = optical_flow_tvl1(f, m, **kwargs)
-    seconds = time.perf_counter() - t0
-    return CompetitorResult("tvl1", flow_to_displacement(flow), seconds,
-                            {"settings": {"defaults": "skimage", **_jsonable(kwargs)}})
+    return _skimage_flow("tvl1", optical_flow_tvl1, fixed, moving, kwargs)
 
 
 def ilk(fixed: Any, moving: Any, **kwargs: Any) -> CompetitorResult:
@@ -122,11 +117,16 @@ def ilk(fixed: Any, moving: Any, **kwargs: Any) -> CompetitorResult:
     """
     from skimage.registration import optical_flow_ilk
 
+    return _skimage_flow("ilk", optical_flow_ilk, fixed, moving, kwargs)
+
+
+def _skimage_flow(name: str, fn: Any, fixed: Any, moving: Any, kwargs: dict) -> CompetitorResult:
+    """Run a scikit-image optical-flow function, timing the call alone."""
     f, m = _check_pair(fixed, moving)
     t0 = time.perf_counter()
-    flow = optical_flow_ilk(f, m, **kwargs)
+    flow = fn(f, m, **kwargs)
     seconds = time.perf_counter() - t0
-    return CompetitorResult("ilk", flow_to_displacement(flow), seconds,
+    return CompetitorResult(name, flow_to_displacement(flow), seconds,
                             {"settings": {"defaults": "skimage", **_jsonable(kwargs)}})
 
 

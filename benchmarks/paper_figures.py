@@ -668,6 +668,14 @@ QUICK = Settings(collocation=80, dense_points=40_000, px=90, paper_n_cap=600, ma
                  horse_width=64)
 
 
+def _publish(fig, path: str, recs: List[Dict[str, Any]], emit: Callable[[Dict[str, Any]], None]) -> None:
+    """Save the figure and emit each record with its path."""
+    path = _save(fig, path)
+    for rec in recs:
+        rec["figure"] = path
+        emit(rec)
+
+
 def run_fig5(out: str, settings: Settings = FULL, emit: Callable[[Dict[str, Any]], None] = _emit
              ) -> Tuple[List[Dict[str, Any]], Dict[Tuple[str, Optional[float]], Deformer]]:
     """Fig. 5: the bar with iso / conf bounds K = 2, 3, 4 and without bound. Returns the records
@@ -698,10 +706,7 @@ def run_fig5(out: str, settings: Settings = FULL, emit: Callable[[Dict[str, Any]
         label = "No constraints" if K is None else f"{'Conformal' if kind == 'conf' else 'Isometric'} K={K:g}"
         _draw(axs[r, c], dfs[(kind, K)].pmap, window, settings.px, tex, src, dst, _panel_title(label, rec))
     fig.suptitle("Fig. 5: bar, 6x6 cubic B-splines, E_pos + 1e-2 E_arap (magenta: det J <= 0)")
-    path = _save(fig, os.path.join(out, "fig5_bar.png"))
-    for rec in recs:
-        rec["figure"] = path
-        emit(rec)
+    _publish(fig, os.path.join(out, "fig5_bar.png"), recs, emit)
     return recs, dfs
 
 
@@ -756,10 +761,7 @@ def run_fig3_6(out: str, settings: Settings = FULL, unconstrained: Optional[Defo
           "without distortion constraints: folds (magenta, det J <= 0)")
     fig.suptitle("Figs. 3 / 6: active set Z' u Z'' (yellow, drawn at f(z)) over the isometric distortion "
                  "(viridis, 1 .. K)")
-    path = _save(fig, os.path.join(out, "fig3_6_active_set.png"))
-    for rec in recs:
-        rec["figure"] = path
-        emit(rec)
+    _publish(fig, os.path.join(out, "fig3_6_active_set.png"), recs, emit)
     return recs
 
 
@@ -790,10 +792,7 @@ def run_fig8(out: str, settings: Settings = FULL, emit: Callable[[Dict[str, Any]
               _panel_title(label, recs[(None, 3.0, 5.0).index(K)]))
     fig.suptitle(f"Fig. 8: square, 25 TPS (5x5), E_pos + {TPS_LAM:g} E_bh (paper: 1e-1 in its units); "
                  "magenta: det J <= 0")
-    path = _save(fig, os.path.join(out, "fig8_tps_square.png"))
-    for rec in recs:
-        rec["figure"] = path
-        emit(rec)
+    _publish(fig, os.path.join(out, "fig8_tps_square.png"), recs, emit)
     return recs
 
 
@@ -842,10 +841,7 @@ def run_shape_aware(out: str, settings: Settings = FULL, emit: Callable[[Dict[st
           f"max on Z {r1['collocation']['max_distortion']:.3f}, dense {r1['dense']['max_distortion']:.3f}, "
           f">= 2 px inside {r1['dense_inner_2px']['max_distortion']:.3f}")
     fig.suptitle("Shape-aware Gaussians (paper Fig. 11 setting) on skimage's horse (magenta: det J <= 0)")
-    path = _save(fig, os.path.join(out, "shape_aware_horse.png"))
-    for rec in recs:
-        rec["figure"] = path
-        emit(rec)
+    _publish(fig, os.path.join(out, "shape_aware_horse.png"), recs, emit)
     return recs
 
 

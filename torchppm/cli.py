@@ -139,7 +139,7 @@ def _register_outputs(out: _Outputs, res, fixed, moving, warped_path, report_pat
         rep.update(extra)
     out.add(report_path, _json_writer(rep))
     disp = res.displacement[0].detach().cpu().numpy().astype(np.float32)
-    out.add(field_path, lambda p: np.save(p, disp) if p.endswith(".npy") else _save_npy(p, disp))
+    out.add(field_path, lambda p: _save_npy(p, disp))
     out.add(map_path, lambda p: res.map.save(p))
     if figure_path:
         from .plotting import registration_figure
@@ -151,6 +151,7 @@ def _register_outputs(out: _Outputs, res, fixed, moving, warped_path, report_pat
 
 
 def _save_npy(path: str, arr: np.ndarray) -> None:
+    """``np.save`` to exactly ``path`` (a path argument would get ``.npy`` appended)."""
     with open(path, "wb") as fh:
         np.save(fh, arr)
 
@@ -272,7 +273,7 @@ def cmd_certify(args) -> int:
 
 
 # ---------------------------------------------------------------------- deform
-def _load_handles(path: str, H: int, W: int):
+def _load_handles(path: str):
     try:
         with open(path) as fh:
             d = json.load(fh)
@@ -311,7 +312,7 @@ def cmd_deform(args) -> int:
     if C in (2, 4):  # alpha channel defines the domain
         mask = img[-1] > 0.5
     dom = Domain.from_mask(mask) if mask is not None and not bool(mask.all()) else Domain.from_shape(H, W)
-    src_px, dst_px = _load_handles(args.handles, H, W)
+    src_px, dst_px = _load_handles(args.handles)
     src = dom.pixel_to_model(torch.from_numpy(src_px))
     dst = dom.pixel_to_model(torch.from_numpy(dst_px))
     basis = _deform_basis(args.basis, dom, args.grid)

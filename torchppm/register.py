@@ -305,9 +305,8 @@ class Registration:
         for li, g in enumerate(gs):
             f = 2 ** (len(gs) - 1 - li)
             shape = (max(8, int(round((H - 1) / f)) + 1), max(8, int(round((W - 1) / f)) + 1))
-            prev = self.levels[-1].basis if self.levels else None
-            b = prev if (prev is not None and basis != "bspline" and prev.n == _make_basis(basis, self.domain, g).n) \
-                else _make_basis(basis, self.domain, g)
+            # levels with the same control grid share one basis (transfer is then the identity)
+            b = self.levels[-1].basis if li and gs[li - 1] == g else _make_basis(basis, self.domain, g)
             self.levels.append(LevelSpec(shape, b, 0.5 * f if f > 1 else 0.0))
         self.B = self.fixed.shape[0]
         self.history: List[Dict[str, Any]] = []

@@ -15,6 +15,8 @@ __all__ = [
     "_check_nonneg",
     "_check_pos",
     "_check_Kv",
+    "_check_method",
+    "_check_delta",
 ]
 
 _KINDS = ("iso", "conf")
@@ -50,3 +52,14 @@ def _check_Kv(value: Any, name: str) -> float:
     if isinstance(value, bool):
         raise ValueError(f"{name}: expected a number >= 1, got {value!r}")
     return check_K(value, name)
+
+
+def _check_method(method: Any) -> str:
+    if method not in _METHODS:
+        raise ValueError(f"method: expected 'local' or 'paper', got {method!r}")
+    return method
+
+
+def _check_delta(delta: Any) -> Any:
+    """``None`` (use the measured ``sigma``) or a positive ``delta``."""
+    return None if delta is None else _check_pos(delta, "delta")

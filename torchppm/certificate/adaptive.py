@@ -13,7 +13,7 @@ import torch
 
 from ..bases.bspline import BSplineBasis
 from ..mapping import PlanarMap
-from ._validation import _METHODS, _check_kind, _check_Kv, _check_pos
+from ._validation import _check_delta, _check_kind, _check_Kv, _check_method
 from .certifier import Certificate, _bounds
 from .grid import _Grid, _LocalField
 from .injectivity import _global_injectivity
@@ -51,9 +51,8 @@ def certify_adaptive(pmap: PlanarMap, K_max: float, kind: str = "iso", method: s
         raise ValueError(f"pmap: expected a torchppm PlanarMap, got {type(pmap).__name__}")
     Km = _check_Kv(K_max, "K_max")
     kind = _check_kind(kind)
-    if method not in _METHODS:
-        raise ValueError(f"method: expected 'local' or 'paper', got {method!r}")
-    dv = None if delta is None else _check_pos(delta, "delta")
+    _check_method(method)
+    dv = _check_delta(delta)
     for name, v, lo in (("points_per_block", points_per_block, 2), ("max_level", max_level, 0)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < lo:
             raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any, Optional, Tuple
 
 from ._validation import _check_kind, _check_Kv, _check_nonneg, _check_pos
 from .moduli import _as_modulus
@@ -94,6 +94,18 @@ def _need_delta(kind: str, delta: Any) -> Optional[float]:
     return None
 
 
+def _omega_at(h: float, omega: Any, strategy: int, kind: str) -> Tuple[float, Optional["StrategyResult"]]:
+    """``omega(h)`` for strategies 1 and 3, or the "cannot certify" result when ``h`` is beyond
+    the modulus' validity range (TPS: ``t <= 0.29``)."""
+    hv = _check_pos(h, "h")
+    mod = _as_modulus(omega)
+    w = mod(hv)
+    if not math.isfinite(w):
+        return w, StrategyResult(strategy, kind, None, f"h = {hv:.6g} exceeds the modulus' validity "
+                                 f"range ({mod.t_max:.6g})", w)
+    return w, None
+
+
 def strategy1(K: float, h: float, omega: Any, kind: str = "iso", delta: Optional[float] = None
               ) -> StrategyResult:
     """Strategy 1: given ``K`` enforced on ``Z`` and its fill distance ``h``, bound ``K_max``.
@@ -109,13 +121,10 @@ def strategy1(K: float, h: float, omega: Any, kind: str = "iso", delta: Optional
     """
     kind = _check_kind(kind)
     Kv = _check_Kv(K, "K")
-    hv = _check_pos(h, "h")
-    mod = _as_modulus(omega)
     d = _need_delta(kind, delta)
-    w = mod(hv)
-    if not math.isfinite(w):
-        return StrategyResult(1, kind, None, f"h = {hv:.6g} exceeds the modulus' validity range "
-                                             f"({mod.t_max:.6g})", w)
+    w, out_of_range = _omega_at(h, omega, 1, kind)
+    if out_of_range is not None:
+        return out_of_range
     if kind == "iso":
         v = iso_bound(Kv, 1.0 / Kv, w)
         if v is None:
@@ -166,13 +175,10 @@ def strategy3(K_max: float, h: float, omega: Any, kind: str = "iso", delta: Opti
     """
     kind = _check_kind(kind)
     Km = _check_Kv(K_max, "K_max")
-    hv = _check_pos(h, "h")
-    mod = _as_modulus(omega)
     d = _need_delta(kind, delta)
-    w = mod(hv)
-    if not math.isfinite(w):
-        return StrategyResult(3, kind, None, f"h = {hv:.6g} exceeds the modulus' validity range "
-                                             f"({mod.t_max:.6g})", w)
+    w, out_of_range = _omega_at(h, omega, 3, kind)
+    if out_of_range is not None:
+        return out_of_range
     if kind == "iso":
         Kv = min(Km - w, 1.0 / (1.0 / Km + w))  # eq. (16)
     else:
@@ -180,6 +186,6 @@ def strategy3(K_max: float, h: float, omega: Any, kind: str = "iso", delta: Opti
             return StrategyResult(3, kind, None, f"delta = {d:.6g} <= omega(h) = {w:.6g} (eq. 17)", w)
         Kv = Km * (d - w) / (d + w)  # eq. (17)
     if Kv < 1.0:
-        return StrategyResult(3, kind, None, f"no K >= 1 reaches K_max = {Km:.6g} at h = {hv:.6g} "
+        return StrategyResult(3, kind, None, f"no K >= 1 reaches K_max = {Km:.6g} at h = {float(h):.6g} "
                                              f"(omega(h) = {w:.6g})", w)
     return StrategyResult(3, kind, Kv, None, w)

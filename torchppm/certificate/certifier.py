@@ -19,7 +19,7 @@ import torch
 from ..bases.bspline import BSplineBasis
 from ..domain import Domain
 from ..mapping import PlanarMap
-from ._validation import _METHODS, _check_kind, _check_Kv, _check_pos
+from ._validation import _check_delta, _check_kind, _check_Kv, _check_method, _check_pos
 from .bounds import conf_bound, iso_bound, strategy2
 from .grid import _Grid, _LocalField, _build_grid, _capped_step, _cells_for_grid, _mask_counts, _rect_counts
 from .injectivity import _global_injectivity
@@ -236,9 +236,8 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
         raise ValueError(f"domain: shape {dom.shape} differs from the map's model frame {basis.domain.shape}")
     Kv = _check_Kv(K, "K")
     kind = _check_kind(kind)
-    if method not in _METHODS:
-        raise ValueError(f"method: expected 'local' or 'paper', got {method!r}")
-    dv = None if delta is None else _check_pos(delta, "delta")
+    _check_method(method)
+    dv = _check_delta(delta)
     hv = None if h is None else _check_pos(h, "h")
     if max_points is None:
         cap = DEFAULT_MAX_POINTS
