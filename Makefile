@@ -14,7 +14,7 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PIP) install -q "$(TORCH_SPEC)"
-	$(PIP) install -q -e ".[dev,plot,bench]"
+	$(PIP) install -q -e ".[dev,plot,itk,distributed,bench]"
 	touch $@
 
 venv: $(VENV)/.installed

@@ -304,9 +304,11 @@ def test_lattice_rebuilds_without_state_and_map_save_load(bases, dom, tmp_path):
 
 
 def test_bad_inputs_raise(dom):
-    for w in (0.0, -1.0, float("nan"), float("inf"), "wide"):
+    for w in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="width"):
             GaussianBasis(dom, grid=(4, 4), width=w)
+    with pytest.raises(TypeError, match="width"):
+        GaussianBasis(dom, grid=(4, 4), width="wide")
     for c in (torch.zeros(3, 3), torch.zeros(0, 2), [[0.1, float("nan")]], torch.zeros(2, 2, 2)):
         with pytest.raises(ValueError, match="centers"):
             GaussianBasis(dom, centers=c)

@@ -275,12 +275,17 @@ def test_cannot_certify_returns_none_with_reason():
 
 def test_bad_inputs_raise():
     w = Modulus.linear(1.0)
-    for bad in (0.5, -1, float("nan"), "x", True):
+    for bad in (0.5, -1, float("nan")):
         with pytest.raises(ValueError, match="K"):
             strategy1(bad, 0.1, w)
-    for bad in (0.0, -0.1, float("nan"), "h"):
+    for bad in ("x", True):
+        with pytest.raises(TypeError, match="K"):
+            strategy1(bad, 0.1, w)
+    for bad in (0.0, -0.1, float("nan")):
         with pytest.raises(ValueError, match="h"):
             strategy1(2.0, bad, w)
+    with pytest.raises(TypeError, match="h"):
+        strategy1(2.0, "h", w)
     with pytest.raises(ValueError, match="delta"):
         strategy1(2.0, 0.1, w, "conf")
     with pytest.raises(ValueError, match="delta"):

@@ -318,7 +318,6 @@ def test_load_rejects_other_files(tmp_path):
     (dict(coeffs=torch.zeros(57, 2)), "coeffs"),
     (dict(coeffs=torch.zeros(1, 56, 3)), "coeffs"),
     (dict(coeffs=torch.zeros(56)), "coeffs"),
-    (dict(coeffs=torch.zeros(56, 2, dtype=torch.bool)), "coeffs"),
     (dict(affine=torch.zeros(2, 2)), "affine"),
     (dict(affine=torch.zeros(1, 3, 3)), "affine"),
     (dict(affine=torch.tensor([[1.0, 0, float("nan")], [0, 1, 0]])), "affine"),
@@ -329,6 +328,11 @@ def test_constructor_rejects_bad_inputs(basis, kwargs, word):
     assert basis.n == 56
     with pytest.raises(ValueError, match=word):
         PlanarMap(basis, **kwargs)
+
+
+def test_constructor_rejects_wrong_dtype(basis):
+    with pytest.raises(TypeError, match="coeffs"):
+        PlanarMap(basis, coeffs=torch.zeros(56, 2, dtype=torch.bool))
 
 
 def test_constructor_rejects_non_basis():

@@ -251,7 +251,7 @@ def test_bad_inputs():
     bad[3, 4, 1] = float("inf")
     with pytest.raises(ValueError, match="displacement"):
         qc_report(bad)
-    with pytest.raises(ValueError, match="displacement"):
+    with pytest.raises(TypeError, match="displacement"):
         qc_report(torch.zeros(H, W, 2, dtype=torch.complex64))
     with pytest.raises(ValueError, match="mask"):
         qc_report(torch.zeros(H, W, 2), mask=torch.ones(H, W + 1, dtype=torch.bool))

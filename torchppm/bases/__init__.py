@@ -10,8 +10,11 @@ from .gaussian import GaussianBasis
 from .shape_aware import ShapeAwareGaussianBasis
 from .tps import TPSBasis
 
-__all__ = ["Basis", "BSplineBasis", "from_description", "REGISTRY"]
+__all__ = ["Basis", "BSplineBasis", "from_description", "make_basis", "BASIS_NAMES", "REGISTRY"]
 __all__ += ["GaussianBasis", "ShapeAwareGaussianBasis", "TPSBasis"]
+
+#: names accepted by :func:`make_basis` (``"shape-aware"`` needs a masked domain)
+BASIS_NAMES = ("bspline", "gaussian", "tps", "shape-aware")
 
 #: basis ``name`` -> class; each class rebuilds itself with ``_from_description``.
 REGISTRY: Dict[str, type] = {BSplineBasis.name: BSplineBasis}
@@ -26,3 +29,39 @@ def from_description(desc: Dict[str, Any], domain: Domain, state: Optional[Any] 
         raise ValueError(f"desc: unknown basis description {desc!r}; known: {sorted(REGISTRY)}")
     cls = REGISTRY[desc["type"]]
     return cls._from_description(desc, domain, state)
+
+
+def make_basis(name: str, domain: Domain, grid: Any = 16, **kwargs: Any) -> Basis:
+    """The one factory of bases by name, used by registration, deformation and the CLI.
+
+    Args:
+        name: ``"bspline"``, ``"gaussian"``, ``"tps"`` or ``"shape-aware"``.
+        domain: the :class:`~torchppm.domain.Domain` (a mask is needed for ``"shape-aware"``).
+        grid: control grid ``g`` or ``(gx, gy)``; for ``"shape-aware"`` the number of centres
+            is ``gx * gy``.
+        **kwargs: passed to the basis class.
+
+    >>> from torchppm.domain import Domain
+    >>> make_basis("bspline", Domain.from_shape(64, 64), grid=8).n
+    64
+    """
+    from .._checks import check_choice, check_int
+
+    check_choice(name, "basis", BASIS_NAMES)
+    if isinstance(grid, (tuple, list)):
+        if len(grid) != 2:
+            raise ValueError(f"grid: expected an int or a pair (gx, gy), got {grid!r}")
+        g = (check_int(grid[0], "grid", lo=2), check_int(grid[1], "grid", lo=2))
+    else:
+        gi = check_int(grid, "grid", lo=2)
+        g = (gi, gi)
+    if name == "bspline":
+        return BSplineBasis(domain, g, **kwargs)
+    if name == "gaussian":
+        return GaussianBasis(domain, grid=g, **kwargs)
+    if name == "tps":
+        return TPSBasis(domain, grid=g, **kwargs)
+    if domain.mask is None:
+        raise ValueError("basis: 'shape-aware' needs a masked domain (Domain.from_mask, or an "
+                         "image with an alpha channel)")
+    return ShapeAwareGaussianBasis.from_mask(domain, n_centers=g[0] * g[1], **kwargs)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from .._checks import check_K, check_positive
+from .._checks import check_K, check_nonneg, check_positive
 
 __all__ = [
     "_KINDS",
@@ -31,26 +31,14 @@ def _check_kind(kind: Any) -> str:
 
 
 def _check_nonneg(value: Any, name: str) -> float:
-    if isinstance(value, bool):
-        raise ValueError(f"{name}: expected a number >= 0, got {value!r}")
-    try:
-        v = float(value)
-    except Exception as exc:
-        raise ValueError(f"{name}: expected a number >= 0, got {value!r}") from exc
-    if math.isnan(v) or v < 0:
-        raise ValueError(f"{name}: must be >= 0 (inf allowed), got {value!r}")
-    return v
+    return check_nonneg(value, name, allow_inf=True)
 
 
 def _check_pos(value: Any, name: str) -> float:
-    if isinstance(value, bool):
-        raise ValueError(f"{name}: expected a positive number, got {value!r}")
     return check_positive(value, name)
 
 
 def _check_Kv(value: Any, name: str) -> float:
-    if isinstance(value, bool):
-        raise ValueError(f"{name}: expected a number >= 1, got {value!r}")
     return check_K(value, name)
 
 
