@@ -52,7 +52,7 @@ import torch
 from torchppm import BSplineBasis, Deformer, Domain, PlanarMap, ShapeAwareGaussianBasis, TPSBasis
 from torchppm import certificate as C
 from torchppm.deform import deform_image
-from torchppm.distortion import determinant, distortion
+from torchppm.distortion import determinant, measure as distortion
 
 __all__ = [
     "BAR_SHAPE",

@@ -290,7 +290,7 @@ def test_gradient_modulus_table1(shape, grid):
     g = _gen(17)
     N = 4000
     x = _points(basis.domain, N, seed=18)[:N]
-    t = 10 ** (torch.rand(N, generator=g, dtype=DT) * 3 - 4) * basis.delta  # |x - y| in [1e-4, 1e-1] Delta
+    t = 10 ** (torch.rand(N, generator=g, dtype=DT) * 3 - 4) * basis.knot_spacing  # |x - y| in [1e-4, 1e-1] Delta
     ang = torch.rand(N, generator=g, dtype=DT) * 2 * torch.pi
     y = x + t[:, None] * torch.stack([ang.cos(), ang.sin()], -1)
     gx, gy = basis.gradients(x), basis.gradients(y)  # (N, n, 2)
@@ -301,15 +301,15 @@ def test_gradient_modulus_table1(shape, grid):
     assert rmax >= 0.97
     # the modulus itself
     torch.testing.assert_close(basis.grad_modulus(torch.tensor([0.0, 0.01, 0.2], dtype=DT)),
-                               4 / (3 * basis.delta ** 2) * torch.tensor([0.0, 0.01, 0.2], dtype=DT))
-    assert basis.delta == min(basis.spacing)
+                               4 / (3 * basis.knot_spacing ** 2) * torch.tensor([0.0, 0.01, 0.2], dtype=DT))
+    assert basis.knot_spacing == min(basis.spacing)
 
 
 def test_omega_eq9():
     basis = BSplineBasis(Domain.from_shape(37, 53), (7, 6))
     C = torch.randn(2, basis.n, 2, generator=_gen(19), dtype=DT)
     norm = C.abs().sum(1).amax(-1)  # |||c||| = max_l sum_i |c_i^l|
-    torch.testing.assert_close(basis.omega(C, 0.01), 2 * norm * 4 / (3 * basis.delta ** 2) * 0.01)
+    torch.testing.assert_close(basis.omega(C, 0.01), 2 * norm * 4 / (3 * basis.knot_spacing ** 2) * 0.01)
     # an affine map (no non-affine coefficients) has omega = 0
     torch.testing.assert_close(basis.omega(torch.zeros(1, basis.n, 2, dtype=DT), 0.1), torch.zeros(1, dtype=DT))
 

@@ -91,7 +91,7 @@ def test_omega_paper_formula_and_affine_zero(bs):
     t = torch.tensor([0.0, 0.01, 0.1])
     w = omega_paper(bs, c, t)
     norm = c.abs().sum(1).amax(-1)
-    expect = 2 * norm[:, None] * 4.0 / (3 * bs.delta ** 2) * t[None]
+    expect = 2 * norm[:, None] * 4.0 / (3 * bs.knot_spacing ** 2) * t[None]
     torch.testing.assert_close(w, expect, rtol=1e-14, atol=0)
     assert torch.all(omega_paper(bs, torch.zeros(bs.n, 2), 0.3) == 0)
     # a B-spline representation of an affine map still has the paper modulus > 0 (|||c||| > 0)

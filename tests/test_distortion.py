@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from torchppm.distortion import (
     conformal,
     determinant,
-    distortion,
+    measure as distortion,
     isometric,
     similarity_parts,
     singular_values,

@@ -19,7 +19,7 @@ import paper_figures as P  # noqa: E402
 
 from torchppm import BSplineBasis, Domain, PlanarMap  # noqa: E402
 from torchppm import certificate as C  # noqa: E402
-from torchppm.distortion import determinant, distortion  # noqa: E402
+from torchppm.distortion import determinant, measure as distortion  # noqa: E402
 
 TINY = P.Settings(collocation=100, dense_points=20_000, px=40, paper_n_cap=300, max_points=2_000_000,
                   horse_width=64)

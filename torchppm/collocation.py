@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from .bases import Basis
-from .distortion import distortion as _distortion
+from .distortion import measure as _distortion
 from .distortion import similarity_parts
 from .domain import CollocationGrid
 from .energies import feature_design

@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from ._checks import check_K, check_points
 from .bases import Basis
 from .collocation import ActiveSet, Collocation, fold_aware_rank, normalized_frames
-from .distortion import distortion as _distortion
+from .distortion import measure as _distortion
 from .distortion import similarity_parts
 from .domain import CollocationGrid
 from .energies import feature_design

@@ -15,7 +15,7 @@ __all__ = [
     "determinant",
     "isometric",
     "conformal",
-    "distortion",
+    "measure",
 ]
 
 
@@ -78,7 +78,7 @@ def conformal(J: torch.Tensor) -> torch.Tensor:
     return torch.where(sig > 0, (ns + na) / sig.clamp_min(1e-300), torch.full_like(sig, float("inf")))
 
 
-def distortion(J: torch.Tensor, kind: str = "iso") -> torch.Tensor:
+def measure(J: torch.Tensor, kind: str = "iso") -> torch.Tensor:
     """Isometric (``kind="iso"``) or conformal (``kind="conf"``) distortion, ``(...)``."""
     if kind == "iso":
         return isometric(J)

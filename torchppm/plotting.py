@@ -80,7 +80,7 @@ def _det_map(pmap, batch: int = 0) -> np.ndarray:
 
 
 def _dist_map(pmap, kind: str, res: int = 256, batch: int = 0) -> np.ndarray:
-    from .distortion import distortion
+    from .distortion import measure as distortion
 
     xm, ym = pmap.domain.extent
     nx = res if xm >= ym else max(2, int(res * xm / ym))

@@ -25,7 +25,7 @@ import torch
 from ._checks import check_K
 from .bases import Basis
 from .collocation import Collocation, grid_local_maxima
-from .distortion import distortion, similarity_parts
+from .distortion import measure as distortion, similarity_parts
 from .domain import CollocationGrid
 from .energies import l2_form
 from .mapping import PlanarMap
@@ -90,7 +90,7 @@ class Projector:
         self.colloc = Collocation(basis, grid=grid, n_always=int(n_always))
         self.points = grid.points
         if optimise_affine is None:
-            optimise_affine = basis.name != "bspline"
+            optimise_affine = not basis.reproduces_affine
         self.optimise_affine = bool(optimise_affine)
         K_in = self.K * (1.0 - self.margin) if self.K > 1.0 else 1.0
         self.socp = DistortionSOCP(basis, kind=kind, K=max(1.0, K_in), delta=delta, energy=None,

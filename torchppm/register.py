@@ -330,7 +330,7 @@ class Registration:
             theta = _transfer(self.pmap.theta().detach(), self.pmap.basis, basis)
         self.pmap = PlanarMap(basis, batch_size=self.B, device=self.device)
         self.pmap.set_theta(theta.to(self.device))
-        self.optimise_affine = basis.name != "bspline"
+        self.optimise_affine = not basis.reproduces_affine
         self.projector = None
         self.states = []
         if self.K is not None:

@@ -346,7 +346,7 @@ class DistortionSOCP:
         # A basis that reproduces affine maps (B-splines) makes the affine columns redundant:
         # the optimum is then unique in f only and the KKT system singular, so the affine part
         # is fixed at the identity -- the same set of maps, a unique theta (``affine_free``).
-        self.affine_free = self.optimise_affine and not reproduces_affine(basis)
+        self.affine_free = self.optimise_affine and not basis.reproduces_affine
         if self.affine_free:
             self._free = np.arange(2 * p)
         else:

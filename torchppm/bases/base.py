@@ -33,10 +33,14 @@ class Basis:
         name: short identifier, e.g. ``"bspline"``.
         has_modulus: whether :meth:`grad_modulus` is known (paper Table 1).
         modulus_range: largest ``t`` for which :meth:`grad_modulus` is valid.
+        reproduces_affine: whether ``span{f_i}`` contains ``x``, ``y`` and ``1`` on the domain,
+            so the affine part of a map is redundant (B-splines: partition of unity and linear
+            precision on the rectangle).
     """
 
     name: str = "basis"
     has_modulus: bool = True
+    reproduces_affine: bool = False
     modulus_range: float = math.inf
 
     def __init__(self, domain: Domain) -> None:

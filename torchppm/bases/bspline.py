@@ -60,6 +60,7 @@ class BSplineBasis(Basis):
     """
 
     name = "bspline"
+    reproduces_affine = True
 
     def __init__(self, domain: Domain, grid: Union[int, Sequence[int]] = (16, 16)) -> None:
         super().__init__(domain)
@@ -76,7 +77,7 @@ class BSplineBasis(Basis):
         return self.grid[0] * self.grid[1]
 
     @property
-    def delta(self) -> float:
+    def knot_spacing(self) -> float:
         """The smaller knot spacing ``Delta`` (model units), used by the modulus."""
         return min(self.spacing)
 
@@ -208,7 +209,7 @@ class BSplineBasis(Basis):
     # ------------------------------------------------------------------ modulus
     def grad_modulus(self, t: Any) -> torch.Tensor:
         """Table 1: ``omega_gradF(t) = 4 / (3 Delta^2) t`` with ``Delta`` the smaller spacing."""
-        return 4.0 / (3.0 * self.delta ** 2) * as_t(t)
+        return 4.0 / (3.0 * self.knot_spacing ** 2) * as_t(t)
 
     # ------------------------------------------------------------------ refinement
     def refine(self) -> "BSplineBasis":
