@@ -1,4 +1,4 @@
-"""The paper-figure script (benchmarks/paper_figures.py): set-ups, measurements against known
+"""The paper experiments (benchmarks/paper/, run by benchmarks/paper_figures.py): set-ups, measurements against known
 deformations and closed forms, the renderer against analytic inverses, and a low-resolution
 smoke run of each experiment with the numbers the figures claim (folds without bounds, none
 with them, certificates)."""
@@ -7,19 +7,15 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks"))
-
-import paper_figures as P  # noqa: E402
-
-from torchppm import BSplineBasis, Domain, PlanarMap  # noqa: E402
-from torchppm import certificate as C  # noqa: E402
-from torchppm.distortion import determinant, measure as distortion  # noqa: E402
+from benchmarks import paper as P
+from torchppm import BSplineBasis, Domain, PlanarMap
+from torchppm import certificate as C
+from torchppm.distortion import determinant, measure as distortion
 
 TINY = P.Settings(collocation=100, dense_points=20_000, px=40, paper_n_cap=300, max_points=2_000_000,
                   horse_width=64)
@@ -84,7 +80,7 @@ def test_horse_mask_is_the_horse_and_handles_lie_on_it():
     src, dst = P.horse_handles(m)
     assert src.shape == dst.shape == (6, 2)
     assert bool(m[src[:, 1].astype(int), src[:, 0].astype(int)].all())  # snapped onto mask pixels
-    np.testing.assert_allclose(dst - src, P._HORSE_MOVES * 63)
+    np.testing.assert_allclose(dst - src, P.HORSE_MOVES * 63)
     with pytest.raises(ValueError, match="width"):
         P.horse_mask(8)
     with pytest.raises(ValueError, match="mask"):
@@ -164,7 +160,7 @@ def test_grid_needed_is_strategy2_with_each_modulus():
 def test_scaled_map_is_exact():
     pm = _random_bspline_map(2)
     o, S = (0.3, -0.2), (2.0, 5.0)
-    g = P._scaled_map(pm, o, S)
+    g = P.scaled_map(pm, o, S)
     x = torch.rand(300, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64) * 0.3
     want = (pm(x).detach() - torch.tensor(o, dtype=torch.float64)) * torch.tensor(S, dtype=torch.float64)
     assert torch.allclose(g(x).detach(), want, atol=1e-13)
@@ -213,7 +209,7 @@ def test_checker_rgb_cells_and_special_square():
 # ----------------------------------------------------------------------------- smoke runs
 def _collect():
     lines = []
-    return lines, (lambda rec: lines.append(json.loads(json.dumps(P._json_safe(rec), allow_nan=False))))
+    return lines, (lambda rec: lines.append(json.loads(json.dumps(P.json_safe(rec), allow_nan=False))))
 
 
 def test_fig5_smoke_unconstrained_folds_bounded_ones_certified(tmp_path):
@@ -282,3 +278,17 @@ def test_fig3_6_smoke_active_set_grows_as_the_bar_bends(tmp_path):
     assert lines[0]["K_high"] == pytest.approx(0.1 + 0.9 * 2) and lines[0]["K_low"] == pytest.approx(1.5)
     assert lines[-1]["certificate"]["certified"] and lines[-1]["certificate"]["globally_injective"]
     assert os.path.exists(tmp_path / "fig3_6_active_set.png")
+
+
+def test_entry_script_help_runs_from_any_directory(tmp_path):
+    import subprocess
+    import sys
+
+    script = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "paper_figures.py")
+    res = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True, cwd=tmp_path,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    text = " ".join(res.stdout.split())  # argparse wraps lines to the terminal width
+    assert "Provably Good Planar Mappings" in text and "--quick" in text
+    for name in P.EXPERIMENTS:
+        assert name in text
