@@ -1,5 +1,10 @@
 """Competitor registration methods, wrapped to torchppm's displacement convention.
 
+Not a script: :mod:`benchmarks.registration` runs every entry of :data:`COMPETITORS`
+(``python benchmarks/registration.py --quick``). To add a method, write a function
+``fn(fixed, moving, multimodal=False, **options) -> CompetitorResult`` following the
+convention below and add it to :data:`COMPETITORS` under its name.
+
 Every wrapper takes two 2D float images ``fixed`` and ``moving`` ``(H, W)`` (intensities
 roughly in ``[0, 1]``) and returns a :class:`CompetitorResult` whose ``displacement`` is
 ``(H, W, 2)`` float64 in **pixels**, **(x, y)** order, ``d(x) = f(x) - x`` with ``f``
@@ -221,10 +226,26 @@ def _jsonable(d: Dict[str, Any]) -> Dict[str, Any]:
     return {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in d.items()}
 
 
-#: name -> callable(fixed, moving, multimodal: bool) -> CompetitorResult
+def _run_tvl1(fixed: Any, moving: Any, multimodal: bool = False, **options: Any) -> CompetitorResult:
+    """:data:`COMPETITORS` entry: :func:`tvl1` (the same for both modalities)."""
+    return tvl1(fixed, moving, **options)
+
+
+def _run_ilk(fixed: Any, moving: Any, multimodal: bool = False, **options: Any) -> CompetitorResult:
+    """:data:`COMPETITORS` entry: :func:`ilk` (the same for both modalities)."""
+    return ilk(fixed, moving, **options)
+
+
+def _run_sitk_bspline(fixed: Any, moving: Any, multimodal: bool = False, **options: Any) -> CompetitorResult:
+    """:data:`COMPETITORS` entry: :func:`sitk_bspline` with Mattes MI for a multimodal pair, else
+    correlation."""
+    return sitk_bspline(fixed, moving, metric="mattes_mi" if multimodal else "correlation", **options)
+
+
+#: name -> ``fn(fixed, moving, multimodal=False, **options) -> CompetitorResult``; ``options`` are
+#: the method's own keyword arguments (none = its defaults)
 COMPETITORS: Dict[str, Callable[..., CompetitorResult]] = {
-    "tvl1": lambda fixed, moving, multimodal=False: tvl1(fixed, moving),
-    "ilk": lambda fixed, moving, multimodal=False: ilk(fixed, moving),
-    "sitk_bspline": lambda fixed, moving, multimodal=False: sitk_bspline(
-        fixed, moving, metric="mattes_mi" if multimodal else "correlation"),
+    "tvl1": _run_tvl1,
+    "ilk": _run_ilk,
+    "sitk_bspline": _run_sitk_bspline,
 }

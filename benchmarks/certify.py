@@ -32,8 +32,10 @@ from typing import Any, Callable, Dict, List, Optional
 
 import torch
 
-from torchppm import BSplineBasis, Domain, PlanarMap
+from torchppm import BSplineBasis, Domain, GaussianBasis, PlanarMap, TPSBasis
 from torchppm.certificate import certify, certify_adaptive, local_modulus, paper_modulus, strategy2
+
+__all__ = ["SEED", "BASES", "one_throughput", "bent_bar", "bar_lines", "twist_map", "adaptive_line", "main"]
 
 SEED = 1234
 BASES = ("bspline", "gaussian", "tps")
@@ -55,13 +57,9 @@ def _build_map(basis_name: str) -> PlanarMap:
         basis = BSplineBasis(dom, (16, 16))
         amp = 0.004
     elif basis_name == "gaussian":
-        from torchppm.bases.gaussian import GaussianBasis
-
         basis = GaussianBasis(dom, grid=(8, 8))
         amp = 0.004
     elif basis_name == "tps":
-        from torchppm.bases.tps import TPSBasis
-
         basis = TPSBasis(dom, grid=(5, 5))
         amp = 0.002
     else:
@@ -140,6 +138,9 @@ def _bisect_n(passes: Callable[[int], bool], lo: int, hi: int) -> Optional[int]:
 
 
 def bar_lines(quick: bool) -> List[Dict[str, Any]]:
+    """The ``"bar"`` lines: per modulus the strategy-2 grid and the bisected grid for
+    ``K_max = 1.5 K_points`` on :func:`bent_bar`, then the paper / local ratio (``quick``: no
+    bisection with the paper's modulus)."""
     pmap = bent_bar()
     dom = pmap.domain
     xm = max(dom.extent)
@@ -189,6 +190,7 @@ def twist_map() -> PlanarMap:
 
 
 def adaptive_line() -> Dict[str, Any]:
+    """The ``"adaptive"`` line: uniform grid (bisection) vs :func:`certify_adaptive` on :func:`twist_map`."""
     pmap = twist_map()
     ref = certify(pmap, h=_h_for(2001), boundary=False)
     K0 = ref.max_distortion_on_points
@@ -213,6 +215,7 @@ def adaptive_line() -> Dict[str, Any]:
 
 # ---------------------------------------------------------------------------- driver
 def main(argv: Optional[List[str]] = None) -> None:
+    """Parse ``argv`` and print the JSON lines (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short run (fewer grids, no paper bisection)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")

@@ -24,6 +24,12 @@ one after the other, and one JSON line per (pair, method) goes to stdout:
   method started (other processes compete for the CPUs and inflate wall times).
 * torchppm only: ``certified``, ``locally_injective``, ``globally_injective``, ``k_max``
   from the certificate of the returned map.
+* ``machine``: ``cpu_count``, ``torch_threads`` and ``torch_version`` of the run (also
+  ``torch_threads`` at the top level); ``settings``: the method's settings.
+
+Non-finite numbers are written as ``null``. A markdown summary table goes to stderr (or to
+``--table``). The methods are torchppm and every entry of
+:data:`benchmarks._competitors.COMPETITORS`.
 
 Before anything is timed, every method runs once on a tiny synthetic 48 x 48 pair
 (warm-up), so imports, allocator warm-up and solver set-up are not timed.
@@ -40,7 +46,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import os
 import sys
 import time
@@ -50,9 +55,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from torchppm._json import dumps, to_jsonable
 
-import _competitors as C  # noqa: E402
+if __package__:  # imported as benchmarks.registration
+    from . import _competitors as C
+else:  # run as a script: benchmarks/ is the first entry of sys.path
+    import _competitors as C
 
 __all__ = [
     "PAIRS",
@@ -64,8 +72,10 @@ __all__ = [
     "endpoint_error",
     "run_torchppm",
     "run_method",
+    "warm_up",
     "benchmark_pair",
     "markdown_table",
+    "machine_info",
     "main",
 ]
 
@@ -75,7 +85,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "data")
 PAIRS: Tuple[str, ...] = ("identity", "smooth", "swirl", "multimodal", "affine")
 QUICK_PAIRS: Tuple[str, ...] = ("identity", "smooth")
-METHODS: Tuple[str, ...] = ("torchppm", "tvl1", "ilk", "sitk_bspline")
 MULTIMODAL: Tuple[str, ...] = ("multimodal",)
 EPE_REGION = "pixels whose ground-truth f(x) = x + d_gt(x) lies inside the image [0, W-1] x [0, H-1]"
 SIM_REGION = "whole image; moving warped by bilinear grid_sample (align_corners=True, border padding)"
@@ -188,7 +197,17 @@ def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False
     return C.CompetitorResult("torchppm", disp, seconds, info)
 
 
+#: name -> ``fn(fixed, moving, multimodal=False, **options) -> CompetitorResult``: torchppm and
+#: every entry of :data:`benchmarks._competitors.COMPETITORS`
 _RUNNERS: Dict[str, Callable[..., C.CompetitorResult]] = {"torchppm": run_torchppm, **C.COMPETITORS}
+METHODS: Tuple[str, ...] = tuple(_RUNNERS)
+#: methods that switch to a multimodal metric on a multimodal pair (warmed up in both modes)
+MULTIMODAL_AWARE: Tuple[str, ...] = ("torchppm", "sitk_bspline")
+#: small settings of the untimed warm-up run
+WARMUP_OPTIONS: Dict[str, Dict[str, Any]] = {
+    "torchppm": dict(grid=7, levels=2, max_iter=5),
+    "sitk_bspline": dict(mesh=4, iterations=5, shrink=(2, 1), smoothing=(1.0, 0.0)),
+}
 
 
 def run_method(method: str, fixed: np.ndarray, moving: np.ndarray, multimodal: bool,
@@ -197,11 +216,7 @@ def run_method(method: str, fixed: np.ndarray, moving: np.ndarray, multimodal: b
     if method not in _RUNNERS:
         raise ValueError(f"method: expected one of {tuple(_RUNNERS)}, got {method!r}")
     kw = dict((options or {}).get(method, {}))
-    if method == "sitk_bspline" and kw:
-        return C.sitk_bspline(fixed, moving, metric="mattes_mi" if multimodal else "correlation", **kw)
-    if method == "torchppm":
-        return run_torchppm(fixed, moving, multimodal=multimodal, **kw)
-    return _RUNNERS[method](fixed, moving, multimodal=multimodal)
+    return _RUNNERS[method](fixed, moving, multimodal=multimodal, **kw)
 
 
 def _tiny_pair() -> Tuple[np.ndarray, np.ndarray]:
@@ -219,27 +234,26 @@ def warm_up(methods: Sequence[str]) -> Dict[str, float]:
     """Run every method once on a tiny pair (imports, allocators, solver set-up); returns
     the warm-up seconds per method (not part of any result)."""
     fixed, moving = _tiny_pair()
-    small = {"torchppm": dict(grid=7, levels=2, max_iter=5),
-             "sitk_bspline": dict(mesh=4, iterations=5, shrink=(2, 1), smoothing=(1.0, 0.0))}
     out = {}
     for m in methods:
-        for mm in (False, True) if m in ("torchppm", "sitk_bspline") else (False,):
+        for mm in (False, True) if m in MULTIMODAL_AWARE else (False,):
             t0 = time.perf_counter()
-            run_method(m, fixed, moving, multimodal=mm, options=small)
+            run_method(m, fixed, moving, multimodal=mm, options=WARMUP_OPTIONS)
             out[m + ("_mi" if mm else "")] = time.perf_counter() - t0
     return out
 
 
 # --------------------------------------------------------------------------- benchmark
-def _finite(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+def machine_info() -> Dict[str, Any]:
+    """CPU count, torch intra-op threads and torch version of this run (in every record)."""
+    return {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "torch_version": torch.__version__}
 
 
 def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str, Dict[str, Any]]] = None,
                    data_dir: str = DATA) -> List[Dict[str, Any]]:
-    """All ``methods`` on one pair; one JSON-safe record per method (ratios within this run)."""
+    """All ``methods`` on one pair; one JSON-safe record per method (ratios within this run;
+    non-finite floats -> ``None``), each with :func:`machine_info`."""
     from torchppm.qc import qc_report
 
     fixed, moving, gt, _meta = load_pair(pair, data_dir)
@@ -276,7 +290,7 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
             fold_fraction=float(q["fold_fraction"]),
             folds_in_epe_region=int(q_in["folds"]),
             min_det=float(q["min_det"]),
-            isometric_max=_finite(q.get("isometric_max")),
+            isometric_max=q.get("isometric_max"),
             seconds=r.seconds,
         )
         if m == "torchppm":
@@ -294,10 +308,12 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
             t, t_ref = rec.get("seconds"), times.get(ref)
             rec[f"time_ratio_vs_{ref}"] = (t / t_ref) if (t is not None and t_ref) else None
         rec["torch_threads"] = torch.get_num_threads()
-    return records
+        rec["machine"] = machine_info()
+    return [to_jsonable(rec) for rec in records]
 
 
 def _fmt(x: Any, spec: str) -> str:
+    """``format(x, spec)``; ``"-"`` for a missing (or non-finite, hence ``None``) value."""
     if x is None:
         return "-"
     if isinstance(x, bool):
@@ -325,11 +341,11 @@ def markdown_table(records: Sequence[Dict[str, Any]], header: str = "") -> str:
             else:
                 cert = f"not certified ({r.get('certificate_reason') or 'no reason given'})"
         lines.append(
-            f"| {r['pair']} | {r['method']} | {r['similarity_metric'].upper()} {r['similarity']:.4f} | "
-            f"{r['similarity_before']:.3f} / {r['similarity_ground_truth']:.3f} | "
-            f"{r['epe_mean_px']:.3f} | {r['epe_p95_px']:.3f} | {r['folds']} ({r['folds_in_epe_region']}) | "
-            f"{r['min_det']:.3f} | "
-            f"{r['seconds']:.2f} | {_fmt(r.get('time_ratio_vs_sitk_bspline'), '.2f')} | "
+            f"| {r['pair']} | {r['method']} | {r['similarity_metric'].upper()} {_fmt(r['similarity'], '.4f')} | "
+            f"{_fmt(r['similarity_before'], '.3f')} / {_fmt(r['similarity_ground_truth'], '.3f')} | "
+            f"{_fmt(r['epe_mean_px'], '.3f')} | {_fmt(r['epe_p95_px'], '.3f')} | "
+            f"{r['folds']} ({r['folds_in_epe_region']}) | {_fmt(r['min_det'], '.3f')} | "
+            f"{_fmt(r['seconds'], '.2f')} | {_fmt(r.get('time_ratio_vs_sitk_bspline'), '.2f')} | "
             f"{_fmt(r.get('time_ratio_vs_tvl1'), '.1f')} | {cert} |")
     lines += ["", f"EPE over {EPE_REGION}. Similarity: NCC (MI in nats for `multimodal`), {SIM_REGION}. "
               "Folds: pixels with det J <= 0 (central differences, torchppm.qc); in brackets those inside the EPE region. "
@@ -372,7 +388,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         for pair in pairs:
             for rec in benchmark_pair(pair, a.methods, options):
-                line = json.dumps(rec, sort_keys=False)
+                line = dumps(rec)
                 print(line, flush=True)
                 if jl:
                     jl.write(line + "\n")

@@ -7,16 +7,13 @@ return d ~ (2, 1) in (x, y) order (a swapped or negated convention gives (1, 2) 
 """
 from __future__ import annotations
 
-import os
-import sys
+import json
 
 import numpy as np
 import pytest
 from scipy import ndimage
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks"))
-
-import _competitors as C  # noqa: E402
+from benchmarks import _competitors as C
 
 SHIFT_XY = (2.0, 1.0)
 
@@ -82,3 +79,25 @@ def test_bad_inputs(pair):
     if C.sitk_available():
         with pytest.raises(ValueError, match="metric"):
             C.sitk_bspline(fixed, moving, metric="nope")
+
+
+def test_registry_entries_share_one_signature(pair):
+    fixed, moving = pair
+    assert set(C.COMPETITORS) == {"tvl1", "ilk", "sitk_bspline"}
+    direct = C.tvl1(fixed, moving)
+    via = C.COMPETITORS["tvl1"](fixed, moving, multimodal=True)
+    assert via.name == "tvl1"
+    np.testing.assert_array_equal(via.displacement, direct.displacement)
+
+
+def test_registration_records_carry_machine_info_and_seconds():
+    from benchmarks import registration as R
+
+    assert R.METHODS == ("torchppm",) + tuple(C.COMPETITORS)
+    (rec,) = R.benchmark_pair("identity", ["tvl1"])
+    assert rec["pair"] == "identity" and rec["method"] == "tvl1" and "error" not in rec
+    assert set(rec["machine"]) == {"cpu_count", "torch_threads", "torch_version"}
+    assert rec["machine"]["torch_threads"] == 1  # tests/conftest.py
+    assert rec["seconds"] > 0 and rec["time_ratio_vs_tvl1"] == pytest.approx(1.0)
+    assert rec["epe_mean_px"] < 0.05 and rec["folds"] == 0
+    json.dumps(rec, allow_nan=False)  # strict JSON (non-finite -> null)
