@@ -10,8 +10,10 @@ import torch
 from torchppm import BSplineBasis, Domain, PlanarMap
 from torchppm.bases.tps import TPSBasis
 from torchppm.collocation import normalized_frames
-from torchppm.deform import Deformer, InfeasibleError, StepReport, check_handles, deform_image
+from torchppm.deform import Deformer, StepReport, check_handles
 from torchppm.distortion import conformal, determinant, isometric, similarity_parts
+from torchppm.socp import InfeasibleError
+from torchppm.warp import deform_image
 
 
 @pytest.fixture(autouse=True)
@@ -91,6 +93,20 @@ def test_bar_iso_K3_bounded_on_Z_and_injective_on_dense_grid(bar_iso):
     if not d.kept_previous:
         assert reps[-1].violations == 0 and reps[-1].max_distortion <= 3.0
     assert reps[-1].as_dict()["status"] in ("solved", "almost_solved")
+
+
+def test_step_report_as_dict_is_strict_json():
+    import dataclasses
+    import json
+
+    r = StepReport(step=1, active=16, inserted=0, removed=0, status="max_iterations", ok=False, iterations=3,
+                   solve_seconds=0.1, setup_seconds=0.01, seconds=0.2, max_distortion=float("inf"),
+                   violations=2, objective=float("nan"), min_det=-0.5, moved=float("nan"))
+    d = r.as_dict()
+    assert d["max_distortion"] is None and d["objective"] is None and d["moved"] is None
+    assert d["min_det"] == -0.5 and d["status"] == "max_iterations" and d["ok"] is False
+    assert set(d) == {f.name for f in dataclasses.fields(StepReport)}
+    json.dumps(d, allow_nan=False)
 
 
 def test_bar_unconstrained_folds():
@@ -345,7 +361,7 @@ def test_bad_inputs_raise():
         Deformer(b, kind="area")
     with pytest.raises(ValueError, match="max_steps"):
         Deformer(b, max_steps=0)
-    with pytest.raises(ValueError, match="basis"):
+    with pytest.raises(TypeError, match="basis"):
         Deformer("bspline")
     d = Deformer(b, collocation=30)
     src = torch.tensor([[0.2, 0.1], [0.5, 0.1]], dtype=torch.float64)
@@ -369,7 +385,7 @@ def test_bad_inputs_raise():
     assert s.shape == (1, 2) and q.shape == (1, 2)
     with pytest.raises(ValueError, match="K"):
         d.K = 0.9
-    with pytest.raises(ValueError, match="pmap"):
+    with pytest.raises(TypeError, match="pmap"):
         deform_image(torch.rand(3, 64, 256), "map")
     with pytest.raises(ValueError, match="image"):
         deform_image(torch.rand(64), PlanarMap(b))

@@ -9,13 +9,13 @@ from . import distortion, metrics, qc
 from .bases import Basis, BSplineBasis, GaussianBasis, ShapeAwareGaussianBasis, TPSBasis
 from .certificate import Certificate, certify
 from .collocation import ActiveSet, Collocation
-from .deform import Deformer, StepReport, deform_image
+from .deform import Deformer, StepReport
 from .domain import CollocationGrid, Domain
 from .mapping import PlanarMap
 from .projection import Projector, project_
 from .register import Registration, RegistrationResult, register
 from .socp import DistortionSOCP, InfeasibleError
-from .warp import remap_fields, warp_image
+from .warp import deform_image, remap_fields, warp_image
 
 __version__ = "0.1.0"
 

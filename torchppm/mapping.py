@@ -57,18 +57,55 @@ def evaluate_grid(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, xs: 
     return v, J
 
 
+#: backtracking halvings of a Newton step before a point counts as stalled
+_BACKTRACKS = 8
+
+
+def _newton_step(J: torch.Tensor, r: torch.Tensor, lim: float) -> torch.Tensor:
+    """``J^-1 r`` for ``J: (N, 2, 2)``, ``r: (N, 2)`` (``r`` itself where ``J`` is singular),
+    shortened to length ``lim`` at most."""
+    det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+    ok = det.abs() > 1e-14
+    adj = torch.stack([torch.stack([J[:, 1, 1], -J[:, 0, 1]], -1),
+                       torch.stack([-J[:, 1, 0], J[:, 0, 0]], -1)], -2)
+    step = torch.einsum("nij,nj->ni", adj, r) / torch.where(ok, det, torch.ones_like(det)).unsqueeze(-1)
+    step = torch.where(ok.unsqueeze(-1), step, r)  # fixed-point step where J is singular
+    sn = torch.linalg.vector_norm(step, dim=-1, keepdim=True)
+    return step * torch.clamp(lim / sn.clamp_min(1e-300), max=1.0)
+
+
 def invert(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, targets: torch.Tensor,
            tol: float = 1e-10, max_iter: int = 50, coarse: int = 48) -> Tuple[torch.Tensor, torch.Tensor]:
     """Solve ``f(x) = y`` by damped Newton from a coarse-inverse starting guess.
 
+    The one Newton inverse of the package (:meth:`PlanarMap.inverse`,
+    :func:`torchppm.warp.deform_image`). Each iteration runs only on the points still active:
+    a point leaves once its residual is at most ``tol`` (converged) or when a backtracking line
+    search finds no step that decreases its residual (stalled -- mostly targets outside
+    ``f(domain)``, which never converge), so the cost follows the hard points, not
+    ``max_iter`` passes over all of them. Steps never increase a point's residual and never
+    move a point by more than a tenth of the domain's diameter.
+
     Args:
+        basis: the basis of the map.
+        coeffs: ``(B, n, 2)``; affine: ``(B, 2, 3)`` as ``[A | b]``.
         targets: ``(B, N, 2)`` points ``y`` in model units.
-        tol: stop when ``|f(x) - y| <= tol`` (model units) at every point.
+        tol: a point has converged when ``|f(x) - y| <= tol`` (model units).
+        max_iter: Newton iterations at most.
         coarse: the forward map is tabulated on a ``coarse x coarse`` grid of the domain's
             bounding rectangle; each ``y`` starts at the grid point whose image is nearest.
     Returns:
         ``x: (B, N, 2)`` and the residual norms ``(B, N)``. Points outside ``f(domain)``
         converge to the extension of ``f`` where it is invertible, or keep a large residual.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), (5, 5))
+    >>> A = torch.tensor([[[1.1, 0.2, 0.05], [-0.1, 0.9, 0.0]]], dtype=torch.float64)
+    >>> x = torch.rand(1, 10, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    >>> y = x @ A[:, :, :2].transpose(1, 2) + A[:, :, 2]
+    >>> xi, res = invert(b, torch.zeros(1, b.n, 2, dtype=torch.float64), A, y)
+    >>> bool((xi - x).abs().max() < 1e-9), bool(res.max() <= 1e-10)
+    (True, True)
     """
     B, N, _ = targets.shape
     dom = basis.domain
@@ -88,39 +125,31 @@ def invert(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, targets: to
         for bi in range(B):
             cb, ab = c[bi:bi + 1], a[bi:bi + 1]
             xb, yb = x[bi], targets[bi]
-            act = torch.arange(N, device=targets.device)  # Newton runs only on unconverged points
+            fx, _ = evaluate(basis, cb, ab, xb, jacobian=False)
+            rb = torch.linalg.vector_norm(fx[0] - yb, dim=-1)
+            act = torch.nonzero(~(rb <= tol), as_tuple=True)[0]
             for _ in range(max_iter):
                 if act.numel() == 0:
                     break
                 xa, ya = xb[act], yb[act]
-                fx, J = evaluate(basis, cb, ab, xa, jacobian=True)
-                r = fx[0] - ya
-                rn = torch.linalg.vector_norm(r, dim=-1)
-                done = rn <= tol
-                if bool(done.all()):
-                    break
-                J = J[0]
-                det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
-                ok = det.abs() > 1e-14
-                inv = torch.stack([torch.stack([J[:, 1, 1], -J[:, 0, 1]], -1),
-                                   torch.stack([-J[:, 1, 0], J[:, 0, 0]], -1)], -2)
-                step = torch.einsum("nij,nj->ni", inv, r) / torch.where(ok, det, torch.ones_like(det)).unsqueeze(-1)
-                step = torch.where(ok.unsqueeze(-1), step, r)  # fixed-point step where J is singular
-                sn = torch.linalg.vector_norm(step, dim=-1, keepdim=True)
-                step = step * torch.clamp(lim / sn.clamp_min(1e-300), max=1.0)
-                t = torch.ones_like(rn)
-                xn = xa - step
-                for _ in range(8):  # backtracking where the residual does not decrease
-                    fn, _ = evaluate(basis, cb, ab, xn, jacobian=False)
-                    bad = torch.linalg.vector_norm(fn[0] - ya, dim=-1) > rn
-                    if not bool(bad.any()):
-                        break
-                    t = torch.where(bad, t * 0.5, t)
+                fa, J = evaluate(basis, cb, ab, xa, jacobian=True)
+                r = fa[0] - ya
+                step = _newton_step(J[0], r, lim)
+                r0 = torch.linalg.vector_norm(r, dim=-1)
+                t = torch.ones_like(r0)
+                for _ in range(_BACKTRACKS):  # halve the step where the residual does not decrease
                     xn = xa - t.unsqueeze(-1) * step
-                xb[act] = torch.where(done.unsqueeze(-1), xa, xn)
-                act = act[~done]
-            fx, _ = evaluate(basis, cb, ab, xb, jacobian=False)
-            res[bi] = torch.linalg.vector_norm(fx[0] - yb, dim=-1)
+                    fn, _ = evaluate(basis, cb, ab, xn, jacobian=False)
+                    rn = torch.linalg.vector_norm(fn[0] - ya, dim=-1)
+                    worse = rn > r0
+                    if not bool(worse.any()):
+                        break
+                    t = torch.where(worse, 0.5 * t, t)
+                keep = rn <= r0
+                xb[act] = torch.where(keep.unsqueeze(-1), xn, xa)
+                rb[act] = torch.where(keep, rn, r0)
+                act = act[(rb[act] > tol) & keep]  # drop the converged and the stalled points
+            res[bi] = rb
     return x, res
 
 
@@ -227,14 +256,13 @@ class PlanarMap(nn.Module):
 
     def sampling_grid(self, shape: Optional[Tuple[int, int]] = None) -> torch.Tensor:
         """``f`` at the pixel centres of an ``(h, w)`` image of the domain, normalized for
-        ``grid_sample(..., align_corners=True)``.
+        ``grid_sample(..., align_corners=True)``: :func:`torchppm.warp.sampling_grid`.
 
         Returns ``(B, h, w, 2)``; the identity map gives the identity grid at any ``shape``.
         """
-        h, w = self.domain.shape if shape is None else (int(shape[0]), int(shape[1]))
-        xs, ys = self.domain.grid_axes(w, h, dtype=self.coeffs.dtype, device=self.coeffs.device)
-        v, _ = self.evaluate_grid(xs, ys, jacobian=False)
-        return self.domain.model_to_normalized(v)
+        from .warp import sampling_grid  # warp builds every grid_sample field (it imports this module)
+
+        return sampling_grid(self, shape)
 
     def displacement(self, shape: Optional[Tuple[int, int]] = None) -> torch.Tensor:
         """``f(x) - x`` in pixels of the domain's image at the pixel centres, ``(B, h, w, 2)``."""
