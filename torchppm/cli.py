@@ -302,9 +302,10 @@ def _load_handles(path: str):
 
 
 def cmd_deform(args) -> int:
-    from .deform import Deformer, deform_image
+    from .deform import Deformer
     from .domain import Domain
     from .images import write_image
+    from .warp import deform_image
 
     img = _read(args.image)
     C, H, W = img.shape
