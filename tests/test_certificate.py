@@ -26,7 +26,9 @@ from torchppm.certificate import (
     strategy2,
     strategy3,
 )
-from torchppm.certificate import _LocalField, _build_grid, _cells_for_grid, _scan, _segment_distance
+from torchppm.certificate.grid import LocalField, build_grid, cells_for_grid
+from torchppm.certificate.injectivity import boundary_touching_bspline, segment_distance
+from torchppm.certificate.scan import scan
 from torchppm.distortion import conformal, isometric, singular_values
 
 
@@ -304,8 +306,16 @@ def test_bad_inputs_raise():
 
 def test_certify_bad_inputs(bs):
     m = PlanarMap(bs)
-    with pytest.raises(ValueError, match="pmap"):
+    with pytest.raises(TypeError, match="pmap"):
         certify("map")
+    with pytest.raises(TypeError, match="method"):
+        certify(m, method=1)
+    with pytest.raises(TypeError, match="max_points"):
+        certify(m, max_points=1e6)
+    with pytest.raises(TypeError, match="boundary"):
+        certify(m, boundary=1)
+    with pytest.raises(TypeError, match="domain"):
+        certify(m, domain="mask")
     with pytest.raises(ValueError, match="K"):
         certify(m, K=0.9)
     with pytest.raises(ValueError, match="delta"):
@@ -331,7 +341,7 @@ def test_certify_bad_inputs(bs):
 # ---------------------------------------------------------------------------- certify
 def test_grid_mirrors_collocation_grid(dom):
     for step in (0.05, 0.0123):
-        g = _build_grid(dom, step, torch.device("cpu"))
+        g = build_grid(dom, step, torch.device("cpu"))
         cg = dom.collocation_grid(spacing=step)
         assert g.shape == cg.shape and g.h == pytest.approx(cg.fill_distance, rel=1e-15)
         torch.testing.assert_close(g.xs, cg.xs)
@@ -349,13 +359,13 @@ def test_fast_bspline_path_matches_generic(dom, masked):
     c = _smooth_coeffs(b, 0.01, 30, batch=2)
     A = torch.tensor([[[1.1, 0.2, 0.3], [-0.1, 0.9, 0.1]], [[0.8, -0.3, 0.0], [0.25, 1.2, 0.0]]],
                      dtype=torch.float64)
-    grid = _build_grid(d, 0.013, torch.device("cpu"))
-    field = _LocalField(_cells_for_grid(b, c, grid), grid)
-    fast = _scan(b, c, A, grid, "conf", field, fast=True)
-    slow = _scan(b, c, A, grid, "conf", field, fast=False)
-    for k in fast:
-        torch.testing.assert_close(fast[k], slow[k], rtol=1e-12, atol=1e-13)
-    assert bool(torch.isfinite(fast["confloc"]).all())
+    grid = build_grid(d, 0.013, torch.device("cpu"))
+    field = LocalField(cells_for_grid(b, c, grid), grid)
+    fast = scan(b, c, A, grid, "conf", field, fast=True)
+    slow = scan(b, c, A, grid, "conf", field, fast=False)
+    for k, v in vars(fast).items():
+        torch.testing.assert_close(v, getattr(slow, k), rtol=1e-12, atol=1e-13)
+    assert bool(torch.isfinite(fast.confloc).all())
 
 
 def test_measured_extremes_match_svdvals(bs):
@@ -365,7 +375,7 @@ def test_measured_extremes_match_svdvals(bs):
     h = 0.011
     for kind in ("iso", "conf"):
         cert = certify(m, K=2.0, kind=kind, h=h)
-        g = _build_grid(bs.domain, h * math.sqrt(2), torch.device("cpu"))
+        g = build_grid(bs.domain, h * math.sqrt(2), torch.device("cpu"))
         gy, gx = torch.meshgrid(g.ys, g.xs, indexing="ij")
         J = m.jacobian(torch.stack([gx.reshape(-1), gy.reshape(-1)], -1))
         sv = torch.linalg.svdvals(J)
@@ -495,11 +505,11 @@ def test_batched_maps_match_individual(bs):
 
 
 def test_batch_chunks_match(bs, monkeypatch):
-    import torchppm.certificate.certifier as tc  # the module that reads _BATCH_ELEMS
+    import torchppm.certificate.certifier as tc  # the module that reads BATCH_ELEMS
 
     c = _smooth_coeffs(bs, 0.006, 32, batch=3)
     whole = certify(PlanarMap(bs, c), h=0.004, boundary=False)
-    monkeypatch.setattr(tc, "_BATCH_ELEMS", 1)  # one map per chunk
+    monkeypatch.setattr(tc, "BATCH_ELEMS", 1)  # one map per chunk
     chunked = certify(PlanarMap(bs, c), h=0.004, boundary=False)
     for a, b in zip(whole, chunked):
         assert a.k_max == b.k_max and a.min_det_on_points == b.min_det_on_points
@@ -510,9 +520,7 @@ def test_masked_domain(dom):
     mask = (xx - 64) ** 2 / 50 ** 2 + (yy - 48) ** 2 / 35 ** 2 <= 1.0
     mdom = Domain.from_mask(mask)
     bsm = BSplineBasis(mdom, (12, 10))
-    from torchppm.certificate import _boundary_touching_bspline
-
-    touch = _boundary_touching_bspline(bsm, mdom)
+    touch = boundary_touching_bspline(bsm, mdom)
     assert 0 < int(touch.sum()) < bsm.n
     gen = torch.Generator().manual_seed(19)
     c = 0.004 * torch.randn(bsm.n, 2, generator=gen, dtype=torch.float64)
@@ -589,7 +597,7 @@ def test_segment_distance():
     p1 = np.array([[1.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
     q0 = np.array([[0.0, 1.0], [2.0, 0.5], [0.0, 1.0]])
     q1 = np.array([[1.0, 1.0], [3.0, 0.5], [1.0, 0.0]])
-    np.testing.assert_allclose(_segment_distance(p0, p1, q0, q1), [1.0, math.hypot(1.0, 0.5), 0.0])
+    np.testing.assert_allclose(segment_distance(p0, p1, q0, q1), [1.0, math.hypot(1.0, 0.5), 0.0])
 
 
 def test_gaussian_falls_back_to_paper(dom):
@@ -638,7 +646,9 @@ def test_as_dict_and_summary(bs):
     cert = certify(_folded_map(bs), h=0.01)
     d = cert.as_dict()
     json.dumps(d, allow_nan=False)
-    assert d["max_distortion_on_points"] == "inf" and d["k_max"] is None and d["certified"] is False
+    # one JSON rule (torchppm._json): non-finite floats are null
+    assert d["max_distortion_on_points"] is None and d["k_max"] is None and d["certified"] is False
+    assert d["grid_shape"] == list(cert.grid_shape) and d["min_det_on_points"] < 0
     good = certify(PlanarMap(bs, _smooth_coeffs(bs, 0.002, 22)), h=0.004)
     s = good.summary()
     assert f"{good.k_max:.6g}" in s and "injective" in s

@@ -170,8 +170,8 @@ def displacement_at(coeffs: torch.Tensor, basis: BSplineBasis, points: torch.Ten
 
     >>> u, G = displacement_at(torch.ones(1, 6, 6, 2, dtype=torch.float64), spline_basis((5, 7), (6, 6)),
     ...                        torch.tensor([[[2.0, 1.0], [-9.0, 1.0]]], dtype=torch.float64))
-    >>> u[0, :, 0], G.abs().max().item() < 1e-12
-    (tensor([1., 1.]), True)
+    >>> torch.allclose(u, torch.ones_like(u)), G.abs().max().item() < 1e-12
+    (True, True)
     """
     H, W = basis.domain.shape
     s = basis.domain.scale

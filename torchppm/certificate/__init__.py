@@ -34,76 +34,34 @@ Floating-point rounding of the float64 Jacobians is covered by a margin of
 ``1e-12 * max(1, Sigma_max)`` added to ``omega(h)`` inside :func:`certify`; the public bound
 and strategy functions implement the equations exactly.
 
-Layout of the package (one responsibility per module; the names below are re-exported here):
+Layout of the package (one responsibility per module; the main names are re-exported here):
 
 * :mod:`.moduli`: :class:`Modulus` and eq. (9) (:func:`omega_paper`, :func:`paper_modulus`);
 * :mod:`.local_bound`: the B-spline local bound (:class:`CellLipschitz`,
   :func:`bspline_cell_lipschitz`, :func:`local_modulus`);
-* :mod:`.bounds`: eq. (11) / (13) and strategies 1-3 (eq. 14-17), :class:`StrategyResult`;
-* :mod:`.grid`: the collocation grid and the per-point local modulus field;
-* :mod:`.scan`: the dense tiled evaluation of the Jacobian over a grid;
+* :mod:`.bounds`: eq. (11) / (13), strategies 1-3 (eq. 14-17), :class:`StrategyResult`, and the
+  bounds proven from one scan (:class:`~.bounds.BlockBounds`, :func:`~.bounds.block_bounds`);
+* :mod:`.grid`: the collocation grid and the per-point local modulus field on it;
+* :mod:`.scan`: the dense tiled evaluation of the Jacobian over a grid (:class:`~.scan.ScanStats`);
 * :mod:`.injectivity`: boundary injectivity and the degree argument (global injectivity);
 * :mod:`.certifier`: :class:`Certificate` and :func:`certify`;
-* :mod:`.adaptive`: :func:`certify_adaptive`;
-* :mod:`._validation`: argument checks shared by the modules above.
+* :mod:`.adaptive`: :func:`certify_adaptive`.
+
+Argument checks use :mod:`torchppm._checks` (wrong type: ``TypeError``; wrong value: ``ValueError``).
+
+>>> from torchppm import BSplineBasis, Domain, PlanarMap
+>>> round(certify(PlanarMap(BSplineBasis(Domain.from_shape(16, 16), 6)), h=0.05).k_max, 9)
+1.0
 """
 from __future__ import annotations
 
-from ._validation import _KINDS, _METHODS, _check_kind, _check_Kv, _check_nonneg, _check_pos  # noqa: F401
-from .moduli import (  # noqa: F401 (compatibility re-exports)
-    Modulus,
-    _as_modulus,
-    _basis_modulus,
-    _check_coeffs,
-    _coeff_norms,
-    _gradient_jacobian_modulus,
-    omega_paper,
-    paper_modulus,
-)
-from .local_bound import CellLipschitz, _spectral_bound, bspline_cell_lipschitz, local_modulus  # noqa: F401
-from .bounds import (  # noqa: F401 (compatibility re-exports)
-    StrategyResult,
-    _need_delta,
-    conf_bound,
-    iso_bound,
-    strategy1,
-    strategy2,
-    strategy3,
-)
-from .grid import (  # noqa: F401 (compatibility re-exports)
-    _Grid,
-    _LocalField,
-    _build_grid,
-    _capped_step,
-    _cells_for_grid,
-    _mask_counts,
-    _rect_counts,
-)
-from .scan import _TILE_ELEMS, _bspline_part_tiles, _generic_part_tiles, _scan, _tile_rows  # noqa: F401
-from .injectivity import (  # noqa: F401 (compatibility re-exports)
-    MAX_BOUNDARY_SAMPLES,
-    _affine_on_boundary,
-    _boundary_curve_rectangle,
-    _boundary_touching_bspline,
-    _global_injectivity,
-    _segment_distance,
-)
-from .certifier import (  # noqa: F401 (compatibility re-exports)
-    _BATCH_ELEMS,
-    DEFAULT_MAX_POINTS,
-    MIN_POINTS_PER_SIDE,
-    ROUND_MARGIN,
-    Certificate,
-    _bounds,
-    _json_safe,
-    _planning_h,
-    _step_for_h,
-    certify,
-    log,
-)
 from .adaptive import certify_adaptive
+from .bounds import ROUND_MARGIN, StrategyResult, conf_bound, iso_bound, strategy1, strategy2, strategy3
+from .certifier import DEFAULT_MAX_POINTS, MIN_POINTS_PER_SIDE, Certificate, certify
+from .injectivity import MAX_BOUNDARY_SAMPLES
+from .local_bound import CellLipschitz, bspline_cell_lipschitz, local_modulus
+from .moduli import Modulus, omega_paper, paper_modulus
 
-# the public API (unchanged from the former single module torchppm/certificate.py)
 __all__ = [
     "Modulus",
     "StrategyResult",
@@ -120,10 +78,8 @@ __all__ = [
     "strategy3",
     "certify",
     "certify_adaptive",
+    "DEFAULT_MAX_POINTS",
+    "MIN_POINTS_PER_SIDE",
+    "ROUND_MARGIN",
+    "MAX_BOUNDARY_SAMPLES",
 ]
-
-# Also importable from here, as they were from the former module (the tests and benchmarks use
-# some of them): the constants DEFAULT_MAX_POINTS, MIN_POINTS_PER_SIDE, ROUND_MARGIN,
-# MAX_BOUNDARY_SAMPLES, _TILE_ELEMS, _BATCH_ELEMS and the private helpers imported above.
-# Note: each constant is read by the module that defines it, so patch it there (e.g.
-# ``torchppm.certificate.certifier._BATCH_ELEMS``), not on this package.

@@ -1,25 +1,38 @@
 """Distortion bounds on the domain, eq. (11) (:func:`iso_bound`) and eq. (13) (:func:`conf_bound`),
-and the three control strategies of Sec. 4 (:func:`strategy1` eq. 11 / 13, :func:`strategy2`
-eq. 14 / 15, :func:`strategy3` eq. 16 / 17), each returning a :class:`StrategyResult`.
+the three control strategies of Sec. 4 (:func:`strategy1` eq. 11 / 13, :func:`strategy2`
+eq. 14 / 15, :func:`strategy3` eq. 16 / 17), each returning a :class:`StrategyResult`, and the
+bounds proven from one scan of a grid (:func:`block_bounds`, :class:`BlockBounds`).
+
+>>> strategy1(2.0, 0.01, 10.0).value  # eq. (11): max(2 + 0.1, 1/(0.5 - 0.1))
+2.5
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Optional, Tuple
+from typing import Any, List, Optional, Tuple
 
-from ._validation import _check_kind, _check_Kv, _check_nonneg, _check_pos
-from .moduli import _as_modulus
+import torch
+
+from .._checks import check_K, check_kind, check_nonneg, check_positive
+from .grid import ScanGrid
+from .moduli import Modulus, as_modulus
+from .scan import ScanStats
 
 __all__ = [
+    "ROUND_MARGIN",
     "iso_bound",
     "conf_bound",
     "StrategyResult",
     "strategy1",
     "strategy2",
     "strategy3",
-    "_need_delta",
+    "BlockBounds",
+    "block_bounds",
 ]
+
+#: relative floating-point margin added to omega(h) by :func:`block_bounds`
+ROUND_MARGIN = 1e-12
 
 # ============================================================================ bounds (eq. 11, 13)
 def iso_bound(Sigma_max: float, sigma_min: float, omega_h: float) -> Optional[float]:
@@ -29,10 +42,15 @@ def iso_bound(Sigma_max: float, sigma_min: float, omega_h: float) -> Optional[fl
     ``Sigma_max`` / ``sigma_min`` bound ``Sigma`` / ``sigma`` on the collocation points (eq. 10
     is the case ``Sigma_max = K``, ``sigma_min = 1/K``). Returns ``None`` when
     ``sigma_min <= w``: then ``sigma`` may vanish and nothing is certified.
+
+    >>> iso_bound(1.5, 0.8, 0.05)
+    1.55
+    >>> iso_bound(1.5, 0.8, 0.9) is None
+    True
     """
-    S = _check_nonneg(Sigma_max, "Sigma_max")
-    s = _check_nonneg(sigma_min, "sigma_min")
-    w = _check_nonneg(omega_h, "omega_h")
+    S = check_nonneg(Sigma_max, "Sigma_max", allow_inf=True)
+    s = check_nonneg(sigma_min, "sigma_min", allow_inf=True)
+    w = check_nonneg(omega_h, "omega_h", allow_inf=True)
     if not math.isfinite(S) or not math.isfinite(s):
         raise ValueError("Sigma_max, sigma_min: must be finite")
     if s > S:
@@ -48,10 +66,13 @@ def conf_bound(K: float, delta: float, omega_h: float) -> Optional[float]:
     ``K``: conformal distortion bound on the collocation points; ``delta``: lower bound of
     ``sigma`` on them (eq. 12); ``w = omega(h)``. Returns ``None`` when ``delta <= w``.
     (``sigma(x) >= delta - w`` then also holds everywhere.)
+
+    >>> conf_bound(2.0, 0.5, 0.25)  # 2 * 0.75 / 0.25
+    6.0
     """
-    Kv = _check_Kv(K, "K")
-    d = _check_pos(delta, "delta")
-    w = _check_nonneg(omega_h, "omega_h")
+    Kv = check_K(K, "K")
+    d = check_positive(delta, "delta")
+    w = check_nonneg(omega_h, "omega_h", allow_inf=True)
     if not d > w:
         return None
     return Kv * (d + w) / (d - w)  # eq. (13)
@@ -70,6 +91,9 @@ class StrategyResult:
             ``None`` when nothing can be certified.
         reason: why ``value`` is ``None`` (else ``None``).
         omega_h: ``omega(h)`` used (strategies 1 and 3) or reached (strategy 2).
+
+    >>> StrategyResult(1, "iso", None, "cannot bound").ok
+    False
     """
 
     strategy: int
@@ -85,20 +109,21 @@ class StrategyResult:
 
 
 def _need_delta(kind: str, delta: Any) -> Optional[float]:
+    """``delta`` of eq. (12): required (``> 0``) for ``kind="conf"``, checked and unused for iso."""
     if kind == "conf":
         if delta is None:
             raise ValueError("delta: the conformal bound needs delta > 0 (eq. 12)")
-        return _check_pos(delta, "delta")
+        return check_positive(delta, "delta")
     if delta is not None:
-        _check_pos(delta, "delta")
+        check_positive(delta, "delta")
     return None
 
 
 def _omega_at(h: float, omega: Any, strategy: int, kind: str) -> Tuple[float, Optional["StrategyResult"]]:
     """``omega(h)`` for strategies 1 and 3, or the "cannot certify" result when ``h`` is beyond
     the modulus' validity range (TPS: ``t <= 0.29``)."""
-    hv = _check_pos(h, "h")
-    mod = _as_modulus(omega)
+    hv = check_positive(h, "h")
+    mod = as_modulus(omega)
     w = mod(hv)
     if not math.isfinite(w):
         return w, StrategyResult(strategy, kind, None, f"h = {hv:.6g} exceeds the modulus' validity "
@@ -118,9 +143,14 @@ def strategy1(K: float, h: float, omega: Any, kind: str = "iso", delta: Optional
         h: fill distance (``> 0``, model units).
         omega: :class:`Modulus`, callable or Lipschitz constant of ``Sigma``, ``sigma``.
         kind: ``"iso"`` or ``"conf"``; delta: ``sigma`` lower bound on ``Z`` (conf only).
+
+    >>> strategy1(2.0, 0.25, 1.0, "conf", delta=0.5).value  # eq. (13): 2 * 0.75 / 0.25
+    6.0
+    >>> strategy1(2.0, 0.1, 10.0).reason
+    '1/K = 0.5 <= omega(h) = 1: cannot bound (eq. 11)'
     """
-    kind = _check_kind(kind)
-    Kv = _check_Kv(K, "K")
+    kind = check_kind(kind)
+    Kv = check_K(K, "K")
     d = _need_delta(kind, delta)
     w, out_of_range = _omega_at(h, omega, 1, kind)
     if out_of_range is not None:
@@ -145,11 +175,14 @@ def strategy2(K: float, K_max: float, omega: Any, kind: str = "iso", delta: Opti
     conf: eq. (15) ``h = omega^-1(delta (K_max - K)/(K_max + K))``.
     ``omega^-1`` is the largest ``t`` with ``omega(t) <= y`` (bisection for non-Lipschitz moduli,
     capped at the modulus' validity range); ``value = inf`` when ``omega`` vanishes.
+
+    >>> strategy2(2.0, 4.0, 1.0).value  # eq. (14): min(4 - 2, 1/2 - 1/4) / 1
+    0.25
     """
-    kind = _check_kind(kind)
-    Kv = _check_Kv(K, "K")
-    Km = _check_Kv(K_max, "K_max")
-    mod = _as_modulus(omega)
+    kind = check_kind(kind)
+    Kv = check_K(K, "K")
+    Km = check_K(K_max, "K_max")
+    mod = as_modulus(omega)
     d = _need_delta(kind, delta)
     if not Km > Kv:
         if mod.is_zero and Km == Kv:
@@ -172,9 +205,12 @@ def strategy3(K_max: float, h: float, omega: Any, kind: str = "iso", delta: Opti
     iso: eq. (16) ``K = min(K_max - w, 1/(1/K_max + w))``;
     conf: eq. (17) ``K = K_max (delta - w)/(delta + w)`` with ``delta > w`` required
     (``delta`` is the ``sigma`` lower bound enforced on ``Z``). ``None`` when ``K < 1``.
+
+    >>> strategy3(3.0, 0.5, 1.0, "conf", delta=1.5).value  # eq. (17): 3 * 1 / 2
+    1.5
     """
-    kind = _check_kind(kind)
-    Km = _check_Kv(K_max, "K_max")
+    kind = check_kind(kind)
+    Km = check_K(K_max, "K_max")
     d = _need_delta(kind, delta)
     w, out_of_range = _omega_at(h, omega, 3, kind)
     if out_of_range is not None:
@@ -189,3 +225,140 @@ def strategy3(K_max: float, h: float, omega: Any, kind: str = "iso", delta: Opti
         return StrategyResult(3, kind, None, f"no K >= 1 reaches K_max = {Km:.6g} at h = {float(h):.6g} "
                                              f"(omega(h) = {w:.6g})", w)
     return StrategyResult(3, kind, Kv, None, w)
+
+
+# ============================================================================ bounds of one scan
+@dataclass(frozen=True)
+class BlockBounds:
+    """What one scan of a grid proves about one map on the grid's block (see :func:`block_bounds`).
+
+    Attributes:
+        s2min: ``min_z 2 (|J_S| - |J_A|)`` (signed; ``> 0`` iff ``det J > 0`` on every point).
+        nonpos: points with ``det J <= 0``; npoints: collocation points.
+        Sigma_max, sigma_min, det_min, D_max: measured extremes on the points (``D_max = inf``
+            when ``det J <= 0`` somewhere).
+        omega_h_paper: eq. (9) at ``h`` (``nan`` without a paper modulus).
+        k_max, k_max_paper: proven distortion bounds (method used / paper), ``None`` if not proven.
+        sigma_lower, Sigma_upper: proven bounds of ``sigma`` / ``Sigma`` on the block.
+        omega_h: the modulus value used; reason: why ``k_max`` is ``None``.
+        locally: ``det J > 0`` on the points and ``sigma > 0`` proven on the block.
+
+    >>> b = BlockBounds(1.0, 0, 4, 1.0, 0.5, 0.5, 2.0, 0.1, 2.5, 2.5, 0.4, 1.1, 0.1, None, True)
+    >>> b.oriented, b.det_changes_sign
+    (True, False)
+    """
+
+    s2min: float
+    nonpos: int
+    npoints: int
+    Sigma_max: float
+    sigma_min: float
+    det_min: float
+    D_max: float
+    omega_h_paper: float
+    k_max: Optional[float]
+    k_max_paper: Optional[float]
+    sigma_lower: float
+    Sigma_upper: float
+    omega_h: float
+    reason: Optional[str]
+    locally: bool
+
+    @property
+    def oriented(self) -> bool:
+        """``det J > 0`` at every collocation point."""
+        return self.s2min > 0
+
+    @property
+    def det_changes_sign(self) -> bool:
+        """``det J`` takes both signs on the points (a proven fold on a connected block)."""
+        return self.s2min < 0 and self.nonpos < self.npoints
+
+
+def block_bounds(stats: ScanStats, b: int, grid: ScanGrid, kind: str, delta: Optional[float],
+                 paper_mods: Optional[List[Modulus]], local_L: Optional[torch.Tensor]) -> BlockBounds:
+    """Turn the scan statistics of map ``b`` into proven bounds (Lemma 1; see
+    :func:`~torchppm.certificate.certify` for the exact quantities).
+
+    Args:
+        stats: the :class:`ScanStats` of the grid; b: map index.
+        grid: the scanned grid (its fill distance ``h``); kind: ``"iso"`` or ``"conf"``.
+        delta: given ``sigma`` lower bound (conf, paper method: only loosens) or ``None``.
+        paper_mods: per map eq. (9) moduli, or ``None`` when the basis has none.
+        local_L: ``(B,)`` largest local Lipschitz constant per map (local method) or ``None``.
+    A margin of ``ROUND_MARGIN * max(1, Sigma_max)`` covers float64 rounding.
+
+    >>> from torchppm.certificate.grid import ScanGrid
+    >>> g = ScanGrid(torch.zeros(2), torch.zeros(2), 0.01, (0.01, 0.01), None, 4)
+    >>> t = lambda v: torch.tensor([v], dtype=torch.float64)
+    >>> st = ScanStats(t(2.4), t(1.6), t(1.6), t(3.84), torch.zeros(1, dtype=torch.int64),
+    ...                t(-math.inf), t(-math.inf), t(math.inf), t(-math.inf))
+    >>> r = block_bounds(st, 0, g, "iso", None, [Modulus.linear(10.0)], None)
+    >>> round(r.k_max, 9), r.locally  # max(1.2 + 0.1, 1/(0.8 - 0.1))
+    (1.428571429, True)
+    """
+    v = {k: (float(t[b]) if t.dtype.is_floating_point else int(t[b])) for k, t in vars(stats).items()}
+    S_max, s_min = 0.5 * v["S2max"], 0.5 * v["s2min"]
+    sigma_min = 0.5 * v["sig2min"]
+    det_min = 0.25 * v["det4min"]
+    oriented = s_min > 0  # det J > 0 at every collocation point
+    if kind == "iso":
+        D_max = max(S_max, 1.0 / s_min) if oriented else math.inf
+    else:
+        D_max = v["confmax"] if oriented else math.inf
+    margin = ROUND_MARGIN * max(1.0, S_max)
+    h = grid.h
+    w_paper = paper_mods[b](h) if paper_mods is not None else math.nan
+
+    def paper_k(w: float) -> Optional[float]:
+        if not oriented or not math.isfinite(w):
+            return None
+        if kind == "iso":
+            return iso_bound(S_max, s_min, w + margin)
+        d = s_min if delta is None else min(s_min, delta)
+        return conf_bound(max(1.0, D_max), d, w + margin)
+
+    k_paper = paper_k(w_paper) if paper_mods is not None else None
+    if local_L is not None:
+        w = h * float(local_L[b])
+        Sigma_upper = 0.5 * v["up2max"] + margin
+        sigma_lower = 0.5 * v["lo2min"] - margin
+        if oriented and sigma_lower > 0:
+            if kind == "iso":
+                k = max(Sigma_upper, 1.0 / sigma_lower)
+            else:
+                # max_z (S + w + m)/(s - w - m) <= r (1 + m/lo)/(1 - m/lo), lo = min_z (s - w) <= S + w
+                lo = 0.5 * v["lo2min"]
+                k = v["confloc"] * (1.0 + margin / lo) / (1.0 - margin / lo)
+        else:
+            k = None
+    else:
+        w = w_paper
+        Sigma_upper = S_max + w + margin if math.isfinite(w) else math.inf
+        sigma_lower = sigma_min - w - margin if math.isfinite(w) else -math.inf
+        k = k_paper
+    reason = None
+    if paper_mods is None and local_L is None:
+        reason = "no gradient modulus is known for this basis"
+        k = None
+    elif not oriented:
+        reason = (f"det J <= 0 at {v['nonpos']} of {grid.npoints} collocation points "
+                  "(fold or orientation reversal)")
+        k = None
+    elif not math.isfinite(w):
+        reason = f"h = {h:.4g} exceeds the modulus' validity range"
+        k = None
+    elif k is None:
+        if local_L is not None:
+            reason = (f"min over the points of sigma_z - L_z h is {sigma_lower:.4g} <= 0: sigma > 0 is not "
+                      "proven (local bound); use a finer grid (smaller h)")
+        elif kind == "iso" or sigma_lower <= 0:
+            reason = (f"sigma_min on the points ({sigma_min:.4g}) <= omega(h) ({w + margin:.4g}): "
+                      "cannot bound (eq. 11, 1/K <= omega(h)); use a finer grid (smaller h)")
+        else:
+            d = s_min if delta is None else min(s_min, delta)
+            reason = f"delta ({d:.4g}) <= omega(h) ({w + margin:.4g}): cannot bound (eq. 13)"
+    return BlockBounds(s2min=v["s2min"], nonpos=v["nonpos"], npoints=grid.npoints, Sigma_max=S_max,
+                       sigma_min=sigma_min, det_min=det_min, D_max=D_max, omega_h_paper=w_paper,
+                       k_max=k, k_max_paper=k_paper, sigma_lower=sigma_lower, Sigma_upper=Sigma_upper,
+                       omega_h=w, reason=reason, locally=bool(oriented and sigma_lower > 0))

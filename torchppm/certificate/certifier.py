@@ -1,8 +1,13 @@
 """The :class:`Certificate` and :func:`certify`: a dense evaluation of the Jacobian on one
-collocation grid turned into proven bounds (:func:`_bounds`) and injectivity.
+collocation grid turned into proven bounds (:func:`~torchppm.certificate.bounds.block_bounds`)
+and injectivity.
 
 (Not named ``certify.py``: the package re-exports the function :func:`certify`, which would
 shadow a submodule of the same name.)
+
+>>> from torchppm import BSplineBasis, Domain, PlanarMap
+>>> certify(PlanarMap(BSplineBasis(Domain.from_shape(16, 16), 6)), h=0.05).certified
+True
 """
 from __future__ import annotations
 
@@ -13,63 +18,43 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Tuple, Union
 
-import numpy as np
 import torch
 
+from .._checks import check_bool, check_choice, check_int, check_K, check_kind, check_positive
+from .._json import to_jsonable
+from ..bases.base import Basis
 from ..bases.bspline import BSplineBasis
 from ..domain import Domain
 from ..mapping import PlanarMap
-from ._validation import _check_delta, _check_kind, _check_Kv, _check_method, _check_pos
-from .bounds import conf_bound, iso_bound, strategy2
-from .grid import _Grid, _LocalField, _build_grid, _capped_step, _cells_for_grid, _mask_counts, _rect_counts
-from .injectivity import _global_injectivity
-from .local_bound import bspline_cell_lipschitz
-from .moduli import Modulus, _gradient_jacobian_modulus, paper_modulus
-from .scan import _scan
+from .bounds import BlockBounds, block_bounds, strategy2
+from .grid import LocalField, ScanGrid, build_grid, capped_step, cells_for_grid, grid_counts
+from .injectivity import global_injectivity
+from .local_bound import CellLipschitz, bspline_cell_lipschitz
+from .moduli import Modulus, jacobian_modulus, paper_modulus
+from .scan import ScanStats, scan
 
 __all__ = [
     "Certificate",
     "certify",
+    "METHODS",
     "DEFAULT_MAX_POINTS",
     "MIN_POINTS_PER_SIDE",
-    "ROUND_MARGIN",
-    "_BATCH_ELEMS",
-    "_json_safe",
-    "_planning_h",
-    "_step_for_h",
-    "_bounds",
+    "BATCH_ELEMS",
 ]
 
 log = logging.getLogger(__name__)
 
-
+#: the moduli certify can use: the B-spline local bound or the paper's eq. (9)
+METHODS = ("local", "paper")
 #: default cap on the number of evaluated grid points (6000 x 6000)
 DEFAULT_MAX_POINTS = 36_000_000
 #: points per side of the grid when the modulus vanishes (affine maps) or is very small
 MIN_POINTS_PER_SIDE = 65
-#: relative floating-point margin added to omega(h) inside ``certify``
-ROUND_MARGIN = 1e-12
 #: batch-chunk budget: elements of the per-chunk factor matrices (B-spline: 8 gy B nx)
-_BATCH_ELEMS = 1 << 24
+BATCH_ELEMS = 1 << 24
 
 
 # ============================================================================ certificate
-def _json_safe(v: Any) -> Any:
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return v
-    if isinstance(v, (tuple, list)):
-        return [_json_safe(x) for x in v]
-    if isinstance(v, dict):
-        return {str(k): _json_safe(x) for k, x in v.items()}
-    if isinstance(v, (np.floating, np.integer)):
-        return _json_safe(v.item())
-    return v
-
-
 @dataclass(frozen=True)
 class Certificate:
     """What :func:`certify` proved about one map (one batch item).
@@ -104,6 +89,13 @@ class Certificate:
         seconds: wall time of the whole :func:`certify` call (shared by a batch).
         batch_index, batch_size: position of this map in the batch.
         notes: extra remarks (grid capped, fallbacks, passes).
+
+    >>> from torchppm import BSplineBasis, Domain, PlanarMap
+    >>> cert = certify(PlanarMap(BSplineBasis(Domain.from_shape(16, 16), 6)), h=0.05)
+    >>> cert.certified, round(cert.k_max, 9), cert.globally_injective
+    (True, 1.0, True)
+    >>> cert.as_dict()["grid_shape"]
+    [16, 16]
     """
 
     kind: str
@@ -140,13 +132,19 @@ class Certificate:
         return self.k_max is not None and self.locally_injective
 
     def as_dict(self) -> Dict[str, Any]:
-        """JSON-safe dict (non-finite floats become the strings ``"inf"``, ``"-inf"``, ``"nan"``)."""
+        """JSON-safe dict of the fields plus ``certified`` (:func:`torchppm._json.to_jsonable`:
+        non-finite floats become ``None``, tuples lists)."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["certified"] = self.certified
-        return _json_safe(d)
+        return to_jsonable(d)
 
     def summary(self) -> str:
-        """One line: what was proven, with the grid and the time."""
+        """One line: what was proven, with the grid and the time.
+
+        >>> from torchppm import BSplineBasis, Domain, PlanarMap
+        >>> certify(PlanarMap(BSplineBasis(Domain.from_shape(16, 16), 6)), h=0.05).summary()[:56]
+        'iso certificate [local]: distortion <= 1 everywhere; glo'
+        """
         head = f"{self.kind} certificate [{self.method}]"
         if self.batch_size > 1:
             head += f" (map {self.batch_index + 1}/{self.batch_size})"
@@ -157,6 +155,70 @@ class Certificate:
         inj = "globally injective" if self.globally_injective else (
             "locally injective" + ("" if self.globally_injective is None else ", NOT globally injective"))
         return f"{head}: distortion <= {self.k_max:.6g} everywhere; {inj}; {grid}"
+
+
+# ---------------------------------------------------------------------------- shared by certify and certify_adaptive
+def _map_on_device(pmap: Any, device: Optional[Union[str, torch.device]]
+                   ) -> Tuple[torch.device, torch.Tensor, torch.Tensor]:
+    """Check ``pmap`` and return ``(device, coeffs (B, n, 2), affine (B, 2, 3))``, detached float64."""
+    if not isinstance(pmap, PlanarMap):
+        raise TypeError(f"pmap: expected a torchppm PlanarMap, got {type(pmap).__name__}")
+    try:
+        dev = torch.device(device) if device is not None else pmap.coeffs.device
+    except Exception as exc:
+        raise ValueError(f"device: not a torch device: {device!r}") from exc
+    coeffs = pmap.coeffs.detach().to(device=dev, dtype=torch.float64)
+    aff = pmap.affine.detach().to(device=dev, dtype=torch.float64)
+    if not (bool(torch.isfinite(coeffs).all()) and bool(torch.isfinite(aff).all())):
+        raise ValueError("pmap: coefficients contain NaN or inf")
+    return dev, coeffs, aff
+
+
+@dataclass(frozen=True)
+class _MethodPlan:
+    """The moduli one certification uses (see :func:`_plan_method`)."""
+
+    use_local: bool
+    label: str  # Certificate.method
+    paper: Optional[List[Modulus]]  # eq. (9) per map, None without a basis modulus
+    cells: Optional[CellLipschitz]  # B-spline knot-cell bounds (local method)
+    local: Optional[List[Modulus]]  # local Lipschitz moduli per map (local method)
+    basis: Basis
+    coeffs: torch.Tensor
+
+    @property
+    def planning(self) -> Optional[List[Modulus]]:
+        """The moduli that plan the grid: local for the local method, else the paper's."""
+        return self.local if self.use_local else self.paper
+
+    def jacobian_modulus(self, b: int) -> Optional[Modulus]:
+        """Modulus of ``J`` of map ``b`` for the boundary-curve certificate (or ``None``)."""
+        if self.use_local:
+            return self.cells.jacobian_modulus(b)
+        if self.basis.has_modulus:
+            return jacobian_modulus(self.basis, self.coeffs[b:b + 1])[0]
+        return None
+
+
+def _plan_method(basis: Basis, coeffs: torch.Tensor, method: str) -> _MethodPlan:
+    """Method label and moduli: the local bound for B-splines with ``method="local"`` (the paper's
+    eq. 9 otherwise, said in the label), the paper moduli whenever the basis has one."""
+    use_local = method == "local" and isinstance(basis, BSplineBasis)
+    if use_local:
+        label = "local"
+    elif method == "local":
+        label = f"paper (fallback: no local bound for basis {basis.name!r})"
+    else:
+        label = "paper"
+    paper = paper_modulus(basis, coeffs) if basis.has_modulus else None
+    cells = bspline_cell_lipschitz(basis, coeffs) if use_local else None
+    local = cells.moduli() if cells is not None else None
+    return _MethodPlan(use_local, label, paper, cells, local, basis, coeffs)
+
+
+def _check_delta(delta: Any) -> Optional[float]:
+    """``None`` (use the measured ``sigma``) or a positive ``delta`` (eq. 12)."""
+    return None if delta is None else check_positive(delta, "delta")
 
 
 # ---------------------------------------------------------------------------- certify
@@ -192,7 +254,7 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
       ``K_Z = max_Z Sigma/sigma`` and ``delta = min_Z sigma`` -- or the given ``delta`` if it is
       smaller (a given delta can only loosen the bound, never assume more than was measured).
     * ``method="local"`` (B-spline bases): the same Lemma per collocation point with its own
-      ``w_z = L_z h`` (:class:`_LocalField`, :func:`bspline_cell_lipschitz`):
+      ``w_z = L_z h`` (:class:`~torchppm.certificate.grid.LocalField`, :func:`bspline_cell_lipschitz`):
       iso ``k_max = max(max_z (Sigma_z + w_z), 1/min_z (sigma_z - w_z))``,
       conf ``k_max = max_z (Sigma_z + w_z)/(sigma_z - w_z)`` (<= eq. 13 at every point; a
       given ``delta`` does not enter: each point uses its own measured ``sigma_z``).
@@ -224,61 +286,41 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
     Returns:
         a :class:`Certificate` for ``B == 1``, else a list of ``B`` certificates
         (``batch_index`` says which).
+
+    >>> import torch
+    >>> from torchppm import BSplineBasis, Domain, PlanarMap
+    >>> b = BSplineBasis(Domain.from_shape(32, 32), 6)
+    >>> m = PlanarMap(b, 0.002 * torch.randn(b.n, 2, generator=torch.Generator().manual_seed(0)))
+    >>> c = certify(m, K=2.0, h=0.01)
+    >>> c.certified and c.k_max < 1.1 and c.globally_injective
+    True
     """
     t0 = time.perf_counter()
-    if not isinstance(pmap, PlanarMap):
-        raise ValueError(f"pmap: expected a torchppm PlanarMap, got {type(pmap).__name__}")
+    dev, coeffs, aff = _map_on_device(pmap, device)
     basis = pmap.basis
     dom = basis.domain if domain is None else domain
     if not isinstance(dom, Domain):
-        raise ValueError(f"domain: expected a torchppm Domain, got {type(dom).__name__}")
+        raise TypeError(f"domain: expected a torchppm Domain, got {type(dom).__name__}")
     if dom.shape != basis.domain.shape:
         raise ValueError(f"domain: shape {dom.shape} differs from the map's model frame {basis.domain.shape}")
-    Kv = _check_Kv(K, "K")
-    kind = _check_kind(kind)
-    _check_method(method)
+    Kv = check_K(K, "K")
+    kind = check_kind(kind)
+    check_choice(method, "method", METHODS)
     dv = _check_delta(delta)
-    hv = None if h is None else _check_pos(h, "h")
-    if max_points is None:
-        cap = DEFAULT_MAX_POINTS
-    else:
-        if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) or int(max_points) < 4:
-            raise ValueError(f"max_points: expected an integer >= 4, got {max_points!r}")
-        cap = int(max_points)
-    if not isinstance(boundary, bool):
-        raise ValueError(f"boundary: expected a bool, got {boundary!r}")
-    try:
-        dev = torch.device(device) if device is not None else pmap.coeffs.device
-    except Exception as exc:
-        raise ValueError(f"device: not a torch device: {device!r}") from exc
-
-    coeffs = pmap.coeffs.detach().to(device=dev, dtype=torch.float64)
-    aff = pmap.affine.detach().to(device=dev, dtype=torch.float64)
-    if not (bool(torch.isfinite(coeffs).all()) and bool(torch.isfinite(aff).all())):
-        raise ValueError("pmap: coefficients contain NaN or inf")
+    hv = None if h is None else check_positive(h, "h")
+    cap = DEFAULT_MAX_POINTS if max_points is None else check_int(max_points, "max_points", lo=4)
+    check_bool(boundary, "boundary")
     B = coeffs.shape[0]
     notes: List[str] = []
-    use_local = method == "local" and isinstance(basis, BSplineBasis)
-    if use_local:
-        method_used = "local"
-    elif method == "local":
-        method_used = f"paper (fallback: no local bound for basis {basis.name!r})"
-    else:
-        method_used = "paper"
-    paper_mods = paper_modulus(basis, coeffs) if basis.has_modulus else None
-    cells_dom = bspline_cell_lipschitz(basis, coeffs) if use_local else None
-    local_mods = None
-    if cells_dom is not None:  # same as local_modulus(basis, coeffs), computed once
-        tot = cells_dom.total.reshape(B, -1).amax(dim=1).cpu()
-        local_mods = [Modulus.linear(float(v), math.inf, "local B-spline (Lu + Lv) t") for v in tot]
-    plan_mods = local_mods if use_local else paper_mods
+    plan = _plan_method(basis, coeffs, method)
+    use_local, cells_dom = plan.use_local, plan.cells
+    paper_mods, plan_mods = plan.paper, plan.planning
 
     # ------------------------------------------------------------------ grid plan
     capped = False
     if hv is not None:
         step = _step_for_h(dom, hv)
-        counts = _rect_counts if dom.mask is None else _mask_counts
-        nx, ny = counts(dom, step)
+        nx, ny = grid_counts(dom, step)
         if nx * ny > cap:
             raise ValueError(f"h: a fill distance of {hv:.4g} needs a {ny} x {nx} grid, more than "
                              f"max_points = {cap}")
@@ -290,39 +332,38 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
         else:
             hs = [_planning_h(m, Kv, kind, dv) for m in plan_mods]
             step = min(coarse, _step_for_h(dom, min(hs))) if min(hs) > 0 else coarse
-        step, capped = _capped_step(dom, step, cap)
+        step, capped = capped_step(dom, step, cap)
 
-    def run(step_: float) -> Tuple[_Grid, Dict[str, torch.Tensor], Optional[torch.Tensor]]:
+    def run(step_: float) -> Tuple[ScanGrid, ScanStats, Optional[torch.Tensor]]:
         """Scan the grid of spacing ``step_``, a chunk of batch items at a time (bounded memory)."""
-        grid_ = _build_grid(dom, step_, dev)
+        grid_ = build_grid(dom, step_, dev)
         nx_ = grid_.shape[1]
         width = 8 * basis.grid[1] if isinstance(basis, BSplineBasis) else 64
-        bchunk = max(1, _BATCH_ELEMS // max(1, width * nx_))
-        raws, lmax = [], []
+        bchunk = max(1, BATCH_ELEMS // max(1, width * nx_))
+        stats, lmax = [], []
         for b0 in range(0, B, bchunk):
             bs_ = slice(b0, min(B, b0 + bchunk))
             field_ = None
             if use_local:
                 sub = dataclasses.replace(cells_dom, Lu=cells_dom.Lu[bs_], Lv=cells_dom.Lv[bs_])
-                field_ = _LocalField(_cells_for_grid(basis, coeffs[bs_], grid_, sub), grid_)
+                field_ = LocalField(cells_for_grid(basis, coeffs[bs_], grid_, sub), grid_)
                 lmax.append(field_.L_max.cpu())
-            raws.append(_scan(basis, coeffs[bs_], aff[bs_], grid_, kind, field_))
-        raw_ = {k: torch.cat([r[k] for r in raws]) for k in raws[0]}
-        return grid_, raw_, (torch.cat(lmax) if use_local else None)
+            stats.append(scan(basis, coeffs[bs_], aff[bs_], grid_, kind, field_))
+        return grid_, ScanStats.cat(stats), (torch.cat(lmax) if use_local else None)
 
     grid, raw, lfield = run(step)
-    results = [_bounds(b, raw, grid, kind, dv, paper_mods, lfield) for b in range(B)]
-    if hv is None and plan_mods is not None and not all(r["k_max"] is not None for r in results):
-        h2s = [m.inverse(0.5 * r["sigma_min"]) for m, r in zip(plan_mods, results)
-               if r["s2min"] > 0 and r["k_max"] is None]
+    results = [block_bounds(raw, b, grid, kind, dv, paper_mods, lfield) for b in range(B)]
+    if hv is None and plan_mods is not None and not all(r.k_max is not None for r in results):
+        h2s = [m.inverse(0.5 * r.sigma_min) for m, r in zip(plan_mods, results)
+               if r.oriented and r.k_max is None]
         if h2s:
             h2 = min(h2s)
-            step2, capped2 = _capped_step(dom, _step_for_h(dom, h2), cap) if h2 > 0 else (step, capped)
+            step2, capped2 = capped_step(dom, _step_for_h(dom, h2), cap) if h2 > 0 else (step, capped)
             if step2 < step * (1.0 - 1e-9):
                 notes.append(f"second pass: grid refined from h={grid.h:.3g} using the measured sigma_min")
                 step, capped = step2, capped2
                 grid, raw, lfield = run(step)
-                results = [_bounds(b, raw, grid, kind, dv, paper_mods, lfield) for b in range(B)]
+                results = [block_bounds(raw, b, grid, kind, dv, paper_mods, lfield) for b in range(B)]
     if capped:
         notes.append(f"grid capped at max_points = {cap}")
 
@@ -332,100 +373,23 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
         r = results[b]
         bnd, glob, why = None, None, "boundary proof skipped (boundary=False)"
         if boundary:
-            omega_J = None
-            if use_local:
-                Lu = float(cells_dom.Lu[b].max())
-                Lv = float(cells_dom.Lv[b].max())
-                omega_J = Modulus.linear(math.hypot(Lu, Lv), math.inf, "local |J| modulus")
-            elif basis.has_modulus:
-                omega_J = _gradient_jacobian_modulus(basis, coeffs[b:b + 1])[0]
-            bnd, glob, why = _global_injectivity(basis, dom, coeffs[b], aff[b], r, r["locally"],
-                                                 r["sigma_lower"], omega_J)
-        certs.append(Certificate(
-            kind=kind, K=Kv, delta=dv, method=method_used, k_max=r["k_max"], k_max_paper=r["k_max_paper"],
-            max_distortion_on_points=r["D_max"], min_sigma_on_points=r["sigma_min"],
-            max_Sigma_on_points=r["Sigma_max"], min_det_on_points=r["det_min"],
-            sigma_lower=r["sigma_lower"], Sigma_upper=r["Sigma_upper"], fill_distance=grid.h,
-            omega_h=r["omega_h"], omega_h_paper=r["omega_h_paper"],
-            points_within_K=bool(r["D_max"] <= Kv), locally_injective=r["locally"],
-            boundary_injective=bnd, globally_injective=glob, reason=r["reason"], injectivity_reason=why,
-            points_evaluated=grid.npoints, grid_shape=grid.shape, seconds=0.0, batch_index=b,
-            batch_size=B, notes=tuple(notes)))
+            bnd, glob, why = global_injectivity(basis, dom, coeffs[b], aff[b], r.locally, r.sigma_lower,
+                                                plan.jacobian_modulus(b), r.det_changes_sign)
+        certs.append(_certificate(r, kind=kind, K=Kv, delta=dv, method=plan.label, fill_distance=grid.h,
+                                  boundary_injective=bnd, globally_injective=glob, injectivity_reason=why,
+                                  points_evaluated=grid.npoints, grid_shape=grid.shape, seconds=0.0,
+                                  batch_index=b, batch_size=B, notes=tuple(notes)))
     secs = time.perf_counter() - t0
     certs = [dataclasses.replace(c, seconds=secs) for c in certs]
     log.debug("certify: %d map(s), grid %s, %.3f s", B, grid.shape, secs)
     return certs[0] if B == 1 else certs
 
 
-def _bounds(b: int, raw: Dict[str, torch.Tensor], grid: _Grid, kind: str, delta: Optional[float],
-            paper_mods: Optional[List[Modulus]], lfield: Optional[torch.Tensor]) -> Dict[str, Any]:
-    """Turn the scan's reductions for map ``b`` into the bounds (see :func:`certify`).
-
-    ``lfield``: ``(B,)`` largest local Lipschitz constant per map (local method) or ``None``."""
-    v = {k: (float(t[b]) if t.dtype.is_floating_point else int(t[b])) for k, t in raw.items()}
-    S_max, s_min = 0.5 * v["S2max"], 0.5 * v["s2min"]
-    sigma_min = 0.5 * v["sig2min"]
-    det_min = 0.25 * v["det4min"]
-    oriented = s_min > 0  # det J > 0 at every collocation point
-    if kind == "iso":
-        D_max = max(S_max, 1.0 / s_min) if oriented else math.inf
-    else:
-        D_max = v["confmax"] if oriented else math.inf
-    margin = ROUND_MARGIN * max(1.0, S_max)
-    h = grid.h
-    w_paper = paper_mods[b](h) if paper_mods is not None else math.nan
-    out: Dict[str, Any] = dict(s2min=v["s2min"], nonpos=v["nonpos"], npoints=grid.npoints, Sigma_max=S_max,
-                               sigma_min=sigma_min, det_min=det_min, D_max=D_max, omega_h_paper=w_paper)
-
-    def paper_k(w: float) -> Optional[float]:
-        if not oriented or not math.isfinite(w):
-            return None
-        if kind == "iso":
-            return iso_bound(S_max, s_min, w + margin)
-        d = s_min if delta is None else min(s_min, delta)
-        return conf_bound(max(1.0, D_max), d, w + margin)
-
-    k_paper = paper_k(w_paper) if paper_mods is not None else None
-    if lfield is not None:
-        w = h * float(lfield[b])
-        Sigma_upper = 0.5 * v["up2max"] + margin
-        sigma_lower = 0.5 * v["lo2min"] - margin
-        if oriented and sigma_lower > 0:
-            if kind == "iso":
-                k = max(Sigma_upper, 1.0 / sigma_lower)
-            else:
-                # max_z (S + w + m)/(s - w - m) <= r (1 + m/lo)/(1 - m/lo), lo = min_z (s - w) <= S + w
-                lo = 0.5 * v["lo2min"]
-                k = v["confloc"] * (1.0 + margin / lo) / (1.0 - margin / lo)
-        else:
-            k = None
-    else:
-        w = w_paper
-        Sigma_upper = S_max + w + margin if math.isfinite(w) else math.inf
-        sigma_lower = sigma_min - w - margin if math.isfinite(w) else -math.inf
-        k = k_paper
-    reason = None
-    if paper_mods is None and lfield is None:
-        reason = "no gradient modulus is known for this basis"
-        k = None
-    elif not oriented:
-        reason = (f"det J <= 0 at {v['nonpos']} of {grid.npoints} collocation points "
-                  "(fold or orientation reversal)")
-        k = None
-    elif not math.isfinite(w):
-        reason = f"h = {h:.4g} exceeds the modulus' validity range"
-        k = None
-    elif k is None:
-        if lfield is not None:
-            reason = (f"min over the points of sigma_z - L_z h is {sigma_lower:.4g} <= 0: sigma > 0 is not "
-                      "proven (local bound); use a finer grid (smaller h)")
-        elif kind == "iso" or sigma_lower <= 0:
-            reason = (f"sigma_min on the points ({sigma_min:.4g}) <= omega(h) ({w + margin:.4g}): "
-                      "cannot bound (eq. 11, 1/K <= omega(h)); use a finer grid (smaller h)")
-        else:
-            d = s_min if delta is None else min(s_min, delta)
-            reason = f"delta ({d:.4g}) <= omega(h) ({w + margin:.4g}): cannot bound (eq. 13)"
-    locally = bool(oriented and sigma_lower > 0)
-    out.update(k_max=k, k_max_paper=k_paper, sigma_lower=sigma_lower, Sigma_upper=Sigma_upper,
-               omega_h=w, reason=reason, locally=locally)
-    return out
+def _certificate(r: BlockBounds, **kw: Any) -> Certificate:
+    """A :class:`Certificate` whose proven and measured values come from ``r``; ``kw`` the rest
+    (``points_within_K`` compares ``r.D_max`` with ``kw["K"]``)."""
+    return Certificate(k_max=r.k_max, k_max_paper=r.k_max_paper, max_distortion_on_points=r.D_max,
+                       min_sigma_on_points=r.sigma_min, max_Sigma_on_points=r.Sigma_max,
+                       min_det_on_points=r.det_min, sigma_lower=r.sigma_lower, Sigma_upper=r.Sigma_upper,
+                       omega_h=r.omega_h, omega_h_paper=r.omega_h_paper, points_within_K=bool(r.D_max <= kw["K"]),
+                       locally_injective=r.locally, reason=r.reason, **kw)

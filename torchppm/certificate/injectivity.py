@@ -1,10 +1,15 @@
-"""Boundary injectivity and the degree argument for global injectivity (:func:`_global_injectivity`):
+"""Boundary injectivity and the degree argument for global injectivity (:func:`global_injectivity`):
 ``f`` affine on the boundary, or, on a rectangle, a certified simple closed boundary curve.
+
+>>> import numpy as np
+>>> p = np.array([[0.0, 0.0]]); q = np.array([[0.0, 1.0]])
+>>> segment_distance(p, p + [1.0, 0.0], q, q + [1.0, 0.0])
+array([1.])
 """
 from __future__ import annotations
 
 import math
-from typing import Dict, Optional, Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 import torch
@@ -18,11 +23,9 @@ from .moduli import Modulus
 
 __all__ = [
     "MAX_BOUNDARY_SAMPLES",
-    "_boundary_touching_bspline",
-    "_affine_on_boundary",
-    "_segment_distance",
-    "_boundary_curve_rectangle",
-    "_global_injectivity",
+    "boundary_touching_bspline",
+    "segment_distance",
+    "global_injectivity",
 ]
 
 #: most boundary samples the boundary-curve certificate may use
@@ -30,13 +33,18 @@ MAX_BOUNDARY_SAMPLES = 400_000
 
 
 # ---------------------------------------------------------------------------- global injectivity
-def _boundary_touching_bspline(basis: BSplineBasis, domain: Domain) -> torch.Tensor:
+def boundary_touching_bspline(basis: BSplineBasis, domain: Domain) -> torch.Tensor:
     """``(n,)`` bool: B-spline functions that may be nonzero somewhere on the boundary of ``Omega``.
 
     Rectangle: function ``(i, j)`` has open support ``(i, i+4) x (j, j+4)`` in knot units, the
     domain is ``[3, gx] x [3, gy]``, so it is nonzero on the boundary iff ``i`` or ``j`` is one of
     the three first / last indices (exact). Mask: the closed support meets a closed boundary
     pixel cell (a mask pixel with a non-mask 8-neighbour or on the image border); a superset.
+
+    >>> from torchppm import BSplineBasis
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 7)  # 7 x 7 functions, the inner one is interior
+    >>> int(boundary_touching_bspline(b, b.domain).sum())
+    48
     """
     gx, gy = basis.grid
     if domain.mask is None:
@@ -75,13 +83,18 @@ def _affine_on_boundary(basis: Basis, domain: Domain, c: torch.Tensor) -> bool:
     if bool((c == 0).all()):
         return True
     if isinstance(basis, BSplineBasis):
-        touch = _boundary_touching_bspline(basis, domain).to(c.device)
+        touch = boundary_touching_bspline(basis, domain).to(c.device)
         return bool((c[touch] == 0).all())
     return False
 
 
-def _segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
-    """Euclidean distance between segments ``[p0, p1]`` and ``[q0, q1]``, each ``(M, 2)`` -> ``(M,)``."""
+def segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+    """Euclidean distance between segments ``[p0, p1]`` and ``[q0, q1]``, each ``(M, 2)`` -> ``(M,)``.
+
+    >>> segment_distance(np.array([[0.0, 0.0]]), np.array([[1.0, 1.0]]),
+    ...                  np.array([[0.0, 1.0]]), np.array([[1.0, 0.0]]))  # crossing
+    array([0.])
+    """
     def cross(a, b):
         return a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
 
@@ -160,7 +173,7 @@ def _boundary_curve_rectangle(basis: Basis, c: torch.Tensor, a: torch.Tensor, do
         sel = gap >= 2
         i, j = i[sel], j[sel]
         if i.size:
-            d = _segment_distance(g[i], g1[i], g[j], g1[j])
+            d = segment_distance(g[i], g1[i], g[j], g1[j])
             if not bool((d > 2.0 * rho + eps).all()):
                 k = int(np.argmin(d))
                 return None, (f"boundary curve certificate failed: boundary pieces {int(i[k])} and {int(j[k])} "
@@ -169,10 +182,18 @@ def _boundary_curve_rectangle(basis: Basis, c: torch.Tensor, a: torch.Tensor, do
                   "injectivity on the rectangle this gives global injectivity (degree argument)")
 
 
-def _global_injectivity(basis: Basis, domain: Domain, c: torch.Tensor, a: torch.Tensor, stats: Dict[str, float],
-                        locally: bool, sigma_lower: float, omega_J: Optional[Modulus]
-                        ) -> Tuple[Optional[bool], Optional[bool], str]:
+def global_injectivity(basis: Basis, domain: Domain, c: torch.Tensor, a: torch.Tensor, locally: bool,
+                       sigma_lower: float, omega_J: Optional[Modulus], det_changes_sign: bool = False
+                       ) -> Tuple[Optional[bool], Optional[bool], str]:
     """``(boundary_injective, globally_injective, reason)`` for one map.
+
+    Args:
+        basis, domain: the map's basis and the certified domain.
+        c: ``(n, 2)`` non-affine coefficients; a: ``(2, 3)`` affine part ``[A | b]``.
+        locally: local injectivity is proven (``det J > 0`` on the domain).
+        sigma_lower: proven lower bound of ``sigma`` on the domain.
+        omega_J: modulus of ``J`` (Frobenius norm) for the boundary-curve test, or ``None``.
+        det_changes_sign: ``det J`` was measured with both signs (a proven fold on a rectangle).
 
     Degree argument: if ``f`` is locally injective with ``det J > 0`` on ``Omega`` and its boundary
     values are those of an injective map ``g`` (affine with ``det A > 0``, or any ``f`` whose
@@ -180,10 +201,16 @@ def _global_injectivity(basis: Basis, domain: Domain, c: torch.Tensor, a: torch.
     counts the preimages of every ``y`` off ``f(boundary)``; interior points cannot reach
     ``f(boundary)`` because ``f`` is open there. So ``f`` is injective on ``Omega`` (no simple
     connectivity is needed when ``f`` is affine on the boundary of a masked domain).
+
+    >>> from torchppm import BSplineBasis
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 6)
+    >>> a = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=torch.float64)
+    >>> global_injectivity(b, b.domain, torch.zeros(b.n, 2), a, True, 1.0, None)[:2]
+    (True, True)
     """
     rect = domain.mask is None
     if not locally:
-        if rect and stats["s2min"] < 0 and stats["nonpos"] < stats["npoints"]:
+        if rect and det_changes_sign:
             return None, False, ("det J takes both signs on the connected domain: f folds and is not "
                                  "injective")
         return None, None, "local injectivity not proven, so global injectivity is not either"

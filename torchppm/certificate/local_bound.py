@@ -1,6 +1,11 @@
 """The B-spline local bound (beyond the paper): per knot cell Lipschitz constants of the
 gradients from second differences of the coefficients (:func:`bspline_cell_lipschitz`) and
 the Lipschitz modulus they give (:func:`local_modulus`).
+
+>>> from torchppm import BSplineBasis, Domain
+>>> b = BSplineBasis(Domain.from_shape(16, 16), 6)
+>>> local_modulus(b, torch.zeros(b.n, 2))[0].is_zero
+True
 """
 from __future__ import annotations
 
@@ -8,10 +13,10 @@ import math
 from dataclasses import dataclass
 from typing import Any, List, Tuple
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .._checks import check_int
 from ..bases.bspline import BSplineBasis
 from .moduli import Modulus, _check_coeffs
 
@@ -19,7 +24,6 @@ __all__ = [
     "CellLipschitz",
     "bspline_cell_lipschitz",
     "local_modulus",
-    "_spectral_bound",
 ]
 
 # ============================================================================ B-spline local bound
@@ -36,6 +40,12 @@ class CellLipschitz:
         x_left, y_top: model coordinates of the corner of cell ``(0, 0)``.
         dx, dy: knot spacing (model units).
         pad: cells added beyond the basis' domain on each side (coefficients there are zero).
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 6)
+    >>> cells = bspline_cell_lipschitz(b, torch.zeros(b.n, 2))
+    >>> tuple(cells.Lu.shape), float(cells.total.max())
+    ((1, 3, 3), 0.0)
     """
 
     Lu: torch.Tensor
@@ -56,6 +66,18 @@ class CellLipschitz:
         P = self.pad
         Ky, Kx = self.Lu.shape[1:]
         return slice(P, Ky - P), slice(P, Kx - P)
+
+    def moduli(self) -> List[Modulus]:
+        """Per batch item, the Lipschitz modulus ``max_cells (Lu + Lv) t`` of ``Sigma`` and
+        ``sigma`` over all cells (:func:`local_modulus`)."""
+        tot = self.total.reshape(self.Lu.shape[0], -1).amax(dim=1).cpu()
+        return [Modulus.linear(float(v), math.inf, "local B-spline (Lu + Lv) t") for v in tot]
+
+    def jacobian_modulus(self, b: int = 0) -> Modulus:
+        """Lipschitz modulus of ``J`` (Frobenius norm) of map ``b``: ``hypot(max Lu, max Lv) t``."""
+        Lu = float(self.Lu[b].max())
+        Lv = float(self.Lv[b].max())
+        return Modulus.linear(math.hypot(Lu, Lv), math.inf, "local |J| modulus")
 
 
 def _spectral_bound(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
@@ -96,14 +118,12 @@ def bspline_cell_lipschitz(basis: BSplineBasis, coeffs: Any, pad: int = 0) -> Ce
         :class:`CellLipschitz` with ``(B, gy - 3 + 2 pad, gx - 3 + 2 pad)`` arrays.
     """
     if not isinstance(basis, BSplineBasis):
-        raise ValueError(f"basis: expected a BSplineBasis, got {type(basis).__name__}")
-    if isinstance(pad, bool) or not isinstance(pad, (int, np.integer)) or int(pad) < 0:
-        raise ValueError(f"pad: expected an integer >= 0, got {pad!r}")
+        raise TypeError(f"basis: expected a BSplineBasis, got {type(basis).__name__}")
+    P = check_int(pad, "pad", lo=0)
     c = _check_coeffs(basis, coeffs)
     gx, gy = basis.grid
     B = c.shape[0]
     dx, dy = basis.spacing
-    P = int(pad)
     C = c.reshape(B, gy, gx, 2).permute(0, 3, 1, 2)  # (B, 2, gy, gx): [b, l, j, i]
     if P:
         C = F.pad(C, (P, P, P, P))  # zero coefficients beyond the lattice
@@ -129,7 +149,11 @@ def local_modulus(basis: BSplineBasis, coeffs: Any) -> List[Modulus]:
     Lemma 2 (Appendix B) with separate moduli: ``|J_S(x) - J_S(y)| <= (w_u + w_v)/2`` and the
     same for ``J_A``, so ``Sigma = |J_S| + |J_A|`` and ``sigma = ||J_S| - |J_A||`` are
     ``(w_u + w_v)``-continuous; ``w_u + w_v <= 2 max(w_u, w_v)`` is the paper's form.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 6)
+    >>> c = torch.zeros(b.n, 2); c[14, 0] = 0.1  # one interior coefficient
+    >>> local_modulus(b, c)[0].lipschitz > 0
+    True
     """
-    cells = bspline_cell_lipschitz(basis, coeffs)
-    tot = cells.total.reshape(cells.Lu.shape[0], -1).amax(dim=1).cpu()
-    return [Modulus.linear(float(v), math.inf, "local B-spline (Lu + Lv) t") for v in tot]
+    return bspline_cell_lipschitz(basis, coeffs).moduli()

@@ -1,5 +1,8 @@
 """Moduli of continuity: :class:`Modulus` (callable, with a monotone inverse) and the paper's
 modulus of the singular values, eq. (9) (:func:`omega_paper`, :func:`paper_modulus`).
+
+>>> Modulus.linear(2.0)(0.25)
+0.5
 """
 from __future__ import annotations
 
@@ -10,19 +13,17 @@ from typing import Any, Callable, List, Optional
 import numpy as np
 import torch
 
+from .._checks import as_tensor, check_nonneg
 from ..bases.base import Basis
-from ._validation import _check_nonneg
 
 __all__ = [
     "Modulus",
+    "as_modulus",
     "omega_paper",
     "paper_modulus",
-    "_as_modulus",
-    "_check_coeffs",
-    "_coeff_norms",
-    "_basis_modulus",
-    "_gradient_jacobian_modulus",
+    "jacobian_modulus",
 ]
+
 
 # ============================================================================ moduli
 @dataclass(frozen=True)
@@ -38,6 +39,12 @@ class Modulus:
         t_max: validity range (model units); ``inf`` for Lipschitz moduli.
         lipschitz: ``L`` when ``omega(t) = L t``, else ``None``.
         name: short description (for reports).
+
+    >>> m = Modulus(lambda t: t * t, t_max=2.0)
+    >>> m(1.5), m(3.0)
+    (2.25, inf)
+    >>> round(m.inverse(0.25), 12)
+    0.5
     """
 
     func: Callable[[float], float]
@@ -47,15 +54,17 @@ class Modulus:
 
     @classmethod
     def linear(cls, L: float, t_max: float = math.inf, name: str = "") -> "Modulus":
-        """``omega(t) = L t`` (``L >= 0``)."""
-        Lf = _check_nonneg(L, "L")
-        if not math.isfinite(Lf):
-            raise ValueError(f"L: a Lipschitz constant must be finite, got {L!r}")
+        """``omega(t) = L t`` (``L >= 0``, finite).
+
+        >>> Modulus.linear(4.0).inverse(2.0)
+        0.5
+        """
+        Lf = check_nonneg(L, "L")
         return cls(lambda t, _L=Lf: _L * t, float(t_max), Lf, name or f"{Lf:.6g} t")
 
     def __call__(self, t: float) -> float:
         """``omega(t)`` for ``t >= 0`` (``inf`` beyond ``t_max``)."""
-        tv = _check_nonneg(t, "t")
+        tv = check_nonneg(t, "t", allow_inf=True)
         if tv > self.t_max:
             return math.inf
         if self.lipschitz is not None:
@@ -64,7 +73,11 @@ class Modulus:
 
     @property
     def is_zero(self) -> bool:
-        """``omega == 0`` identically (an affine map)."""
+        """``omega == 0`` identically (an affine map).
+
+        >>> Modulus.linear(0.0).is_zero
+        True
+        """
         if self.lipschitz is not None:
             return self.lipschitz == 0.0
         t = min(self.t_max, 1.0)
@@ -75,8 +88,11 @@ class Modulus:
 
         Exact for Lipschitz moduli; otherwise bisection to relative precision ``1e-15`` returning
         the lower end, so ``omega(inverse(y)) <= y`` always holds.
+
+        >>> Modulus.linear(0.0).inverse(1.0)
+        inf
         """
-        yv = _check_nonneg(y, "y")
+        yv = check_nonneg(y, "y", allow_inf=True)
         if self.is_zero:
             return self.t_max
         if self.lipschitz is not None:
@@ -105,8 +121,12 @@ class Modulus:
         return lo
 
 
-def _as_modulus(omega: Any, name: str = "omega") -> Modulus:
-    """``Modulus`` | callable ``t -> float`` | number (Lipschitz constant) -> :class:`Modulus`."""
+def as_modulus(omega: Any, name: str = "omega") -> Modulus:
+    """``Modulus`` | callable ``t -> float`` | number (Lipschitz constant) -> :class:`Modulus`.
+
+    >>> as_modulus(3).lipschitz
+    3.0
+    """
     if isinstance(omega, Modulus):
         return omega
     if isinstance(omega, bool):
@@ -119,19 +139,15 @@ def _as_modulus(omega: Any, name: str = "omega") -> Modulus:
 
 
 def _check_coeffs(basis: Any, coeffs: Any) -> torch.Tensor:
+    """``(B, n, 2)`` float64 detached copy of ``(B, n, 2)`` or ``(n, 2)`` coefficients."""
     if not isinstance(basis, Basis):
-        raise ValueError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
-    if not isinstance(coeffs, torch.Tensor):
-        try:
-            coeffs = torch.as_tensor(np.asarray(coeffs, dtype=np.float64))
-        except Exception as exc:
-            raise ValueError(f"coeffs: cannot convert {type(coeffs).__name__} to a tensor") from exc
-    c = coeffs.detach()
+        raise TypeError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
+    c = as_tensor(coeffs, "coeffs").detach()
     if c.ndim == 2:
         c = c.unsqueeze(0)
-    if c.ndim != 3 or tuple(c.shape[1:]) != (basis.n, 2) or not c.is_floating_point():
-        raise ValueError(f"coeffs: expected a float (B, {basis.n}, 2) or ({basis.n}, 2) tensor, got "
-                         f"{tuple(coeffs.shape)} {coeffs.dtype}")
+    if c.ndim != 3 or tuple(c.shape[1:]) != (basis.n, 2):
+        raise ValueError(f"coeffs: expected a (B, {basis.n}, 2) or ({basis.n}, 2) tensor, got "
+                         f"{tuple(c.shape)}")
     if not bool(torch.isfinite(c).all()):
         raise ValueError("coeffs: contains NaN or inf values")
     return c.to(torch.float64)
@@ -140,6 +156,11 @@ def _check_coeffs(basis: Any, coeffs: Any) -> torch.Tensor:
 def _coeff_norms(c: torch.Tensor) -> torch.Tensor:
     """``(B, 2)``: ``sum_i |c_i^l|`` per component ``l`` (eq. 8)."""
     return c.abs().sum(dim=1)
+
+
+def _need_modulus(basis: Basis) -> None:
+    if not basis.has_modulus:
+        raise ValueError(f"basis: no gradient modulus is known for basis {basis.name!r}")
 
 
 def omega_paper(basis: Basis, coeffs: Any, t: Any) -> torch.Tensor:
@@ -153,13 +174,17 @@ def omega_paper(basis: Basis, coeffs: Any, t: Any) -> torch.Tensor:
     Returns:
         ``(B, *t.shape)`` float64 CPU tensor; ``inf`` where ``t`` exceeds ``basis.modulus_range``
         (no bound is known there, e.g. TPS beyond ``0.29``).
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 4)  # knot spacing 1
+    >>> omega_paper(b, torch.full((16, 2), 0.5), [0.0, 0.3])  # 2 * 8 * 4/3 * t
+    tensor([[0.0000, 6.4000]], dtype=torch.float64)
     """
     c = _check_coeffs(basis, coeffs).cpu()
     tt = torch.as_tensor(np.asarray(t.detach().cpu() if isinstance(t, torch.Tensor) else t, dtype=np.float64))
     if bool(torch.isnan(tt).any()) or bool((tt < 0).any()):
         raise ValueError(f"t: distances must be >= 0 and not NaN, got {t!r}")
-    if not basis.has_modulus:
-        raise ValueError(f"basis: no gradient modulus is known for basis {basis.name!r}")
+    _need_modulus(basis)
     norm = _coeff_norms(c).amax(dim=-1)  # |||c||| = max_l sum_i |c_i^l|  (B,)
     ok = tt <= basis.modulus_range
     safe = torch.where(ok, tt, torch.zeros_like(tt))
@@ -187,16 +212,28 @@ def paper_modulus(basis: Basis, coeffs: Any) -> List[Modulus]:
     """Per batch item, eq. (9) as a :class:`Modulus` ``t -> 2 |||c||| omega_gradF(t)``.
 
     ``coeffs``: ``(B, n, 2)`` or ``(n, 2)`` non-affine coefficients. Returns ``B`` moduli.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 4)
+    >>> round(paper_modulus(b, torch.full((16, 2), 0.5))[0](0.3), 12)
+    6.4
     """
     c = _check_coeffs(basis, coeffs).cpu()
-    if not basis.has_modulus:
-        raise ValueError(f"basis: no gradient modulus is known for basis {basis.name!r}")
+    _need_modulus(basis)
     norms = _coeff_norms(c).amax(dim=-1)
     return [_basis_modulus(basis, 2.0 * float(v), f"2 |||c||| omega_gradF ({basis.name})") for v in norms]
 
 
-def _gradient_jacobian_modulus(basis: Basis, c: torch.Tensor) -> List[Modulus]:
+def jacobian_modulus(basis: Basis, coeffs: Any) -> List[Modulus]:
     """Per batch item, a modulus of ``J`` in the Frobenius norm: ``sqrt(n_u^2 + n_v^2) omega_gradF``
-    with ``n_l = sum_i |c_i^l|`` (eq. 8 for ``grad u`` and ``grad v``)."""
-    n = _coeff_norms(c.cpu())
+    with ``n_l = sum_i |c_i^l|`` (eq. 8 for ``grad u`` and ``grad v``).
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 4)
+    >>> jacobian_modulus(b, torch.zeros(16, 2))[0].is_zero
+    True
+    """
+    c = _check_coeffs(basis, coeffs).cpu()
+    _need_modulus(basis)
+    n = _coeff_norms(c)
     return [_basis_modulus(basis, float(torch.linalg.vector_norm(v)), "|J| modulus (eq. 8)") for v in n]

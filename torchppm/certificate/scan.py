@@ -1,38 +1,106 @@
 """The dense tiled scan: one pass of the Jacobian over a collocation grid in row tiles (bounded
-memory, no array of all Jacobians held), reduced to per-map extremes (:func:`_scan`).
+memory, no array of all Jacobians held), reduced to per-map extremes (:func:`scan`,
+:class:`ScanStats`).
+
+>>> from torchppm import BSplineBasis, Domain
+>>> from torchppm.certificate.grid import build_grid
+>>> b = BSplineBasis(Domain.from_shape(16, 16), 6)
+>>> A = torch.tensor([[[2.0, 0.0, 0.0], [0.0, 1.0, 0.0]]], dtype=torch.float64)
+>>> st = scan(b, torch.zeros(1, b.n, 2, dtype=torch.float64), A, build_grid(b.domain, 0.25, A.device), "iso")
+>>> round(float(st.S2max[0]) / 2, 9), round(float(st.sig2min[0]) / 2, 9)  # Sigma = 2, sigma = 1
+(2.0, 1.0)
 """
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Dict, Optional, Tuple
+from dataclasses import dataclass
+from typing import Dict, Optional, Sequence, Tuple
 
 import torch
 
 from ..bases.base import Basis
 from ..bases.bspline import BSplineBasis
-from .grid import _Grid, _LocalField
+from .grid import LocalField, ScanGrid
 
 __all__ = [
-    "_TILE_ELEMS",
-    "_tile_rows",
-    "_generic_part_tiles",
-    "_bspline_part_tiles",
-    "_scan",
+    "TILE_ELEMS",
+    "ScanStats",
+    "scan",
 ]
 
 #: tile budget: elements of one (B, rows, nx) plane
-_TILE_ELEMS = 1 << 22
+TILE_ELEMS = 1 << 22
+
+
+@dataclass(frozen=True)
+class ScanStats:
+    """Per-map reductions of one :func:`scan`, each a ``(B,)`` CPU tensor.
+
+    Doubled quantities (exact in float64 and cheaper): ``S2 = 2 Sigma``,
+    ``s2 = 2 (|J_S| - |J_A|)`` (signed: ``s2 > 0 <=> det J > 0``, ``|s2| = 2 sigma``; eq. 20).
+
+    Attributes:
+        S2max: ``max_z S2``; s2min: ``min_z s2``; sig2min: ``min_z |s2|`` (``2 min sigma``).
+        det4min: ``min_z S2 s2`` (``4 min det J``).
+        nonpos: int64, number of collocation points with ``det J <= 0``.
+        confmax: ``max_z Sigma / sigma`` (``inf`` at a point with ``det J <= 0``; conf scans only).
+        up2max, lo2min: with a local field, ``max_z (S2 + 2 h L_z)`` and ``min_z (s2 - 2 h L_z)``.
+        confloc: with a local field (conf), ``max_z (Sigma_z + h L_z) / (sigma_z - h L_z)``
+            (``inf`` where the denominator is ``<= 0``).
+        Unused reductions keep their neutral value (``-inf`` for maxima, ``inf`` for minima).
+
+    >>> z = ScanStats.empty(1, torch.device("cpu"))
+    >>> float(z.S2max[0]), int(z.nonpos[0])
+    (-inf, 0)
+    """
+
+    S2max: torch.Tensor
+    s2min: torch.Tensor
+    sig2min: torch.Tensor
+    det4min: torch.Tensor
+    nonpos: torch.Tensor
+    confmax: torch.Tensor
+    up2max: torch.Tensor
+    lo2min: torch.Tensor
+    confloc: torch.Tensor
+
+    @classmethod
+    def empty(cls, B: int, device: torch.device) -> "ScanStats":
+        """Neutral reductions for ``B`` maps (before any tile)."""
+        def full(v: float) -> torch.Tensor:
+            return torch.full((B,), v, dtype=torch.float64, device=device)
+
+        inf = math.inf
+        return cls(S2max=full(-inf), s2min=full(inf), sig2min=full(inf), det4min=full(inf),
+                   nonpos=torch.zeros((B,), dtype=torch.int64, device=device), confmax=full(-inf),
+                   up2max=full(-inf), lo2min=full(inf), confloc=full(-inf))
+
+    @classmethod
+    def cat(cls, parts: Sequence["ScanStats"]) -> "ScanStats":
+        """Concatenate the statistics of consecutive batch chunks.
+
+        >>> z = ScanStats.empty(1, torch.device("cpu"))
+        >>> ScanStats.cat([z, z]).s2min.shape
+        torch.Size([2])
+        """
+        return cls(**{f.name: torch.cat([getattr(p, f.name) for p in parts])
+                      for f in dataclasses.fields(cls)})
+
+    def cpu(self) -> "ScanStats":
+        """The same statistics on the CPU."""
+        return ScanStats(**{f.name: getattr(self, f.name).cpu() for f in dataclasses.fields(self)})
 
 
 # ---------------------------------------------------------------------------- dense scan
 def _tile_rows(B: int, nx: int) -> int:
     """Rows per tile: >= 64 (the separable B-spline path is slow on thinner tiles), bounded memory."""
     rows = max(64, int(math.ceil(262_144 / max(nx, 1))))
-    cap = max(8, _TILE_ELEMS // max(1, B * nx))
+    cap = max(8, TILE_ELEMS // max(1, B * nx))
     return max(1, min(rows, cap))
 
 
-def _generic_part_tiles(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, rows: int):
+def _generic_part_tiles(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: ScanGrid, rows: int):
     """Row tiles of ``(2 J_S, 2 J_A)`` components ``[p, q, a, b]``, each ``(B, r, nx)``, through
     ``basis.iter_grid_planes`` plus the constant Jacobian ``A`` of the affine part (eq. 19)."""
     B = coeffs.shape[0]
@@ -47,7 +115,7 @@ def _generic_part_tiles(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, gri
         yield sl, parts
 
 
-def _bspline_part_tiles(basis: BSplineBasis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, rows: int):
+def _bspline_part_tiles(basis: BSplineBasis, coeffs: torch.Tensor, A: torch.Tensor, grid: ScanGrid, rows: int):
     """Same tiles as :func:`_generic_part_tiles` for B-splines, one matrix product per tile.
 
     ``2 J_S`` and ``2 J_A`` are linear in the coefficients: with the 1D factor matrices
@@ -119,21 +187,26 @@ def _bspline_part_tiles(basis: BSplineBasis, coeffs: torch.Tensor, A: torch.Tens
             yield sl, parts
 
 
-def _scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, kind: str,
-          local: Optional[_LocalField], fast: bool = True) -> Dict[str, torch.Tensor]:
-    """One tiled pass over the grid; returns per-batch ``(B,)`` reductions (doubled quantities:
-    ``S2 = 2 Sigma``, ``s2 = 2 (|J_S| - |J_A|)``, signed, ``s2 > 0 <=> det J > 0``).
-    ``fast`` uses the single-product B-spline path (:func:`_bspline_part_tiles`)."""
+def scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: ScanGrid, kind: str,
+         local: Optional[LocalField] = None, fast: bool = True) -> ScanStats:
+    """One tiled pass of the Jacobian over ``grid``, reduced per map to a :class:`ScanStats`.
+
+    Args:
+        basis: the basis; coeffs: ``(B, n, 2)`` float64; A: ``(B, 2, 3)`` affine part.
+        grid: the collocation grid; kind: ``"iso"`` or ``"conf"`` (conf also reduces ratios).
+        local: the per-point local modulus field (B-splines) or ``None``.
+        fast: use the single-product B-spline path (:func:`_bspline_part_tiles`).
+    (See the module example.)
+    """
     B = coeffs.shape[0]
     dev = coeffs.device
     inf = math.inf
+    e = ScanStats.empty(B, dev)
+    S2max, s2min, sig2min, det4min, nonpos = e.S2max, e.s2min, e.sig2min, e.det4min, e.nonpos
+    confmax, up2max, lo2min, confloc = e.confmax, e.up2max, e.lo2min, e.confloc
 
     def full(v: float) -> torch.Tensor:
         return torch.full((B,), v, dtype=torch.float64, device=dev)
-
-    acc = {"S2max": full(-inf), "s2min": full(inf), "sig2min": full(inf),
-           "det4min": full(inf), "nonpos": torch.zeros((B,), dtype=torch.int64, device=dev),
-           "confmax": full(-inf), "up2max": full(-inf), "lo2min": full(inf), "confloc": full(-inf)}
 
     def red(t: torch.Tensor, m: Optional[torch.Tensor], op: str) -> torch.Tensor:
         """Max / min over the collocation points of a ``(B, r, nx)`` tile (mask ``m`` (r, nx))."""
@@ -164,27 +237,27 @@ def _scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, kind
             if kr is not None:
                 St, st = St.masked_fill(~kr, -inf), st.masked_fill(~kr, inf)
             cmax, cmin = St.amax(dim=1), st.amin(dim=1)  # (B, nx)
-            acc["S2max"] = torch.maximum(acc["S2max"], cmax.amax(dim=1))
+            S2max = torch.maximum(S2max, cmax.amax(dim=1))
             smin = torch.minimum(smin, cmin.amin(dim=1))
             if w2 is not None:
-                acc["up2max"] = torch.maximum(acc["up2max"], (cmax + w2[:, 0]).amax(dim=1))
-                acc["lo2min"] = torch.minimum(acc["lo2min"], (cmin - w2[:, 0]).amin(dim=1))
-        acc["s2min"] = torch.minimum(acc["s2min"], smin)
-        acc["det4min"] = torch.minimum(acc["det4min"], red(S2 * s2, km, "min"))
+                up2max = torch.maximum(up2max, (cmax + w2[:, 0]).amax(dim=1))
+                lo2min = torch.minimum(lo2min, (cmin - w2[:, 0]).amin(dim=1))
+        s2min = torch.minimum(s2min, smin)
+        det4min = torch.minimum(det4min, red(S2 * s2, km, "min"))
         folded = bool((smin <= 0).any())
         if folded:
             bad = s2 <= 0 if km is None else (s2 <= 0) & km
-            acc["nonpos"] += bad.reshape(B, -1).sum(dim=1)
-            acc["sig2min"] = torch.minimum(acc["sig2min"], red(s2.abs(), km, "min"))
+            nonpos = nonpos + bad.reshape(B, -1).sum(dim=1)
+            sig2min = torch.minimum(sig2min, red(s2.abs(), km, "min"))
         else:
-            acc["sig2min"] = torch.minimum(acc["sig2min"], smin)
+            sig2min = torch.minimum(sig2min, smin)
         if kind != "conf":
             continue
         if folded:
             ratio = torch.where(s2 > 0, S2 / s2.clamp_min(1e-300), torch.full_like(s2, inf))
         else:
             ratio = S2 / s2
-        acc["confmax"] = torch.maximum(acc["confmax"], red(ratio, km, "max"))
+        confmax = torch.maximum(confmax, red(ratio, km, "max"))
         if local is None:
             continue
         for rs, w2 in runs:  # per point (Sigma_z + w_z) / (sigma_z - w_z)
@@ -197,5 +270,6 @@ def _scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: _Grid, kind
             else:
                 r = torch.where(lo > 0, red(up_t.div_(lo_t.clamp_min(1e-300)), kr, "max"),
                                 torch.full_like(lo, inf))
-            acc["confloc"] = torch.maximum(acc["confloc"], r)
-    return {k: v.cpu() for k, v in acc.items()}
+            confloc = torch.maximum(confloc, r)
+    return ScanStats(S2max=S2max, s2min=s2min, sig2min=sig2min, det4min=det4min, nonpos=nonpos,
+                     confmax=confmax, up2max=up2max, lo2min=lo2min, confloc=confloc).cpu()
