@@ -45,7 +45,8 @@ Layout of the package (one responsibility per module; the main names are re-expo
 * :mod:`.scan`: the dense tiled evaluation of the Jacobian over a grid (:class:`~.scan.ScanStats`);
 * :mod:`.injectivity`: boundary injectivity and the degree argument (global injectivity);
 * :mod:`.certifier`: :class:`Certificate` and :func:`certify`;
-* :mod:`.adaptive`: :func:`certify_adaptive`.
+* :mod:`.adaptive`: :func:`certify_adaptive`;
+* :mod:`.strategies`: strategies 1-3 driving a handle deformation (:func:`certify_deformation`).
 
 Argument checks use :mod:`torchppm._checks` (wrong type: ``TypeError``; wrong value: ``ValueError``).
 
@@ -61,6 +62,7 @@ from .certifier import DEFAULT_MAX_POINTS, MIN_POINTS_PER_SIDE, Certificate, cer
 from .injectivity import MAX_BOUNDARY_SAMPLES
 from .local_bound import CellLipschitz, bspline_cell_lipschitz, local_modulus
 from .moduli import Modulus, omega_paper, paper_modulus
+from .strategies import certify_deformation
 
 __all__ = [
     "Modulus",
@@ -78,6 +80,7 @@ __all__ = [
     "strategy3",
     "certify",
     "certify_adaptive",
+    "certify_deformation",
     "DEFAULT_MAX_POINTS",
     "MIN_POINTS_PER_SIDE",
     "ROUND_MARGIN",
