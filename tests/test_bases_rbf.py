@@ -253,8 +253,9 @@ def test_modulus_functions_and_omega(bases):
     assert sa.has_modulus is False and g.has_modulus and tp.has_modulus
     with pytest.raises(NotImplementedError, match="no gradient modulus is known"):
         sa.grad_modulus(0.01)
-    with pytest.raises(NotImplementedError):
+    with pytest.raises(ValueError, match="no gradient modulus"):  # eq. (9) needs omega_gradF
         sa.omega(torch.zeros(1, sa.n, 2, dtype=torch.float64), 0.01)
+    assert float(tp.omega(torch.ones(1, tp.n, 2, dtype=torch.float64), 0.3)[0]) == math.inf  # beyond range
 
 
 # ---------------------------------------------------------------------------------- construction

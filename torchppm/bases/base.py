@@ -164,12 +164,19 @@ class Basis:
         return tuple(mats)
 
     def omega(self, coeffs: torch.Tensor, t: Any) -> torch.Tensor:
-        """Modulus of the singular values, eq. (9): ``2 |||c||| omega_gradF(t)`` per batch ``(B,)``.
+        """Modulus of the singular values, eq. (9): ``2 |||c||| omega_gradF(t)``, ``(B, *t.shape)``.
 
-        ``|||c||| = max_l sum_i |c_i^l|`` over the non-affine coefficients only.
+        ``|||c||| = max_l sum_i |c_i^l|`` over the non-affine coefficients only; the same as
+        :func:`torchppm.certificate.omega_paper` (``inf`` beyond :attr:`modulus_range`).
+
+        >>> from torchppm.bases import BSplineBasis
+        >>> b = BSplineBasis(Domain.from_shape(16, 16), 4)  # knot spacing 1
+        >>> b.omega(torch.full((1, 16, 2), 0.5), 0.3)  # 2 * 8 * 4/3 * 0.3
+        tensor([6.4000], dtype=torch.float64)
         """
-        norm = coeffs.detach().abs().sum(dim=1).amax(dim=-1).to(torch.float64)  # (B,)
-        return 2.0 * norm * self.grad_modulus(t)
+        from ..certificate.moduli import omega_paper
+
+        return omega_paper(self, coeffs, t)
 
     # ------------------------------------------------------------------ helpers
     def _pts(self, points: Any) -> torch.Tensor:
