@@ -88,7 +88,7 @@ def collocation_stats(deformer: Deformer) -> Dict[str, Any]:
     J = coll.jacobians(deformer.pmap)[0]
     D = distortion(J, deformer.kind)
     det = determinant(J)
-    return {"points": int(coll.M), "fill_distance": float(coll.fill_distance),
+    return {"points": len(coll), "fill_distance": float(coll.fill_distance),
             "max_distortion": float(D.max()), "min_det": float(det.min()), "folds": int((det <= 0).sum()),
             "active": int(deformer.active_points().shape[0])}
 
@@ -153,12 +153,16 @@ def grid_needed(pmap: PlanarMap, K: float, K_max: float, kind: str = "iso",
 
 
 def certificate_summary(cert: Any, how: str) -> Dict[str, Any]:
-    """The fields of a :class:`torchppm.certificate.Certificate` the report needs."""
-    d = cert.as_dict()
+    """The fields of a :class:`torchppm.certificate.Certificate` the report needs.
+
+    Read from the attributes (not ``as_dict``, which writes non-finite floats as ``None``), so
+    an infinite distortion at a fold is reported as ``"inf"`` like the other measurements
+    (:func:`benchmarks.paper.common.json_safe`)."""
     keys = ("certified", "k_max", "k_max_paper", "locally_injective", "globally_injective", "fill_distance",
             "method", "grid_shape", "points_evaluated", "max_distortion_on_points", "min_det_on_points",
             "reason", "injectivity_reason", "seconds")
-    out = {k: d[k] for k in keys}
+    out = {k: getattr(cert, k) for k in keys}
+    out["grid_shape"] = list(out["grid_shape"])
     out["grid"] = how
     return out
 
