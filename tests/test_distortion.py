@@ -152,14 +152,22 @@ def test_differentiable():
     assert torch.autograd.gradcheck(determinant, (J,))
 
 
-@pytest.mark.parametrize("bad", [torch.zeros(2), torch.zeros(3, 3), torch.zeros(5, 2, 3), torch.zeros(4, 3, 2),
-                                 [[1.0, 0.0], [0.0, 1.0]], "J"])
+@pytest.mark.parametrize("bad", [torch.zeros(2), torch.zeros(3, 3), torch.zeros(5, 2, 3), torch.zeros(4, 3, 2)])
 @pytest.mark.parametrize("fn", [similarity_parts, singular_values, determinant, isometric, conformal, distortion])
 def test_bad_shapes_raise(bad, fn):
     with pytest.raises(ValueError, match="J"):
         fn(bad)
 
 
+@pytest.mark.parametrize("bad", [[[1.0, 0.0], [0.0, 1.0]], "J"])
+@pytest.mark.parametrize("fn", [similarity_parts, singular_values, determinant, isometric, conformal, distortion])
+def test_bad_types_raise(bad, fn):
+    with pytest.raises(TypeError, match="J"):
+        fn(bad)
+
+
 def test_bad_kind_raises():
     with pytest.raises(ValueError, match="kind"):
         distortion(torch.eye(2), "area")
+    with pytest.raises(TypeError, match="kind"):
+        distortion(torch.eye(2), 1)

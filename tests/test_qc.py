@@ -16,7 +16,6 @@ from torchppm.qc import (
     jacobian_from_displacement,
     load_field,
     qc_report,
-    singular_values_2x2,
 )
 
 H, W = 12, 15
@@ -89,17 +88,17 @@ def test_reflection_is_a_fold_but_undistorted():
     assert r.isometric_max == pytest.approx(1.0) and r.conformal_max == pytest.approx(1.0)
 
 
-def test_singular_values_closed_form_matches_svd():
+def test_distortion_closed_form_matches_svd():
     g = torch.Generator().manual_seed(5)
     M = torch.randn(200, 2, 2, generator=g, dtype=torch.float64)
-    sv = singular_values_2x2(M)
-    torch.testing.assert_close(sv, torch.linalg.svdvals(M), atol=1e-12, rtol=0)
     iso, conf = distortion_from_jacobian(M)
     s = torch.linalg.svdvals(M)
     torch.testing.assert_close(iso, torch.maximum(s[:, 0], 1.0 / s[:, 1]), atol=1e-9, rtol=1e-9)
     torch.testing.assert_close(conf, s[:, 0] / s[:, 1], atol=1e-9, rtol=1e-9)
     iso0, conf0 = distortion_from_jacobian(torch.zeros(2, 2))
     assert math.isinf(iso0.item()) and math.isinf(conf0.item())
+    isoa, confa = distortion_from_jacobian(M.numpy())  # arrays accepted
+    torch.testing.assert_close(isoa, iso, rtol=0, atol=0)
 
 
 def test_gradient_matches_numpy():
@@ -188,7 +187,8 @@ def test_as_dict_json_safe():
     rep = qc_report(d)
     assert rep.folds == H * W and rep.min_det == 0.0
     dct = rep.as_dict()
-    assert dct["isometric_max"] == "inf" and dct["conformal_p50"] == "inf"
+    # one JSON rule (torchppm._json): non-finite floats are null
+    assert dct["isometric_max"] is None and dct["conformal_p50"] is None and dct["min_det"] == 0.0
     assert dct["folds"] == H * W and isinstance(dct["folds"], int)
     json.loads(json.dumps(dct, allow_nan=False))
     assert set(dct) == {f.name for f in dataclasses.fields(QCReport)}
@@ -258,4 +258,8 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="mask"):
         qc_report(torch.zeros(H, W, 2), mask=np.zeros((H, W), dtype=bool))
     with pytest.raises(ValueError, match="J"):
-        singular_values_2x2(torch.zeros(3, 2))
+        distortion_from_jacobian(torch.zeros(3, 2))
+    with pytest.raises(TypeError, match="J"):
+        distortion_from_jacobian("J")
+    with pytest.raises(TypeError, match="layout"):
+        load_field("x.npy", layout=2)

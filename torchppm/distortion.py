@@ -2,12 +2,20 @@
 
 All functions take ``J: (..., 2, 2)`` with ``J[..., i, j] = d f_i / d x_j``, i.e.
 ``J = [[u_x, u_y], [v_x, v_y]]``, and compute in float64.
+
+>>> J = torch.tensor([[2.0, 0.0], [0.0, 0.5]])
+>>> singular_values(J)
+(tensor(0.5000, dtype=torch.float64), tensor(2., dtype=torch.float64))
+>>> measure(J, "conf")
+tensor(4., dtype=torch.float64)
 """
 from __future__ import annotations
 
 from typing import Tuple
 
 import torch
+
+from ._checks import check_kind
 
 __all__ = [
     "similarity_parts",
@@ -20,9 +28,10 @@ __all__ = [
 
 
 def _check_J(J: torch.Tensor) -> torch.Tensor:
-    if not isinstance(J, torch.Tensor) or J.ndim < 2 or tuple(J.shape[-2:]) != (2, 2):
-        shape = tuple(J.shape) if isinstance(J, torch.Tensor) else type(J).__name__
-        raise ValueError(f"J: expected a (..., 2, 2) tensor, got {shape}")
+    if not isinstance(J, torch.Tensor):
+        raise TypeError(f"J: expected a (..., 2, 2) tensor, got {type(J).__name__}")
+    if J.ndim < 2 or tuple(J.shape[-2:]) != (2, 2):
+        raise ValueError(f"J: expected a (..., 2, 2) tensor, got {tuple(J.shape)}")
     return J.to(torch.float64) if J.dtype != torch.float64 else J
 
 
@@ -33,6 +42,10 @@ def similarity_parts(J: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     ``J_S = ((u_x + v_y)/2, (u_y - v_x)/2)`` and ``J_A = ((u_x - v_y)/2, (u_y + v_x)/2)``.
     (The sign of ``I grad v`` in the extracted text is ambiguous; this choice gives
     ``|J_S| = a``, ``J_A = 0`` for a rotation scaled by ``a``.)
+
+    >>> JS, JA = similarity_parts(torch.tensor([[0.0, -3.0], [3.0, 0.0]]))  # 3 x rotation by 90 deg
+    >>> JS.tolist(), JA.tolist()
+    ([0.0, -3.0], [0.0, 0.0])
     """
     J = _check_J(J)
     ux, uy, vx, vy = J[..., 0, 0], J[..., 0, 1], J[..., 1, 0], J[..., 1, 1]
@@ -45,6 +58,10 @@ def singular_values(J: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """``(sigma, Sigma)``: smallest and largest singular values, each ``(...)`` (eq. 20).
 
     ``Sigma = |J_S| + |J_A|``, ``sigma = ||J_S| - |J_A||``.
+
+    >>> s, S = singular_values(torch.tensor([[[1.0, 1.0], [0.0, 1.0]]]))  # a shear
+    >>> round(float(s * S), 12)  # sigma Sigma = |det J|
+    1.0
     """
     JS, JA = similarity_parts(J)
     ns, na = torch.linalg.vector_norm(JS, dim=-1), torch.linalg.vector_norm(JA, dim=-1)
@@ -52,7 +69,11 @@ def singular_values(J: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
 
 
 def determinant(J: torch.Tensor) -> torch.Tensor:
-    """``det J = |J_S|^2 - |J_A|^2``, shape ``(...)``."""
+    """``det J = |J_S|^2 - |J_A|^2``, shape ``(...)``.
+
+    >>> determinant(torch.tensor([[2.0, 1.0], [0.0, 3.0]]))
+    tensor(6., dtype=torch.float64)
+    """
     JS, JA = similarity_parts(J)
     return (JS * JS).sum(-1) - (JA * JA).sum(-1)
 
@@ -62,6 +83,9 @@ def isometric(J: torch.Tensor) -> torch.Tensor:
 
     A fold (negative determinant) is reported as infinite distortion: the bound
     ``D <= K`` of the paper also encodes orientation preservation (eq. 26).
+
+    >>> isometric(torch.tensor([[[0.5, 0.0], [0.0, 1.0]], [[-1.0, 0.0], [0.0, 1.0]]]))
+    tensor([2., inf], dtype=torch.float64)
     """
     JS, JA = similarity_parts(J)
     ns, na = torch.linalg.vector_norm(JS, dim=-1), torch.linalg.vector_norm(JA, dim=-1)
@@ -71,7 +95,11 @@ def isometric(J: torch.Tensor) -> torch.Tensor:
 
 
 def conformal(J: torch.Tensor) -> torch.Tensor:
-    """Conformal distortion ``Sigma / sigma``; ``inf`` where ``det J <= 0``."""
+    """Conformal distortion ``Sigma / sigma``; ``inf`` where ``det J <= 0``.
+
+    >>> conformal(torch.tensor([[3.0, 0.0], [0.0, 3.0]]))  # a similarity
+    tensor(1., dtype=torch.float64)
+    """
     JS, JA = similarity_parts(J)
     ns, na = torch.linalg.vector_norm(JS, dim=-1), torch.linalg.vector_norm(JA, dim=-1)
     sig = ns - na
@@ -79,9 +107,9 @@ def conformal(J: torch.Tensor) -> torch.Tensor:
 
 
 def measure(J: torch.Tensor, kind: str = "iso") -> torch.Tensor:
-    """Isometric (``kind="iso"``) or conformal (``kind="conf"``) distortion, ``(...)``."""
-    if kind == "iso":
-        return isometric(J)
-    if kind == "conf":
-        return conformal(J)
-    raise ValueError(f"kind: expected 'iso' or 'conf', got {kind!r}")
+    """Isometric (``kind="iso"``) or conformal (``kind="conf"``) distortion, ``(...)``.
+
+    >>> measure(torch.tensor([[2.0, 0.0], [0.0, 1.0]]), "iso")
+    tensor(2., dtype=torch.float64)
+    """
+    return isometric(J) if check_kind(kind) == "iso" else conformal(J)

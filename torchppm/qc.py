@@ -9,13 +9,17 @@ The Jacobian ``J[..., i, j] = d f_i / d x_j`` (``i, j`` over (x, y)) is
 estimated with ``np.gradient``-style finite differences: central in the
 interior, one-sided at the borders.  These are exact for affine fields.
 
-Distortions use the closed form of the singular values of a 2x2 matrix
-``J = [[a, b], [c, d]]``: with ``J_S = ((a + d)/2, (b - c)/2)`` and
-``J_A = ((a - d)/2, (b + c)/2)``, ``Sigma = |J_S| + |J_A|`` and
+Distortions use the closed form of the singular values of a 2x2 matrix, eq. (19)/(20)
+(:func:`torchppm.distortion.singular_values`): ``Sigma = |J_S| + |J_A|`` and
 ``sigma = ||J_S| - |J_A||``.  Isometric distortion is ``max(Sigma, 1/sigma)``,
 conformal distortion ``Sigma / sigma``; both are ``inf`` where ``sigma = 0``.
 They measure the magnitude of the deformation only (a reflection has distortion
-1); orientation reversal is reported separately as folds (``det J <= 0``).
+1, unlike :func:`torchppm.distortion.measure`); orientation reversal is reported
+separately as folds (``det J <= 0``).
+
+>>> r = qc_report(torch.zeros(8, 8, 2))  # the identity map
+>>> r.folds, r.isometric_max, r.min_det
+(0, 1.0, 1.0)
 """
 from __future__ import annotations
 
@@ -29,13 +33,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchppm._checks import as_tensor, check_finite
+from torchppm._checks import as_tensor, check_choice, check_finite
+from torchppm._json import to_jsonable
+from torchppm.distortion import singular_values
 
 __all__ = [
     "QCReport",
     "jacobian_from_displacement",
     "jacobian_determinant",
-    "singular_values_2x2",
     "distortion_from_jacobian",
     "qc_report",
     "load_field",
@@ -102,6 +107,11 @@ def jacobian_from_displacement(displacement: ArrayLike) -> Tensor:
         float64 tensor ``(B, H, W, 2, 2)`` with ``J[..., i, j] = d f_i / d x_j``
         (``x_0 = x`` along W, ``x_1 = y`` along H).  Differentiable for tensor
         input.
+
+    >>> d = torch.zeros(4, 5, 2); d[..., 0] = 0.5 * torch.arange(5.0)  # u = 1.5 x
+    >>> jacobian_from_displacement(d)[0, 2, 2]
+    tensor([[1.5000, 0.0000],
+            [0.0000, 1.0000]], dtype=torch.float64)
     """
     d = _as_field(displacement)
     dx = _gradient(d, dim=2)  # d/dx (columns), (B, H, W, 2): components (d_x, d_y)
@@ -112,28 +122,13 @@ def jacobian_from_displacement(displacement: ArrayLike) -> Tensor:
 
 def jacobian_determinant(displacement: ArrayLike) -> Tensor:
     """``det J`` of ``f(p) = p + d(p)``: float64 ``(B, H, W)`` (see
-    :func:`jacobian_from_displacement`).  Exactly 1 for a zero field."""
+    :func:`jacobian_from_displacement`).  Exactly 1 for a zero field.
+
+    >>> float(jacobian_determinant(np.zeros((3, 3, 2))).min())
+    1.0
+    """
     J = jacobian_from_displacement(displacement)
     return J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-
-
-def singular_values_2x2(J: ArrayLike) -> Tensor:
-    """Closed-form singular values of 2x2 matrices.
-
-    Args:
-        J: ``(..., 2, 2)``.
-
-    Returns:
-        float64 ``(..., 2)``: ``[..., 0] = Sigma`` (largest),
-        ``[..., 1] = sigma`` (smallest).
-    """
-    J = check_finite(as_tensor(J, "J", dtype=torch.float64), "J")
-    if J.ndim < 2 or tuple(J.shape[-2:]) != (2, 2):
-        raise ValueError(f"J: expected shape (..., 2, 2), got {tuple(J.shape)}")
-    a, b, c, d = J[..., 0, 0], J[..., 0, 1], J[..., 1, 0], J[..., 1, 1]
-    ns = torch.hypot((a + d) * 0.5, (b - c) * 0.5)
-    na = torch.hypot((a - d) * 0.5, (b + c) * 0.5)
-    return torch.stack([ns + na, (ns - na).abs()], dim=-1)
 
 
 def distortion_from_jacobian(J: ArrayLike) -> Tuple[Tensor, Tensor]:
@@ -143,10 +138,17 @@ def distortion_from_jacobian(J: ArrayLike) -> Tuple[Tensor, Tensor]:
         J: ``(..., 2, 2)``.
 
     Returns:
-        two float64 tensors ``(...)``; ``inf`` where ``sigma == 0``.
+        two float64 tensors ``(...)``; ``inf`` where ``sigma == 0`` (a reflection has
+        distortion 1: folds are counted separately by :func:`qc_report`).
+
+    >>> iso, conf = distortion_from_jacobian(torch.tensor([[2.0, 0.0], [0.0, -0.5]]))
+    >>> float(iso), float(conf)
+    (2.0, 4.0)
     """
-    sv = singular_values_2x2(J)
-    big, small = sv[..., 0], sv[..., 1]
+    J = check_finite(as_tensor(J, "J", dtype=torch.float64), "J")
+    if J.ndim < 2 or tuple(J.shape[-2:]) != (2, 2):
+        raise ValueError(f"J: expected shape (..., 2, 2), got {tuple(J.shape)}")
+    small, big = singular_values(J)  # eq. (20)
     pos = small > 0
     inf = torch.full_like(small, math.inf)
     safe = torch.where(pos, small, torch.ones_like(small))
@@ -161,7 +163,11 @@ class QCReport:
     """Summary statistics of a displacement field over the selected pixels
     (all batch items pooled).  ``folds`` counts pixels with ``det J <= 0``.
     Percentiles use linear interpolation (``np.percentile`` default); distortion
-    values may be ``inf`` (see module docstring)."""
+    values may be ``inf`` (see module docstring).
+
+    >>> qc_report(torch.zeros(4, 4, 2)).as_dict()["fold_fraction"]
+    0.0
+    """
 
     num_pixels: int
     min_det: float
@@ -179,17 +185,9 @@ class QCReport:
     conformal_max: float
 
     def as_dict(self) -> Dict[str, Union[int, float, str, None]]:
-        """JSON-safe dict: ``inf`` -> ``"inf"``, ``-inf`` -> ``"-inf"``, NaN -> ``None``."""
-        out: Dict[str, Union[int, float, str, None]] = {}
-        for field in dataclasses.fields(self):
-            v = getattr(self, field.name)
-            if isinstance(v, float):
-                if math.isnan(v):
-                    v = None
-                elif math.isinf(v):
-                    v = "inf" if v > 0 else "-inf"
-            out[field.name] = v
-        return out
+        """JSON-safe dict of the fields (:func:`torchppm._json.to_jsonable`: NaN and
+        ``inf`` become ``None``)."""
+        return to_jsonable({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
 
 
 def _percentiles(sorted_v: Tensor, qs: Tuple[float, ...]) -> Tuple[float, ...]:
@@ -222,6 +220,11 @@ def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCRe
 
     Returns:
         :class:`QCReport` over the selected pixels of all batch items.
+
+    >>> d = torch.zeros(6, 6, 2); d[:, 3:, 0] = -2.0  # columns 3.. jump back: a fold
+    >>> r = qc_report(d)
+    >>> r.folds, r.num_pixels
+    (12, 36)
     """
     with torch.no_grad():
         J = jacobian_from_displacement(displacement)
@@ -269,9 +272,13 @@ def load_field(path: Union[str, "os.PathLike[str]"], layout: str = "hw2") -> Ten
 
     Raises:
         ValueError: unknown layout, non-numeric data, wrong shape, NaN/inf.
+
+    >>> import tempfile
+    >>> p = os.path.join(tempfile.mkdtemp(), "d.npy"); np.save(p, np.zeros((2, 3, 4)))
+    >>> load_field(p, layout="2hw").shape
+    torch.Size([3, 4, 2])
     """
-    if layout not in ("hw2", "2hw"):
-        raise ValueError(f"layout: expected 'hw2' or '2hw', got {layout!r}")
+    check_choice(layout, "layout", ("hw2", "2hw"))
     try:
         arr = np.load(os.fspath(path), allow_pickle=False)
     except OSError:
