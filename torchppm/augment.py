@@ -446,8 +446,9 @@ class RandomCertifiedWarp(nn.Module):
             out_img = img
             if grid is not None:
                 wd = img.dtype if img.dtype in (torch.float32, torch.float64) else torch.float32
-                warped = _sample(img[sd].to(wd), grid, "bilinear", self.padding_mode).to(img.dtype)
-                out_img = img.index_copy(0, sd, warped)
+                src = img if sel.numel() == B else img[sd]
+                warped = _sample(src.to(wd), grid, "bilinear", self.padding_mode).to(img.dtype)
+                out_img = warped if sel.numel() == B else img.index_copy(0, sd, warped)
             if self.keepdim and nd < 4:
                 out_img = out_img[0] if nd == 3 else out_img[0, 0]
         if masks is not None:
@@ -468,12 +469,14 @@ class RandomCertifiedWarp(nn.Module):
         ys, xs = torch.meshgrid(torch.arange(H, dtype=dtype, device=c.device),
                                 torch.arange(W, dtype=dtype, device=c.device), indexing="ij")
         base = torch.stack([xs, ys], -1)  # (H, W, 2) pixels
+        to_norm, s = basis.domain.model_to_normalized, basis.domain.scale
         if inverse:
             pts = base.reshape(1, -1, 2).expand(c.shape[0], -1, -1).to(torch.float64)
             pos = invert_displacement(c.to(torch.float64), basis, pts)[0].reshape(-1, H, W, 2).to(dtype)
-        else:
-            pos = base + displacement_field(c, basis, dtype)
-        return basis.domain.model_to_normalized(pos / basis.domain.scale)
+            return to_norm(pos / s)
+        # the normalization is affine: normalized(x + u) = normalized(x) + slope * u (one fused op)
+        ends = to_norm(torch.tensor([[0.0, 0.0], [1.0 / s, 1.0 / s]], dtype=dtype, device=c.device))
+        return torch.addcmul(to_norm(base / s), displacement_field(c, basis, dtype), ends[1] - ends[0])
 
     def _keypoints(self, keypoints, c, sel, basis, B, inverse):
         kp = check_points(keypoints, "keypoints", dtype=None)
