@@ -16,6 +16,7 @@ from .projection import Projector, project_
 from .register import Registration, RegistrationResult, register
 from .socp import DistortionSOCP, InfeasibleError
 from .warp import deform_image, remap_fields, warp_image
+from .augment import RandomCertifiedWarp
 
 __version__ = "0.1.0"
 
@@ -33,6 +34,7 @@ __all__ = [
     "InfeasibleError",
     "PlanarMap",
     "Projector",
+    "RandomCertifiedWarp",
     "Registration",
     "RegistrationResult",
     "ShapeAwareGaussianBasis",
