@@ -230,8 +230,14 @@ def test_spread_points():
 def test_bad_inputs(setup):
     dom, basis = setup
     th = _random_theta(basis, 0)
-    with pytest.raises(ValueError, match="basis"):
+    with pytest.raises(TypeError, match="basis"):
         feature_design("nope", torch.zeros(3, 2))
+    with pytest.raises(TypeError, match="kind"):
+        positional_energy(basis, th, torch.zeros(1, 2), torch.zeros(1, 2), kind=1)
+    with pytest.raises(TypeError, match="n_quad"):
+        biharmonic_form(basis, n_quad=2.5)
+    with pytest.raises(TypeError, match="domain"):
+        spread_points("domain", 10)
     with pytest.raises(ValueError, match="points"):
         feature_design(basis, torch.zeros(3, 3))
     with pytest.raises(ValueError, match="points"):

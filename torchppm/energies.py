@@ -21,6 +21,11 @@ spans and 4 nodes per panel axis integrate every product of the (piecewise polyn
 functions and their derivatives *exactly* (degree <= 7 per axis). For a masked domain the
 quadrature weights are multiplied by ``domain.contains`` at the nodes (a midpoint-type
 approximation of the integral over ``Omega``, not exact).
+
+>>> from torchppm import BSplineBasis, Domain
+>>> b = BSplineBasis(Domain.from_shape(16, 16), 5)
+>>> biharmonic_form(b).shape  # (n + 3, n + 3)
+(28, 28)
 """
 from __future__ import annotations
 
@@ -32,8 +37,9 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from ._checks import as_tensor, check_finite, check_points
+from ._checks import as_tensor, check_choice, check_finite, check_int, check_nonneg, check_points
 from .bases.base import Basis
+from .distortion import similarity_parts
 from .domain import Domain, mesh
 
 __all__ = [
@@ -60,12 +66,16 @@ _GAUSS = 4
 # ---------------------------------------------------------------------- helpers
 def _check_basis(basis: Any) -> Basis:
     if not isinstance(basis, Basis):
-        raise ValueError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
+        raise TypeError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
     return basis
 
 
 def theta_to_numpy(theta: Any, p: int, name: str = "theta") -> np.ndarray:
-    """Validate ``theta: (p, 2)`` (tensor or array) and return a float64 numpy copy."""
+    """Validate ``theta: (p, 2)`` (tensor or array) and return a float64 numpy copy.
+
+    >>> theta_to_numpy(torch.zeros(1, 4, 2), 4).shape
+    (4, 2)
+    """
     t = check_finite(as_tensor(theta, name, dtype=torch.float64), name)
     if t.ndim == 3 and t.shape[0] == 1:
         t = t[0]
@@ -84,6 +94,12 @@ def feature_design(basis: Basis, points: Any) -> Tuple[sp.csr_matrix, sp.csr_mat
         ``(Phi, Dx, Dy)``, each a ``(N, n + 3)`` float64 CSR matrix: ``Phi @ theta`` is
         ``f(points)`` ``(N, 2)``, ``Dx @ theta`` is ``(u_x, v_x)`` and ``Dy @ theta`` is
         ``(u_y, v_y)``. The affine columns are ``(x, y, 1)``, ``(1, 0, 0)``, ``(0, 1, 0)``.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 5)
+    >>> Phi, Dx, Dy = feature_design(b, torch.tensor([[0.5, 0.5]]))
+    >>> Phi.shape, Dx[0, -3:].toarray().tolist()  # d/dx of (x, y, 1)
+    ((1, 28), [[1.0, 0.0, 0.0]])
     """
     basis = _check_basis(basis)
     p = check_points(points, "points", allow_batch=False)
@@ -126,12 +142,18 @@ def quadrature(basis: Basis, n_quad: Optional[int] = None, order: int = _GAUSS
     Returns:
         nodes ``(Q, 2)`` model units and weights ``(Q,)`` (summing to the area of ``Omega``
         for a rectangle; masked domains zero the weights of nodes outside the mask).
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(16, 32), 5)
+    >>> pts, w = quadrature(b, n_quad=4, order=2)
+    >>> xm, ym = b.domain.extent
+    >>> pts.shape, abs(float(w.sum()) - xm * ym) < 1e-12  # the area of the rectangle
+    (torch.Size([32, 2]), True)
     """
     basis = _check_basis(basis)
     dom: Domain = basis.domain
     xm, ym = dom.extent
-    if int(order) < 1:
-        raise ValueError(f"order: expected >= 1 Gauss nodes per panel, got {order!r}")
+    order = check_int(order, "order", lo=1)
     if n_quad is None:
         grid = getattr(basis, "grid", None)
         if basis.name == "bspline" and grid is not None:
@@ -139,8 +161,7 @@ def quadrature(basis: Basis, n_quad: Optional[int] = None, order: int = _GAUSS
         else:
             n_quad = 32
     if n_quad is not None:
-        if int(n_quad) < 1:
-            raise ValueError(f"n_quad: expected >= 1 panels, got {n_quad!r}")
+        n_quad = check_int(n_quad, "n_quad", lo=1)
         longest = max(xm, ym)
         px = max(1, int(round(int(n_quad) * xm / longest)))
         py = max(1, int(round(int(n_quad) * ym / longest)))
@@ -235,6 +256,11 @@ def biharmonic_form(basis: Basis, n_quad: Optional[int] = None, order: int = _GA
     ``Q = sum_q w_q (Hxx^T Hxx + 2 Hxy^T Hxy + Hyy^T Hyy)`` over the quadrature nodes of
     :func:`quadrature` (exact for B-splines by default). The affine feature rows/columns
     are zero (an affine map has no Hessian).
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> Q = biharmonic_form(BSplineBasis(Domain.from_shape(16, 16), 5))
+    >>> float(abs(Q[-3:, -3:]).sum())  # the affine features have no Hessian
+    0.0
     """
     basis = _check_basis(basis)
     sep = _separable_grams(basis, order) if n_quad is None else None
@@ -271,10 +297,14 @@ def l2_form(basis: Basis, n_quad: Optional[int] = None, order: int = _GAUSS,
     ``theta``). A ridge ``ridge * mean(diag M) * I`` is therefore always added (default
     relative ``1e-9``): it makes ``M`` positive definite, so the projection has a unique
     ``theta``, and changes the metric by a relative ``1e-9`` only. ``ridge=0`` disables it.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> M = l2_form(BSplineBasis(Domain.from_shape(16, 16), 5), ridge=0.0)
+    >>> round(float(M[-1, -1]), 12)  # int 1 * 1 dA = area
+    1.0
     """
     basis = _check_basis(basis)
-    if not np.isfinite(ridge) or ridge < 0:
-        raise ValueError(f"ridge: expected a finite value >= 0, got {ridge!r}")
+    ridge = check_nonneg(ridge, "ridge")
     p = basis.n + 3
     sep = _separable_grams(basis, order) if n_quad is None else None
     if sep is not None:  # exact tensor-product path: M = G0x G0y over the product features
@@ -302,6 +332,11 @@ def arap_terms(basis: Basis, points: Any) -> Tuple[sp.csr_matrix, sp.csr_matrix]
     """Derivative rows ``(Dx, Dy)``, each ``(R, n + 3)`` CSR, at the ARAP points ``r_s`` (eq. 33).
 
     ``points: (R, 2)`` model units. ``Dx @ theta = (u_x, v_x)`` and ``Dy @ theta = (u_y, v_y)``.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> Dx, Dy = arap_terms(BSplineBasis(Domain.from_shape(16, 16), 5), torch.rand(3, 2))
+    >>> Dx.shape
+    (3, 28)
     """
     _, Dx, Dy = feature_design(basis, points)
     return Dx, Dy
@@ -314,11 +349,14 @@ def spread_points(domain: Domain, count: int = 100) -> torch.Tensor:
     (``R`` close to ``count``); a masked domain gets ``count`` farthest-point samples of a
     fine grid of its inside points (deterministic: the first is the point nearest the
     centroid).
+
+    >>> from torchppm import Domain
+    >>> spread_points(Domain.from_shape(16, 32), 8).shape  # a 4 x 2 grid of cell centres
+    torch.Size([8, 2])
     """
     if not isinstance(domain, Domain):
-        raise ValueError(f"domain: expected a torchppm.Domain, got {type(domain).__name__}")
-    if int(count) < 1:
-        raise ValueError(f"count: expected >= 1, got {count!r}")
+        raise TypeError(f"domain: expected a torchppm.Domain, got {type(domain).__name__}")
+    count = check_int(count, "count", lo=1)
     xm, ym = domain.extent
     if domain.mask is None:
         nx = max(1, int(round(math.sqrt(count * xm / ym))))
@@ -347,8 +385,15 @@ def positional_energy(basis: Basis, theta: Any, src: Any, dst: Any, kind: str = 
 
     ``kind="norm"``: eq. (29), ``sum_l w_l |f(p_l) - q_l|``; ``kind="quadratic"``:
     ``sum_l w_l |f(p_l) - q_l|^2``. ``theta: (n + 3, 2)``; ``weights: (L,)`` (default 1).
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 5)
+    >>> th = torch.zeros(b.n + 3, 2); th[-3, 0] = th[-2, 1] = 1.0  # the identity: A = I
+    >>> round(positional_energy(b, th, torch.tensor([[0.5, 0.5]]), torch.tensor([[0.5, 0.75]])), 12)
+    0.25
     """
     basis = _check_basis(basis)
+    check_choice(kind, "kind", ("norm", "quadratic"))
     th = theta_to_numpy(theta, basis.n + 3)
     s = check_points(src, "src", allow_batch=False)
     d = check_points(dst, "dst", allow_batch=False)
@@ -359,9 +404,7 @@ def positional_energy(basis: Basis, theta: Any, src: Any, dst: Any, kind: str = 
     r = np.linalg.norm(Phi @ th - d.numpy(), axis=1)
     if kind == "norm":
         return float(w @ r)
-    if kind == "quadratic":
-        return float(w @ r ** 2)
-    raise ValueError(f"kind: expected 'norm' or 'quadratic', got {kind!r}")
+    return float(w @ r ** 2)
 
 
 def _weights(weights: Any, L: int) -> np.ndarray:
@@ -381,6 +424,13 @@ def arap_energy(theta: Any, Dx: sp.spmatrix, Dy: sp.spmatrix, frames: Optional[A
         frames: ``(R, 2)`` unit frames ``d_s`` (default ``(1, 0)``).
     ``J_S``, ``J_A`` follow eq. (19) as in :func:`torchppm.distortion.similarity_parts`. This
     equals ``1/2 sum_s ||J - Q_s||_F^2`` with ``Q_s`` the rotation of frame ``d_s``.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 5)
+    >>> Dx, Dy = arap_terms(b, torch.tensor([[0.3, 0.4], [0.6, 0.2]]))
+    >>> th = torch.zeros(b.n + 3, 2); th[-3, 0] = th[-2, 1] = 2.0  # f(x) = 2 x
+    >>> round(arap_energy(th, Dx, Dy), 12)  # |J_S - (1, 0)|^2 = 1 per point
+    2.0
     """
     if not (sp.issparse(Dx) or isinstance(Dx, np.ndarray)) or Dx.shape != Dy.shape:
         raise ValueError("Dx: expected matching (R, n + 3) matrices Dx and Dy")
@@ -388,9 +438,8 @@ def arap_energy(theta: Any, Dx: sp.spmatrix, Dy: sp.spmatrix, frames: Optional[A
     R = Dx.shape[0]
     d = _frames(frames, R, "frames")
     gx, gy = Dx @ th, Dy @ th  # (R, 2): (u_x, v_x), (u_y, v_y)
-    ux, vx, uy, vy = gx[:, 0], gx[:, 1], gy[:, 0], gy[:, 1]
-    JS = np.stack([(ux + vy) / 2, (uy - vx) / 2], 1)  # eq. (19)
-    JA = np.stack([(ux - vy) / 2, (uy + vx) / 2], 1)
+    J = torch.from_numpy(np.stack([gx, gy], axis=-1))  # (R, 2, 2): J[:, i, j] = d f_i / d x_j
+    JS, JA = (t.numpy() for t in similarity_parts(J))  # eq. (19)
     return float((JA ** 2).sum() + ((JS - d) ** 2).sum())
 
 
@@ -406,7 +455,14 @@ def _frames(frames: Optional[Any], m: int, name: str) -> np.ndarray:
 
 
 def biharmonic_energy(theta: Any, Q: sp.spmatrix) -> float:
-    """``E_bh = sum_k theta[:, k]^T Q theta[:, k]`` (eq. 31) for ``Q`` of :func:`biharmonic_form`."""
+    """``E_bh = sum_k theta[:, k]^T Q theta[:, k]`` (eq. 31) for ``Q`` of :func:`biharmonic_form`.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 5)
+    >>> th = torch.zeros(b.n + 3, 2); th[-3, 0] = 1.0  # affine: no bending
+    >>> biharmonic_energy(th, biharmonic_form(b))
+    0.0
+    """
     if not (sp.issparse(Q) or isinstance(Q, np.ndarray)) or Q.ndim != 2 or Q.shape[0] != Q.shape[1]:
         raise ValueError("Q: expected a square (n + 3, n + 3) matrix")
     th = theta_to_numpy(theta, Q.shape[0])
