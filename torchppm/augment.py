@@ -186,7 +186,7 @@ def displacement_at(coeffs: torch.Tensor, basis: BSplineBasis, points: torch.Ten
     u = torch.einsum("bnj,bnjk->bnk", my[0], cx)
     if not jacobian:
         return u, None
-    ux = torch.einsum("bnj,bni,bjik->bnk", my[0], mx[1], c) / s
+    ux = torch.einsum("bnj,bnjk->bnk", my[0], torch.einsum("bni,bjik->bnjk", mx[1], c)) / s
     uy = torch.einsum("bnj,bnjk->bnk", my[1], cx) / s
     ux = ux * ((x >= 0) & (x <= W - 1)).unsqueeze(-1).to(ux.dtype)
     uy = uy * ((y >= 0) & (y <= H - 1)).unsqueeze(-1).to(uy.dtype)
@@ -197,8 +197,8 @@ def invert_displacement(coeffs: torch.Tensor, basis: BSplineBasis, targets: torc
                         tol: float = 1e-9, max_iter: int = 60) -> Tuple[torch.Tensor, torch.Tensor]:
     """Solve ``x + u(pi(x)) = p`` for all samples and points at once (safeguarded Newton).
 
-    Each iteration takes the Newton step or the contraction step ``x <- p - u(pi(x))`` (rate
-    ``r < 1``), whichever leaves the smaller residual.
+    Each iteration takes the Newton step, or the contraction step ``x <- p - u(pi(x))`` (rate
+    ``r < 1``) where the Newton step does not decrease the residual.
 
     Args:
         coeffs: ``(B, g_y, g_x, 2)``; targets: ``(B, N, 2)`` pixels (float64 recommended).
@@ -213,26 +213,24 @@ def invert_displacement(coeffs: torch.Tensor, basis: BSplineBasis, targets: torc
     """
     p = targets
     with torch.no_grad():
-        u, _ = displacement_at(coeffs, basis, p, jacobian=False)
-        x = p - u
-        for _ in range(max_iter):
-            u, G = displacement_at(coeffs, basis, x)
-            res = x + u - p
-            rn = torch.linalg.vector_norm(res, dim=-1)
-            if not bool((rn > tol).any()):
-                break
-            J = G.clone()
-            J[..., 0, 0] += 1.0
-            J[..., 1, 1] += 1.0
-            x_newton = x - torch.linalg.solve(J, res.unsqueeze(-1)).squeeze(-1)
-            x_fixed = p - u
-            un, _ = displacement_at(coeffs, basis, x_newton, jacobian=False)
-            uf, _ = displacement_at(coeffs, basis, x_fixed, jacobian=False)
-            rnew = torch.linalg.vector_norm(x_newton + un - p, dim=-1)
-            rfix = torch.linalg.vector_norm(x_fixed + uf - p, dim=-1)
-            x = torch.where((rnew <= rfix).unsqueeze(-1), x_newton, x_fixed)
-        u, _ = displacement_at(coeffs, basis, x, jacobian=False)
+        x = p - displacement_at(coeffs, basis, p, jacobian=False)[0]
+        u, G = displacement_at(coeffs, basis, x)
         rn = torch.linalg.vector_norm(x + u - p, dim=-1)
+        eye = torch.eye(2, dtype=x.dtype, device=x.device)
+        for _ in range(max_iter):
+            conv = (rn <= tol).unsqueeze(-1)
+            if bool(conv.all()):
+                break
+            xn = x - torch.linalg.solve(G + eye, (x + u - p).unsqueeze(-1)).squeeze(-1)
+            xn = torch.where(conv, x, xn)
+            un, Gn = displacement_at(coeffs, basis, xn)
+            rnn = torch.linalg.vector_norm(xn + un - p, dim=-1)
+            bad = (~conv.squeeze(-1)) & (rnn >= rn)  # Newton did not help: contraction step
+            if bool(bad.any()):
+                xn = torch.where(bad.unsqueeze(-1), p - u, xn)
+                un, Gn = displacement_at(coeffs, basis, xn)
+                rnn = torch.linalg.vector_norm(xn + un - p, dim=-1)
+            x, u, G, rn = xn, un, Gn, rnn
     return x, rn
 
 
