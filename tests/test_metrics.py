@@ -257,7 +257,7 @@ def test_get_metric():
     assert get_metric("mi") is mutual_information
     with pytest.raises(ValueError, match="name"):
         get_metric("cc")
-    with pytest.raises(ValueError, match="name"):
+    with pytest.raises(TypeError, match="name"):
         get_metric(3)  # type: ignore[arg-type]
 
 
@@ -297,3 +297,14 @@ def test_bad_inputs(noise):
         ssd(a, a, mask=-torch.ones(32, 32))
     with pytest.raises(ValueError, match="reduction"):
         SSD(reduction="max")
+    # wrong types raise TypeError (torchppm._checks)
+    with pytest.raises(TypeError, match="eps"):
+        ncc(a, a, eps="small")
+    with pytest.raises(TypeError, match="bins"):
+        mutual_information(a, a, bins=8.0)
+    with pytest.raises(TypeError, match="kernel"):
+        MutualInformation(kernel=None)
+    with pytest.raises(TypeError, match="window"):
+        lncc(a, a, window=5.0)
+    with pytest.raises(TypeError, match="sigma"):
+        mutual_information(a, a, sigma="wide")

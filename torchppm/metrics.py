@@ -21,6 +21,10 @@ per channel and averaged over channels.
 An optional ``mask`` weights pixels: bool or non-negative float of shape
 ``(H, W)``, ``(B, H, W)``, ``(B, 1, H, W)`` or ``(B, C, H, W)`` (a batch size of
 1 broadcasts).  Pixels of weight 0 do not influence the result at all.
+
+>>> a = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(0))
+>>> float(ssd(a, a)), round(float(ncc(a, 2 * a + 1)), 6)
+(0.0, 0.0)
 """
 from __future__ import annotations
 
@@ -33,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from torchppm._checks import as_tensor, check_finite
+from torchppm._checks import as_tensor, check_choice, check_finite, check_int, check_positive
 
 __all__ = [
     "ssd",
@@ -115,51 +119,25 @@ def _prepare(a: Any, b: Any, mask: Any) -> Tuple[Tensor, Tensor, Optional[Tensor
     return a, b, _as_mask(mask, a)
 
 
-def _check_eps(eps: Any) -> float:
-    try:
-        v = float(eps)
-    except Exception as exc:
-        raise ValueError(f"eps: expected a positive number, got {eps!r}") from exc
-    if not math.isfinite(v) or v <= 0:
-        raise ValueError(f"eps: must be finite and > 0, got {eps!r}")
-    return v
-
-
 def _check_window(window: Any) -> Tuple[int, int]:
-    if isinstance(window, (int,)) and not isinstance(window, bool):
-        ks = (int(window), int(window))
-    elif (isinstance(window, (tuple, list)) and len(window) == 2
-          and all(isinstance(k, int) and not isinstance(k, bool) for k in window)):
-        ks = (int(window[0]), int(window[1]))
+    """An odd box size ``k`` or a pair ``(wy, wx)`` of odd sizes (``>= 1``)."""
+    if isinstance(window, (tuple, list)):
+        if len(window) != 2:
+            raise ValueError(f"window: expected an odd int or a pair (wy, wx) of odd ints, got {window!r}")
+        ks = (check_int(window[0], "window", lo=1), check_int(window[1], "window", lo=1))
     else:
-        raise ValueError(f"window: expected an odd int or a pair (wy, wx) of odd ints, got {window!r}")
-    if any(k < 1 or k % 2 == 0 for k in ks):
+        k = check_int(window, "window", lo=1)
+        ks = (k, k)
+    if any(k % 2 == 0 for k in ks):
         raise ValueError(f"window: sizes must be odd and >= 1, got {window!r}")
     return ks
 
 
-def _check_bins(bins: Any) -> int:
-    if not isinstance(bins, int) or isinstance(bins, bool) or bins < 2:
-        raise ValueError(f"bins: expected an int >= 2, got {bins!r}")
-    return bins
-
-
-def _check_kernel(kernel: Any) -> str:
-    if kernel not in ("gaussian", "bspline"):
-        raise ValueError(f"kernel: expected 'gaussian' or 'bspline', got {kernel!r}")
-    return kernel
-
-
 def _check_sigma(sigma: Any) -> Optional[float]:
-    if sigma is None:
-        return None
-    try:
-        v = float(sigma)
-    except Exception as exc:
-        raise ValueError(f"sigma: expected None or a positive number, got {sigma!r}") from exc
-    if not math.isfinite(v) or v <= 0:
-        raise ValueError(f"sigma: must be finite and > 0, got {sigma!r}")
-    return v
+    return None if sigma is None else check_positive(sigma, "sigma")
+
+
+_KERNELS = ("gaussian", "bspline")
 
 
 # --------------------------------------------------------------------------- helpers
@@ -181,6 +159,9 @@ def ssd(a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
 
     Returns:
         ``(B,)`` loss, 0 for identical images.  With a mask the mean is weighted.
+
+    >>> ssd(torch.zeros(2, 2), torch.ones(2, 2))
+    tensor([1.])
     """
     a, b, w = _prepare(a, b, mask)
     return _wmean((a - b) ** 2, w).mean(dim=1)
@@ -197,8 +178,12 @@ def ncc_similarity(a: Tensor, b: Tensor, mask: Optional[Tensor] = None,
     which is an absolute regulariser on the variances (images should be roughly
     of unit range).  NCC is undefined for a constant image; thanks to ``eps`` it
     evaluates to 0 there (no NaN, finite gradients).
+
+    >>> a = torch.arange(16.0).reshape(4, 4)
+    >>> round(float(ncc_similarity(a, -a)), 6)
+    -1.0
     """
-    eps = _check_eps(eps)
+    eps = check_positive(eps, "eps")
     a, b, w = _prepare(a, b, mask)
     da = a - _wmean(a, w)[..., None, None]
     db = b - _wmean(b, w)[..., None, None]
@@ -212,7 +197,11 @@ def ncc_similarity(a: Tensor, b: Tensor, mask: Optional[Tensor] = None,
 def ncc(a: Tensor, b: Tensor, mask: Optional[Tensor] = None, eps: float = 1e-8) -> Tensor:
     """NCC loss ``1 - NCC`` per batch item, ``(B,)``: 0 for a perfect (affine
     intensity) match, 1 for uncorrelated or constant images, 2 for ``b = -a``.
-    See :func:`ncc_similarity`."""
+    See :func:`ncc_similarity`.
+
+    >>> float(ncc(torch.ones(4, 4), torch.arange(16.0).reshape(4, 4)))  # a constant image
+    1.0
+    """
     return 1.0 - ncc_similarity(a, b, mask=mask, eps=eps)
 
 
@@ -228,8 +217,12 @@ def lncc_similarity(a: Tensor, b: Tensor, window: Window = 9, mask: Optional[Ten
     ``cov / sqrt((var_a + eps) * (var_b + eps))`` (the signed NCC, not its
     square); flat windows give 0 instead of NaN.  Local coefficients are
     averaged over the (weighted) pixels and over channels.
+
+    >>> a = torch.rand(1, 1, 12, 12, generator=torch.Generator().manual_seed(1))
+    >>> round(float(lncc_similarity(a, 3 * a, window=5)), 3)
+    1.0
     """
-    eps = _check_eps(eps)
+    eps = check_positive(eps, "eps")
     ky, kx = _check_window(window)
     a, b, w = _prepare(a, b, mask)
     B, C, H, W = a.shape
@@ -259,7 +252,12 @@ def lncc_similarity(a: Tensor, b: Tensor, window: Window = 9, mask: Optional[Ten
 def lncc(a: Tensor, b: Tensor, window: Window = 9, mask: Optional[Tensor] = None,
          eps: float = 1e-5) -> Tensor:
     """Local NCC loss ``1 - mean local NCC`` per batch item, ``(B,)``; 0 for
-    identical textured images.  See :func:`lncc_similarity`."""
+    identical textured images.  See :func:`lncc_similarity`.
+
+    >>> a = torch.rand(1, 1, 12, 12, generator=torch.Generator().manual_seed(1))
+    >>> round(float(lncc(a, a, window=(3, 5))), 3)
+    0.0
+    """
     return 1.0 - lncc_similarity(a, b, window=window, mask=mask, eps=eps)
 
 
@@ -315,10 +313,16 @@ def mi_similarity(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] =
     differentiable w.r.t. both images.  Memory is ``O(B * C * H * W * bins)``.
     MI is invariant to any increasing or decreasing affine intensity change;
     a constant image gives MI = 0.
+
+    >>> a = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(2))
+    >>> bool(mi_similarity(a, 1 - a, bins=8) == mi_similarity(a, a, bins=8))
+    True
+    >>> abs(float(mi_similarity(a, torch.zeros(16, 16), bins=8))) < 1e-5  # float32 rounding
+    True
     """
-    bins = _check_bins(bins)
+    bins = check_int(bins, "bins", lo=2)
     sigma = _check_sigma(sigma)
-    kernel = _check_kernel(kernel)
+    kernel = check_choice(kernel, "kernel", _KERNELS)
     a, b, w = _prepare(a, b, mask)
     B, C, H, W = a.shape
     n = B * C
@@ -338,7 +342,12 @@ def mi_similarity(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] =
 def mutual_information(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] = None,
                        sigma: Optional[float] = None, kernel: str = "gaussian") -> Tensor:
     """MI loss ``-MI`` (nats) per batch item, ``(B,)``: smaller is better.
-    See :func:`mi_similarity`."""
+    See :func:`mi_similarity`.
+
+    >>> a = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(2))
+    >>> bool(mutual_information(a, a, bins=8, kernel="bspline") < 0)
+    True
+    """
     return -mi_similarity(a, b, bins=bins, mask=mask, sigma=sigma, kernel=kernel)
 
 
@@ -349,9 +358,7 @@ _REDUCTIONS = ("mean", "sum", "none")
 class _MetricModule(nn.Module):
     def __init__(self, reduction: str = "mean") -> None:
         super().__init__()
-        if reduction not in _REDUCTIONS:
-            raise ValueError(f"reduction: expected one of {_REDUCTIONS}, got {reduction!r}")
-        self.reduction = reduction
+        self.reduction = check_choice(reduction, "reduction", _REDUCTIONS)
 
     def _reduce(self, loss: Tensor) -> Tensor:
         if self.reduction == "mean":
@@ -366,30 +373,43 @@ class _MetricModule(nn.Module):
 
 class SSD(_MetricModule):
     """Module form of :func:`ssd`; ``forward(a, b, mask=None)`` returns the loss
-    reduced over the batch (``reduction='mean'|'sum'|'none'``)."""
+    reduced over the batch (``reduction='mean'|'sum'|'none'``).
+
+    >>> SSD(reduction="sum")(torch.zeros(2, 1, 2, 2), torch.ones(2, 1, 2, 2))
+    tensor(2.)
+    """
 
     def forward(self, a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
         return self._reduce(ssd(a, b, mask=mask))
 
 
 class NCC(_MetricModule):
-    """Module form of :func:`ncc` (loss ``1 - NCC``)."""
+    """Module form of :func:`ncc` (loss ``1 - NCC``).
+
+    >>> a = torch.arange(16.0).reshape(4, 4)
+    >>> round(float(NCC()(a, a)), 6)
+    0.0
+    """
 
     def __init__(self, eps: float = 1e-8, reduction: str = "mean") -> None:
         super().__init__(reduction)
-        self.eps = _check_eps(eps)
+        self.eps = check_positive(eps, "eps")
 
     def forward(self, a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
         return self._reduce(ncc(a, b, mask=mask, eps=self.eps))
 
 
 class LocalNCC(_MetricModule):
-    """Module form of :func:`lncc` (loss ``1 - mean local NCC``)."""
+    """Module form of :func:`lncc` (loss ``1 - mean local NCC``).
+
+    >>> LocalNCC(window=5)
+    LocalNCC(window=(5, 5), eps=1e-05, reduction='mean')
+    """
 
     def __init__(self, window: Window = 9, eps: float = 1e-5, reduction: str = "mean") -> None:
         super().__init__(reduction)
         self.window = _check_window(window)
-        self.eps = _check_eps(eps)
+        self.eps = check_positive(eps, "eps")
 
     def forward(self, a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
         return self._reduce(lncc(a, b, window=self.window, mask=mask, eps=self.eps))
@@ -399,14 +419,18 @@ class LocalNCC(_MetricModule):
 
 
 class MutualInformation(_MetricModule):
-    """Module form of :func:`mutual_information` (loss ``-MI``)."""
+    """Module form of :func:`mutual_information` (loss ``-MI``).
+
+    >>> MutualInformation(bins=16)
+    MutualInformation(bins=16, sigma=None, kernel='gaussian', reduction='mean')
+    """
 
     def __init__(self, bins: int = 32, sigma: Optional[float] = None, kernel: str = "gaussian",
                  reduction: str = "mean") -> None:
         super().__init__(reduction)
-        self.bins = _check_bins(bins)
+        self.bins = check_int(bins, "bins", lo=2)
         self.sigma = _check_sigma(sigma)
-        self.kernel = _check_kernel(kernel)
+        self.kernel = check_choice(kernel, "kernel", _KERNELS)
 
     def forward(self, a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
         return self._reduce(mutual_information(a, b, bins=self.bins, mask=mask,
@@ -428,7 +452,14 @@ _REGISTRY: Dict[str, Callable[..., Tensor]] = {
 
 def get_metric(name: str) -> Callable[..., Tensor]:
     """Functional loss for ``name`` in ``'ssd' | 'ncc' | 'lncc' | 'mi'``
-    (case-insensitive); each returns a ``(B,)`` loss to minimise."""
-    if not isinstance(name, str) or name.strip().lower() not in _REGISTRY:
+    (case-insensitive); each returns a ``(B,)`` loss to minimise.
+
+    >>> get_metric(" NCC ") is ncc
+    True
+    """
+    if not isinstance(name, str):
+        raise TypeError(f"name: expected a metric name, one of {sorted(_REGISTRY)}, got {name!r}")
+    key = name.strip().lower()
+    if key not in _REGISTRY:
         raise ValueError(f"name: unknown metric {name!r}; expected one of {sorted(_REGISTRY)}")
-    return _REGISTRY[name.strip().lower()]
+    return _REGISTRY[key]
