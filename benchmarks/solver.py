@@ -36,7 +36,8 @@ from typing import Any, Dict, List, Optional
 import torch
 
 from torchppm import BSplineBasis, Domain
-from torchppm.socp import DistortionSOCP, InfeasibleError, update_frames
+from torchppm.collocation import normalized_frames
+from torchppm.socp import DistortionSOCP, InfeasibleError
 
 log = logging.getLogger("benchmarks.solver")
 
@@ -113,7 +114,7 @@ def run_config(kind: str, n: int, m: int, steps: int, cvxpy_steps: int, dom: Dom
                 ref_ms.append(float("nan"))
         if res.ok:  # eq. (27) frames for the next step
             JS, _ = sc.similarity(res.theta, pts)
-            frames = update_frames(JS)
+            frames = normalized_frames(JS)
     warm = direct_ms[1:] if len(direct_ms) > 1 else direct_ms
     med = statistics.median(warm)
     ref_med = statistics.median(ref_ms) if ref_ms else float("nan")

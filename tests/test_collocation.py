@@ -38,12 +38,12 @@ def test_jacobians_match_pmap_and_theta():
     col = Collocation(b, n=80)
     pm = _random_map(b, 1)
     J = col.jacobians(pm)
-    assert J.shape == (1, col.M, 2, 2)
+    assert J.shape == (1, col.num_points, 2, 2)
     Jref = pm.jacobian(col.points).detach()
     assert torch.allclose(J[0], Jref, atol=1e-13, rtol=0)
     # unbatched theta rows [c, A^T, b] give the same
     J2 = col.jacobians(pm.theta()[0].detach())
-    assert J2.shape == (col.M, 2, 2)
+    assert J2.shape == (col.num_points, 2, 2)
     assert torch.allclose(J2, Jref, atol=1e-13, rtol=0)
     # batched theta
     pm2 = _random_map(b, 2)
@@ -71,7 +71,7 @@ def test_identity_has_unit_distortion_and_affine_is_exact():
     dom, b = _bar()
     col = Collocation(b, n=40)
     pm = PlanarMap(b)
-    assert torch.allclose(col.distortion(pm)[0], torch.ones(col.M, dtype=torch.float64), atol=1e-14)
+    assert torch.allclose(col.distortion(pm)[0], torch.ones(col.num_points, dtype=torch.float64), atol=1e-14)
     A = torch.tensor([[2.0, 0.0, 0.0], [0.0, 0.5, 0.0]], dtype=torch.float64)
     pm = PlanarMap(b, affine=A)
     D = col.distortion(pm)[0]
@@ -91,7 +91,7 @@ def test_default_thresholds_paper_values():
 # ----------------------------------------------------------------------------- local maxima
 def _bumps(col, centres, heights, width=0.02, base=1.0):
     P = col.points
-    D = torch.full((col.M,), base, dtype=torch.float64)
+    D = torch.full((col.num_points,), base, dtype=torch.float64)
     for c, h in zip(centres, heights):
         d2 = ((P - P[c]) ** 2).sum(-1)
         D = D + (h - base) * torch.exp(-d2 / (2 * width ** 2))
@@ -131,7 +131,7 @@ def test_local_maxima_masked_grid():
     dom = Domain.from_mask(mask)
     b = BSplineBasis(dom, (6, 6))
     col = Collocation(b, n=40)
-    assert col.grid.index is not None and col.M < col.grid.shape[0] * col.grid.shape[1]
+    assert col.grid.index is not None and col.num_points < col.grid.shape[0] * col.grid.shape[1]
     # a field that increases with x: inside the mask the maxima are at the right-most points
     # of each row band, points outside the mask must not count as neighbours
     D = col.points[:, 0].clone()
@@ -179,7 +179,7 @@ def test_update_insertion_and_removal_thresholds():
     assert st1.inserted == 2 and st1.removed == 0
     assert len(st) == 0  # functional: the old state is untouched
     # the points stay while D >= K_low, leave when D < K_low
-    D2 = torch.ones(col.M, dtype=torch.float64)
+    D2 = torch.ones(col.num_points, dtype=torch.float64)
     D2[peaks[0]] = 2.01
     D2[peaks[2]] = 1.99
     st2 = col.update(st1, D2, K)
@@ -204,7 +204,7 @@ def test_update_sets_frames_of_inserted_points_eq27():
     ins = st.indices
     expect = JS[ins] / torch.linalg.vector_norm(JS[ins], dim=-1, keepdim=True)
     assert torch.allclose(st.frames[ins], expect, atol=1e-15)
-    others = torch.ones(col.M, dtype=torch.bool)
+    others = torch.ones(col.num_points, dtype=torch.bool)
     others[ins] = False
     assert torch.equal(st.frames[others], col.initial().frames[others])
     # without JS the frames stay at (1, 0)
@@ -212,8 +212,36 @@ def test_update_sets_frames_of_inserted_points_eq27():
     assert torch.equal(st0.frames, col.initial().frames)
     # with_frames updates all frames by eq. (27)
     st_all = col.with_frames(st, JS)
-    assert torch.allclose(torch.linalg.vector_norm(st_all.frames, dim=-1), torch.ones(col.M, dtype=torch.float64))
+    assert torch.allclose(torch.linalg.vector_norm(st_all.frames, dim=-1), torch.ones(col.num_points, dtype=torch.float64))
     assert torch.allclose(st_all.frames, normalized_frames(JS), atol=0)
+
+
+def test_update_insert_only_remove_only_and_all_violations():
+    dom, b = _bar()
+    col = Collocation(b, n=100, n_always=0)
+    ny, nx = col.grid.shape
+    K = 3.0  # K_high = 2.8, K_low = 2.0
+    peak = 10 * nx + 40
+    D = _bumps(col, [peak], [5.0], width=0.03)
+    violated = torch.nonzero(D > K, as_tuple=True)[0]
+    assert violated.numel() > 1
+    st = col.update(col.initial(), D, K, remove=False, add_violated=True)
+    assert st.indices.tolist() == violated.tolist() and st.inserted == violated.numel()
+    # insert=False only removes: every active point has D < K_low under D = 1
+    ones = torch.ones(col.num_points, dtype=torch.float64)
+    st2 = col.update(st, ones, K, insert=False)
+    assert len(st2) == 0 and st2.removed == violated.numel() and st2.inserted == 0
+    # and inserts nothing even above K_high
+    st3 = col.update(col.initial(), D, K, insert=False)
+    assert len(st3) == 0
+
+
+def test_normalized_frames_eps_keeps_fallback():
+    JS = torch.tensor([[1e-13, 0.0], [0.0, 1e-11]], dtype=torch.float64)
+    fb = torch.tensor([[0.0, 1.0], [0.0, -1.0]], dtype=torch.float64)
+    f = normalized_frames(JS, fb)
+    assert f.tolist() == [[0.0, 1.0], [0.0, 1.0]]  # below FRAME_EPS = 1e-12: the fallback
+    assert normalized_frames(JS, fb, eps=0.0).tolist() == [[1.0, 0.0], [0.0, 1.0]]
 
 
 def test_normalized_frames_zero_uses_fallback():
@@ -240,7 +268,7 @@ def test_farthest_point_set_is_spread():
     g = torch.Generator().manual_seed(0)
     rnd = []
     for _ in range(20):
-        idx = torch.randperm(col.M, generator=g)[:16]
+        idx = torch.randperm(col.num_points, generator=g)[:16]
         R = col.points[idx]
         rnd.append(float((torch.cdist(R, R) + torch.eye(16, dtype=torch.float64) * 10).min()))
     assert min_pair > 2.0 * max(rnd)
@@ -259,8 +287,12 @@ def test_constrained_is_union_of_active_and_always():
 # ----------------------------------------------------------------------------- validation
 def test_bad_inputs_raise():
     dom, b = _bar()
-    with pytest.raises(ValueError, match="basis"):
+    with pytest.raises(TypeError, match="basis"):
         Collocation("nope")
+    with pytest.raises(TypeError, match="grid"):
+        Collocation(b, grid="fine")
+    with pytest.raises(TypeError, match="n"):
+        Collocation(b, n=10.5)
     with pytest.raises(ValueError, match="n"):
         Collocation(b, n=1)
     with pytest.raises(ValueError, match="K_high"):
@@ -273,12 +305,12 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError, match="D"):
         col.local_maxima(torch.ones(3))
     with pytest.raises(ValueError, match="D"):
-        col.update(col.initial(), torch.full((col.M,), float("nan")), 3.0)
+        col.update(col.initial(), torch.full((col.num_points,), float("nan")), 3.0)
     with pytest.raises(ValueError, match="K"):
-        col.update(col.initial(), torch.ones(col.M), 0.5)
-    with pytest.raises(ValueError, match="active"):
-        col.update(None, torch.ones(col.M), 3.0)
+        col.update(col.initial(), torch.ones(col.num_points), 0.5)
+    with pytest.raises(TypeError, match="active"):
+        col.update(None, torch.ones(col.num_points), 3.0)
     with pytest.raises(ValueError, match="theta"):
         col.jacobians(torch.zeros(5, 2))
     with pytest.raises(ValueError, match="JS"):
-        col.update(col.initial(), torch.ones(col.M), 3.0, JS=torch.zeros(3, 2))
+        col.update(col.initial(), torch.ones(col.num_points), 3.0, JS=torch.zeros(3, 2))

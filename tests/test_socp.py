@@ -11,8 +11,9 @@ from torchppm import BSplineBasis, Domain
 from torchppm.distortion import conformal, determinant, isometric, similarity_parts
 from torchppm.energies import biharmonic_form, feature_design, l2_form
 from torchppm.mapping import evaluate
-from torchppm.socp import (DistortionSOCP, InfeasibleError, PreparedPoints, SolveResult,
-                           similarity_rows, update_frames)
+from torchppm.collocation import normalized_frames
+from torchppm.socp import (ClarabelBackend, ConeData, DistortionSOCP, InfeasibleError, PreparedPoints, Prox,
+                           SOCPSettings, SolveResult, similarity_rows)
 
 TIGHT = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9}
 F64 = torch.float64
@@ -212,11 +213,11 @@ def test_non_optimal_status_is_reported():
 
 
 # ---------------------------------------------------------------------- frames
-def test_update_frames_eq27():
+def test_normalized_frames_eq27():
     g = torch.Generator().manual_seed(5)
     JS = torch.randn(20, 2, generator=g, dtype=F64) * 3
     JS[3] = 0.0
-    d = update_frames(JS)
+    d = normalized_frames(JS)
     assert d.shape == (20, 2) and d.dtype == F64
     keep = torch.ones(20, dtype=torch.bool)
     keep[3] = False
@@ -224,7 +225,7 @@ def test_update_frames_eq27():
     torch.testing.assert_close(d[keep] * JS[keep].norm(dim=1, keepdim=True), JS[keep])  # J_S = |J_S| d
     torch.testing.assert_close(d[3], torch.tensor([1.0, 0.0], dtype=F64))
     with pytest.raises(ValueError, match="JS"):
-        update_frames(torch.zeros(3))
+        normalized_frames(torch.zeros(3))
 
 
 def test_frames_updated_from_a_solution_keep_it_feasible():
@@ -232,7 +233,7 @@ def test_frames_updated_from_a_solution_keep_it_feasible():
     sc = DistortionSOCP(basis, kind="iso", K=1.3, energy="arap", lam=1e-2)
     r1 = sc.solve(Z, None, SRC, DST)
     JS, _ = sc.similarity(r1.theta, Z)
-    d = update_frames(JS)
+    d = normalized_frames(JS)
     torch.testing.assert_close((JS * d).sum(1), JS.norm(dim=1))
     assert sc.violation(r1.theta, Z, d) <= 1e-7  # (27) frames keep the last solution feasible
     r2 = sc.solve(Z, d, SRC, DST)
@@ -248,7 +249,7 @@ def test_prox_of_feasible_theta_returns_it():
     M = l2_form(basis)
     sc = DistortionSOCP(basis, kind="iso", K=2.0, energy=None, solver_settings=TIGHT)
     assert sc.violation(th_hat, Z) == 0.0
-    res = sc.solve(Z, None, prox=(th_hat, M, 1.0))
+    res = sc.solve(Z, None, prox=Prox(th_hat, M, 1.0))
     assert res.ok
     G = DOM.grid(21, 21)
     assert float((_f(basis, res.theta, G)[0] - _f(basis, th_hat, G)[0]).abs().max()) < 1e-7
@@ -333,8 +334,12 @@ def test_bad_inputs():
         DistortionSOCP(basis, lam=-1.0)
     with pytest.raises(ValueError, match="delta"):
         DistortionSOCP(basis, kind="conf", delta=0.0)
-    with pytest.raises(ValueError, match="basis"):
+    with pytest.raises(TypeError, match="basis"):
         DistortionSOCP("bspline")
+    with pytest.raises(TypeError, match="kind"):
+        DistortionSOCP(basis, kind=3)
+    with pytest.raises(TypeError, match="optimise_affine"):
+        DistortionSOCP(basis, optimise_affine="yes")
     with pytest.raises(ValueError, match="solver_settings"):
         DistortionSOCP(basis, solver_settings={"no_such_setting": 1})
     sc = DistortionSOCP(basis, energy="arap")
@@ -360,5 +365,82 @@ def test_bad_inputs():
         sc.solve(Z, None, prox=(torch.zeros(basis.n, 2), sp.identity(basis.n + 3), 1.0))
     with pytest.raises(ValueError, match="prox"):
         sc.solve(Z, None, prox=(torch.zeros(basis.n + 3, 2), sp.identity(basis.n + 3), -1.0))
+    with pytest.raises(ValueError, match="prox"):
+        sc.solve(Z, None, prox=(torch.zeros(basis.n + 3, 2), sp.identity(basis.n + 3)))
+    with pytest.raises(TypeError, match="prox"):
+        sc.solve(Z, None, prox="near")
+    with pytest.raises(TypeError, match="prox.gram"):
+        Prox(torch.zeros(4, 2), "identity")
+    with pytest.raises(ValueError, match="prox.theta_hat"):
+        sc.solve(Z, None, prox=Prox(torch.zeros(4, 2), sp.identity(4)))
     with pytest.raises(ValueError, match="index"):
         sc.prepare(Z).subset(torch.tensor([0, 10_000]))
+
+
+# ---------------------------------------------------------------------- the parts
+def test_settings_are_frozen_and_validated():
+    s = SOCPSettings(kind="conf", K=2, lam=0)
+    assert (s.K, s.delta, s.lam, s.lam_bh) == (2.0, 0.1, 0.0, 0.0)
+    with pytest.raises(Exception):
+        s.K = 3.0  # frozen
+    with pytest.raises(ValueError, match="delta"):
+        SOCPSettings(delta=-1.0)
+    with pytest.raises(TypeError, match="lam"):
+        SOCPSettings(lam="big")
+    assert DistortionSOCP(_basis("bspline"), kind="conf", K=2).settings.kind == "conf"
+
+
+@pytest.mark.parametrize("kind,positional,pos", [("iso", "soft", "norm"), ("conf", "soft", "quadratic"),
+                                                 ("iso", "hard", "norm")])
+def test_cone_data_layout(kind, positional, pos):
+    basis = _basis("bspline")
+    sc = DistortionSOCP(basis, kind=kind, K=1.3, energy="arap", positional=positional, positional_energy=pos)
+    m, L = 10, SRC.shape[0]
+    data = sc.cone_data(Z[:m], None, SRC, DST)
+    assert isinstance(data, ConeData)
+    nf = 2 * basis.n  # B-splines: the affine part is fixed
+    iso, norm = kind == "iso", positional == "soft" and pos == "norm"
+    assert data.n_variables == nf + 4 * m + (m if iso else 0) + (L if norm else 0)
+    assert data.zero == 4 * m + (2 * L if positional == "hard" else 0)
+    assert data.nonneg == (m if iso else 0)
+    assert data.soc == 2 * m + (L if norm else 0)
+    assert data.n_rows == data.zero + data.nonneg + 3 * data.soc
+    # the identity with lifted gradients (1, 0, 0, 1) and s_i = 0 satisfies every cone but (26)'s slack
+    z = np.zeros(data.n_variables)
+    z[nf:nf + 4 * m] = np.tile([1.0, 0.0, 0.0, 1.0], m)
+    np.testing.assert_allclose((data.b - data.A @ z)[:4 * m], 0.0, atol=1e-12)  # gradient rows
+
+
+def test_backend_reports_and_warm_updates():
+    basis = _basis("bspline")
+    sc = DistortionSOCP(basis, K=1.3, energy="arap", backend=ClarabelBackend(TIGHT))
+    r1 = sc.solve(Z, None, SRC, DST)
+    r2 = sc.solve(Z, None, SRC, DST * 0.99)
+    assert r1.info["backend"] == "clarabel" and r1.info["reused_solver"] == 0 and r2.info["reused_solver"] == 1
+    sc.backend.reset()
+    assert sc.solve(Z, None, SRC, DST * 0.99).info["reused_solver"] == 0
+    with pytest.raises(ValueError, match="solver_settings"):
+        ClarabelBackend({"no_such_setting": 1})
+    with pytest.raises(TypeError, match="solver_settings"):
+        ClarabelBackend(["max_iter", 2])
+
+
+def test_pickle_round_trip_solves_the_same():
+    import pickle
+
+    basis = _basis("bspline")
+    sc = DistortionSOCP(basis, kind="conf", K=1.3, energy="arap+biharmonic", solver_settings={"max_iter": 80})
+    r1 = sc.solve(Z, None, SRC, DST)  # leaves a warm (unpicklable) Clarabel solver behind
+    sc2 = pickle.loads(pickle.dumps(sc))
+    r2 = sc2.solve(Z, None, SRC, DST)
+    assert r2.info["reused_solver"] == 0  # rebuilt lazily
+    assert torch.equal(r1.theta, r2.theta) and r1.objective == r2.objective
+
+
+def test_affine_part_follows_the_basis():
+    bs = DistortionSOCP(_basis("bspline"), energy=None)
+    assert bs.basis.reproduces_affine and not bs.affine_free and bs.nf == 2 * bs.n
+    mod = pytest.importorskip("torchppm.bases.gaussian")
+    g = DistortionSOCP(mod.GaussianBasis(DOM, grid=(4, 4)), energy=None)
+    assert not g.basis.reproduces_affine and g.affine_free and g.nf == 2 * g.p
+    assert not DistortionSOCP(g.basis, energy=None, optimise_affine=False).affine_free

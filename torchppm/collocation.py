@@ -26,6 +26,7 @@ import scipy.sparse as sp
 import torch
 import torch.nn.functional as F
 
+from ._checks import as_tensor, check_K, check_int
 from .bases import Basis
 from .distortion import measure as _distortion
 from .distortion import similarity_parts
@@ -40,34 +41,51 @@ __all__ = [
     "grid_local_maxima",
     "normalized_frames",
     "fold_aware_rank",
+    "FRAME_EPS",
 ]
 
 log = logging.getLogger(__name__)
 
+#: norm of ``J_S`` below which eq. (27) keeps the fallback frame (the direction is round-off)
+FRAME_EPS = 1e-12
+
 
 # ============================================================================ functional core
 def default_thresholds(K: float) -> Tuple[float, float]:
-    """Paper Sec. 5 defaults: ``(K_high, K_low) = (0.1 + 0.9 K, 0.5 + 0.5 K)``."""
+    """Paper Sec. 5 defaults: ``(K_high, K_low) = (0.1 + 0.9 K, 0.5 + 0.5 K)``.
+
+    >>> tuple(round(t, 12) for t in default_thresholds(3.0))
+    (2.8, 2.0)
+    """
     K = float(K)
     return 0.1 + 0.9 * K, 0.5 + 0.5 * K
 
 
-def normalized_frames(JS: torch.Tensor, fallback: Optional[torch.Tensor] = None) -> torch.Tensor:
+def normalized_frames(JS: Any, fallback: Optional[torch.Tensor] = None, eps: float = FRAME_EPS) -> torch.Tensor:
     """Frames of eq. (27): ``d = J_S / |J_S|``.
 
+    The one implementation of eq. (27): the deformer, the projector and the solver benchmark
+    all use it.
+
     Args:
-        JS: ``(..., 2)`` similarity parts ``J_S f(x)``.
-        fallback: ``(..., 2)`` frames kept where ``|J_S| = 0`` (default ``(1, 0)``).
+        JS: ``(..., 2)`` similarity parts ``J_S f(x)`` (tensor or array).
+        fallback: ``(..., 2)`` frames kept where ``|J_S| <= eps`` (default ``(1, 0)``).
+        eps: below this norm ``J_S`` has no meaningful direction (default :data:`FRAME_EPS`).
     Returns:
         ``(..., 2)`` float64 unit vectors.
+
+    >>> normalized_frames(torch.tensor([[3.0, 4.0], [0.0, 0.0]])).tolist()
+    [[0.6, 0.8], [1.0, 0.0]]
     """
-    JS = JS.to(torch.float64)
+    JS = as_tensor(JS, "JS", dtype=torch.float64)
+    if JS.ndim < 1 or JS.shape[-1] != 2:
+        raise ValueError(f"JS: expected shape (..., 2), got {tuple(JS.shape)}")
     nrm = torch.linalg.vector_norm(JS, dim=-1, keepdim=True)
     if fallback is None:
         fallback = torch.zeros_like(JS)
         fallback[..., 0] = 1.0
-    ok = nrm > 1e-300
-    return torch.where(ok, JS / nrm.clamp_min(1e-300), fallback.to(JS))
+    ok = nrm > eps
+    return torch.where(ok, JS / torch.where(ok, nrm, torch.ones_like(nrm)), fallback.to(JS))
 
 
 def fold_aware_rank(J: torch.Tensor, D: torch.Tensor) -> torch.Tensor:
@@ -82,6 +100,12 @@ def fold_aware_rank(J: torch.Tensor, D: torch.Tensor) -> torch.Tensor:
         J: ``(..., 2, 2)`` Jacobians; D: ``(...)`` their distortion.
     Returns:
         ``(...)`` float64, equal to ``D`` where it is finite.
+
+    >>> J = torch.tensor([[[2.0, 0.0], [0.0, 1.0]], [[-1.0, 0.0], [0.0, 1.0]]])  # a stretch, a fold
+    >>> D = torch.tensor([2.0, float("inf")])
+    >>> r = fold_aware_rank(J, D)
+    >>> r[0].item(), bool(r[1] > 1e29)
+    (2.0, True)
     """
     JS, JA = similarity_parts(J)
     depth = torch.linalg.vector_norm(JA, dim=-1) - torch.linalg.vector_norm(JS, dim=-1)
@@ -101,6 +125,10 @@ def grid_local_maxima(D: torch.Tensor, shape: Tuple[int, int], index: Optional[t
     Returns:
         ``(M,)`` bool, ``True`` where ``D`` is >= each of its (existing) 8 neighbours.
         Points outside a mask do not count as neighbours. NaN is never a maximum.
+
+    >>> D = torch.tensor([0.0, 3.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 2.0])  # 3 x 3, row-major
+    >>> grid_local_maxima(D, (3, 3)).nonzero().flatten().tolist()
+    [1, 8]
     """
     ny, nx = int(shape[0]), int(shape[1])
     D = D.to(torch.float64)
@@ -135,6 +163,10 @@ def farthest_point_sampling(points: torch.Tensor, k: int, seed: int = 0) -> torc
             point farthest from those already chosen.
     Returns:
         ``(k,)`` long indices into ``points`` (distinct), in selection order.
+
+    >>> pts = torch.tensor([[0.0, 0.0], [0.1, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    >>> sorted(farthest_point_sampling(pts, 3, seed=0).tolist())
+    [1, 2, 3]
     """
     M = int(points.shape[0])
     k = max(0, min(int(k), M))
@@ -163,6 +195,10 @@ class ActiveSet:
         frames: ``(M, 2)`` float64 unit frames ``d_i`` (eq. 26-28) for every point of ``Z``.
         inserted: how many points the last :meth:`Collocation.update` inserted.
         removed: how many points it removed.
+
+    >>> st = ActiveSet(torch.tensor([2, 5]), torch.tensor([[1.0, 0.0]]).repeat(9, 1))
+    >>> len(st), st.inserted
+    (2, 0)
     """
 
     indices: torch.Tensor
@@ -189,33 +225,36 @@ class Collocation:
         seed: seed of the farthest-point sampling.
 
     Attributes:
-        points: ``(M, 2)`` float64 model-unit points of ``Z``.
+        points: ``(M, 2)`` float64 model-unit points of ``Z`` (``M`` = :attr:`num_points`).
         grid: the :class:`CollocationGrid` (fill distance ``grid.fill_distance``).
         Dx, Dy: ``(M, n)`` scipy CSR, ``d f_i / dx`` and ``d f_i / dy`` at ``Z``.
         features: ``(Phi, Fx, Fy)``, each ``(M, n + 3)`` CSR, the same rows for the features
             ``[f_1..f_n, x, y, 1]`` of ``theta`` (:func:`torchppm.energies.feature_design`):
             ``Fx @ theta = (u_x, v_x)``, ``Fy @ theta = (u_y, v_y)``.
         always: ``(n_always,)`` long indices of ``Z''`` into ``Z``.
+
+    >>> from torchppm import BSplineBasis, Domain, PlanarMap
+    >>> b = BSplineBasis(Domain.from_shape(9, 9), (4, 4))
+    >>> col = Collocation(b, n=10, n_always=4)
+    >>> col.num_points, len(col.always), float(col.distortion(PlanarMap(b)).max())
+    (100, 4, 1.0)
     """
 
     def __init__(self, basis: Basis, n: int = 200, grid: Optional[CollocationGrid] = None,
                  K_high: Optional[float] = None, K_low: Optional[float] = None,
                  n_always: int = 16, seed: int = 0) -> None:
         if not isinstance(basis, Basis):
-            raise ValueError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
+            raise TypeError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
         if grid is None:
-            if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or int(n) < 2:
-                raise ValueError(f"n: expected an integer >= 2 (points per side), got {n!r}")
-            grid = basis.domain.collocation_grid(n=int(n))
+            grid = basis.domain.collocation_grid(n=check_int(n, "n", lo=2))
         elif not isinstance(grid, CollocationGrid):
-            raise ValueError(f"grid: expected a CollocationGrid, got {type(grid).__name__}")
-        for name, v in (("K_high", K_high), ("K_low", K_low)):
-            if v is not None and (not np.isfinite(float(v)) or float(v) < 1.0):
-                raise ValueError(f"{name}: must be a finite number >= 1, got {v!r}")
-        if K_high is not None and K_low is not None and float(K_low) > float(K_high):
+            raise TypeError(f"grid: expected a CollocationGrid, got {type(grid).__name__}")
+        K_high = None if K_high is None else check_K(K_high, "K_high")
+        K_low = None if K_low is None else check_K(K_low, "K_low")
+        if K_high is not None and K_low is not None and K_low > K_high:
             raise ValueError(f"K_low: must not exceed K_high ({K_low!r} > {K_high!r})")
-        if isinstance(n_always, bool) or not isinstance(n_always, (int, np.integer)) or int(n_always) < 0:
-            raise ValueError(f"n_always: expected an integer >= 0, got {n_always!r}")
+        n_always = check_int(n_always, "n_always", lo=0)
+        seed = check_int(seed, "seed")
         self.basis = basis
         self.grid = grid
         self.points = grid.points.to(torch.float64).cpu()
@@ -233,8 +272,8 @@ class Collocation:
 
     # ------------------------------------------------------------------ sizes
     @property
-    def M(self) -> int:
-        """Number of collocation points."""
+    def num_points(self) -> int:
+        """Number ``M`` of collocation points."""
         return int(self.points.shape[0])
 
     @property
@@ -243,24 +282,42 @@ class Collocation:
         return float(self.grid.fill_distance)
 
     def __len__(self) -> int:
-        return self.M
+        return self.num_points
 
     def __repr__(self) -> str:
-        return f"Collocation(M={self.M}, shape={self.grid.shape}, h={self.fill_distance:.3g}, n_always={len(self.always)})"
+        return f"Collocation(num_points={self.num_points}, shape={self.grid.shape}, h={self.fill_distance:.3g}, n_always={len(self.always)})"
 
     # ------------------------------------------------------------------ state
     def initial(self) -> ActiveSet:
-        """Empty ``Z'`` and frames ``d_i = (1, 0)`` for all of ``Z`` (Algorithm 1, first step)."""
-        frames = torch.zeros(self.M, 2, dtype=torch.float64)
+        """Empty ``Z'`` and frames ``d_i = (1, 0)`` for all of ``Z`` (Algorithm 1, first step).
+
+        >>> from torchppm import BSplineBasis, Domain, PlanarMap
+        >>> col = Collocation(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), n=10, n_always=4)
+        >>> st = col.initial()
+        >>> len(st), st.frames.shape
+        (0, torch.Size([100, 2]))
+        """
+        frames = torch.zeros(self.num_points, 2, dtype=torch.float64)
         frames[:, 0] = 1.0
         return ActiveSet(torch.zeros(0, dtype=torch.long), frames)
 
     def constrained(self, active: ActiveSet) -> torch.Tensor:
-        """``(k,)`` sorted indices of ``Z' u Z''``, the points constrained in the next solve."""
+        """``(k,)`` sorted indices of ``Z' u Z''``, the points constrained in the next solve.
+
+        >>> from torchppm import BSplineBasis, Domain, PlanarMap
+        >>> col = Collocation(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), n=10, n_always=4)
+        >>> col.constrained(col.initial()).equal(col.always)
+        True
+        """
         return torch.unique(torch.cat([active.indices.cpu(), self.always]))
 
     def thresholds(self, K: float) -> Tuple[float, float]:
-        """``(K_high, K_low)`` for bound ``K`` (the fixed ones if given at construction)."""
+        """``(K_high, K_low)`` for bound ``K`` (the fixed ones if given at construction).
+
+        >>> from torchppm import BSplineBasis, Domain
+        >>> Collocation(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), n=4, K_high=2.5).thresholds(3.0)
+        (2.5, 2.0)
+        """
         kh, kl = default_thresholds(K)
         kh = kh if self.K_high is None else self.K_high
         kl = kl if self.K_low is None else self.K_low
@@ -276,12 +333,17 @@ class Collocation:
         Returns:
             ``(M, 2, 2)`` for an unbatched ``theta``, else ``(B, M, 2, 2)``; float64 on the CPU,
             ``J[..., i, j] = d f_i / d x_j``.
+
+        >>> from torchppm import BSplineBasis, Domain, PlanarMap
+        >>> col = Collocation(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), n=10, n_always=4)
+        >>> col.jacobians(PlanarMap(col.basis)).shape
+        torch.Size([1, 100, 2, 2])
         """
         theta, squeeze = self._theta(x)
         B, p = theta.shape[0], self.basis.n + 3
         C = theta.permute(1, 0, 2).reshape(p, B * 2).numpy()  # (p, B*2): columns (b, u|v)
         # J[b, m, i, j] = d f_i / d x_j = sum_k c_k^i d f_k / d x_j + A_ij      (eq. 3)
-        G = torch.from_numpy(np.asarray(self._D @ C)).reshape(2, self.M, B, 2)  # (j, m, b, i)
+        G = torch.from_numpy(np.asarray(self._D @ C)).reshape(2, self.num_points, B, 2)  # (j, m, b, i)
         J = G.permute(2, 1, 3, 0)  # (B, M, i, j)
         return J[0] if squeeze else J
 
@@ -289,19 +351,32 @@ class Collocation:
         """Isometric or conformal distortion (``inf`` at folds) on all of ``Z``.
 
         ``x`` as in :meth:`jacobians`; returns ``(M,)`` or ``(B, M)`` float64.
+
+        >>> from torchppm import BSplineBasis, Domain, PlanarMap
+        >>> col = Collocation(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), n=10, n_always=4)
+        >>> col.distortion(PlanarMap(col.basis).theta()[0], "conf").max().item()
+        1.0
         """
         return _distortion(self.jacobians(x), kind)
 
     def local_maxima(self, D: torch.Tensor) -> torch.Tensor:
         """``D: (M,)`` on ``Z`` -> ``(M,)`` bool local maxima over the grid (3 x 3 neighbourhood;
-        masked grids are scattered into the full grid with ``-inf`` outside the mask)."""
+        masked grids are scattered into the full grid with ``-inf`` outside the mask).
+
+        >>> from torchppm import BSplineBasis, Domain, PlanarMap
+        >>> col = Collocation(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), n=10, n_always=4)
+        >>> int(col.local_maxima(-(col.points - 0.5).norm(dim=1)).sum())  # one peak near the centre
+        4
+        """
         D = self._field(D, "D")
         return grid_local_maxima(D, self.grid.shape, self.grid.index)
 
     # ------------------------------------------------------------------ Algorithm 1 update
     def update(self, active: ActiveSet, D: torch.Tensor, K: float, JS: Optional[torch.Tensor] = None,
-               rank: Optional[torch.Tensor] = None, remove: bool = True) -> ActiveSet:
-        """One active-set update of Algorithm 1.
+               rank: Optional[torch.Tensor] = None, remove: bool = True, insert: bool = True,
+               add_violated: bool = False) -> ActiveSet:
+        """One active-set update of Algorithm 1 (the one implementation, used by the deformer
+        and the projector).
 
         Inserts the local maxima of ``rank`` (default ``D``) with ``D > K_high`` into ``Z'`` and
         removes active points with ``D < K_low``.
@@ -317,29 +392,46 @@ class Collocation:
                 ``D`` (see :func:`fold_aware_rank`).
             remove: apply the removal rule (``False``: only insert, e.g. while the map still
                 violates the bound, so that repeated solves form a cutting-plane sequence).
+            insert: apply the insertion rule (``False``: only remove, e.g. after a projection
+                whose map passed).
+            add_violated: also insert every point with ``D > K``, not only the local maxima
+                (the projection: each round cuts off all violations seen).
         Returns:
             a new :class:`ActiveSet` (``active`` is not modified).
+
+        >>> from torchppm import BSplineBasis, Domain, PlanarMap
+        >>> col = Collocation(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), n=10, n_always=4)
+        >>> D = 1.0 + (col.points[:, 0] > 0.9).double() * (2.0 + col.points[:, 1])  # high on the right edge
+        >>> st = col.update(col.initial(), D, 2.0)
+        >>> st.indices.tolist(), st.inserted  # the local maximum, top right
+        ([99], 1)
+        >>> len(col.update(col.initial(), D, 2.0, add_violated=True))  # the whole right column
+        10
         """
         if not isinstance(active, ActiveSet):
-            raise ValueError(f"active: expected an ActiveSet, got {type(active).__name__}")
+            raise TypeError(f"active: expected an ActiveSet, got {type(active).__name__}")
         D = self._field(D, "D")
-        K = float(K)
-        if not np.isfinite(K) or K < 1.0:
-            raise ValueError(f"K: a distortion bound must be finite and >= 1, got {K!r}")
+        K = check_K(K, "K")
         K_high, K_low = self.thresholds(K)
         R = D if rank is None else self._field(rank, "rank")
-        is_max = grid_local_maxima(R, self.grid.shape, self.grid.index)
-        cur = torch.zeros(self.M, dtype=torch.bool)
+        cur = torch.zeros(self.num_points, dtype=torch.bool)
         cur[active.indices.cpu()] = True
-        new = is_max & (D > K_high) & ~cur
+        if insert:
+            is_max = grid_local_maxima(R, self.grid.shape, self.grid.index)
+            new = is_max & (D > K_high)
+            if add_violated:
+                new = new | (D > K)
+            new = new & ~cur
+        else:
+            new = torch.zeros_like(cur)
         keep = cur & ~(D < K_low) if remove else cur
         removed = int((cur & ~keep).sum())
         idx = torch.nonzero(keep | new, as_tuple=True)[0]
         frames = active.frames
         if JS is not None:
             JS = JS.to(torch.float64).cpu()
-            if tuple(JS.shape) != (self.M, 2):
-                raise ValueError(f"JS: expected shape ({self.M}, 2), got {tuple(JS.shape)}")
+            if tuple(JS.shape) != (self.num_points, 2):
+                raise ValueError(f"JS: expected shape ({self.num_points}, 2), got {tuple(JS.shape)}")
             ins = torch.nonzero(new, as_tuple=True)[0]
             frames = frames.clone()
             frames[ins] = normalized_frames(JS[ins], frames[ins])  # eq. (27)
@@ -350,10 +442,18 @@ class Collocation:
     def with_frames(self, active: ActiveSet, JS: torch.Tensor, where: Optional[torch.Tensor] = None
                     ) -> ActiveSet:
         """Frames updated by eq. (27) from ``JS: (M, 2)`` at the indices ``where`` (default all of
-        ``Z``); returns a new :class:`ActiveSet` with the same active indices."""
+        ``Z``); returns a new :class:`ActiveSet` with the same active indices. Where
+        ``|J_S| <= FRAME_EPS`` the stored frame is kept.
+
+        >>> from torchppm import BSplineBasis, Domain, PlanarMap
+        >>> col = Collocation(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), n=10, n_always=4)
+        >>> JS = torch.tensor([[0.0, 2.0]]).repeat(100, 1)
+        >>> col.with_frames(col.initial(), JS).frames[0].tolist()
+        [0.0, 1.0]
+        """
         JS = JS.to(torch.float64).cpu()
-        if tuple(JS.shape) != (self.M, 2):
-            raise ValueError(f"JS: expected shape ({self.M}, 2), got {tuple(JS.shape)}")
+        if tuple(JS.shape) != (self.num_points, 2):
+            raise ValueError(f"JS: expected shape ({self.num_points}, 2), got {tuple(JS.shape)}")
         if where is None:
             frames = normalized_frames(JS, active.frames)
         else:
@@ -368,8 +468,8 @@ class Collocation:
         D = D.to(torch.float64).cpu()
         if D.ndim == 2 and D.shape[0] == 1:
             D = D[0]
-        if tuple(D.shape) != (self.M,):
-            raise ValueError(f"{name}: expected shape ({self.M},) (one value per collocation point), "
+        if tuple(D.shape) != (self.num_points,):
+            raise ValueError(f"{name}: expected shape ({self.num_points},) (one value per collocation point), "
                              f"got {tuple(D.shape)}")
         if bool(torch.isnan(D).any()):
             raise ValueError(f"{name}: contains NaN")

@@ -7,38 +7,54 @@ find the closest map in the L2 metric of the displacement over the domain,
     s.t.          D(f_theta; z) <= K  for z in the active set, with frames (eq. 23, 26 / 28),
 
 which is the cone program of paper eq. (18) with the positional energy replaced by a
-proximity term: dense sample points ``p_l`` whose targets are ``q_l = f_hat(p_l)`` (the
-similarity-driven targets of registration) with a quadratic positional energy in the limit
-of a dense quadrature. The solve is skipped when ``f_hat`` already satisfies the bound on
-all of ``Z``; violated points are added to the active set until none is left.
+proximity term (:class:`torchppm.socp.Prox` with the L2 Gram matrix of the features,
+:func:`torchppm.energies.l2_form`). The solve is skipped when ``f_hat`` already satisfies the
+bound on all of ``Z``; otherwise the active set grows by the update of
+:meth:`torchppm.collocation.Collocation.update` (local maxima above ``K_high`` and every
+violated point) until no point of ``Z`` is violated, and points below ``K_low`` leave it
+after a projection that passed. Frames (eq. 27) follow the last map that passed.
+
+A :class:`Projector` pickles (e.g. for a DataLoader or a process pool with the ``spawn``
+start method); the native solver object is rebuilt lazily after unpickling.
 """
 from __future__ import annotations
 
 import logging
 import time
 from dataclasses import dataclass
-from typing import List, Optional
+from typing import List, Optional, Tuple, Union
 
-import numpy as np
 import torch
 
-from ._checks import check_K
+from ._checks import as_tensor, check_bool, check_finite, check_int, check_K, check_kind, check_number
 from .bases import Basis
-from .collocation import Collocation, grid_local_maxima
+from .collocation import ActiveSet, Collocation
 from .distortion import measure as distortion, similarity_parts
 from .domain import CollocationGrid
 from .energies import l2_form
 from .mapping import PlanarMap
-from .socp import DistortionSOCP, update_frames
+from .socp import DistortionSOCP, PreparedPoints, Prox
 
-__all__ = ["Projector", "ProjectionReport", "project_"]
+__all__ = ["Projector", "ProjectionReport", "ProjectionState", "project_"]
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
 class ProjectionReport:
-    """What one projection did (per batch item)."""
+    """What one projection did (per batch item).
+
+    Attributes:
+        solved: the returned map satisfies ``D <= K`` on ``Z`` (skipped or projected).
+        status: ``'skipped'`` (already inside) or the solver status of the last round.
+        rounds: active-set rounds; active: constrained points (of the last round when solved,
+            else of ``Z'``).
+        max_distortion_before, max_distortion_after: ``max D`` on ``Z``.
+        seconds: wall time; kept_previous: the last good map was returned (solver failure).
+
+    >>> ProjectionReport(True, "skipped", 0, 0, 1.5, 1.5, 0.001).solved
+    True
+    """
 
     solved: bool
     status: str
@@ -51,10 +67,22 @@ class ProjectionReport:
 
 
 @dataclass
-class _ItemState:
-    frames: torch.Tensor  # (M, 2) frames at every collocation point (eq. 27 of the last good map)
-    active: np.ndarray  # (M,) bool active set
-    theta_good: Optional[torch.Tensor] = None  # (n + 3, 2) last map that passed the check
+class ProjectionState:
+    """What a :class:`Projector` carries from one projection of a map to the next.
+
+    Attributes:
+        active: the :class:`~torchppm.collocation.ActiveSet` (``Z'`` and the frames on all of ``Z``).
+        theta_good: ``(n + 3, 2)`` the last map that passed the check on ``Z`` (``None``: none yet).
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), K=2.0, collocation=8)
+    >>> st = proj.new_state()
+    >>> len(st.active), st.theta_good is None
+    (0, True)
+    """
+
+    active: ActiveSet
+    theta_good: Optional[torch.Tensor] = None
 
 
 class Projector:
@@ -67,120 +95,175 @@ class Projector:
         collocation: points per side of the collocation grid ``Z`` (or a :class:`CollocationGrid`).
         delta: conformal lower bound on ``sigma`` (eq. 28b).
         margin: target ``K * (1 - margin)`` inside the solver so the check on ``Z`` passes
-            despite solver tolerances.
+            despite solver tolerances, in ``[0, 1)``.
         max_rounds: active-set rounds per projection.
         n_always: size of the always-active farthest-point set ``Z''``.
         optimise_affine: let the projection move the affine part too (default: only when the
             basis does not reproduce affine maps itself, i.e. not for B-splines).
+        quad: quadrature panels of the L2 Gram matrix (default of :func:`~torchppm.energies.l2_form`).
+
+    Attributes:
+        colloc: the :class:`~torchppm.collocation.Collocation` of ``Z``; socp: the
+            :class:`~torchppm.socp.DistortionSOCP`; gram: ``(n + 3, n + 3)`` L2 Gram matrix.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(9, 9), (4, 4))
+    >>> proj = Projector(b, K=2.0, collocation=12)
+    >>> theta = proj.identity()
+    >>> theta[5] += torch.tensor([3.0, 0.0], dtype=torch.float64)  # one control point far right: a fold
+    >>> t, rep = proj.project(theta, proj.new_state())
+    >>> rep.solved, rep.max_distortion_before, float(proj.distortion(t).max()) <= 2.0
+    (True, inf, True)
     """
 
-    def __init__(self, basis: Basis, K: float = 3.0, kind: str = "iso", collocation=64,
-                 delta: Optional[float] = None, margin: float = 1e-3, max_rounds: int = 6,
-                 n_always: int = 16, optimise_affine: Optional[bool] = None, quad: Optional[int] = None) -> None:
+    def __init__(self, basis: Basis, K: float = 3.0, kind: str = "iso",
+                 collocation: Union[int, CollocationGrid] = 64, delta: Optional[float] = None,
+                 margin: float = 1e-3, max_rounds: int = 6, n_always: int = 16,
+                 optimise_affine: Optional[bool] = None, quad: Optional[int] = None) -> None:
+        if not isinstance(basis, Basis):
+            raise TypeError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
         self.K = check_K(K)
-        if kind not in ("iso", "conf"):
-            raise ValueError(f"kind: expected 'iso' or 'conf', got {kind!r}")
-        self.kind = kind
+        self.kind = check_kind(kind)
         self.basis = basis
-        self.margin = float(margin)
-        self.max_rounds = int(max_rounds)
-        grid = collocation if isinstance(collocation, CollocationGrid) else basis.domain.collocation_grid(n=int(collocation))
+        self.margin = check_number(margin, "margin", lo=0.0, hi=1.0)
+        if self.margin >= 1.0:
+            raise ValueError(f"margin: must be < 1, got {margin!r}")
+        self.max_rounds = check_int(max_rounds, "max_rounds", lo=1)
+        if isinstance(collocation, CollocationGrid):
+            grid = collocation
+        else:
+            grid = basis.domain.collocation_grid(n=check_int(collocation, "collocation", lo=2))
         self.grid = grid
         # basis gradients at every collocation point, precomputed once (sparse), and Z''
-        self.colloc = Collocation(basis, grid=grid, n_always=int(n_always))
-        self.points = grid.points
+        self.colloc = Collocation(basis, grid=grid, n_always=check_int(n_always, "n_always", lo=0))
         if optimise_affine is None:
             optimise_affine = not basis.reproduces_affine
-        self.optimise_affine = bool(optimise_affine)
+        self.optimise_affine = check_bool(optimise_affine, "optimise_affine")
         K_in = self.K * (1.0 - self.margin) if self.K > 1.0 else 1.0
         self.socp = DistortionSOCP(basis, kind=kind, K=max(1.0, K_in), delta=delta, energy=None,
                                    optimise_affine=self.optimise_affine)
         self.delta = self.socp.delta
-        self._prepared = self.socp.prepare(self.points)  # design rows of all of Z, once
-        M = l2_form(basis, n_quad=quad)
-        self.M = M
-        self.always = np.zeros(self.points.shape[0], dtype=bool)
-        self.always[self.colloc.always.numpy()] = True
+        _, Fx, Fy = self.colloc.features  # design rows of all of Z, evaluated once
+        self._prepared = PreparedPoints(self.colloc.points, Fx, Fy)
+        quad = None if quad is None else check_int(quad, "quad", lo=1)
+        self.gram = l2_form(basis, n_quad=quad)
+
+    @property
+    def points(self) -> torch.Tensor:
+        """``(M, 2)`` float64 collocation points ``Z``."""
+        return self.colloc.points
 
     # ------------------------------------------------------------------ evaluation on Z
+    def identity(self) -> torch.Tensor:
+        """``(n + 3, 2)`` float64 ``theta`` of the identity map.
+
+        >>> from torchppm import BSplineBasis, Domain
+        >>> Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), collocation=4).identity()[16:].tolist()
+        [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]
+        """
+        return PlanarMap(self.basis).theta().detach()[0].to(torch.float64)
+
     def jacobians(self, theta: torch.Tensor) -> torch.Tensor:
-        """``theta: (n + 3, 2)`` -> Jacobians ``(M, 2, 2)`` at every collocation point."""
+        """``theta: (n + 3, 2)`` -> Jacobians ``(M, 2, 2)`` at every collocation point.
+
+        >>> from torchppm import BSplineBasis, Domain
+        >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), collocation=4)
+        >>> proj.jacobians(proj.identity()).shape
+        torch.Size([16, 2, 2])
+        """
         return self.colloc.jacobians(theta.detach().to(torch.float64).cpu())
 
     def distortion(self, theta: torch.Tensor, J: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Distortion ``(M,)`` of the map ``theta`` at every collocation point (inf at folds);
-        pass its Jacobians ``J`` when already computed."""
+        pass its Jacobians ``J`` when already computed.
+
+        >>> from torchppm import BSplineBasis, Domain
+        >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), collocation=4)
+        >>> proj.distortion(proj.identity()).max().item()
+        1.0
+        """
         return distortion(self.jacobians(theta) if J is None else J, self.kind)
 
-    def new_state(self, theta: Optional[torch.Tensor] = None) -> _ItemState:
-        """Fresh per-map state: frames from ``theta`` (eq. 27) or ``(1, 0)``, empty active set."""
-        m = self.points.shape[0]
-        frames = torch.zeros(m, 2, dtype=torch.float64)
-        frames[:, 0] = 1.0
-        st = _ItemState(frames=frames, active=np.zeros(m, dtype=bool))
-        if theta is not None and bool((self.distortion(theta) <= self.K).all()):
-            self._accept(st, theta)
+    def new_state(self, theta: Optional[torch.Tensor] = None) -> ProjectionState:
+        """Fresh per-map state: frames from ``theta`` (eq. 27) when it satisfies the bound,
+        else ``(1, 0)``; empty active set.
+
+        >>> from torchppm import BSplineBasis, Domain
+        >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), collocation=4)
+        >>> proj.new_state(proj.identity()).theta_good is not None
+        True
+        """
+        st = ProjectionState(self.colloc.initial())
+        if theta is not None:
+            th = self._theta(theta, "theta")
+            if bool((self.distortion(th) <= self.K).all()):
+                self._accept(st, th)
         return st
 
-    def _accept(self, st: _ItemState, theta: torch.Tensor, J: Optional[torch.Tensor] = None) -> None:
+    def _accept(self, st: ProjectionState, theta: torch.Tensor, J: Optional[torch.Tensor] = None) -> None:
+        """``theta`` passed: frames of all of ``Z`` by eq. (27), and it becomes the last good map."""
         JS, _ = similarity_parts(self.jacobians(theta) if J is None else J)
-        st.frames = update_frames(JS)
+        st.active = self.colloc.with_frames(st.active, JS)
         st.theta_good = theta.detach().clone().to(torch.float64).cpu()
 
+    def _theta(self, theta: torch.Tensor, name: str) -> torch.Tensor:
+        t = check_finite(as_tensor(theta, name, dtype=torch.float64), name).detach().cpu()
+        p = self.basis.n + 3
+        if tuple(t.shape) != (p, 2):
+            raise ValueError(f"{name}: expected shape ({p}, 2) (n + 3 stacked parameters), got {tuple(t.shape)}")
+        return t
+
     # ------------------------------------------------------------------ projection
-    def project(self, theta_hat: torch.Tensor, state: _ItemState) -> tuple:
+    def project(self, theta_hat: torch.Tensor, state: ProjectionState) -> Tuple[torch.Tensor, ProjectionReport]:
         """Project one map. ``theta_hat: (n + 3, 2)``; returns ``(theta (n + 3, 2), report)``.
 
-        On a solver failure the last good map of ``state`` is returned (``kept_previous``).
+        ``state`` (from :meth:`new_state`) is updated in place. On a solver failure the last
+        good map of ``state`` is returned (``kept_previous``). See the class doc for an example.
         """
         t0 = time.perf_counter()
-        th = theta_hat.detach().to(torch.float64).cpu()
+        th = self._theta(theta_hat, "theta_hat")
+        if not isinstance(state, ProjectionState):
+            raise TypeError(f"state: expected a ProjectionState (Projector.new_state), got {type(state).__name__}")
+        coll = self.colloc
         J = self.jacobians(th)
         D = self.distortion(th, J)
         before = float(D.max())
         if before <= self.K:
             self._accept(state, th, J)
-            return th, ProjectionReport(True, "skipped", 0, int(state.active.sum()), before, before,
+            return th, ProjectionReport(True, "skipped", 0, len(state.active), before, before,
                                         time.perf_counter() - t0)
-        K_high = 0.1 + 0.9 * self.K
-        status, rounds, theta = "not run", 0, th
-        viol = D.numpy() > K_high
-        state.active |= _local_maxima(D.numpy(), self.grid) & viol
-        state.active |= D.numpy() > self.K
-        prox = (th, self.M, 1.0)
-        ok = False
-        after = before
+        # insert the local maxima above K_high and every violated point (no removal yet)
+        state.active = coll.update(state.active, D, self.K, remove=False, add_violated=True)
+        prox = Prox(th, self.gram, 1.0)
+        status, rounds, theta, ok, after = "not run", 0, th, False, before
         for rounds in range(1, self.max_rounds + 1):
-            idx = np.flatnonzero(state.active | self.always)
-            res = self.socp.solve(self._prepared.subset(idx), state.frames[idx], prox=prox)
+            idx = coll.constrained(state.active)
+            res = self.socp.solve(self._prepared.subset(idx), state.active.frames[idx], prox=prox)
             status = res.status
             if not res.ok:
                 break
             theta = res.theta.detach().to(torch.float64).cpu()
             J2 = self.jacobians(theta)
-            D2t = self.distortion(theta, J2)
-            D2 = D2t.numpy()
+            D2 = self.distortion(theta, J2)
             after = float(D2.max())
             if after <= self.K:
                 ok = True
                 break
-            state.active |= (D2 > self.K) | (_local_maxima(D2, self.grid) & (D2 > K_high))
+            state.active = coll.update(state.active, D2, self.K, remove=False, add_violated=True)
         secs = time.perf_counter() - t0
         if ok:
             self._accept(state, theta, J2)
-            # drop points far below the bound (paper: K_low = 0.5 + 0.5 K)
-            K_low = 0.5 + 0.5 * self.K
-            state.active &= ~(D2 < K_low)
-            return theta, ProjectionReport(True, status, rounds, int(idx.size), before, after, secs)
+            state.active = coll.update(state.active, D2, self.K, insert=False)  # drop D < K_low
+            return theta, ProjectionReport(True, status, rounds, int(idx.numel()), before, after, secs)
         log.warning("projection failed (status %s, max distortion %.4g); keeping the last good map",
                     status, after)
         keep = state.theta_good if state.theta_good is not None else th
-        return keep.clone(), ProjectionReport(False, status, rounds, int(state.active.sum()), before,
+        return keep.clone(), ProjectionReport(False, status, rounds, len(state.active), before,
                                               float(self.distortion(keep).max()), secs, kept_previous=True)
 
 
-def project_(pmap: PlanarMap, K: float = 3.0, kind: str = "iso", collocation=64,
-             projector: Optional[Projector] = None, states: Optional[List[_ItemState]] = None
+def project_(pmap: PlanarMap, K: float = 3.0, kind: str = "iso", collocation: Union[int, CollocationGrid] = 64,
+             projector: Optional[Projector] = None, states: Optional[List[ProjectionState]] = None
              ) -> List[ProjectionReport]:
     """Project a map's coefficients in place onto the certified-distortion set.
 
@@ -195,15 +278,22 @@ def project_(pmap: PlanarMap, K: float = 3.0, kind: str = "iso", collocation=64,
             active set and frames carry over; created (at rest) when omitted.
     Returns:
         one :class:`ProjectionReport` per batch item.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> pm = PlanarMap(BSplineBasis(Domain.from_shape(9, 9), (4, 4)))
+    >>> [r.status for r in project_(pm, K=2.0, collocation=8)]  # the identity is inside
+    ['skipped']
     """
     if not isinstance(pmap, PlanarMap):
-        raise ValueError(f"pmap: expected a PlanarMap, got {type(pmap).__name__}")
+        raise TypeError(f"pmap: expected a PlanarMap, got {type(pmap).__name__}")
+    if projector is not None and not isinstance(projector, Projector):
+        raise TypeError(f"projector: expected a Projector, got {type(projector).__name__}")
     proj = projector or Projector(pmap.basis, K=K, kind=kind, collocation=collocation)
     theta = pmap.theta().detach()
     if states is None:
         states = [proj.new_state() for _ in range(theta.shape[0])]
     if len(states) != theta.shape[0]:
-        raise ValueError("states: one state per batch item is needed")
+        raise ValueError(f"states: one state per batch item is needed ({theta.shape[0]}), got {len(states)}")
     out, reps = [], []
     for b in range(theta.shape[0]):
         t, r = proj.project(theta[b], states[b])
@@ -211,8 +301,3 @@ def project_(pmap: PlanarMap, K: float = 3.0, kind: str = "iso", collocation=64,
         reps.append(r)
     pmap.set_theta(torch.stack(out).to(dtype=pmap.coeffs.dtype, device=pmap.coeffs.device))
     return reps
-
-
-def _local_maxima(D: np.ndarray, grid: CollocationGrid) -> np.ndarray:
-    """``D: (M,)`` on the collocation grid -> ``(M,)`` bool, 3x3 local maxima."""
-    return grid_local_maxima(torch.from_numpy(D), grid.shape, grid.index).cpu().numpy()
