@@ -100,3 +100,33 @@ def test_demo_writes_outputs(tmp_path):
         assert (out / name).is_file(), name
     rep = json.loads((out / "report.json").read_text())
     assert "end_point_error_px" in rep and rep["certificates"][0]["locally_injective"] in (True, False)
+
+
+def test_deform_writes_outputs_and_strict_json(tmp_path, capsys):
+    img = np.stack([_texture(size=48, seed=s) for s in range(3)], -1)[:32]  # (32, 48, 3) RGB
+    pi = tmp_path / "img.png"
+    io.imsave(pi, (img * 255).astype(np.uint8), check_contrast=False)
+    handles = tmp_path / "h.json"
+    handles.write_text(json.dumps({"source": [[40.0, 16.0]], "target": [[43.0, 16.0]],
+                                   "fixed": [[4.0, 4.0], [4.0, 28.0]]}))
+    out = tmp_path / "o"
+    rc = main(["deform", str(pi), "--handles", str(handles), "--out", str(out / "d.png"), "--grid", "5",
+               "--report", str(out / "r.json"), "--save-map", str(out / "m.pt"), "--quiet"])
+    assert rc == 0
+    assert (out / "d.png").is_file() and (out / "m.pt").is_file()
+    text = (out / "r.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    rep = json.loads(text)
+    assert rep["basis"] == {"type": "bspline", "grid": [5, 5]} and rep["steps"]
+    assert rep["certificate"]["locally_injective"] is True
+    # the map moved the handle by about 3 px: reload it and check in pixels
+    from torchppm.mapping import PlanarMap
+
+    pm = PlanarMap.load(str(out / "m.pt"))
+    moved = pm.domain.model_to_pixel(pm(pm.domain.pixel_to_model(torch.tensor([[40.0, 16.0]]))).detach())
+    assert float(moved[0, 0]) == pytest.approx(43.0, abs=0.5)
+    # a basis the image cannot have is a user error
+    rc = main(["deform", str(pi), "--handles", str(handles), "--out", str(out / "e.png"), "--basis", "shape-aware",
+               "--quiet"])
+    assert rc == 2 and "shape-aware" in capsys.readouterr().err
+    assert not (out / "e.png").exists()

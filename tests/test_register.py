@@ -95,14 +95,14 @@ def test_gradients_reach_coefficients():
     g = reg.pmap.coeffs.grad.clone()
     assert float(g.abs().max()) > 0
     # central finite differences of the same loss evaluated entirely in float64
-    mov = reg.moving_l.double()
-    fix = reg.fixed_l.double()
+    mov = reg.objective.moving.double()
+    fix = reg.objective.fixed.double()
 
     def loss64():
         w = F.grid_sample(mov, reg.pmap.sampling_grid(), mode="bicubic", padding_mode="border",
                           align_corners=True)
         th = reg.pmap.theta().detach()
-        return float(((w - fix) ** 2).mean() + reg.alpha * torch.einsum("bki,kl,bli->b", th, reg.Q, th).sum())
+        return float((((w - fix) ** 2).mean() + reg.alpha * torch.einsum("bki,kl,bli->b", th, reg.objective.Q, th).sum()).detach())
 
     assert loss64() == pytest.approx(float(loss), rel=1e-5)
     for b, k, i in [(0, 20, 0), (0, 24, 1), (0, 30, 0)]:

@@ -17,6 +17,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
+from ._json import dumps
+
 __all__ = ["main", "build_parser"]
 
 log = logging.getLogger("torchppm")
@@ -64,28 +66,11 @@ class _Outputs:
 
 
 def _json_writer(obj: Any) -> Callable[[str], None]:
+    """Writer of ``obj`` as strict JSON (:func:`torchppm._json.dumps`: non-finite -> ``null``)."""
     def w(path: str) -> None:
-        with open(path, "w") as fh:
-            json.dump(_jsonable(obj), fh, indent=2, allow_nan=False)
-            fh.write("\n")
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write(dumps(obj, indent=2) + "\n")
     return w
-
-
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, (np.floating, float)):
-        f = float(o)
-        return f if np.isfinite(f) else (None if np.isnan(f) else ("inf" if f > 0 else "-inf"))
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, np.bool_):
-        return bool(o)
-    if isinstance(o, torch.Tensor):
-        return _jsonable(o.detach().cpu().tolist())
-    return o
 
 
 def _read(path: str):
@@ -170,7 +155,7 @@ def cmd_register(args) -> int:
 
 
 def _print_cert(cert, qc=None, seconds=None) -> None:
-    msg = cert.summary() if hasattr(cert, "summary") else str(cert)
+    msg = cert.summary()
     if qc is not None:
         msg += f"\nQC: folds={qc.folds} min det J={qc.min_det:.4f}"
     if seconds is not None:
@@ -238,7 +223,7 @@ def cmd_qc(args) -> int:
         det = jacobian_determinant(field).cpu().numpy()
         out.add(args.figure, lambda p: qc_figure(p, det, title=os.path.basename(args.field)))
     out.commit()
-    print(json.dumps(_jsonable(rep.as_dict()), indent=2))
+    print(dumps(rep.as_dict(), indent=2))
     return 0
 
 
@@ -302,6 +287,7 @@ def _load_handles(path: str):
 
 
 def cmd_deform(args) -> int:
+    from .bases import make_basis
     from .deform import Deformer
     from .domain import Domain
     from .images import write_image
@@ -316,8 +302,8 @@ def cmd_deform(args) -> int:
     src_px, dst_px = _load_handles(args.handles)
     src = dom.pixel_to_model(torch.from_numpy(src_px))
     dst = dom.pixel_to_model(torch.from_numpy(dst_px))
-    basis = _deform_basis(args.basis, dom, args.grid)
     try:
+        basis = make_basis(args.basis, dom, args.grid)
         d = Deformer(basis, K=args.K, kind=args.kind, energy=args.energy, lam=args.lam)
         bar = _progress(None, "deform", args.quiet)
         pmap = d.solve(src, dst)
@@ -330,8 +316,8 @@ def cmd_deform(args) -> int:
         raise CLIError(str(exc)) from exc
     report = {
         "image": args.image, "handles": args.handles, "basis": basis.describe(), "K": args.K, "kind": args.kind,
-        "converged": bool(getattr(d, "converged", False)),
-        "steps": [r.as_dict() if hasattr(r, "as_dict") else r.__dict__ for r in d.reports],
+        "converged": bool(d.converged),
+        "steps": [r.as_dict() for r in d.reports],
         "certificate": cert.as_dict(),
     }
     out = _Outputs()
@@ -341,31 +327,13 @@ def cmd_deform(args) -> int:
     if args.figure:
         from .plotting import deformation_figure
 
-        active = None
-        if hasattr(d, "active_points"):
-            ap = d.active_points()
-            active = dom.model_to_pixel(ap).cpu().numpy() if ap is not None and len(ap) else None
+        ap = d.active_points()
+        active = dom.model_to_pixel(ap).cpu().numpy() if len(ap) else None
         out.add(args.figure, lambda p: deformation_figure(p, img, out_img, pmap, src_px, dst_px, kind=args.kind,
                                                          active_px=active, title=cert.summary().splitlines()[0]))
     out.commit()
     print(cert.summary())
     return 0
-
-
-def _deform_basis(name: str, dom, grid: int):
-    from . import bases as B
-
-    if name == "bspline":
-        return B.BSplineBasis(dom, (grid, grid))
-    if name == "gaussian":
-        return B.GaussianBasis(dom, grid=(grid, grid))
-    if name == "tps":
-        return B.TPSBasis(dom, grid=(grid, grid))
-    if name == "shape-aware":
-        if dom.mask is None:
-            raise CLIError("deform: the shape-aware basis needs an image with an alpha channel (the shape)")
-        return B.ShapeAwareGaussianBasis.from_mask(dom, n_centers=grid * grid)
-    raise CLIError(f"basis: unknown {name!r}")
 
 
 # ---------------------------------------------------------------------- parser
@@ -381,6 +349,11 @@ def _add_reg_options(p: argparse.ArgumentParser, grid: int = 19) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``torchppm`` command (one sub-command per task).
+
+    >>> build_parser().parse_args(["qc", "field.npy"]).layout
+    'hw2'
+    """
     ap = argparse.ArgumentParser(prog="torchppm", description="Provably good planar maps: certified "
                                  "injective, bounded-distortion image registration and deformation.")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -443,6 +416,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the ``torchppm`` command with ``argv`` (default ``sys.argv[1:]``); returns the exit
+    status: 0 success, 1 a certificate short of the requested bound, 2 a user error (message on
+    stderr, no output written).
+
+    >>> main(["qc", "no-such-field.npy"])
+    2
+    """
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     if args.threads is not None:

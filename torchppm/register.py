@@ -2,17 +2,18 @@
 
 The map ``f`` sends FIXED coordinates to MOVING coordinates; the warped image is
 ``moving(f(x))``. Each iteration (coarse to fine over an image pyramid and a refined
-control grid):
+control grid, :mod:`torchppm.registration.schedule`):
 
 1. gradient of ``similarity(moving(f), fixed) + alpha * E_bh(f)`` with respect to the
    coefficients, by autograd (``E_bh``: eq. 31, in model units, so ``alpha`` does not need
-   retuning per resolution);
-2. an Adam step (per map, vectorised): it moves the current positions ``f(p)`` of the pixel
-   centres towards better similarity -- these are the similarity-driven targets;
-3. projection onto the certified-distortion set (:mod:`torchppm.projection`): the closest map
-   in the L2 metric of the displacement subject to the iso/conf cone constraints on the active
-   set with frames -- the same cone program as the deformation solver; skipped when the step
-   already satisfies the bound on all of ``Z``;
+   retuning per resolution; :mod:`torchppm.registration.objective`);
+2. an Adam step (per map; :mod:`torchppm.registration.optimizer`): it moves the current
+   positions ``f(p)`` of the pixel centres towards better similarity -- these are the
+   similarity-driven targets;
+3. projection onto the certified-distortion set (:mod:`torchppm.registration.constraint`,
+   :mod:`torchppm.projection`): the closest map in the L2 metric of the displacement subject to
+   the iso/conf cone constraints on the active set with frames -- the same cone program as the
+   deformation solver; skipped when the step already satisfies the bound on all of ``Z``;
 4. active-set and frame update (inside the projector).
 
 Every result is certified with :func:`torchppm.certificate.certify` on the returned
@@ -23,29 +24,31 @@ from __future__ import annotations
 import functools
 import inspect
 import logging
-import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Optional, Tuple, Union
+from typing import Any, Callable, Dict, List, Optional, Union
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ._checks import check_K, check_positive
-from .bases import Basis, BSplineBasis
+from ._checks import (check_choice, check_int, check_K, check_kind, check_nonneg, check_number,
+                      check_positive)
+from ._json import to_jsonable
 from .domain import Domain
-from .energies import biharmonic_form
 from .images import as_image_batch
-from .mapping import PlanarMap, evaluate_grid
+from .mapping import PlanarMap
 from .metrics import get_metric
-from .projection import Projector
 from .qc import QCReport, qc_report
-from .warp import ALIGN_CORNERS
+from .registration import LevelObjective, LevelOptimizer, LevelProjection, LevelSpec, level_schedule, transfer
+from .warp import ALIGN_CORNERS, sampling_grid
 
 __all__ = ["register", "Registration", "RegistrationResult", "LevelSpec"]
 
 log = logging.getLogger(__name__)
+
+_METRICS = ("ncc", "ssd", "lncc", "mi")
+_BASES = ("bspline", "gaussian", "tps")
 
 
 @dataclass
@@ -61,6 +64,9 @@ class RegistrationResult:
         history: per iteration: level, iteration, loss per item, seconds, active-set size,
             projections.
         seconds: wall time of the whole registration.
+        settings: the arguments of the run.
+
+    Example: see :func:`register`.
     """
 
     map: PlanarMap
@@ -74,125 +80,25 @@ class RegistrationResult:
 
     @property
     def certificate(self):
+        """The certificate of the first (or only) map."""
         return self.certificates[0]
 
     @property
     def qc(self) -> QCReport:
+        """The quality report of the first (or only) map's displacement."""
         return self.qcs[0]
 
     def report(self) -> Dict[str, Any]:
-        """JSON-safe summary: settings, certificates, QC, timings."""
-        return {
+        """JSON-safe summary (:func:`torchppm._json.to_jsonable`, non-finite -> ``None``):
+        settings, certificates, QC, timings."""
+        return to_jsonable({
             "settings": self.settings,
             "seconds": self.seconds,
             "iterations": len(self.history),
             "certificates": [c.as_dict() for c in self.certificates],
             "qc": [q.as_dict() for q in self.qcs],
             "final_loss": self.history[-1]["loss"] if self.history else None,
-        }
-
-
-@dataclass(frozen=True)
-class LevelSpec:
-    """One pyramid level: image ``shape`` and the basis used there."""
-
-    shape: Tuple[int, int]
-    basis: Basis
-    sigma: float
-
-
-def _make_basis(name: str, dom: Domain, grid: int) -> Basis:
-    if name == "bspline":
-        return BSplineBasis(dom, (grid, grid))
-    from . import bases as _b
-
-    if name == "gaussian" and hasattr(_b, "GaussianBasis"):
-        return _b.GaussianBasis(dom, grid=(grid, grid))
-    if name == "tps" and hasattr(_b, "TPSBasis"):
-        return _b.TPSBasis(dom, grid=(grid, grid))
-    raise ValueError(f"basis: expected 'bspline', 'gaussian' or 'tps', got {name!r}")
-
-
-def _grids(grid: int, levels: int, basis: str) -> List[int]:
-    """Control grids per level, coarse to fine; B-spline grids halve exactly where possible."""
-    gs = [int(grid)]
-    for _ in range(levels - 1):
-        g = gs[0]
-        if basis == "bspline" and (g + 3) % 2 == 0 and (g + 3) // 2 >= 5:
-            gs.insert(0, (g + 3) // 2)
-        else:
-            gs.insert(0, g)
-    return gs
-
-
-def _pyramid(img: torch.Tensor, shape: Tuple[int, int], sigma: float) -> torch.Tensor:
-    """Blur then resample on the ``align_corners=True`` lattice of ``shape`` (same model frame)."""
-    if sigma > 0:
-        from kornia.filters import gaussian_blur2d
-
-        k = 2 * int(math.ceil(3 * sigma)) + 1
-        img = gaussian_blur2d(img, (k, k), (sigma, sigma), border_type="replicate")
-    if tuple(img.shape[-2:]) == tuple(shape):
-        return img
-    return F.interpolate(img, size=shape, mode="bilinear", align_corners=True)
-
-
-def _transfer(theta: torch.Tensor, old: Basis, new: Basis) -> torch.Tensor:
-    """Coefficients ``(B, n_old + 3, 2)`` of ``old`` expressed in ``new`` (exact for B-spline
-    knot refinement, least squares otherwise)."""
-    if old is new:
-        return theta
-    n0, n1 = old.n, new.n
-    if isinstance(old, BSplineBasis) and isinstance(new, BSplineBasis):
-        if old.grid == new.grid:
-            return theta
-        if new.grid == (2 * old.grid[0] - 3, 2 * old.grid[1] - 3):
-            R = old.refinement_matrix().to(theta)
-            return torch.cat([torch.einsum("fk,bki->bfi", R, theta[:, :n0]), theta[:, n0:]], 1)
-    pts = new.domain.grid(4 * int(math.sqrt(n1)) + 8)
-    V0 = old.values(pts).to(theta)
-    V1 = new.values(pts).to(theta)
-    target = torch.einsum("nk,bki->bni", V0, theta[:, :n0])
-    sol = torch.linalg.lstsq(V1.expand(theta.shape[0], -1, -1), target).solution
-    return torch.cat([sol, theta[:, n0:]], 1)
-
-
-class _FieldEvaluator:
-    """The map on a fixed pixel lattice, built once per level: for B-splines the separable
-    factors ``By (h, gy)`` and ``Bx (w, gx)``, so each iteration is two small float32 matrix
-    products (the maths of certificates stays in float64)."""
-
-    def __init__(self, pmap: PlanarMap, shape: Tuple[int, int]) -> None:
-        dom = pmap.domain
-        h, w = shape
-        dev = pmap.coeffs.device
-        xs, ys = dom.grid_axes(w, h, dtype=torch.float64, device=dev)
-        self.axes = (xs, ys)
-        self.basis = pmap.basis
-        self.shape = shape
-        self.ext = torch.tensor(dom.extent, dtype=torch.float32, device=dev)
-        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-        self.P = torch.stack([gx, gy], -1).to(torch.float32)  # (h, w, 2)
-        if isinstance(self.basis, BSplineBasis):
-            self.Bx = self.basis.axis_matrices(xs, 0, 0)[0].to(torch.float32).T.contiguous()  # (gx, w)
-            self.By = self.basis.axis_matrices(ys, 1, 0)[0].to(torch.float32)  # (h, gy)
-        else:
-            self.Bx = self.By = None
-
-    def normalized(self, coeffs: torch.Tensor, affine: torch.Tensor) -> torch.Tensor:
-        """``coeffs (B, n, 2)``, ``affine (B, 2, 3)`` -> ``(B, h, w, 2)`` float32 sampling grid
-        (``align_corners=True``), differentiable."""
-        B = coeffs.shape[0]
-        if self.Bx is None:
-            xs, ys = self.axes
-            v, _ = evaluate_grid(self.basis, coeffs, affine, xs, ys, jacobian=False)
-            return (2.0 * v / self.ext.to(v.dtype) - 1.0).to(torch.float32)
-        gxn, gyn = self.basis.grid
-        C = coeffs.to(torch.float32).reshape(B, gyn, gxn, 2).permute(0, 3, 1, 2)
-        v = torch.matmul(torch.matmul(self.By, C), self.Bx).permute(0, 2, 3, 1)  # (B, h, w, 2)
-        a = affine.to(torch.float32)
-        v = v + torch.einsum("bij,hwj->bhwi", a[..., :2], self.P) + a[:, None, None, :, 2]
-        return 2.0 * v / self.ext - 1.0
+        })
 
 
 class Registration:
@@ -202,25 +108,41 @@ class Registration:
         fixed, moving: images ``(H, W)``, ``(C, H, W)`` or ``(B, C, H, W)`` (tensors or arrays)
             of the same shape; one map per batch item.
         metric: ``"ncc"``, ``"ssd"``, ``"lncc"`` or ``"mi"``.
-        K: distortion bound at the collocation points; ``kind``: ``"iso"`` or ``"conf"``.
+        K: distortion bound at the collocation points (``None``: unconstrained, no projection);
+            ``kind``: ``"iso"`` or ``"conf"``.
         basis: ``"bspline"`` (default), ``"gaussian"`` or ``"tps"``.
         grid: control points per axis at the finest level (coarser levels halve the knot
             spacing exactly when ``grid + 3`` is even, e.g. 19 -> 11 -> 7).
         levels: pyramid levels (each halves the resolution).
         alpha: weight of the biharmonic bending energy (model units; resolution independent).
         lr: Adam step in pixels of the finest image (scaled by the level's downsampling);
-            default 0.5 px, 0.25 px for ``metric="mi"``.
+            default 0.5 px, 0.25 px for ``metric="mi"`` (a Parzen histogram is a rougher
+            landscape; measured on the bundled pairs).
         max_iter: iterations per level; ``tol``: stop a level when the loss improved by less
             than ``tol`` (relative) over ``patience`` iterations.
         collocation: collocation points per side for the distortion check during the loop.
+        delta: conformal lower bound on ``sigma`` (eq. 28b), for ``kind="conf"``.
         mask: optional ``(H, W)`` / ``(B, 1, H, W)`` weights of the fixed image for the metric.
+        optimizer: ``"adam"`` (default) or ``"lbfgs"``; adam_eps: Adam's ``eps`` in loss units
+            per model unit -- gradients below it (float32 resampling noise is ~1e-6 for
+            unit-range images) do not produce full-size steps, and end a level.
         metric_kwargs: extra arguments of the metric, e.g. ``{"bins": 48}`` for ``"mi"``
             (measured on the bundled multimodal pair: 32 bins 0.106 px, 48 bins 0.092 px at
             1.5x the time) or ``{"window": 7}`` for ``"lncc"``.
+        certify_kwargs: passed to :func:`torchppm.certificate.certify` for the result.
         callback: called as ``callback(record)`` after every iteration (progress bars).
+        device: where to run (default: the fixed image's device).
+
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> reg = Registration(img, img, metric="ssd", grid=5, levels=1, max_iter=3)
+    >>> rec = reg.step()
+    >>> rec["level"], rec["iteration"], rec["projected"]
+    (0, 1, [False])
+    >>> reg.run().certificate.locally_injective
+    True
     """
 
-    def __init__(self, fixed: Any, moving: Any, metric: str = "ncc", K: float = 3.0, kind: str = "iso",
+    def __init__(self, fixed: Any, moving: Any, metric: str = "ncc", K: Optional[float] = 3.0, kind: str = "iso",
                  basis: str = "bspline", grid: int = 19, levels: int = 3, alpha: float = 1e-4,
                  lr: Optional[float] = None, max_iter: int = 150, tol: float = 1e-3, patience: int = 10,
                  collocation: int = 64, delta: Optional[float] = None, mask: Any = None,
@@ -229,85 +151,39 @@ class Registration:
                  certify_kwargs: Optional[Dict[str, Any]] = None,
                  callback: Optional[Callable[[Dict[str, Any]], None]] = None,
                  device: Optional[Union[str, torch.device]] = None) -> None:
-        fx, fnd = as_image_batch(fixed, "fixed")
-        mv, _ = as_image_batch(moving, "moving")
-        if fx.shape[-2:] != mv.shape[-2:] or fx.shape[1] != mv.shape[1]:
-            raise ValueError(f"moving: shape {tuple(mv.shape)} does not match fixed {tuple(fx.shape)}")
-        if fx.shape[0] != mv.shape[0]:
-            if fx.shape[0] == 1:
-                fx = fx.expand(mv.shape[0], -1, -1, -1)
-            elif mv.shape[0] == 1:
-                mv = mv.expand(fx.shape[0], -1, -1, -1)
-            else:
-                raise ValueError(f"moving: batch {mv.shape[0]} does not match fixed batch {fx.shape[0]}")
-        for name, im in (("fixed", fx), ("moving", mv)):
-            spread = im.flatten(1).amax(1) - im.flatten(1).amin(1)
-            if bool((spread <= 1e-8).any()):
-                raise ValueError(f"{name}: image is constant; the similarity (and the registration) is undefined")
+        fx, mv = _image_pair(fixed, moving)
         self.device = torch.device(device) if device is not None else fx.device
         self.fixed = fx.to(self.device, torch.float32)
         self.moving = mv.to(self.device, torch.float32)
-        self.K = None if K is None else check_K(K)  # None: unconstrained (no projection)
-        if kind not in ("iso", "conf"):
-            raise ValueError(f"kind: expected 'iso' or 'conf', got {kind!r}")
-        self.kind = kind
-        self.metric_name = metric
-        self.metric = get_metric(metric)
-        if metric_kwargs:  # e.g. {"bins": 48} for "mi", {"window": 7} for "lncc"
-            known = set(inspect.signature(self.metric).parameters) - {"a", "b", "mask"}
-            bad = sorted(set(metric_kwargs) - known)
-            if bad:
-                raise ValueError(f"metric_kwargs: {bad} are not arguments of the {metric!r} metric "
-                                 f"(known: {sorted(known)})")
-            self.metric = functools.partial(self.metric, **dict(metric_kwargs))
+        self.K = None if K is None else check_K(K)
+        self.kind = check_kind(kind)
+        self.metric_name = check_choice(metric, "metric", _METRICS)
+        self.metric = _metric(metric, metric_kwargs)
+        check_choice(basis, "basis", _BASES)
+        grid, levels = check_int(grid, "grid", lo=4), check_int(levels, "levels", lo=1)
         H, W = self.fixed.shape[-2:]
-        self.domain = Domain.from_shape(int(H), int(W))
-        if int(levels) < 1:
-            raise ValueError(f"levels: must be >= 1, got {levels!r}")
-        grid = int(grid)
-        if grid < 4:
-            raise ValueError(f"grid: at least 4 control points per axis, got {grid!r}")
         if min(H, W) < grid:
             raise ValueError(f"fixed: image {H}x{W} is smaller than the {grid}x{grid} control grid")
-        self.alpha = float(alpha)
-        # Adam's eps in loss units per model unit: gradients below it (float32 resampling noise
-        # is ~1e-6 for unit-range images) do not produce full-size steps
-        self.adam_eps = float(adam_eps)
-        if optimizer not in ("lbfgs", "adam"):
-            raise ValueError(f"optimizer: expected 'lbfgs' or 'adam', got {optimizer!r}")
-        self.optimizer = optimizer
-        # the similarity is sampled with a C1 interpolant: bilinear sampling has kinks at the pixel
-        # centres, exactly where the identity sits, and Adam turns kinks into full-size steps
-        self.interp = "bicubic"
-        # Adam step in pixels of the finest level; mutual information (a Parzen histogram) is a
-        # rougher landscape and takes half the step (measured on the bundled pairs)
+        self.domain = Domain.from_shape(int(H), int(W))
+        self.alpha = check_nonneg(alpha, "alpha")
+        self.adam_eps = check_positive(adam_eps, "adam_eps")
+        self.optimizer = check_choice(optimizer, "optimizer", ("lbfgs", "adam"))
         self.lr_px = check_positive(lr if lr is not None else (0.25 if metric == "mi" else 0.5), "lr")
-        self.max_iter = int(max_iter)
-        self.tol = float(tol)
-        self.patience = int(patience)
+        self.max_iter = check_int(max_iter, "max_iter", lo=1)
+        self.tol = check_nonneg(tol, "tol")
+        self.patience = check_int(patience, "patience", lo=1)
+        if callback is not None and not callable(callback):
+            raise TypeError(f"callback: expected a callable, got {type(callback).__name__}")
         self.callback = callback
-        self.collocation = int(collocation)
-        self.delta = delta
+        self.collocation = check_int(collocation, "collocation", lo=2)
+        self.delta = check_number(delta, "delta", lo=0.0, lo_open=True, allow_none=True)
         self.certify_kwargs = dict(certify_kwargs or {})
-        self.mask = None
-        if mask is not None:
-            m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask).float()
-            while m.ndim < 4:
-                m = m.unsqueeze(0)
-            self.mask = m.to(self.device)
-        self.settings = dict(metric=metric, K=self.K, kind=kind, basis=basis, grid=grid, levels=int(levels),
+        self.mask = None if mask is None else _as_mask(mask).to(self.device)
+        self.settings = dict(metric=metric, K=self.K, kind=kind, basis=basis, grid=grid, levels=levels,
                              alpha=self.alpha, lr=self.lr_px, optimizer=optimizer,
                              metric_kwargs=dict(metric_kwargs or {}), max_iter=self.max_iter, tol=self.tol,
                              collocation=self.collocation)
-        # ---- pyramid and bases, coarse to fine
-        gs = _grids(grid, int(levels), basis)
-        self.levels: List[LevelSpec] = []
-        for li, g in enumerate(gs):
-            f = 2 ** (len(gs) - 1 - li)
-            shape = (max(8, int(round((H - 1) / f)) + 1), max(8, int(round((W - 1) / f)) + 1))
-            # levels with the same control grid share one basis (transfer is then the identity)
-            b = self.levels[-1].basis if li and gs[li - 1] == g else _make_basis(basis, self.domain, g)
-            self.levels.append(LevelSpec(shape, b, 0.5 * f if f > 1 else 0.0))
+        self.levels: List[LevelSpec] = level_schedule(self.domain, basis, grid, levels)
         self.B = self.fixed.shape[0]
         self.history: List[Dict[str, Any]] = []
         self.level = -1
@@ -318,6 +194,7 @@ class Registration:
 
     # ------------------------------------------------------------------ level set-up
     def _next_level(self) -> None:
+        """Move to the next level: transfer the map, build its loss, optimiser and projection."""
         self.level += 1
         if self.level >= len(self.levels):
             self.done = True
@@ -327,162 +204,61 @@ class Registration:
         if self.pmap is None:
             theta = PlanarMap(basis, batch_size=self.B).theta().detach()
         else:
-            theta = _transfer(self.pmap.theta().detach(), self.pmap.basis, basis)
+            theta = transfer(self.pmap.theta().detach(), self.pmap.basis, basis)
         self.pmap = PlanarMap(basis, batch_size=self.B, device=self.device)
         self.pmap.set_theta(theta.to(self.device))
-        self.optimise_affine = not basis.reproduces_affine
-        self.projector = None
-        self.states = []
+        optimise_affine = not basis.reproduces_affine
+        self.projection = None
         if self.K is not None:
-            self.projector = Projector(basis, K=self.K, kind=self.kind, collocation=self.collocation,
-                                       delta=self.delta, optimise_affine=self.optimise_affine)
-            self.states = [self.projector.new_state(theta[b].cpu()) for b in range(self.B)]
-        Q = biharmonic_form(basis)
-        self.Q = torch.as_tensor(Q.toarray() if hasattr(Q, "toarray") else np.asarray(Q),
-                                 dtype=torch.float64, device=self.device)
-        self.fixed_l = _pyramid(self.fixed, spec.shape, spec.sigma)
-        self.moving_l = _pyramid(self.moving, spec.shape, spec.sigma)
-        self.mask_l = None
-        if self.mask is not None:
-            self.mask_l = F.interpolate(self.mask, size=spec.shape, mode="bilinear", align_corners=True)
-        # per-pair optimisation variables and optimisers (pairs are independent)
-        f = 2 ** (len(self.levels) - 1 - self.level)
-        self.lr = self.lr_px * f / self.domain.scale
-        self._affine = [self.pmap.affine[b].detach().clone() for b in range(self.B)]
-        self._leaves = []
-        for b in range(self.B):
-            lv = [self.pmap.coeffs[b].detach().clone().requires_grad_(True)]
-            if self.optimise_affine:
-                lv.append(self.pmap.affine[b].detach().clone().requires_grad_(True))
-            self._leaves.append(lv)
+            self.projection = LevelProjection(basis, theta, K=self.K, kind=self.kind, collocation=self.collocation,
+                                              delta=self.delta, optimise_affine=optimise_affine)
+        self.objective = LevelObjective(spec, self.fixed, self.moving, self.mask, self.metric,
+                                        float32_metric=self.metric_name == "mi", alpha=self.alpha)
         with torch.no_grad():
             probe = basis.values(self.domain.grid(33, 33)).abs().sum(1)
-        self._gain = max(1.0, float(probe.max()))
-        self._opts = [self._make_optimizer(b) for b in range(self.B)]
-        # Adam: halve the step when the loss stalls (a fixed step never settles)
-        self._scheds = [torch.optim.lr_scheduler.ReduceLROnPlateau(o, factor=0.5, patience=3, threshold=1e-4)
-                        if self.optimizer == "adam" else None for o in self._opts]
+        self.level_optimizer = LevelOptimizer(
+            self.pmap, lr=self.lr_px * spec.factor / self.domain.scale, gain=max(1.0, float(probe.max())),
+            optimizer=self.optimizer, adam_eps=self.adam_eps, optimise_affine=optimise_affine, tol=self.tol,
+            patience=self.patience, max_iter=self.max_iter)
         self.active = torch.ones(self.B, dtype=torch.bool)
-        self._losses: List[List[float]] = [[] for _ in range(self.B)]
-        self._stationary = [False] * self.B
-        self._best_theta: List[Optional[torch.Tensor]] = [None] * self.B
-        self._min = [math.inf] * self.B
         self._it = 0
-        self._field = _FieldEvaluator(self.pmap, spec.shape)
 
     # ------------------------------------------------------------------ the loop
     def loss(self) -> torch.Tensor:
-        """Per-item loss ``(B,)`` of the current map at the current level (similarity + bending)."""
-        return self._loss(self.pmap.coeffs, self.pmap.affine, slice(None))
-
-    def _loss(self, coeffs: torch.Tensor, affine: torch.Tensor, items) -> torch.Tensor:
-        """Loss ``(b,)`` of the maps ``coeffs (b, n, 2)``, ``affine (b, 2, 3)`` for the pairs ``items``."""
-        grid = self._field.normalized(coeffs, affine)
-        warped = F.grid_sample(self.moving_l[items], grid, mode=self.interp, padding_mode="border",
-                               align_corners=ALIGN_CORNERS)
-        # the metric in float64 (float32 rounding is the noise floor at the identity), except
-        # the mutual information, whose Parzen histogram is far coarser than float32 rounding
-        mdt = torch.float32 if self.metric_name == "mi" else torch.float64
-        warped, fixed = warped.to(mdt), self.fixed_l[items].to(mdt)
-        if self.mask_l is not None:
-            m = self.mask_l if self.mask_l.shape[0] == 1 else self.mask_l[items]
-            sim = self.metric(warped, fixed, mask=m)
-        else:
-            sim = self.metric(warped, fixed)
-        th = torch.cat([coeffs, affine.transpose(1, 2)], dim=1)
-        bend = torch.einsum("bki,kl,bli->b", th.to(torch.float64), self.Q, th.to(torch.float64))
-        return sim.to(torch.float64) + self.alpha * bend
-
-    def _make_optimizer(self, b: int):
-        leaves = self._leaves[b]
-        if self.optimizer == "lbfgs":
-            return torch.optim.LBFGS(leaves, lr=1.0, max_iter=1, max_eval=8, history_size=10,
-                                     line_search_fn="strong_wolfe", tolerance_grad=1e-9,
-                                     tolerance_change=1e-12)
-        # a coefficient step moves f by up to ``gain`` times as much (sum_i |f_i| <= gain); scale it
-        # so that every basis takes steps of about ``lr`` in displacement (B-splines: gain 1)
-        groups = [{"params": [leaves[0]], "lr": self.lr / self._gain}]
-        if len(leaves) > 1:
-            groups.append({"params": leaves[1:], "lr": self.lr})
-        return torch.optim.Adam(groups, lr=self.lr, eps=self.adam_eps)
-
-    def _restore_best(self, b: int) -> None:
-        """End of a level for pair ``b``: keep the best map seen (each was projected, so feasible)."""
-        th = self._best_theta[b]
-        if th is None:
-            return
-        n = self.pmap.basis.n
-        with torch.no_grad():
-            self._leaves[b][0].copy_(th[:n].to(self._leaves[b][0]))
-            if self.optimise_affine:
-                self._leaves[b][1].copy_(th[n:].T.to(self._leaves[b][1]))
-
-    def _theta_of(self, b: int) -> torch.Tensor:
-        c, a = self._leaves[b][0], (self._leaves[b][1] if self.optimise_affine else self._affine[b])
-        return torch.cat([c.detach(), a.detach().T], dim=0)
+        """Per-item loss ``(B,)`` of the current map at the current level (similarity + bending),
+        differentiable in ``pmap.coeffs`` (and ``pmap.affine``)."""
+        return self.objective(self.pmap.coeffs, self.pmap.affine, slice(None))
 
     def step(self) -> Dict[str, Any]:
-        """One iteration for every unconverged pair: optimiser step on the similarity (L-BFGS with
-        a strong-Wolfe line search by default, or Adam), projection onto the certified-distortion
-        set, active-set and frame update. Returns the iteration's record."""
+        """One iteration for every unconverged pair: optimiser step on the loss (Adam by default,
+        or L-BFGS with a strong-Wolfe line search), projection onto the certified-distortion
+        set, active-set and frame update; moves to the next level when every pair has
+        converged. Returns the iteration's record (see :attr:`RegistrationResult.history`)."""
         if self.done:
             raise RuntimeError("registration has finished; read result()")
         t0 = time.perf_counter()
+        opt = self.level_optimizer
         lv: List[Optional[float]] = [None] * self.B
         reps: List[Any] = [None] * self.B
+        loss = functools.partial(_item_loss, self.objective)
         for b in range(self.B):
             if not bool(self.active[b]):
                 continue
-            opt, leaves = self._opts[b], self._leaves[b]
-            aff = (lambda: leaves[1][None]) if self.optimise_affine else (lambda: self._affine[b][None])
-
-            def closure():
-                opt.zero_grad()
-                loss = self._loss(leaves[0][None], aff(), slice(b, b + 1)).sum()
-                loss.backward()
-                return loss
-
-            before = self._theta_of(b)
-            lv[b] = float(opt.step(closure).detach())
-            # a gradient below Adam's eps is resampling noise: the pair is at a stationary point
-            grads = [p.grad for p in leaves if p.grad is not None]
-            self._stationary[b] = bool(grads) and max(float(g.abs().max()) for g in grads) < self.adam_eps
-            if lv[b] < self._min[b]:
-                self._min[b] = lv[b]
-                self._best_theta[b] = before  # the loss was measured at the map before the step
-            if self.projector is not None:
-                theta = self._theta_of(b).cpu()
-                t, r = self.projector.project(theta, self.states[b])
-                reps[b] = r
-                if r.status != "skipped":
-                    n = self.pmap.basis.n
-                    with torch.no_grad():
-                        leaves[0].copy_(t[:n].to(leaves[0]))
-                        if self.optimise_affine:
-                            leaves[1].copy_(t[n:].T.to(leaves[1]))
-                    if self.optimizer == "lbfgs":  # curvature pairs are stale after a projection
-                        self._opts[b] = self._make_optimizer(b)
-        # convergence per item (on the loss before this iteration's step): stop a level when the
-        # loss improved by less than ``tol`` (relative) over the last ``patience`` iterations
+            lv[b] = opt.step(b, loss)
+            if self.projection is not None:
+                t, reps[b] = self.projection.project(b, opt.theta(b))
+                if t is not None:
+                    opt.set_theta(b, t)
+        # convergence per item (on the loss before this iteration's step)
         for b in range(self.B):
-            if not bool(self.active[b]):
-                continue
-            L = self._losses[b]
-            L.append(lv[b])
-            if self._scheds[b] is not None:
-                self._scheds[b].step(lv[b])
-            small = self._opts[b].param_groups[0]["lr"] < self.lr / self._gain / 32
-            stalled = len(L) > self.patience and \
-                L[-self.patience - 1] - min(L[-self.patience:]) < self.tol * max(abs(L[-self.patience - 1]), 1e-12)
-            if stalled or small or self._stationary[b] or self._it + 1 >= self.max_iter:
+            if bool(self.active[b]) and opt.finished(b, lv[b], self._it):
                 self.active[b] = False
-                self._restore_best(b)
-        self.pmap.set_theta(torch.stack([self._theta_of(b) for b in range(self.B)]).to(self.pmap.coeffs))
+        self.pmap.set_theta(torch.stack([opt.theta(b) for b in range(self.B)]).to(self.pmap.coeffs))
         self._it += 1
         rec = {
             "level": self.level, "iteration": self._it, "loss": lv,
             "seconds": time.perf_counter() - t0,
-            "active_set": [int(s.active.sum()) for s in self.states],
+            "active_set": [] if self.projection is None else self.projection.active_sizes(),
             "projected": [bool(r is not None and r.status != "skipped") for r in reps],
             "max_distortion": [None if r is None else r.max_distortion_after for r in reps],
         }
@@ -493,7 +269,7 @@ class Registration:
             self._next_level()
         return rec
 
-    def run(self) -> "RegistrationResult":
+    def run(self) -> RegistrationResult:
         """Iterate to convergence on every level and return :meth:`result`."""
         while not self.done:
             self.step()
@@ -505,7 +281,7 @@ class Registration:
 
         pmap = self.pmap.detached_copy()
         with torch.no_grad():
-            grid = pmap.sampling_grid(self.domain.shape).to(torch.float32)
+            grid = sampling_grid(pmap, self.domain.shape).to(torch.float32)
             warped = F.grid_sample(self.moving, grid, mode="bilinear", padding_mode="border",
                                    align_corners=ALIGN_CORNERS)
             disp = pmap.displacement()
@@ -524,7 +300,59 @@ class Registration:
                                   settings=self.settings)
 
 
-def register(fixed: Any, moving: Any, metric: str = "ncc", K: float = 3.0, kind: str = "iso",
+def _item_loss(objective: LevelObjective, b: int, coeffs: torch.Tensor, affine: torch.Tensor) -> torch.Tensor:
+    """The level loss of pair ``b`` alone, ``(1,)``."""
+    return objective(coeffs, affine, slice(b, b + 1))
+
+
+def _image_pair(fixed: Any, moving: Any):
+    """``(B, C, H, W)`` fixed and moving images of one shape (a batch of 1 is broadcast)."""
+    fx, _ = as_image_batch(fixed, "fixed")
+    mv, _ = as_image_batch(moving, "moving")
+    if fx.shape[-2:] != mv.shape[-2:] or fx.shape[1] != mv.shape[1]:
+        raise ValueError(f"moving: shape {tuple(mv.shape)} does not match fixed {tuple(fx.shape)}")
+    if fx.shape[0] != mv.shape[0]:
+        if fx.shape[0] == 1:
+            fx = fx.expand(mv.shape[0], -1, -1, -1)
+        elif mv.shape[0] == 1:
+            mv = mv.expand(fx.shape[0], -1, -1, -1)
+        else:
+            raise ValueError(f"moving: batch {mv.shape[0]} does not match fixed batch {fx.shape[0]}")
+    for name, im in (("fixed", fx), ("moving", mv)):
+        spread = im.flatten(1).amax(1) - im.flatten(1).amin(1)
+        if bool((spread <= 1e-8).any()):
+            raise ValueError(f"{name}: image is constant; the similarity (and the registration) is undefined")
+    return fx, mv
+
+
+def _metric(metric: str, metric_kwargs: Optional[Dict[str, Any]]) -> Callable[..., torch.Tensor]:
+    """The metric function, with ``metric_kwargs`` (checked against its signature) bound."""
+    fn = get_metric(metric)
+    if metric_kwargs is None:
+        return fn
+    if not isinstance(metric_kwargs, dict):
+        raise TypeError(f"metric_kwargs: expected a dict, got {type(metric_kwargs).__name__}")
+    if metric_kwargs:  # e.g. {"bins": 48} for "mi", {"window": 7} for "lncc"
+        known = set(inspect.signature(fn).parameters) - {"a", "b", "mask"}
+        bad = sorted(set(metric_kwargs) - known)
+        if bad:
+            raise ValueError(f"metric_kwargs: {bad} are not arguments of the {metric!r} metric "
+                             f"(known: {sorted(known)})")
+        fn = functools.partial(fn, **dict(metric_kwargs))
+    return fn
+
+
+def _as_mask(mask: Any) -> torch.Tensor:
+    """``(H, W)`` / ``(C, H, W)`` / ``(B, 1, H, W)`` weights (bool or numbers) -> float32 4D."""
+    m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask).float()
+    if not bool(torch.isfinite(m).all()):
+        raise ValueError("mask: contains NaN or inf")
+    while m.ndim < 4:
+        m = m.unsqueeze(0)
+    return m
+
+
+def register(fixed: Any, moving: Any, metric: str = "ncc", K: Optional[float] = 3.0, kind: str = "iso",
              **kwargs: Any) -> RegistrationResult:
     """Register ``moving`` to ``fixed`` with a certified injective, bounded-distortion map.
 
@@ -536,5 +364,10 @@ def register(fixed: Any, moving: Any, metric: str = "ncc", K: float = 3.0, kind:
     Returns:
         :class:`RegistrationResult` with ``map``, ``warped``, ``displacement`` (pixels),
         ``certificate``, ``qc`` and ``history``.
+
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> res = register(img, img, metric="ssd", grid=5, levels=1, max_iter=3)
+    >>> res.displacement.shape, res.qc.folds, res.report()["iterations"]
+    (torch.Size([1, 16, 16, 2]), 0, 1)
     """
     return Registration(fixed, moving, metric=metric, K=K, kind=kind, **kwargs).run()

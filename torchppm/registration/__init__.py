@@ -1,0 +1,18 @@
+"""The parts of certified registration (:mod:`torchppm.register` puts them together).
+
+* :mod:`.schedule`: the level schedule -- image pyramid and control-grid refinement
+  (:class:`LevelSpec`, :func:`level_schedule`, :func:`pyramid_level`, :func:`transfer`);
+* :mod:`.objective`: the loss of one level, similarity plus bending (:class:`LevelObjective`);
+* :mod:`.optimizer`: the per-level optimiser with its convergence, best-iterate and plateau
+  logic (:class:`LevelOptimizer`);
+* :mod:`.constraint`: the projection onto the certified-distortion set (:class:`LevelProjection`).
+"""
+from __future__ import annotations
+
+from .constraint import LevelProjection
+from .objective import LevelObjective
+from .optimizer import LevelOptimizer
+from .schedule import LevelSpec, control_grids, level_schedule, pyramid_level, transfer
+
+__all__ = ["LevelSpec", "LevelObjective", "LevelOptimizer", "LevelProjection", "control_grids",
+           "level_schedule", "pyramid_level", "transfer"]

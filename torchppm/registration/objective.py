@@ -1,0 +1,84 @@
+"""The loss of one registration level: similarity of ``moving(f)`` to ``fixed`` plus bending.
+
+``L(theta) = similarity(moving(f_theta(x)), fixed(x)) + alpha * E_bh(f_theta)`` on the pixel
+lattice of the level (eq. 31 for ``E_bh``, in model units, so ``alpha`` does not need retuning
+per resolution). The sampling field comes from :func:`torchppm.warp.grid_field`, the one place
+that turns a map into ``grid_sample`` coordinates.
+"""
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..energies import biharmonic_form
+from ..warp import ALIGN_CORNERS, grid_field
+from .schedule import LevelSpec, pyramid_level
+
+__all__ = ["LevelObjective"]
+
+
+class LevelObjective:
+    """Per-pair loss ``(b,)`` at one level (differentiable in the coefficients).
+
+    Args:
+        spec: the level (shape, basis, blur).
+        fixed, moving: full-resolution ``(B, C, H, W)`` float32 images; they are blurred and
+            resampled to the level by :func:`~torchppm.registration.schedule.pyramid_level`.
+        mask: optional ``(1 | B, 1, H, W)`` weights of the fixed image for the metric.
+        metric: ``metric(a, b[, mask=])`` -> ``(b,)`` loss (:func:`torchppm.metrics.get_metric`).
+        float32_metric: evaluate the metric in float32 (mutual information: its Parzen histogram
+            is far coarser than float32 rounding); otherwise float64, since float32 rounding is
+            the noise floor of the metric at the identity.
+        alpha: weight of the bending energy ``E_bh`` (eq. 31).
+        interp: ``grid_sample`` mode of the moving image. Bicubic (C1) by default: bilinear
+            sampling has kinks at the pixel centres, exactly where the identity sits, and Adam
+            turns kinks into full-size steps.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> from torchppm.metrics import get_metric
+    >>> img = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> spec = LevelSpec((16, 16), BSplineBasis(Domain.from_shape(16, 16), (5, 5)), 0.0)
+    >>> obj = LevelObjective(spec, img, img, None, get_metric("ssd"), False, alpha=1e-4)
+    >>> eye = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0]]], dtype=torch.float64)
+    >>> float(obj(torch.zeros(1, 25, 2, dtype=torch.float64), eye, slice(None))[0]) < 1e-12  # identity
+    True
+    """
+
+    def __init__(self, spec: LevelSpec, fixed: torch.Tensor, moving: torch.Tensor, mask: Optional[torch.Tensor],
+                 metric: Callable[..., torch.Tensor], float32_metric: bool, alpha: float,
+                 interp: str = "bicubic") -> None:
+        self.spec = spec
+        self.basis = spec.basis
+        self.fixed = pyramid_level(fixed, spec.shape, spec.sigma)
+        self.moving = pyramid_level(moving, spec.shape, spec.sigma)
+        self.mask = None if mask is None else pyramid_level(mask, spec.shape, 0.0)
+        self.metric = metric
+        self.metric_dtype = torch.float32 if float32_metric else torch.float64
+        self.alpha = float(alpha)
+        self.interp = interp
+        Q = biharmonic_form(spec.basis)
+        self.Q = torch.as_tensor(Q.toarray() if hasattr(Q, "toarray") else np.asarray(Q),
+                                 dtype=torch.float64, device=fixed.device)
+
+    def __call__(self, coeffs: torch.Tensor, affine: torch.Tensor, items: slice) -> torch.Tensor:
+        """Loss ``(b,)`` of the maps ``coeffs (b, n, 2)``, ``affine (b, 2, 3)`` for the pairs ``items``."""
+        # the field in the coefficients' dtype (float64), cast for grid_sample: a float32 field
+        # saves ~1% of the bundled demo's time (measured), so it is not worth its rounding
+        grid = grid_field(self.basis, coeffs, affine, self.spec.shape).to(torch.float32)
+        warped = F.grid_sample(self.moving[items], grid, mode=self.interp, padding_mode="border",
+                               align_corners=ALIGN_CORNERS)
+        warped, fixed = warped.to(self.metric_dtype), self.fixed[items].to(self.metric_dtype)
+        if self.mask is not None:
+            m = self.mask if self.mask.shape[0] == 1 else self.mask[items]
+            sim = self.metric(warped, fixed, mask=m)
+        else:
+            sim = self.metric(warped, fixed)
+        return sim.to(torch.float64) + self.alpha * self.bending(coeffs, affine)
+
+    def bending(self, coeffs: torch.Tensor, affine: torch.Tensor) -> torch.Tensor:
+        """``E_bh`` (eq. 31) of the maps, ``(b,)``: ``theta^T Q theta`` summed over both components."""
+        th = torch.cat([coeffs, affine.transpose(1, 2)], dim=1).to(torch.float64)
+        return torch.einsum("bki,kl,bli->b", th, self.Q, th)

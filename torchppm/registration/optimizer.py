@@ -1,0 +1,139 @@
+"""The per-level optimiser of registration: one independent optimiser per image pair.
+
+Adam (default) or L-BFGS on the coefficients (and on the affine part for bases that do not
+reproduce affine maps), with
+
+* a step of about ``lr`` in displacement for every basis (the coefficient step is divided by
+  the basis' overlap gain ``max sum_i |f_i|``; B-splines: 1);
+* Adam's step halved when the loss stalls (``ReduceLROnPlateau``: a fixed step never settles);
+* the best iterate: each loss is measured at the map before the step, and the level ends at
+  the best map seen (every one of them was projected, so feasible);
+* convergence per pair: the loss improved by less than ``tol`` (relative) over ``patience``
+  iterations, the step became tiny, the gradient fell below Adam's ``eps`` (a stationary
+  point: gradients that small are resampling noise), or ``max_iter``.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, List, Optional
+
+import torch
+
+from ..mapping import PlanarMap
+
+__all__ = ["LevelOptimizer"]
+
+
+class LevelOptimizer:
+    """Optimisation variables and optimisers of the ``B`` pairs at one level.
+
+    Args:
+        pmap: the level's map (``B`` items); its coefficients start the variables.
+        lr: step in model units (Adam's learning rate for the affine part; the coefficients'
+            is ``lr / gain``).
+        gain: the basis' overlap gain ``max_x sum_i |f_i(x)|`` (at least 1).
+        optimizer: ``"adam"`` or ``"lbfgs"`` (strong-Wolfe line search, one iteration per step).
+        adam_eps: Adam's ``eps``, also the gradient size that counts as stationary.
+        optimise_affine: optimise the affine part too.
+        tol, patience, max_iter: the convergence test (see the module).
+
+    >>> from torchppm import BSplineBasis, Domain, PlanarMap
+    >>> pm = PlanarMap(BSplineBasis(Domain.from_shape(16, 16), (4, 4)))
+    >>> opt = LevelOptimizer(pm, lr=0.01, gain=1.0)
+    >>> loss = lambda b, c, a: ((c - 0.1) ** 2).sum(dim=(1, 2))  # minimum at c = 0.1
+    >>> for it in range(3):
+    ...     _ = opt.step(0, loss)
+    >>> round(float(opt.theta(0)[:pm.basis.n].mean()), 2)  # three Adam steps of about 0.01
+    0.03
+    """
+
+    def __init__(self, pmap: PlanarMap, lr: float, gain: float, optimizer: str = "adam", adam_eps: float = 1e-4,
+                 optimise_affine: bool = False, tol: float = 1e-3, patience: int = 10, max_iter: int = 150) -> None:
+        self.B = pmap.batch_size
+        self.n = pmap.basis.n
+        self.lr, self.gain, self.kind, self.adam_eps = lr, gain, optimizer, adam_eps
+        self.optimise_affine = optimise_affine
+        self.tol, self.patience, self.max_iter = tol, patience, max_iter
+        self._affine = [pmap.affine[b].detach().clone() for b in range(self.B)]
+        self.leaves: List[List[torch.Tensor]] = []
+        for b in range(self.B):
+            lv = [pmap.coeffs[b].detach().clone().requires_grad_(True)]
+            if optimise_affine:
+                lv.append(pmap.affine[b].detach().clone().requires_grad_(True))
+            self.leaves.append(lv)
+        self._opts = [self._make(b) for b in range(self.B)]
+        # Adam: halve the step when the loss stalls (a fixed step never settles)
+        self._scheds = [torch.optim.lr_scheduler.ReduceLROnPlateau(o, factor=0.5, patience=3, threshold=1e-4)
+                        if optimizer == "adam" else None for o in self._opts]
+        self.losses: List[List[float]] = [[] for _ in range(self.B)]
+        self._stationary = [False] * self.B
+        self._best: List[Optional[torch.Tensor]] = [None] * self.B
+        self._min = [math.inf] * self.B
+
+    def _make(self, b: int) -> torch.optim.Optimizer:
+        leaves = self.leaves[b]
+        if self.kind == "lbfgs":
+            return torch.optim.LBFGS(leaves, lr=1.0, max_iter=1, max_eval=8, history_size=10,
+                                     line_search_fn="strong_wolfe", tolerance_grad=1e-9,
+                                     tolerance_change=1e-12)
+        # a coefficient step moves f by up to ``gain`` times as much (sum_i |f_i| <= gain); scale it
+        # so that every basis takes steps of about ``lr`` in displacement (B-splines: gain 1)
+        groups = [{"params": [leaves[0]], "lr": self.lr / self.gain}]
+        if len(leaves) > 1:
+            groups.append({"params": leaves[1:], "lr": self.lr})
+        return torch.optim.Adam(groups, lr=self.lr, eps=self.adam_eps)
+
+    def affine(self, b: int) -> torch.Tensor:
+        """``(2, 3)`` affine part of pair ``b`` (a variable when optimised, else fixed)."""
+        return self.leaves[b][1] if self.optimise_affine else self._affine[b]
+
+    def theta(self, b: int) -> torch.Tensor:
+        """``(n + 3, 2)`` current parameters of pair ``b`` (detached)."""
+        return torch.cat([self.leaves[b][0].detach(), self.affine(b).detach().T], dim=0)
+
+    def set_theta(self, b: int, theta: torch.Tensor) -> None:
+        """Set pair ``b`` to ``theta: (n + 3, 2)`` (e.g. after a projection); L-BFGS restarts
+        (its curvature pairs are stale)."""
+        with torch.no_grad():
+            self.leaves[b][0].copy_(theta[:self.n].to(self.leaves[b][0]))
+            if self.optimise_affine:
+                self.leaves[b][1].copy_(theta[self.n:].T.to(self.leaves[b][1]))
+        if self.kind == "lbfgs":
+            self._opts[b] = self._make(b)
+
+    def step(self, b: int, loss: Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]) -> float:
+        """One optimiser step of pair ``b`` on ``loss(b, coeffs (1, n, 2), affine (1, 2, 3)) -> (1,)``;
+        returns the loss at the map before the step and records the best iterate."""
+        opt, leaves = self._opts[b], self.leaves[b]
+
+        def closure():
+            opt.zero_grad()
+            value = loss(b, leaves[0][None], self.affine(b)[None]).sum()
+            value.backward()
+            return value
+
+        before = self.theta(b)
+        value = float(opt.step(closure).detach())
+        # a gradient below Adam's eps is resampling noise: the pair is at a stationary point
+        grads = [p.grad for p in leaves if p.grad is not None]
+        self._stationary[b] = bool(grads) and max(float(g.abs().max()) for g in grads) < self.adam_eps
+        if value < self._min[b]:
+            self._min[b] = value
+            self._best[b] = before  # the loss was measured at the map before the step
+        return value
+
+    def finished(self, b: int, value: float, iteration: int) -> bool:
+        """Record the loss ``value`` of pair ``b`` at ``iteration`` (0-based) and test convergence;
+        a finished pair is reset to its best iterate."""
+        L = self.losses[b]
+        L.append(value)
+        if self._scheds[b] is not None:
+            self._scheds[b].step(value)
+        small = self._opts[b].param_groups[0]["lr"] < self.lr / self.gain / 32
+        p = self.patience
+        stalled = len(L) > p and L[-p - 1] - min(L[-p:]) < self.tol * max(abs(L[-p - 1]), 1e-12)
+        if stalled or small or self._stationary[b] or iteration + 1 >= self.max_iter:
+            if self._best[b] is not None:
+                self.set_theta(b, self._best[b])
+            return True
+        return False

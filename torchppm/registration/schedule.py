@@ -1,0 +1,130 @@
+"""The level schedule of registration: image pyramid and control-grid refinement, coarse to fine.
+
+Every level keeps the model frame of the full-resolution image: a level of shape ``(h, w)``
+samples the image on the ``align_corners=True`` lattice of ``(h, w)`` pixels (corner pixel
+centres at the same model points as the original's), so a map is the same function of model
+coordinates on every level and only the coefficients move between levels (exactly, by knot
+insertion, for B-splines whose grid refines).
+
+``kornia.geometry.transform.build_pyramid`` does not serve here: it halves the size with
+``floor(H / 2)`` after a fixed 5x5 binomial blur, so its lattices (e.g. 256 -> 128 -> 64
+pixels) do not put the corner pixel centres of a level on those of the original, whereas this
+schedule uses ``round((H - 1) / f) + 1`` pixels (256 -> 129 -> 65) and a Gaussian blur of
+``sigma = f / 2`` per level factor ``f``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import List, Tuple
+
+import torch
+import torch.nn.functional as F
+
+from .._checks import check_int, check_nonneg
+from ..bases import Basis, BSplineBasis, make_basis
+from ..domain import Domain
+
+__all__ = ["LevelSpec", "control_grids", "level_schedule", "pyramid_level", "transfer"]
+
+
+@dataclass(frozen=True)
+class LevelSpec:
+    """One pyramid level: image ``shape``, the basis used there, the blur ``sigma`` (pixels of the
+    full image) and the downsampling ``factor`` ``f`` (the level has about ``1/f`` the resolution).
+
+    >>> from torchppm.domain import Domain
+    >>> s = level_schedule(Domain.from_shape(64, 64), "bspline", grid=11, levels=2)
+    >>> [(l.shape, l.basis.grid, l.sigma, l.factor) for l in s]
+    [((33, 33), (7, 7), 1.0, 2), ((64, 64), (11, 11), 0.0, 1)]
+    """
+
+    shape: Tuple[int, int]
+    basis: Basis
+    sigma: float
+    factor: int = 1
+
+
+def control_grids(grid: int, levels: int, basis: str) -> List[int]:
+    """Control points per axis for each level, coarse to fine; B-spline grids halve their knot
+    spacing exactly where possible (``g -> (g + 3) / 2`` while that keeps at least 5 points).
+
+    >>> control_grids(19, 3, "bspline"), control_grids(10, 2, "gaussian")
+    ([7, 11, 19], [10, 10])
+    """
+    gs = [check_int(grid, "grid", lo=4)]
+    for _ in range(check_int(levels, "levels", lo=1) - 1):
+        g = gs[0]
+        if basis == "bspline" and (g + 3) % 2 == 0 and (g + 3) // 2 >= 5:
+            gs.insert(0, (g + 3) // 2)
+        else:
+            gs.insert(0, g)
+    return gs
+
+
+def level_schedule(domain: Domain, basis: str, grid: int, levels: int) -> List[LevelSpec]:
+    """The levels of a registration of images of ``domain``, coarse to fine.
+
+    Level ``l`` of ``L`` has factor ``f = 2^(L - 1 - l)``, shape ``round((H - 1) / f) + 1``
+    (at least 8) per side and blur ``sigma = f / 2`` (none at full resolution); levels with the
+    same control grid share one basis (:func:`make_basis`), so their transfer is the identity.
+    Example: see :class:`LevelSpec`.
+    """
+    H, W = domain.shape
+    gs = control_grids(grid, levels, basis)
+    out: List[LevelSpec] = []
+    for li, g in enumerate(gs):
+        f = 2 ** (len(gs) - 1 - li)
+        shape = (max(8, int(round((H - 1) / f)) + 1), max(8, int(round((W - 1) / f)) + 1))
+        b = out[-1].basis if li and gs[li - 1] == g else make_basis(basis, domain, g)
+        out.append(LevelSpec(shape, b, 0.5 * f if f > 1 else 0.0, f))
+    return out
+
+
+def pyramid_level(img: torch.Tensor, shape: Tuple[int, int], sigma: float) -> torch.Tensor:
+    """Blur ``img: (B, C, H, W)`` by ``sigma`` (pixels, replicated border) and resample it on the
+    ``align_corners=True`` lattice of ``shape`` (same model frame); ``(B, C, h, w)``.
+
+    >>> img = torch.arange(16.0).reshape(1, 1, 4, 4)
+    >>> pyramid_level(img, (3, 3), 0.0)[0, 0].tolist()
+    [[0.0, 1.5, 3.0], [6.0, 7.5, 9.0], [12.0, 13.5, 15.0]]
+    """
+    if check_nonneg(sigma, "sigma") > 0:
+        from kornia.filters import gaussian_blur2d
+
+        k = 2 * int(math.ceil(3 * sigma)) + 1
+        img = gaussian_blur2d(img, (k, k), (sigma, sigma), border_type="replicate")
+    if tuple(img.shape[-2:]) == tuple(shape):
+        return img
+    return F.interpolate(img, size=shape, mode="bilinear", align_corners=True)
+
+
+def transfer(theta: torch.Tensor, old: Basis, new: Basis) -> torch.Tensor:
+    """Coefficients ``theta: (B, n_old + 3, 2)`` of a map over ``old`` expressed over ``new``,
+    ``(B, n_new + 3, 2)``: exact for B-spline knot refinement (:meth:`BSplineBasis.refinement_matrix`),
+    least squares on a grid of the domain otherwise; the affine rows are kept.
+
+    >>> from torchppm.domain import Domain
+    >>> dom = Domain.from_shape(32, 32)
+    >>> b0, b1 = BSplineBasis(dom, (5, 5)), BSplineBasis(dom, (7, 7))
+    >>> th = torch.cat([torch.rand(1, 25, 2, dtype=torch.float64), torch.zeros(1, 3, 2, dtype=torch.float64)], 1)
+    >>> th1 = transfer(th, b0, b1)
+    >>> p = dom.grid(9)
+    >>> bool(torch.allclose(b0.values(p) @ th[0, :25], b1.values(p) @ th1[0, :49]))
+    True
+    """
+    if old is new:
+        return theta
+    n0, n1 = old.n, new.n
+    if isinstance(old, BSplineBasis) and isinstance(new, BSplineBasis):
+        if old.grid == new.grid:
+            return theta
+        if new.grid == (2 * old.grid[0] - 3, 2 * old.grid[1] - 3):
+            R = old.refinement_matrix().to(theta)
+            return torch.cat([torch.einsum("fk,bki->bfi", R, theta[:, :n0]), theta[:, n0:]], 1)
+    pts = new.domain.grid(4 * int(math.sqrt(n1)) + 8)
+    V0 = old.values(pts).to(theta)
+    V1 = new.values(pts).to(theta)
+    target = torch.einsum("nk,bki->bni", V0, theta[:, :n0])
+    sol = torch.linalg.lstsq(V1.expand(theta.shape[0], -1, -1), target).solution
+    return torch.cat([sol, theta[:, n0:]], 1)
