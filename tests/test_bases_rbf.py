@@ -322,7 +322,7 @@ def test_bad_inputs_raise(dom):
             GaussianBasis(dom, grid=gr)
         with pytest.raises(ValueError, match="grid"):
             TPSBasis(dom, grid=gr)
-    with pytest.raises(ValueError, match="domain"):
+    with pytest.raises(TypeError, match="domain"):
         GaussianBasis("not a domain", grid=(4, 4))
     with pytest.raises(ValueError, match="points"):
         TPSBasis(dom).values(torch.zeros(5, 3))
@@ -338,9 +338,15 @@ def test_bad_inputs_raise(dom):
         ShapeAwareGaussianBasis(ldom, [[5 / s, 5 / s]], distance="manhattan")
     with pytest.raises(ValueError, match="pad"):
         ShapeAwareGaussianBasis(ldom, [[5 / s, 5 / s]], pad=1)
-    for n in (0, 10 ** 6, 2.5):
+    for n in (0, 10 ** 6):
         with pytest.raises(ValueError, match="n_centers"):
             ShapeAwareGaussianBasis.from_mask(ldom, n_centers=n)
+    with pytest.raises(TypeError, match="n_centers"):
+        ShapeAwareGaussianBasis.from_mask(ldom, n_centers=2.5)
+    with pytest.raises(TypeError, match="distance"):
+        ShapeAwareGaussianBasis(ldom, [[5 / s, 5 / s]], distance=None)
+    with pytest.raises(TypeError, match="pad"):
+        ShapeAwareGaussianBasis(ldom, [[5 / s, 5 / s]], pad=2.0)
     with pytest.raises(ValueError, match="desc"):
         from_description({"type": "nope"}, dom)
 

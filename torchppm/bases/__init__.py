@@ -24,7 +24,13 @@ REGISTRY[ShapeAwareGaussianBasis.name] = ShapeAwareGaussianBasis
 
 
 def from_description(desc: Dict[str, Any], domain: Domain, state: Optional[Any] = None) -> Basis:
-    """Rebuild a basis from :meth:`Basis.describe` (plus the optional tensor ``state``)."""
+    """Rebuild a basis from :meth:`Basis.describe` (plus the optional tensor ``state``).
+
+    >>> from torchppm.domain import Domain
+    >>> d = Domain.from_shape(16, 16)
+    >>> from_description(make_basis("tps", d, grid=3).describe(), d).n
+    9
+    """
     if not isinstance(desc, dict) or desc.get("type") not in REGISTRY:
         raise ValueError(f"desc: unknown basis description {desc!r}; known: {sorted(REGISTRY)}")
     cls = REGISTRY[desc["type"]]

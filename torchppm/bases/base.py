@@ -36,6 +36,11 @@ class Basis:
         reproduces_affine: whether ``span{f_i}`` contains ``x``, ``y`` and ``1`` on the domain,
             so the affine part of a map is redundant (B-splines: partition of unity and linear
             precision on the rectangle).
+
+    >>> from torchppm.bases import BSplineBasis
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 5)
+    >>> b.n, b.reproduces_affine, b.values(torch.tensor([[0.5, 0.5]])).sum().item()  # partition of unity
+    (25, True, 1.0)
     """
 
     name: str = "basis"
@@ -45,7 +50,7 @@ class Basis:
 
     def __init__(self, domain: Domain) -> None:
         if not isinstance(domain, Domain):
-            raise ValueError(f"domain: expected a torchppm.Domain, got {type(domain).__name__}")
+            raise TypeError(f"domain: expected a torchppm.Domain, got {type(domain).__name__}")
         self.domain = domain
 
     # ------------------------------------------------------------------ to implement
@@ -188,7 +193,14 @@ class Basis:
 
 def combine(basis: Basis, coeffs: torch.Tensor, points: torch.Tensor, order: int = 1
             ) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
-    """Functional form of :meth:`Basis.combine`."""
+    """Functional form of :meth:`Basis.combine`.
+
+    >>> from torchppm.bases import BSplineBasis
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 5)
+    >>> v, J = combine(b, torch.zeros(1, b.n, 2, dtype=torch.float64), torch.rand(3, 2, dtype=torch.float64))
+    >>> v.shape, J.shape
+    (torch.Size([1, 3, 2]), torch.Size([1, 3, 2, 2]))
+    """
     return basis.combine(coeffs, points, order)
 
 

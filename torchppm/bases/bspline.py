@@ -13,6 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from .._checks import check_int
 from ..domain import Domain
 from .base import Basis, as_t
 
@@ -24,6 +25,9 @@ def cubic_bspline(t: torch.Tensor, derivative: int = 0) -> torch.Tensor:
 
     The piece on ``2 <= t <= 3`` is ``((4 - t)^3 - 4 (3 - t)^3) / 6``; the extracted text's
     ``(t - 3)^3`` breaks the partition of unity.
+
+    >>> cubic_bspline(torch.tensor([0.0, 1.0, 2.0, 3.0, 4.0], dtype=torch.float64)) * 6
+    tensor([0., 1., 4., 1., 0.], dtype=torch.float64)
     """
     a = t
     b = t - 1.0
@@ -45,6 +49,7 @@ def cubic_bspline(t: torch.Tensor, derivative: int = 0) -> torch.Tensor:
         p2 = d - 4.0 * c
         p3 = d
     else:
+        check_int(derivative, "derivative", lo=0, hi=2)
         raise ValueError(f"derivative: expected 0, 1 or 2, got {derivative!r}")
     out = torch.where(t < 1.0, p0, torch.where(t < 2.0, p1, torch.where(t < 3.0, p2, p3)))
     return torch.where((t >= 0.0) & (t <= 4.0), out, torch.zeros_like(out))
@@ -57,6 +62,10 @@ class BSplineBasis(Basis):
         domain: the image domain.
         grid: ``(gx, gy)`` control points per axis in (x, y) order (an int for both); ``>= 4``.
             ``n = gx * gy``; coefficient ``k = j * gx + i`` (row-major, y outer).
+
+    >>> b = BSplineBasis(Domain.from_shape(33, 65), (8, 6))
+    >>> b.n, b.knot_spacing == min(b.spacing), round(b.spacing[0], 6)
+    (48, True, 0.2)
     """
 
     name = "bspline"

@@ -28,7 +28,11 @@ _CHUNK_ELEMS = 1 << 15
 
 
 def domain_area(domain: Domain) -> float:
-    """Area of ``Omega`` in model units^2 (mask pixel count / s^2 for a masked domain)."""
+    """Area of ``Omega`` in model units^2 (mask pixel count / s^2 for a masked domain).
+
+    >>> round(domain_area(Domain.from_shape(11, 21)), 12)  # [0, 1] x [0, 0.5]
+    0.5
+    """
     if domain.mask is None:
         xm, ym = domain.extent
         return xm * ym
@@ -61,6 +65,10 @@ def resolve_centers(domain: Domain, centers: Any, grid: Any, default_grid: Tuple
 
     With neither, ``grid = default_grid``. Returns ``(centres (n, 2) float64 CPU, grid | None,
     lattice spacing (dx, dy) | None)``.
+
+    >>> c, g, spacing = resolve_centers(Domain.from_shape(11, 11), None, 3, (8, 8))
+    >>> c.shape, g, spacing
+    (torch.Size([9, 2]), (3, 3), (0.5, 0.5))
     """
     if centers is not None and grid is not None:
         raise ValueError("centers: give either centers or grid, not both")
@@ -74,7 +82,11 @@ def resolve_centers(domain: Domain, centers: Any, grid: Any, default_grid: Tuple
 
 
 def check_modulus_t(t: Any) -> torch.Tensor:
-    """``t`` (scalar or array, model units) -> float64 tensor; ``ValueError`` if negative or NaN."""
+    """``t`` (scalar or array, model units) -> float64 tensor; ``ValueError`` if negative or NaN.
+
+    >>> check_modulus_t([0.0, 0.5])
+    tensor([0.0000, 0.5000], dtype=torch.float64)
+    """
     tt = as_t(t)
     if bool(torch.isnan(tt).any()) or bool((tt < 0).any()):
         raise ValueError(f"t: a modulus argument must be >= 0 and not NaN, got {t!r}")
@@ -85,7 +97,14 @@ def radial_combine(basis: Basis, coeffs: torch.Tensor, points: torch.Tensor, ord
                     ) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
     """Shared point path of the radial bases: ``planes(basis, dx, dy, order)`` maps the
     ``(N, n)`` offsets ``x - x_i``, ``y - y_i`` to ``(f, df/dx, df/dy)`` planes (or ``(f,)``),
-    which are contracted with ``coeffs: (B, n, 2)``. Returns ``(B, N, 2)``, ``(B, N, 2, 2) | None``."""
+    which are contracted with ``coeffs: (B, n, 2)``. Returns ``(B, N, 2)``, ``(B, N, 2, 2) | None``.
+
+    >>> b = GaussianBasis(Domain.from_shape(11, 11), grid=3)
+    >>> v, J = radial_combine(b, torch.ones(1, 9, 2, dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64),
+    ...                       1, _gaussian_planes)
+    >>> v.shape, J.shape
+    (torch.Size([1, 1, 2]), torch.Size([1, 1, 2, 2]))
+    """
     B, n = coeffs.shape[0], basis.n
     dt, dev = coeffs.dtype, coeffs.device
     pts = points.to(dtype=dt, device=dev)
@@ -127,6 +146,10 @@ class GaussianBasis(Basis):
         width: ``s > 0`` in model units. Default: on a lattice, the larger lattice spacing
             ``max(dx, dy)``; for free centres ``sqrt(area(Omega) / n)`` (the spacing of a square
             lattice with ``n`` points covering the domain's area).
+
+    >>> g = GaussianBasis(Domain.from_shape(11, 11), grid=(3, 3))
+    >>> g.n, g.width, float(g.grad_modulus(0.25))  # Table 1: t / s^2
+    (9, 0.5, 1.0)
     """
 
     name = "gaussian"

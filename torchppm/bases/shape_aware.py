@@ -52,7 +52,7 @@ import torch
 from scipy import ndimage
 from skimage.graph import MCP_Geometric
 
-from .._checks import as_tensor, check_finite, check_positive
+from .._checks import as_tensor, check_choice, check_finite, check_int, check_positive
 from ..domain import Domain
 from .base import Basis
 
@@ -92,6 +92,10 @@ def geodesic_distances(mask: np.ndarray, sources: Any) -> np.ndarray:
     Returns:
         ``(n, H, W)`` float64 distances in pixels, ``inf`` where unreachable (outside the mask
         or in another component).
+
+    >>> m = np.ones((3, 5), dtype=bool)
+    >>> geodesic_distances(m, [(0, 0)])[0, 0].tolist()
+    [0.0, 1.0, 2.0, 3.0, 4.0]
     """
     finder = MCP_Geometric(np.where(mask, 1.0, np.inf), fully_connected=True)
     src = _sources(sources)
@@ -152,6 +156,10 @@ def eikonal_distances(mask: np.ndarray, sources: Any, init_radius: float = 4.0, 
         mask: ``(H, W)`` bool; sources: ``(n, 2)`` int ``(row, col)`` mask pixels.
     Returns:
         ``(n, H, W)`` float64 distances in pixels, ``inf`` outside the mask / unreachable.
+
+    >>> m = np.ones((3, 5), dtype=bool)
+    >>> np.round(eikonal_distances(m, [(0, 0)])[0, 0], 6).tolist()
+    [0.0, 1.0, 2.0, 3.0, 4.0]
     """
     src = _sources(sources)
     H, W = mask.shape
@@ -193,6 +201,10 @@ def detour_ratio(mask: np.ndarray, sources: Any, distance: str = "eikonal",
 
     ``distance="eikonal"``: ``T / T_free`` (module docstring); ``"mcp"``: chamfer distance over
     Euclidean (``dist`` may pass precomputed :func:`geodesic_distances`). Returns ``(n, H, W)``.
+
+    >>> m = np.ones((3, 5), dtype=bool)
+    >>> float(detour_ratio(m, [(1, 2)]).max())  # a convex mask: no detour
+    1.0
     """
     src = _sources(sources)
     H, W = mask.shape
@@ -217,7 +229,12 @@ def detour_ratio(mask: np.ndarray, sources: Any, distance: str = "eikonal",
 
 def extended_distances(mask: np.ndarray, sources: Any, ratio: np.ndarray, pad: int) -> np.ndarray:
     """Pixel distances on the grid padded by ``pad``: ``|p - x_i| * ratio(q)``, ``q`` = ``p`` on
-    the mask, else its nearest mask pixel. ``ratio: (n, H, W)`` -> ``(n, H + 2 pad, W + 2 pad)``."""
+    the mask, else its nearest mask pixel. ``ratio: (n, H, W)`` -> ``(n, H + 2 pad, W + 2 pad)``.
+
+    >>> m = np.ones((3, 5), dtype=bool)
+    >>> extended_distances(m, [(1, 2)], detour_ratio(m, [(1, 2)]), pad=2).shape
+    (1, 7, 9)
+    """
     src = _sources(sources).astype(np.float64)
     H, W = mask.shape
     mp = np.pad(mask, pad, constant_values=False)
@@ -236,6 +253,10 @@ def farthest_point_pixels(mask: np.ndarray, n: int, seed: int = 0) -> Tuple[np.n
     Starts at a mask pixel drawn by ``numpy.random.default_rng(seed)``; each next pixel maximises
     the distance to those chosen (ties: lowest flat index); unreachable components come first.
     Returns ``(pixels (n, 2) int (row, col), distances (n, H, W))``.
+
+    >>> rc, _ = farthest_point_pixels(np.ones((5, 5), dtype=bool), 3)
+    >>> rc.shape
+    (3, 2)
     """
     rows, cols = np.nonzero(mask)
     first = int(np.random.default_rng(seed).integers(len(rows)))
@@ -282,6 +303,12 @@ class ShapeAwareGaussianBasis(Basis):
     Construction costs ``O(rounds * (H + W))`` vectorised sweeps over all centres at once
     (``"eikonal"``) or one Dijkstra per centre (``"mcp"``), and keeps ``n`` spline tables of
     ``(H + 2 pad)(W + 2 pad)`` float64 values.
+
+    >>> yy, xx = np.mgrid[0:24, 0:24]
+    >>> d = Domain.from_mask((xx - 12) ** 2 + (yy - 12) ** 2 <= 100)
+    >>> b = ShapeAwareGaussianBasis.from_mask(d, n_centers=4)
+    >>> b.n, b.has_modulus
+    (4, False)
     """
 
     name = "shape_aware_gaussian"
@@ -306,13 +333,11 @@ class ShapeAwareGaussianBasis(Basis):
 
     @staticmethod
     def _check_options(distance: Any, pad: Any, width: Any) -> int:
-        if distance not in ("eikonal", "mcp"):
-            raise ValueError(f"distance: expected 'eikonal' or 'mcp', got {distance!r}")
-        if isinstance(pad, bool) or not isinstance(pad, (int, np.integer)) or int(pad) < 2:
-            raise ValueError(f"pad: expected an integer >= 2, got {pad!r}")
+        check_choice(distance, "distance", ("eikonal", "mcp"))
+        pd = check_int(pad, "pad", lo=2)
         if width is not None:
             check_positive(width, "width")
-        return int(pad)
+        return pd
 
     def _setup(self, rc: np.ndarray, width: Optional[float], distance: str, pad: int,
                dist: Optional[np.ndarray]) -> None:
@@ -341,16 +366,18 @@ class ShapeAwareGaussianBasis(Basis):
         """``n_centers`` centres by farthest-point sampling in the interior distance (seeded).
 
         See :func:`farthest_point_pixels`; with ``distance="mcp"`` its distance fields are reused.
+
+        >>> yy, xx = np.mgrid[0:24, 0:24]
+        >>> d = Domain.from_mask((xx - 12) ** 2 + (yy - 12) ** 2 <= 100)
+        >>> ShapeAwareGaussianBasis.from_mask(d, n_centers=3, distance="mcp").centers.shape
+        torch.Size([3, 2])
         """
         if not isinstance(domain, Domain):
-            raise ValueError(f"domain: expected a torchppm.Domain, got {type(domain).__name__}")
+            raise TypeError(f"domain: expected a torchppm.Domain, got {type(domain).__name__}")
         pd = cls._check_options(distance, pad, width)
         mask = _mask_np(domain)
-        if isinstance(n_centers, bool) or not isinstance(n_centers, (int, np.integer)) \
-                or not 1 <= int(n_centers) <= int(mask.sum()):
-            raise ValueError(f"n_centers: expected an integer in [1, {int(mask.sum())}] (the mask pixels), "
-                             f"got {n_centers!r}")
-        rc, dist = farthest_point_pixels(mask, int(n_centers), int(seed))
+        n_centers = check_int(n_centers, "n_centers", lo=1, hi=int(mask.sum()))  # at most the mask pixels
+        rc, dist = farthest_point_pixels(mask, n_centers, check_int(seed, "seed"))
         self = cls.__new__(cls)
         Basis.__init__(self, domain)
         self._setup(rc, width, distance, pd, dist if distance == "mcp" else None)

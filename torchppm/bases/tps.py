@@ -53,6 +53,10 @@ class TPSBasis(Basis):
             ``linspace(0, x_max, gx) x linspace(0, y_max, gy)``, index ``k = j * gx + i``.
             Give at most one of ``centers`` / ``grid``; with neither, ``grid = (5, 5)`` (25 centres,
             the paper's Fig. 8 setting).
+
+    >>> t = TPSBasis(Domain.from_shape(11, 11))
+    >>> t.n, round(t.modulus_range, 4)  # 5 x 5 centres; Table 1 holds for t <= 1/(1.25 e)
+    (25, 0.2943)
     """
 
     name = "tps"
