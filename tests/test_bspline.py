@@ -343,7 +343,6 @@ def test_description_round_trip():
     (lambda b: BSplineBasis(b.domain, 3), "grid"),
     (lambda b: BSplineBasis(b.domain, (4, 3)), "grid"),
     (lambda b: BSplineBasis(b.domain, (4, 5, 6)), "grid"),
-    (lambda b: BSplineBasis("not a domain", 5), "domain"),
     (lambda b: b.values(torch.zeros(3, 3)), "points"),
     (lambda b: b.gradients(torch.zeros(2, 3, 2)), "points"),
     (lambda b: b.hessians(torch.tensor([[float("nan"), 0.0]])), "points"),
@@ -354,3 +353,10 @@ def test_bad_inputs_raise(call, word):
     b = BSplineBasis(Domain.from_shape(9, 12), 5)
     with pytest.raises(ValueError, match=word):
         call(b)
+
+
+def test_bad_types_raise():
+    with pytest.raises(TypeError, match="domain"):
+        BSplineBasis("not a domain", 5)
+    with pytest.raises(TypeError, match="derivative"):
+        cubic_bspline(torch.zeros(3, dtype=DT), 1.5)
