@@ -144,6 +144,8 @@ class Domain:
         """``points: (..., 2)`` model units -> ``grid_sample`` coordinates (``align_corners=True``).
 
         Valid at any resolution of the same image: the corner pixel centres are ``+-1``.
+        This is the formula of the conversion; :mod:`torchppm.warp` is the only module that
+        builds ``grid_sample`` fields with it.
         """
         p = _as_pts(points, "points")
         ext = torch.tensor(self.extent, dtype=p.dtype, device=p.device)
