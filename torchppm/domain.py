@@ -35,6 +35,10 @@ class CollocationGrid:
         shape: ``(ny, nx)`` of the surrounding regular grid.
         index: ``(M,)`` long flat indices of the points into the ``ny * nx`` grid
             (row-major, y outer); ``None`` when every grid point is used.
+
+    >>> cg = Domain.from_shape(9, 9).collocation_grid(n=5)
+    >>> len(cg), cg.shape, round(cg.fill_distance, 6)
+    (25, (5, 5), 0.176777)
     """
 
     points: torch.Tensor
@@ -72,6 +76,12 @@ class Domain:
 
     Build with :meth:`from_shape` (a full rectangle) or :meth:`from_mask` (a boolean
     ``(H, W)`` mask; ``Omega`` is then the union of the closed pixel cells of the mask).
+
+    >>> d = Domain.from_shape(33, 65)
+    >>> d.shape, d.extent, d.scale
+    ((33, 65), (1.0, 0.5), 64.0)
+    >>> d.pixel_to_model(torch.tensor([[64.0, 32.0]]))
+    tensor([[1.0000, 0.5000]])
     """
 
     height: int

@@ -14,6 +14,10 @@ def as_image_batch(image: Any, name: str = "image", dtype: torch.dtype = None) -
     """Promote ``(H, W)``, ``(C, H, W)`` or ``(B, C, H, W)`` (tensor or array) to ``(B, C, H, W)``.
 
     Returns the tensor and the original number of dimensions. Rejects NaN/inf.
+
+    >>> t, nd = as_image_batch(np.zeros((4, 5)))
+    >>> tuple(t.shape), nd, t.dtype
+    ((1, 1, 4, 5), 2, torch.float64)
     """
     t = image if isinstance(image, torch.Tensor) else torch.as_tensor(np.asarray(image))
     if t.dtype == torch.bool:
@@ -37,7 +41,14 @@ def as_image_batch(image: Any, name: str = "image", dtype: torch.dtype = None) -
 
 
 def read_image(path: str) -> torch.Tensor:
-    """Read an image file as ``(C, H, W)`` float32 in ``[0, 1]`` (grey images get ``C = 1``)."""
+    """Read an image file as ``(C, H, W)`` float32 in ``[0, 1]`` (grey images get ``C = 1``).
+
+    >>> import tempfile
+    >>> p = os.path.join(tempfile.mkdtemp(), "a.png"); write_image(p, torch.full((1, 4, 6), 0.5))
+    >>> img = read_image(p)
+    >>> tuple(img.shape), round(float(img.max()), 3)
+    ((1, 4, 6), 0.502)
+    """
     from skimage import io, util
 
     if not os.path.isfile(path):
@@ -57,7 +68,13 @@ def read_image(path: str) -> torch.Tensor:
 
 
 def write_image(path: str, image: torch.Tensor) -> None:
-    """Write ``(C, H, W)`` / ``(H, W)`` float in ``[0, 1]`` as an 8-bit image (PNG by extension)."""
+    """Write ``(C, H, W)`` / ``(H, W)`` float in ``[0, 1]`` as an 8-bit image (PNG by extension).
+
+    >>> import tempfile
+    >>> p = os.path.join(tempfile.mkdtemp(), "sub", "b.png")  # folders are created
+    >>> write_image(p, torch.rand(3, 4, 4, generator=torch.Generator().manual_seed(0))); os.path.isfile(p)
+    True
+    """
     from skimage import io
 
     t = image.detach().cpu().float()

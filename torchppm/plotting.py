@@ -55,7 +55,15 @@ def _save(fig, path: str) -> None:
 
 def plot_deformed_grid(ax, pmap, lines: int = 21, samples: int = 200, color: str = "k",
                        pixels: bool = True, batch: int = 0) -> None:
-    """Draw the image of a regular grid of ``lines x lines`` lines under the map on ``ax``."""
+    """Draw the image of a regular grid of ``lines x lines`` lines under the map on ``ax``.
+
+    >>> from torchppm import BSplineBasis, Domain, PlanarMap
+    >>> plt = _plt()  # the Agg backend: no display needed
+    >>> fig, ax = plt.subplots()
+    >>> plot_deformed_grid(ax, PlanarMap(BSplineBasis(Domain.from_shape(16, 16), 5)), lines=3, samples=5)
+    >>> len(ax.lines); plt.close(fig)
+    6
+    """
     dom = pmap.domain
     xm, ym = dom.extent
     t = torch.linspace(0, 1, samples, dtype=torch.float64)
@@ -93,7 +101,16 @@ def _dist_map(pmap, kind: str, res: int = 256, batch: int = 0) -> np.ndarray:
 
 def registration_figure(path: str, fixed, moving, warped, pmap, batch: int = 0,
                         title: Optional[str] = None) -> None:
-    """Fixed, moving, warped, |fixed - moving|, |fixed - warped|, deformed grid, det J."""
+    """Fixed, moving, warped, |fixed - moving|, |fixed - warped|, deformed grid, det J.
+
+    >>> import tempfile
+    >>> from torchppm import BSplineBasis, Domain, PlanarMap
+    >>> m = PlanarMap(BSplineBasis(Domain.from_shape(16, 16), 5))
+    >>> img = torch.rand(16, 16, generator=torch.Generator().manual_seed(0))
+    >>> p = os.path.join(tempfile.mkdtemp(), "reg.png"); registration_figure(p, img, img, img, m)
+    >>> os.path.isfile(p)
+    True
+    """
     plt = _plt()
     f, m, w = _img(fixed), _img(moving), _img(warped)
     fig, axs = plt.subplots(2, 4, figsize=(16, 8))
@@ -126,7 +143,16 @@ def registration_figure(path: str, fixed, moving, warped, pmap, batch: int = 0,
 def deformation_figure(path: str, image, result, pmap, src_px: np.ndarray, dst_px: np.ndarray,
                        kind: str = "iso", active_px: Optional[np.ndarray] = None,
                        title: Optional[str] = None) -> None:
-    """Source with handles, deformed result, distortion heat map with the active points."""
+    """Source with handles, deformed result, distortion heat map with the active points.
+
+    >>> import tempfile
+    >>> from torchppm import BSplineBasis, Domain, PlanarMap
+    >>> m = PlanarMap(BSplineBasis(Domain.from_shape(16, 16), 5))
+    >>> img, pts = torch.rand(16, 16, generator=torch.Generator().manual_seed(0)), np.array([[4.0, 4.0]])
+    >>> p = os.path.join(tempfile.mkdtemp(), "def.png"); deformation_figure(p, img, img, m, pts, pts + 1)
+    >>> os.path.isfile(p)
+    True
+    """
     plt = _plt()
     fig, axs = plt.subplots(1, 3, figsize=(15, 5))
     axs[0].imshow(_img(image), cmap="gray", vmin=0, vmax=1)
@@ -153,7 +179,15 @@ def deformation_figure(path: str, image, result, pmap, src_px: np.ndarray, dst_p
 
 
 def certificate_figure(path: str, pmap, kind: str = "iso", image=None, title: Optional[str] = None) -> None:
-    """Deformed grid (over the warped image when given) and the distortion heat map."""
+    """Deformed grid (over the warped image when given) and the distortion heat map.
+
+    >>> import tempfile
+    >>> from torchppm import BSplineBasis, Domain, PlanarMap
+    >>> p = os.path.join(tempfile.mkdtemp(), "cert.png")
+    >>> certificate_figure(p, PlanarMap(BSplineBasis(Domain.from_shape(16, 16), 5)), title="identity")
+    >>> os.path.isfile(p)
+    True
+    """
     plt = _plt()
     fig, axs = plt.subplots(1, 2, figsize=(11, 5))
     if image is not None:
@@ -170,7 +204,14 @@ def certificate_figure(path: str, pmap, kind: str = "iso", image=None, title: Op
 
 
 def qc_figure(path: str, det: np.ndarray, title: Optional[str] = None) -> None:
-    """det J map (folds outlined) and its histogram, for a field from any tool."""
+    """det J map (folds outlined) and its histogram, for a field from any tool.
+
+    >>> import tempfile
+    >>> det = np.ones((8, 8)); det[2:4, 2:4] = -0.5  # a folded patch
+    >>> p = os.path.join(tempfile.mkdtemp(), "qc.png"); qc_figure(p, det)
+    >>> os.path.isfile(p)
+    True
+    """
     plt = _plt()
     d = np.asarray(det, dtype=np.float64)
     while d.ndim > 2:
