@@ -254,7 +254,7 @@ def test_set_theta_rejects_bad_theta(basis, bad):
     m = PlanarMap(basis, batch_size=2)
     assert basis.n + 3 == 59
     before = m.theta().detach().clone()
-    with pytest.raises(ValueError, match="theta"):
+    with pytest.raises(TypeError if isinstance(bad, list) else ValueError, match="theta"):
         m.set_theta(bad)
     torch.testing.assert_close(m.theta().detach(), before, rtol=0, atol=0)
 
@@ -336,8 +336,10 @@ def test_constructor_rejects_wrong_dtype(basis):
 
 
 def test_constructor_rejects_non_basis():
-    with pytest.raises(ValueError, match="basis"):
+    with pytest.raises(TypeError, match="basis"):
         PlanarMap("bspline")
+    with pytest.raises(TypeError, match="batch_size"):
+        PlanarMap(BSplineBasis(Domain.from_shape(8, 8), (4, 4)), batch_size=1.5)
 
 
 @pytest.mark.parametrize("bad", [torch.zeros(3, 5, 2), torch.zeros(5, 3), torch.zeros(5), torch.zeros(1, 2, 5, 2),

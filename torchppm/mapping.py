@@ -12,7 +12,7 @@ from typing import Any, Optional, Tuple, Union
 import torch
 from torch import nn
 
-from ._checks import as_tensor, check_finite, check_points
+from ._checks import as_tensor, check_finite, check_int, check_points
 from .bases import Basis, from_description
 from .domain import Domain, mesh
 
@@ -30,6 +30,13 @@ def evaluate(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, points: t
         points: ``(N, 2)`` shared by the batch, or ``(B, N, 2)``.
     Returns:
         ``(B, N, 2)`` values and ``(B, N, 2, 2)`` Jacobians (``None`` if not asked).
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(8, 8), (4, 4))
+    >>> A = torch.tensor([[[2.0, 0, 0.1], [0, 1.0, 0]]], dtype=torch.float64)
+    >>> v, J = evaluate(b, torch.zeros(1, b.n, 2, dtype=torch.float64), A, torch.tensor([[0.5, 0.5]], dtype=torch.float64))
+    >>> v.tolist(), J[0, 0].tolist()
+    ([[[1.1, 0.5]]], [[2.0, 0.0], [0.0, 1.0]])
     """
     A, b = affine[..., :2], affine[..., 2]
     if points.ndim == 2:
@@ -46,7 +53,18 @@ def evaluate(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, points: t
 
 def evaluate_grid(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, xs: torch.Tensor,
                   ys: torch.Tensor, jacobian: bool = True) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
-    """Map on the regular grid ``xs (nx,) x ys (ny,)``: ``(B, ny, nx, 2)`` and ``(B, ny, nx, 2, 2)``."""
+    """Map on the regular grid ``xs (nx,) x ys (ny,)``: values ``(B, ny, nx, 2)`` and Jacobians
+    ``(B, ny, nx, 2, 2)`` (``None`` unless ``jacobian``), by the basis' grid path (separable
+    for B-splines).
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(8, 8), (4, 4))
+    >>> eye = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0]]], dtype=torch.float64)
+    >>> xs = ys = torch.tensor([0.0, 1.0], dtype=torch.float64)
+    >>> v, _ = evaluate_grid(b, torch.zeros(1, b.n, 2, dtype=torch.float64), eye, xs, ys, jacobian=False)
+    >>> v[0].tolist()
+    [[[0.0, 0.0], [1.0, 0.0]], [[0.0, 1.0], [1.0, 1.0]]]
+    """
     v, J = basis.combine_grid(coeffs, xs, ys, 1 if jacobian else 0)
     A, b = affine[..., :2], affine[..., 2]
     gy, gx = torch.meshgrid(ys.to(v.dtype), xs.to(v.dtype), indexing="ij")
@@ -165,15 +183,22 @@ class PlanarMap(nn.Module):
 
     Unbatched points ``(N, 2)`` on a map with ``B = 1`` give ``(N, 2)`` outputs; otherwise
     outputs are ``(B, N, 2)``.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> m = PlanarMap(BSplineBasis(Domain.from_shape(8, 8), (4, 4)))
+    >>> with torch.no_grad():
+    ...     m.affine[0, 0, 2] = 0.25  # a translation by 0.25 model units in x
+    >>> p = torch.tensor([[0.5, 0.5]], dtype=torch.float64)
+    >>> m(p).tolist(), m.inverse(m(p).detach()).tolist(), m.jacobian(p)[0].tolist()
+    ([[0.75, 0.5]], [[0.5, 0.5]], [[1.0, 0.0], [0.0, 1.0]])
     """
 
     def __init__(self, basis: Basis, coeffs: Any = None, affine: Any = None, batch_size: int = 1,
                  dtype: torch.dtype = torch.float64, device: Optional[Union[str, torch.device]] = None) -> None:
         super().__init__()
         if not isinstance(basis, Basis):
-            raise ValueError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
-        if int(batch_size) < 1:
-            raise ValueError(f"batch_size: must be >= 1, got {batch_size!r}")
+            raise TypeError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
+        batch_size = check_int(batch_size, "batch_size", lo=1)
         self.basis = basis
         n = basis.n
         if coeffs is not None:
@@ -295,9 +320,11 @@ class PlanarMap(nn.Module):
     def set_theta(self, theta: torch.Tensor) -> None:
         """In-place inverse of :meth:`theta` (no autograd); ``theta: (B, n + 3, 2)``."""
         n = self.basis.n
-        if not isinstance(theta, torch.Tensor) or tuple(theta.shape) != (self.batch_size, n + 3, 2):
-            shape = tuple(theta.shape) if isinstance(theta, torch.Tensor) else type(theta).__name__
-            raise ValueError(f"theta: expected shape {(self.batch_size, n + 3, 2)}, got {shape}")
+        if not isinstance(theta, torch.Tensor):
+            raise TypeError(f"theta: expected a tensor of shape {(self.batch_size, n + 3, 2)}, "
+                            f"got {type(theta).__name__}")
+        if tuple(theta.shape) != (self.batch_size, n + 3, 2):
+            raise ValueError(f"theta: expected shape {(self.batch_size, n + 3, 2)}, got {tuple(theta.shape)}")
         check_finite(theta, "theta")
         with torch.no_grad():
             self.coeffs.copy_(theta[:, :n])

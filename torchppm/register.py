@@ -66,7 +66,10 @@ class RegistrationResult:
         seconds: wall time of the whole registration.
         settings: the arguments of the run.
 
-    Example: see :func:`register`.
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> res = register(img, img, metric="ssd", grid=5, levels=1, max_iter=3)
+    >>> res.certificate.globally_injective, sorted(res.report())[:3]
+    (True, ['certificates', 'final_loss', 'iterations'])
     """
 
     map: PlanarMap

@@ -68,7 +68,10 @@ def level_schedule(domain: Domain, basis: str, grid: int, levels: int) -> List[L
     Level ``l`` of ``L`` has factor ``f = 2^(L - 1 - l)``, shape ``round((H - 1) / f) + 1``
     (at least 8) per side and blur ``sigma = f / 2`` (none at full resolution); levels with the
     same control grid share one basis (:func:`make_basis`), so their transfer is the identity.
-    Example: see :class:`LevelSpec`.
+
+    >>> from torchppm.domain import Domain
+    >>> [l.shape for l in level_schedule(Domain.from_shape(256, 256), "bspline", grid=19, levels=3)]
+    [(65, 65), (129, 129), (256, 256)]
     """
     H, W = domain.shape
     gs = control_grids(grid, levels, basis)
