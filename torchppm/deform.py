@@ -63,6 +63,11 @@ class StepReport:
         min_det: smallest ``det J`` on ``Z`` after the step.
         moved: largest motion ``|f_new - f_old|`` over ``Z`` in model units (``nan`` if the
             solver failed).
+
+    >>> r = StepReport(1, 16, 0, 0, "max_iterations", False, 50, 0.1, 0.01, 0.2, 2.5, 3,
+    ...                float("nan"), 0.4, float("nan"))
+    >>> r.as_dict()["moved"] is None, r.as_dict()["status"]
+    (True, 'max_iterations')
     """
 
     step: int
@@ -93,6 +98,11 @@ def check_handles(src: Any, dst: Any, domain: Any) -> Tuple[torch.Tensor, torch.
     ``src`` must be finite and inside the domain, ``L >= 1``, ``dst`` finite with the same
     shape; a source repeated with the same target is merged, with a different target it
     raises. Returns float64 ``(L', 2)`` tensors.
+
+    >>> from torchppm import Domain
+    >>> s, q = check_handles([[0.1, 0.2], [0.1, 0.2]], [[0.3, 0.2], [0.3, 0.2]], Domain.from_shape(8, 8))
+    >>> s.tolist(), q.tolist()
+    ([[0.1, 0.2]], [[0.3, 0.2]])
     """
     if src is None or dst is None:
         raise ValueError("src: handles are needed (src and dst, (L, 2) model units)")
