@@ -1,0 +1,65 @@
+"""The ``torchppm`` command: ``demo``, ``register``, ``deform``, ``certify``, ``qc``.
+
+One module per sub-command (each has ``add_parsers(sub)`` adding its parsers with
+``set_defaults(func=...)``); :data:`COMMAND_MODULES` lists them in ``--help`` order. Every
+sub-command computes everything first and writes its outputs last, through temporary files
+renamed into place (:class:`~torchppm.cli.common.Outputs`); on an error nothing partial is
+left behind.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from typing import Optional, Sequence
+
+import torch
+
+from .common import CLIError
+
+__all__ = ["main", "build_parser", "COMMAND_MODULES"]
+
+#: sub-command modules of this package, in ``--help`` order
+COMMAND_MODULES = ("register_cmd", "deform_cmd", "certify_cmd", "qc_cmd")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``torchppm`` command (one sub-command per task).
+
+    >>> build_parser().parse_args(["qc", "field.npy"]).layout
+    'hw2'
+    """
+    ap = argparse.ArgumentParser(prog="torchppm", description="Provably good planar maps: certified "
+                                 "injective, bounded-distortion image registration and deformation.")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch intra-op threads (1 is faster on a busy 2-core machine)")
+    sub = ap.add_subparsers(dest="command", required=True)
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"{__name__}.{name}").add_parsers(sub)
+    return ap
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the ``torchppm`` command with ``argv`` (default ``sys.argv[1:]``); returns the exit
+    status: 0 success, 1 a certificate short of the requested bound, 2 a user error (message on
+    stderr, no output written).
+
+    >>> main(["qc", "no-such-field.npy"])
+    2
+    """
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
+    if args.threads is not None:
+        if args.threads < 1:
+            print("torchppm: error: --threads must be >= 1", file=sys.stderr)
+            return 2
+        torch.set_num_threads(args.threads)
+    try:
+        return int(args.func(args) or 0)
+    except CLIError as exc:
+        print(f"torchppm {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+

@@ -1,0 +1,91 @@
+"""``torchppm register FIXED MOVING`` and ``torchppm demo`` (a bundled pair with its ground truth)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+import numpy as np
+import torch
+
+from .common import CLIError, Outputs, add_reg_options, print_cert, read, register_outputs, run_registration
+
+__all__ = ["add_parsers", "cmd_register", "cmd_demo"]
+
+
+def cmd_register(args) -> int:
+    fixed, moving = read(args.fixed), read(args.moving)
+    if fixed.shape[0] != moving.shape[0]:
+        # mixed grey / colour inputs: register on grey
+        fixed, moving = fixed.mean(0, keepdim=True), moving.mean(0, keepdim=True)
+    res = run_registration(fixed, moving, args, "register")
+    out = Outputs()
+    register_outputs(out, res, fixed, moving, args.out, args.report, args.figure, args.field, args.save_map)
+    out.commit()
+    print_cert(res.certificate, res.qc, res.seconds)
+    return 0
+
+
+# ---------------------------------------------------------------------- demo
+def _data_dir(explicit: Optional[str]) -> Path:
+    cands = [Path(explicit)] if explicit else [Path.cwd() / "data", Path(__file__).resolve().parents[2] / "data"]
+    for c in cands:
+        if (c / "swirl" / "fixed.png").is_file():
+            return c
+    raise CLIError("demo: bundled data not found; pass --data DIR (the repository's data/ folder)")
+
+
+def cmd_demo(args) -> int:
+    from ..qc import qc_report
+
+    data = _data_dir(args.data)
+    pair = data / args.pair
+    if not (pair / "fixed.png").is_file():
+        raise CLIError(f"demo: no pair {args.pair!r} in {data}")
+    fixed, moving = read(str(pair / "fixed.png")), read(str(pair / "moving.png"))
+    res = run_registration(fixed, moving, args, f"demo ({args.pair})")
+    extra: Dict[str, Any] = {"pair": args.pair}
+    gt_path = pair / "displacement.npy"
+    if gt_path.is_file():
+        gt = np.load(gt_path).astype(np.float64)
+        est = res.displacement[0].detach().cpu().numpy()
+        epe = np.linalg.norm(est - gt, axis=-1)
+        extra["end_point_error_px"] = {"mean": float(epe.mean()), "median": float(np.median(epe)),
+                                       "p95": float(np.percentile(epe, 95)), "max": float(epe.max())}
+        extra["ground_truth_qc"] = qc_report(torch.from_numpy(gt)).as_dict()
+    o = Path(args.out)
+    out = Outputs()
+    register_outputs(out, res, fixed, moving, str(o / "warped.png"), str(o / "report.json"),
+                      str(o / "registration.png"), str(o / "displacement.npy"), str(o / "map.pt"), extra)
+    from ..plotting import certificate_figure
+
+    out.add(str(o / "certificate.png"), lambda p: certificate_figure(p, res.map, kind=args.kind, image=moving,
+                                                                     title=res.certificate.summary().splitlines()[0]))
+    written = out.commit()
+    print_cert(res.certificate, res.qc, res.seconds)
+    if "end_point_error_px" in extra:
+        print(f"mean end-point error vs ground truth: {extra['end_point_error_px']['mean']:.3f} px")
+    print("wrote: " + ", ".join(written))
+    return 0
+
+
+
+def add_parsers(sub: Any) -> None:
+    """Add ``demo`` and ``register`` to the sub-command set ``sub``."""
+    p = sub.add_parser("demo", help="register a bundled pair and write the warped image, certificate and figures")
+    p.add_argument("--out", default="out")
+    p.add_argument("--data", default=None, help="folder with the bundled pairs (default: ./data)")
+    p.add_argument("--pair", default="swirl")
+    add_reg_options(p)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("register", help="register MOVING to FIXED")
+    p.add_argument("fixed")
+    p.add_argument("moving")
+    p.add_argument("--out", required=True, help="warped image (PNG)")
+    p.add_argument("--report", help="JSON report: certificate, QC, timings")
+    p.add_argument("--figure", help="PNG figure")
+    p.add_argument("--field", help="displacement field .npy (H, W, 2), pixels, (x, y), f(x) - x")
+    p.add_argument("--save-map", dest="save_map", help="save the map (.pt) for 'torchppm certify'")
+    add_reg_options(p)
+    p.set_defaults(func=cmd_register)
+
