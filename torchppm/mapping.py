@@ -350,14 +350,68 @@ class PlanarMap(nn.Module):
 
     @classmethod
     def load(cls, path: str, map_location: Optional[Union[str, torch.device]] = None) -> "PlanarMap":
-        """Load a map written by :meth:`save`."""
+        """Load a map written by :meth:`save`.
+
+        The file is read with ``torch.load(..., weights_only=True)``: only tensors and plain
+        containers are unpickled, so a crafted file cannot run code. Content that is not a
+        saved map (a missing key, a basis description without a required field, wrong types
+        or shapes) raises ``ValueError`` naming the problem.
+
+        >>> import os, tempfile
+        >>> from torchppm import BSplineBasis, Domain
+        >>> p = os.path.join(tempfile.mkdtemp(), "m.pt")
+        >>> PlanarMap(BSplineBasis(Domain.from_shape(8, 8), (4, 4))).save(p)
+        >>> PlanarMap.load(p).basis.grid
+        (4, 4)
+        """
+        import pickle
+        import warnings
+
         try:
-            d = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as exc:
-            raise ValueError(f"path: cannot read a saved PlanarMap from {path!r}: {exc}") from exc
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # e.g. "pickle protocol 4" of a foreign file
+                d = torch.load(path, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as exc:
+            raise ValueError(f"path: {path!r} is not a saved torchppm PlanarMap: it holds objects other "
+                             "than tensors and plain containers, which are not loaded") from exc
+        except OSError as exc:
+            raise ValueError(f"path: cannot read {path!r}: {exc.strerror or exc}") from exc
+        except Exception as exc:  # not a torch file: truncated, text, another format ...
+            raise ValueError(f"path: {path!r} is not a saved torchppm PlanarMap (not a torch.save file: "
+                             f"{type(exc).__name__})") from exc
         if not isinstance(d, dict) or d.get("format") != "torchppm.PlanarMap/1":
             raise ValueError(f"path: {path!r} is not a saved torchppm PlanarMap")
-        dd = d["domain"]
-        dom = Domain.from_mask(d["mask"]) if d.get("mask") is not None else Domain.from_shape(dd["height"], dd["width"])
-        basis = from_description(d["basis"], dom, d.get("basis_state"))
-        return cls(basis, d["coeffs"], d["affine"], dtype=d["coeffs"].dtype, device=map_location)
+        try:
+            dom, desc, state, coeffs, affine = _checked_content(d)
+            basis = from_description(desc, dom, state)
+            return cls(basis, coeffs, affine, dtype=coeffs.dtype, device=map_location)
+        except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as exc:
+            detail = f"missing {exc}" if isinstance(exc, KeyError) else str(exc)
+            raise ValueError(f"path: {path!r} holds a malformed PlanarMap: {detail}") from exc
+
+
+def _checked_content(d: dict) -> Tuple[Domain, dict, Any, torch.Tensor, torch.Tensor]:
+    """The parts of a saved map (:meth:`PlanarMap.save`), type-checked: domain, basis
+    description, basis state, coeffs ``(n, 2)`` / ``(B, n, 2)``, affine ``(2, 3)`` / ``(B, 2, 3)``."""
+    for key in ("domain", "basis", "coeffs", "affine"):
+        if key not in d:
+            raise KeyError(repr(key))
+    dd, desc = d["domain"], d["basis"]
+    if not isinstance(dd, dict) or not isinstance(desc, dict):
+        raise TypeError("'domain' and 'basis' must be dicts")
+    h = check_int(dd.get("height"), "domain height", lo=2)
+    w = check_int(dd.get("width"), "domain width", lo=2)
+    for key in ("coeffs", "affine"):
+        if not isinstance(d[key], torch.Tensor) or not d[key].is_floating_point():
+            raise TypeError(f"{key!r} must be a floating-point tensor")
+    mask = d.get("mask")
+    if mask is not None:
+        if not isinstance(mask, torch.Tensor) or tuple(mask.shape) != (h, w):
+            raise ValueError(f"'mask' must be a ({h}, {w}) tensor")
+        dom = Domain.from_mask(mask)
+    else:
+        dom = Domain.from_shape(h, w)
+    state = d.get("basis_state")
+    if state is not None and not isinstance(state, torch.Tensor):
+        raise TypeError("'basis_state' must be a tensor or None")
+    return dom, desc, state, d["coeffs"], d["affine"]
