@@ -181,6 +181,12 @@ class PlanarMap(nn.Module):
         batch_size: ``B`` when neither is given.
         dtype: parameter dtype (float64 by default: the maths runs in float64).
 
+    Coefficients that require grad (a network's output, ``(B, n, 2)``) keep their autograd
+    graph: the map stores them (cast to ``dtype``) as buffers instead of new parameters, so
+    ``pmap(x)``, its Jacobians and fields are differentiable w.r.t. the given tensors
+    (:meth:`set_theta` and :func:`~torchppm.projection.project_` then raise: use
+    :class:`~torchppm.projection_layer.CertifiedProjection` to project such coefficients).
+
     Unbatched points ``(N, 2)`` on a map with ``B = 1`` give ``(N, 2)`` outputs; otherwise
     outputs are ``(B, N, 2)``.
 
@@ -231,8 +237,15 @@ class PlanarMap(nn.Module):
             a = torch.zeros(batch_size, 2, 3, dtype=dtype, device=device)
             a[:, 0, 0] = 1.0
             a[:, 1, 1] = 1.0
-        self.coeffs = nn.Parameter(c.clone())
-        self.affine = nn.Parameter(a.clone())
+        if c.requires_grad or a.requires_grad:
+            # tensors of the caller's autograd graph (e.g. a network's output): kept as buffers,
+            # not wrapped into new Parameters, so f and its Jacobians stay differentiable w.r.t.
+            # them (the map then has no parameters of its own; set_theta refuses)
+            self.register_buffer("coeffs", c)
+            self.register_buffer("affine", a)
+        else:
+            self.coeffs = nn.Parameter(c.clone())
+            self.affine = nn.Parameter(a.clone())
 
     # ------------------------------------------------------------------ properties
     @property
@@ -320,6 +333,11 @@ class PlanarMap(nn.Module):
     def set_theta(self, theta: torch.Tensor) -> None:
         """In-place inverse of :meth:`theta` (no autograd); ``theta: (B, n + 3, 2)``."""
         n = self.basis.n
+        if not isinstance(self.coeffs, nn.Parameter):
+            raise RuntimeError("set_theta: this map holds tensors of an autograd graph (built from "
+                               "coefficients that require grad); an in-place update would cut it. "
+                               "Use torchppm.projection_layer.CertifiedProjection to project them, "
+                               "or build the map from detached tensors")
         if not isinstance(theta, torch.Tensor):
             raise TypeError(f"theta: expected a tensor of shape {(self.batch_size, n + 3, 2)}, "
                             f"got {type(theta).__name__}")

@@ -12,21 +12,29 @@ Two directions:
 * :func:`warp_image` is the backward warp of registration, ``out(x) = image(f(x))``;
 * :func:`deform_image` draws a handle deformation, ``out(y) = image(f^-1(y))`` (Newton inverse,
   :func:`torchppm.mapping.invert`), transparent outside ``f(Omega)``.
+
+For training pipelines, :func:`warp_with_coeffs` and its module :class:`WarpLayer` warp a batch
+of images by coefficients from any source (a network's output), differentiable in the
+coefficients, the affine part and the images, float32 by default, on the inputs' device, and
+traceable by ``torch.compile`` without graph breaks (the B-spline tables are built in float64
+once per resolution and cast to the working dtype).
 """
 from __future__ import annotations
 
-from typing import Any, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple, Union
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from ._checks import check_bool, check_choice, check_number, check_positive
-from .bases import Basis
+from .bases import Basis, BSplineBasis
 from .images import as_image_batch
 from .mapping import PlanarMap, evaluate_grid
 
-__all__ = ["ALIGN_CORNERS", "grid_field", "sampling_grid", "warp_image", "deform_image", "remap_fields"]
+__all__ = ["ALIGN_CORNERS", "grid_field", "sampling_grid", "warp_image", "deform_image", "remap_fields",
+           "field_tables", "warp_with_coeffs", "WarpLayer"]
 
 #: the one ``align_corners`` convention of the library
 ALIGN_CORNERS = True
@@ -229,3 +237,180 @@ def remap_fields(pmap: PlanarMap, shape: Optional[Tuple[int, int]] = None,
     if dtype is not None:
         pix = pix.to(dtype)
     return pix[..., 0], pix[..., 1]
+
+
+# --------------------------------------------------------------------------- training layers
+_PADDINGS = ("zeros", "border", "reflection")
+
+
+def field_tables(basis: Basis, shape: Tuple[int, int], dtype: torch.dtype = torch.float32,
+                 device: Optional[Union[str, torch.device]] = None) -> Dict[str, torch.Tensor]:
+    """Constant tables of the normalized field of a B-spline basis on an ``(h, w)`` pixel lattice.
+
+    Built in float64 (:meth:`BSplineBasis.axis_matrices`, :meth:`Domain.model_to_normalized`)
+    and cast once to ``dtype``. With them the ``grid_sample`` field of coefficients ``C`` and
+    ``[A | b]`` is ``(By C Bx^T + A P + b) * slope + offset`` (the normalization is affine).
+
+    Returns:
+        ``by: (h, g_y)``, ``bxt: (g_x, w)`` the 1D factor matrices, ``pts: (h, w, 2)`` the pixel
+        centres in model units, ``slope: (2,)`` and ``offset: (2,)`` of the normalization.
+
+    >>> from torchppm import Domain
+    >>> t = field_tables(BSplineBasis(Domain.from_shape(5, 9), (4, 6)), (5, 9))
+    >>> t["by"].shape, t["bxt"].shape, t["pts"].shape, t["slope"].dtype
+    (torch.Size([5, 6]), torch.Size([4, 9]), torch.Size([5, 9, 2]), torch.float32)
+    """
+    if not isinstance(basis, BSplineBasis):
+        raise TypeError(f"basis: expected a BSplineBasis, got {type(basis).__name__}")
+    dom = basis.domain
+    h, w = int(shape[0]), int(shape[1])
+    xs, ys = dom.grid_axes(w, h, dtype=torch.float64)
+    bxt = basis.axis_matrices(xs, 0, 0)[0].transpose(0, 1).contiguous()
+    by = basis.axis_matrices(ys, 1, 0)[0]
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    ends = dom.model_to_normalized(torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=torch.float64))
+    out = {"by": by, "bxt": bxt, "pts": torch.stack([gx, gy], -1),
+           "slope": ends[1] - ends[0], "offset": ends[0]}
+    return {k: v.to(dtype=dtype, device=device) for k, v in out.items()}
+
+
+def _check_layer_inputs(images: Any, coeffs: Any, affine: Any, n: int) -> None:
+    """Shapes and dtypes only (static: no data-dependent checks, so ``torch.compile`` traces it)."""
+    for name, t in (("images", images), ("coeffs", coeffs)) + ((("affine", affine),) if affine is not None else ()):
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"{name}: expected a tensor, got {type(t).__name__}")
+        if not t.is_floating_point():
+            raise TypeError(f"{name}: expected a floating-point tensor, got dtype {t.dtype}")
+    if images.ndim != 4 or min(images.shape[-2:]) < 2:
+        raise ValueError(f"images: expected (B, C, H, W) with H, W >= 2, got {tuple(images.shape)}")
+    B = images.shape[0]
+    if coeffs.ndim != 3 or tuple(coeffs.shape[1:]) != (n, 2) or coeffs.shape[0] not in (1, B):
+        raise ValueError(f"coeffs: expected ({B}, {n}, 2) (or batch 1), got {tuple(coeffs.shape)}")
+    if affine is not None and (affine.ndim != 3 or tuple(affine.shape[1:]) != (2, 3)
+                               or affine.shape[0] not in (1, B)):
+        raise ValueError(f"affine: expected ({B}, 2, 3) (or batch 1) as [A | b], got {tuple(affine.shape)}")
+
+
+def _field_from_tables(coeffs: torch.Tensor, affine: Optional[torch.Tensor], tab: Dict[str, torch.Tensor],
+                       grid: Tuple[int, int]) -> torch.Tensor:
+    """``(B, h, w, 2)`` normalized field from the tables of :func:`field_tables` (differentiable)."""
+    B = coeffs.shape[0]
+    C = coeffs.reshape(B, grid[1], grid[0], 2).permute(0, 3, 1, 2)  # (B, 2, gy, gx)
+    v = torch.matmul(torch.matmul(tab["by"], C), tab["bxt"]).permute(0, 2, 3, 1)  # (B, h, w, 2)
+    pts = tab["pts"]
+    if affine is None:
+        v = v + pts
+    else:
+        v = v + torch.einsum("bij,yxj->byxi", affine[..., :2], pts) + affine[:, None, None, :, 2]
+    return v * tab["slope"] + tab["offset"]
+
+
+def warp_with_coeffs(images: torch.Tensor, coeffs: torch.Tensor, affine: Optional[torch.Tensor] = None,
+                     basis: Optional[Basis] = None, mode: str = "bilinear", padding_mode: str = "border",
+                     tables: Optional[Dict[str, torch.Tensor]] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Backward warp ``out(x) = image(f(x))`` of a batch by coefficients from any source.
+
+    ``f(x) = A x + b + sum_i c_i f_i(x)`` (model units, as :class:`~torchppm.mapping.PlanarMap`);
+    the field is evaluated at the pixel centres of the images' ``(H, W)`` lattice of
+    ``basis.domain`` (any resolution of the domain) and sampled with
+    ``grid_sample(..., align_corners=True)``. Differentiable in ``images``, ``coeffs`` and
+    ``affine``; the field and the output are in the images' dtype (``coeffs``/``affine`` are cast
+    to it), on the images' device. B-spline bases use separable tables (:func:`field_tables`,
+    pass ``tables`` to reuse them), other bases :func:`grid_field`.
+
+    Args:
+        images: ``(B, C, H, W)`` floating images.
+        coeffs: ``(B, n, 2)`` (or ``(1, n, 2)`` for the whole batch), model units.
+        affine: optional ``(B, 2, 3)`` / ``(1, 2, 3)`` ``[A | b]``; default the identity.
+        basis: the basis of the coefficients (required).
+        mode, padding_mode: as in ``torch.nn.functional.grid_sample``.
+    Returns:
+        ``(warped (B, C, H, W), field (B, H, W, 2))`` with the normalized field.
+
+    >>> from torchppm import Domain
+    >>> b = BSplineBasis(Domain.from_shape(6, 7), (5, 5))
+    >>> img = torch.rand(2, 3, 6, 7, generator=torch.Generator().manual_seed(0))
+    >>> out, field = warp_with_coeffs(img, torch.zeros(2, b.n, 2), basis=b)
+    >>> out.dtype, tuple(field.shape), bool((out - img).abs().max() < 1e-5)
+    (torch.float32, (2, 6, 7, 2), True)
+    """
+    if not isinstance(basis, Basis):
+        raise TypeError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
+    _check_layer_inputs(images, coeffs, affine, basis.n)
+    if mode not in _MODES:
+        raise ValueError(f"mode: expected one of {_MODES}, got {mode!r}")
+    if padding_mode not in _PADDINGS:
+        raise ValueError(f"padding_mode: expected one of {_PADDINGS}, got {padding_mode!r}")
+    dt, dev = images.dtype, images.device
+    h, w = images.shape[-2], images.shape[-1]
+    c = coeffs.to(dtype=dt, device=dev)
+    a = None if affine is None else affine.to(dtype=dt, device=dev)
+    if isinstance(basis, BSplineBasis):
+        tab = field_tables(basis, (h, w), dt, dev) if tables is None else tables
+        field = _field_from_tables(c, a, tab, basis.grid)
+    else:
+        if a is None:
+            a = torch.eye(2, 3, dtype=dt, device=dev).expand(c.shape[0], 2, 3)
+        field = grid_field(basis, c, a, (h, w))
+    B = images.shape[0]
+    if field.shape[0] != B:
+        field = field.expand(B, -1, -1, -1)
+    out = F.grid_sample(images, field, mode=mode, padding_mode=padding_mode, align_corners=ALIGN_CORNERS)
+    return out, field
+
+
+class WarpLayer(nn.Module):
+    """``nn.Module`` form of :func:`warp_with_coeffs` for a fixed basis.
+
+    Args:
+        basis: the basis of the coefficients, or ``(shape, grid)`` for a :class:`BSplineBasis`
+            of an ``(H, W)`` image with ``grid = g`` or ``(g_x, g_y)``.
+        mode, padding_mode: ``grid_sample`` interpolation and padding.
+
+    ``forward(images (B, C, H, W), coeffs (B, n, 2), affine=None) -> (warped, field (B, H, W, 2))``.
+    The tables of the domain's resolution are kept (float64, cast to the images' dtype in the
+    forward; non-persistent buffers, so ``.to(device)`` moves them); other resolutions build
+    theirs per call. The layer pickles (DataLoader workers, ``spawn``).
+
+    >>> layer = WarpLayer(((8, 8), 6))
+    >>> img = torch.rand(1, 1, 8, 8, generator=torch.Generator().manual_seed(0))
+    >>> c = torch.zeros(1, layer.n, 2, requires_grad=True)
+    >>> out, field = layer(img, c)
+    >>> out.sum().backward(); c.grad.shape
+    torch.Size([1, 36, 2])
+    """
+
+    def __init__(self, basis: Union[Basis, Tuple[Tuple[int, int], Any]], mode: str = "bilinear",
+                 padding_mode: str = "border") -> None:
+        super().__init__()
+        if isinstance(basis, tuple) and len(basis) == 2:
+            from .domain import Domain
+
+            shape, grid = basis
+            basis = BSplineBasis(Domain.from_shape(int(shape[0]), int(shape[1])), grid)
+        if not isinstance(basis, Basis):
+            raise TypeError(f"basis: expected a torchppm basis or (shape, grid), got {type(basis).__name__}")
+        self.basis = basis
+        self.mode = check_choice(mode, "mode", _MODES)
+        self.padding_mode = check_choice(padding_mode, "padding_mode", _PADDINGS)
+        self._shape = tuple(basis.domain.shape)
+        if isinstance(basis, BSplineBasis):
+            for k, v in field_tables(basis, self._shape, torch.float64).items():
+                self.register_buffer("_t_" + k, v, persistent=False)
+
+    @property
+    def n(self) -> int:
+        """Number of basis functions (``coeffs`` are ``(B, n, 2)``)."""
+        return self.basis.n
+
+    def extra_repr(self) -> str:
+        return f"basis={self.basis!r}, mode={self.mode!r}, padding_mode={self.padding_mode!r}"
+
+    def forward(self, images: torch.Tensor, coeffs: torch.Tensor, affine: Optional[torch.Tensor] = None
+                ) -> Tuple[torch.Tensor, torch.Tensor]:
+        tables = None
+        if isinstance(images, torch.Tensor) and images.ndim == 4 and isinstance(self.basis, BSplineBasis) \
+                and tuple(images.shape[-2:]) == self._shape:
+            tables = {k: getattr(self, "_t_" + k).to(dtype=images.dtype, device=images.device)
+                      for k in ("by", "bxt", "pts", "slope", "offset")}
+        return warp_with_coeffs(images, coeffs, affine, self.basis, self.mode, self.padding_mode, tables)
