@@ -295,6 +295,34 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
     >>> c.certified and c.k_max < 1.1 and c.globally_injective
     True
     """
+    return _certify(pmap, domain, K, kind, delta, h, method, max_points, device, boundary, scan_chunk)
+
+
+def scan_chunk(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: ScanGrid, kind: str,
+               cells: Optional[CellLipschitz]) -> Tuple[ScanStats, Optional[torch.Tensor]]:
+    """One scan of ``grid`` for a chunk of maps: the :class:`ScanStats` and, with the knot-cell
+    bounds ``cells`` (local method), the ``(B,)`` largest local constants (else ``None``).
+    (A module-level function, so a scan can run in another process: tiled certification.)
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 6)
+    >>> z, A = torch.zeros(1, b.n, 2, dtype=torch.float64), torch.eye(2, 3, dtype=torch.float64)[None]
+    >>> st, L = scan_chunk(b, z, A, build_grid(b.domain, 0.25, z.device), "iso", bspline_cell_lipschitz(b, z))
+    >>> round(float(st.S2max[0]), 9), float(L[0])  # 2 Sigma of the identity, no local variation
+    (2.0, 0.0)
+    """
+    field_ = None
+    if cells is not None:
+        field_ = LocalField(cells_for_grid(basis, coeffs, grid, cells), grid)
+    return scan(basis, coeffs, aff, grid, kind, field_), (field_.L_max.cpu() if field_ is not None else None)
+
+
+def _certify(pmap: PlanarMap, domain: Optional[Domain], K: float, kind: str, delta: Optional[float],
+             h: Optional[float], method: str, max_points: Optional[int],
+             device: Optional[Union[str, torch.device]], boundary: bool,
+             scan_grid: Any) -> Union[Certificate, List[Certificate]]:
+    """:func:`certify` with the scan of a grid done by ``scan_grid`` (the signature of
+    :func:`scan_chunk`; any function returning the same reductions, e.g. tile by tile)."""
     t0 = time.perf_counter()
     dev, coeffs, aff = _map_on_device(pmap, device)
     basis = pmap.basis
@@ -343,12 +371,12 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
         stats, lmax = [], []
         for b0 in range(0, B, bchunk):
             bs_ = slice(b0, min(B, b0 + bchunk))
-            field_ = None
+            sub = None
             if use_local:
                 sub = dataclasses.replace(cells_dom, Lu=cells_dom.Lu[bs_], Lv=cells_dom.Lv[bs_])
-                field_ = LocalField(cells_for_grid(basis, coeffs[bs_], grid_, sub), grid_)
-                lmax.append(field_.L_max.cpu())
-            stats.append(scan(basis, coeffs[bs_], aff[bs_], grid_, kind, field_))
+            st, lm = scan_grid(basis, coeffs[bs_], aff[bs_], grid_, kind, sub)
+            stats.append(st)
+            lmax.append(lm)
         return grid_, ScanStats.cat(stats), (torch.cat(lmax) if use_local else None)
 
     grid, raw, lfield = run(step)
