@@ -12,6 +12,7 @@ import argparse
 import importlib
 import logging
 import sys
+import traceback
 from typing import Optional, Sequence
 
 import torch
@@ -43,13 +44,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the ``torchppm`` command with ``argv`` (default ``sys.argv[1:]``); returns the exit
-    status: 0 success, 1 a certificate short of the requested bound, 2 a user error (message on
-    stderr, no output written).
+    status: 0 certified (within ``--K-max`` when given), 1 computed but not certified, 2 an error
+    (a one-line message on stderr, no output written, existing files untouched), 130
+    interrupted (no output written). Argument-syntax errors also return 2 (``--help``: 0).
 
     >>> main(["qc", "no-such-field.npy"])
     2
     """
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2, message printed)
+        return exc.code if isinstance(exc.code, int) else 2
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     if args.threads is not None:
         if args.threads < 1:
@@ -59,7 +64,21 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         return int(args.func(args) or 0)
     except CLIError as exc:
-        print(f"torchppm {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-
-
+        msg = str(exc)
+    except KeyboardInterrupt:
+        print(f"torchppm {args.command}: interrupted; no output written", file=sys.stderr)
+        return 130
+    except OSError as exc:
+        where = f" {exc.filename!r}" if exc.filename else ""
+        msg = f"{exc.strerror or exc}{where}"
+    except MemoryError:
+        msg = "out of memory (try a smaller --grid or image)"
+    except (ValueError, TypeError) as exc:
+        msg = str(exc)
+    except Exception as exc:  # a bug: still one line and status 2; -v logs the traceback
+        if args.verbose:
+            traceback.print_exc()
+        msg = f"internal error: {type(exc).__name__}: {exc}" + ("" if args.verbose else " (-v for details)")
+    msg = " ".join(msg.split()) or "failed"
+    print(f"torchppm {args.command}: error: {msg}", file=sys.stderr)
+    return 2

@@ -3,16 +3,24 @@ from __future__ import annotations
 
 from typing import Any, Dict
 
-from .common import CLIError, Outputs, json_writer
+from .common import EXIT_STATUS_HELP, CLIError, Outputs, exit_status, json_writer
 
 __all__ = ["add_parsers", "cmd_certify"]
 
 
 def cmd_certify(args) -> int:
+    from .._checks import check_K, check_positive
     from ..certificate import certify
     from ..mapping import PlanarMap
 
+    out = Outputs(inputs={"MAP": args.map})
+    out.declare("--report", args.report, "json")
     try:
+        check_K(args.K, "--K")
+        if args.K_max is not None:
+            check_K(args.K_max, "--K-max")
+        if args.h is not None:
+            check_positive(args.h, "--h")
         pmap = PlanarMap.load(args.map)
     except ValueError as exc:
         raise CLIError(str(exc)) from exc
@@ -21,26 +29,25 @@ def cmd_certify(args) -> int:
         kw["h"] = args.h
     try:
         cert = certify(pmap, pmap.domain, **kw)
-    except ValueError as exc:
+    except (ValueError, TypeError) as exc:
         raise CLIError(str(exc)) from exc
     d = cert.as_dict()
+    status = exit_status(cert, args.K_max)
     if args.K_max is not None:
         d["K_max_requested"] = args.K_max
-        d["meets_K_max"] = bool(cert.k_max is not None and cert.k_max <= args.K_max)
-    out = Outputs()
-    out.add(args.report, json_writer(d))
+        d["meets_K_max"] = status == 0
+    out.add(args.report, json_writer(d), "json")
     out.commit()
     print(cert.summary())
     if args.K_max is not None:
         print(f"K_max {args.K_max:g}: {'met' if d['meets_K_max'] else 'NOT met'}")
-        return 0 if d["meets_K_max"] else 1
-    return 0 if cert.k_max is not None else 1
+    return status
 
 
 
 def add_parsers(sub: Any) -> None:
     """Add ``certify`` to the sub-command set ``sub``."""
-    p = sub.add_parser("certify", help="re-certify a saved map")
+    p = sub.add_parser("certify", help="re-certify a saved map", epilog=EXIT_STATUS_HELP)
     p.add_argument("map")
     p.add_argument("--K", type=float, default=3.0, help="bound the collocation points were held to")
     p.add_argument("--K-max", type=float, default=None, dest="K_max", help="required bound everywhere")

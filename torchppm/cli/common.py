@@ -5,77 +5,50 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
-import tempfile
-from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Dict, Optional
 
 import numpy as np
 
-from .._json import dumps
+from .outputs import CLIError, Outputs, json_writer, save_npy
 
-__all__ = ["CLIError", "Outputs", "json_writer", "read", "progress", "save_npy", "print_cert",
-           "add_reg_options", "run_registration", "register_outputs"]
+__all__ = ["CLIError", "Outputs", "json_writer", "read", "split_alpha", "progress", "save_npy", "print_cert",
+           "exit_status", "EXIT_STATUS_HELP", "add_reg_options", "registration_inputs", "run_registration", "declare_register_outputs",
+           "register_outputs"]
+
+#: the exit-status rule of every sub-command (also in ``--help``)
+EXIT_STATUS_HELP = ("exit status: 0 certified (and within --K-max when given), 1 computed but NOT certified, "
+                    "2 error (one-line message on stderr, no output written, existing files untouched)")
 
 log = logging.getLogger("torchppm")
 
 
-class CLIError(Exception):
-    """A user error: printed without a traceback, exit status 2."""
-
-
-class Outputs:
-    """Collects output files and commits them together (atomic per file, all or nothing)."""
-
-    def __init__(self) -> None:
-        self._items: List[tuple] = []
-
-    def add(self, path: Optional[str], writer: Callable[[str], None]) -> None:
-        if path:
-            self._items.append((path, writer))
-
-    def commit(self) -> List[str]:
-        written: List[str] = []
-        try:
-            for path, writer in self._items:
-                d = os.path.dirname(os.path.abspath(path))
-                os.makedirs(d, exist_ok=True)
-                suffix = "".join(Path(path).suffixes[-1:])
-                fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=suffix)
-                os.close(fd)
-                try:
-                    writer(tmp)
-                    os.replace(tmp, path)
-                finally:
-                    if os.path.exists(tmp):
-                        os.remove(tmp)
-                written.append(path)
-        except Exception:
-            for p in written:
-                try:
-                    os.remove(p)
-                except OSError:
-                    pass
-            raise
-        return written
-
-
-def json_writer(obj: Any) -> Callable[[str], None]:
-    """Writer of ``obj`` as strict JSON (:func:`torchppm._json.dumps`: non-finite -> ``null``)."""
-    def w(path: str) -> None:
-        with open(path, "w", encoding="utf-8") as fh:
-            fh.write(dumps(obj, indent=2) + "\n")
-    return w
-
-
-def read(path: str):
+def read(path: str, label: str = "image"):
+    """Read the image file ``path`` (argument ``label``) as ``(C, H, W)``; a user error if unreadable."""
     from ..images import read_image
 
     try:
         return read_image(path)
-    except ValueError as exc:
-        raise CLIError(str(exc)) from exc
+    except (ValueError, OSError) as exc:
+        msg = str(exc)
+        raise CLIError(msg if msg.startswith("image:") else f"{label}: {msg}") from exc
+
+
+def split_alpha(img, label: str = "image"):
+    """``(C, H, W)`` -> ``(colour, alpha)``: grey+alpha (``C = 2``) and RGBA (``C = 4``) lose their
+    last channel, returned as ``(H, W)`` (``None`` for other images and fully opaque ones).
+    A fully transparent image is a user error.
+
+    >>> import torch
+    >>> c, a = split_alpha(torch.ones(4, 3, 3)); tuple(c.shape), a
+    ((3, 3, 3), None)
+    """
+    if img.shape[0] not in (2, 4):
+        return img, None
+    colour, alpha = img[:-1], img[-1]
+    if not bool((alpha > 0).any()):
+        raise CLIError(f"{label}: the image is fully transparent (alpha is 0 everywhere)")
+    return colour, (None if bool((alpha >= 1).all()) else alpha)
 
 
 def progress(total: Optional[int], desc: str, quiet: bool):
@@ -86,7 +59,37 @@ def progress(total: Optional[int], desc: str, quiet: bool):
     return tqdm(total=total, desc=desc, unit="it", leave=False, file=sys.stderr)
 
 
-def run_registration(fixed, moving, args, desc: str):
+def registration_inputs(fixed, moving):
+    """``(fixed, moving, masks)`` for :func:`run_registration` from images read by :func:`read`.
+
+    An alpha channel is not an intensity: it is removed, the fixed image's alpha weights the
+    metric (``fixed_mask``, or ``mask``), and the moving image's becomes ``moving_mask`` where
+    the registration supports one. Mixed grey / colour pairs are registered on grey.
+    """
+    import inspect
+
+    from ..register import Registration
+
+    fixed, fa = split_alpha(fixed, "fixed")
+    moving, ma = split_alpha(moving, "moving")
+    if fixed.shape[0] != moving.shape[0]:
+        fixed, moving = fixed.mean(0, keepdim=True), moving.mean(0, keepdim=True)
+    params = inspect.signature(Registration).parameters
+    masks: Dict[str, Any] = {}
+    if fa is not None:
+        masks["fixed_mask" if "fixed_mask" in params else "mask"] = fa
+    if ma is not None:
+        if "moving_mask" in params:
+            masks["moving_mask"] = ma
+        else:
+            log.warning("moving: the alpha channel is ignored (no moving-image mask in this registration)")
+    return fixed, moving, masks
+
+
+def run_registration(fixed, moving, args, desc: str, **kwargs: Any):
+    """Run :class:`~torchppm.register.Registration` with the options of :func:`add_reg_options`
+    (``kwargs``: more arguments, e.g. the masks of :func:`registration_inputs`); library
+    argument errors become :class:`CLIError`."""
     from ..register import Registration
 
     bar = progress(None, desc, args.quiet)
@@ -98,9 +101,9 @@ def run_registration(fixed, moving, args, desc: str):
 
     try:
         reg = Registration(fixed, moving, metric=args.metric, K=args.K, kind=args.kind, basis=args.basis,
-                           grid=args.grid, levels=args.levels, max_iter=args.max_iter, callback=cb)
+                           grid=args.grid, levels=args.levels, max_iter=args.max_iter, callback=cb, **kwargs)
         res = reg.run()
-    except ValueError as exc:
+    except (ValueError, TypeError) as exc:
         raise CLIError(str(exc)) from exc
     finally:
         if bar is not None:
@@ -108,36 +111,50 @@ def run_registration(fixed, moving, args, desc: str):
     return res
 
 
+def declare_register_outputs(out: Outputs, warped_path, report_path, figure_path, field_path, map_path,
+                             labels=("--out", "--report", "--figure", "--field", "--save-map")) -> None:
+    """Check the output paths of a registration before it runs (see :meth:`Outputs.declare`)."""
+    for label, path, kind in zip(labels, (warped_path, report_path, figure_path, field_path, map_path),
+                                 ("image", "json", "figure", "npy", "map")):
+        out.declare(label, path, kind)
+
+
 def register_outputs(out: Outputs, res, fixed, moving, warped_path, report_path, figure_path, field_path,
                       map_path, extra: Optional[Dict[str, Any]] = None) -> None:
     from ..images import write_image
 
     w = res.warped[0]
-    out.add(warped_path, lambda p: write_image(p, w))
+    out.add(warped_path, lambda p: write_image(p, w), "image")
     rep = res.report()
     if extra:
         rep.update(extra)
-    out.add(report_path, json_writer(rep))
+    out.add(report_path, json_writer(rep), "json")
     disp = res.displacement[0].detach().cpu().numpy().astype(np.float32)
-    out.add(field_path, lambda p: save_npy(p, disp))
-    out.add(map_path, lambda p: res.map.save(p))
+    out.add(field_path, lambda p: save_npy(p, disp), "npy")
+    out.add(map_path, lambda p: res.map.save(p), "map")
     if figure_path:
         from ..plotting import registration_figure
 
         c = res.certificate
         title = (f"K={c.K:g} {c.kind}: k_max={c.k_max if c.k_max is None else round(c.k_max, 3)}, "
                  f"locally injective={c.locally_injective}, globally injective={c.globally_injective}")
-        out.add(figure_path, lambda p: registration_figure(p, fixed, moving, res.warped, res.map, title=title))
+        out.add(figure_path, lambda p: registration_figure(p, fixed, moving, res.warped, res.map, title=title),
+                "figure")
 
 
-def save_npy(path: str, arr: np.ndarray) -> None:
-    """``np.save`` to exactly ``path`` (a path argument would get ``.npy`` appended)."""
-    with open(path, "wb") as fh:
-        np.save(fh, arr)
+def exit_status(cert, K_max: Optional[float] = None) -> int:
+    """The exit status of a command that computed ``cert`` (:data:`EXIT_STATUS_HELP`): 0 if it
+    is certified (and ``k_max <= K_max`` when a ``K_max`` is given), else 1."""
+    ok = bool(cert.certified)
+    if ok and K_max is not None:
+        ok = cert.k_max <= K_max
+    return 0 if ok else 1
 
 
-def print_cert(cert, qc=None, seconds=None) -> None:
+def print_cert(cert, qc=None, seconds=None, status: Optional[str] = None) -> None:
     msg = cert.summary()
+    if status is not None:
+        msg += f"\nregistration: {status}"
     if qc is not None:
         msg += f"\nQC: folds={qc.folds} min det J={qc.min_det:.4f}"
     if seconds is not None:

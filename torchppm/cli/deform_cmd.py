@@ -7,29 +7,46 @@ from typing import Any
 import numpy as np
 import torch
 
-from .common import CLIError, Outputs, json_writer, progress, read
+from .._checks import check_number
+from .common import EXIT_STATUS_HELP, CLIError, Outputs, exit_status, json_writer, progress, read
 
 __all__ = ["add_parsers", "cmd_deform", "load_handles"]
 
 
 # ---------------------------------------------------------------------- deform
-def load_handles(path: str):
+def _points(d: dict, keys, path: str) -> np.ndarray:
+    """The ``(N, 2)`` pixel points under the first of ``keys`` in ``d`` (absent or ``null``: none)."""
+    key = next((k for k in keys if d.get(k) is not None), keys[0])
+    value = d.get(key)
+    if value is None:
+        return np.zeros((0, 2))
     try:
-        with open(path) as fh:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise CLIError(f"handles: {key!r} in {path!r} must be a list of [x, y] pixel pairs ({exc})") from exc
+    if arr.size == 0:
+        return np.zeros((0, 2))
+    if arr.ndim == 1 and arr.shape[0] == 2:
+        arr = arr[None]
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise CLIError(f"handles: {key!r} in {path!r} must be a list of [x, y] pixel pairs, "
+                       f"got an array of shape {arr.shape}")
+    return arr
+
+
+def load_handles(path: str):
+    """``(source, target)`` pixel points ``(L, 2)`` of a handles file (``fixed`` points appended
+    to both); a user error for anything else."""
+    try:
+        with open(path, encoding="utf-8") as fh:
             d = json.load(fh)
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CLIError(f"handles: cannot read {path!r}: {exc}") from exc
+    except (OSError, ValueError) as exc:
+        raise CLIError(f"handles: cannot read {path!r}: {getattr(exc, 'strerror', None) or exc}") from exc
     if not isinstance(d, dict):
         raise CLIError("handles: expected a JSON object with 'source' and 'target' lists of [x, y] pixels")
-    src = d.get("source", d.get("src"))
-    dst = d.get("target", d.get("dst"))
-    fixed = d.get("fixed", [])
-    try:
-        src = np.asarray(src if src is not None else [], dtype=np.float64).reshape(-1, 2)
-        dst = np.asarray(dst if dst is not None else [], dtype=np.float64).reshape(-1, 2)
-        fixed = np.asarray(fixed, dtype=np.float64).reshape(-1, 2)
-    except (TypeError, ValueError) as exc:
-        raise CLIError(f"handles: malformed points in {path!r}: {exc}") from exc
+    src = _points(d, ("source", "src"), path)
+    dst = _points(d, ("target", "dst"), path)
+    fixed = _points(d, ("fixed",), path)
     if src.shape != dst.shape:
         raise CLIError(f"handles: {len(src)} source points but {len(dst)} targets")
     src = np.concatenate([src, fixed])
@@ -42,22 +59,41 @@ def load_handles(path: str):
 
 
 def cmd_deform(args) -> int:
+    from .._checks import check_K
     from ..bases import make_basis
     from ..deform import Deformer
     from ..domain import Domain
     from ..images import write_image
+    from ..registration.schedule import check_grid_fits
     from ..warp import deform_image
 
+    out = Outputs(inputs={"IMAGE": args.image, "--handles": args.handles})
+    for label, path, kind in (("--out", args.out, "image"), ("--report", args.report, "json"),
+                              ("--figure", args.figure, "figure"), ("--save-map", args.save_map, "map")):
+        out.declare(label, path, kind)
+    try:
+        check_K(args.K, "--K")
+        if args.K_max is not None:
+            check_K(args.K_max, "--K-max")
+        check_number(args.lam, "--lam", lo=0.0)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from exc
     img = read(args.image)
     C, H, W = img.shape
     mask = None
     if C in (2, 4):  # alpha channel defines the domain
         mask = img[-1] > 0.5
+        if not bool(mask.any()):
+            raise CLIError(f"image: {args.image!r} has no opaque pixel (alpha > 0.5): the shape is empty")
+    try:
+        check_grid_fits(args.grid, H, W, "--grid")
+    except ValueError as exc:
+        raise CLIError(str(exc)) from exc
     dom = Domain.from_mask(mask) if mask is not None and not bool(mask.all()) else Domain.from_shape(H, W)
     src_px, dst_px = load_handles(args.handles)
-    src = dom.pixel_to_model(torch.from_numpy(src_px))
-    dst = dom.pixel_to_model(torch.from_numpy(dst_px))
     try:
+        src = dom.pixel_to_model(torch.from_numpy(src_px))
+        dst = dom.pixel_to_model(torch.from_numpy(dst_px))
         basis = make_basis(args.basis, dom, args.grid)
         d = Deformer(basis, K=args.K, kind=args.kind, energy=args.energy, lam=args.lam)
         bar = progress(None, "deform", args.quiet)
@@ -65,9 +101,12 @@ def cmd_deform(args) -> int:
         if bar is not None:
             bar.update(len(d.reports))
             bar.close()
-        cert = d.certify(K_max=args.K_max) if args.K_max else d.certify()
+        if not any(r.ok for r in d.reports):
+            raise CLIError(f"deform: the solver failed at every step (status {d.reports[-1].status!r}); "
+                           "no deformation was computed")
+        cert = d.certify(K_max=args.K_max) if args.K_max is not None else d.certify()
         out_img = deform_image(img, pmap)
-    except ValueError as exc:
+    except (ValueError, TypeError) as exc:
         raise CLIError(str(exc)) from exc
     report = {
         "image": args.image, "handles": args.handles, "basis": basis.describe(), "K": args.K, "kind": args.kind,
@@ -75,26 +114,30 @@ def cmd_deform(args) -> int:
         "steps": [r.as_dict() for r in d.reports],
         "certificate": cert.as_dict(),
     }
-    out = Outputs()
-    out.add(args.out, lambda p: write_image(p, out_img[0] if out_img.ndim == 4 else out_img))
-    out.add(args.report, json_writer(report))
-    out.add(args.save_map, lambda p: pmap.save(p))
+    out.add(args.out, lambda p: write_image(p, out_img[0] if out_img.ndim == 4 else out_img), "image")
+    out.add(args.report, json_writer(report), "json")
+    out.add(args.save_map, lambda p: pmap.save(p), "map")
     if args.figure:
         from ..plotting import deformation_figure
 
         ap = d.active_points()
         active = dom.model_to_pixel(ap).cpu().numpy() if len(ap) else None
         out.add(args.figure, lambda p: deformation_figure(p, img, out_img, pmap, src_px, dst_px, kind=args.kind,
-                                                         active_px=active, title=cert.summary().splitlines()[0]))
+                                                         active_px=active, title=cert.summary().splitlines()[0]),
+                "figure")
     out.commit()
     print(cert.summary())
-    return 0
+    if not d.converged:
+        print("deformation: NOT converged (no map of this run satisfies D <= K on all collocation points)")
+    if args.K_max is not None:
+        print(f"K_max {args.K_max:g}: {'met' if cert.certified and cert.k_max <= args.K_max else 'NOT met'}")
+    return exit_status(cert, args.K_max)
 
 
 
 def add_parsers(sub: Any) -> None:
     """Add ``deform`` to the sub-command set ``sub``."""
-    p = sub.add_parser("deform", help="handle-based deformation of an image (Algorithm 1)")
+    p = sub.add_parser("deform", help="handle-based deformation of an image (Algorithm 1)", epilog=EXIT_STATUS_HELP)
     p.add_argument("image")
     p.add_argument("--handles", required=True, help="JSON: {\"source\": [[x, y], ...], \"target\": [[x, y], ...]}")
     p.add_argument("--out", required=True)
@@ -102,7 +145,8 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--grid", type=int, default=6)
     p.add_argument("--kind", choices=["iso", "conf"], default="iso")
     p.add_argument("--K", type=float, default=3.0)
-    p.add_argument("--K-max", type=float, default=None, dest="K_max")
+    p.add_argument("--K-max", type=float, default=None, dest="K_max",
+                   help="required bound everywhere (>= 1; strategy 3 of Sec. 4 re-solves to meet it)")
     p.add_argument("--energy", default="arap")
     p.add_argument("--lam", type=float, default=1e-2)
     p.add_argument("--report")

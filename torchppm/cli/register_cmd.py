@@ -7,22 +7,21 @@ from typing import Any, Dict, Optional
 import numpy as np
 import torch
 
-from .common import CLIError, Outputs, add_reg_options, print_cert, read, register_outputs, run_registration
+from .common import (EXIT_STATUS_HELP, CLIError, Outputs, add_reg_options, declare_register_outputs, exit_status,
+                     print_cert, read, register_outputs, registration_inputs, run_registration)
 
 __all__ = ["add_parsers", "cmd_register", "cmd_demo"]
 
 
 def cmd_register(args) -> int:
-    fixed, moving = read(args.fixed), read(args.moving)
-    if fixed.shape[0] != moving.shape[0]:
-        # mixed grey / colour inputs: register on grey
-        fixed, moving = fixed.mean(0, keepdim=True), moving.mean(0, keepdim=True)
-    res = run_registration(fixed, moving, args, "register")
-    out = Outputs()
+    out = Outputs(inputs={"FIXED": args.fixed, "MOVING": args.moving})
+    declare_register_outputs(out, args.out, args.report, args.figure, args.field, args.save_map)
+    fixed, moving, masks = registration_inputs(read(args.fixed, "fixed"), read(args.moving, "moving"))
+    res = run_registration(fixed, moving, args, "register", **masks)
     register_outputs(out, res, fixed, moving, args.out, args.report, args.figure, args.field, args.save_map)
     out.commit()
-    print_cert(res.certificate, res.qc, res.seconds)
-    return 0
+    print_cert(res.certificate, res.qc, res.seconds, status=getattr(res, "status", None))
+    return exit_status(res.certificate)
 
 
 # ---------------------------------------------------------------------- demo
@@ -41,8 +40,15 @@ def cmd_demo(args) -> int:
     pair = data / args.pair
     if not (pair / "fixed.png").is_file():
         raise CLIError(f"demo: no pair {args.pair!r} in {data}")
-    fixed, moving = read(str(pair / "fixed.png")), read(str(pair / "moving.png"))
-    res = run_registration(fixed, moving, args, f"demo ({args.pair})")
+    o = Path(args.out)
+    fixed_p, moving_p = str(pair / "fixed.png"), str(pair / "moving.png")
+    out = Outputs(inputs={"fixed": fixed_p, "moving": moving_p})
+    names = ("warped.png", "report.json", "registration.png", "displacement.npy", "map.pt")
+    paths = [str(o / n) for n in names]
+    declare_register_outputs(out, *paths, labels=tuple(f"--out {n}" for n in names))
+    out.declare("--out certificate.png", str(o / "certificate.png"), "figure")
+    fixed, moving, masks = registration_inputs(read(fixed_p, "fixed"), read(moving_p, "moving"))
+    res = run_registration(fixed, moving, args, f"demo ({args.pair})", **masks)
     extra: Dict[str, Any] = {"pair": args.pair}
     gt_path = pair / "displacement.npy"
     if gt_path.is_file():
@@ -52,33 +58,32 @@ def cmd_demo(args) -> int:
         extra["end_point_error_px"] = {"mean": float(epe.mean()), "median": float(np.median(epe)),
                                        "p95": float(np.percentile(epe, 95)), "max": float(epe.max())}
         extra["ground_truth_qc"] = qc_report(torch.from_numpy(gt)).as_dict()
-    o = Path(args.out)
-    out = Outputs()
-    register_outputs(out, res, fixed, moving, str(o / "warped.png"), str(o / "report.json"),
-                      str(o / "registration.png"), str(o / "displacement.npy"), str(o / "map.pt"), extra)
+    register_outputs(out, res, fixed, moving, *paths, extra)
     from ..plotting import certificate_figure
 
-    out.add(str(o / "certificate.png"), lambda p: certificate_figure(p, res.map, kind=args.kind, image=moving,
-                                                                     title=res.certificate.summary().splitlines()[0]))
+    title = res.certificate.summary().splitlines()[0]
+    out.add(str(o / "certificate.png"),
+            lambda p: certificate_figure(p, res.map, kind=args.kind, image=moving, title=title), "figure")
     written = out.commit()
-    print_cert(res.certificate, res.qc, res.seconds)
+    print_cert(res.certificate, res.qc, res.seconds, status=getattr(res, "status", None))
     if "end_point_error_px" in extra:
         print(f"mean end-point error vs ground truth: {extra['end_point_error_px']['mean']:.3f} px")
     print("wrote: " + ", ".join(written))
-    return 0
+    return exit_status(res.certificate)
 
 
 
 def add_parsers(sub: Any) -> None:
     """Add ``demo`` and ``register`` to the sub-command set ``sub``."""
-    p = sub.add_parser("demo", help="register a bundled pair and write the warped image, certificate and figures")
+    p = sub.add_parser("demo", help="register a bundled pair and write the warped image, certificate and figures",
+                       epilog=EXIT_STATUS_HELP)
     p.add_argument("--out", default="out")
     p.add_argument("--data", default=None, help="folder with the bundled pairs (default: ./data)")
     p.add_argument("--pair", default="swirl")
     add_reg_options(p)
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("register", help="register MOVING to FIXED")
+    p = sub.add_parser("register", help="register MOVING to FIXED", epilog=EXIT_STATUS_HELP)
     p.add_argument("fixed")
     p.add_argument("moving")
     p.add_argument("--out", required=True, help="warped image (PNG)")

@@ -25,7 +25,7 @@ from .._checks import check_int, check_nonneg
 from ..bases import Basis, BSplineBasis, make_basis
 from ..domain import Domain
 
-__all__ = ["LevelSpec", "control_grids", "level_schedule", "pyramid_level", "transfer"]
+__all__ = ["LevelSpec", "check_grid_fits", "control_grids", "level_schedule", "pyramid_level", "transfer"]
 
 
 @dataclass(frozen=True)
@@ -43,6 +43,27 @@ class LevelSpec:
     basis: Basis
     sigma: float
     factor: int = 1
+
+
+def check_grid_fits(grid: int, height: int, width: int, name: str = "grid") -> int:
+    """``grid`` control points per axis for an image of ``height x width`` pixels: an integer
+    ``>= 2`` and at most half the pixels of the shorter axis (a finer grid has more unknowns
+    than the image can determine, and its cone programs grow as ``grid^4``).
+
+    >>> check_grid_fits(19, 64, 64)
+    19
+    >>> try:
+    ...     check_grid_fits(40, 64, 64)
+    ... except ValueError as e:
+    ...     print(e)
+    grid: 40 control points per axis is more than the 64x64 image allows (at most 32 = half the pixels of the shorter axis)
+    """
+    g = check_int(grid, name, lo=2)
+    most = min(int(height), int(width)) // 2
+    if g > most:
+        raise ValueError(f"{name}: {g} control points per axis is more than the {int(height)}x{int(width)} image "
+                         f"allows (at most {most} = half the pixels of the shorter axis)")
+    return g
 
 
 def control_grids(grid: int, levels: int, basis: str) -> List[int]:
