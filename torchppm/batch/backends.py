@@ -1,0 +1,119 @@
+"""Where the tasks of a batch run: in-process (:func:`run_local`, ``workers=1``), a local
+process pool (:func:`run_pool`: spawn context, one torch thread per worker, imports paid once
+per worker) or a Dask cluster (:func:`run_dask`, the ``torchppm[distributed]`` extra). Each
+yields ``(index, result)`` as tasks finish; every backend runs the same task function.
+
+>>> list(run_local(pow, [(2, 3), (3, 2)]))
+[(0, 8), (1, 9)]
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import multiprocessing
+import os
+from typing import Any, Callable, Iterator, List, Optional, Sequence, Tuple
+
+__all__ = ["run_local", "run_pool", "run_dask", "import_distributed", "connect", "DEFAULT_RETRIES"]
+
+log = logging.getLogger(__name__)
+
+#: times a task is re-run after its worker died (pool and Dask)
+DEFAULT_RETRIES = 2
+
+
+def run_local(fn: Callable[..., Any], args: Sequence[Tuple[Any, ...]]) -> Iterator[Tuple[int, Any]]:
+    """Run ``fn(*a)`` for each ``a`` in order, in this process."""
+    for i, a in enumerate(args):
+        yield i, fn(*a)
+
+
+def _init_worker() -> None:
+    """Pool worker start-up: one torch thread, the registration modules imported once."""
+    import torch
+
+    torch.set_num_threads(1)
+    import torchppm.batch.task  # noqa: F401  (import cost paid once per worker)
+
+
+def run_pool(fn: Callable[..., Any], args: Sequence[Tuple[Any, ...]], workers: int,
+             retries: int = DEFAULT_RETRIES) -> Iterator[Tuple[int, Any]]:
+    """Run ``fn(*a)`` on a ``concurrent.futures.ProcessPoolExecutor`` of ``workers`` spawned
+    processes. A worker that dies breaks the pool: the unfinished tasks are run again on a
+    new pool, up to ``retries`` times (then their result is the exception)."""
+    ctx = multiprocessing.get_context("spawn")
+    todo = list(range(len(args)))
+    attempt = 0
+    while todo:
+        broken: List[int] = []
+        ex = cf.ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx, initializer=_init_worker)
+        try:
+            futs = {ex.submit(fn, *args[i]): i for i in todo}
+            for f in cf.as_completed(futs):
+                i = futs[f]
+                try:
+                    yield i, f.result()
+                except cf.process.BrokenProcessPool as exc:
+                    if attempt >= retries:
+                        yield i, exc
+                    else:
+                        broken.append(i)
+        finally:
+            ex.shutdown(wait=True, cancel_futures=True)
+        if broken:
+            log.warning("a pool worker died; re-running %d task(s)", len(broken))
+        todo, attempt = sorted(broken), attempt + 1
+
+
+def import_distributed():
+    """The ``distributed`` module, or an ``ImportError`` naming the extra to install."""
+    try:
+        import distributed
+    except ImportError as exc:
+        raise ImportError("Dask support needs the 'distributed' extra: pip install 'torchppm[distributed]' "
+                          f"(dask[distributed]); import failed: {exc}") from exc
+    return distributed
+
+
+def connect(scheduler: str, workers: Optional[int], timeout: float = 10.0):
+    """A ``distributed.Client``: ``"local"`` starts a ``LocalCluster`` of ``workers`` processes
+    with one thread each; anything else is a scheduler address (``tcp://host:8786``), and one
+    that does not answer within ``timeout`` seconds raises ``ValueError``. The caller closes the
+    client (and, for ``"local"``, its cluster: ``client.cluster``)."""
+    distributed = import_distributed()
+    if scheduler == "local":
+        n = workers or os.cpu_count() or 1
+        cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                           dashboard_address=None)
+        return distributed.Client(cluster)
+    if "://" not in scheduler and ":" not in scheduler:
+        raise ValueError(f"scheduler: expected 'local' or an address like tcp://host:8786, got {scheduler!r}")
+    try:
+        return distributed.Client(scheduler, timeout=timeout)
+    except (OSError, TimeoutError) as exc:
+        raise ValueError(f"scheduler: no Dask scheduler answers at {scheduler!r} within {timeout:g} s ({exc})") from exc
+
+
+def run_dask(fn: Callable[..., Any], args: Sequence[Tuple[Any, ...]], client: Any, retries: int = DEFAULT_RETRIES,
+             key_prefix: str = "torchppm") -> Iterator[Tuple[int, Any]]:
+    """Submit ``fn(*a)`` for each ``a`` to the Dask ``client`` (``retries`` re-runs, e.g. after
+    a worker died; Dask also reschedules the tasks of a lost worker) and yield results as they
+    finish (a task that failed for good yields its exception)."""
+    distributed = import_distributed()
+    import uuid
+
+    run = uuid.uuid4().hex[:8]
+    futs = {}
+    for i, a in enumerate(args):
+        f = client.submit(fn, *a, key=f"{key_prefix}-{run}-{i}", pure=False, retries=retries)
+        futs[f] = i
+    try:
+        for f in distributed.as_completed(list(futs)):
+            i = futs[f]
+            try:
+                yield i, f.result()
+            except Exception as exc:  # KilledWorker after the retries, a lost scheduler ...
+                yield i, exc
+    finally:
+        for f in futs:
+            f.cancel()
