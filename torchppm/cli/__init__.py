@@ -22,7 +22,7 @@ from .common import CLIError
 __all__ = ["main", "build_parser", "COMMAND_MODULES"]
 
 #: sub-command modules of this package, in ``--help`` order
-COMMAND_MODULES = ("register_cmd", "deform_cmd", "certify_cmd", "qc_cmd")
+COMMAND_MODULES = ("register_cmd", "deform_cmd", "certify_cmd", "qc_cmd", "batch_cmd")
 
 
 def build_parser() -> argparse.ArgumentParser:
