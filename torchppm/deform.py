@@ -116,15 +116,17 @@ def check_handles(src: Any, dst: Any, domain: Any) -> Tuple[torch.Tensor, torch.
     if not bool(inside.all()):
         bad = torch.nonzero(~inside, as_tuple=True)[0].tolist()
         raise ValueError(f"src: handles {bad} lie outside the domain (model units, extent {domain.extent})")
-    # repeated sources: merge identical pairs, reject conflicting targets
-    tol = 1e-12
-    ds = torch.cdist(s, s) <= tol
-    dq = torch.cdist(q, q) <= 1e-9
-    if bool((ds & ~dq).any()):
-        i, j = torch.nonzero(ds & ~dq, as_tuple=True)
-        raise ValueError(f"dst: source handle {int(i[0])} and {int(j[0])} coincide but have different targets")
-    first = torch.argmax(ds.to(torch.int8), dim=1)  # index of the first equal source
-    keep = first == torch.arange(s.shape[0])
+    # repeated sources (exactly equal coordinates, found by sorting: O(L log L), no distance
+    # round-off): merge identical pairs, reject conflicting targets
+    L = s.shape[0]
+    _, inv = torch.unique(s, dim=0, return_inverse=True)
+    idx = torch.arange(L)
+    first = torch.full((int(inv.max()) + 1,), L, dtype=torch.long).scatter_reduce(0, inv, idx, "amin")[inv]
+    differs = (q - q[first]).abs().amax(dim=1) > 1e-9
+    if bool(differs.any()):
+        j = int(torch.nonzero(differs, as_tuple=True)[0][0])
+        raise ValueError(f"dst: source handle {int(first[j])} and {j} coincide but have different targets")
+    keep = first == idx
     return s[keep].contiguous(), q[keep].contiguous()
 
 
