@@ -26,10 +26,20 @@ pairs):
   ``sitk.TransformToDisplacementField`` on the fixed grid gives ``T(x) - x`` and
   ``sitk.GetArrayFromImage`` returns it as ``(H, W, 2)`` with components in (x, y) order:
   already our convention.
+* elastix (``itk.elastix_registration_method``) also registers ``fixed`` to ``moving`` with a
+  transform from fixed to moving physical points; ``itk.image_view_from_array`` gives spacing
+  1, origin 0 and identity direction, and ``itk.transformix_deformation_field`` returns
+  ``T(x) - x`` on the fixed grid as ``(H, W, 2)`` in (x, y): already our convention.
+* ANTs (``ants.registration``): ``ants.from_numpy`` maps numpy axis 0 (rows) to the first
+  ITK axis, so the forward warp field ``fwdtransforms[0]`` (fixed -> moving points, spacing 1,
+  origin 0, identity direction) reads as ``(H, W, 2)`` with components in (row, col) = (y, x)
+  order: ``d = field[..., ::-1]``. ``SyNOnly`` starts from the identity, so the affine file
+  ``fwdtransforms[1]`` is the identity (checked).
 """
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import logging
 import time
 from typing import Any, Callable, Dict, Tuple
@@ -43,6 +53,10 @@ __all__ = [
     "ilk",
     "sitk_available",
     "sitk_bspline",
+    "elastix_available",
+    "elastix",
+    "ants_available",
+    "ants_syn",
     "COMPETITORS",
 ]
 
@@ -222,6 +236,111 @@ def sitk_bspline(fixed: Any, moving: Any, metric: str = "correlation", mesh: int
     return CompetitorResult("sitk_bspline", disp, seconds, info)
 
 
+def elastix_available() -> bool:
+    """True when itk-elastix is installed (looked up without importing it)."""
+    return importlib.util.find_spec("itk") is not None and importlib.util.find_spec("itk.ElastixPython") is not None
+
+
+_ELASTIX_STAGES = ("bspline", "affine", "rigid", "translation")
+
+
+def elastix(fixed: Any, moving: Any, metric: str = "AdvancedNormalizedCorrelation",
+            stages: Tuple[str, ...] = ("bspline",), resolutions: int = 3, bending_penalty: bool = False,
+            threads: int = 0, **parameters: Any) -> CompetitorResult:
+    """elastix (itk-elastix) with its default parameter maps.
+
+    Each stage is ``ParameterObject.GetDefaultParameterMap(stage, resolutions)`` (for
+    ``"bspline"``: B-spline transform with a 10 px final grid spacing, adaptive stochastic
+    gradient descent, 256 iterations per resolution on 2048 random samples, smoothing pyramid)
+    with its metric set to ``metric`` (``"AdvancedNormalizedCorrelation"`` or elastix's own
+    default ``"AdvancedMattesMutualInformation"``); the B-spline map of elastix also adds
+    ``TransformBendingEnergyPenalty``, kept only with ``bending_penalty=True`` (it doubles the
+    run time and changes EPE by less than 0.01 px on the bundled mono-modal pairs).
+    ``parameters`` override entries of every map (values as strings or lists of strings).
+    Stages run in order (e.g. ``("affine", "bspline")``). The sampler is random with
+    elastix's fixed default seed, so runs are reproducible.
+
+    Args:
+        fixed, moving: ``(H, W)`` float images of the same shape.
+        threads: elastix worker threads; 0 keeps elastix's default (all cores).
+    Returns:
+        :class:`CompetitorResult` with an ``(H, W, 2)`` (x, y) pixel displacement.
+    """
+    import itk
+
+    for st in stages:
+        if st not in _ELASTIX_STAGES:
+            raise ValueError(f"stages: expected names from {_ELASTIX_STAGES}, got {st!r}")
+    f_np, m_np = _check_pair(fixed, moving)
+    f = itk.image_view_from_array(np.ascontiguousarray(f_np))  # spacing 1, origin 0
+    m = itk.image_view_from_array(np.ascontiguousarray(m_np))
+    po = itk.ParameterObject.New()
+    maps = []
+    for st in stages:
+        p = po.GetDefaultParameterMap(st, int(resolutions))
+        extra = [x for x in p["Metric"][1:] if bending_penalty]
+        p["Metric"] = [metric] + extra
+        for k, v in parameters.items():
+            p[k] = [str(x) for x in v] if isinstance(v, (list, tuple)) else [str(v)]
+        po.AddParameterMap(p)
+        maps.append({k: list(p[k]) for k in ("Transform", "Metric", "NumberOfResolutions",
+                                             "MaximumNumberOfIterations", "NumberOfSpatialSamples")
+                     if k in p.keys()})
+    kw = dict(parameter_object=po, log_to_console=False)
+    if int(threads) > 0:
+        kw["number_of_threads"] = int(threads)
+    t0 = time.perf_counter()
+    _, tp = itk.elastix_registration_method(f, m, **kw)
+    field = itk.transformix_deformation_field(m, tp)
+    seconds = time.perf_counter() - t0
+    disp = itk.array_from_image(field).astype(np.float64)  # (H, W, 2), (x, y)
+    settings = {"stages": list(stages), "resolutions": int(resolutions), "metric": metric,
+                "bending_penalty": bool(bending_penalty), "threads": int(threads) or "default",
+                "maps": maps, **_jsonable(parameters)}
+    return CompetitorResult("elastix", disp, seconds, {"settings": settings})
+
+
+def ants_available() -> bool:
+    """True when antspyx is installed (looked up without importing it)."""
+    return importlib.util.find_spec("ants") is not None
+
+
+def ants_syn(fixed: Any, moving: Any, metric: str = "CC", sampling: int = 4,
+             type_of_transform: str = "SyNOnly", **kwargs: Any) -> CompetitorResult:
+    """ANTs SyN (antspyx): ``ants.registration(fixed, moving, type_of_transform, syn_metric=metric,
+    syn_sampling=sampling, **kwargs)`` with antspyx's other defaults (``reg_iterations``
+    ``(40, 20, 0)`` at shrink factors 4, 2, 1, ``grad_step`` 0.2, ``flow_sigma`` 3). For
+    ``"CC"`` ``sampling`` is the neighbourhood radius (ANTs' usual 4), for ``"mattes"`` the
+    number of histogram bins (32).
+
+    Args:
+        fixed, moving: ``(H, W)`` float images of the same shape.
+    Returns:
+        :class:`CompetitorResult` with an ``(H, W, 2)`` (x, y) pixel displacement.
+    """
+    import ants
+
+    if type_of_transform != "SyNOnly":
+        raise ValueError(f"type_of_transform: only 'SyNOnly' (one warp field) is wrapped, got {type_of_transform!r}")
+    f_np, m_np = _check_pair(fixed, moving)
+    f, m = ants.from_numpy(f_np), ants.from_numpy(m_np)  # spacing 1, origin 0, numpy axis 0 = ITK x
+    t0 = time.perf_counter()
+    out = ants.registration(f, m, type_of_transform=type_of_transform, syn_metric=metric,
+                            syn_sampling=int(sampling), **kwargs)
+    seconds = time.perf_counter() - t0
+    warp = [t for t in out["fwdtransforms"] if t.endswith(".nii.gz")]
+    mats = [t for t in out["fwdtransforms"] if t.endswith(".mat")]
+    for t in mats:  # SyNOnly starts from the identity: its affine must be the identity
+        par = np.asarray(ants.read_transform(t).parameters, dtype=np.float64)
+        if not np.allclose(par, [1.0, 0.0, 0.0, 1.0, 0.0, 0.0], atol=1e-9):
+            raise RuntimeError(f"ants_syn: unexpected non-identity affine {par.tolist()} in {t}")
+    field = ants.image_read(warp[0]).numpy().astype(np.float64)  # (H, W, 2) as (row, col)
+    disp = np.ascontiguousarray(field[..., ::-1])
+    settings = {"type_of_transform": type_of_transform, "syn_metric": metric, "syn_sampling": int(sampling),
+                "reg_iterations": list(kwargs.get("reg_iterations", (40, 20, 0))), **_jsonable(kwargs)}
+    return CompetitorResult("ants_syn", disp, seconds, {"settings": settings})
+
+
 def _jsonable(d: Dict[str, Any]) -> Dict[str, Any]:
     return {k: (v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)) for k, v in d.items()}
 
@@ -242,6 +361,30 @@ def _run_sitk_bspline(fixed: Any, moving: Any, multimodal: bool = False, **optio
     return sitk_bspline(fixed, moving, metric="mattes_mi" if multimodal else "correlation", **options)
 
 
+def _run_elastix(fixed: Any, moving: Any, multimodal: bool = False, **options: Any) -> CompetitorResult:
+    """:data:`COMPETITORS` entry: :func:`elastix` B-spline, NCC (elastix's default Mattes MI for a
+    multimodal pair)."""
+    options.setdefault("metric", "AdvancedMattesMutualInformation" if multimodal else "AdvancedNormalizedCorrelation")
+    return elastix(fixed, moving, **options)
+
+
+def _run_elastix_affine_bspline(fixed: Any, moving: Any, multimodal: bool = False,
+                                **options: Any) -> CompetitorResult:
+    """:data:`COMPETITORS` entry: :func:`elastix` with an affine then a B-spline stage."""
+    options.setdefault("stages", ("affine", "bspline"))
+    r = _run_elastix(fixed, moving, multimodal, **options)
+    return CompetitorResult("elastix_affine_bspline", r.displacement, r.seconds, r.info)
+
+
+def _run_ants_syn(fixed: Any, moving: Any, multimodal: bool = False, **options: Any) -> CompetitorResult:
+    """:data:`COMPETITORS` entry: :func:`ants_syn` with CC (radius 4), Mattes MI (32 bins) for a
+    multimodal pair."""
+    if multimodal:
+        options.setdefault("metric", "mattes")
+        options.setdefault("sampling", 32)
+    return ants_syn(fixed, moving, **options)
+
+
 #: name -> ``fn(fixed, moving, multimodal=False, **options) -> CompetitorResult``; ``options`` are
 #: the method's own keyword arguments (none = its defaults)
 COMPETITORS: Dict[str, Callable[..., CompetitorResult]] = {
@@ -249,3 +392,8 @@ COMPETITORS: Dict[str, Callable[..., CompetitorResult]] = {
     "ilk": _run_ilk,
     "sitk_bspline": _run_sitk_bspline,
 }
+if elastix_available():
+    COMPETITORS["elastix"] = _run_elastix
+    COMPETITORS["elastix_affine_bspline"] = _run_elastix_affine_bspline
+if ants_available():
+    COMPETITORS["ants_syn"] = _run_ants_syn

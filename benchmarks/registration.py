@@ -1,7 +1,9 @@
-"""Registration benchmark: torchppm vs TV-L1, iterative Lucas-Kanade and SimpleITK B-splines.
+"""Registration benchmark: torchppm vs elastix, ANTs SyN, TV-L1, iterative Lucas-Kanade and
+SimpleITK B-splines.
 
 For every bundled pair in ``data/<name>/`` (``identity``, ``smooth``, ``swirl``,
-``multimodal``, ``affine``; see ``data/README.md``) all methods run in the same process,
+``multimodal``, ``affine``, and ``misaligned`` when present; see ``data/README.md``) all
+methods run in the same process,
 one after the other, and one JSON line per (pair, method) goes to stdout:
 
 * ``similarity``: NCC between the fixed image and the warped moving image (MI in nats,
@@ -18,9 +20,10 @@ one after the other, and one JSON line per (pair, method) goes to stdout:
   ``f = x + d`` by central differences (:func:`torchppm.qc.qc_report`);
   ``folds_in_epe_region``: the folds among the ``epe_region`` pixels (the others have no
   true correspondence).
-* ``seconds``: wall time of the registration call; ``time_ratio_vs_sitk_bspline`` and
-  ``time_ratio_vs_tvl1``: ``seconds / seconds of that method on the same pair in this run``
-  (> 1 = slower). ``loadavg_1min_before``: the machine's 1-minute load average when the
+* ``seconds``: wall time of the registration call; ``time_ratio_vs_elastix``,
+  ``time_ratio_vs_sitk_bspline`` and ``time_ratio_vs_tvl1``: ``seconds / seconds of that
+  method on the same pair in this run`` (> 1 = slower); ``cpu_seconds``: the process CPU time
+  of the call (elastix and ANTs run their own threads inside it). ``loadavg_1min_before``: the machine's 1-minute load average when the
   method started (other processes compete for the CPUs and inflate wall times).
 * torchppm only: ``certified``, ``locally_injective``, ``globally_injective``, ``k_max``
   from the certificate of the returned map.
@@ -29,7 +32,8 @@ one after the other, and one JSON line per (pair, method) goes to stdout:
 
 Non-finite numbers are written as ``null``. A markdown summary table goes to stderr (or to
 ``--table``). The methods are torchppm and every entry of
-:data:`benchmarks._competitors.COMPETITORS`.
+:data:`benchmarks._competitors.COMPETITORS` (elastix and ANTs when installed: the ``bench``
+extra); ``elastix_affine_bspline`` runs only on the pairs of :data:`ONLY_ON`.
 
 Before anything is timed, every method runs once on a tiny synthetic 48 x 48 pair
 (warm-up), so imports, allocator warm-up and solver set-up are not timed.
@@ -83,7 +87,8 @@ log = logging.getLogger("benchmarks.registration")
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "data")
-PAIRS: Tuple[str, ...] = ("identity", "smooth", "swirl", "multimodal", "affine")
+PAIRS: Tuple[str, ...] = tuple(p for p in ("identity", "smooth", "swirl", "multimodal", "affine", "misaligned")
+                               if p != "misaligned" or os.path.isdir(os.path.join(DATA, p)))
 QUICK_PAIRS: Tuple[str, ...] = ("identity", "smooth")
 MULTIMODAL: Tuple[str, ...] = ("multimodal",)
 EPE_REGION = "pixels whose ground-truth f(x) = x + d_gt(x) lies inside the image [0, W-1] x [0, H-1]"
@@ -202,11 +207,18 @@ def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False
 _RUNNERS: Dict[str, Callable[..., C.CompetitorResult]] = {"torchppm": run_torchppm, **C.COMPETITORS}
 METHODS: Tuple[str, ...] = tuple(_RUNNERS)
 #: methods that switch to a multimodal metric on a multimodal pair (warmed up in both modes)
-MULTIMODAL_AWARE: Tuple[str, ...] = ("torchppm", "sitk_bspline")
+MULTIMODAL_AWARE: Tuple[str, ...] = ("torchppm", "sitk_bspline", "elastix", "ants_syn")
+#: methods run only on some pairs (an affine stage is for the pairs with a global misalignment)
+ONLY_ON: Dict[str, Tuple[str, ...]] = {"elastix_affine_bspline": ("affine", "misaligned")}
+#: the time ratios of every record are against these methods (when they ran on the pair)
+TIME_REFERENCES: Tuple[str, ...] = ("elastix", "sitk_bspline", "tvl1")
 #: small settings of the untimed warm-up run
 WARMUP_OPTIONS: Dict[str, Dict[str, Any]] = {
     "torchppm": dict(grid=7, levels=2, max_iter=5),
     "sitk_bspline": dict(mesh=4, iterations=5, shrink=(2, 1), smoothing=(1.0, 0.0)),
+    "elastix": dict(resolutions=1, MaximumNumberOfIterations=5),
+    "elastix_affine_bspline": dict(resolutions=1, MaximumNumberOfIterations=5),
+    "ants_syn": dict(reg_iterations=(5, 0)),
 }
 
 
@@ -266,10 +278,14 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
     records: List[Dict[str, Any]] = []
     for m in methods:
         log.info("pair %s: running %s", pair, m)
+        if m in ONLY_ON and pair not in ONLY_ON[m]:
+            continue
         rec: Dict[str, Any] = {"pair": pair, "method": m, "similarity_metric": metric,
                                "loadavg_1min_before": round(os.getloadavg()[0], 2)}
         try:
+            c0 = time.process_time()
             r = run_method(m, fixed, moving, multimodal, options)
+            cpu = time.process_time() - c0
         except Exception as exc:  # report, do not hide, a failing method
             log.exception("pair %s: %s failed", pair, m)
             rec.update(error=f"{type(exc).__name__}: {exc}")
@@ -292,6 +308,7 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
             min_det=float(q["min_det"]),
             isometric_max=q.get("isometric_max"),
             seconds=r.seconds,
+            cpu_seconds=cpu,
         )
         if m == "torchppm":
             for k in ("certified", "locally_injective", "globally_injective", "k_max",
@@ -304,7 +321,7 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
         records.append(rec)
     times = {rec["method"]: rec.get("seconds") for rec in records}
     for rec in records:
-        for ref in ("sitk_bspline", "tvl1"):
+        for ref in TIME_REFERENCES:
             t, t_ref = rec.get("seconds"), times.get(ref)
             rec[f"time_ratio_vs_{ref}"] = (t / t_ref) if (t is not None and t_ref) else None
         rec["torch_threads"] = torch.get_num_threads()
@@ -327,7 +344,7 @@ def markdown_table(records: Sequence[Dict[str, Any]], header: str = "") -> str:
     if header:
         lines += [header, ""]
     lines += ["| pair | method | similarity | sim. before / truth | EPE mean (px) | EPE p95 (px) | folds (in region) | "
-              "min det J | time (s) | x SITK | x TV-L1 | certificate |",
+              "min det J | time (s) | x elastix | x SITK | certificate |",
               "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in records:
         if "error" in r:
@@ -345,11 +362,11 @@ def markdown_table(records: Sequence[Dict[str, Any]], header: str = "") -> str:
             f"{_fmt(r['similarity_before'], '.3f')} / {_fmt(r['similarity_ground_truth'], '.3f')} | "
             f"{_fmt(r['epe_mean_px'], '.3f')} | {_fmt(r['epe_p95_px'], '.3f')} | "
             f"{r['folds']} ({r['folds_in_epe_region']}) | {_fmt(r['min_det'], '.3f')} | "
-            f"{_fmt(r['seconds'], '.2f')} | {_fmt(r.get('time_ratio_vs_sitk_bspline'), '.2f')} | "
-            f"{_fmt(r.get('time_ratio_vs_tvl1'), '.1f')} | {cert} |")
+            f"{_fmt(r['seconds'], '.2f')} | {_fmt(r.get('time_ratio_vs_elastix'), '.2f')} | "
+            f"{_fmt(r.get('time_ratio_vs_sitk_bspline'), '.2f')} | {cert} |")
     lines += ["", f"EPE over {EPE_REGION}. Similarity: NCC (MI in nats for `multimodal`), {SIM_REGION}. "
               "Folds: pixels with det J <= 0 (central differences, torchppm.qc); in brackets those inside the EPE region. "
-              "x SITK / x TV-L1: wall time divided by that method's on the same pair in this run. "
+              "x elastix / x SITK: wall time divided by that method's on the same pair in this run. "
               "Every method was warmed up on a tiny pair first (not timed)."]
     return "\n".join(lines) + "\n"
 
