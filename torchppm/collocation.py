@@ -339,7 +339,7 @@ class Collocation:
         >>> col.jacobians(PlanarMap(col.basis)).shape
         torch.Size([1, 100, 2, 2])
         """
-        theta, squeeze = self._theta(x)
+        theta, squeeze = _as_theta(self.basis, x)
         B, p = theta.shape[0], self.basis.n + 3
         C = theta.permute(1, 0, 2).reshape(p, B * 2).numpy()  # (p, B*2): columns (b, u|v)
         # J[b, m, i, j] = d f_i / d x_j = sum_k c_k^i d f_k / d x_j + A_ij      (eq. 3)
@@ -368,7 +368,7 @@ class Collocation:
         >>> int(col.local_maxima(-(col.points - 0.5).norm(dim=1)).sum())  # one peak near the centre
         4
         """
-        D = self._field(D, "D")
+        D = _as_field(self.num_points, D, "D")
         return grid_local_maxima(D, self.grid.shape, self.grid.index)
 
     # ------------------------------------------------------------------ Algorithm 1 update
@@ -410,34 +410,11 @@ class Collocation:
         """
         if not isinstance(active, ActiveSet):
             raise TypeError(f"active: expected an ActiveSet, got {type(active).__name__}")
-        D = self._field(D, "D")
+        D = _as_field(self.num_points, D, "D")
         K = check_K(K, "K")
-        K_high, K_low = self.thresholds(K)
-        R = D if rank is None else self._field(rank, "rank")
-        cur = torch.zeros(self.num_points, dtype=torch.bool)
-        cur[active.indices.cpu()] = True
-        if insert:
-            is_max = grid_local_maxima(R, self.grid.shape, self.grid.index)
-            new = is_max & (D > K_high)
-            if add_violated:
-                new = new | (D > K)
-            new = new & ~cur
-        else:
-            new = torch.zeros_like(cur)
-        keep = cur & ~(D < K_low) if remove else cur
-        removed = int((cur & ~keep).sum())
-        idx = torch.nonzero(keep | new, as_tuple=True)[0]
-        frames = active.frames
-        if JS is not None:
-            JS = JS.to(torch.float64).cpu()
-            if tuple(JS.shape) != (self.num_points, 2):
-                raise ValueError(f"JS: expected shape ({self.num_points}, 2), got {tuple(JS.shape)}")
-            ins = torch.nonzero(new, as_tuple=True)[0]
-            frames = frames.clone()
-            frames[ins] = normalized_frames(JS[ins], frames[ins])  # eq. (27)
-        log.debug("active set: %d -> %d (+%d, -%d), K_high=%.4g K_low=%.4g",
-                  len(active), idx.numel(), int(new.sum()), removed, K_high, K_low)
-        return ActiveSet(idx, frames, int(new.sum()), removed)
+        R = D if rank is None else _as_field(self.num_points, rank, "rank")
+        is_max = grid_local_maxima(R, self.grid.shape, self.grid.index) if insert else None
+        return _update_rule(active, D, K, self.thresholds(K), is_max, JS, remove, add_violated)
 
     def with_frames(self, active: ActiveSet, JS: torch.Tensor, where: Optional[torch.Tensor] = None
                     ) -> ActiveSet:
@@ -461,33 +438,70 @@ class Collocation:
             frames[where] = normalized_frames(JS[where], frames[where])
         return replace(active, frames=frames)
 
-    # ------------------------------------------------------------------ helpers
-    def _field(self, D: Any, name: str) -> torch.Tensor:
-        if not isinstance(D, torch.Tensor):
-            D = torch.as_tensor(np.asarray(D, dtype=np.float64))
-        D = D.to(torch.float64).cpu()
-        if D.ndim == 2 and D.shape[0] == 1:
-            D = D[0]
-        if tuple(D.shape) != (self.num_points,):
-            raise ValueError(f"{name}: expected shape ({self.num_points},) (one value per collocation point), "
-                             f"got {tuple(D.shape)}")
-        if bool(torch.isnan(D).any()):
-            raise ValueError(f"{name}: contains NaN")
-        return D
 
-    def _theta(self, x: Any) -> Tuple[torch.Tensor, bool]:
-        from .mapping import PlanarMap
+def _update_rule(active: ActiveSet, D: torch.Tensor, K: float, thresholds: Tuple[float, float],
+                 is_max: Optional[torch.Tensor], JS: Optional[torch.Tensor], remove: bool,
+                 add_violated: bool) -> ActiveSet:
+    """The insertion / removal rule of Algorithm 1 (see :meth:`Collocation.update`); ``is_max``
+    is ``None`` when nothing is inserted."""
+    K_high, K_low = thresholds
+    M = D.shape[0]
+    cur = torch.zeros(M, dtype=torch.bool)
+    cur[active.indices.cpu()] = True
+    if is_max is not None:
+        new = is_max & (D > K_high)
+        if add_violated:
+            new = new | (D > K)
+        new = new & ~cur
+    else:
+        new = torch.zeros_like(cur)
+    keep = cur & ~(D < K_low) if remove else cur
+    removed = int((cur & ~keep).sum())
+    idx = torch.nonzero(keep | new, as_tuple=True)[0]
+    frames = active.frames
+    if JS is not None:
+        JS = JS.to(torch.float64).cpu()
+        if tuple(JS.shape) != (M, 2):
+            raise ValueError(f"JS: expected shape ({M}, 2), got {tuple(JS.shape)}")
+        ins = torch.nonzero(new, as_tuple=True)[0]
+        frames = frames.clone()
+        frames[ins] = normalized_frames(JS[ins], frames[ins])  # eq. (27)
+    log.debug("active set: %d -> %d (+%d, -%d), K_high=%.4g K_low=%.4g",
+              len(active), idx.numel(), int(new.sum()), removed, K_high, K_low)
+    return ActiveSet(idx, frames, int(new.sum()), removed)
 
-        n = self.basis.n
-        if isinstance(x, PlanarMap):
-            if x.basis is not self.basis and x.basis.n != n:
-                raise ValueError("pmap: the map's basis differs from the collocation basis")
-            return x.theta().detach().to(torch.float64).cpu(), False
-        t = x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x, dtype=np.float64))
-        t = t.detach().to(torch.float64).cpu()
-        if t.ndim == 2 and tuple(t.shape) == (n + 3, 2):
-            return t.unsqueeze(0), True
-        if t.ndim == 3 and tuple(t.shape[1:]) == (n + 3, 2):
-            return t, False
-        raise ValueError(f"theta: expected a PlanarMap or shape (n+3, 2) = ({n + 3}, 2) "
-                         f"[or (B, n+3, 2)], got {tuple(t.shape)}")
+
+# ---------------------------------------------------------------------- argument helpers
+def _as_field(M: int, D: Any, name: str) -> torch.Tensor:
+    """``D`` as a ``(M,)`` float64 CPU tensor without NaN (one value per collocation point)."""
+    if not isinstance(D, torch.Tensor):
+        D = torch.as_tensor(np.asarray(D, dtype=np.float64))
+    D = D.to(torch.float64).cpu()
+    if D.ndim == 2 and D.shape[0] == 1:
+        D = D[0]
+    if tuple(D.shape) != (M,):
+        raise ValueError(f"{name}: expected shape ({M},) (one value per collocation point), "
+                         f"got {tuple(D.shape)}")
+    if bool(torch.isnan(D).any()):
+        raise ValueError(f"{name}: contains NaN")
+    return D
+
+
+def _as_theta(basis: Basis, x: Any) -> Tuple[torch.Tensor, bool]:
+    """``x`` (a :class:`~torchppm.mapping.PlanarMap` or ``theta``) as ``(B, n+3, 2)`` float64 and
+    whether it was given unbatched."""
+    from .mapping import PlanarMap
+
+    n = basis.n
+    if isinstance(x, PlanarMap):
+        if x.basis is not basis and x.basis.n != n:
+            raise ValueError("pmap: the map's basis differs from the collocation basis")
+        return x.theta().detach().to(torch.float64).cpu(), False
+    t = x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x, dtype=np.float64))
+    t = t.detach().to(torch.float64).cpu()
+    if t.ndim == 2 and tuple(t.shape) == (n + 3, 2):
+        return t.unsqueeze(0), True
+    if t.ndim == 3 and tuple(t.shape[1:]) == (n + 3, 2):
+        return t, False
+    raise ValueError(f"theta: expected a PlanarMap or shape (n+3, 2) = ({n + 3}, 2) "
+                     f"[or (B, n+3, 2)], got {tuple(t.shape)}")
