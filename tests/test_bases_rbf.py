@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from torchppm.bases import REGISTRY, GaussianBasis, ShapeAwareGaussianBasis, TPSBasis, from_description
-from torchppm.bases.shape_aware import detour_ratio, eikonal_distances, geodesic_distances
+from torchppm.bases.geodesic import detour_ratio, eikonal_distances, geodesic_distances
 from torchppm.bases.tps import TPS_MODULUS_RANGE
 from torchppm.domain import Domain, mesh
 from torchppm.mapping import PlanarMap
