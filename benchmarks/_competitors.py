@@ -41,6 +41,8 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import logging
+import os
+import tempfile
 import time
 from typing import Any, Callable, Dict, Tuple
 
@@ -289,10 +291,11 @@ def elastix(fixed: Any, moving: Any, metric: str = "AdvancedNormalizedCorrelatio
     kw = dict(parameter_object=po, log_to_console=False)
     if int(threads) > 0:
         kw["number_of_threads"] = int(threads)
-    t0 = time.perf_counter()
-    _, tp = itk.elastix_registration_method(f, m, **kw)
-    field = itk.transformix_deformation_field(m, tp)
-    seconds = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory(prefix="elastix_") as out:  # elastix writes files there
+        t0 = time.perf_counter()
+        _, tp = itk.elastix_registration_method(f, m, output_directory=out, **kw)
+        field = itk.transformix_deformation_field(m, tp, output_directory=out)
+        seconds = time.perf_counter() - t0
     disp = itk.array_from_image(field).astype(np.float64)  # (H, W, 2), (x, y)
     settings = {"stages": list(stages), "resolutions": int(resolutions), "metric": metric,
                 "bending_penalty": bool(bending_penalty), "threads": int(threads) or "default",
@@ -336,6 +339,9 @@ def ants_syn(fixed: Any, moving: Any, metric: str = "CC", sampling: int = 4,
             raise RuntimeError(f"ants_syn: unexpected non-identity affine {par.tolist()} in {t}")
     field = ants.image_read(warp[0]).numpy().astype(np.float64)  # (H, W, 2) as (row, col)
     disp = np.ascontiguousarray(field[..., ::-1])
+    for t in set(out["fwdtransforms"]) | set(out["invtransforms"]):  # antspyx leaves them in /tmp
+        if os.path.isfile(t):
+            os.remove(t)
     settings = {"type_of_transform": type_of_transform, "syn_metric": metric, "syn_sampling": int(sampling),
                 "reg_iterations": list(kwargs.get("reg_iterations", (40, 20, 0))), **_jsonable(kwargs)}
     return CompetitorResult("ants_syn", disp, seconds, {"settings": settings})

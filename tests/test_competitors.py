@@ -3,7 +3,7 @@
 A smooth random texture shifted by a known translation t = (2, 1) px: moving(y) =
 fixed(y - t), so f(x) = x + t maps fixed to moving coordinates and every wrapper must
 return d ~ (2, 1) in (x, y) order (a swapped or negated convention gives (1, 2) or
-(-2, -1)).
+(-2, -1)). elastix and ANTs are skipped (with the reason) when not installed.
 """
 from __future__ import annotations
 
@@ -66,6 +66,36 @@ def test_sitk_bspline_translation(pair, metric):
     np.testing.assert_allclose(again.displacement, res.displacement, atol=1e-9)
 
 
+@pytest.mark.skipif(not C.elastix_available(), reason="itk-elastix is not installed (the bench extra)")
+@pytest.mark.parametrize("metric", ["AdvancedNormalizedCorrelation", "AdvancedMattesMutualInformation"])
+def test_elastix_translation(pair, metric):
+    fixed, moving = pair
+    res = C.elastix(fixed, moving, metric=metric, resolutions=2, MaximumNumberOfIterations=100)
+    np.testing.assert_allclose(_interior_median(res.displacement), SHIFT_XY, atol=0.15)
+    assert res.seconds > 0 and res.info["settings"]["maps"][0]["Metric"] == [metric]
+
+
+@pytest.mark.skipif(not C.elastix_available(), reason="itk-elastix is not installed (the bench extra)")
+def test_elastix_affine_then_bspline_and_bad_stage(pair):
+    fixed, moving = pair
+    res = C.COMPETITORS["elastix_affine_bspline"](fixed, moving, resolutions=2, MaximumNumberOfIterations=100)
+    assert res.name == "elastix_affine_bspline"
+    assert [m["Transform"] for m in res.info["settings"]["maps"]] == [["AffineTransform"], ["BSplineTransform"]]
+    np.testing.assert_allclose(_interior_median(res.displacement), SHIFT_XY, atol=0.15)
+    with pytest.raises(ValueError, match="stages"):
+        C.elastix(fixed, moving, stages=("nope",))
+
+
+@pytest.mark.skipif(not C.ants_available(), reason="antspyx is not installed (the bench extra)")
+def test_ants_syn_translation(pair):
+    fixed, moving = pair
+    res = C.ants_syn(fixed, moving, reg_iterations=(40, 20))
+    np.testing.assert_allclose(_interior_median(res.displacement), SHIFT_XY, atol=0.2)
+    assert res.info["settings"]["syn_metric"] == "CC"
+    with pytest.raises(ValueError, match="type_of_transform"):
+        C.ants_syn(fixed, moving, type_of_transform="SyN")
+
+
 def test_bad_inputs(pair):
     fixed, moving = pair
     with pytest.raises(ValueError, match="moving"):
@@ -83,7 +113,9 @@ def test_bad_inputs(pair):
 
 def test_registry_entries_share_one_signature(pair):
     fixed, moving = pair
-    assert set(C.COMPETITORS) == {"tvl1", "ilk", "sitk_bspline"}
+    optional = {"elastix", "elastix_affine_bspline"} if C.elastix_available() else set()
+    optional |= {"ants_syn"} if C.ants_available() else set()
+    assert set(C.COMPETITORS) == {"tvl1", "ilk", "sitk_bspline"} | optional
     direct = C.tvl1(fixed, moving)
     via = C.COMPETITORS["tvl1"](fixed, moving, multimodal=True)
     assert via.name == "tvl1"
@@ -99,5 +131,6 @@ def test_registration_records_carry_machine_info_and_seconds():
     assert set(rec["machine"]) == {"cpu_count", "torch_threads", "torch_version"}
     assert rec["machine"]["torch_threads"] == 1  # tests/conftest.py
     assert rec["seconds"] > 0 and rec["time_ratio_vs_tvl1"] == pytest.approx(1.0)
+    assert rec["time_ratio_vs_elastix"] is None and rec["cpu_seconds"] >= 0
     assert rec["epe_mean_px"] < 0.05 and rec["folds"] == 0
     json.dumps(rec, allow_nan=False)  # strict JSON (non-finite -> null)
