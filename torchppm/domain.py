@@ -4,8 +4,15 @@ This is the only module where coordinate conventions live:
 
 * points are ``(..., 2)`` tensors in ``(x, y)`` order, x to the right (column),
   y down (row), origin at the centre of the top-left pixel;
-* one model unit is ``s = max(H, W) - 1`` pixels on both axes, so the model
-  domain of an ``H x W`` image is ``[0, (W-1)/s] x [0, (H-1)/s]``;
+* pixels may be non-square: ``spacing = (sx, sy)`` physical units per pixel (default
+  ``(1, 1)``); the model frame is isotropic in *physical* units, one model unit being the
+  larger physical extent ``u = max((W-1) sx, (H-1) sy)``, so the model domain of an
+  ``H x W`` image is ``[0, (W-1) sx/u] x [0, (H-1) sy/u]`` (square pixels: one model unit is
+  ``s = max(H, W) - 1`` pixels on both axes). Distortion, ``K`` and certificates are
+  therefore in physical units: a physical rotation has distortion 1 whatever the spacing;
+* pixel <-> physical <-> model conversions of points and of affine maps are the methods
+  of :class:`Domain` (:meth:`~Domain.pixel_to_model`, :meth:`~Domain.pixel_to_physical`,
+  :meth:`~Domain.affine_to_model`, ...);
 * normalized coordinates are those of ``grid_sample(..., align_corners=True)``:
   ``-1`` and ``+1`` are the centres of the first and last pixels.
 """
@@ -13,12 +20,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Optional, Tuple
+from typing import Any, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 
-from ._checks import check_positive
+from ._checks import check_number, check_positive
 
 __all__ = ["Domain", "CollocationGrid"]
 
@@ -74,19 +81,24 @@ class CollocationGrid:
 class Domain:
     """Image domain ``Omega`` with its model frame.
 
-    Build with :meth:`from_shape` (a full rectangle) or :meth:`from_mask` (a boolean
-    ``(H, W)`` mask; ``Omega`` is then the union of the closed pixel cells of the mask).
+    Build with :meth:`from_shape` (a full rectangle, optionally with a physical pixel
+    ``spacing = (sx, sy)``) or :meth:`from_mask` (a boolean ``(H, W)`` mask; ``Omega`` is then
+    the union of the closed pixel cells of the mask; square pixels only).
 
     >>> d = Domain.from_shape(33, 65)
     >>> d.shape, d.extent, d.scale
     ((33, 65), (1.0, 0.5), 64.0)
     >>> d.pixel_to_model(torch.tensor([[64.0, 32.0]]))
     tensor([[1.0000, 0.5000]])
+    >>> a = Domain.from_shape(33, 65, spacing=(0.5, 2.0))  # physical extent 32 x 64
+    >>> a.extent, a.pixel_scale, a.pixel_to_model(torch.tensor([[64.0, 32.0]])).tolist()
+    ((0.5, 1.0), (128.0, 32.0), [[0.5, 1.0]])
     """
 
     height: int
     width: int
     mask: Optional[torch.Tensor] = field(default=None, compare=False, repr=False)
+    spacing: Tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
         for name in ("height", "width"):
@@ -99,12 +111,19 @@ class Domain:
                 raise ValueError(f"mask: expected a bool tensor of shape {(self.height, self.width)}")
             if not bool(m.any()):
                 raise ValueError("mask: the mask is empty")
+        sp = check_spacing(self.spacing)
+        object.__setattr__(self, "spacing", sp)
+        if self.mask is not None and sp[0] != sp[1]:
+            raise ValueError(f"spacing: non-square pixels {sp} are supported on rectangular domains only "
+                             "(no mask)")
 
     # ------------------------------------------------------------------ builders
     @classmethod
-    def from_shape(cls, height: int, width: int) -> "Domain":
-        """Rectangular domain of an ``height x width`` image (integers ``>= 2``)."""
-        return cls(_as_size(height, "height"), _as_size(width, "width"))
+    def from_shape(cls, height: int, width: int, spacing: Optional[Sequence[float]] = None) -> "Domain":
+        """Rectangular domain of an ``height x width`` image (integers ``>= 2``) whose pixels
+        are ``spacing = (sx, sy)`` physical units wide and high (default ``(1, 1)``)."""
+        return cls(_as_size(height, "height"), _as_size(width, "width"),
+                   spacing=(1.0, 1.0) if spacing is None else check_spacing(spacing))
 
     @classmethod
     def from_mask(cls, mask: Any) -> "Domain":
@@ -127,15 +146,40 @@ class Domain:
         return (self.height, self.width)
 
     @property
+    def square(self) -> bool:
+        """Whether the pixels are square (``sx == sy``)."""
+        return self.spacing[0] == self.spacing[1]
+
+    @property
+    def unit(self) -> float:
+        """Physical units per model unit: the larger physical extent ``max((W-1) sx, (H-1) sy)``."""
+        sx, sy = self.spacing
+        return float(max((self.width - 1) * sx, (self.height - 1) * sy))
+
+    @property
+    def pixel_scale(self) -> Tuple[float, float]:
+        """``(px, py)`` pixels per model unit along x and y (both ``scale`` for square pixels)."""
+        if self.square:
+            return (self.scale, self.scale)
+        u = self.unit
+        return (u / self.spacing[0], u / self.spacing[1])
+
+    @property
     def scale(self) -> float:
-        """Pixels per model unit, ``s = max(H, W) - 1``."""
-        return float(max(self.height, self.width) - 1)
+        """Pixels per model unit, ``s = max(H, W) - 1`` for square pixels; for non-square
+        pixels, those of the more finely sampled axis (``max(pixel_scale)``)."""
+        if self.square:
+            return float(max(self.height, self.width) - 1)
+        return max(self.pixel_scale)
 
     @property
     def extent(self) -> Tuple[float, float]:
         """``(x_max, y_max)`` of the bounding rectangle ``[0, x_max] x [0, y_max]`` in model units."""
-        s = self.scale
-        return ((self.width - 1) / s, (self.height - 1) / s)
+        if self.square:
+            s = self.scale
+            return ((self.width - 1) / s, (self.height - 1) / s)
+        u, (sx, sy) = self.unit, self.spacing
+        return ((self.width - 1) * sx / u, (self.height - 1) * sy / u)
 
     @property
     def diameter(self) -> float:
@@ -143,12 +187,64 @@ class Domain:
         return math.hypot(*self.extent)
 
     def pixel_to_model(self, points: Any) -> torch.Tensor:
-        """``points: (..., 2)`` pixel coordinates (x, y) -> model units."""
-        return _as_pts(points, "points") / self.scale
+        """``points: (..., 2)`` pixel coordinates (x, y) -> model units (also for vectors:
+        the conversion is linear)."""
+        p = _as_pts(points, "points")
+        if self.square:
+            return p / self.scale
+        return p / torch.tensor(self.pixel_scale, dtype=p.dtype, device=p.device)
 
     def model_to_pixel(self, points: Any) -> torch.Tensor:
-        """``points: (..., 2)`` model units -> pixel coordinates (x, y)."""
-        return _as_pts(points, "points") * self.scale
+        """``points: (..., 2)`` model units -> pixel coordinates (x, y) (also for vectors)."""
+        p = _as_pts(points, "points")
+        if self.square:
+            return p * self.scale
+        return p * torch.tensor(self.pixel_scale, dtype=p.dtype, device=p.device)
+
+    def pixel_to_physical(self, points: Any) -> torch.Tensor:
+        """``points: (..., 2)`` pixel coordinates -> physical coordinates ``(x sx, y sy)``."""
+        p = _as_pts(points, "points")
+        return p * torch.tensor(self.spacing, dtype=p.dtype, device=p.device)
+
+    def physical_to_pixel(self, points: Any) -> torch.Tensor:
+        """Inverse of :meth:`pixel_to_physical`."""
+        p = _as_pts(points, "points")
+        return p / torch.tensor(self.spacing, dtype=p.dtype, device=p.device)
+
+    def physical_to_model(self, points: Any) -> torch.Tensor:
+        """``points: (..., 2)`` physical coordinates -> model units (divided by :attr:`unit`)."""
+        return _as_pts(points, "points") / self.unit
+
+    def model_to_physical(self, points: Any) -> torch.Tensor:
+        """Inverse of :meth:`physical_to_model`."""
+        return _as_pts(points, "points") * self.unit
+
+    def affine_to_model(self, matrix: Any) -> torch.Tensor:
+        """An affine map ``x -> M x + t`` in pixel coordinates, ``matrix: (..., 2, 3)`` as
+        ``[M | t]``, written in model units: ``[D^-1 M D | D^-1 t]`` with ``D`` the diagonal of
+        :attr:`pixel_scale` (float64).
+
+        >>> d = Domain.from_shape(9, 9)
+        >>> d.affine_to_model(torch.tensor([[1.0, 0, 4], [0, 1, 0]])).tolist()  # 4 px right
+        [[1.0, 0.0, 0.5], [0.0, 1.0, 0.0]]
+        """
+        m = torch.as_tensor(np.asarray(matrix) if not isinstance(matrix, torch.Tensor) else matrix,
+                            dtype=torch.float64)
+        if m.ndim < 2 or tuple(m.shape[-2:]) != (2, 3):
+            raise ValueError(f"matrix: expected an affine map of shape (2, 3) as [M | t], got {tuple(m.shape)}")
+        D = torch.tensor(self.pixel_scale, dtype=torch.float64, device=m.device)
+        lin = m[..., :2] * D[None, :] / D[:, None]
+        return torch.cat([lin, (m[..., 2] / D).unsqueeze(-1)], -1)
+
+    def affine_to_pixel(self, matrix: Any) -> torch.Tensor:
+        """Inverse of :meth:`affine_to_model`: ``(..., 2, 3)`` model units -> pixels (float64)."""
+        m = torch.as_tensor(np.asarray(matrix) if not isinstance(matrix, torch.Tensor) else matrix,
+                            dtype=torch.float64)
+        if m.ndim < 2 or tuple(m.shape[-2:]) != (2, 3):
+            raise ValueError(f"matrix: expected an affine map of shape (2, 3) as [M | t], got {tuple(m.shape)}")
+        D = torch.tensor(self.pixel_scale, dtype=torch.float64, device=m.device)
+        lin = m[..., :2] * D[:, None] / D[None, :]
+        return torch.cat([lin, (m[..., 2] * D).unsqueeze(-1)], -1)
 
     def model_to_normalized(self, points: Any) -> torch.Tensor:
         """``points: (..., 2)`` model units -> ``grid_sample`` coordinates (``align_corners=True``).
@@ -291,8 +387,27 @@ class Domain:
                                (step, step), (ny, nx), idx.to(device))
 
     def describe(self) -> dict:
-        """JSON-safe description (the mask is stored separately by :mod:`torchppm.mapping`)."""
-        return {"height": self.height, "width": self.width, "masked": self.mask is not None}
+        """JSON-safe description (the mask is stored separately by :mod:`torchppm.mapping`);
+        ``spacing`` only for non-square pixels."""
+        d = {"height": self.height, "width": self.width, "masked": self.mask is not None}
+        if self.spacing != (1.0, 1.0):
+            d["spacing"] = list(self.spacing)
+        return d
+
+
+def check_spacing(spacing: Any, name: str = "spacing") -> Tuple[float, float]:
+    """``(sx, sy)``: two finite numbers ``> 0`` (physical units per pixel along x and y).
+
+    >>> check_spacing((0.5, 2))
+    (0.5, 2.0)
+    """
+    if isinstance(spacing, (str, bytes)) or not isinstance(spacing, (Sequence, np.ndarray, torch.Tensor)):
+        raise TypeError(f"{name}: expected a pair (sx, sy) of numbers, got {type(spacing).__name__}")
+    vals = list(spacing.tolist() if isinstance(spacing, (np.ndarray, torch.Tensor)) else spacing)
+    if len(vals) != 2:
+        raise ValueError(f"{name}: expected a pair (sx, sy), got {len(vals)} values")
+    out = tuple(check_number(v, name, lo=0.0, lo_open=True) for v in vals)
+    return (float(out[0]), float(out[1]))
 
 
 def mesh(xs: torch.Tensor, ys: torch.Tensor) -> torch.Tensor:

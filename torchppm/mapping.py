@@ -308,7 +308,7 @@ class PlanarMap(nn.Module):
         xs, ys = self.domain.grid_axes(w, h, dtype=self.coeffs.dtype, device=self.coeffs.device)
         v, _ = self.evaluate_grid(xs, ys, jacobian=False)
         gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-        return (v - torch.stack([gx, gy], -1)) * self.domain.scale
+        return self.domain.model_to_pixel(v - torch.stack([gx, gy], -1))
 
     def inverse(self, points: Any, tol: float = 1e-10, max_iter: int = 50,
                 return_residual: bool = False):
@@ -428,7 +428,7 @@ def _checked_content(d: dict) -> Tuple[Domain, dict, Any, torch.Tensor, torch.Te
             raise ValueError(f"'mask' must be a ({h}, {w}) tensor")
         dom = Domain.from_mask(mask)
     else:
-        dom = Domain.from_shape(h, w)
+        dom = Domain.from_shape(h, w, spacing=dd.get("spacing"))
     state = d.get("basis_state")
     if state is not None and not isinstance(state, torch.Tensor):
         raise TypeError("'basis_state' must be a tensor or None")

@@ -233,7 +233,7 @@ def remap_fields(pmap: PlanarMap, shape: Optional[Tuple[int, int]] = None,
     h, w = pmap.domain.shape if shape is None else shape
     xs, ys = pmap.domain.grid_axes(w, h, dtype=pmap.coeffs.dtype, device=pmap.coeffs.device)
     v, _ = pmap.evaluate_grid(xs, ys, jacobian=False)
-    pix = v * pmap.domain.scale
+    pix = pmap.domain.model_to_pixel(v)
     if dtype is not None:
         pix = pix.to(dtype)
     return pix[..., 0], pix[..., 1]
