@@ -41,6 +41,9 @@ from .mapping import PlanarMap
 from .metrics import get_metric
 from .qc import QCReport, qc_report
 from .registration import LevelObjective, LevelOptimizer, LevelProjection, LevelSpec, level_schedule, transfer
+from .registration.schedule import check_grid_fits
+from .registration.validation import (check_certify_kwargs, check_image, check_mask_shape, check_memory,
+                                      clamp_levels, intensity_scale)
 from .warp import ALIGN_CORNERS, sampling_grid
 
 __all__ = ["register", "Registration", "RegistrationResult", "LevelSpec"]
@@ -65,6 +68,10 @@ class RegistrationResult:
             projections.
         seconds: wall time of the whole registration.
         settings: the arguments of the run.
+        statuses: per map, how the run ended: ``"converged"`` (the finest level's loss
+            stopped improving), ``"max_iter"`` (it was still improving when ``max_iter`` ran
+            out: raise it), or ``"no_motion"`` (the map is the identity to within 1e-3 px:
+            nothing was found to improve, e.g. identical images). ``status`` is the first.
 
     >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
     >>> res = register(img, img, metric="ssd", grid=5, levels=1, max_iter=3)
@@ -80,6 +87,12 @@ class RegistrationResult:
     history: List[Dict[str, Any]]
     seconds: float
     settings: Dict[str, Any] = field(default_factory=dict)
+    statuses: List[str] = field(default_factory=list)
+
+    @property
+    def status(self) -> Optional[str]:
+        """How the run of the first (or only) map ended (see ``statuses``)."""
+        return self.statuses[0] if self.statuses else None
 
     @property
     def certificate(self):
@@ -96,6 +109,8 @@ class RegistrationResult:
         settings, certificates, QC, timings."""
         return to_jsonable({
             "settings": self.settings,
+            "status": self.status,
+            "statuses": list(self.statuses),
             "seconds": self.seconds,
             "iterations": len(self.history),
             "certificates": [c.as_dict() for c in self.certificates],
@@ -108,15 +123,21 @@ class Registration:
     """Step-wise certified registration (for custom loops); :func:`register` runs it to the end.
 
     Args:
-        fixed, moving: images ``(H, W)``, ``(C, H, W)`` or ``(B, C, H, W)`` (tensors or arrays)
-            of the same shape; one map per batch item.
+        fixed, moving: images ``(H, W)``, ``(C, H, W)`` or ``(B, C, H, W)`` (real tensors or
+            arrays) of the same shape; one map per batch item. They are detached: the
+            registration differentiates with respect to the map, not through the images.
+            For ``metric="ssd"`` both are divided by the fixed image's robust intensity range
+            (1st-99th percentile) inside the loss, so the result does not depend on the contrast.
         metric: ``"ncc"``, ``"ssd"``, ``"lncc"`` or ``"mi"``.
         K: distortion bound at the collocation points (``None``: unconstrained, no projection);
             ``kind``: ``"iso"`` or ``"conf"``.
         basis: ``"bspline"`` (default), ``"gaussian"`` or ``"tps"``.
         grid: control points per axis at the finest level (coarser levels halve the knot
-            spacing exactly when ``grid + 3`` is even, e.g. 19 -> 11 -> 7).
-        levels: pyramid levels (each halves the resolution).
+            spacing exactly when ``grid + 3`` is even, e.g. 19 -> 11 -> 7); at most half the
+            pixels of the shorter image side, and refused when its quadratic forms would not
+            fit in memory.
+        levels: pyramid levels (each halves the resolution); clamped, with a warning, to the
+            levels whose shorter side keeps at least 8 pixels.
         alpha: weight of the biharmonic bending energy (model units; resolution independent).
         lr: Adam step in pixels of the finest image (scaled by the level's downsampling);
             default 0.5 px, 0.25 px for ``metric="mi"`` (a Parzen histogram is a rougher
@@ -132,7 +153,8 @@ class Registration:
         metric_kwargs: extra arguments of the metric, e.g. ``{"bins": 48}`` for ``"mi"``
             (measured on the bundled multimodal pair: 32 bins 0.106 px, 48 bins 0.092 px at
             1.5x the time) or ``{"window": 7}`` for ``"lncc"``.
-        certify_kwargs: passed to :func:`torchppm.certificate.certify` for the result.
+        certify_kwargs: passed to :func:`torchppm.certificate.certify` for the result (its
+            keys are checked up front).
         callback: called as ``callback(record)`` after every iteration (progress bars).
         device: where to run (default: the fixed image's device).
 
@@ -165,8 +187,10 @@ class Registration:
         check_choice(basis, "basis", _BASES)
         grid, levels = check_int(grid, "grid", lo=4), check_int(levels, "levels", lo=1)
         H, W = self.fixed.shape[-2:]
-        if min(H, W) < grid:
-            raise ValueError(f"fixed: image {H}x{W} is smaller than the {grid}x{grid} control grid")
+        check_grid_fits(grid, int(H), int(W))
+        if K is not None:
+            check_memory(grid * grid, grid)
+        levels = clamp_levels(levels, int(H), int(W))
         self.domain = Domain.from_shape(int(H), int(W))
         self.alpha = check_nonneg(alpha, "alpha")
         self.adam_eps = check_positive(adam_eps, "adam_eps")
@@ -180,8 +204,11 @@ class Registration:
         self.callback = callback
         self.collocation = check_int(collocation, "collocation", lo=2)
         self.delta = check_number(delta, "delta", lo=0.0, lo_open=True, allow_none=True)
-        self.certify_kwargs = dict(certify_kwargs or {})
-        self.mask = None if mask is None else _as_mask(mask).to(self.device)
+        self.certify_kwargs = check_certify_kwargs(certify_kwargs)
+        self.mask = None if mask is None else check_mask_shape(_as_mask(mask), tuple(self.fixed.shape)).to(self.device)
+        # SSD is in squared intensity units: both images in units of the fixed image's robust
+        # range, so that its loss and stopping tests do not depend on the contrast
+        self._iscale = intensity_scale(self.fixed) if self.metric_name == "ssd" else None
         self.settings = dict(metric=metric, K=self.K, kind=kind, basis=basis, grid=grid, levels=levels,
                              alpha=self.alpha, lr=self.lr_px, optimizer=optimizer,
                              metric_kwargs=dict(metric_kwargs or {}), max_iter=self.max_iter, tol=self.tol,
@@ -215,7 +242,10 @@ class Registration:
         if self.K is not None:
             self.projection = LevelProjection(basis, theta, K=self.K, kind=self.kind, collocation=self.collocation,
                                               delta=self.delta, optimise_affine=optimise_affine)
-        self.objective = LevelObjective(spec, self.fixed, self.moving, self.mask, self.metric,
+        fixed, moving = self.fixed, self.moving
+        if self._iscale is not None:
+            fixed, moving = fixed / self._iscale, moving / self._iscale
+        self.objective = LevelObjective(spec, fixed, moving, self.mask, self.metric,
                                         float32_metric=self.metric_name == "mi", alpha=self.alpha)
         with torch.no_grad():
             probe = basis.values(self.domain.grid(33, 33)).abs().sum(1)
@@ -225,6 +255,7 @@ class Registration:
             patience=self.patience, max_iter=self.max_iter)
         self.active = torch.ones(self.B, dtype=torch.bool)
         self._it = 0
+        self.reasons: List[Optional[str]] = [None] * self.B  # of the level that ran last
 
     # ------------------------------------------------------------------ the loop
     def loss(self) -> torch.Tensor:
@@ -256,6 +287,7 @@ class Registration:
         for b in range(self.B):
             if bool(self.active[b]) and opt.finished(b, lv[b], self._it):
                 self.active[b] = False
+                self.reasons[b] = opt.reasons[b]
         self.pmap.set_theta(torch.stack([opt.theta(b) for b in range(self.B)]).to(self.pmap.coeffs))
         self._it += 1
         rec = {
@@ -298,9 +330,17 @@ class Registration:
             kw.update(self.certify_kwargs)
             certs.append(certify(one, self.domain, **kw))
         qcs = [qc_report(disp[b].cpu()) for b in range(self.B)]
+        moved = disp.flatten(1).abs().amax(1)
+        statuses = ["no_motion" if float(moved[b]) < 1e-3 else (self.reasons[b] or "max_iter")
+                    for b in range(self.B)]
+        for b, st in enumerate(statuses):
+            if st != "converged":
+                log.warning("registration%s: %s", f" (pair {b})" if self.B > 1 else "",
+                            "the map did not move (the identity)" if st == "no_motion"
+                            else "max_iter reached while the loss was still improving")
         return RegistrationResult(map=pmap, warped=warped, displacement=disp, certificates=certs, qcs=qcs,
                                   history=self.history, seconds=time.perf_counter() - self._t0,
-                                  settings=self.settings)
+                                  settings=self.settings, statuses=statuses)
 
 
 def _item_loss(objective: LevelObjective, b: int, coeffs: torch.Tensor, affine: torch.Tensor) -> torch.Tensor:
@@ -309,9 +349,10 @@ def _item_loss(objective: LevelObjective, b: int, coeffs: torch.Tensor, affine: 
 
 
 def _image_pair(fixed: Any, moving: Any):
-    """``(B, C, H, W)`` fixed and moving images of one shape (a batch of 1 is broadcast)."""
-    fx, _ = as_image_batch(fixed, "fixed")
-    mv, _ = as_image_batch(moving, "moving")
+    """``(B, C, H, W)`` fixed and moving images of one shape (a batch of 1 is broadcast),
+    detached from any autograd graph."""
+    fx, _ = as_image_batch(check_image(fixed, "fixed"), "fixed")
+    mv, _ = as_image_batch(check_image(moving, "moving"), "moving")
     if fx.shape[-2:] != mv.shape[-2:] or fx.shape[1] != mv.shape[1]:
         raise ValueError(f"moving: shape {tuple(mv.shape)} does not match fixed {tuple(fx.shape)}")
     if fx.shape[0] != mv.shape[0]:

@@ -69,6 +69,9 @@ class LevelOptimizer:
         self._stationary = [False] * self.B
         self._best: List[Optional[torch.Tensor]] = [None] * self.B
         self._min = [math.inf] * self.B
+        #: why each pair's level ended: ``"converged"`` (loss stalled, step or gradient tiny),
+        #: ``"max_iter"``, or ``None`` while it runs
+        self.reasons: List[Optional[str]] = [None] * self.B
 
     def _make(self, b: int) -> torch.optim.Optimizer:
         leaves = self.leaves[b]
@@ -133,6 +136,7 @@ class LevelOptimizer:
         p = self.patience
         stalled = len(L) > p and L[-p - 1] - min(L[-p:]) < self.tol * max(abs(L[-p - 1]), 1e-12)
         if stalled or small or self._stationary[b] or iteration + 1 >= self.max_iter:
+            self.reasons[b] = "converged" if (stalled or small or self._stationary[b]) else "max_iter"
             if self._best[b] is not None:
                 self.set_theta(b, self._best[b])
             return True

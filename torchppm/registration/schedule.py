@@ -56,13 +56,13 @@ def check_grid_fits(grid: int, height: int, width: int, name: str = "grid") -> i
     ...     check_grid_fits(40, 64, 64)
     ... except ValueError as e:
     ...     print(e)
-    grid: 40 control points per axis is more than the 64x64 image allows (at most 32 = half the pixels of the shorter axis)
+    grid: 40 control points per axis need at least 80 pixels per side; the 64x64 image is smaller than that (at most 32 points)
     """
     g = check_int(grid, name, lo=2)
     most = min(int(height), int(width)) // 2
     if g > most:
-        raise ValueError(f"{name}: {g} control points per axis is more than the {int(height)}x{int(width)} image "
-                         f"allows (at most {most} = half the pixels of the shorter axis)")
+        raise ValueError(f"{name}: {g} control points per axis need at least {2 * g} pixels per side; the "
+                         f"{int(height)}x{int(width)} image is smaller than that (at most {most} points)")
     return g
 
 
