@@ -140,7 +140,7 @@ def check_memory(n: int, grid: int, available: Optional[int] = None) -> None:
     >>> try:
     ...     check_memory(250 * 250, 250, available=8 * 2 ** 30)
     ... except ValueError as e:
-    ...     print(str(e)[:45])
+    ...     print(str(e)[:44])
     grid: a 250x250 control grid needs about 116
     """
     avail = _available_bytes() if available is None else int(available)
