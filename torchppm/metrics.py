@@ -16,7 +16,16 @@ The raw similarities (larger is better) are available as :func:`ncc_similarity`,
 :func:`lncc_similarity` and :func:`mi_similarity`.
 
 Multi-channel images are handled channel by channel: the statistic is computed
-per channel and averaged over channels.
+per channel and averaged over channels, with equal weights or with
+``channel_weights`` (``C`` non-negative numbers, normalised to sum 1; e.g. to
+favour one stain or colour channel).
+
+Intensity scale: NCC, LNCC and MI are invariant to a global ``a -> s a + t``
+(``s > 0``; MI also ``s < 0``): the ``eps`` of NCC and LNCC is relative, in units
+of each image's squared intensity range over the selected pixels, and MI
+normalises each image to its range. SSD is in squared intensity units and is
+*not* invariant; :func:`torchppm.register.register` therefore divides both images
+by the fixed image's robust range before using it.
 
 An optional ``mask`` weights pixels: bool or non-negative float of shape
 ``(H, W)``, ``(B, H, W)``, ``(B, 1, H, W)`` or ``(B, C, H, W)`` (a batch size of
@@ -141,6 +150,43 @@ _KERNELS = ("gaussian", "bspline")
 
 
 # --------------------------------------------------------------------------- helpers
+def _channel_mean(x: Tensor, weights: Optional[Any]) -> Tensor:
+    """``(B, C) -> (B,)``: the mean over channels, or the ``weights``-weighted one."""
+    if weights is None:
+        return x.mean(dim=1)
+    return (x * _check_channel_weights(weights, x.shape[1]).to(x)).sum(dim=1)
+
+
+def _check_channel_weights(weights: Any, channels: int) -> Tensor:
+    """``(C,)`` float64 channel weights summing to 1 from ``C`` non-negative numbers."""
+    if isinstance(weights, (str, bytes)) or not isinstance(weights, (Sequence, np.ndarray, Tensor)):
+        raise TypeError(f"channel_weights: expected {channels} numbers, got {type(weights).__name__}")
+    w = as_tensor(weights, "channel_weights", dtype=torch.float64).reshape(-1)
+    if w.numel() != channels:
+        raise ValueError(f"channel_weights: expected {channels} weights (one per channel), got {w.numel()}")
+    check_finite(w, "channel_weights")
+    if bool((w < 0).any()) or not bool((w > 0).any()):
+        raise ValueError("channel_weights: weights must be >= 0 and not all 0")
+    return w / w.sum()
+
+
+def _range2(x: Tensor, w: Optional[Tensor]) -> Tensor:
+    """Squared intensity range ``(max - min)^2`` of each (batch, channel) over the selected
+    pixels, ``(B, C)``: the unit of the relative ``eps`` of NCC and LNCC."""
+    if w is None:
+        lo, hi = x.amin(dim=(-2, -1)), x.amax(dim=(-2, -1))
+    else:
+        sel = w.detach().expand_as(x) > 0
+        inf = torch.full_like(x, float("inf"))
+        lo = torch.where(sel, x, inf).amin(dim=(-2, -1))
+        hi = torch.where(sel, x, -inf).amax(dim=(-2, -1))
+    return (hi - lo) ** 2
+
+
+#: added to the relative eps terms: keeps a constant image (range 0) at 0 / tiny = 0
+_TINY = 1e-30
+
+
 def _wmean(x: Tensor, w: Optional[Tensor]) -> Tensor:
     """Weighted mean over (H, W): ``(B, C, H, W) -> (B, C)``."""
     if w is None:
@@ -150,33 +196,36 @@ def _wmean(x: Tensor, w: Optional[Tensor]) -> Tensor:
 
 
 # --------------------------------------------------------------------------- SSD
-def ssd(a: Tensor, b: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+def ssd(a: Tensor, b: Tensor, mask: Optional[Tensor] = None,
+        channel_weights: Optional[Sequence[float]] = None) -> Tensor:
     """Mean squared difference ``mean((a - b)^2)`` per batch item.
 
     Args:
         a, b: images ``(B, C, H, W)`` (or ``(C, H, W)``, ``(H, W)``), same shape.
         mask: optional pixel weights (see module docstring).
+        channel_weights: optional ``(C,)`` weights of the channels (default equal).
 
     Returns:
         ``(B,)`` loss, 0 for identical images.  With a mask the mean is weighted.
+        In squared intensity units: not invariant to the intensity scale.
 
     >>> ssd(torch.zeros(2, 2), torch.ones(2, 2))
     tensor([1.])
     """
     a, b, w = _prepare(a, b, mask)
-    return _wmean((a - b) ** 2, w).mean(dim=1)
+    return _channel_mean(_wmean((a - b) ** 2, w), channel_weights)
 
 
 # --------------------------------------------------------------------------- NCC
 def ncc_similarity(a: Tensor, b: Tensor, mask: Optional[Tensor] = None,
-                   eps: float = 1e-8) -> Tensor:
+                   eps: float = 1e-8, channel_weights: Optional[Sequence[float]] = None) -> Tensor:
     """Global normalised cross-correlation in ``[-1, 1]`` per batch item, ``(B,)``.
 
-    ``NCC = cov(a, b) / sqrt((var(a) + eps) * (var(b) + eps))`` with (weighted)
-    statistics over the pixels of each channel, averaged over channels.  It is
-    invariant to ``a -> s * a + t`` (``s > 0``) up to the effect of ``eps``,
-    which is an absolute regulariser on the variances (images should be roughly
-    of unit range).  NCC is undefined for a constant image; thanks to ``eps`` it
+    ``NCC = cov(a, b) / sqrt((var(a) + eps r_a^2) * (var(b) + eps r_b^2))`` with
+    (weighted) statistics over the pixels of each channel, averaged over channels
+    (or weighted by ``channel_weights``); ``r`` is each image's intensity range over
+    the selected pixels, so ``eps`` is relative and NCC is invariant to
+    ``a -> s * a + t`` (``s > 0``).  NCC is undefined for a constant image; it
     evaluates to 0 there (no NaN, finite gradients).
 
     >>> a = torch.arange(16.0).reshape(4, 4)
@@ -187,14 +236,15 @@ def ncc_similarity(a: Tensor, b: Tensor, mask: Optional[Tensor] = None,
     a, b, w = _prepare(a, b, mask)
     da = a - _wmean(a, w)[..., None, None]
     db = b - _wmean(b, w)[..., None, None]
-    va = _wmean(da * da, w)
-    vb = _wmean(db * db, w)
+    va = _wmean(da * da, w) + eps * _range2(a, w) + _TINY
+    vb = _wmean(db * db, w) + eps * _range2(b, w) + _TINY
     cov = _wmean(da * db, w)
-    r = cov / torch.sqrt((va + eps) * (vb + eps))
-    return r.mean(dim=1)
+    r = cov / torch.sqrt(va * vb)
+    return _channel_mean(r, channel_weights)
 
 
-def ncc(a: Tensor, b: Tensor, mask: Optional[Tensor] = None, eps: float = 1e-8) -> Tensor:
+def ncc(a: Tensor, b: Tensor, mask: Optional[Tensor] = None, eps: float = 1e-8,
+        channel_weights: Optional[Sequence[float]] = None) -> Tensor:
     """NCC loss ``1 - NCC`` per batch item, ``(B,)``: 0 for a perfect (affine
     intensity) match, 1 for uncorrelated or constant images, 2 for ``b = -a``.
     See :func:`ncc_similarity`.
@@ -202,21 +252,24 @@ def ncc(a: Tensor, b: Tensor, mask: Optional[Tensor] = None, eps: float = 1e-8) 
     >>> float(ncc(torch.ones(4, 4), torch.arange(16.0).reshape(4, 4)))  # a constant image
     1.0
     """
-    return 1.0 - ncc_similarity(a, b, mask=mask, eps=eps)
+    return 1.0 - ncc_similarity(a, b, mask=mask, eps=eps, channel_weights=channel_weights)
 
 
 # --------------------------------------------------------------------------- LNCC
 def lncc_similarity(a: Tensor, b: Tensor, window: Window = 9, mask: Optional[Tensor] = None,
-                    eps: float = 1e-5) -> Tensor:
+                    eps: float = 1e-5, channel_weights: Optional[Sequence[float]] = None) -> Tensor:
     """Mean local normalised cross-correlation in ``[-1, 1]``, ``(B,)``.
 
     Local means, variances and covariance are computed with a ``window`` box
     filter (odd int or ``(wy, wx)``).  Windows are truncated at the image border
     and at the mask (statistics are weighted by the mask), so pixels of weight 0
     never contribute.  The local coefficient is
-    ``cov / sqrt((var_a + eps) * (var_b + eps))`` (the signed NCC, not its
-    square); flat windows give 0 instead of NaN.  Local coefficients are
-    averaged over the (weighted) pixels and over channels.
+    ``cov / sqrt((var_a + eps r_a^2) * (var_b + eps r_b^2))`` (the signed NCC,
+    not its square) with ``r`` each image's intensity range over the selected
+    pixels -- ``eps`` is relative to the variance scale, so the result is
+    invariant to ``a -> s * a + t`` (``s > 0``); flat windows give 0 instead of
+    NaN.  Local coefficients are averaged over the (weighted) pixels and over
+    channels (or weighted by ``channel_weights``).
 
     >>> a = torch.rand(1, 1, 12, 12, generator=torch.Generator().manual_seed(1))
     >>> round(float(lncc_similarity(a, 3 * a, window=5)), 3)
@@ -226,6 +279,8 @@ def lncc_similarity(a: Tensor, b: Tensor, window: Window = 9, mask: Optional[Ten
     ky, kx = _check_window(window)
     a, b, w = _prepare(a, b, mask)
     B, C, H, W = a.shape
+    ea = (eps * _range2(a, w) + _TINY)[..., None, None]
+    eb = (eps * _range2(b, w) + _TINY)[..., None, None]
     if w is None:
         w = torch.ones((B, 1, H, W), dtype=a.dtype, device=a.device)
     w = w.expand(B, C, H, W)
@@ -245,12 +300,12 @@ def lncc_similarity(a: Tensor, b: Tensor, window: Window = 9, mask: Optional[Ten
     va = (saa / den - ma * ma).clamp_min(0.0)
     vb = (sbb / den - mb * mb).clamp_min(0.0)
     cov = sab / den - ma * mb
-    cc = cov / torch.sqrt((va + eps) * (vb + eps))
-    return ((cc * w).sum(dim=(-2, -1)) / w.sum(dim=(-2, -1))).mean(dim=1)
+    cc = cov / torch.sqrt((va + ea) * (vb + eb))
+    return _channel_mean((cc * w).sum(dim=(-2, -1)) / w.sum(dim=(-2, -1)), channel_weights)
 
 
 def lncc(a: Tensor, b: Tensor, window: Window = 9, mask: Optional[Tensor] = None,
-         eps: float = 1e-5) -> Tensor:
+         eps: float = 1e-5, channel_weights: Optional[Sequence[float]] = None) -> Tensor:
     """Local NCC loss ``1 - mean local NCC`` per batch item, ``(B,)``; 0 for
     identical textured images.  See :func:`lncc_similarity`.
 
@@ -258,7 +313,7 @@ def lncc(a: Tensor, b: Tensor, window: Window = 9, mask: Optional[Tensor] = None
     >>> round(float(lncc(a, a, window=(3, 5))), 3)
     0.0
     """
-    return 1.0 - lncc_similarity(a, b, window=window, mask=mask, eps=eps)
+    return 1.0 - lncc_similarity(a, b, window=window, mask=mask, eps=eps, channel_weights=channel_weights)
 
 
 # --------------------------------------------------------------------------- MI
@@ -301,7 +356,8 @@ def _entropy(p: Tensor, dims: Tuple[int, ...]) -> Tensor:
 
 
 def mi_similarity(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] = None,
-                  sigma: Optional[float] = None, kernel: str = "gaussian") -> Tensor:
+                  sigma: Optional[float] = None, kernel: str = "gaussian",
+                  channel_weights: Optional[Sequence[float]] = None) -> Tensor:
     """Parzen-window mutual information ``H(a) + H(b) - H(a, b)`` in nats, ``(B,)``.
 
     Intensities are min-max normalised to ``[0, 1]`` per batch item and channel
@@ -312,7 +368,8 @@ def mi_similarity(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] =
     (weighted) joint histogram is a batched matrix product, so MI is
     differentiable w.r.t. both images.  Memory is ``O(B * C * H * W * bins)``.
     MI is invariant to any increasing or decreasing affine intensity change;
-    a constant image gives MI = 0.
+    a constant image gives MI = 0. Channels are averaged (or weighted by
+    ``channel_weights``).
 
     >>> a = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(2))
     >>> bool(mi_similarity(a, 1 - a, bins=8) == mi_similarity(a, a, bins=8))
@@ -336,11 +393,12 @@ def mi_similarity(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] =
     joint = torch.bmm((pa * pw[..., None]).transpose(1, 2), pb)  # (n, bins, bins), sums to 1
     mi = (_entropy(joint.sum(dim=2), (1,)) + _entropy(joint.sum(dim=1), (1,))
           - _entropy(joint, (1, 2)))
-    return mi.reshape(B, C).mean(dim=1)
+    return _channel_mean(mi.reshape(B, C), channel_weights)
 
 
 def mutual_information(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] = None,
-                       sigma: Optional[float] = None, kernel: str = "gaussian") -> Tensor:
+                       sigma: Optional[float] = None, kernel: str = "gaussian",
+                       channel_weights: Optional[Sequence[float]] = None) -> Tensor:
     """MI loss ``-MI`` (nats) per batch item, ``(B,)``: smaller is better.
     See :func:`mi_similarity`.
 
@@ -348,7 +406,8 @@ def mutual_information(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tens
     >>> bool(mutual_information(a, a, bins=8, kernel="bspline") < 0)
     True
     """
-    return -mi_similarity(a, b, bins=bins, mask=mask, sigma=sigma, kernel=kernel)
+    return -mi_similarity(a, b, bins=bins, mask=mask, sigma=sigma, kernel=kernel,
+                          channel_weights=channel_weights)
 
 
 # --------------------------------------------------------------------------- modules
