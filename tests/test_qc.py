@@ -216,8 +216,8 @@ def test_load_field_layouts(tmp_path):
 
 def test_load_field_errors(tmp_path):
     np.save(tmp_path / "cf.npy", np.zeros((2, 6, 7)))
-    with pytest.raises(ValueError, match="layout='2hw'"):
-        load_field(tmp_path / "cf.npy")
+    with pytest.raises(ValueError, match="layout='2hw-xy'"):
+        load_field(tmp_path / "cf.npy", layout="hw2")
     np.save(tmp_path / "bad.npy", np.zeros((6, 7, 3)))
     with pytest.raises(ValueError, match="shape"):
         load_field(tmp_path / "bad.npy")
@@ -263,3 +263,81 @@ def test_bad_inputs():
         distortion_from_jacobian("J")
     with pytest.raises(TypeError, match="layout"):
         load_field("x.npy", layout=2)
+
+
+# ----------------------------------------------------------------------------- layouts
+def _folding_field(h: int = 40, w: int = 48) -> np.ndarray:
+    """(h, w, 2) in (x, y) order: a strong push along x and a weaker one along y (folds)."""
+    p = _grid(h, w).numpy()
+    g = np.exp(-(((p - np.array([w / 2.0, h / 2.0])) ** 2).sum(-1)) / 6.0 ** 2)
+    return np.stack([14.0 * g, 3.0 * g * np.sin(p[..., 0] / 3.0)], -1)
+
+
+def test_layout_yx_gives_the_xy_folds(tmp_path):
+    d = _folding_field()
+    ref = qc_report(d)
+    assert ref.folds > 0
+    yx = np.ascontiguousarray(d[..., ::-1])  # MONAI / voxelmorph order: component 0 = rows
+    np.save(tmp_path / "hw2yx.npy", yx)
+    np.save(tmp_path / "2hwyx.npy", np.moveaxis(yx, -1, 0))
+    np.save(tmp_path / "b2hwyx.npy", np.stack([np.moveaxis(yx, -1, 0)] * 2))
+    np.save(tmp_path / "2hwxy.npy", np.moveaxis(d, -1, 0))
+    for name, layout in (("hw2yx", "hw2-yx"), ("2hwyx", "2hw-yx"), ("2hwxy", "2hw-xy"), ("2hwxy", "2hw")):
+        f = load_field(tmp_path / f"{name}.npy", layout=layout)
+        np.testing.assert_array_equal(f.numpy(), d)
+        assert qc_report(f) == ref
+    b = load_field(tmp_path / "b2hwyx.npy", layout="2hw-yx")
+    assert b.shape == (2, 40, 48, 2) and qc_report(b[1]) == ref
+    # the mis-read (y first taken as x first) counts other folds
+    wrong = qc_report(load_field(tmp_path / "hw2yx.npy", layout="hw2-xy"))
+    assert wrong.folds != ref.folds
+    # negative-stride views are accepted as they are
+    assert qc_report(yx[..., ::-1]) == ref
+    assert qc_report(d[::-1, ::-1]) == qc_report(np.ascontiguousarray(d[::-1, ::-1]))
+    assert qc_report(d, mask=np.ones((40, 48), bool)[::-1]) == ref
+
+
+def test_layout_guess_and_refusal(tmp_path):
+    np.save(tmp_path / "amb.npy", np.zeros((2, 9, 2)))
+    with pytest.raises(ValueError, match="layout"):
+        load_field(tmp_path / "amb.npy")
+    np.save(tmp_path / "amb4.npy", np.zeros((3, 2, 9, 2)))
+    with pytest.raises(ValueError, match="fits both"):
+        load_field(tmp_path / "amb4.npy")
+    assert load_field(tmp_path / "amb.npy", layout="hw2-yx").shape == (2, 9, 2)
+    assert load_field(tmp_path / "amb.npy", layout="2hw-xy").shape == (9, 2, 2)
+    np.save(tmp_path / "cf.npy", np.zeros((2, 6, 7)))
+    f, info = load_field(tmp_path / "cf.npy", with_info=True)
+    assert f.shape == (6, 7, 2) and info["layout"] == "2hw-xy" and info["guessed"]
+    np.save(tmp_path / "cl.npy", np.zeros((6, 7, 2)))
+    _, info = load_field(tmp_path / "cl.npy", with_info=True)
+    assert info == {"layout": "hw2-xy", "guessed": True, "meta": None}
+    _, info = load_field(tmp_path / "cl.npy", layout="hw2-yx", with_info=True)
+    assert info["layout"] == "hw2-yx" and not info["guessed"]
+    with pytest.raises(ValueError, match="layout='hw2-yx'"):
+        load_field(tmp_path / "cl.npy", layout="2hw-yx")
+    with pytest.raises(ValueError, match="layout"):
+        load_field(tmp_path / "cl.npy", layout="hw2-zz")
+
+
+def test_load_field_itk(tmp_path):
+    sitk = pytest.importorskip("SimpleITK", reason="SimpleITK (torchppm[itk]) is not installed")
+    from torchppm.itk_io import write_itk_displacement
+
+    d = _folding_field(20, 24) * 0.3
+    for ext in (".nii.gz", ".mha", ".nrrd"):
+        p = tmp_path / f"f{ext}"
+        write_itk_displacement(p, d, spacing=(0.5, 2.0), origin=(3.0, -1.0))
+        f, info = load_field(p, with_info=True)
+        np.testing.assert_allclose(f.numpy(), d, atol=1e-12)
+        assert info["meta"].spacing == (0.5, 2.0) and info["layout"] == "itk"
+        assert qc_report(f).folds == qc_report(d).folds
+    with pytest.raises(ValueError, match="layout"):
+        load_field(tmp_path / "f.mha", layout="hw2-xy")
+    vol = sitk.GetImageFromArray(np.zeros((3, 5, 6, 3)), isVector=True)  # a 3-D field
+    sitk.WriteImage(vol, str(tmp_path / "v.mha"))
+    with pytest.raises(ValueError, match="2-D field"):
+        load_field(tmp_path / "v.mha")
+    sitk.WriteImage(sitk.GetImageFromArray(np.zeros((5, 6))), str(tmp_path / "s.mha"))  # scalars
+    with pytest.raises(ValueError, match="component"):
+        load_field(tmp_path / "s.mha")

@@ -44,6 +44,7 @@ __all__ = [
     "distortion_from_jacobian",
     "qc_report",
     "load_field",
+    "LAYOUTS",
 ]
 
 logger = logging.getLogger(__name__)
@@ -71,7 +72,7 @@ def _as_field(displacement: Any, name: str = "displacement") -> Tensor:
 def _as_mask(mask: Any, shape: Tuple[int, int, int], device: torch.device) -> Tensor:
     """``mask`` (H, W) or (B, H, W); nonzero/True selects a pixel. Returns bool (B, H, W)."""
     if not isinstance(mask, Tensor):
-        mask = torch.as_tensor(np.asarray(mask))
+        mask = torch.as_tensor(np.ascontiguousarray(mask))  # also negative-stride views
     if mask.dtype != torch.bool:
         mask = check_finite(as_tensor(mask, "mask"), "mask") != 0
     B, H, W = shape
@@ -258,54 +259,106 @@ def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCRe
 
 
 # --------------------------------------------------------------------------- I/O
-def load_field(path: Union[str, "os.PathLike[str]"], layout: str = "hw2") -> Tensor:
-    """Load a displacement field (pixels, (x, y) order) from a ``.npy`` file.
+#: ``.npy`` layouts of :func:`load_field`: where the components are (``hw2``: last axis,
+#: ``2hw``: the axis before H) and their order (``xy``: torchppm / ITK, component 0 along the
+#: columns; ``yx``: MONAI / voxelmorph, component 0 along the rows)
+LAYOUTS = ("hw2-xy", "hw2-yx", "2hw-xy", "2hw-yx")
+_ALIASES = {"hw2": "hw2-xy", "2hw": "2hw-xy"}
+
+
+def _layout_fits(shape: Tuple[int, ...]) -> Tuple[bool, bool]:
+    """Whether ``shape`` fits ``(B,) H, W, 2`` and ``(B,) 2, H, W``."""
+    nd = len(shape)
+    return nd in (3, 4) and shape[-1] == 2, nd in (3, 4) and shape[-3] == 2
+
+
+def _resolve_layout(shape: Tuple[int, ...], layout: Optional[str]) -> Tuple[str, bool]:
+    """The layout to read an array of ``shape`` with, and whether it was guessed."""
+    hw2, chw = _layout_fits(shape)
+    if layout is None:
+        if hw2 and chw:
+            raise ValueError(f"layout: the shape {shape} fits both (H, W, 2) and (2, H, W); pass the "
+                             f"layout (layout= / --layout: {', '.join(LAYOUTS)})")
+        if not (hw2 or chw):
+            raise ValueError(f"path: expected a (H, W, 2), (B, H, W, 2), (2, H, W) or (B, 2, H, W) "
+                             f"field, got shape {shape}")
+        return ("hw2-xy" if hw2 else "2hw-xy"), True
+    check_choice(layout, "layout", LAYOUTS + tuple(_ALIASES))
+    layout = _ALIASES.get(layout, layout)
+    if layout.startswith("hw2") and not hw2:
+        hint = f" (it looks channel-first: pass layout='2hw{layout[3:]}')" if chw else ""
+        raise ValueError(f"layout: expected a (H, W, 2) or (B, H, W, 2) field for layout={layout!r}, "
+                         f"got shape {shape}{hint}")
+    if layout.startswith("2hw") and not chw:
+        hint = f" (it looks channel-last: pass layout='hw2{layout[3:]}')" if hw2 else ""
+        raise ValueError(f"layout: expected a (2, H, W) or (B, 2, H, W) field for layout={layout!r}, "
+                         f"got shape {shape}{hint}")
+    return layout, False
+
+
+def load_field(path: Union[str, "os.PathLike[str]"], layout: Optional[str] = None,
+               with_info: bool = False) -> Union[Tensor, Tuple[Tensor, Dict[str, Any]]]:
+    """Load a displacement field as torchppm's ``(H, W, 2)`` pixels, (x, y) order.
 
     Args:
-        path: ``.npy`` file.
-        layout: ``'hw2'`` (default) for ``(H, W, 2)`` / ``(B, H, W, 2)`` arrays,
-            ``'2hw'`` for channel-first ``(2, H, W)`` / ``(B, 2, H, W)`` arrays
-            (channel 0 = x displacement, channel 1 = y displacement).
+        path: a ``.npy`` array, or an ITK displacement field (``.nii``, ``.nii.gz``, ``.mha``,
+            ``.mhd``, ``.nrrd``, ``.nhdr``; SimpleITK, ``torchppm[itk]``) in physical units,
+            converted to pixels of its grid (:func:`torchppm.itk_io.read_itk_displacement`;
+            ``det J`` and folds do not depend on the units, distortions are those of the pixel
+            grid).
+        layout: for ``.npy`` files, one of :data:`LAYOUTS` -- ``'hw2-xy'`` ``(H, W, 2)``
+            (torchppm), ``'hw2-yx'``, ``'2hw-xy'`` ``(2, H, W)``, ``'2hw-yx'`` (MONAI /
+            voxelmorph: channel 0 = rows), each also with a leading batch axis; ``'hw2'`` and
+            ``'2hw'`` mean the ``-xy`` ones. ``None``: channel-last or channel-first as the
+            shape says, components in (x, y) order; a shape that fits both (e.g.
+            ``(2, H, 2)``) is refused. ITK files carry their layout (``layout`` must be ``None``).
+        with_info: also return ``{"layout": ..., "guessed": bool, "meta": ImageMeta or None}``.
 
     Returns:
         float64 tensor ``(H, W, 2)`` or ``(B, H, W, 2)`` (rank preserved).
 
     Raises:
-        ValueError: unknown layout, non-numeric data, wrong shape, NaN/inf.
+        ValueError: unknown or mismatching layout, ambiguous shape, non-numeric data, NaN/inf.
 
     >>> import tempfile
     >>> p = os.path.join(tempfile.mkdtemp(), "d.npy"); np.save(p, np.zeros((2, 3, 4)))
-    >>> load_field(p, layout="2hw").shape
+    >>> load_field(p, layout="2hw-yx").shape
     torch.Size([3, 4, 2])
     """
-    check_choice(layout, "layout", ("hw2", "2hw"))
+    from .images import ITK_EXTENSIONS, image_suffix
+
+    name = os.fspath(path)
+    if image_suffix(name) in ITK_EXTENSIONS:
+        if layout is not None:
+            raise ValueError(f"layout: ITK files define their layout; got layout={layout!r} for {name!r}")
+        from .itk_io import read_itk_displacement
+
+        field, meta = read_itk_displacement(name)
+        return (field, {"layout": "itk", "guessed": False, "meta": meta}) if with_info else field
+    if layout is not None and not isinstance(layout, str):
+        check_choice(layout, "layout", LAYOUTS)
     try:
-        arr = np.load(os.fspath(path), allow_pickle=False)
+        arr = np.load(name, allow_pickle=False)
     except OSError:
         raise
     except Exception as exc:
-        raise ValueError(f"path: cannot read a .npy array from {os.fspath(path)!r}: {exc}") from exc
+        raise ValueError(f"path: cannot read a .npy array from {name!r}: {exc}") from exc
     if not isinstance(arr, np.ndarray):
-        raise ValueError(f"path: {os.fspath(path)!r} does not hold a single .npy array")
+        raise ValueError(f"path: {name!r} does not hold a single .npy array")
     if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating)
                                      or np.issubdtype(arr.dtype, np.integer)):
         raise ValueError(f"path: field must be real numeric, got dtype {arr.dtype}")
-    if layout == "hw2":
-        ok = arr.ndim in (3, 4) and arr.shape[-1] == 2
-        if not ok:
-            hint = (" (it looks channel-first: pass layout='2hw')"
-                    if arr.ndim in (3, 4) and arr.shape[-3] == 2 else "")
-            raise ValueError(f"path: expected a (H, W, 2) or (B, H, W, 2) field for layout='hw2', "
-                             f"got shape {arr.shape}{hint}")
-    else:
-        ok = arr.ndim in (3, 4) and arr.shape[-3] == 2
-        if not ok:
-            raise ValueError(f"path: expected a (2, H, W) or (B, 2, H, W) field for layout='2hw', "
-                             f"got shape {arr.shape}")
+    used, guessed = _resolve_layout(tuple(arr.shape), layout)
+    if guessed:
+        logger.info("load_field: %r read as layout %r (components in (x, y) order)", name, used)
+    if used.startswith("2hw"):
         arr = np.moveaxis(arr, -3, -1)
+    if used.endswith("yx"):
+        arr = arr[..., ::-1]
     if arr.shape[-3] < 2 or arr.shape[-2] < 2 or (arr.ndim == 4 and arr.shape[0] < 1):
         raise ValueError(f"path: field needs H, W >= 2, got shape {arr.shape}")
     field = np.ascontiguousarray(arr, dtype=np.float64)
     if not np.isfinite(field).all():
-        raise ValueError(f"path: field in {os.fspath(path)!r} contains NaN or inf values")
-    return torch.from_numpy(field)
+        raise ValueError(f"path: field in {name!r} contains NaN or inf values")
+    t = torch.from_numpy(field)
+    return (t, {"layout": used, "guessed": guessed, "meta": None}) if with_info else t

@@ -28,8 +28,8 @@ COMMAND_MODULES = ("register_cmd", "deform_cmd", "certify_cmd", "qc_cmd", "batch
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``torchppm`` command (one sub-command per task).
 
-    >>> build_parser().parse_args(["qc", "field.npy"]).layout
-    'hw2'
+    >>> build_parser().parse_args(["qc", "field.npy", "--layout", "2hw-yx"]).layout
+    '2hw-yx'
     """
     ap = argparse.ArgumentParser(prog="torchppm", description="Provably good planar maps: certified "
                                  "injective, bounded-distortion image registration and deformation.")
