@@ -178,6 +178,7 @@ def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False
     Returns the displacement ``(H, W, 2)`` (pixels, (x, y)), the wall time and the
     certificate fields in ``info``.
     """
+    from torchppm._threads import choose_threads
     from torchppm.register import register
 
     settings = dict(metric="mi" if multimodal else "ncc", K=3.0, kind="iso", grid=19, levels=3)
@@ -197,6 +198,7 @@ def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False
         "certificate_method": cd.get("method"),
         "certificate_reason": cd.get("reason"),
         "iterations": len(res.history),
+        "threads": choose_threads(int(np.asarray(fixed).size), settings.get("threads")),
         "register_seconds": float(res.seconds),
     }
     return C.CompetitorResult("torchppm", disp, seconds, info)
@@ -312,7 +314,7 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
         )
         if m == "torchppm":
             for k in ("certified", "locally_injective", "globally_injective", "k_max",
-                      "certificate_method", "certificate_reason", "iterations"):
+                      "certificate_method", "certificate_reason", "iterations", "threads"):
                 rec[k] = r.info.get(k)
         else:
             if "stop" in r.info:
@@ -383,13 +385,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--max-iter", type=int, default=None, help="torchppm iterations per level")
     p.add_argument("--table", default=None, help="write the markdown table here (default: stderr)")
     p.add_argument("--jsonl", default=None, help="also write the JSON lines to this file")
-    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads, torchppm's too (default: torch's; torchppm: its thread policy)")
     p.add_argument("-v", "--verbose", action="store_true")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(message)s")
-    if a.threads:
-        torch.set_num_threads(a.threads)
+    if a.threads:  # explicit: torchppm uses it too (else its own policy, torchppm._threads)
+        from torchppm._threads import set_threads
+
+        set_threads(a.threads)
     pairs = a.pairs or (list(QUICK_PAIRS) if a.quick else list(PAIRS))
     tpp = dict(K=a.K, grid=a.grid, levels=a.levels)
     options: Dict[str, Dict[str, Any]] = {"torchppm": tpp}

@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from ._checks import (check_choice, check_int, check_K, check_kind, check_nonneg, check_number,
                       check_positive)
 from ._json import to_jsonable
+from ._threads import choose_threads, torch_threads
 from .domain import Domain
 from .images import as_image_batch
 from .mapping import PlanarMap
@@ -157,6 +158,9 @@ class Registration:
             keys are checked up front).
         callback: called as ``callback(record)`` after every iteration (progress bars).
         device: where to run (default: the fixed image's device).
+        threads: torch intra-op threads for the steps and the result (default: the policy of
+            :func:`torchppm._threads.choose_threads` -- 1 for small problems or a busy machine;
+            torch's own setting is restored after each call).
 
     >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
     >>> reg = Registration(img, img, metric="ssd", grid=5, levels=1, max_iter=3)
@@ -175,7 +179,7 @@ class Registration:
                  metric_kwargs: Optional[Dict[str, Any]] = None,
                  certify_kwargs: Optional[Dict[str, Any]] = None,
                  callback: Optional[Callable[[Dict[str, Any]], None]] = None,
-                 device: Optional[Union[str, torch.device]] = None) -> None:
+                 device: Optional[Union[str, torch.device]] = None, threads: Optional[int] = None) -> None:
         fx, mv = _image_pair(fixed, moving)
         self.device = torch.device(device) if device is not None else fx.device
         self.fixed = fx.to(self.device, torch.float32)
@@ -215,6 +219,7 @@ class Registration:
                              collocation=self.collocation)
         self.levels: List[LevelSpec] = level_schedule(self.domain, basis, grid, levels)
         self.B = self.fixed.shape[0]
+        self.threads = choose_threads(int(self.B * H * W), threads)
         self.history: List[Dict[str, Any]] = []
         self.level = -1
         self.pmap: Optional[PlanarMap] = None
@@ -268,6 +273,10 @@ class Registration:
         or L-BFGS with a strong-Wolfe line search), projection onto the certified-distortion
         set, active-set and frame update; moves to the next level when every pair has
         converged. Returns the iteration's record (see :attr:`RegistrationResult.history`)."""
+        with torch_threads(self.threads):
+            return self._step()
+
+    def _step(self) -> Dict[str, Any]:
         if self.done:
             raise RuntimeError("registration has finished; read result()")
         t0 = time.perf_counter()
@@ -312,6 +321,10 @@ class Registration:
 
     def result(self) -> RegistrationResult:
         """Certify the final map(s) and assemble the :class:`RegistrationResult`."""
+        with torch_threads(self.threads):
+            return self._result()
+
+    def _result(self) -> RegistrationResult:
         from .certificate import certify
 
         pmap = self.pmap.detached_copy()

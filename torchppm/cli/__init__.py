@@ -15,14 +15,18 @@ import sys
 import traceback
 from typing import Optional, Sequence
 
-import torch
 
+from .._threads import set_threads
 from .common import CLIError
 
 __all__ = ["main", "build_parser", "COMMAND_MODULES"]
 
 #: sub-command modules of this package, in ``--help`` order
 COMMAND_MODULES = ("register_cmd", "deform_cmd", "certify_cmd", "qc_cmd", "batch_cmd")
+
+
+_THREADS_HELP = ("torch intra-op threads (default: 1 for images below 512x512 pixels or on a busy "
+                 "machine, else min(cores, 2))")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,11 +38,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="torchppm", description="Provably good planar maps: certified "
                                  "injective, bounded-distortion image registration and deformation.")
     ap.add_argument("-v", "--verbose", action="store_true")
-    ap.add_argument("--threads", type=int, default=None,
-                    help="torch intra-op threads (1 is faster on a busy 2-core machine)")
+    ap.add_argument("--threads", type=int, default=None, help=_THREADS_HELP)
     sub = ap.add_subparsers(dest="command", required=True)
     for name in COMMAND_MODULES:
         importlib.import_module(f"{__name__}.{name}").add_parsers(sub)
+    seen = set()
+    for p in sub.choices.values():  # --threads also after the sub-command (it wins there)
+        if id(p) not in seen and not any("--threads" in a.option_strings for a in p._actions):
+            seen.add(id(p))
+            p.add_argument("--threads", type=int, default=argparse.SUPPRESS, help=_THREADS_HELP)
     return ap
 
 
@@ -60,7 +68,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.threads < 1:
             print("torchppm: error: --threads must be >= 1", file=sys.stderr)
             return 2
-        torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     try:
         return int(args.func(args) or 0)
     except CLIError as exc:

@@ -1,0 +1,119 @@
+"""Thread policy: how many torch intra-op threads a registration uses.
+
+A registration is thousands of small tensor operations; on a small problem the hand-offs
+between threads cost more than they save, and on a machine that other processes keep busy a
+second thread mostly waits for a core (a 256 x 256 registration was measured 20x slower with
+torch's default 2 threads than with 1 on a 2-core machine at load average 4-5). So:
+
+* an explicit choice wins: ``threads=`` of the call, else the process-wide one of
+  :func:`set_threads` (the CLI's ``--threads``);
+* otherwise 1 thread below :data:`SMALL_PIXELS` pixels (all pairs of the batch together) or
+  when the machine is busy (1-minute load average at least the number of usable cores minus
+  one), ``min(cores, 2)`` above.
+
+:func:`torch_threads` applies a count for the duration of a block and restores the previous
+one, so library calls do not change the caller's setting.
+"""
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+from typing import Iterator, Optional
+
+import torch
+
+from ._checks import check_int
+
+__all__ = ["SMALL_PIXELS", "usable_cores", "choose_threads", "set_threads", "get_threads", "torch_threads"]
+
+#: problems with fewer pixels than this run on one thread (a 512 x 512 image)
+SMALL_PIXELS = 512 * 512
+
+_explicit: Optional[int] = None
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity where the OS reports it).
+
+    >>> usable_cores() >= 1
+    True
+    """
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def set_threads(threads: Optional[int]) -> None:
+    """Set (``None``: clear) the process-wide explicit thread count used by :func:`choose_threads`
+    when a call passes none; also applies it to torch.
+
+    >>> set_threads(1); get_threads()
+    1
+    >>> set_threads(None); get_threads() is None
+    True
+    """
+    global _explicit
+    if threads is None:
+        _explicit = None
+        return
+    _explicit = check_int(threads, "threads", lo=1)
+    torch.set_num_threads(_explicit)
+
+
+def get_threads() -> Optional[int]:
+    """The process-wide explicit thread count (``None`` when not set)."""
+    return _explicit
+
+
+def choose_threads(n_pixels: int, threads: Optional[int] = None, cores: Optional[int] = None,
+                   load: Optional[float] = None) -> int:
+    """Torch threads for a problem of ``n_pixels`` pixels (see the module for the rule).
+
+    Args:
+        n_pixels: pixels of the problem (``B * H * W``).
+        threads: explicit count (wins; then :func:`set_threads`'s).
+        cores: usable cores (default :func:`usable_cores`); load: 1-minute load average
+            (default ``os.getloadavg()[0]``, 0 where unavailable).
+
+    >>> choose_threads(256 * 256, cores=8, load=0.0), choose_threads(1024 * 1024, cores=8, load=0.0)
+    (1, 2)
+    >>> choose_threads(1024 * 1024, cores=2, load=3.5), choose_threads(64, threads=3)
+    (1, 3)
+    """
+    if threads is not None:
+        return check_int(threads, "threads", lo=1)
+    if _explicit is not None:
+        return _explicit
+    n_pixels = check_int(n_pixels, "n_pixels", lo=0)
+    cores = usable_cores() if cores is None else check_int(cores, "cores", lo=1)
+    if load is None:
+        try:
+            load = os.getloadavg()[0]
+        except (AttributeError, OSError):
+            load = 0.0
+    if n_pixels < SMALL_PIXELS or cores == 1 or load >= cores - 1:
+        return 1
+    return min(cores, 2)
+
+
+@contextmanager
+def torch_threads(threads: int) -> Iterator[int]:
+    """Run a block with ``threads`` torch intra-op threads, restoring the previous count after.
+
+    >>> before = torch.get_num_threads()
+    >>> with torch_threads(1):
+    ...     torch.get_num_threads()
+    1
+    >>> torch.get_num_threads() == before
+    True
+    """
+    threads = check_int(threads, "threads", lo=1)
+    old = torch.get_num_threads()
+    if threads != old:
+        torch.set_num_threads(threads)
+    try:
+        yield threads
+    finally:
+        if torch.get_num_threads() != old:
+            torch.set_num_threads(old)
