@@ -171,6 +171,24 @@ def invert(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, targets: to
     return x, res
 
 
+def _warn_if_far(domain: Domain, points: torch.Tensor) -> bool:
+    """Log a warning (and return True) if ``points (..., 2)`` lie far outside ``domain``'s
+    bounding box (see :meth:`PlanarMap.forward`)."""
+    with torch.no_grad():
+        p = points.detach()
+        ext = torch.tensor(domain.extent, dtype=p.dtype, device=p.device)
+        out = torch.linalg.vector_norm(torch.clamp(-p, min=0) + torch.clamp(p - ext, min=0), dim=-1)
+        dmax, dmin = torch.stack([out.max(), out.min()]).tolist()
+    diam = domain.diameter
+    if dmax > 10.0 * diam or dmin > diam:
+        log.warning("PlanarMap: points up to %.3g model units outside the domain's bounding box [0, %.3g] x "
+                    "[0, %.3g]; the map takes model units, not pixels (pixels / %g: domain.pixel_to_model, "
+                    "or torchppm.transforms.transform_points for image coordinates)",
+                    dmax, domain.extent[0], domain.extent[1], domain.scale)
+        return True
+    return False
+
+
 class PlanarMap(nn.Module):
     """A planar map over a basis; the identity when built without coefficients.
 
@@ -268,8 +286,15 @@ class PlanarMap(nn.Module):
         return p, squeeze
 
     def forward(self, points: Any) -> torch.Tensor:
-        """``points: (N, 2)`` or ``(B, N, 2)`` model units -> ``f(points)``, same layout."""
+        """``points: (N, 2)`` or ``(B, N, 2)`` model units -> ``f(points)``, same layout.
+
+        Points far outside the domain (one more than 10 diameters beyond its bounding box, or
+        all of them more than one diameter beyond it) log a warning, once per map: they are
+        mostly pixel coordinates given where model units are expected (results unchanged).
+        """
         p, squeeze = self._prep(points)
+        if not getattr(self, "_far_warned", False) and p.numel() and not torch.compiler.is_compiling():
+            self._far_warned = _warn_if_far(self.domain, p)
         v, _ = evaluate(self.basis, self.coeffs, self.affine, p, jacobian=False)
         return v[0] if squeeze else v
 
