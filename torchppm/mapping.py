@@ -438,7 +438,7 @@ def _checked_content(d: dict) -> Tuple[Domain, dict, Any, torch.Tensor, torch.Te
     description, basis state, coeffs ``(n, 2)`` / ``(B, n, 2)``, affine ``(2, 3)`` / ``(B, 2, 3)``."""
     for key in ("domain", "basis", "coeffs", "affine"):
         if key not in d:
-            raise KeyError(repr(key))
+            raise KeyError(key)
     dd, desc = d["domain"], d["basis"]
     if not isinstance(dd, dict) or not isinstance(desc, dict):
         raise TypeError("'domain' and 'basis' must be dicts")

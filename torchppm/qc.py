@@ -114,11 +114,29 @@ def jacobian_from_displacement(displacement: ArrayLike) -> Tensor:
     tensor([[1.5000, 0.0000],
             [0.0000, 1.0000]], dtype=torch.float64)
     """
-    d = _as_field(displacement)
+    return _scaled_jacobian(_as_field(displacement), 0)
+
+
+#: fields whose largest value exceeds ``2**_RANGE_EXP`` pixels are scaled before the statistics
+_RANGE_EXP = 400
+
+
+def _range_exponent(d: Tensor) -> int:
+    """``k >= 0`` such that ``d * 2**-k`` is at most 1 in magnitude; 0 unless ``|d|`` exceeds
+    ``2**_RANGE_EXP`` (products of such values would overflow float64)."""
+    m = float(d.detach().abs().max()) if d.numel() else 0.0
+    return 0 if m <= 2.0 ** _RANGE_EXP else int(math.ceil(math.log2(m)))
+
+
+def _scaled_jacobian(d: Tensor, k: int) -> Tensor:
+    """``J * 2**-k`` of ``f(p) = p + d(p)`` for ``d: (B, H, W, 2)`` float64: finite
+    differences of ``d * 2**-k`` (scaling by a power of two is exact)."""
+    if k:
+        d = torch.ldexp(d, torch.tensor(-k, dtype=torch.int32))
     dx = _gradient(d, dim=2)  # d/dx (columns), (B, H, W, 2): components (d_x, d_y)
     dy = _gradient(d, dim=1)  # d/dy (rows)
     J = torch.stack([dx, dy], dim=-1)  # (B, H, W, i, j)
-    return J + torch.eye(2, dtype=J.dtype, device=J.device)
+    return J + math.ldexp(1.0, -k) * torch.eye(2, dtype=J.dtype, device=J.device)
 
 
 def jacobian_determinant(displacement: ArrayLike) -> Tensor:
@@ -149,12 +167,21 @@ def distortion_from_jacobian(J: ArrayLike) -> Tuple[Tensor, Tensor]:
     J = check_finite(as_tensor(J, "J", dtype=torch.float64), "J")
     if J.ndim < 2 or tuple(J.shape[-2:]) != (2, 2):
         raise ValueError(f"J: expected shape (..., 2, 2), got {tuple(J.shape)}")
+    return _distortions(J, 0)
+
+
+def _distortions(J: Tensor, k: int) -> Tuple[Tensor, Tensor]:
+    """Isometric and conformal distortion of ``J * 2**k`` from ``J`` (``k > 0`` for huge fields:
+    the conformal ratio is taken before scaling back, so it does not become ``inf / inf``)."""
     small, big = singular_values(J)  # eq. (20)
     pos = small > 0
     inf = torch.full_like(small, math.inf)
     safe = torch.where(pos, small, torch.ones_like(small))
-    iso = torch.where(pos, torch.maximum(big, 1.0 / safe), inf)
     conf = torch.where(pos, big / safe, inf)
+    if k:
+        e = torch.tensor(k, dtype=torch.int32)
+        big, safe = torch.ldexp(big, e), torch.ldexp(safe, e)
+    iso = torch.where(pos, torch.maximum(big, 1.0 / safe), inf)
     return iso, conf
 
 
@@ -210,6 +237,11 @@ def _percentiles(sorted_v: Tensor, qs: Tuple[float, ...]) -> Tuple[float, ...]:
     return tuple(out)
 
 
+def _det_value(v: Tensor, k: int) -> float:
+    """``v * 4**k`` as a float (``+-inf`` beyond the float64 range; exact for ``k = 0``)."""
+    return float(torch.ldexp(v, torch.tensor(2 * k, dtype=torch.int32))) if k else float(v)
+
+
 def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCReport:
     """Quality-control summary of a displacement field.
 
@@ -228,9 +260,13 @@ def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCRe
     (12, 36)
     """
     with torch.no_grad():
-        J = jacobian_from_displacement(displacement)
+        # range-safe: a field beyond 2**400 px is scaled by an exact power of two 2**-k first;
+        # det J = 4**k det(J 2**-k), and only the final statistics are scaled back
+        d = _as_field(displacement)
+        k = _range_exponent(d)
+        J = _scaled_jacobian(d, k)
         det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-        iso, conf = distortion_from_jacobian(J)
+        iso, conf = _distortions(J, k)
         if mask is not None:
             m = _as_mask(mask, tuple(det.shape), det.device)
             det, iso, conf = det[m], iso[m], conf[m]
@@ -242,9 +278,9 @@ def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCRe
         cp = _percentiles(conf_s, _PERCENTILES)
         report = QCReport(
             num_pixels=n,
-            min_det=float(det.min()),
-            max_det=float(det.max()),
-            mean_det=float(det.mean()),
+            min_det=_det_value(det.min(), k),
+            max_det=_det_value(det.max(), k),
+            mean_det=_det_value(det.mean(), k),
             folds=folds,
             fold_fraction=folds / n,
             isometric_p50=ip[0], isometric_p95=ip[1], isometric_p99=ip[2],
