@@ -26,14 +26,14 @@ from typing import List, Optional, Tuple, Union
 
 import torch
 
-from ._checks import as_tensor, check_bool, check_finite, check_int, check_K, check_kind, check_number
+from ._checks import as_tensor, check_bool, check_choice, check_finite, check_int, check_K, check_kind, check_number
 from .bases import Basis
 from .collocation import ActiveSet, Collocation
 from .distortion import measure as distortion, similarity_parts
 from .domain import CollocationGrid
 from .energies import l2_form
 from .mapping import PlanarMap
-from .socp import DistortionSOCP, PreparedPoints, Prox
+from .socp import PROJECTION_SOLVERS, ADMMSettings, ADMMWarm, DistortionSOCP, PreparedPoints, ProjectionADMM, Prox
 
 __all__ = ["Projector", "ProjectionReport", "ProjectionState", "project_"]
 
@@ -51,6 +51,8 @@ class ProjectionReport:
             else of ``Z'``).
         max_distortion_before, max_distortion_after: ``max D`` on ``Z``.
         seconds: wall time; kept_previous: the last good map was returned (solver failure).
+        solver: the solver of the last round (``'clarabel'`` or ``'admm'``); fallbacks: rounds
+            where the ADMM result was not accepted and Clarabel solved instead.
 
     >>> ProjectionReport(True, "skipped", 0, 0, 1.5, 1.5, 0.001).solved
     True
@@ -64,6 +66,8 @@ class ProjectionReport:
     max_distortion_after: float
     seconds: float
     kept_previous: bool = False
+    solver: str = "clarabel"
+    fallbacks: int = 0
 
 
 @dataclass
@@ -73,6 +77,7 @@ class ProjectionState:
     Attributes:
         active: the :class:`~torchppm.collocation.ActiveSet` (``Z'`` and the frames on all of ``Z``).
         theta_good: ``(n + 3, 2)`` the last map that passed the check on ``Z`` (``None``: none yet).
+        warm: the ADMM iterates of the last solve (``solver="admm"``), or ``None``.
 
     >>> from torchppm import BSplineBasis, Domain
     >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), K=2.0, collocation=8)
@@ -83,6 +88,7 @@ class ProjectionState:
 
     active: ActiveSet
     theta_good: Optional[torch.Tensor] = None
+    warm: Optional[ADMMWarm] = None
 
 
 class Projector:
@@ -101,6 +107,9 @@ class Projector:
         optimise_affine: let the projection move the affine part too (default: only when the
             basis does not reproduce affine maps itself, i.e. not for B-splines).
         quad: quadrature panels of the L2 Gram matrix (default of :func:`~torchppm.energies.l2_form`).
+        solver: ``"clarabel"`` (interior point, exact) or ``"admm"`` (:class:`~torchppm.socp.ProjectionADMM`,
+            warm-started; a result that does not pass its check falls back to Clarabel).
+        admm_settings: :class:`~torchppm.socp.ADMMSettings` for ``solver="admm"``.
 
     Attributes:
         colloc: the :class:`~torchppm.collocation.Collocation` of ``Z``; socp: the
@@ -119,7 +128,8 @@ class Projector:
     def __init__(self, basis: Basis, K: float = 3.0, kind: str = "iso",
                  collocation: Union[int, CollocationGrid] = 64, delta: Optional[float] = None,
                  margin: float = 1e-3, max_rounds: int = 6, n_always: int = 16,
-                 optimise_affine: Optional[bool] = None, quad: Optional[int] = None) -> None:
+                 optimise_affine: Optional[bool] = None, quad: Optional[int] = None,
+                 solver: str = "clarabel", admm_settings: Optional[ADMMSettings] = None) -> None:
         if not isinstance(basis, Basis):
             raise TypeError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
         self.K = check_K(K)
@@ -147,6 +157,9 @@ class Projector:
         self._prepared = PreparedPoints(self.colloc.points, Fx, Fy)
         quad = None if quad is None else check_int(quad, "quad", lo=1)
         self.gram = l2_form(basis, n_quad=quad)
+        self.solver = check_choice(solver, "solver", PROJECTION_SOLVERS)
+        self.admm = ProjectionADMM(self.socp.param, self.gram, self.kind, self.socp.K, self.delta,
+                                   admm_settings) if self.solver == "admm" else None
 
     @property
     def points(self) -> torch.Tensor:
@@ -231,14 +244,27 @@ class Projector:
         if before <= self.K:
             self._accept(state, th, J)
             return th, ProjectionReport(True, "skipped", 0, len(state.active), before, before,
-                                        time.perf_counter() - t0)
+                                        time.perf_counter() - t0, solver=self.solver)
         # insert the local maxima above K_high and every violated point (no removal yet)
         state.active = coll.update(state.active, D, self.K, remove=False, add_violated=True)
         prox = Prox(th, self.gram, 1.0)
         status, rounds, theta, ok, after = "not run", 0, th, False, before
+        used, fallbacks = self.solver, 0
         for rounds in range(1, self.max_rounds + 1):
             idx = coll.constrained(state.active)
-            res = self.socp.solve(self._prepared.subset(idx), state.active.frames[idx], prox=prox)
+            pts, frames = self._prepared.subset(idx), state.active.frames[idx]
+            res = None
+            if self.admm is not None:
+                res = self.admm.solve([pts], [frames], [th], warm=[state.warm], index=[idx])[0]
+                state.warm = res.warm
+                used = "admm"
+                if not res.ok:
+                    log.info("projection: ADMM %s (violation %.3g); falling back to Clarabel", res.status, res.violation)
+                    fallbacks += 1
+                    res = None
+            if res is None:
+                res = self.socp.solve(pts, frames, prox=prox)
+                used = "clarabel"
             status = res.status
             if not res.ok:
                 break
@@ -254,12 +280,14 @@ class Projector:
         if ok:
             self._accept(state, theta, J2)
             state.active = coll.update(state.active, D2, self.K, insert=False)  # drop D < K_low
-            return theta, ProjectionReport(True, status, rounds, int(idx.numel()), before, after, secs)
+            return theta, ProjectionReport(True, status, rounds, int(idx.numel()), before, after, secs,
+                                           solver=used, fallbacks=fallbacks)
         log.warning("projection failed (status %s, max distortion %.4g); keeping the last good map",
                     status, after)
         keep = state.theta_good if state.theta_good is not None else th
         return keep.clone(), ProjectionReport(False, status, rounds, len(state.active), before,
-                                              float(self.distortion(keep).max()), secs, kept_previous=True)
+                                              float(self.distortion(keep).max()), secs, kept_previous=True,
+                                              solver=used, fallbacks=fallbacks)
 
 
 def project_(pmap: PlanarMap, K: float = 3.0, kind: str = "iso", collocation: Union[int, CollocationGrid] = 64,

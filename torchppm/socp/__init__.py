@@ -15,6 +15,10 @@ conic solver interface is (apply -> solve via data -> invert):
 * :mod:`.clarabel_backend`: :class:`ClarabelBackend` (warm data updates, careful retry,
   status map) and the backend interface other solvers implement;
 * :mod:`.reference`: an independent cvxpy model, the reference of the tests;
+* :mod:`.cones` and :mod:`.admm`: closed-form projections onto the per-point distortion sets
+  and :class:`ProjectionADMM`, a batched torch ADMM for the projection problem (proximity
+  objective only), the second backend; :data:`PROJECTION_SOLVERS` names the choices of
+  :class:`torchppm.projection.Projector` (``solver=``);
 * here: :class:`DistortionSOCP`, the facade that ties them together, maps the solution back
   to ``theta`` and checks it.
 
@@ -40,7 +44,9 @@ from .._checks import check_points
 from ..bases.base import Basis
 from ..energies import feature_design, theta_to_numpy
 from .assembly import ConeData, assemble, constraint_violation, similarity_rows
+from .admm import ADMMResult, ADMMSettings, ADMMWarm, ProjectionADMM
 from .clarabel_backend import ClarabelBackend
+from .cones import project_distortion_set
 from .objective import Objective, Parametrisation, Regularisers, reduced_objective
 from .problem import (InfeasibleError, PreparedPoints, Prox, RawSolution, SolveResult, StepData, make_step,
                       unit_frames)
@@ -50,8 +56,13 @@ from .settings import SOCPSettings
 __all__ = [
     "DistortionSOCP", "InfeasibleError", "SolveResult", "PreparedPoints", "Prox", "SOCPSettings",
     "ConeData", "ClarabelBackend", "Parametrisation", "Regularisers", "Objective", "StepData", "RawSolution",
-    "similarity_rows", "constraint_violation",
+    "similarity_rows", "constraint_violation", "ProjectionADMM", "ADMMSettings", "ADMMWarm", "ADMMResult",
+    "project_distortion_set", "PROJECTION_SOLVERS",
 ]
+
+#: solvers of the projection problem (:class:`torchppm.projection.Projector`): Clarabel (exact
+#: interior point, the default) and the warm-started batched ADMM of :mod:`.admm`
+PROJECTION_SOLVERS = ("clarabel", "admm")
 
 log = logging.getLogger(__name__)
 

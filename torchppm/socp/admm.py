@@ -247,8 +247,10 @@ class ProjectionADMM:
         out = torch.zeros(B, nc, 2, dtype=w.dtype, device=w.device)
         return out.scatter_add_(1, D["idx"].reshape(B, m * k, 1).expand(-1, -1, 2), c.reshape(B, m * k, 2))
 
-    def _factor(self, H: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
-        return torch.linalg.cholesky(self.W + rho[:, None, None] * H)
+    def _factor(self, H: torch.Tensor, rho: torch.Tensor) -> Optional[torch.Tensor]:
+        """Cholesky factors of ``2 w M + rho_b H_b`` (``None`` if one is not positive definite)."""
+        L, info = torch.linalg.cholesky_ex(self.W + rho[:, None, None] * H)
+        return None if bool((info != 0).any()) else L
 
     @staticmethod
     def _solve(L: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
@@ -309,6 +311,10 @@ class ProjectionADMM:
         z = torch.where(have.to(dev)[..., None], z, zp)
         L = self._factor(H, rho)
         nfact, it, done = 1, 0, torch.zeros(B, dtype=torch.bool, device=dev)
+        if L is None:
+            log.info("ProjectionADMM: the x-update matrix is not positive definite")
+            return self._results(x, z, u, rho, done, 0, time.perf_counter() - t0, nfact, points, frames,
+                                 theta_hat, index)
         a = S.alpha
         mk = mask[..., None]
         for it in range(1, S.max_iter + 1):
@@ -332,15 +338,16 @@ class ProjectionADMM:
             done = (rp <= ep) & (rd <= S.eps_dual * sd)
             if bool(done.all()):
                 break
-            if S.adapt_rho:
+            if S.adapt_rho and it < S.max_iter:
                 ratio = torch.sqrt((rp / gs.clamp_min(1e-300)).clamp_min(1e-300) / (rd / sd).clamp_min(1e-300))
                 change = ((ratio > 5.0) | (ratio < 0.2)) & ~done
                 if bool(change.any()):
-                    new = torch.where(change, rho * ratio.clamp(1e-6, 1e6), rho)
-                    u = u * (rho / new)[:, None, None]
-                    rho = new
-                    L = self._factor(H, rho)
-                    nfact += 1
+                    new = torch.where(change, rho * ratio.clamp(1e-3, 1e3), rho)
+                    L_new = self._factor(H, new)
+                    if L_new is not None and bool(torch.isfinite(new).all()):
+                        u = u * (rho / new)[:, None, None]
+                        rho, L = new, L_new
+                        nfact += 1
         secs = time.perf_counter() - t0
         return self._results(x, z, u, rho, done, it, secs, nfact, points, frames, theta_hat, index)
 

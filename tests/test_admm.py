@@ -1,0 +1,177 @@
+"""The per-point cone projections and the ADMM projection solver: against cvxpy and Clarabel,
+warm starts, batches, the fallback of the Projector, infeasible problems, CUDA."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from torchppm import BSplineBasis, Domain, PlanarMap, Projector
+from torchppm.mapping import evaluate
+from torchppm.socp import ADMMSettings, ProjectionADMM, Prox, project_distortion_set
+
+F64 = torch.float64
+DOM = Domain.from_shape(33, 33)
+G = DOM.grid(17, 17)
+
+
+def _theta(basis, scale, seed):
+    th = PlanarMap(basis).theta().detach()[0].to(F64)
+    g = torch.Generator().manual_seed(seed)
+    th[: basis.n] += scale * torch.randn(basis.n, 2, generator=g, dtype=F64)
+    return th
+
+
+def _f(basis, theta):
+    n = basis.n
+    return evaluate(basis, theta[None, :n], theta[None, n:].transpose(1, 2).contiguous(), G, jacobian=False)[0][0]
+
+
+def _problem(kind, seed, m=40, scale=0.3):
+    basis = BSplineBasis(DOM, (6, 6))
+    proj = Projector(basis, K=2.0, kind=kind, collocation=12)
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randperm(proj.colloc.num_points, generator=g)[:m].sort().values
+    ang = 0.2 * torch.randn(m, generator=g, dtype=F64)
+    frames = torch.stack([torch.cos(ang), torch.sin(ang)], 1)
+    return basis, proj, idx, frames, _theta(basis, scale, seed)
+
+
+# ---------------------------------------------------------------------- cone projections
+@pytest.mark.parametrize("kind", ["iso", "conf"])
+@pytest.mark.parametrize("K", [1.0, 1.7, 3.0])
+def test_cone_projection_matches_cvxpy(kind, K):
+    cp = pytest.importorskip("cvxpy")
+    rng = np.random.default_rng(1)
+    N = 25
+    g = rng.normal(size=(N, 4)) * 1.5 + np.array([1.0, 0.0, 0.0, 1.0])
+    g[:5] *= 0.05
+    ang = rng.uniform(0, 2 * np.pi, N)
+    d = np.stack([np.cos(ang), np.sin(ang)], 1)
+    P = project_distortion_set(torch.from_numpy(g), torch.from_numpy(d), kind, K, 0.1).numpy()
+    for i in range(N):
+        x = cp.Variable(4)
+        S = cp.hstack([(x[0] + x[3]) / 2, (x[1] - x[2]) / 2])
+        A = cp.hstack([(x[0] - x[3]) / 2, (x[1] + x[2]) / 2])
+        dS = S @ d[i]
+        cons = [cp.norm(S) + cp.norm(A) <= K, dS - cp.norm(A) >= 1 / K] if kind == "iso" else \
+            [cp.norm(A) <= (K - 1) / (K + 1) * dS, cp.norm(A) <= dS - 0.1]
+        cp.Problem(cp.Minimize(cp.sum_squares(x - g[i])), cons).solve(solver=cp.CLARABEL)
+        # ours is feasible and at most as far as the interior-point answer
+        Sp = np.array([(P[i, 0] + P[i, 3]) / 2, (P[i, 1] - P[i, 2]) / 2])
+        Ap = np.array([(P[i, 0] - P[i, 3]) / 2, (P[i, 1] + P[i, 2]) / 2])
+        ns, na, ds = np.linalg.norm(Sp), np.linalg.norm(Ap), Sp @ d[i]
+        if kind == "iso":
+            assert ns + na <= K + 1e-10 and ds - na >= 1 / K - 1e-10
+        else:
+            assert na <= (K - 1) / (K + 1) * ds + 1e-10 and na <= ds - 0.1 + 1e-10
+        assert np.sum((P[i] - g[i]) ** 2) <= np.sum((x.value - g[i]) ** 2) * (1 + 1e-6) + 1e-9
+        assert np.abs(P[i] - x.value).max() < 5e-4
+
+
+@pytest.mark.parametrize("kind", ["iso", "conf"])
+def test_cone_projection_is_idempotent(kind):
+    g = torch.randn(200, 4, dtype=F64, generator=torch.Generator().manual_seed(3)) + torch.tensor([1.0, 0, 0, 1], dtype=F64)
+    d = torch.nn.functional.normalize(torch.randn(200, 2, dtype=F64, generator=torch.Generator().manual_seed(4)), dim=1)
+    P = project_distortion_set(g, d, kind, 2.0, 0.1)
+    assert torch.allclose(project_distortion_set(P, d, kind, 2.0, 0.1), P, atol=1e-12)
+
+
+# ---------------------------------------------------------------------- ADMM vs Clarabel / cvxpy
+@pytest.mark.parametrize("kind", ["iso", "conf"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_admm_matches_clarabel_and_cvxpy(kind, seed):
+    basis, proj, idx, frames, th = _problem(kind, seed)
+    pts = proj._prepared.subset(idx)
+    adm = ProjectionADMM(proj.socp.param, proj.gram, kind, proj.socp.K, proj.delta)
+    a = adm.solve([pts], [frames], [th])[0]
+    c = proj.socp.solve(pts, frames, prox=Prox(th, proj.gram, 1.0))
+    assert a.ok and c.ok and a.violation <= 1e-6 * 2.0
+    assert c.objective > 1e-4  # the bound is active
+    assert abs(a.objective - c.objective) / c.objective < 1e-3
+    assert float((_f(basis, a.theta) - _f(basis, c.theta)).abs().max()) < 1e-4
+    r = proj.socp.reference(pts, frames, prox=Prox(th, proj.gram, 1.0))
+    assert float((_f(basis, a.theta) - _f(basis, r.theta)).abs().max()) < 1e-4
+
+
+def test_warm_start_takes_fewer_iterations_and_agrees():
+    basis, proj, idx, frames, th = _problem("iso", 2)
+    pts = proj._prepared.subset(idx)
+    adm = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta)
+    cold = adm.solve([pts], [frames], [th], index=[idx])[0]
+    th2 = th.clone()
+    th2[: basis.n] += 1e-3 * torch.randn(basis.n, 2, dtype=F64, generator=torch.Generator().manual_seed(9))
+    cold2 = adm.solve([pts], [frames], [th2], index=[idx])[0]
+    warm2 = adm.solve([pts], [frames], [th2], warm=[cold.warm], index=[idx])[0]
+    assert cold.ok and cold2.ok and warm2.ok
+    assert warm2.iterations < cold2.iterations
+    assert float((_f(basis, warm2.theta) - _f(basis, cold2.theta)).abs().max()) < 1e-5
+
+
+def test_batch_equals_one_by_one():
+    basis, proj, idx, frames, th = _problem("iso", 3)
+    _, _, idx2, frames2, th2 = _problem("iso", 4, m=25)  # another active set size: padded
+    adm = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta,
+                         ADMMSettings(adapt_rho=False))
+    P = [proj._prepared.subset(idx), proj._prepared.subset(idx2)]
+    batch = adm.solve(P, [frames, frames2], [th, th2])
+    single = [adm.solve([P[b]], [[frames, frames2][b]], [[th, th2][b]])[0] for b in range(2)]
+    for a, s in zip(batch, single):
+        assert a.ok and s.ok
+        # items that converged early keep iterating with the batch: equal to the tolerance
+        assert float((_f(basis, a.theta) - _f(basis, s.theta)).abs().max()) < 1e-5
+
+
+# ---------------------------------------------------------------------- Projector with ADMM
+@pytest.mark.parametrize("kind", ["iso", "conf"])
+def test_projector_admm_bound_holds_on_Z_and_matches_clarabel(kind):
+    basis = BSplineBasis(DOM, (6, 6))
+    th = _theta(basis, 0.3, 5)
+    pa = Projector(basis, K=2.0, kind=kind, collocation=10, solver="admm")
+    pc = Projector(basis, K=2.0, kind=kind, collocation=10)
+    ta, ra = pa.project(th, pa.new_state())
+    tc, rc = pc.project(th, pc.new_state())
+    # the guarantee, whichever solver produced the last round (ADMM or its Clarabel fallback)
+    assert ra.solved and rc.solved and ra.solver in ("admm", "clarabel") and ra.fallbacks <= ra.rounds
+    assert float(pa.distortion(ta).max()) <= 2.0
+    assert ra.max_distortion_before > 2.0
+    assert float((_f(basis, ta) - _f(basis, tc)).abs().max()) < 1e-4
+
+
+def test_projector_counts_fallbacks():
+    basis = BSplineBasis(DOM, (6, 6))
+    th = _theta(basis, 0.3, 6)
+    proj = Projector(basis, K=2.0, collocation=10, solver="admm", admm_settings=ADMMSettings(max_iter=2))
+    t, rep = proj.project(th, proj.new_state())
+    assert rep.solved and rep.fallbacks == rep.rounds >= 1 and rep.solver == "clarabel"
+    assert float(proj.distortion(t).max()) <= 2.0
+
+
+def test_projector_solver_argument():
+    basis = BSplineBasis(DOM, (4, 4))
+    with pytest.raises(ValueError, match="solver"):
+        Projector(basis, solver="osqp")
+
+
+def test_infeasible_is_not_reported_as_solved():
+    # one point twice with opposite frames: J_S . d >= 1/K and J_S . (-d) >= 1/K cannot both hold
+    basis = BSplineBasis(DOM, (6, 6))
+    proj = Projector(basis, K=2.0, collocation=8)
+    idx = torch.tensor([10, 10])
+    frames = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=F64)
+    th = _theta(basis, 0.05, 7)
+    adm = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta, ADMMSettings(max_iter=300))
+    a = adm.solve([proj._prepared.subset(idx)], [frames], [th])[0]
+    assert not a.ok and a.status == "max_iterations"
+    c = proj.socp.solve(proj._prepared.subset(idx), frames, prox=Prox(th, proj.gram, 1.0))
+    assert not c.ok and c.status == "infeasible"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA is not available")
+def test_admm_on_cuda_matches_cpu():
+    basis, proj, idx, frames, th = _problem("iso", 0)
+    pts = proj._prepared.subset(idx)
+    cpu = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta).solve([pts], [frames], [th])[0]
+    gpu = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta,
+                         device="cuda").solve([pts], [frames], [th])[0]
+    assert gpu.ok and torch.allclose(cpu.theta, gpu.theta, atol=1e-7)
