@@ -119,6 +119,37 @@ class RegistrationResult:
             "final_loss": self.history[-1]["loss"] if self.history else None,
         })
 
+    def transform_points(self, points: Any, inverse: bool = False, units: str = "physical") -> torch.Tensor:
+        """``points (N, 2)`` ``(x, y)`` of the fixed image -> the moving image (``f``), or back
+        (``inverse=True``: the Newton inverse ``f^-1``; NaN where a point has none), in the
+        domain's physical units (pixels for unit spacing) or ``units="pixel"``:
+        :func:`torchppm.transforms.transform_points`. ``(N, 2)``, or ``(B, N, 2)`` for ``B`` maps.
+        """
+        from .transforms import transform_points
+
+        return transform_points(self.map, points, inverse=inverse, units=units)
+
+    def to_itk(self, path: str, meta: Any = None, moving_meta: Any = None, item: int = 0) -> None:
+        """Write map ``item``'s displacement as an ITK displacement-field transform (``.nii.gz``,
+        ``.nii``, ``.mha``, ``.nrrd``) that SimpleITK and ANTs apply: physical displacement from
+        the fixed image's points to the moving image's, on the fixed image's grid
+        (:func:`torchppm.itk_io.write_itk_displacement`). ``meta``: the fixed image's
+        :class:`~torchppm.images.ImageMeta` (``read_image(..., with_meta=True)``; default: the
+        domain's spacing, zero origin, identity direction); ``moving_meta`` when it differs.
+        """
+        from .images import ImageMeta
+        from .itk_io import write_itk_displacement
+
+        for name, m in (("meta", meta), ("moving_meta", moving_meta)):
+            if m is not None and not isinstance(m, ImageMeta):
+                raise TypeError(f"{name}: expected an ImageMeta, got {type(m).__name__}")
+        item = check_int(item, "item", lo=0, hi=self.displacement.shape[0] - 1)
+        spacing = meta.spacing if meta is not None else getattr(self.map.domain, "spacing", (1.0, 1.0))
+        origin = meta.origin if meta is not None else (0.0, 0.0)
+        direction = meta.direction if meta is not None else None
+        write_itk_displacement(path, self.displacement[item].detach(), spacing=spacing, origin=origin,
+                               direction=direction, moving=moving_meta)
+
 
 class Registration:
     """Step-wise certified registration (for custom loops); :func:`register` runs it to the end.

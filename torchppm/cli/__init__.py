@@ -22,7 +22,7 @@ from .common import CLIError
 __all__ = ["main", "build_parser", "COMMAND_MODULES"]
 
 #: sub-command modules of this package, in ``--help`` order
-COMMAND_MODULES = ("register_cmd", "deform_cmd", "certify_cmd", "qc_cmd", "batch_cmd")
+COMMAND_MODULES = ("register_cmd", "deform_cmd", "certify_cmd", "qc_cmd", "transform_points_cmd", "batch_cmd")
 
 
 _THREADS_HELP = ("torch intra-op threads (default: 1 for images below 512x512 pixels or on a busy "

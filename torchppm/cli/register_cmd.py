@@ -13,12 +13,61 @@ from .common import (EXIT_STATUS_HELP, CLIError, Outputs, add_reg_options, decla
 __all__ = ["add_parsers", "cmd_register", "cmd_demo"]
 
 
+def _declare_itk(out: Outputs, path: Optional[str]) -> None:
+    """Check the ``--itk-transform`` path (one of the single-file ITK formats)."""
+    from ..images import image_suffix
+    from ..itk_io import ITK_FIELD_EXTENSIONS, import_sitk
+
+    if path is None:
+        return
+    try:
+        import_sitk()
+    except ImportError as exc:
+        raise CLIError(f"--itk-transform: {exc}") from exc
+    if image_suffix(path) not in ITK_FIELD_EXTENSIONS:
+        raise CLIError(f"--itk-transform: {path!r} has {image_suffix(path) or 'no extension'!r}; "
+                       f"supported: {', '.join(ITK_FIELD_EXTENSIONS)}")
+    out.declare("--itk-transform", path)
+
+
+def _itk_writer(res, suffix: str, fixed_meta, moving_meta):
+    """Writer of the ITK displacement-field transform of ``res`` to a temporary path (SimpleITK
+    picks the format by the suffix, so the file is written under ``tmp + suffix`` and renamed)."""
+    import os
+
+    def w(tmp: str) -> None:
+        named = tmp + suffix
+        try:
+            res.to_itk(named, meta=fixed_meta, moving_meta=moving_meta)
+            os.replace(named, tmp)
+        finally:
+            if os.path.exists(named):
+                os.remove(named)
+    return w
+
+
+def _meta(path: str, label: str):
+    """The :class:`~torchppm.images.ImageMeta` of the image file ``path``."""
+    from ..images import read_image
+
+    try:
+        return read_image(path, with_meta=True)[1]
+    except (ValueError, OSError, ImportError) as exc:
+        raise CLIError(f"{label}: {exc}") from exc
+
+
 def cmd_register(args) -> int:
     out = Outputs(inputs={"FIXED": args.fixed, "MOVING": args.moving})
     declare_register_outputs(out, args.out, args.report, args.figure, args.field, args.save_map)
+    _declare_itk(out, args.itk_transform)
     fixed, moving, masks = registration_inputs(read(args.fixed, "fixed"), read(args.moving, "moving"))
     res = run_registration(fixed, moving, args, "register", **masks)
     register_outputs(out, res, fixed, moving, args.out, args.report, args.figure, args.field, args.save_map)
+    if args.itk_transform:
+        from ..images import image_suffix
+
+        out.add(args.itk_transform, _itk_writer(res, image_suffix(args.itk_transform), _meta(args.fixed, "fixed"),
+                                                _meta(args.moving, "moving")))
     out.commit()
     print_cert(res.certificate, res.qc, res.seconds, status=getattr(res, "status", None))
     return exit_status(res.certificate)
@@ -91,6 +140,9 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--figure", help="PNG figure")
     p.add_argument("--field", help="displacement field .npy (H, W, 2), pixels, (x, y), f(x) - x")
     p.add_argument("--save-map", dest="save_map", help="save the map (.pt) for 'torchppm certify'")
+    p.add_argument("--itk-transform", dest="itk_transform",
+                   help="ITK displacement-field transform (.nii.gz, .nii, .mha, .nrrd; needs SimpleITK) in the "
+                        "images' physical space, fixed -> moving, for SimpleITK / ANTs")
     add_reg_options(p)
     p.set_defaults(func=cmd_register)
 
