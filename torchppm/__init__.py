@@ -15,8 +15,9 @@ from .mapping import PlanarMap
 from .projection import Projector, project_
 from .register import Registration, RegistrationResult, register
 from .socp import DistortionSOCP, InfeasibleError
-from .warp import deform_image, remap_fields, warp_image
+from .warp import WarpLayer, deform_image, remap_fields, warp_image, warp_with_coeffs
 from .augment import RandomCertifiedWarp
+from .projection_layer import CertifiedProjection
 
 __version__ = "0.1.0"
 
@@ -25,6 +26,7 @@ __all__ = [
     "Basis",
     "BSplineBasis",
     "Certificate",
+    "CertifiedProjection",
     "Collocation",
     "CollocationGrid",
     "Deformer",
@@ -40,6 +42,7 @@ __all__ = [
     "ShapeAwareGaussianBasis",
     "StepReport",
     "TPSBasis",
+    "WarpLayer",
     "certify",
     "deform_image",
     "distortion",
@@ -49,5 +52,6 @@ __all__ = [
     "register",
     "remap_fields",
     "warp_image",
+    "warp_with_coeffs",
     "__version__",
 ]
