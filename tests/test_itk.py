@@ -259,3 +259,16 @@ def test_cli_qc_itk_field_and_layouts(tmp_path, capsys):
     assert main(["qc", str(tmp_path / "amb.npy")]) == 2
     assert "--layout" in capsys.readouterr().err
     assert main(["qc", str(tmp_path / "f.mha"), "--layout", "hw2-xy"]) == 2
+
+
+def test_cli_register_medical_images_keeps_their_geometry(tmp_path):
+    m = ImageMeta(spacing=(0.5, 2.0), origin=(3.0, -1.0))
+    for arr, name in ((FIXED, "f.mha"), (MOVING, "m.nii.gz")):
+        sitk.WriteImage(_sitk_image((arr * 3000).astype(np.int16), m), str(tmp_path / name))
+    rc = main(["register", str(tmp_path / "f.mha"), str(tmp_path / "m.nii.gz"), "--out", str(tmp_path / "w.png"),
+               "--itk-transform", str(tmp_path / "t.nrrd"), "--field", str(tmp_path / "d.npy"), "--metric", "ssd",
+               "--grid", "7", "--levels", "1", "--max-iter", "10", "--quiet"])
+    assert rc in (0, 1)
+    d, meta = read_itk_displacement(tmp_path / "t.nrrd")
+    assert meta.spacing == m.spacing and meta.origin == m.origin
+    np.testing.assert_allclose(d.numpy(), np.load(tmp_path / "d.npy"), atol=1e-5)

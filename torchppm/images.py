@@ -224,7 +224,11 @@ def read_image(path: Union[str, "os.PathLike[str]"], with_meta: bool = False,
     >>> tuple(img.shape), round(float(img.max()), 3), meta.spacing, meta.intensity_scale
     ((1, 4, 6), 0.502, (1.0, 1.0), 255.0)
     """
+    from ._checks import check_int
+
     path = os.fspath(path)
+    if slice_index is not None:
+        check_int(slice_index, "slice_index", lo=0)
     if not os.path.isfile(path):
         raise ValueError(f"image: no such file {path!r}")
     suffix = image_suffix(path)

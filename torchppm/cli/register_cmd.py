@@ -1,6 +1,7 @@
 """``torchppm register FIXED MOVING`` and ``torchppm demo`` (a bundled pair with its ground truth)."""
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any, Dict, Optional
 
@@ -11,6 +12,8 @@ from .common import (EXIT_STATUS_HELP, CLIError, Outputs, add_reg_options, decla
                      print_cert, read, register_outputs, registration_inputs, run_registration)
 
 __all__ = ["add_parsers", "cmd_register", "cmd_demo"]
+
+log = logging.getLogger("torchppm")
 
 
 def _declare_itk(out: Outputs, path: Optional[str]) -> None:
@@ -61,13 +64,18 @@ def cmd_register(args) -> int:
     declare_register_outputs(out, args.out, args.report, args.figure, args.field, args.save_map)
     _declare_itk(out, args.itk_transform)
     fixed, moving, masks = registration_inputs(read(args.fixed, "fixed"), read(args.moving, "moving"))
+    fixed_meta, moving_meta = _meta(args.fixed, "fixed"), _meta(args.moving, "moving")
+    if fixed_meta.spacing != (1.0, 1.0):  # medical images: the model frame in physical units
+        masks["spacing"] = fixed_meta.spacing
+        if moving_meta.spacing != fixed_meta.spacing:
+            log.warning("moving: spacing %s differs from the fixed image's %s; the pixel grids are registered "
+                        "with the fixed spacing", moving_meta.spacing, fixed_meta.spacing)
     res = run_registration(fixed, moving, args, "register", **masks)
     register_outputs(out, res, fixed, moving, args.out, args.report, args.figure, args.field, args.save_map)
     if args.itk_transform:
         from ..images import image_suffix
 
-        out.add(args.itk_transform, _itk_writer(res, image_suffix(args.itk_transform), _meta(args.fixed, "fixed"),
-                                                _meta(args.moving, "moving")))
+        out.add(args.itk_transform, _itk_writer(res, image_suffix(args.itk_transform), fixed_meta, moving_meta))
     out.commit()
     print_cert(res.certificate, res.qc, res.seconds, status=getattr(res, "status", None))
     return exit_status(res.certificate)
