@@ -154,3 +154,15 @@ def test_bad_files_and_meta(tmp_path, sitk):
         ImageMeta(origin=(0.0, float("nan")))
     with pytest.raises(ValueError, match="direction"):
         ImageMeta(direction=(1.0, 2.0, 2.0, 4.0))
+
+
+def test_cli_medical_image_without_simpleitk(monkeypatch, tmp_path, capsys):
+    from torchppm.cli import main
+
+    (tmp_path / "f.nii.gz").write_bytes(b"x")
+    write_image(str(tmp_path / "m.png"), torch.zeros(1, 8, 8))
+    monkeypatch.setitem(sys.modules, "SimpleITK", None)
+    assert main(["register", str(tmp_path / "f.nii.gz"), str(tmp_path / "m.png"), "--out",
+                 str(tmp_path / "w.png"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "torchppm[itk]" in err and "internal error" not in err

@@ -29,7 +29,7 @@ def read(path: str, label: str = "image"):
 
     try:
         return read_image(path)
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, ImportError) as exc:  # ImportError: a medical format without SimpleITK
         msg = str(exc)
         raise CLIError(msg if msg.startswith("image:") else f"{label}: {msg}") from exc
 
