@@ -1,4 +1,4 @@
-"""The ``torchppm`` command: ``demo``, ``register``, ``deform``, ``certify``, ``qc``.
+"""The ``torchppm`` command: ``demo``, ``register``, ``deform``, ``certify``, ``qc``, ``transform-points``, ``batch``.
 
 One module per sub-command (each has ``add_parsers(sub)`` adding its parsers with
 ``set_defaults(func=...)``); :data:`COMMAND_MODULES` lists them in ``--help`` order. Every
