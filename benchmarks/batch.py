@@ -19,6 +19,11 @@ One JSON line per configuration, each with the machine (``cpu_count``, ``torch_v
   the first ``--loop-pairs`` pairs (start-up included), extrapolated to pairs/s;
   ``batch_speedup`` = best batch pairs/s / loop pairs/s (target >= 5).
 
+Every line also has CPU seconds (``cpu_s_total``, ``cpu_s_per_pair``: this process and its
+children, start-up included; ``per_pair_cpu_s``: inside the task), which a busy shared machine
+does not distort as it does wall times; ``batch_cpu_advantage`` = loop CPU per pair / the lowest
+batch CPU per pair.
+
 Usage: ``python benchmarks/batch.py [--pairs 100] [--size 128] [--quick] [--loop-pairs 5]``
 (``--quick``: 10 pairs, 2 loop pairs). Registration options: ``--grid 11 --levels 2 --max-iter 60``
 by default (a 128 x 128 pair).
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -90,12 +96,20 @@ def _dist(secs: List[float]) -> Dict[str, Optional[float]]:
     return {"median": statistics.median(secs), "p90": float(np.percentile(secs, 90)), "max": max(secs)}
 
 
-def _record(backend: str, workers: int, summary: Any, wall: float, load0: float) -> Dict[str, Any]:
+def cpu_now() -> float:
+    """CPU seconds of this process and its finished children (pool / cluster workers, CLI runs)."""
+    s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+
+
+def _record(backend: str, workers: int, summary: Any, wall: float, load0: float, cpu: float) -> Dict[str, Any]:
     recs = summary.records
     ok = [r for r in recs if r["status"] == "ok"]
     epe = [r["epe_mean"] for r in ok if r.get("epe_mean") is not None]
     return {"bench": "batch", "backend": backend, "workers": workers, "pairs": len(recs), "wall_s": wall,
             "pairs_per_s": len(recs) / wall, "per_pair_s": _dist([r["seconds"] for r in ok]),
+            "per_pair_cpu_s": _dist([r["cpu_seconds"] for r in ok]), "cpu_s_total": cpu,
+            "cpu_s_per_pair": cpu / len(recs),
             "ok": len(ok), "failed": summary.failed, "epe_mean_px": float(np.mean(epe)) if epe else None,
             "max_k_max": max((r["k_max"] or float("inf")) for r in ok) if ok else None,
             "folds": sum(r["folds"] for r in ok), "loadavg_1min": [load0, os.getloadavg()[0]]}
@@ -128,10 +142,10 @@ def main(argv: Optional[List[str]] = None) -> None:
         manifest = make_pairs(os.path.join(tmp, "pairs"), a.pairs, a.size)
         rates: Dict[str, float] = {}
         for w in (1, 2):
-            load0 = os.getloadavg()[0]
+            load0, c0 = os.getloadavg()[0], cpu_now()
             t0 = time.perf_counter()
             s = register_many(manifest, os.path.join(tmp, f"pool{w}"), workers=w, progress=False, **opts)
-            rec = _record("pool", w, s, time.perf_counter() - t0, load0)
+            rec = _record("pool", w, s, time.perf_counter() - t0, load0, cpu_now() - c0)
             rates[f"pool{w}"] = rec["pairs_per_s"]
             if w == 2:
                 rec["speedup_vs_1_worker"] = rec["pairs_per_s"] / rates["pool1"]
@@ -139,7 +153,7 @@ def main(argv: Optional[List[str]] = None) -> None:
         if not a.no_dask:
             from torchppm.batch.backends import connect
 
-            load0 = os.getloadavg()[0]
+            load0, c0 = os.getloadavg()[0], cpu_now()
             t0 = time.perf_counter()  # cluster start-up included
             client = connect("local", 2)
             try:
@@ -148,12 +162,12 @@ def main(argv: Optional[List[str]] = None) -> None:
                 cluster = client.cluster
                 client.close()
                 cluster.close()
-            rec = _record("dask_local", 2, s, time.perf_counter() - t0, load0)
+            rec = _record("dask_local", 2, s, time.perf_counter() - t0, load0, cpu_now() - c0)
             rec["ratio_vs_pool_2"] = rec["pairs_per_s"] / rates["pool2"]
             rates["dask"] = rec["pairs_per_s"]
             emit(rec)
         # shell loop of `torchppm register` (a new interpreter per pair)
-        load0 = os.getloadavg()[0]
+        load0, c0 = os.getloadavg()[0], cpu_now()
         secs = []
         pdir = os.path.join(tmp, "pairs")
         for i in range(a.loop_pairs):
@@ -167,10 +181,13 @@ def main(argv: Optional[List[str]] = None) -> None:
             subprocess.run(cmd, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
             secs.append(time.perf_counter() - t0)
         per = statistics.mean(secs)
+        loop_cpu = (cpu_now() - c0) / a.loop_pairs
         best = max(rates.values())
         emit({"bench": "batch", "backend": "cli_loop", "workers": 1, "pairs": a.loop_pairs, "wall_s": sum(secs),
               "pairs_per_s": 1.0 / per, "per_pair_s": _dist(secs), "extrapolated_wall_s": per * a.pairs,
-              "batch_speedup": best * per, "loadavg_1min": [load0, os.getloadavg()[0]]})
+              "batch_speedup": best * per, "cpu_s_per_pair": loop_cpu,
+              "batch_cpu_advantage": loop_cpu / min(r["cpu_s_per_pair"] for r in out),
+              "loadavg_1min": [load0, os.getloadavg()[0]]})
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ __all__ = ["SUMMARY_FIELDS", "OUTPUT_FILES", "run_pair", "read_record", "pair_co
 log = logging.getLogger(__name__)
 
 #: columns of ``summary.csv`` (and keys of every record), in order
-SUMMARY_FIELDS = ("id", "status", "error", "seconds", "metric", "loss_before", "loss_after", "epe_mean",
+SUMMARY_FIELDS = ("id", "status", "error", "seconds", "cpu_seconds", "metric", "loss_before", "loss_after", "epe_mean",
                   "epe_max", "tre_mean", "tre_max", "folds", "min_det_J", "k_max", "certified",
                   "locally_injective", "globally_injective")
 #: files of a complete pair folder
@@ -148,7 +148,8 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
     Returns:
         the pair's record (keys :data:`SUMMARY_FIELDS`): ``status`` ``"ok"`` or ``"error"``
         (with the message; nothing is written then), ``seconds`` (read, register, write),
-        ``loss_before`` / ``loss_after`` (the metric, a loss: ``1 - NCC`` for ``"ncc"``),
+        ``cpu_seconds`` (CPU time of the process for the pair), ``loss_before`` / ``loss_after``
+        (the metric, a loss: ``1 - NCC`` for ``"ncc"``),
         ``epe_mean`` / ``epe_max`` (pixels, with a ground truth), ``tre_mean`` / ``tre_max``
         (pixels, with landmarks), ``folds`` and ``min_det_J`` (pixel QC), the certificate's
         ``k_max``, ``certified``, ``locally_injective`` and ``globally_injective``.
@@ -156,7 +157,7 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
     """
     from ..register import register
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     opts = dict(options or {})
     pid = str(row["id"])
     old_threads = torch.get_num_threads()
@@ -194,7 +195,7 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
         with open(os.path.join(tmp, "displacement.npy"), "wb") as fh:
             np.save(fh, disp.astype(np.float32))
         res.map.save(os.path.join(tmp, "map.pt"))
-        rec["seconds"] = time.perf_counter() - t0
+        rec["seconds"], rec["cpu_seconds"] = time.perf_counter() - t0, time.process_time() - c0
         rep = res.report()
         rep["batch"] = to_jsonable(rec)
         rep["inputs"] = {k: row.get(k) for k in row}
