@@ -360,15 +360,30 @@ def _shifted(size=32, shift=1.5, seed=3):
                                                                          mode="nearest")).float()[None]
 
 
-def test_ssd_does_not_depend_on_the_contrast():
+@pytest.mark.parametrize("metric, scale", [("ssd", lambda x: 0.5 + 0.05 * x), ("ncc", lambda x: 1e-3 * x)])
+def test_registration_does_not_depend_on_the_contrast(metric, scale):
     f, m = _shifted()
-    kw = dict(metric="ssd", grid=5, levels=1, max_iter=40)
+    kw = dict(metric=metric, grid=5, levels=1, max_iter=40)
     unit = register(f, m, **kw)
-    low = register(0.5 + 0.05 * f, 0.5 + 0.05 * m, **kw)
+    low = register(scale(f), scale(m), **kw)
     assert len(low.history) == len(unit.history) > 10
     d_unit, d_low = unit.displacement[0, 8:24, 8:24, 0], low.displacement[0, 8:24, 8:24, 0]
     assert float(d_unit.mean()) == pytest.approx(1.5, abs=0.3)
     assert float((d_unit - d_low).abs().max()) < 0.05
+
+
+def test_thin_image():
+    """An 8 x 2000 strip: the default grid is refused with a message; a grid it can carry finds the shift."""
+    from scipy.ndimage import gaussian_filter, shift as nd_shift
+
+    tex = gaussian_filter(np.random.default_rng(0).random((8, 2000)), (1, 8))
+    tex = (tex - tex.min()) / (tex.max() - tex.min())
+    f = torch.tensor(tex).float()[None]
+    m = torch.tensor(nd_shift(tex, (0, 6), order=3, mode="nearest")).float()[None]
+    with pytest.raises(ValueError, match="the 8x2000 image is smaller"):
+        register(f, m, metric="ssd")
+    res = register(f, m, metric="ssd", grid=4, levels=1)
+    assert res.status == "converged" and float(res.displacement[0, :, 100:1900, 0].mean()) == pytest.approx(6, abs=0.3)
 
 
 def test_status_says_what_happened():
