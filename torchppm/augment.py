@@ -56,7 +56,7 @@ from ._checks import (check_bool, check_choice, check_int, check_kind, check_non
 from .bases import BSplineBasis
 from .domain import Domain
 from .images import as_image_batch
-from .warp import ALIGN_CORNERS
+from .warp import ALIGN_CORNERS, field_from_tables, field_tables
 
 __all__ = ["RandomCertifiedWarp", "WarpOutput", "radius_limit", "distortion_bound", "gradient_bound",
            "spline_basis", "knot_spacing_px", "displacement_field", "displacement_at",
@@ -472,9 +472,9 @@ class RandomCertifiedWarp(nn.Module):
             pts = base.reshape(1, -1, 2).expand(c.shape[0], -1, -1).to(torch.float64)
             pos = invert_displacement(c.to(torch.float64), basis, pts)[0].reshape(-1, H, W, 2).to(dtype)
             return to_norm(pos / s)
-        # the normalization is affine: normalized(x + u) = normalized(x) + slope * u (one fused op)
-        ends = to_norm(torch.tensor([[0.0, 0.0], [1.0 / s, 1.0 / s]], dtype=dtype, device=c.device))
-        return torch.addcmul(to_norm(base / s), displacement_field(c, basis, dtype), ends[1] - ends[0])
+        # the field of x + u (u in pixels = model units * s) from warp's separable tables
+        tab = field_tables(basis, (H, W), dtype, c.device)
+        return field_from_tables(c.reshape(c.shape[0], -1, 2).to(dtype) / s, None, tab, basis.grid)
 
     def _keypoints(self, keypoints, c, sel, basis, B, inverse):
         kp = check_points(keypoints, "keypoints", dtype=None)

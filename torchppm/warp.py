@@ -34,7 +34,7 @@ from .images import as_image_batch
 from .mapping import PlanarMap, evaluate_grid
 
 __all__ = ["ALIGN_CORNERS", "grid_field", "sampling_grid", "warp_image", "deform_image", "remap_fields",
-           "field_tables", "warp_with_coeffs", "WarpLayer"]
+           "field_tables", "field_from_tables", "warp_with_coeffs", "WarpLayer"]
 
 #: the one ``align_corners`` convention of the library
 ALIGN_CORNERS = True
@@ -42,8 +42,8 @@ ALIGN_CORNERS = True
 _MODES = ("bilinear", "nearest", "bicubic")
 
 
-def grid_field(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, shape: Tuple[int, int]
-               ) -> torch.Tensor:
+def grid_field(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, shape: Tuple[int, int],
+               rows: Optional[torch.Tensor] = None, cols: Optional[torch.Tensor] = None) -> torch.Tensor:
     """``f`` at the pixel centres of an ``(h, w)`` image of ``basis.domain``, as a ``grid_sample``
     field (``align_corners=True``), differentiable in ``coeffs`` and ``affine``.
 
@@ -54,7 +54,10 @@ def grid_field(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, shape: 
     Args:
         basis: the basis of the map.
         coeffs: ``(B, n, 2)``; affine: ``(B, 2, 3)`` as ``[A | b]``.
-        shape: ``(h, w)`` of the output.
+        shape: ``(h, w)`` of the lattice.
+        rows, cols: optional indices of a sub-lattice (the pixels ``(rows[i], cols[j])``; e.g. a
+            random subset for a stochastic similarity): the output is then ``(B, len(rows),
+            len(cols), 2)``.
     Returns:
         ``(B, h, w, 2)`` normalized coordinates in the dtype of ``coeffs``.
 
@@ -68,6 +71,10 @@ def grid_field(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, shape: 
     dom = basis.domain
     h, w = int(shape[0]), int(shape[1])
     xs, ys = dom.grid_axes(w, h, dtype=coeffs.dtype, device=coeffs.device)
+    if rows is not None:
+        ys = ys[rows.to(ys.device)]
+    if cols is not None:
+        xs = xs[cols.to(xs.device)]
     v, _ = evaluate_grid(basis, coeffs, affine, xs, ys, jacobian=False)
     return dom.model_to_normalized(v)
 
@@ -291,9 +298,16 @@ def _check_layer_inputs(images: Any, coeffs: Any, affine: Any, n: int) -> None:
         raise ValueError(f"affine: expected ({B}, 2, 3) (or batch 1) as [A | b], got {tuple(affine.shape)}")
 
 
-def _field_from_tables(coeffs: torch.Tensor, affine: Optional[torch.Tensor], tab: Dict[str, torch.Tensor],
+def field_from_tables(coeffs: torch.Tensor, affine: Optional[torch.Tensor], tab: Dict[str, torch.Tensor],
                        grid: Tuple[int, int]) -> torch.Tensor:
-    """``(B, h, w, 2)`` normalized field from the tables of :func:`field_tables` (differentiable)."""
+    """``(B, h, w, 2)`` normalized field of ``coeffs: (B, n, 2)`` and ``affine: (B, 2, 3)`` (``None``:
+    the identity) from the tables of :func:`field_tables` (differentiable, the tables' dtype).
+
+    >>> from torchppm import Domain
+    >>> b = BSplineBasis(Domain.from_shape(3, 3), (4, 4))
+    >>> field_from_tables(torch.zeros(1, 16, 2), None, field_tables(b, (3, 3)), b.grid)[0, 1].tolist()
+    [[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0]]
+    """
     B = coeffs.shape[0]
     C = coeffs.reshape(B, grid[1], grid[0], 2).permute(0, 3, 1, 2)  # (B, 2, gy, gx)
     v = torch.matmul(torch.matmul(tab["by"], C), tab["bxt"]).permute(0, 2, 3, 1)  # (B, h, w, 2)
@@ -347,7 +361,7 @@ def warp_with_coeffs(images: torch.Tensor, coeffs: torch.Tensor, affine: Optiona
     a = None if affine is None else affine.to(dtype=dt, device=dev)
     if isinstance(basis, BSplineBasis):
         tab = field_tables(basis, (h, w), dt, dev) if tables is None else tables
-        field = _field_from_tables(c, a, tab, basis.grid)
+        field = field_from_tables(c, a, tab, basis.grid)
     else:
         if a is None:
             a = torch.eye(2, 3, dtype=dt, device=dev).expand(c.shape[0], 2, 3)
