@@ -288,8 +288,10 @@ def test_transparent_and_alpha_images(tmp_path, pair, capsys):
     img[3, :4] = 0.0
     fx, mv, masks = registration_inputs(img, img.clone())
     assert fx.shape[0] == 3 and mv.shape[0] == 3
-    (key, value), = masks.items()
-    assert key in ("mask", "fixed_mask") and torch.equal(value, img[3])
+    assert torch.equal(masks.get("fixed_mask", masks.get("mask")), img[3])
+    assert set(masks) <= {"mask", "fixed_mask", "moving_mask"}
+    if "moving_mask" in masks:
+        assert torch.equal(masks["moving_mask"], img[3])
 
 
 @pytest.mark.parametrize("value, exc, words", [
