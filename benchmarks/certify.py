@@ -12,11 +12,16 @@ Prints one JSON line per measurement:
   (a quarter-circle bend, the centre line keeps its length). For the same ``K_max`` it reports
   the grid resolution per (long) side that the paper bound (eq. 9) and the local bound need:
   from strategy 2 (eq. 14, closed form) and by bisection on the grid size with ``certify``.
+* ``{"bench": "batch", ...}``: 8 maps of 128 x 128 (B-spline 10x10, random small coefficients,
+  local method, ``K = 3``): one :func:`certify` call per map against one :func:`certify_batch`
+  call (the same certificates; the loop also on one thread, the count certify_batch picks for
+  such a batch), in the same run; median wall and CPU milliseconds over the
+  repeats, with the machine (``cpu_count``, ``torch_threads``, ``torch_version``, load average).
 * ``{"bench": "adaptive", ...}``: a B-spline 16x16 map with a localized twist (one corner): the
   points a uniform local-bound grid needs for ``K_max = 1.02 K_points`` (bisection on the grid
   size) against :func:`certify_adaptive` (refines only the knot cells that miss the target).
 
-Usage: ``python benchmarks/certify.py [--quick] [--threads N]``.
+Usage: ``python benchmarks/certify.py [--quick] [--threads N] [--batch-only]``.
 """
 from __future__ import annotations
 
@@ -24,6 +29,8 @@ import argparse
 import json
 import math
 import os
+import platform
+import statistics
 import resource
 import subprocess
 import sys
@@ -33,9 +40,11 @@ from typing import Any, Callable, Dict, List, Optional
 import torch
 
 from torchppm import BSplineBasis, Domain, GaussianBasis, PlanarMap, TPSBasis
-from torchppm.certificate import certify, certify_adaptive, local_modulus, paper_modulus, strategy2
+from torchppm._threads import torch_threads
+from torchppm.certificate import certify, certify_adaptive, certify_batch, local_modulus, paper_modulus, strategy2
 
-__all__ = ["SEED", "BASES", "one_throughput", "bent_bar", "bar_lines", "twist_map", "adaptive_line", "main"]
+__all__ = ["SEED", "BASES", "one_throughput", "bent_bar", "bar_lines", "twist_map", "adaptive_line",
+           "machine_info", "batch_line", "main"]
 
 SEED = 1234
 BASES = ("bspline", "gaussian", "tps")
@@ -213,12 +222,57 @@ def adaptive_line() -> Dict[str, Any]:
             "adaptive_seconds": round(t_ad, 3), "uniform_bisection_seconds": round(t_uni, 2)}
 
 
+# ---------------------------------------------------------------------------- batch
+def machine_info() -> Dict[str, Any]:
+    """CPU count, torch intra-op threads, versions and the 1-minute load average of this run."""
+    return {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "torch_version": torch.__version__, "python": platform.python_version(),
+            "machine": platform.machine(), "loadavg_1min": round(os.getloadavg()[0], 2)}
+
+
+def batch_line(repeats: int = 7, n_maps: int = 8, size: int = 128, grid: int = 10) -> Dict[str, Any]:
+    """The ``"batch"`` line: ``n_maps`` maps certified one call each vs one :func:`certify_batch`."""
+    b = BSplineBasis(Domain.from_shape(size, size), (grid, grid))
+    g = torch.Generator().manual_seed(SEED)
+    maps = [PlanarMap(b, 0.003 * torch.randn(b.n, 2, generator=g, dtype=torch.float64)) for _ in range(n_maps)]
+    certify_batch(maps, K=3.0)  # warm-up
+    loop_ms, loop_cpu, loop1_ms, loop1_cpu, bat_ms, bat_cpu = [], [], [], [], [], []
+    same = True
+    for _ in range(repeats):
+        t, tc = time.perf_counter(), time.process_time()
+        single = [certify(m, K=3.0) for m in maps]
+        loop_ms.append(1e3 * (time.perf_counter() - t))
+        loop_cpu.append(1e3 * (time.process_time() - tc))
+        with torch_threads(1):  # the loop on the thread count certify_batch picks here
+            t, tc = time.perf_counter(), time.process_time()
+            [certify(m, K=3.0) for m in maps]
+            loop1_ms.append(1e3 * (time.perf_counter() - t))
+            loop1_cpu.append(1e3 * (time.process_time() - tc))
+        t, tc = time.perf_counter(), time.process_time()
+        batch = certify_batch(maps, K=3.0)
+        bat_ms.append(1e3 * (time.perf_counter() - t))
+        bat_cpu.append(1e3 * (time.process_time() - tc))
+        same = same and all(a.certified == c.certified and a.grid_shape == c.grid_shape
+                            and abs(a.k_max - c.k_max) <= 1e-12 for a, c in zip(single, batch))
+    med = statistics.median
+    return {"bench": "batch", "maps": n_maps, "image": [size, size], "basis": f"bspline {grid}x{grid}",
+            "method": batch[0].method, "grid_shape": list(batch[0].grid_shape), "repeats": repeats,
+            "loop_ms_median": round(med(loop_ms), 2), "loop_cpu_ms_median": round(med(loop_cpu), 2),
+            "loop_1thread_ms_median": round(med(loop1_ms), 2),
+            "loop_1thread_cpu_ms_median": round(med(loop1_cpu), 2),
+            "batch_ms_median": round(med(bat_ms), 2), "batch_cpu_ms_median": round(med(bat_cpu), 2),
+            "speedup_cpu": round(med(loop_cpu) / med(bat_cpu), 2),
+            "speedup_cpu_vs_1thread_loop": round(med(loop1_cpu) / med(bat_cpu), 2), "target_batch_ms": 100.0,
+            "all_certified": all(c.certified for c in batch), "same_as_loop": same, "machine": machine_info()}
+
+
 # ---------------------------------------------------------------------------- driver
 def main(argv: Optional[List[str]] = None) -> None:
     """Parse ``argv`` and print the JSON lines (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short run (fewer grids, no paper bisection)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    ap.add_argument("--batch-only", action="store_true", help="only the batch line")
     ap.add_argument("--one", nargs=4, metavar=("BASIS", "N", "METHOD", "REPEATS"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.threads:
@@ -226,6 +280,9 @@ def main(argv: Optional[List[str]] = None) -> None:
     if args.one:
         b, n, meth, rep = args.one
         print(json.dumps(one_throughput(b, int(n), meth, int(rep))), flush=True)
+        return
+    print(json.dumps(batch_line()), flush=True)
+    if args.batch_only:
         return
     grids = (200, 1000, 6000)
     runs = []

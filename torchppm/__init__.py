@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from . import distortion, metrics, qc
 from .bases import Basis, BSplineBasis, GaussianBasis, ShapeAwareGaussianBasis, TPSBasis
-from .certificate import Certificate, certify
+from .certificate import Certificate, certify, certify_batch
 from .collocation import ActiveSet, Collocation
 from .deform import Deformer, StepReport
 from .domain import CollocationGrid, Domain
@@ -44,6 +44,7 @@ __all__ = [
     "TPSBasis",
     "WarpLayer",
     "certify",
+    "certify_batch",
     "deform_image",
     "distortion",
     "metrics",

@@ -46,6 +46,7 @@ Layout of the package (one responsibility per module; the main names are re-expo
 * :mod:`.injectivity`: boundary injectivity and the degree argument (global injectivity);
 * :mod:`.certifier`: :class:`Certificate` and :func:`certify`;
 * :mod:`.adaptive`: :func:`certify_adaptive`;
+* :mod:`.batched`: :func:`certify_batch` (per-map :func:`certify` of a batch, vectorised);
 * :mod:`.strategies`: strategies 1-3 driving a handle deformation (:func:`certify_deformation`).
 
 Argument checks use :mod:`torchppm._checks` (wrong type: ``TypeError``; wrong value: ``ValueError``).
@@ -57,6 +58,7 @@ Argument checks use :mod:`torchppm._checks` (wrong type: ``TypeError``; wrong va
 from __future__ import annotations
 
 from .adaptive import certify_adaptive
+from .batched import certify_batch
 from .bounds import ROUND_MARGIN, StrategyResult, conf_bound, iso_bound, strategy1, strategy2, strategy3
 from .certifier import DEFAULT_MAX_POINTS, MIN_POINTS_PER_SIDE, Certificate, certify
 from .injectivity import MAX_BOUNDARY_SAMPLES
@@ -80,6 +82,7 @@ __all__ = [
     "strategy3",
     "certify",
     "certify_adaptive",
+    "certify_batch",
     "certify_deformation",
     "DEFAULT_MAX_POINTS",
     "MIN_POINTS_PER_SIDE",

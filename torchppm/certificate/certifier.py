@@ -28,7 +28,7 @@ from ..domain import Domain
 from ..mapping import PlanarMap
 from .bounds import BlockBounds, block_bounds, strategy2
 from .grid import LocalField, ScanGrid, build_grid, capped_step, cells_for_grid, grid_counts
-from .injectivity import global_injectivity
+from .injectivity import global_injectivity_batch
 from .local_bound import CellLipschitz, bspline_cell_lipschitz
 from .moduli import Modulus, jacobian_modulus, paper_modulus
 from .scan import ScanStats, scan
@@ -317,13 +317,26 @@ def scan_chunk(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Scan
     return scan(basis, coeffs, aff, grid, kind, field_), (field_.L_max.cpu() if field_ is not None else None)
 
 
-def _certify(pmap: PlanarMap, domain: Optional[Domain], K: float, kind: str, delta: Optional[float],
-             h: Optional[float], method: str, max_points: Optional[int],
-             device: Optional[Union[str, torch.device]], boundary: bool,
-             scan_grid: Any) -> Union[Certificate, List[Certificate]]:
-    """:func:`certify` with the scan of a grid done by ``scan_grid`` (the signature of
-    :func:`scan_chunk`; any function returning the same reductions, e.g. tile by tile)."""
-    t0 = time.perf_counter()
+@dataclass(frozen=True)
+class _Args:
+    """The checked arguments of one certification (see :func:`_checked_args`)."""
+
+    basis: Basis
+    dom: Domain
+    dev: torch.device
+    coeffs: torch.Tensor  # (B, n, 2) float64, detached
+    aff: torch.Tensor  # (B, 2, 3)
+    K: float
+    kind: str
+    delta: Optional[float]
+    h: Optional[float]
+    cap: int
+
+
+def _checked_args(pmap: PlanarMap, domain: Optional[Domain], K: float, kind: str, delta: Optional[float],
+                  h: Optional[float], method: str, max_points: Optional[int],
+                  device: Optional[Union[str, torch.device]], boundary: bool) -> _Args:
+    """Check the arguments of :func:`certify` (``TypeError`` / ``ValueError`` naming the argument)."""
     dev, coeffs, aff = _map_on_device(pmap, device)
     basis = pmap.basis
     dom = basis.domain if domain is None else domain
@@ -338,79 +351,114 @@ def _certify(pmap: PlanarMap, domain: Optional[Domain], K: float, kind: str, del
     hv = None if h is None else check_positive(h, "h")
     cap = DEFAULT_MAX_POINTS if max_points is None else check_int(max_points, "max_points", lo=4)
     check_bool(boundary, "boundary")
+    return _Args(basis, dom, dev, coeffs, aff, Kv, kind, dv, hv, cap)
+
+
+def _certify(pmap: PlanarMap, domain: Optional[Domain], K: float, kind: str, delta: Optional[float],
+             h: Optional[float], method: str, max_points: Optional[int],
+             device: Optional[Union[str, torch.device]], boundary: bool,
+             scan_grid: Any) -> Union[Certificate, List[Certificate]]:
+    """:func:`certify` with the scan of a grid done by ``scan_grid`` (the signature of
+    :func:`scan_chunk`; any function returning the same reductions, e.g. tile by tile)."""
+    t0 = time.perf_counter()
+    a = _checked_args(pmap, domain, K, kind, delta, h, method, max_points, device, boundary)
+    basis, dom, coeffs, aff, dev = a.basis, a.dom, a.coeffs, a.aff, a.dev
+    Kv, kind, dv, hv, cap = a.K, a.kind, a.delta, a.h, a.cap
     B = coeffs.shape[0]
     notes: List[str] = []
     plan = _plan_method(basis, coeffs, method)
-    use_local, cells_dom = plan.use_local, plan.cells
     paper_mods, plan_mods = plan.paper, plan.planning
 
-    # ------------------------------------------------------------------ grid plan
-    capped = False
-    if hv is not None:
-        step = _step_for_h(dom, hv)
-        nx, ny = grid_counts(dom, step)
-        if nx * ny > cap:
-            raise ValueError(f"h: a fill distance of {hv:.4g} needs a {ny} x {nx} grid, more than "
-                             f"max_points = {cap}")
-    else:
-        longest = max(dom.extent)
-        coarse = longest / (MIN_POINTS_PER_SIDE - 1)
-        if plan_mods is None:
-            step = coarse
-        else:
-            hs = [_planning_h(m, Kv, kind, dv) for m in plan_mods]
-            step = min(coarse, _step_for_h(dom, min(hs))) if min(hs) > 0 else coarse
-        step, capped = capped_step(dom, step, cap)
-
-    def run(step_: float) -> Tuple[ScanGrid, ScanStats, Optional[torch.Tensor]]:
-        """Scan the grid of spacing ``step_``, a chunk of batch items at a time (bounded memory)."""
-        grid_ = build_grid(dom, step_, dev)
-        nx_ = grid_.shape[1]
-        width = 8 * basis.grid[1] if isinstance(basis, BSplineBasis) else 64
-        bchunk = max(1, BATCH_ELEMS // max(1, width * nx_))
-        stats, lmax = [], []
-        for b0 in range(0, B, bchunk):
-            bs_ = slice(b0, min(B, b0 + bchunk))
-            sub = None
-            if use_local:
-                sub = dataclasses.replace(cells_dom, Lu=cells_dom.Lu[bs_], Lv=cells_dom.Lv[bs_])
-            st, lm = scan_grid(basis, coeffs[bs_], aff[bs_], grid_, kind, sub)
-            stats.append(st)
-            lmax.append(lm)
-        return grid_, ScanStats.cat(stats), (torch.cat(lmax) if use_local else None)
-
-    grid, raw, lfield = run(step)
+    step, capped = _first_step(dom, plan_mods, Kv, kind, dv, hv, cap)
+    grid, raw, lfield = _scan_maps(basis, dom, coeffs, aff, step, kind, plan.cells, dev, scan_grid)
     results = [block_bounds(raw, b, grid, kind, dv, paper_mods, lfield) for b in range(B)]
     if hv is None and plan_mods is not None and not all(r.k_max is not None for r in results):
-        h2s = [m.inverse(0.5 * r.sigma_min) for m, r in zip(plan_mods, results)
-               if r.oriented and r.k_max is None]
-        if h2s:
-            h2 = min(h2s)
-            step2, capped2 = capped_step(dom, _step_for_h(dom, h2), cap) if h2 > 0 else (step, capped)
-            if step2 < step * (1.0 - 1e-9):
-                notes.append(f"second pass: grid refined from h={grid.h:.3g} using the measured sigma_min")
-                step, capped = step2, capped2
-                grid, raw, lfield = run(step)
-                results = [block_bounds(raw, b, grid, kind, dv, paper_mods, lfield) for b in range(B)]
+        refined = _refined_step(dom, plan_mods, results, step, capped, cap)
+        if refined is not None:
+            notes.append(f"second pass: grid refined from h={grid.h:.3g} using the measured sigma_min")
+            step, capped = refined
+            grid, raw, lfield = _scan_maps(basis, dom, coeffs, aff, step, kind, plan.cells, dev, scan_grid)
+            results = [block_bounds(raw, b, grid, kind, dv, paper_mods, lfield) for b in range(B)]
     if capped:
         notes.append(f"grid capped at max_points = {cap}")
 
     # ------------------------------------------------------------------ certificates
-    certs: List[Certificate] = []
-    for b in range(B):
-        r = results[b]
-        bnd, glob, why = None, None, "boundary proof skipped (boundary=False)"
-        if boundary:
-            bnd, glob, why = global_injectivity(basis, dom, coeffs[b], aff[b], r.locally, r.sigma_lower,
-                                                plan.jacobian_modulus(b), r.det_changes_sign)
-        certs.append(_certificate(r, kind=kind, K=Kv, delta=dv, method=plan.label, fill_distance=grid.h,
-                                  boundary_injective=bnd, globally_injective=glob, injectivity_reason=why,
-                                  points_evaluated=grid.npoints, grid_shape=grid.shape, seconds=0.0,
-                                  batch_index=b, batch_size=B, notes=tuple(notes)))
+    inj = _injectivity(plan, dom, coeffs, aff, results, boundary)
+    certs = [_certificate(results[b], kind=kind, K=Kv, delta=dv, method=plan.label, fill_distance=grid.h,
+                          boundary_injective=inj[b][0], globally_injective=inj[b][1],
+                          injectivity_reason=inj[b][2], points_evaluated=grid.npoints,
+                          grid_shape=grid.shape, seconds=0.0, batch_index=b, batch_size=B,
+                          notes=tuple(notes)) for b in range(B)]
     secs = time.perf_counter() - t0
     certs = [dataclasses.replace(c, seconds=secs) for c in certs]
     log.debug("certify: %d map(s), grid %s, %.3f s", B, grid.shape, secs)
     return certs[0] if B == 1 else certs
+
+
+def _first_step(dom: Domain, mods: Optional[List[Modulus]], K: float, kind: str, delta: Optional[float],
+                h: Optional[float], cap: int) -> Tuple[float, bool]:
+    """Grid spacing of the first pass and whether ``max_points`` capped it: ``h`` given ->
+    ``sqrt(2) h`` (``ValueError`` beyond ``cap``), else the finest strategy-2 spacing the moduli
+    ``mods`` need, clamped to ``[MIN_POINTS_PER_SIDE per side, cap]``."""
+    if h is not None:
+        step = _step_for_h(dom, h)
+        nx, ny = grid_counts(dom, step)
+        if nx * ny > cap:
+            raise ValueError(f"h: a fill distance of {h:.4g} needs a {ny} x {nx} grid, more than "
+                             f"max_points = {cap}")
+        return step, False
+    coarse = max(dom.extent) / (MIN_POINTS_PER_SIDE - 1)
+    if mods is None:
+        step = coarse
+    else:
+        hs = [_planning_h(m, K, kind, delta) for m in mods]
+        step = min(coarse, _step_for_h(dom, min(hs))) if min(hs) > 0 else coarse
+    return capped_step(dom, step, cap)
+
+
+def _refined_step(dom: Domain, mods: List[Modulus], results: List[BlockBounds], step: float, capped: bool,
+                  cap: int) -> Optional[Tuple[float, bool]]:
+    """Spacing (and capped flag) of the second pass at ``omega^-1(sigma_min / 2)`` of the oriented
+    maps that did not certify, or ``None`` when it would not refine the grid of spacing ``step``."""
+    h2s = [m.inverse(0.5 * r.sigma_min) for m, r in zip(mods, results) if r.oriented and r.k_max is None]
+    if not h2s:
+        return None
+    h2 = min(h2s)
+    step2, capped2 = capped_step(dom, _step_for_h(dom, h2), cap) if h2 > 0 else (step, capped)
+    return (step2, capped2) if step2 < step * (1.0 - 1e-9) else None
+
+
+def _scan_maps(basis: Basis, dom: Domain, coeffs: torch.Tensor, aff: torch.Tensor, step: float, kind: str,
+               cells: Optional[CellLipschitz], dev: torch.device, scan_grid: Any
+               ) -> Tuple[ScanGrid, ScanStats, Optional[torch.Tensor]]:
+    """Scan the grid of spacing ``step`` for the maps ``coeffs (B, n, 2)``, ``aff (B, 2, 3)``, a chunk
+    of maps at a time (bounded memory); ``cells``: the knot-cell bounds of the same maps (local
+    method) or ``None``. Returns the grid, the statistics and the ``(B,)`` local constants."""
+    B = coeffs.shape[0]
+    grid = build_grid(dom, step, dev)
+    nx = grid.shape[1]
+    width = 8 * basis.grid[1] if isinstance(basis, BSplineBasis) else 64
+    bchunk = max(1, BATCH_ELEMS // max(1, width * nx))
+    stats, lmax = [], []
+    for b0 in range(0, B, bchunk):
+        bs_ = slice(b0, min(B, b0 + bchunk))
+        sub = None if cells is None else dataclasses.replace(cells, Lu=cells.Lu[bs_], Lv=cells.Lv[bs_])
+        st, lm = scan_grid(basis, coeffs[bs_], aff[bs_], grid, kind, sub)
+        stats.append(st)
+        lmax.append(lm)
+    return grid, ScanStats.cat(stats), (torch.cat(lmax) if cells is not None else None)
+
+
+def _injectivity(plan: _MethodPlan, dom: Domain, coeffs: torch.Tensor, aff: torch.Tensor,
+                 results: List[BlockBounds], boundary: bool
+                 ) -> List[Tuple[Optional[bool], Optional[bool], str]]:
+    """``(boundary_injective, globally_injective, reason)`` per map (all maps of ``plan``)."""
+    if not boundary:
+        return [(None, None, "boundary proof skipped (boundary=False)")] * len(results)
+    return global_injectivity_batch(plan.basis, dom, coeffs, aff, [r.locally for r in results],
+                                    [r.sigma_lower for r in results],
+                                    [plan.jacobian_modulus(b) for b in range(len(results))],
+                                    [r.det_changes_sign for r in results])
 
 
 def _certificate(r: BlockBounds, **kw: Any) -> Certificate:

@@ -9,7 +9,7 @@ array([1.])
 from __future__ import annotations
 
 import math
-from typing import Optional, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -26,6 +26,7 @@ __all__ = [
     "boundary_touching_bspline",
     "segment_distance",
     "global_injectivity",
+    "global_injectivity_batch",
 ]
 
 #: most boundary samples the boundary-curve certificate may use
@@ -112,47 +113,49 @@ def segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndar
     return np.where(crossing, 0.0, d)
 
 
-def _boundary_curve_rectangle(basis: Basis, c: torch.Tensor, a: torch.Tensor, domain: Domain,
-                              omega_J: Modulus, sigma_lower: float) -> Tuple[Optional[bool], str]:
-    """Certify that ``f`` restricted to the rectangle's boundary is injective (a simple closed curve).
-
-    Samples ``x_k`` on the boundary (corners included) with spacing ``<= eta``; ``omega_J`` is a
-    modulus of ``J`` in the Frobenius norm. Then
-    (A) for each sample, ``omega_J(eta) < sigma(J(x_k))`` makes ``f`` injective on the convex set
-        ``B(x_k, eta) & Omega`` (``|f(x) - f(y) - J(x_k)(x - y)| <= omega_J(eta) |x - y|``), which
-        contains the two boundary pieces at ``x_k``: adjacent pieces never meet except at ``x_k``;
-    (B) each piece ``gamma([s_k, s_k+1])`` lies within ``rho = eta omega_J(eta) / 2`` of its chord
-        (``|e'| <= omega_J(eta)`` for ``e = gamma - chord``), so non-adjacent pieces are disjoint
-        when their chords are more than ``2 rho`` apart (checked exactly on KD-tree candidates).
-    """
-    from scipy.spatial import cKDTree
-
+def _boundary_samples(domain: Domain, omega_J: Modulus, sigma_lower: float
+                      ) -> Union[str, Tuple[Tuple[int, ...], float]]:
+    """Sample plan of the boundary-curve certificate: ``(counts per side, eta_p)`` (spacing
+    ``<= eta`` with ``omega_J(eta) = sigma_lower / 2``, at most a sixteenth of the longer side),
+    or the reason (a string) why there is none."""
     xm, ym = domain.extent
-    corners = np.array([[0.0, 0.0], [xm, 0.0], [xm, ym], [0.0, ym]])
     if omega_J.is_zero:
         eta = max(xm, ym) / 16.0
     else:
         eta = omega_J.inverse(0.5 * sigma_lower)
         if not eta > 0:
-            return None, "boundary curve certificate: no admissible sample spacing"
+            return "boundary curve certificate: no admissible sample spacing"
     eta = min(eta, max(xm, ym) / 16.0)
     lens = [xm, ym, xm, ym]
-    counts = [max(1, int(math.ceil(L / eta))) for L in lens]
+    counts = tuple(max(1, int(math.ceil(L / eta))) for L in lens)
     N = sum(counts)
     if N > MAX_BOUNDARY_SAMPLES:
-        return None, (f"boundary curve certificate needs {N} boundary samples (> {MAX_BOUNDARY_SAMPLES}); "
-                      "boundary injectivity not proven")
+        return (f"boundary curve certificate needs {N} boundary samples (> {MAX_BOUNDARY_SAMPLES}); "
+                "boundary injectivity not proven")
+    return counts, max(L / k for L, k in zip(lens, counts))
+
+
+def _boundary_points(domain: Domain, counts: Tuple[int, ...], device: torch.device) -> torch.Tensor:
+    """``(N, 2)`` float64 boundary samples, ``counts[e]`` per side, counter-clockwise from ``(0, 0)``."""
+    xm, ym = domain.extent
+    corners = np.array([[0.0, 0.0], [xm, 0.0], [xm, ym], [0.0, ym]])
     pts = []
     for e in range(4):
         t = np.arange(counts[e]) / counts[e]
         p0, p1 = corners[e], corners[(e + 1) % 4]
         pts.append(p0[None] + t[:, None] * (p1 - p0)[None])
-    P = torch.from_numpy(np.concatenate(pts, 0)).to(device=c.device, dtype=torch.float64)
-    eta_p = max(L / k for L, k in zip(lens, counts))
-    with torch.no_grad():
-        val, J = evaluate(basis, c.unsqueeze(0), a.unsqueeze(0), P, jacobian=True)
-    sig, _ = singular_values(J[0])
-    det = J[0, :, 0, 0] * J[0, :, 1, 1] - J[0, :, 0, 1] * J[0, :, 1, 0]
+    return torch.from_numpy(np.concatenate(pts, 0)).to(device=device, dtype=torch.float64)
+
+
+def _boundary_curve_test(val: torch.Tensor, J: torch.Tensor, eta_p: float, omega_J: Modulus
+                         ) -> Tuple[Optional[bool], str]:
+    """Tests (A) and (B) of :func:`_boundary_curve_rectangle` on the sampled curve ``val (N, 2)``
+    with Jacobians ``J (N, 2, 2)`` (samples of spacing ``<= eta_p``)."""
+    from scipy.spatial import cKDTree
+
+    N = val.shape[0]
+    sig, _ = singular_values(J)
+    det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
     wJ = omega_J(eta_p)
     if not math.isfinite(wJ):
         return None, "boundary curve certificate: sample spacing beyond the modulus' validity range"
@@ -160,7 +163,7 @@ def _boundary_curve_rectangle(basis: Basis, c: torch.Tensor, a: torch.Tensor, do
         return None, (f"boundary curve certificate failed the local test (omega_J(eta) = {wJ:.3g} vs "
                       f"min sigma {float(sig.min()):.3g})")
     rho = 0.5 * eta_p * wJ
-    g = val[0].cpu().numpy()
+    g = val.cpu().numpy()
     g1 = np.roll(g, -1, axis=0)
     mids, clen = 0.5 * (g + g1), np.linalg.norm(g1 - g, axis=1)
     eps = 1e-12 * (1.0 + float(np.abs(g).max()))  # float64 rounding of the sampled curve
@@ -180,6 +183,54 @@ def _boundary_curve_rectangle(basis: Basis, c: torch.Tensor, a: torch.Tensor, do
                               f"come within {float(d[k]):.3g} (tube 2 rho = {2 * rho:.3g})")
     return True, (f"the boundary image is a simple closed curve ({N} samples, tube {rho:.2g}); with local "
                   "injectivity on the rectangle this gives global injectivity (degree argument)")
+
+
+def _boundary_curve_rectangle(basis: Basis, c: torch.Tensor, a: torch.Tensor, domain: Domain,
+                              omega_J: Modulus, sigma_lower: float) -> Tuple[Optional[bool], str]:
+    """Certify that ``f`` restricted to the rectangle's boundary is injective (a simple closed curve).
+
+    Samples ``x_k`` on the boundary (corners included) with spacing ``<= eta``; ``omega_J`` is a
+    modulus of ``J`` in the Frobenius norm. Then
+    (A) for each sample, ``omega_J(eta) < sigma(J(x_k))`` makes ``f`` injective on the convex set
+        ``B(x_k, eta) & Omega`` (``|f(x) - f(y) - J(x_k)(x - y)| <= omega_J(eta) |x - y|``), which
+        contains the two boundary pieces at ``x_k``: adjacent pieces never meet except at ``x_k``;
+    (B) each piece ``gamma([s_k, s_k+1])`` lies within ``rho = eta omega_J(eta) / 2`` of its chord
+        (``|e'| <= omega_J(eta)`` for ``e = gamma - chord``), so non-adjacent pieces are disjoint
+        when their chords are more than ``2 rho`` apart (checked exactly on KD-tree candidates).
+    """
+    plan = _boundary_samples(domain, omega_J, sigma_lower)
+    if isinstance(plan, str):
+        return None, plan
+    counts, eta_p = plan
+    P = _boundary_points(domain, counts, c.device)
+    with torch.no_grad():
+        val, J = evaluate(basis, c.unsqueeze(0), a.unsqueeze(0), P, jacobian=True)
+    return _boundary_curve_test(val[0], J[0], eta_p, omega_J)
+
+
+def _decided_without_curve(basis: Basis, domain: Domain, c: torch.Tensor, a: torch.Tensor, locally: bool,
+                           omega_J: Optional[Modulus], det_changes_sign: bool
+                           ) -> Optional[Tuple[Optional[bool], Optional[bool], str]]:
+    """The answer of :func:`global_injectivity` when it needs no boundary-curve test, else ``None``."""
+    rect = domain.mask is None
+    if not locally:
+        if rect and det_changes_sign:
+            return None, False, ("det J takes both signs on the connected domain: f folds and is not "
+                                 "injective")
+        return None, None, "local injectivity not proven, so global injectivity is not either"
+    A = a[:, :2]
+    detA = float(A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0])
+    if _affine_on_boundary(basis, domain, c):
+        if detA > 0:
+            return True, True, ("f equals the affine map A x + b (det A > 0) on the boundary and is locally "
+                                "injective: globally injective (degree argument)")
+        return None, None, "f is affine on the boundary but det A <= 0"
+    if not rect:
+        return None, None, ("boundary injectivity not proven: on a masked domain it is proven only when f is "
+                            "affine on the boundary")
+    if omega_J is None:
+        return None, None, "boundary injectivity not proven: no modulus for the Jacobian"
+    return None
 
 
 def global_injectivity(basis: Basis, domain: Domain, c: torch.Tensor, a: torch.Tensor, locally: bool,
@@ -208,23 +259,47 @@ def global_injectivity(basis: Basis, domain: Domain, c: torch.Tensor, a: torch.T
     >>> global_injectivity(b, b.domain, torch.zeros(b.n, 2), a, True, 1.0, None)[:2]
     (True, True)
     """
-    rect = domain.mask is None
-    if not locally:
-        if rect and det_changes_sign:
-            return None, False, ("det J takes both signs on the connected domain: f folds and is not "
-                                 "injective")
-        return None, None, "local injectivity not proven, so global injectivity is not either"
-    A = a[:, :2]
-    detA = float(A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0])
-    if _affine_on_boundary(basis, domain, c):
-        if detA > 0:
-            return True, True, ("f equals the affine map A x + b (det A > 0) on the boundary and is locally "
-                                "injective: globally injective (degree argument)")
-        return None, None, "f is affine on the boundary but det A <= 0"
-    if not rect:
-        return None, None, ("boundary injectivity not proven: on a masked domain it is proven only when f is "
-                            "affine on the boundary")
-    if omega_J is None:
-        return None, None, "boundary injectivity not proven: no modulus for the Jacobian"
+    done = _decided_without_curve(basis, domain, c, a, locally, omega_J, det_changes_sign)
+    if done is not None:
+        return done
     b_ok, why = _boundary_curve_rectangle(basis, c, a, domain, omega_J, sigma_lower)
     return b_ok, (True if b_ok else None), why
+
+
+def global_injectivity_batch(basis: Basis, domain: Domain, coeffs: torch.Tensor, aff: torch.Tensor,
+                             locally: Sequence[bool], sigma_lower: Sequence[float],
+                             omega_J: Sequence[Optional[Modulus]], det_changes_sign: Sequence[bool]
+                             ) -> List[Tuple[Optional[bool], Optional[bool], str]]:
+    """:func:`global_injectivity` of ``B`` maps of one basis, ``coeffs (B, n, 2)``, ``aff (B, 2, 3)``
+    (the other arguments one entry per map): the boundary curves of maps with the same sample plan
+    are evaluated in one batched call; each map's answer equals :func:`global_injectivity`'s.
+
+    >>> from torchppm import BSplineBasis
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 6)
+    >>> a = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=torch.float64).expand(2, 2, 3)
+    >>> [r[:2] for r in global_injectivity_batch(b, b.domain, torch.zeros(2, b.n, 2), a,
+    ...                                          [True, False], [1.0, 0.0], [None, None], [False, False])]
+    [(True, True), (None, None)]
+    """
+    B = coeffs.shape[0]
+    out: List[Optional[Tuple[Optional[bool], Optional[bool], str]]] = [None] * B
+    groups: Dict[Tuple[int, ...], List[Tuple[int, float]]] = {}
+    for b in range(B):
+        done = _decided_without_curve(basis, domain, coeffs[b], aff[b], locally[b], omega_J[b],
+                                      det_changes_sign[b])
+        if done is None:
+            plan = _boundary_samples(domain, omega_J[b], sigma_lower[b])
+            if isinstance(plan, str):
+                done = None, None, plan
+            else:
+                groups.setdefault(plan[0], []).append((b, plan[1]))
+        out[b] = done
+    for counts, members in groups.items():
+        idx = torch.tensor([m[0] for m in members], device=coeffs.device)
+        P = _boundary_points(domain, counts, coeffs.device)
+        with torch.no_grad():
+            val, J = evaluate(basis, coeffs.index_select(0, idx), aff.index_select(0, idx), P, jacobian=True)
+        for k, (b, eta_p) in enumerate(members):
+            b_ok, why = _boundary_curve_test(val[k], J[k], eta_p, omega_J[b])
+            out[b] = b_ok, (True if b_ok else None), why
+    return out  # type: ignore[return-value]

@@ -1,0 +1,172 @@
+"""Batched certification: :func:`certify_batch` certifies ``B`` maps of one basis in vectorised
+passes and returns exactly what :func:`~torchppm.certificate.certify` returns for each map alone.
+
+:func:`certify` of a batched :class:`~torchppm.PlanarMap` scans one grid for all maps (the finest
+any needs); :func:`certify_batch` plans each map's own grid (strategy 2, eq. 14/15, per map),
+scans the maps that plan the same grid together (shared grid and basis tables, one matrix
+product per tile for all of them), does the second pass per map where :func:`certify` would,
+and evaluates the boundary curves of the injectivity proof in one call per sample plan.
+
+>>> import torch
+>>> from torchppm import BSplineBasis, Domain, PlanarMap
+>>> b = BSplineBasis(Domain.from_shape(32, 32), 6)
+>>> g = torch.Generator().manual_seed(0)
+>>> maps = [PlanarMap(b, 0.002 * torch.randn(b.n, 2, generator=g)) for _ in range(3)]
+>>> certs = certify_batch(maps, K=2.0)
+>>> [c.certified for c in certs], certs[1].k_max == certify(maps[1], K=2.0).k_max
+([True, True, True], True)
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import torch
+
+from ..bases.base import Basis
+from ..domain import Domain
+from ..mapping import PlanarMap
+from .bounds import BlockBounds, block_bounds
+from .._threads import choose_threads, torch_threads
+from .certifier import (Certificate, _Args, _certificate, _checked_args, _first_step, _injectivity, _plan_method,
+                        _refined_step, _scan_maps, certify, scan_chunk)
+from .local_bound import CellLipschitz
+
+__all__ = ["certify_batch"]
+
+log = logging.getLogger(__name__)
+
+
+def _same_basis(b: Basis, basis: Basis) -> bool:
+    """The same basis object, or one with the same description, domain and state tensors."""
+    if b is basis:
+        return True
+    if type(b) is not type(basis) or b.describe() != basis.describe():
+        return False
+    if b.domain.describe() != basis.domain.describe() or b.domain.mask is not None or basis.domain.mask is not None:
+        return False
+    s1, s2 = b.state(), basis.state()
+    if s1 is None or s2 is None:
+        return s1 is None and s2 is None
+    return isinstance(s1, torch.Tensor) and isinstance(s2, torch.Tensor) and s1.shape == s2.shape \
+        and bool(torch.equal(s1.cpu(), s2.cpu()))
+
+
+def _stack_maps(maps: Union[PlanarMap, Sequence[PlanarMap]]) -> PlanarMap:
+    """One batched :class:`PlanarMap` from a batched map or a non-empty sequence of maps that share
+    one basis (the same object, or bases with the same description on a rectangle)."""
+    if isinstance(maps, PlanarMap):
+        return maps
+    if isinstance(maps, (str, bytes)) or not isinstance(maps, Sequence):
+        raise TypeError(f"maps: expected a PlanarMap or a sequence of PlanarMaps, got {type(maps).__name__}")
+    if len(maps) == 0:
+        raise ValueError("maps: empty sequence")
+    for i, m in enumerate(maps):
+        if not isinstance(m, PlanarMap):
+            raise TypeError(f"maps[{i}]: expected a torchppm PlanarMap, got {type(m).__name__}")
+    basis = maps[0].basis
+    for i, m in enumerate(maps[1:], 1):
+        if not _same_basis(m.basis, basis):
+            raise ValueError(f"maps[{i}]: its basis differs from maps[0]'s (a batch shares one basis)")
+    dev, dt = maps[0].coeffs.device, torch.float64
+    coeffs = torch.cat([m.coeffs.detach().to(device=dev, dtype=dt) for m in maps], 0)
+    aff = torch.cat([m.affine.detach().to(device=dev, dtype=dt) for m in maps], 0)
+    return PlanarMap(basis, coeffs, aff, batch_size=coeffs.shape[0], dtype=dt, device=dev)
+
+
+def _cells_of(cells: Optional[CellLipschitz], idx: torch.Tensor) -> Optional[CellLipschitz]:
+    """The knot-cell bounds of the maps ``idx`` (or ``None``)."""
+    if cells is None:
+        return None
+    return dataclasses.replace(cells, Lu=cells.Lu.index_select(0, idx.to(cells.Lu.device)),
+                               Lv=cells.Lv.index_select(0, idx.to(cells.Lv.device)))
+
+
+def certify_batch(maps: Union[PlanarMap, Sequence[PlanarMap]], domain: Optional[Domain] = None,
+                  K: float = 3.0, kind: str = "iso", delta: Optional[float] = None, h: Optional[float] = None,
+                  method: str = "local", max_points: Optional[int] = None,
+                  device: Optional[Union[str, torch.device]] = None, boundary: bool = True,
+                  threads: Optional[int] = None) -> List[Certificate]:
+    """:func:`~torchppm.certificate.certify` of each map, computed together.
+
+    Args:
+        maps: a :class:`PlanarMap` with batch size ``B`` or a sequence of ``B`` maps sharing one
+            basis (each of batch size 1 or more; the items are taken in order).
+        domain, K, kind, delta, h, method, max_points, device, boundary: as for :func:`certify`.
+        threads: torch intra-op threads for the call (default: the policy of
+            :func:`torchppm._threads.choose_threads` for ``B`` images of the domain's size: one
+            thread for small batches or on a busy machine; the caller's setting is restored).
+    Returns:
+        ``B`` certificates; certificate ``b`` equals ``certify`` of map ``b`` alone (same grid,
+        verdicts and bounds up to float64 rounding of the batched products), except ``seconds``
+        (the time of the whole call) and ``batch_index`` / ``batch_size`` (position in the batch).
+
+    >>> import torch
+    >>> from torchppm import BSplineBasis, Domain, PlanarMap
+    >>> b = BSplineBasis(Domain.from_shape(16, 16), 6)
+    >>> m = PlanarMap(b, torch.zeros(2, b.n, 2), batch_size=2)
+    >>> [(c.batch_index, round(c.k_max, 9)) for c in certify_batch(m, h=0.05)]
+    [(0, 1.0), (1, 1.0)]
+    """
+    t0 = time.perf_counter()
+    pmap = _stack_maps(maps)
+    a = _checked_args(pmap, domain, K, kind, delta, h, method, max_points, device, boundary)
+    B = a.coeffs.shape[0]
+    H, W = a.dom.shape
+    with torch_threads(choose_threads(B * H * W, threads)):
+        certs = _certify_each(a, B, method, boundary)
+    secs = time.perf_counter() - t0
+    log.debug("certify_batch: %d map(s), %d grid(s), %.3f s", B, len({c.grid_shape for c in certs}), secs)
+    return [dataclasses.replace(c, seconds=secs) for c in certs]
+
+
+def _certify_each(a: _Args, B: int, method: str, boundary: bool) -> List[Certificate]:
+    """The certificates of :func:`certify_batch` (``seconds`` left at 0)."""
+    plan = _plan_method(a.basis, a.coeffs, method)
+    mods = plan.planning
+    results: List[Optional[BlockBounds]] = [None] * B
+    grids: List[Any] = [None] * B
+    notes: List[List[str]] = [[] for _ in range(B)]
+    capped: List[bool] = [False] * B
+
+    def run(steps: Dict[int, Tuple[float, bool]]) -> None:
+        """Scan map ``b`` on the grid of spacing ``steps[b][0]``, maps of equal spacing together."""
+        groups: Dict[float, List[int]] = {}
+        for b, (st, cp) in steps.items():
+            groups.setdefault(st, []).append(b)
+            capped[b] = cp
+        for st, members in groups.items():
+            idx = torch.tensor(members, device=a.dev)
+            grid, raw, lf = _scan_maps(a.basis, a.dom, a.coeffs.index_select(0, idx), a.aff.index_select(0, idx),
+                                       st, a.kind, _cells_of(plan.cells, idx), a.dev, scan_chunk)
+            pm = None if plan.paper is None else [plan.paper[b] for b in members]
+            for k, b in enumerate(members):
+                results[b] = block_bounds(raw, k, grid, a.kind, a.delta, pm, lf)
+                grids[b] = grid
+
+    first = {b: _first_step(a.dom, None if mods is None else [mods[b]], a.K, a.kind, a.delta, a.h, a.cap)
+             for b in range(B)}
+    run(first)
+    if a.h is None and mods is not None:
+        second = {}
+        for b in range(B):
+            if results[b].k_max is None:
+                refined = _refined_step(a.dom, [mods[b]], [results[b]], first[b][0], first[b][1], a.cap)
+                if refined is not None:
+                    notes[b].append(f"second pass: grid refined from h={grids[b].h:.3g} using the measured "
+                                    "sigma_min")
+                    second[b] = refined
+        if second:
+            run(second)
+    inj = _injectivity(plan, a.dom, a.coeffs, a.aff, results, boundary)
+    certs = []
+    for b in range(B):
+        nb = notes[b] + ([f"grid capped at max_points = {a.cap}"] if capped[b] else [])
+        certs.append(_certificate(results[b], kind=a.kind, K=a.K, delta=a.delta, method=plan.label,
+                                  fill_distance=grids[b].h, boundary_injective=inj[b][0],
+                                  globally_injective=inj[b][1], injectivity_reason=inj[b][2],
+                                  points_evaluated=grids[b].npoints, grid_shape=grids[b].shape, seconds=0.0,
+                                  batch_index=b, batch_size=B, notes=tuple(nb)))
+    return certs
