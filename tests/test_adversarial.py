@@ -253,6 +253,30 @@ def test_read_only_folder(tmp_path, pair, capsys):
         ro.chmod(0o755)
 
 
+def test_unwritable_folder_is_one_line(tmp_path, pair, capsys, monkeypatch):
+    """A folder that refuses new files (read-only, also for root: simulated) -> status 2, one line."""
+    import tempfile as tf
+
+    f, m = pair
+    (tmp_path / "w.png").write_bytes(b"keep")
+    before = _state(tmp_path)
+
+    def refuse(*a, dir=None, **kw):
+        raise PermissionError(13, "Permission denied", dir)
+
+    monkeypatch.setattr(tf, "mkstemp", refuse)
+    assert main(["register", f, m, "--out", str(tmp_path / "w.png")] + REG) == 2
+    assert _err(capsys).endswith(f"--out: cannot write {str(tmp_path / 'w.png')!r}: Permission denied")
+    assert _state(tmp_path) == before
+
+
+def test_compound_suffixes():
+    out = Outputs()
+    out.declare("--itk", "a/b.nii.gz", (".nii", ".nii.gz"))
+    with pytest.raises(CLIError, match=r"has '.tar.gz'; supported: .nii, .nii.gz"):
+        out.declare("--other", "c.tar.gz", (".nii", ".nii.gz"))
+
+
 def test_existing_outputs_untouched_when_a_later_output_fails(tmp_path, pair, capsys, monkeypatch):
     f, m = pair
     (tmp_path / "w.png").write_bytes(b"keep")

@@ -34,10 +34,9 @@ class CLIError(Exception):
 
 
 def _image_extensions() -> Tuple[str, ...]:
-    from .. import images
+    from ..images import WRITE_EXTENSIONS  # the formats images.write_image produces
 
-    # the formats images.write_image produces (PNG unless the module declares more)
-    return tuple(getattr(images, "WRITE_EXTENSIONS", (".png",)))
+    return tuple(WRITE_EXTENSIONS)
 
 
 #: file extensions accepted per output kind (``"image"`` follows :func:`torchppm.images.write_image`;
@@ -58,6 +57,15 @@ def _extensions(kind: Kind) -> Optional[Tuple[str, ...]]:
         e = EXTENSIONS[kind]
         return tuple(e() if callable(e) else e)
     return tuple(kind)
+
+
+def _suffix(path: str) -> str:
+    """The format suffix of ``path`` (``.nii.gz``-style compressed suffixes counted as one), kept
+    by the temporary file since writers choose the format by it."""
+    root, ext = os.path.splitext(os.path.basename(path))
+    if ext.lower() in (".gz", ".bz2", ".xz") and os.path.splitext(root)[1]:
+        ext = os.path.splitext(root)[1] + ext
+    return ext
 
 
 def _same_file(a: str, b: str) -> bool:
@@ -131,8 +139,8 @@ class Outputs:
         if parent and not os.path.isdir(parent):
             raise CLIError(f"{label}: cannot create {path!r}: {parent!r} is not a directory")
         exts = _extensions(kind)
-        if exts is not None and os.path.splitext(path)[1].lower() not in exts:
-            got = os.path.splitext(path)[1] or "no extension"
+        if exts is not None and not any(path.lower().endswith(e.lower()) for e in exts):
+            got = _suffix(path) or "no extension"
             raise CLIError(f"{label}: {path!r} has {got!r}; supported: {', '.join(exts)}")
         for ilabel, ipath, ireal in self._inputs:
             if _same_file(real, ireal):
@@ -212,7 +220,7 @@ class Outputs:
         os.makedirs(d, exist_ok=True)
         created.extend(reversed(missing))  # parents first
         base = os.path.basename(it.real)
-        fd, tmp = tempfile.mkstemp(dir=d, prefix=f".{base}.", suffix=".tmp" + os.path.splitext(base)[1])
+        fd, tmp = tempfile.mkstemp(dir=d, prefix=f".{base}.", suffix=".tmp" + _suffix(base))
         os.close(fd)
         it.tmp = tmp
         it.writer(tmp)
