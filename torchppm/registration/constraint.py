@@ -4,15 +4,25 @@ After every optimiser step the map of each pair is replaced by the closest map (
 the displacement) whose distortion is at most ``K`` on the active set with frames -- the cone
 program of :class:`torchppm.projection.Projector`, which also updates the active set and the
 frames, and skips the solve when the step already satisfies the bound on all of ``Z``.
+
+The check itself (Jacobians and distortion on all of ``Z``) is skipped for ``kind="iso"`` when
+a bound proves the step feasible: a change ``dtheta`` of the parameters changes every Jacobian
+on ``Z`` by at most ``eps = G max_k |dtheta_k|`` in spectral norm, with
+``G = max_{z in Z} sum_k |grad F_k(z)|`` (the features of the map, affine ones included), so the
+singular values move by at most ``eps`` (Weyl). From the last checked map, whose distortion
+``D = max(sigma_1, 1 / sigma_2)`` was at most ``D0`` on ``Z``, the new map has
+``D <= max(D0 + eps, 1 / (1 / D0 - eps))``; when that is at most ``K`` the map is kept as it is
+(as the check would have), only the frames of the state are not refreshed.
 """
 from __future__ import annotations
 
 from typing import Any, List, Optional, Tuple
 
+import numpy as np
 import torch
 
 from ..bases import Basis
-from ..projection import Projector
+from ..projection import ProjectionReport, Projector
 
 __all__ = ["LevelProjection"]
 
@@ -39,14 +49,59 @@ class LevelProjection:
         self.projector = Projector(basis, K=K, kind=kind, collocation=collocation, delta=delta,
                                    optimise_affine=optimise_affine)
         self.states = [self.projector.new_state(theta[b].cpu()) for b in range(theta.shape[0])]
+        self.K = float(K)
+        self.gain = _jacobian_gain(self.projector) if kind == "iso" else None
+        #: per pair: the last checked map and its max distortion on ``Z`` (the skip test's origin)
+        self._checked: List[Optional[Tuple[torch.Tensor, float]]] = [None] * theta.shape[0]
+        self.bound_skips = 0
 
     def project(self, b: int, theta: torch.Tensor) -> Tuple[Optional[torch.Tensor], Any]:
         """Project pair ``b``'s map ``theta: (n + 3, 2)``; returns the projected ``(n + 3, 2)``
         (``None`` when the solve was skipped: the map is kept) and the
         :class:`~torchppm.projection.ProjectionReport`."""
-        t, r = self.projector.project(theta.cpu(), self.states[b])
+        theta = theta.detach().cpu()
+        bound = self.distortion_bound(b, theta)
+        if bound is not None and bound <= self.K:
+            self.bound_skips += 1
+            return None, ProjectionReport(True, "skipped", 0, len(self.states[b].active), bound, bound, 0.0)
+        t, r = self.projector.project(theta, self.states[b])
+        ok = r.solved and not getattr(r, "kept_previous", False) and r.max_distortion_after is not None
+        self._checked[b] = (t.detach().to(torch.float64).clone(), float(r.max_distortion_after)) if ok else None
         return (None if r.status == "skipped" else t), r
+
+    def distortion_bound(self, b: int, theta: torch.Tensor) -> Optional[float]:
+        """Upper bound on the max distortion on ``Z`` of pair ``b``'s map ``theta: (n + 3, 2)`` from
+        its last checked map (see the module); ``None`` when there is none or no bound applies.
+
+        >>> from torchppm import BSplineBasis, Domain
+        >>> b = BSplineBasis(Domain.from_shape(16, 16), (4, 4))
+        >>> th = torch.zeros(1, b.n + 3, 2, dtype=torch.float64); th[0, b.n, 0] = th[0, b.n + 1, 1] = 1.0
+        >>> proj = LevelProjection(b, th, K=2.0, collocation=8)
+        >>> _ = proj.project(0, th[0])  # checked: distortion 1 on Z
+        >>> step = th[0].clone(); step[:b.n] += 1e-4
+        >>> 1.0 < proj.distortion_bound(0, step) < 1.01
+        True
+        """
+        last = self._checked[b]
+        if self.gain is None or last is None:
+            return None
+        t0, d0 = last
+        eps = self.gain * float(torch.linalg.vector_norm(theta.to(torch.float64) - t0, dim=1).max())
+        inv = 1.0 / d0 - eps
+        if inv <= 0.0:
+            return None
+        return max(d0 + eps, 1.0 / inv)
 
     def active_sizes(self) -> List[int]:
         """Size of each pair's active set."""
         return [len(s.active) for s in self.states]
+
+
+def _jacobian_gain(projector: Projector) -> float:
+    """``G = max_{z in Z} sum_k |grad F_k(z)|`` over the features of the map (CSR design rows of
+    the collocation points): a parameter change ``dtheta`` moves every Jacobian on ``Z`` by at
+    most ``G max_k |dtheta_k|`` in spectral norm."""
+    _, Fx, Fy = projector.colloc.features
+    S = (Fx.multiply(Fx) + Fy.multiply(Fy)).tocsr()
+    S.data = np.sqrt(S.data)
+    return float(np.asarray(S.sum(axis=1)).max())

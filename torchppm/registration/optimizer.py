@@ -36,6 +36,8 @@ class LevelOptimizer:
         adam_eps: Adam's ``eps``, also the gradient size that counts as stationary.
         optimise_affine: optimise the affine part too.
         tol, patience, max_iter: the convergence test (see the module).
+        stochastic: the step losses are estimates (a sub-sampled similarity); the best iterate
+            then comes from the full losses passed to :meth:`observe`.
 
     >>> from torchppm import BSplineBasis, Domain, PlanarMap
     >>> pm = PlanarMap(BSplineBasis(Domain.from_shape(16, 16), (4, 4)))
@@ -48,12 +50,14 @@ class LevelOptimizer:
     """
 
     def __init__(self, pmap: PlanarMap, lr: float, gain: float, optimizer: str = "adam", adam_eps: float = 1e-4,
-                 optimise_affine: bool = False, tol: float = 1e-3, patience: int = 10, max_iter: int = 150) -> None:
+                 optimise_affine: bool = False, tol: float = 1e-3, patience: int = 10, max_iter: int = 150,
+                 stochastic: bool = False) -> None:
         self.B = pmap.batch_size
         self.n = pmap.basis.n
         self.lr, self.gain, self.kind, self.adam_eps = lr, gain, optimizer, adam_eps
         self.optimise_affine = optimise_affine
         self.tol, self.patience, self.max_iter = tol, patience, max_iter
+        self.stochastic = bool(stochastic)
         self._affine = [pmap.affine[b].detach().clone() for b in range(self.B)]
         self.leaves: List[List[torch.Tensor]] = []
         for b in range(self.B):
@@ -117,6 +121,8 @@ class LevelOptimizer:
 
         before = self.theta(b)
         value = float(opt.step(closure).detach())
+        if self.stochastic:  # an estimate: the best iterate comes from :meth:`observe`
+            return value
         # a gradient below Adam's eps is resampling noise: the pair is at a stationary point
         grads = [p.grad for p in leaves if p.grad is not None]
         self._stationary[b] = bool(grads) and max(float(g.abs().max()) for g in grads) < self.adam_eps
@@ -124,6 +130,13 @@ class LevelOptimizer:
             self._min[b] = value
             self._best[b] = before  # the loss was measured at the map before the step
         return value
+
+    def observe(self, b: int, value: float) -> None:
+        """Record the full loss ``value`` of pair ``b``'s current map (stochastic steps: the
+        best iterate is chosen among the observed maps)."""
+        if value < self._min[b]:
+            self._min[b] = value
+            self._best[b] = self.theta(b)
 
     def finished(self, b: int, value: float, iteration: int) -> bool:
         """Record the loss ``value`` of pair ``b`` at ``iteration`` (0-based) and test convergence;
