@@ -408,8 +408,8 @@ class CertifiedProjection(nn.Module):
         K, kind, collocation, **projector_kw: as for :class:`~torchppm.projection.Projector`
             (``K > 1``).
         mode: ``"implicit"`` or ``"straight_through"``; polish: see :func:`projection_jacobian`.
-        certify: also prove the bound on the whole domain (:func:`torchppm.certificate.certify`,
-            batched) and return the certificates; certify_kwargs: passed to it.
+        certify: also prove the bound on the whole domain (:func:`torchppm.certificate.certify_batch`)
+            and return the certificates; certify_kwargs: passed to it.
 
     ``forward(coeffs (B, n, 2), affine=None) -> ProjectionOutput``. The layer pickles
     (the projector rebuilds its native solver lazily).
@@ -449,11 +449,9 @@ class CertifiedProjection(nn.Module):
         solved = torch.tensor([r.solved for r in reps], dtype=torch.bool)
         certs = None
         if self.certify:
-            from .certificate import certify
+            from .certificate import certify_batch
 
             p = self.projector
             pm = PlanarMap(p.basis, c.detach().to(torch.float64).cpu(), a.detach().to(torch.float64).cpu())
-            kw = {"K": p.K, "kind": p.kind, **self.certify_kwargs}
-            certs = certify(pm, **kw)
-            certs = certs if isinstance(certs, list) else [certs]
+            certs = certify_batch(pm, **{"K": p.K, "kind": p.kind, **self.certify_kwargs})
         return ProjectionOutput(c, a, solved, reps, certs)
