@@ -225,6 +225,33 @@ def test_interrupt_during_renames_restores_everything(tmp_path, monkeypatch):
     assert _state(tmp_path) == before
 
 
+def test_sigint_held_during_renames_finds_all_in_place(tmp_path):
+    """A SIGINT that arrives while the files are renamed is delivered after the last one: all
+    outputs are in place and stay there."""
+    (tmp_path / "a.json").write_text('"old"\n')
+    out = Outputs()
+    for n in "ab":
+        out.add(str(tmp_path / f"{n}.json"), json_writer(f"new {n}"), "json")
+    real = os.replace
+    sent = []
+
+    def replace_and_interrupt(src, dst):
+        if not sent:
+            sent.append(1)
+            os.kill(os.getpid(), signal.SIGINT)  # held: SIGINT is blocked during the renames
+        return real(src, dst)
+
+    os.replace = replace_and_interrupt
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            out.commit()
+    finally:
+        os.replace = real
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.json"]
+    assert json.loads((tmp_path / "a.json").read_text()) == "new a"
+    assert json.loads((tmp_path / "b.json").read_text()) == "new b"
+
+
 def test_new_files_follow_the_umask(tmp_path, pair):
     f, m = pair
     old = os.umask(0o022)

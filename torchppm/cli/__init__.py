@@ -73,8 +73,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return int(args.func(args) or 0)
     except CLIError as exc:
         msg = str(exc)
-    except KeyboardInterrupt:
-        print(f"torchppm {args.command}: interrupted; no output written", file=sys.stderr)
+    except KeyboardInterrupt as exc:  # outputs: all written (said so) or none
+        print(f"torchppm {args.command}: interrupted {exc or '; no output written'}".replace(" ;", ";"),
+              file=sys.stderr)
         return 130
     except OSError as exc:
         where = f" {exc.filename!r}" if exc.filename else ""

@@ -8,7 +8,7 @@ extension its writer does not produce, is a :class:`CLIError` naming both argume
 
 1. writes every output to a temporary file in its target's folder (figures are drawn here,
    before anything is renamed) and gives it the mode of a new file (``0o666 & ~umask``);
-2. renames them into place with ``SIGINT`` blocked, keeping a hard link (or, where links
+2. renames them into place with ``SIGINT`` held, keeping a hard link (or, where links
    are not supported, the renamed original) of every file it replaces;
 3. on any failure or interruption, puts every replaced file back exactly as it was (same
    inode: contents, mode and mtime), removes the new files, the temporary files and the
@@ -184,28 +184,29 @@ class Outputs:
         """
         items = [it for it in self._items if it.writer is not None]
         created: List[str] = []
-        cur: List[_Item] = []
+        cur: Optional[_Item] = None
         try:
             mode = _new_file_mode()
-            for it in items:
-                cur[:] = [it]
-                self._write_tmp(it, mode, created)
-            with _sigint_blocked():
+            for cur in items:
+                self._write_tmp(cur, mode, created)
+            with _SigintHeld():
                 try:
-                    for it in items:
-                        cur[:] = [it]
-                        self._place(it)
+                    for cur in items:
+                        self._place(cur)
                 except BaseException:
                     _rollback(items, created)
                     raise
-                for it in items:
+                for it in items:  # committed: nothing is rolled back from here on
                     if it.backup is not None:
                         _silent_remove(it.backup)
                         it.backup = None
+                    it.placed = False
+                created.clear()
         except BaseException as exc:
-            _rollback(items, created)
+            with _SigintHeld(deliver=False):
+                _rollback(items, created)
             if isinstance(exc, OSError):
-                raise CLIError(_os_message(exc, cur[0] if cur else None)) from exc
+                raise CLIError(_os_message(exc, cur)) from exc
             raise
         return [it.path for it in items]
 
@@ -284,18 +285,35 @@ def _new_file_mode() -> int:
     return 0o666 & ~um
 
 
-class _sigint_blocked:
-    """Context manager: ``SIGINT`` is held (delivered on exit) while the renames run; a no-op off
-    the main thread or where signal masks are not supported."""
+class _SigintHeld:
+    """Context manager: a ``SIGINT`` (Ctrl-C) that arrives inside is held and, with ``deliver``,
+    raised as ``KeyboardInterrupt("after the outputs were written")`` on a normal exit. A Python
+    handler does the holding (a thread signal mask would not: other threads take the signal);
+    a no-op off the main thread.
 
-    def __enter__(self) -> None:
-        self._old = None
-        if hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread():
-            self._old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    >>> with _SigintHeld():
+    ...     pass
+    """
 
-    def __exit__(self, *exc: Any) -> None:
-        if self._old is not None:
-            signal.pthread_sigmask(signal.SIG_SETMASK, self._old)
+    def __init__(self, deliver: bool = True) -> None:
+        self.deliver = deliver
+        self._old: Any = None
+        self._got = False
+
+    def _hold(self, signum: int, frame: Any) -> None:
+        self._got = True
+
+    def __enter__(self) -> "_SigintHeld":
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._hold)
+        return self
+
+    def __exit__(self, exc_type: Any, *exc: Any) -> None:
+        if self._old is None:
+            return
+        signal.signal(signal.SIGINT, self._old)
+        if self._got and self.deliver and exc_type is None and self._old is not signal.SIG_IGN:
+            raise KeyboardInterrupt("after the outputs were written")
 
 
 def _os_message(exc: OSError, it: Optional[_Item]) -> str:
