@@ -69,6 +69,8 @@ CREDITS = {
     "CC0Textures (https://cc0textures.com/view.php?tex=Gravel04), Creative "
     "Commons CC0 License; rescaled, cropped and converted to grayscale by "
     "scikit-image.",
+    "coffee": "skimage.data.coffee(): coffee cup, courtesy of Pikolo Espresso Bar. "
+    "No copyright restrictions. CC0 by the photographer (Rachel Michetti).",
     "coins": "skimage.data.coins(): Greek coins from Pompeii, from the Brooklyn "
     "Museum Collection (https://www.brooklynmuseum.org/opencollection/archives/"
     "image/51611). No known copyright restrictions.",
@@ -78,12 +80,13 @@ CREDITS = {
 # ----------------------------------------------------------------------------
 # source images
 # ----------------------------------------------------------------------------
-def load_canvas(name: str):
+def load_canvas(name: str, margin: int = MARGIN):
     """Return (canvas float64 in [0,1] quantised to 8 bit, preprocessing text).
 
-    The canvas is CANVAS x CANVAS; the fixed image is its central SIZE x SIZE
-    crop.
+    The canvas is (SIZE + 2 margin) squared (CANVAS by default); the fixed image
+    is its central SIZE x SIZE crop.
     """
+    CANVAS = SIZE + 2 * margin
     img = getattr(data, name)()
     if img.ndim == 3:
         img = color.rgb2gray(img[..., :3])  # float in [0, 1]
@@ -98,7 +101,7 @@ def load_canvas(name: str):
     how += f"native-resolution central {CANVAS}x{CANVAS} crop (rows {r0}:{r0 + CANVAS}, cols {c0}:{c0 + CANVAS}), "
     how += (
         f"quantised to 8 bit; fixed = central {SIZE}x{SIZE} crop "
-        f"(a {MARGIN}px margin of real content is kept for sampling the moving image)"
+        f"(a {margin}px margin of real content is kept for sampling the moving image)"
     )
     img = np.round(np.clip(img, 0.0, 1.0) * 255.0) / 255.0
     return img, how
@@ -268,6 +271,51 @@ class Affine:
         }
 
 
+class Misaligned:
+    """A global similarity misalignment with a smooth local field on top:
+    f = A o b^{-1} (fixed -> moving), i.e. g = f^{-1} = b o A^{-1} with
+    A(x) = c + t + s Rot(theta) (x - c) and b the windowed Gaussian bumps of
+    :class:`GaussianBumps` (moving -> fixed). The content at fixed pixel x,
+    locally displaced by the bumps, appears in the moving image rotated by
+    theta, enlarged by s and shifted by t.
+    """
+
+    kind = "similarity_plus_bumps"
+
+    def __init__(self, angle_deg=22.0, scale=1.1, shift=(8.0, -6.0), seed=5, bump_px=4.0):
+        self.angle_deg = angle_deg
+        self.theta = np.deg2rad(angle_deg)
+        self.scale = scale
+        self.shift = np.asarray(shift, dtype=np.float64)
+        self.bumps = GaussianBumps(seed=seed, target_px=bump_px)
+
+    def _mat(self, t):
+        a = t * self.theta
+        s = self.scale ** t
+        return s * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+    def __call__(self, p, t=1.0):
+        m_inv = np.linalg.inv(self._mat(t))
+        q = (p - CENTRE - t * self.shift) @ m_inv.T + CENTRE  # A^{-1}(p)
+        return self.bumps(q, t)
+
+    def params(self):
+        a = self._mat(1.0)
+        b = CENTRE + self.shift - a @ CENTRE
+        return {
+            "formula": "g = f^-1 = bumps o A^-1 (moving -> fixed), A(x) = c + t + s Rot(theta) (x - c) "
+            "= A_mat x + b; bumps(p) = p + w(p) * sum_k a_k exp(-|p - c_k|^2 / (2 sigma_k^2)) as for "
+            "'smooth'; Rot in (x, y) with y down (positive = clockwise on screen)",
+            "angle_deg": self.angle_deg,
+            "scale": self.scale,
+            "shift_xy_px": self.shift.tolist(),
+            "centre_xy": CENTRE.tolist(),
+            "A_fixed_to_moving": a.tolist(),
+            "b_fixed_to_moving_px": b.tolist(),
+            "bumps": self.bumps.params(),
+        }
+
+
 # ----------------------------------------------------------------------------
 # numerics
 # ----------------------------------------------------------------------------
@@ -423,6 +471,15 @@ PAIRS = [
         description="rotation by 8 deg and scaling by 1.05 about the centre "
         "(content of moving = fixed content rotated and enlarged)",
     ),
+    dict(
+        name="misaligned",
+        image="coffee",
+        margin=48,
+        deform=lambda: Misaligned(angle_deg=22.0, scale=1.1, shift=(8.0, -6.0), seed=5, bump_px=4.0),
+        remap=None,
+        description="global misalignment (rotation by 22 deg, scaling by 1.1, a 10 px shift) "
+        "with a smooth local field (6 Gaussian bumps, max 4 px) on top",
+    ),
 ]
 
 
@@ -431,15 +488,16 @@ def make_pair(spec):
     out = OUT_DIR / name
     out.mkdir(parents=True, exist_ok=True)
 
-    canvas, prep = load_canvas(spec["image"])
-    fixed = canvas[MARGIN : MARGIN + SIZE, MARGIN : MARGIN + SIZE]
+    margin = spec.get("margin", MARGIN)
+    canvas, prep = load_canvas(spec["image"], margin)
+    fixed = canvas[margin : margin + SIZE, margin : margin + SIZE]
     g = spec["deform"]()
     grid = pixel_grid()
 
     # moving(y) = fixed(g(y)), sampled from the canvas (real content around)
     gy = g(grid, 1.0)
-    src = gy + MARGIN
-    assert src.min() >= 0 and src.max() <= CANVAS - 1, (name, src.min(), src.max())
+    src = gy + margin
+    assert src.min() >= 0 and src.max() <= SIZE + 2 * margin - 1, (name, src.min(), src.max())
     if isinstance(g, Identity):
         warped = fixed.copy()
     else:

@@ -314,3 +314,47 @@ def test_bad_inputs_raise(call, word):
 
 def test_from_shape_accepts_integral_values():
     assert Domain.from_shape(np.int64(5), 6.0).shape == (5, 6)
+
+
+# ---------------------------------------------------------------------------- physical spacing
+def test_spacing_frame_and_conversions():
+    d = Domain.from_shape(33, 65, spacing=(0.5, 2.0))  # physical 32 x 64
+    assert d.unit == 64.0 and d.extent == (0.5, 1.0) and d.pixel_scale == (128.0, 32.0)
+    px = torch.tensor([[10.0, 4.0], [64.0, 32.0]], dtype=torch.float64)
+    assert torch.allclose(d.model_to_pixel(d.pixel_to_model(px)), px)
+    assert torch.allclose(d.physical_to_model(d.pixel_to_physical(px)), d.pixel_to_model(px))
+    assert torch.allclose(d.physical_to_pixel(d.pixel_to_physical(px)), px)
+    # a physical rotation written in pixels and back in model units is a rotation
+    a = 0.3
+    R = torch.tensor([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]], dtype=torch.float64)
+    S = torch.diag(torch.tensor([0.5, 2.0], dtype=torch.float64))
+    M_px = torch.cat([torch.linalg.inv(S) @ R @ S, torch.tensor([[3.0], [1.0]], dtype=torch.float64)], 1)
+    M_model = d.affine_to_model(M_px)
+    assert torch.allclose(M_model[:, :2], R, atol=1e-12)
+    assert torch.allclose(d.affine_to_pixel(M_model), M_px, atol=1e-12)
+    # the pixel lattice and grid_sample coordinates follow the spacing
+    pg = d.pixel_grid()
+    assert torch.allclose(d.model_to_pixel(pg).reshape(33, 65, 2)[5, 7], torch.tensor([7.0, 5.0], dtype=torch.float64))
+    assert torch.allclose(d.model_to_normalized(torch.tensor([[0.5, 1.0]], dtype=torch.float64)),
+                          torch.tensor([[1.0, 1.0]], dtype=torch.float64))
+
+
+def test_square_spacing_keeps_the_numbers():
+    a, b = Domain.from_shape(20, 30), Domain.from_shape(20, 30, spacing=(2.5, 2.5))
+    assert a.extent == b.extent and a.scale == b.scale and a.pixel_scale == (29.0, 29.0)
+    p = torch.rand(5, 2, dtype=torch.float64, generator=_gen(0))
+    assert torch.equal(a.pixel_to_model(p), b.pixel_to_model(p))
+
+
+@pytest.mark.parametrize("sp, err", [((0.0, 1.0), ValueError), ((1.0, float("nan")), ValueError),
+                                     ((1.0, 2.0, 3.0), ValueError), ("11", TypeError), (1.0, TypeError),
+                                     ((True, 1.0), TypeError)])
+def test_bad_spacing(sp, err):
+    with pytest.raises(err, match="spacing"):
+        Domain.from_shape(8, 8, spacing=sp)
+
+
+def test_spacing_with_mask_refused():
+    m = torch.ones(8, 8, dtype=torch.bool)
+    with pytest.raises(ValueError, match="spacing"):
+        Domain(8, 8, m, spacing=(1.0, 2.0))

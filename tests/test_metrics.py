@@ -308,3 +308,46 @@ def test_bad_inputs(noise):
         lncc(a, a, window=5.0)
     with pytest.raises(TypeError, match="sigma"):
         mutual_information(a, a, sigma="wide")
+
+
+# --------------------------------------------------------------------------- intensity scale, channels
+@pytest.mark.parametrize("name", ["ncc", "lncc", "mi"])
+def test_invariant_to_a_global_intensity_scale_and_offset(name):
+    from torchppm.metrics import get_metric
+
+    g = torch.Generator().manual_seed(7)
+    a = torch.rand(2, 1, 20, 20, generator=g, dtype=torch.float64)
+    b = 0.6 * a + 0.4 * torch.rand(2, 1, 20, 20, generator=g, dtype=torch.float64)
+    fn = get_metric(name)
+    ref = fn(a, b)
+    for s, t in ((16.0, 0.0), (1000.0, 3.0), (1e-3, -2.0)):
+        assert torch.allclose(fn(s * a + t, s * b + t), ref, atol=1e-9, rtol=0), (name, s)
+
+
+def test_lncc_flat_windows_relative_eps():
+    from torchppm.metrics import lncc_similarity
+
+    a = torch.zeros(1, 1, 16, 16, dtype=torch.float64)
+    a[..., 8:, :] = 1.0  # flat windows away from the edge
+    for s in (1.0, 1e-3, 1e3):
+        assert float(lncc_similarity(s * a, s * a, window=5)) == pytest.approx(
+            float(lncc_similarity(a, a, window=5)), abs=1e-9)
+
+
+def test_channel_weights_metrics():
+    from torchppm.metrics import get_metric
+
+    g = torch.Generator().manual_seed(8)
+    a = torch.rand(1, 3, 12, 12, generator=g, dtype=torch.float64)
+    b = torch.rand(1, 3, 12, 12, generator=g, dtype=torch.float64)
+    for name in ("ssd", "ncc", "lncc", "mi"):
+        fn = get_metric(name)
+        w = fn(a, b, channel_weights=[0.0, 2.0, 0.0])
+        assert torch.allclose(w, fn(a[:, 1:2], b[:, 1:2]), atol=1e-12), name
+        assert torch.allclose(fn(a, b, channel_weights=[1, 1, 1]), fn(a, b), atol=1e-12), name
+    with pytest.raises(ValueError, match="channel_weights"):
+        get_metric("ncc")(a, b, channel_weights=[1.0, 1.0])
+    with pytest.raises(ValueError, match="channel_weights"):
+        get_metric("ncc")(a, b, channel_weights=[0.0, 0.0, 0.0])
+    with pytest.raises(TypeError, match="channel_weights"):
+        get_metric("ncc")(a, b, channel_weights="rgb")

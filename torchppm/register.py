@@ -42,6 +42,9 @@ from .mapping import PlanarMap
 from .metrics import get_metric
 from .qc import QCReport, qc_report
 from .registration import LevelObjective, LevelOptimizer, LevelProjection, LevelSpec, level_schedule, transfer
+from .registration.initial import initial_theta
+from .registration.inputs import (check_channel_weights, check_init, check_landmark_weight, check_landmarks,
+                                  landmark_errors)
 from .registration.schedule import check_grid_fits
 from .registration.validation import (check_certify_kwargs, check_image, check_mask_shape, check_memory,
                                       clamp_levels, intensity_scale)
@@ -88,6 +91,10 @@ class RegistrationResult:
     history: List[Dict[str, Any]]
     seconds: float
     settings: Dict[str, Any] = field(default_factory=dict)
+    #: the start affine ``(B, 2, 3)`` in pixels (fixed -> moving) of ``init``, or ``None``
+    affine: Optional[torch.Tensor] = None
+    #: landmarks: per map the target registration errors (px) before and after, or ``None``
+    landmarks: Optional[Dict[str, Any]] = None
     statuses: List[str] = field(default_factory=list)
 
     @property
@@ -117,6 +124,8 @@ class RegistrationResult:
             "certificates": [c.as_dict() for c in self.certificates],
             "qc": [q.as_dict() for q in self.qcs],
             "final_loss": self.history[-1]["loss"] if self.history else None,
+            "start_affine_px": None if self.affine is None else self.affine.tolist(),
+            "landmarks": self.landmarks,
         })
 
     def transform_points(self, points: Any, inverse: bool = False, units: str = "physical") -> torch.Tensor:
@@ -178,7 +187,28 @@ class Registration:
             than ``tol`` (relative) over ``patience`` iterations.
         collocation: collocation points per side for the distortion check during the loop.
         delta: conformal lower bound on ``sigma`` (eq. 28b), for ``kind="conf"``.
-        mask: optional ``(H, W)`` / ``(B, 1, H, W)`` weights of the fixed image for the metric.
+        mask, fixed_mask: optional ``(H, W)`` / ``(B, 1, H, W)`` weights of the fixed image for
+            the metric (two names of one argument); moving_mask: the same for the moving image,
+            sampled at ``f(x)`` with the map's field.
+        overlap: weight the metric by the overlap ``fixed_mask(x) * moving_mask(f(x)) *
+            [f(x) inside the moving image]`` (default; border padding does not drive the map).
+        init: the start of the non-rigid stage: ``"none"`` (the identity, default),
+            ``"rigid"``, ``"similarity"`` or ``"affine"`` (an affine stage first:
+            :mod:`torchppm.affine`, on the same pyramid and loss), a ``(2, 3)`` matrix in pixel
+            coordinates fixed -> moving, or a :class:`PlanarMap`. Recommended for pairs with a
+            global misalignment (rotation, scale, shift). ``K`` bounds the distortion of the
+            *whole* map (affine part included): a rotation costs nothing, a scale ``s`` costs
+            ``s`` (iso), an anisotropic affine eats into ``K``.
+        landmarks: optional ``(fixed_points, moving_points)``, ``(L, 2)`` pixel ``(x, y)``;
+            landmark_weight: the weight ``lambda`` of the soft term
+            ``lambda * mean_l |f(p_l) - q_l|^2`` (model units), or ``"hard"``: positional
+            constraints ``f(p_l) = q_l`` in the projection of the finest level (met to
+            0.1 px; an error names the landmarks that ``K`` cannot meet). The result's
+            report has the target registration error of every landmark before and after.
+        spacing: ``(sx, sy)`` physical size of a pixel (default square): the model frame, the
+            distortion, ``K`` and the certificate are in physical units; displacements and
+            landmarks stay in pixels.
+        channel_weights: ``C`` weights of the channels in the metric (default equal).
         optimizer: ``"adam"`` (default) or ``"lbfgs"``; adam_eps: Adam's ``eps`` in loss units
             per model unit -- gradients below it (float32 resampling noise is ~1e-6 for
             unit-range images) do not produce full-size steps, and end a level.
@@ -206,6 +236,9 @@ class Registration:
                  basis: str = "bspline", grid: int = 19, levels: int = 3, alpha: float = 1e-4,
                  lr: Optional[float] = None, max_iter: int = 150, tol: float = 1e-3, patience: int = 10,
                  collocation: int = 64, delta: Optional[float] = None, mask: Any = None,
+                 fixed_mask: Any = None, moving_mask: Any = None, overlap: bool = True, init: Any = "none",
+                 landmarks: Any = None, landmark_weight: Any = 100.0, spacing: Any = None,
+                 channel_weights: Any = None,
                  optimizer: str = "adam", adam_eps: float = 1e-4,
                  metric_kwargs: Optional[Dict[str, Any]] = None,
                  certify_kwargs: Optional[Dict[str, Any]] = None,
@@ -219,6 +252,9 @@ class Registration:
         self.kind = check_kind(kind)
         self.metric_name = check_choice(metric, "metric", _METRICS)
         self.metric = _metric(metric, metric_kwargs)
+        cw = check_channel_weights(channel_weights, int(fx.shape[1]))
+        if cw is not None:
+            self.metric = functools.partial(self.metric, channel_weights=cw)
         check_choice(basis, "basis", _BASES)
         grid, levels = check_int(grid, "grid", lo=4), check_int(levels, "levels", lo=1)
         H, W = self.fixed.shape[-2:]
@@ -226,7 +262,18 @@ class Registration:
         if K is not None:
             check_memory(grid * grid, grid)
         levels = clamp_levels(levels, int(H), int(W))
-        self.domain = Domain.from_shape(int(H), int(W))
+        self.domain = Domain.from_shape(int(H), int(W), spacing=spacing)
+        self.landmark_weight = check_landmark_weight(landmark_weight)
+        self.landmarks = None if landmarks is None else check_landmarks(landmarks, self.domain)
+        self.init = check_init(init, int(self.fixed.shape[0]))
+        if not isinstance(overlap, bool):
+            raise TypeError(f"overlap: expected a bool, got {type(overlap).__name__}")
+        self.overlap = overlap
+        if fixed_mask is not None and mask is not None:
+            raise ValueError("fixed_mask: give mask or fixed_mask (the same argument), not both")
+        mask = fixed_mask if fixed_mask is not None else mask
+        self.moving_mask = None if moving_mask is None else check_mask_shape(
+            _as_mask(moving_mask), tuple(self.fixed.shape), "moving_mask").to(self.device)
         self.alpha = check_nonneg(alpha, "alpha")
         self.adam_eps = check_positive(adam_eps, "adam_eps")
         self.optimizer = check_choice(optimizer, "optimizer", ("lbfgs", "adam"))
@@ -248,6 +295,11 @@ class Registration:
                              alpha=self.alpha, lr=self.lr_px, optimizer=optimizer,
                              metric_kwargs=dict(metric_kwargs or {}), max_iter=self.max_iter, tol=self.tol,
                              collocation=self.collocation)
+        self.settings.update(init=self.init if isinstance(self.init, str) else type(self.init).__name__,
+                             overlap=self.overlap, spacing=list(self.domain.spacing),
+                             channel_weights=None if cw is None else list(cw),
+                             landmarks=0 if self.landmarks is None else len(self.landmarks[0]),
+                             landmark_weight=self.landmark_weight)
         self.levels: List[LevelSpec] = level_schedule(self.domain, basis, grid, levels)
         self.B = self.fixed.shape[0]
         self.threads = choose_threads(int(self.B * H * W), threads)
@@ -256,6 +308,13 @@ class Registration:
         self.pmap: Optional[PlanarMap] = None
         self.done = False
         self._t0 = time.perf_counter()
+        masks = (self.mask, self.moving_mask)
+        if (self.mask is not None and self.moving_mask is not None and self.init == "none"
+                and not bool(((self.mask * self.moving_mask).flatten(1) > 0).any(1).all())):
+            raise ValueError("moving_mask: does not overlap the fixed mask at the start (identity map); "
+                             "give an init that aligns them")
+        self._theta0, self.start_affine, self.affine_history = initial_theta(
+            self.init, self.levels, self.domain, self.B, self._objective, self.fixed, self.moving, masks, self.lr_px)
         self._next_level()
 
     # ------------------------------------------------------------------ level set-up
@@ -268,7 +327,7 @@ class Registration:
         spec = self.levels[self.level]
         basis = spec.basis
         if self.pmap is None:
-            theta = PlanarMap(basis, batch_size=self.B).theta().detach()
+            theta = PlanarMap(basis, batch_size=self.B).theta().detach() if self._theta0 is None else self._theta0
         else:
             theta = transfer(self.pmap.theta().detach(), self.pmap.basis, basis)
         self.pmap = PlanarMap(basis, batch_size=self.B, device=self.device)
@@ -278,11 +337,7 @@ class Registration:
         if self.K is not None:
             self.projection = LevelProjection(basis, theta, K=self.K, kind=self.kind, collocation=self.collocation,
                                               delta=self.delta, optimise_affine=optimise_affine)
-        fixed, moving = self.fixed, self.moving
-        if self._iscale is not None:
-            fixed, moving = fixed / self._iscale, moving / self._iscale
-        self.objective = LevelObjective(spec, fixed, moving, self.mask, self.metric,
-                                        float32_metric=self.metric_name == "mi", alpha=self.alpha)
+        self.objective = self._objective(spec)
         with torch.no_grad():
             probe = basis.values(self.domain.grid(33, 33)).abs().sum(1)
         self.level_optimizer = LevelOptimizer(
@@ -292,6 +347,18 @@ class Registration:
         self.active = torch.ones(self.B, dtype=torch.bool)
         self._it = 0
         self.reasons: List[Optional[str]] = [None] * self.B  # of the level that ran last
+
+    def _objective(self, spec: LevelSpec) -> LevelObjective:
+        """The loss of a level: similarity (masks, overlap) + bending + soft landmarks."""
+        fixed, moving = self.fixed, self.moving
+        if self._iscale is not None:
+            fixed, moving = fixed / self._iscale, moving / self._iscale
+        lm = None
+        if self.landmarks is not None:
+            w = 100.0 if self.landmark_weight == "hard" else float(self.landmark_weight)
+            lm = (self.landmarks[0].to(self.device), self.landmarks[1].to(self.device), w) if w > 0 else None
+        return LevelObjective(spec, fixed, moving, self.mask, self.metric, float32_metric=self.metric_name == "mi",
+                              alpha=self.alpha, moving_mask=self.moving_mask, overlap=self.overlap, landmarks=lm)
 
     # ------------------------------------------------------------------ the loop
     def loss(self) -> torch.Tensor:
@@ -382,9 +449,17 @@ class Registration:
                 log.warning("registration%s: %s", f" (pair {b})" if self.B > 1 else "",
                             "the map did not move (the identity)" if st == "no_motion"
                             else "max_iter reached while the loss was still improving")
+        lms = None
+        if self.landmarks is not None:
+            before = landmark_errors(PlanarMap(pmap.basis, batch_size=self.B), *self.landmarks)
+            after = landmark_errors(pmap, *self.landmarks)
+            lms = {"tre_before_px": before.tolist(), "tre_px": after.tolist(),
+                   "tre_mean_px": after.mean(1).tolist(), "tre_max_px": after.amax(1).tolist(),
+                   "weight": self.landmark_weight}
         return RegistrationResult(map=pmap, warped=warped, displacement=disp, certificates=certs, qcs=qcs,
                                   history=self.history, seconds=time.perf_counter() - self._t0,
-                                  settings=self.settings, statuses=statuses)
+                                  settings=self.settings, statuses=statuses, affine=self.start_affine,
+                                  landmarks=lms)
 
 
 def _item_loss(objective: LevelObjective, b: int, coeffs: torch.Tensor, affine: torch.Tensor) -> torch.Tensor:

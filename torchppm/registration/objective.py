@@ -1,19 +1,25 @@
 """The loss of one registration level: similarity of ``moving(f)`` to ``fixed`` plus bending.
 
-``L(theta) = similarity(moving(f_theta(x)), fixed(x)) + alpha * E_bh(f_theta)`` on the pixel
-lattice of the level (eq. 31 for ``E_bh``, in model units, so ``alpha`` does not need retuning
-per resolution). The sampling field comes from :func:`torchppm.warp.grid_field`, the one place
-that turns a map into ``grid_sample`` coordinates.
+``L(theta) = similarity(moving(f_theta(x)), fixed(x); w) + alpha * E_bh(f_theta)
++ lambda * mean_l |f_theta(p_l) - q_l|^2`` on the pixel lattice of the level (eq. 31 for
+``E_bh``, in model units, so ``alpha`` does not need retuning per resolution; the last term:
+soft landmarks ``p_l -> q_l`` in model units). The similarity is weighted by
+``w(x) = fixed_mask(x) * moving_mask(f(x)) * [f(x) inside the moving image]`` (the overlap:
+border padding does not drive the map), the moving mask sampled with the same field (bilinear,
+zero outside; the weight is not differentiated). The sampling field comes from
+:func:`torchppm.warp.grid_field`, the one place that turns a map into ``grid_sample``
+coordinates.
 """
 from __future__ import annotations
 
-from typing import Callable, Optional
+from typing import Callable, Optional, Tuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from ..energies import biharmonic_form
+from ..mapping import evaluate
 from ..warp import ALIGN_CORNERS, grid_field
 from .schedule import LevelSpec, pyramid_level
 
@@ -36,6 +42,11 @@ class LevelObjective:
         interp: ``grid_sample`` mode of the moving image. Bicubic (C1) by default: bilinear
             sampling has kinks at the pixel centres, exactly where the identity sits, and Adam
             turns kinks into full-size steps.
+        moving_mask: optional ``(1 | B, 1, H, W)`` weights of the moving image, sampled at
+            ``f(x)``.
+        overlap: weight the similarity by the overlap (``f(x)`` inside the moving image).
+        landmarks: optional ``(p (L, 2), q (L, 2), weight)`` soft landmarks in model units
+            (``p`` fixed, ``q`` moving; shared by the batch or ``(B, L, 2)``).
 
     >>> from torchppm import BSplineBasis, Domain
     >>> from torchppm.metrics import get_metric
@@ -49,12 +60,16 @@ class LevelObjective:
 
     def __init__(self, spec: LevelSpec, fixed: torch.Tensor, moving: torch.Tensor, mask: Optional[torch.Tensor],
                  metric: Callable[..., torch.Tensor], float32_metric: bool, alpha: float,
-                 interp: str = "bicubic") -> None:
+                 interp: str = "bicubic", moving_mask: Optional[torch.Tensor] = None, overlap: bool = False,
+                 landmarks: Optional[Tuple[torch.Tensor, torch.Tensor, float]] = None) -> None:
         self.spec = spec
         self.basis = spec.basis
         self.fixed = pyramid_level(fixed, spec.shape, spec.sigma)
         self.moving = pyramid_level(moving, spec.shape, spec.sigma)
         self.mask = None if mask is None else pyramid_level(mask, spec.shape, 0.0)
+        self.moving_mask = None if moving_mask is None else pyramid_level(moving_mask, spec.shape, 0.0)
+        self.overlap = bool(overlap) or moving_mask is not None
+        self.landmarks = landmarks
         self.metric = metric
         self.metric_dtype = torch.float32 if float32_metric else torch.float64
         self.alpha = float(alpha)
@@ -71,12 +86,36 @@ class LevelObjective:
         warped = F.grid_sample(self.moving[items], grid, mode=self.interp, padding_mode="border",
                                align_corners=ALIGN_CORNERS)
         warped, fixed = warped.to(self.metric_dtype), self.fixed[items].to(self.metric_dtype)
+        m = self.weights(grid.detach(), items)
+        sim = self.metric(warped, fixed) if m is None else self.metric(warped, fixed, mask=m.to(self.metric_dtype))
+        loss = sim.to(torch.float64) + self.alpha * self.bending(coeffs, affine)
+        if self.landmarks is not None:
+            loss = loss + self.landmark_term(coeffs, affine, items)
+        return loss
+
+    def weights(self, grid: torch.Tensor, items: slice) -> Optional[torch.Tensor]:
+        """``(b, 1, h, w)`` similarity weights at the field ``grid (b, h, w, 2)``: fixed mask times
+        the moving mask (or 1) sampled at ``f(x)`` with zeros outside the image; ``None`` without
+        masks and overlap."""
+        m = None
         if self.mask is not None:
             m = self.mask if self.mask.shape[0] == 1 else self.mask[items]
-            sim = self.metric(warped, fixed, mask=m)
-        else:
-            sim = self.metric(warped, fixed)
-        return sim.to(torch.float64) + self.alpha * self.bending(coeffs, affine)
+        if not self.overlap:
+            return m
+        b = grid.shape[0]
+        src = self.moving_mask if self.moving_mask is not None else torch.ones_like(self.fixed[:1, :1])
+        src = src if src.shape[0] == 1 else src[items]
+        inside = F.grid_sample(src.expand(b, -1, -1, -1).to(grid.dtype), grid, mode="bilinear",
+                               padding_mode="zeros", align_corners=ALIGN_CORNERS)
+        return inside if m is None else inside * m
+
+    def landmark_term(self, coeffs: torch.Tensor, affine: torch.Tensor, items: slice) -> torch.Tensor:
+        """``weight * mean_l |f(p_l) - q_l|^2`` (model units) of the maps, ``(b,)``."""
+        p, q, w = self.landmarks
+        if p.ndim == 3:
+            p, q = p[items], q[items]
+        fp, _ = evaluate(self.basis, coeffs, affine, p.to(coeffs), jacobian=False)
+        return w * ((fp - q.to(coeffs)) ** 2).sum(-1).mean(-1)
 
     def bending(self, coeffs: torch.Tensor, affine: torch.Tensor) -> torch.Tensor:
         """``E_bh`` (eq. 31) of the maps, ``(b,)``: ``theta^T Q theta`` summed over both components."""
