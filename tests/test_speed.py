@@ -1,0 +1,129 @@
+"""Speed levers of registration: the thread policy, the sub-sampled similarity and the
+bound that skips the distortion check of a step."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy import ndimage
+
+from torchppm import _threads
+from torchppm.cli import build_parser
+from torchppm.domain import Domain
+from torchppm.mapping import PlanarMap
+from torchppm.metrics import get_metric
+from torchppm.register import register
+from torchppm.registration import LevelObjective, LevelProjection, level_schedule
+from torchppm.registration.sampling import SubLattice, crop
+
+
+# --------------------------------------------------------------------------- thread policy
+def test_thread_policy_by_size_load_and_explicit_choice():
+    assert _threads.choose_threads(256 * 256, cores=16, load=0.0) == 1
+    assert _threads.choose_threads(1024 * 1024, cores=16, load=0.0) == 2
+    assert _threads.choose_threads(1024 * 1024, cores=1, load=0.0) == 1
+    assert _threads.choose_threads(1024 * 1024, cores=4, load=3.2) == 1  # busy machine
+    assert _threads.choose_threads(16, threads=3, cores=2) == 3  # explicit wins
+    try:
+        _threads.set_threads(2)
+        assert _threads.choose_threads(16, cores=8, load=0.0) == 2
+        assert _threads.choose_threads(16, threads=1) == 1
+    finally:
+        _threads.set_threads(None)
+    with pytest.raises(ValueError, match="threads"):
+        _threads.choose_threads(16, threads=0)
+    with pytest.raises(TypeError, match="threads"):
+        _threads.choose_threads(16, threads=1.5)
+
+
+def test_torch_threads_restores_the_setting_and_registration_uses_the_policy():
+    before = torch.get_num_threads()
+    seen = []
+    img = torch.rand(1, 24, 24, generator=torch.Generator().manual_seed(0))
+    register(img, img, metric="ssd", grid=5, levels=1, max_iter=2, threads=2,
+             callback=lambda rec: seen.append(torch.get_num_threads()))
+    assert seen and set(seen) == {2}
+    assert torch.get_num_threads() == before
+
+
+@pytest.mark.parametrize("argv", [["--threads", "2", "qc", "f.npy"], ["qc", "f.npy", "--threads", "2"]])
+def test_cli_threads_before_or_after_the_subcommand(argv):
+    assert build_parser().parse_args(argv).threads == 2
+    assert build_parser().parse_args(["qc", "f.npy"]).threads is None
+
+
+# --------------------------------------------------------------------------- sub-sampling
+def _pair(n=96, shift=(1.5, -1.0)):
+    rng = np.random.default_rng(3)
+    canvas = ndimage.gaussian_filter(rng.random((n + 32, n + 32)), 3.0)
+    canvas = (canvas - canvas.min()) / (canvas.max() - canvas.min())
+    moved = ndimage.shift(canvas, (shift[1], shift[0]), order=3, mode="mirror")
+    return canvas[16:-16, 16:-16].copy(), moved[16:-16, 16:-16].copy()
+
+
+def test_sub_lattice_draws_uniform_rows_and_columns():
+    s = SubLattice((96, 64), 1536, seed=1)
+    assert s.enabled and s.size == (48, 32)
+    counts = torch.zeros(96)
+    for _ in range(400):
+        rows, cols = s.draw()
+        assert len(set(rows.tolist())) == 48 and int(cols.max()) < 64
+        counts[rows] += 1
+    # every row is drawn with probability 1/2: 200 of 400 draws, binomial sd 10
+    assert float((counts - 200).abs().max()) < 45
+    img = torch.arange(96 * 64.0).reshape(1, 1, 96, 64)
+    assert crop(img, (rows, cols)).shape == (1, 1, 48, 32)
+    assert not SubLattice((40, 40), 1536).enabled and SubLattice((40, 40), None).draw() is None
+
+
+@pytest.mark.parametrize("metric", ["ssd", "ncc"])
+def test_subsampled_loss_estimates_the_full_loss(metric):
+    fixed, moving = _pair()
+    fx = torch.tensor(fixed, dtype=torch.float32)[None, None]
+    mv = torch.tensor(moving, dtype=torch.float32)[None, None]
+    spec = level_schedule(Domain.from_shape(96, 96), "bspline", 7, 1)[0]
+    obj = LevelObjective(spec, fx, mv, None, get_metric(metric), False, alpha=1e-4)
+    pm = PlanarMap(spec.basis)
+    c, a = pm.coeffs.detach(), pm.affine.detach()
+    full = float(obj(c, a, slice(None))[0])
+    s = SubLattice((96, 96), 1024, seed=0)
+    est = np.array([float(obj(c, a, slice(None), s.draw())[0]) for _ in range(200)])
+    # unbiased for the mean (SSD); consistent, bias well below the spread, for NCC
+    assert abs(est.mean() - full) < 3 * est.std() / np.sqrt(len(est)) + (0 if metric == "ssd" else 0.02 * full)
+    assert est.std() > 0  # really random
+
+
+def test_subsampled_registration_matches_full_on_a_shift():
+    fixed, moving = _pair(128)
+    res = {}
+    for s in (None, 2048):
+        r = register(fixed, moving, metric="ssd", grid=7, levels=2, max_iter=100, samples=s)
+        d = r.displacement[0, 24:-24, 24:-24].reshape(-1, 2).median(0).values
+        res[s] = np.asarray(d)
+        assert r.certificate.globally_injective
+    np.testing.assert_allclose(res[None], (1.5, -1.0), atol=0.1)
+    # the stochastic steps end less precisely (fixed Adam step; see Registration's samples)
+    np.testing.assert_allclose(res[2048], res[None], atol=0.15)
+
+
+# --------------------------------------------------------------------------- check skipped by a bound
+def test_distortion_bound_is_an_upper_bound_and_skips_only_feasible_steps():
+    from torchppm import BSplineBasis
+
+    b = BSplineBasis(Domain.from_shape(32, 32), (6, 6))
+    th = PlanarMap(b).theta().detach()
+    proj = LevelProjection(b, th, K=1.5, collocation=16)
+    _, rep = proj.project(0, th[0])
+    assert rep.status == "skipped" and proj.distortion_bound(0, th[0]) == pytest.approx(1.0)
+    g = torch.Generator().manual_seed(0)
+    for scale in (1e-3, 3e-3, 1e-2):
+        step = th[0].clone()
+        step[:b.n] += scale * torch.randn(b.n, 2, generator=g, dtype=torch.float64)
+        bound = proj.distortion_bound(0, step)
+        true = float(proj.projector.distortion(step).max())
+        assert bound is None or bound >= true - 1e-12
+    big = th[0].clone()
+    big[:b.n] += 0.2 * torch.randn(b.n, 2, generator=g, dtype=torch.float64)
+    before = proj.bound_skips
+    t, rep = proj.project(0, big)  # far beyond the bound: checked (and projected)
+    assert proj.bound_skips == before and float(proj.projector.distortion(t if t is not None else big).max()) <= 1.5
