@@ -41,6 +41,7 @@ from .images import as_image_batch
 from .mapping import PlanarMap
 from .metrics import get_metric
 from .qc import QCReport, qc_report
+from .registration.sampling import SubLattice
 from .registration import LevelObjective, LevelOptimizer, LevelProjection, LevelSpec, level_schedule, transfer
 from .registration.initial import initial_theta
 from .registration.inputs import (check_channel_weights, check_init, check_landmark_weight, check_landmarks,
@@ -222,6 +223,14 @@ class Registration:
         threads: torch intra-op threads for the steps and the result (default: the policy of
             :func:`torchppm._threads.choose_threads` -- 1 for small problems or a busy machine;
             torch's own setting is restored after each call).
+        samples: pixels of the random sub-lattice on which each step evaluates the similarity
+            and its gradient on the levels with more than twice as many pixels
+            (:mod:`torchppm.registration.sampling`; ``None``, the default: every pixel, every
+            step; not for ``"lncc"``). Off by default: with Adam's fixed step the estimate's noise
+            (20x the full gradient at the optimum of the bundled ``smooth`` pair) undoes the
+            finer levels (EPE 0.35 px instead of 0.027 px). eval_every: the full loss is
+            evaluated every ``eval_every`` iterations there (best iterate, convergence;
+            ``patience`` counts iterations); seed: of the draws.
 
     >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
     >>> reg = Registration(img, img, metric="ssd", grid=5, levels=1, max_iter=3)
@@ -243,7 +252,8 @@ class Registration:
                  metric_kwargs: Optional[Dict[str, Any]] = None,
                  certify_kwargs: Optional[Dict[str, Any]] = None,
                  callback: Optional[Callable[[Dict[str, Any]], None]] = None,
-                 device: Optional[Union[str, torch.device]] = None, threads: Optional[int] = None) -> None:
+                 device: Optional[Union[str, torch.device]] = None, threads: Optional[int] = None,
+                 samples: Optional[int] = None, eval_every: int = 5, seed: int = 0) -> None:
         fx, mv = _image_pair(fixed, moving)
         self.device = torch.device(device) if device is not None else fx.device
         self.fixed = fx.to(self.device, torch.float32)
@@ -303,6 +313,9 @@ class Registration:
         self.levels: List[LevelSpec] = level_schedule(self.domain, basis, grid, levels)
         self.B = self.fixed.shape[0]
         self.threads = choose_threads(int(self.B * H * W), threads)
+        self.samples = check_int(samples, "samples", lo=16) if samples is not None else None
+        self.eval_every = check_int(eval_every, "eval_every", lo=1)
+        self.seed = check_int(seed, "seed", lo=0)
         self.history: List[Dict[str, Any]] = []
         self.level = -1
         self.pmap: Optional[PlanarMap] = None
@@ -340,10 +353,16 @@ class Registration:
         self.objective = self._objective(spec)
         with torch.no_grad():
             probe = basis.values(self.domain.grid(33, 33)).abs().sum(1)
+        # stochastic similarity on the large levels (not for neighbourhood metrics); the full loss
+        # is evaluated every ``eval_every`` iterations for the best iterate and convergence
+        self.sampler = SubLattice(spec.shape, None if self.metric_name == "lncc" else self.samples,
+                                  seed=self.seed + self.level)
+        sampled = self.sampler.enabled
         self.level_optimizer = LevelOptimizer(
             self.pmap, lr=self.lr_px * spec.factor / self.domain.scale, gain=max(1.0, float(probe.max())),
             optimizer=self.optimizer, adam_eps=self.adam_eps, optimise_affine=optimise_affine, tol=self.tol,
-            patience=self.patience, max_iter=self.max_iter)
+            patience=max(2, -(-self.patience // self.eval_every)) if sampled else self.patience,
+            max_iter=self.max_iter, stochastic=sampled)
         self.active = torch.ones(self.B, dtype=torch.bool)
         self._it = 0
         self.reasons: List[Optional[str]] = [None] * self.B  # of the level that ran last
@@ -382,17 +401,30 @@ class Registration:
         lv: List[Optional[float]] = [None] * self.B
         reps: List[Any] = [None] * self.B
         loss = functools.partial(_item_loss, self.objective)
+        sub = self.sampler.draw()  # None: the full lattice
+        # sub-sampled: the full loss of the map before the step every ``eval_every`` iterations
+        # decides the best iterate and convergence (before the step, as the full path does)
+        evaluate = sub is None or self._it % self.eval_every == 0
         for b in range(self.B):
             if not bool(self.active[b]):
                 continue
-            lv[b] = opt.step(b, loss)
+            if sub is not None and evaluate:
+                with torch.no_grad():
+                    lv[b] = float(loss(b, opt.leaves[b][0][None], opt.affine(b)[None]).sum())
+                opt.observe(b, lv[b])
+                if opt.finished(b, lv[b], self._it):
+                    self.active[b] = False
+                    self.reasons[b] = opt.reasons[b]
+                    continue
+            value = opt.step(b, loss if sub is None else functools.partial(loss, sub=sub))
+            lv[b] = value if lv[b] is None else lv[b]
             if self.projection is not None:
                 t, reps[b] = self.projection.project(b, opt.theta(b))
                 if t is not None:
                     opt.set_theta(b, t)
         # convergence per item (on the loss before this iteration's step)
         for b in range(self.B):
-            if bool(self.active[b]) and opt.finished(b, lv[b], self._it):
+            if sub is None and bool(self.active[b]) and opt.finished(b, lv[b], self._it):
                 self.active[b] = False
                 self.reasons[b] = opt.reasons[b]
         self.pmap.set_theta(torch.stack([opt.theta(b) for b in range(self.B)]).to(self.pmap.coeffs))
@@ -462,9 +494,10 @@ class Registration:
                                   landmarks=lms)
 
 
-def _item_loss(objective: LevelObjective, b: int, coeffs: torch.Tensor, affine: torch.Tensor) -> torch.Tensor:
-    """The level loss of pair ``b`` alone, ``(1,)``."""
-    return objective(coeffs, affine, slice(b, b + 1))
+def _item_loss(objective: LevelObjective, b: int, coeffs: torch.Tensor, affine: torch.Tensor,
+               sub: Any = None) -> torch.Tensor:
+    """The level loss of pair ``b`` alone, ``(1,)`` (on the sub-lattice ``sub`` when given)."""
+    return objective(coeffs, affine, slice(b, b + 1), sub)
 
 
 def _image_pair(fixed: Any, moving: Any):

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 from ..energies import biharmonic_form
 from ..mapping import evaluate
 from ..warp import ALIGN_CORNERS, grid_field
+from .sampling import crop
 from .schedule import LevelSpec, pyramid_level
 
 __all__ = ["LevelObjective"]
@@ -78,28 +79,33 @@ class LevelObjective:
         self.Q = torch.as_tensor(Q.toarray() if hasattr(Q, "toarray") else np.asarray(Q),
                                  dtype=torch.float64, device=fixed.device)
 
-    def __call__(self, coeffs: torch.Tensor, affine: torch.Tensor, items: slice) -> torch.Tensor:
-        """Loss ``(b,)`` of the maps ``coeffs (b, n, 2)``, ``affine (b, 2, 3)`` for the pairs ``items``."""
+    def __call__(self, coeffs: torch.Tensor, affine: torch.Tensor, items: slice,
+                 sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
+        """Loss ``(b,)`` of the maps ``coeffs (b, n, 2)``, ``affine (b, 2, 3)`` for the pairs ``items``;
+        with ``sub = (rows, cols)`` the similarity is evaluated on that sub-lattice of the level's
+        pixels only (:class:`~torchppm.registration.sampling.SubLattice`)."""
         # the field in the coefficients' dtype (float64), cast for grid_sample: a float32 field
         # saves ~1% of the bundled demo's time (measured), so it is not worth its rounding
-        grid = grid_field(self.basis, coeffs, affine, self.spec.shape).to(torch.float32)
+        rows, cols = (None, None) if sub is None else sub
+        grid = grid_field(self.basis, coeffs, affine, self.spec.shape, rows, cols).to(torch.float32)
         warped = F.grid_sample(self.moving[items], grid, mode=self.interp, padding_mode="border",
                                align_corners=ALIGN_CORNERS)
-        warped, fixed = warped.to(self.metric_dtype), self.fixed[items].to(self.metric_dtype)
-        m = self.weights(grid.detach(), items)
+        warped, fixed = warped.to(self.metric_dtype), crop(self.fixed[items], sub).to(self.metric_dtype)
+        m = self.weights(grid.detach(), items, sub)
         sim = self.metric(warped, fixed) if m is None else self.metric(warped, fixed, mask=m.to(self.metric_dtype))
         loss = sim.to(torch.float64) + self.alpha * self.bending(coeffs, affine)
         if self.landmarks is not None:
             loss = loss + self.landmark_term(coeffs, affine, items)
         return loss
 
-    def weights(self, grid: torch.Tensor, items: slice) -> Optional[torch.Tensor]:
+    def weights(self, grid: torch.Tensor, items: slice,
+                sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Optional[torch.Tensor]:
         """``(b, 1, h, w)`` similarity weights at the field ``grid (b, h, w, 2)``: fixed mask times
         the moving mask (or 1) sampled at ``f(x)`` with zeros outside the image; ``None`` without
         masks and overlap."""
         m = None
         if self.mask is not None:
-            m = self.mask if self.mask.shape[0] == 1 else self.mask[items]
+            m = crop(self.mask if self.mask.shape[0] == 1 else self.mask[items], sub)
         if not self.overlap:
             return m
         b = grid.shape[0]
