@@ -70,6 +70,7 @@ def cmd_register(args) -> int:
         if moving_meta.spacing != fixed_meta.spacing:
             log.warning("moving: spacing %s differs from the fixed image's %s; the pixel grids are registered "
                         "with the fixed spacing", moving_meta.spacing, fixed_meta.spacing)
+    masks.update(_real_pair_options(args))
     res = run_registration(fixed, moving, args, "register", **masks)
     register_outputs(out, res, fixed, moving, args.out, args.report, args.figure, args.field, args.save_map)
     if args.itk_transform:
@@ -151,6 +152,48 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--itk-transform", dest="itk_transform",
                    help="ITK displacement-field transform (.nii.gz, .nii, .mha, .nrrd; needs SimpleITK) in the "
                         "images' physical space, fixed -> moving, for SimpleITK / ANTs")
+    p.add_argument("--init", default="none", choices=["none", "rigid", "similarity", "affine"],
+                   help="affine stage before the certified non-rigid one (for globally misaligned pairs)")
+    p.add_argument("--landmarks", help="CSV with columns fixed_x,fixed_y,moving_x,moving_y (pixels)")
+    p.add_argument("--landmark-weight", dest="landmark_weight", default="100",
+                   help="weight of the soft landmark term (model units), or 'hard'")
+    p.add_argument("--moving-mask", dest="moving_mask", help="mask image of the moving image (non-zero: used)")
     add_reg_options(p)
     p.set_defaults(func=cmd_register)
+
+
+def _landmarks_csv(path: str):
+    """``(fixed (L, 2), moving (L, 2))`` pixel coordinates from a CSV with the columns
+    ``fixed_x,fixed_y,moving_x,moving_y``."""
+    import csv
+
+    cols = ("fixed_x", "fixed_y", "moving_x", "moving_y")
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise CLIError(f"--landmarks: cannot read {path!r}: {exc.strerror or exc}") from exc
+    if not rows or any(c not in rows[0] for c in cols):
+        raise CLIError(f"--landmarks: {path!r} needs a header with the columns {','.join(cols)} and at least one row")
+    try:
+        a = np.array([[float(r[c]) for c in cols] for r in rows], dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise CLIError(f"--landmarks: {path!r} has a value that is not a number ({exc})") from exc
+    return a[:, :2], a[:, 2:]
+
+
+def _real_pair_options(args) -> Dict[str, Any]:
+    """The ``init``, landmark and moving-mask arguments of ``register``."""
+    kw: Dict[str, Any] = {"init": args.init}
+    if args.landmarks:
+        kw["landmarks"] = _landmarks_csv(args.landmarks)
+        w = args.landmark_weight
+        try:
+            kw["landmark_weight"] = "hard" if str(w).strip().lower() == "hard" else float(w)
+        except ValueError as exc:
+            raise CLIError(f"--landmark-weight: expected a number or 'hard', got {w!r}") from exc
+    if args.moving_mask:
+        m = read(args.moving_mask, "--moving-mask")
+        kw["moving_mask"] = (m.amax(0) if m.ndim == 3 else m) > 0
+    return kw
 
