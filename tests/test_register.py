@@ -86,7 +86,7 @@ def test_swirl_unconstrained_folds_constrained_certified():
 
 def test_gradients_reach_coefficients():
     f, m = _swirl_pair(size=48, angle_deg=30)
-    reg = Registration(f, m, metric="ssd", grid=7, levels=1, max_iter=5)
+    reg = Registration(f, m, metric="ssd", grid=7, levels=1, max_iter=5, overlap=False)  # the plain mean
     torch.manual_seed(0)
     with torch.no_grad():
         reg.pmap.coeffs.normal_(0, 1e-3)

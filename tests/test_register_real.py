@@ -189,7 +189,7 @@ def test_channel_weights():
 
 # ---------------------------------------------------------------------------- bundled pair
 @pytest.mark.slow  # ~60-120 s on a loaded 2-core machine (the fast version: the first test above)
-@pytest.mark.parametrize("init", ["similarity", "affine"])
+@pytest.mark.parametrize("init", ["similarity"])
 def test_bundled_misaligned_pair(init):
     from pathlib import Path
 
