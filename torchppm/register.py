@@ -202,10 +202,8 @@ class Registration:
             ``s`` (iso), an anisotropic affine eats into ``K``.
         landmarks: optional ``(fixed_points, moving_points)``, ``(L, 2)`` pixel ``(x, y)``;
             landmark_weight: the weight ``lambda`` of the soft term
-            ``lambda * mean_l |f(p_l) - q_l|^2`` (model units), or ``"hard"``: positional
-            constraints ``f(p_l) = q_l`` in the projection of the finest level (met to
-            0.1 px; an error names the landmarks that ``K`` cannot meet). The result's
-            report has the target registration error of every landmark before and after.
+            ``lambda * mean_l |f(p_l) - q_l|^2`` (model units). The result's report has the
+            target registration error of every landmark before and after.
         spacing: ``(sx, sy)`` physical size of a pixel (default square): the model frame, the
             distortion, ``K`` and the certificate are in physical units; displacements and
             landmarks stay in pixels.

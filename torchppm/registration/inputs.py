@@ -108,15 +108,18 @@ def check_landmarks(landmarks: Any, domain: Domain) -> Tuple[torch.Tensor, torch
 
 
 def check_landmark_weight(weight: Any) -> Union[float, str]:
-    """``landmark_weight``: a number ``>= 0`` (soft landmarks) or ``"hard"``.
+    """``landmark_weight``: a number ``>= 0`` (soft landmarks). Hard positional constraints in
+    the projection (``"hard"``) are not available yet and are refused rather than silently
+    replaced by a soft term.
 
-    >>> check_landmark_weight(10), check_landmark_weight("hard")
-    (10.0, 'hard')
+    >>> check_landmark_weight(10)
+    10.0
     """
     if isinstance(weight, str):
-        if weight.strip().lower() != "hard":
-            raise ValueError(f"landmark_weight: expected a number >= 0 or 'hard', got {weight!r}")
-        return "hard"
+        if weight.strip().lower() == "hard":
+            raise NotImplementedError("landmark_weight: 'hard' landmarks (positional constraints in the "
+                                      "projection) are not available yet; use a soft weight, e.g. 1e4")
+        raise ValueError(f"landmark_weight: expected a number >= 0, got {weight!r}")
     return check_number(weight, "landmark_weight", lo=0.0)
 
 
