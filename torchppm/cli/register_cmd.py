@@ -39,6 +39,9 @@ def _itk_writer(res, suffix: str, fixed_meta, moving_meta):
     import os
 
     def w(tmp: str) -> None:
+        if tmp.lower().endswith(suffix):  # the temporary file keeps the format suffix
+            res.to_itk(tmp, meta=fixed_meta, moving_meta=moving_meta)
+            return
         named = tmp + suffix
         try:
             res.to_itk(named, meta=fixed_meta, moving_meta=moving_meta)
