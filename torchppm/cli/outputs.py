@@ -60,8 +60,7 @@ def _extensions(kind: Kind) -> Optional[Tuple[str, ...]]:
 
 
 def _suffix(path: str) -> str:
-    """The format suffix of ``path`` (``.nii.gz``-style compressed suffixes counted as one), kept
-    by the temporary file since writers choose the format by it."""
+    """The format suffix of ``path`` (``.nii.gz``-style compressed suffixes counted as one)."""
     root, ext = os.path.splitext(os.path.basename(path))
     if ext.lower() in (".gz", ".bz2", ".xz") and os.path.splitext(root)[1]:
         ext = os.path.splitext(root)[1] + ext
@@ -221,7 +220,9 @@ class Outputs:
         os.makedirs(d, exist_ok=True)
         created.extend(reversed(missing))  # parents first
         base = os.path.basename(it.real)
-        fd, tmp = tempfile.mkstemp(dir=d, prefix=f".{base}.", suffix=".tmp" + _suffix(base))
+        # the temporary file keeps the last suffix (writers that need a compound one such as
+        # ``.nii.gz`` write ``tmp + suffix`` and rename it onto ``tmp``)
+        fd, tmp = tempfile.mkstemp(dir=d, prefix=f".{base}.", suffix=".tmp" + os.path.splitext(base)[1])
         os.close(fd)
         it.tmp = tmp
         it.writer(tmp)
