@@ -24,16 +24,19 @@ import time
 from dataclasses import dataclass
 from typing import List, Optional, Tuple, Union
 
+import numpy as np
 import torch
 
-from ._checks import as_tensor, check_bool, check_choice, check_finite, check_int, check_K, check_kind, check_number
+from ._checks import (as_tensor, check_bool, check_choice, check_finite, check_int, check_K, check_kind, check_number,
+                      check_points)
 from .bases import Basis
 from .collocation import ActiveSet, Collocation
 from .distortion import measure as distortion, similarity_parts
 from .domain import CollocationGrid
 from .energies import l2_form
 from .mapping import PlanarMap
-from .socp import PROJECTION_SOLVERS, ADMMSettings, ADMMWarm, DistortionSOCP, PreparedPoints, ProjectionADMM, Prox
+from .socp import (PROJECTION_SOLVERS, ADMMSettings, ADMMWarm, DistortionSOCP, InfeasibleError, PreparedPoints,
+                   ProjectionADMM, Prox, ReducedProjection)
 
 __all__ = ["Projector", "ProjectionReport", "ProjectionState", "project_"]
 
@@ -51,8 +54,8 @@ class ProjectionReport:
             else of ``Z'``).
         max_distortion_before, max_distortion_after: ``max D`` on ``Z``.
         seconds: wall time; kept_previous: the last good map was returned (solver failure).
-        solver: the solver of the last round (``'clarabel'`` or ``'admm'``); fallbacks: rounds
-            where the ADMM result was not accepted and Clarabel solved instead.
+        solver: the solver of the last round (``'reduced'``, ``'clarabel'`` or ``'admm'``);
+            fallbacks: rounds where its result was not accepted and Clarabel solved instead.
 
     >>> ProjectionReport(True, "skipped", 0, 0, 1.5, 1.5, 0.001).solved
     True
@@ -107,8 +110,11 @@ class Projector:
         optimise_affine: let the projection move the affine part too (default: only when the
             basis does not reproduce affine maps itself, i.e. not for B-splines).
         quad: quadrature panels of the L2 Gram matrix (default of :func:`~torchppm.energies.l2_form`).
-        solver: ``"clarabel"`` (interior point, exact) or ``"admm"`` (:class:`~torchppm.socp.ProjectionADMM`,
-            warm-started; a result that does not pass its check falls back to Clarabel).
+        solver: ``"reduced"`` (:class:`~torchppm.socp.ReducedProjection`: exact, Clarabel on a
+            working set with ``theta`` eliminated), ``"clarabel"`` (interior point on the whole
+            active set) or ``"admm"`` (:class:`~torchppm.socp.ProjectionADMM`, warm-started); a
+            ``"reduced"`` or ``"admm"`` result that does not pass its check falls back to
+            Clarabel (counted in ``ProjectionReport.fallbacks``).
         admm_settings: :class:`~torchppm.socp.ADMMSettings` for ``solver="admm"``.
 
     Attributes:
@@ -129,7 +135,7 @@ class Projector:
                  collocation: Union[int, CollocationGrid] = 64, delta: Optional[float] = None,
                  margin: float = 1e-3, max_rounds: int = 6, n_always: int = 16,
                  optimise_affine: Optional[bool] = None, quad: Optional[int] = None,
-                 solver: str = "clarabel", admm_settings: Optional[ADMMSettings] = None) -> None:
+                 solver: str = "reduced", admm_settings: Optional[ADMMSettings] = None) -> None:
         if not isinstance(basis, Basis):
             raise TypeError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
         self.K = check_K(K)
@@ -160,6 +166,7 @@ class Projector:
         self.solver = check_choice(solver, "solver", PROJECTION_SOLVERS)
         self.admm = ProjectionADMM(self.socp.param, self.gram, self.kind, self.socp.K, self.delta,
                                    admm_settings) if self.solver == "admm" else None
+        self.reduced = ReducedProjection(self.socp, self.gram) if self.solver == "reduced" else None
 
     @property
     def points(self) -> torch.Tensor:
@@ -226,22 +233,66 @@ class Projector:
             raise ValueError(f"{name}: expected shape ({p}, 2) (n + 3 stacked parameters), got {tuple(t.shape)}")
         return t
 
+    # ------------------------------------------------------------------ hard handles
+    #: a map meets hard handles when ``max_l |f(src_l) - dst_l| <= handle_tol`` (model units)
+    handle_tol = 1e-6
+
+    @property
+    def hard_socp(self) -> DistortionSOCP:
+        """The cone program with hard positional constraints (built on first use)."""
+        if getattr(self, "_hard_socp", None) is None:
+            self._hard_socp = DistortionSOCP(self.basis, kind=self.kind, K=self.socp.K, delta=self.delta, energy=None,
+                                             optimise_affine=self.optimise_affine, positional="hard")
+        return self._hard_socp
+
+    def _handles(self, handles: Tuple[torch.Tensor, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+        if not isinstance(handles, (tuple, list)) or len(handles) != 2:
+            raise TypeError(f"handles: expected a pair (src, dst) of (L, 2) points, got {type(handles).__name__}")
+        src = check_points(handles[0], "handles (src)", allow_batch=False).to(torch.float64).cpu()
+        dst = check_points(handles[1], "handles (dst)", allow_batch=False).to(torch.float64).cpu()
+        if src.shape != dst.shape:
+            raise ValueError(f"handles: src {tuple(src.shape)} and dst {tuple(dst.shape)} differ in shape")
+        return src, dst
+
+    def handle_residual(self, theta: torch.Tensor, handles: Tuple[torch.Tensor, torch.Tensor]) -> float:
+        """``max_l |f_theta(src_l) - dst_l|`` (model units) of ``theta: (n + 3, 2)``.
+
+        >>> from torchppm import BSplineBasis, Domain
+        >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), collocation=4)
+        >>> p = torch.tensor([[0.5, 0.5]], dtype=torch.float64)
+        >>> proj.handle_residual(proj.identity(), (p, p + 0.25))
+        0.25
+        """
+        src, dst = self._handles(handles)
+        Phi = self.hard_socp._handle_rows(src.numpy())  # feature rows at src (cached)
+        f = Phi @ theta.detach().to(torch.float64).cpu().numpy()
+        return float(np.linalg.norm(f - dst.numpy(), axis=1).max())
+
     # ------------------------------------------------------------------ projection
-    def project(self, theta_hat: torch.Tensor, state: ProjectionState) -> Tuple[torch.Tensor, ProjectionReport]:
+    def project(self, theta_hat: torch.Tensor, state: ProjectionState,
+                handles: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Tuple[torch.Tensor, ProjectionReport]:
         """Project one map. ``theta_hat: (n + 3, 2)``; returns ``(theta (n + 3, 2), report)``.
 
         ``state`` (from :meth:`new_state`) is updated in place. On a solver failure the last
         good map of ``state`` is returned (``kept_previous``). See the class doc for an example.
+
+        ``handles = (src, dst)``, ``(L, 2)`` model units: hard positional constraints
+        ``f(src_l) = dst_l`` (the paper's positional constraints, eq. 18 with equalities) in the
+        projection; the solve is then skipped only when ``theta_hat`` meets them (to
+        :attr:`handle_tol`) and the bound, and runs on Clarabel (:attr:`hard_socp`). Raises
+        :class:`~torchppm.socp.InfeasibleError` when they conflict with the bound, or when no
+        map meeting them passed (never a silent violation).
         """
         t0 = time.perf_counter()
         th = self._theta(theta_hat, "theta_hat")
         if not isinstance(state, ProjectionState):
             raise TypeError(f"state: expected a ProjectionState (Projector.new_state), got {type(state).__name__}")
+        hard = None if handles is None else self._handles(handles)
         coll = self.colloc
         J = self.jacobians(th)
         D = self.distortion(th, J)
         before = float(D.max())
-        if before <= self.K:
+        if before <= self.K and (hard is None or self.handle_residual(th, hard) <= self.handle_tol):
             self._accept(state, th, J)
             return th, ProjectionReport(True, "skipped", 0, len(state.active), before, before,
                                         time.perf_counter() - t0, solver=self.solver)
@@ -254,12 +305,23 @@ class Projector:
             idx = coll.constrained(state.active)
             pts, frames = self._prepared.subset(idx), state.active.frames[idx]
             res = None
-            if self.admm is not None:
+            if hard is not None:  # hard handles: Clarabel with equality constraints
+                res = self.hard_socp.solve(pts, frames, *hard, prox=prox)
+                used = "clarabel"
+            elif self.admm is not None:
                 res = self.admm.solve([pts], [frames], [th], warm=[state.warm], index=[idx])[0]
                 state.warm = res.warm
                 used = "admm"
                 if not res.ok:
                     log.info("projection: ADMM %s (violation %.3g); falling back to Clarabel", res.status, res.violation)
+                    fallbacks += 1
+                    res = None
+            elif self.reduced is not None:
+                res = self.reduced.solve(pts, frames, th)
+                used = "reduced"
+                if not res.ok:
+                    log.info("projection: reduced solver %s (violation %.3g); solving the whole active set with "
+                             "Clarabel", res.status, res.violation)
                     fallbacks += 1
                     res = None
             if res is None:
@@ -285,6 +347,10 @@ class Projector:
         log.warning("projection failed (status %s, max distortion %.4g); keeping the last good map",
                     status, after)
         keep = state.theta_good if state.theta_good is not None else th
+        if hard is not None and not self.handle_residual(keep, hard) <= self.handle_tol:
+            raise InfeasibleError(f"projection with {len(hard[0])} hard positional constraints failed (status "
+                                  f"{status}, max distortion {after:.4g} > K={self.K:g} after {rounds} rounds) and "
+                                  "no earlier map meets them")
         return keep.clone(), ProjectionReport(False, status, rounds, len(state.active), before,
                                               float(self.distortion(keep).max()), secs, kept_previous=True,
                                               solver=used, fallbacks=fallbacks)

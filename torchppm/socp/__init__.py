@@ -15,6 +15,8 @@ conic solver interface is (apply -> solve via data -> invert):
 * :mod:`.clarabel_backend`: :class:`ClarabelBackend` (warm data updates, careful retry,
   status map) and the backend interface other solvers implement;
 * :mod:`.reference`: an independent cvxpy model, the reference of the tests;
+* :mod:`.reduced`: :class:`ReducedProjection`, the projection problem solved exactly on a
+  working set of points with ``theta`` eliminated (Clarabel on a problem of a few variables);
 * :mod:`.cones` and :mod:`.admm`: closed-form projections onto the per-point distortion sets
   and :class:`ProjectionADMM`, a batched torch ADMM for the projection problem (proximity
   objective only), the second backend; :data:`PROJECTION_SOLVERS` names the choices of
@@ -50,6 +52,7 @@ from .cones import project_distortion_set
 from .objective import Objective, Parametrisation, Regularisers, reduced_objective
 from .problem import (InfeasibleError, PreparedPoints, Prox, RawSolution, SolveResult, StepData, make_step,
                       unit_frames)
+from .reduced import ReducedProjection
 from .reference import reference_solve
 from .settings import SOCPSettings
 
@@ -57,12 +60,13 @@ __all__ = [
     "DistortionSOCP", "InfeasibleError", "SolveResult", "PreparedPoints", "Prox", "SOCPSettings",
     "ConeData", "ClarabelBackend", "Parametrisation", "Regularisers", "Objective", "StepData", "RawSolution",
     "similarity_rows", "constraint_violation", "ProjectionADMM", "ADMMSettings", "ADMMWarm", "ADMMResult",
-    "project_distortion_set", "PROJECTION_SOLVERS",
+    "project_distortion_set", "ReducedProjection", "PROJECTION_SOLVERS",
 ]
 
-#: solvers of the projection problem (:class:`torchppm.projection.Projector`): Clarabel (exact
-#: interior point, the default) and the warm-started batched ADMM of :mod:`.admm`
-PROJECTION_SOLVERS = ("clarabel", "admm")
+#: solvers of the projection problem (:class:`torchppm.projection.Projector`): the working-set
+#: solver of :mod:`.reduced` (exact, Clarabel on a small eliminated problem; the default),
+#: Clarabel on the whole active set, and the warm-started batched ADMM of :mod:`.admm`
+PROJECTION_SOLVERS = ("reduced", "clarabel", "admm")
 
 log = logging.getLogger(__name__)
 

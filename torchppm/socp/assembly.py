@@ -44,7 +44,7 @@ from .settings import SOCPSettings
 if TYPE_CHECKING:  # pragma: no cover
     from .objective import Objective, Parametrisation
 
-__all__ = ["ConeData", "assemble", "similarity_rows", "constraint_violation"]
+__all__ = ["ConeData", "assemble", "similarity_rows", "point_violations", "constraint_violation"]
 
 
 @dataclass(eq=False)
@@ -105,6 +105,23 @@ def similarity_rows(Dx: sp.spmatrix, Dy: sp.spmatrix) -> Tuple[sp.csr_matrix, ..
     return JS1, JS2, JA1, JA2
 
 
+def point_violations(kind: str, K: float, delta: float, JS: np.ndarray, JA: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Per-point violation of (23)+(26) or (28) with the auxiliaries eliminated: ``(m,)``,
+    ``<= 0`` where the point satisfies its constraints (negative: the margin).
+
+    ``JS, JA, d: (m, 2)`` similarity parts (eq. 19) and unit frames at the points.
+
+    >>> I, Z = np.array([[1.0, 0.0]]), np.zeros((1, 2))
+    >>> point_violations("iso", 2.0, 0.1, np.concatenate([I, 3 * I]), np.concatenate([Z, Z]), np.concatenate([I, I]))
+    array([-0.5,  1. ])
+    """
+    ns, na = np.linalg.norm(JS, axis=1), np.linalg.norm(JA, axis=1)
+    dS = (JS * d).sum(1)
+    if kind == "iso":
+        return np.maximum(ns + na - K, 1.0 / K - (dS - na))
+    return np.maximum(na - (K - 1.0) / (K + 1.0) * dS, na - dS + delta)
+
+
 def constraint_violation(kind: str, K: float, delta: float, JS: np.ndarray, JA: np.ndarray,
                          d: np.ndarray) -> float:
     """Largest violation of (23)+(26) or (28) with the auxiliaries eliminated (0 if feasible).
@@ -117,13 +134,7 @@ def constraint_violation(kind: str, K: float, delta: float, JS: np.ndarray, JA: 
     """
     if JS.shape[0] == 0:
         return 0.0
-    ns, na = np.linalg.norm(JS, axis=1), np.linalg.norm(JA, axis=1)
-    dS = (JS * d).sum(1)
-    if kind == "iso":
-        v = np.maximum(ns + na - K, 1.0 / K - (dS - na))
-    else:
-        v = np.maximum(na - (K - 1.0) / (K + 1.0) * dS, na - dS + delta)
-    return float(max(0.0, v.max()))
+    return float(max(0.0, point_violations(kind, K, delta, JS, JA, d).max()))
 
 
 class _Rows:
