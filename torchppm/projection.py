@@ -260,7 +260,7 @@ class Projector:
         >>> from torchppm import BSplineBasis, Domain
         >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), collocation=4)
         >>> p = torch.tensor([[0.5, 0.5]], dtype=torch.float64)
-        >>> proj.handle_residual(proj.identity(), (p, p + 0.25))
+        >>> proj.handle_residual(proj.identity(), (p, p + torch.tensor([0.25, 0.0], dtype=torch.float64)))
         0.25
         """
         src, dst = self._handles(handles)

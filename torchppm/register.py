@@ -22,33 +22,29 @@ coefficients.
 from __future__ import annotations
 
 import functools
-import inspect
 import logging
 import time
-from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Union
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
 from ._checks import (check_choice, check_int, check_K, check_kind, check_nonneg, check_number,
                       check_positive)
-from ._json import to_jsonable
 from ._threads import choose_threads, torch_threads
 from .domain import Domain
-from .images import as_image_batch
 from .mapping import PlanarMap
-from .metrics import get_metric
-from .qc import QCReport, qc_report
+from .qc import qc_report
 from .registration.sampling import SubLattice
 from .registration import LevelObjective, LevelOptimizer, LevelProjection, LevelSpec, level_schedule, transfer
+from .registration.images import as_mask, image_pair, metric_function
 from .registration.initial import initial_theta
-from .registration.inputs import (check_channel_weights, check_init, check_landmark_weight, check_landmarks,
-                                  landmark_errors)
+from .registration.inputs import (LandmarkError, check_channel_weights, check_hard_landmarks, check_init,
+                                  check_landmark_weight, check_landmarks, landmark_errors, landmark_summary)
+from .registration.result import RegistrationResult
 from .registration.schedule import check_grid_fits
-from .registration.validation import (check_certify_kwargs, check_image, check_mask_shape, check_memory,
-                                      clamp_levels, intensity_scale)
+from .registration.validation import (check_certify_kwargs, check_mask_shape, check_memory, clamp_levels,
+                                      intensity_scale)
 from .warp import ALIGN_CORNERS, sampling_grid
 
 __all__ = ["register", "Registration", "RegistrationResult", "LevelSpec"]
@@ -57,108 +53,9 @@ log = logging.getLogger(__name__)
 
 _METRICS = ("ncc", "ssd", "lncc", "mi")
 _BASES = ("bspline", "gaussian", "tps")
-
-
-@dataclass
-class RegistrationResult:
-    """Outcome of :func:`register`.
-
-    Attributes:
-        map: the :class:`PlanarMap` (``B`` maps), fixed -> moving coordinates.
-        warped: ``(B, C, H, W)`` moving image resampled by the map, ``moving(f(x))``.
-        displacement: ``(B, H, W, 2)`` in pixels, ``(x, y)`` order, ``f(x) - x``.
-        certificate: certificate of the first (or only) map; ``certificates`` has all.
-        qc: quality report of the first (or only) map's displacement; ``qcs`` has all.
-        history: per iteration: level, iteration, loss per item, seconds, active-set size,
-            projections.
-        seconds: wall time of the whole registration.
-        settings: the arguments of the run.
-        statuses: per map, how the run ended: ``"converged"`` (the finest level's loss
-            stopped improving), ``"max_iter"`` (it was still improving when ``max_iter`` ran
-            out: raise it), or ``"no_motion"`` (the map is the identity to within 1e-3 px:
-            nothing was found to improve, e.g. identical images). ``status`` is the first.
-
-    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
-    >>> res = register(img, img, metric="ssd", grid=5, levels=1, max_iter=3)
-    >>> res.certificate.globally_injective, sorted(res.report())[:3]
-    (True, ['certificates', 'final_loss', 'iterations'])
-    """
-
-    map: PlanarMap
-    warped: torch.Tensor
-    displacement: torch.Tensor
-    certificates: List[Any]
-    qcs: List[QCReport]
-    history: List[Dict[str, Any]]
-    seconds: float
-    settings: Dict[str, Any] = field(default_factory=dict)
-    #: the start affine ``(B, 2, 3)`` in pixels (fixed -> moving) of ``init``, or ``None``
-    affine: Optional[torch.Tensor] = None
-    #: landmarks: per map the target registration errors (px) before and after, or ``None``
-    landmarks: Optional[Dict[str, Any]] = None
-    statuses: List[str] = field(default_factory=list)
-
-    @property
-    def status(self) -> Optional[str]:
-        """How the run of the first (or only) map ended (see ``statuses``)."""
-        return self.statuses[0] if self.statuses else None
-
-    @property
-    def certificate(self):
-        """The certificate of the first (or only) map."""
-        return self.certificates[0]
-
-    @property
-    def qc(self) -> QCReport:
-        """The quality report of the first (or only) map's displacement."""
-        return self.qcs[0]
-
-    def report(self) -> Dict[str, Any]:
-        """JSON-safe summary (:func:`torchppm._json.to_jsonable`, non-finite -> ``None``):
-        settings, certificates, QC, timings."""
-        return to_jsonable({
-            "settings": self.settings,
-            "status": self.status,
-            "statuses": list(self.statuses),
-            "seconds": self.seconds,
-            "iterations": len(self.history),
-            "certificates": [c.as_dict() for c in self.certificates],
-            "qc": [q.as_dict() for q in self.qcs],
-            "final_loss": self.history[-1]["loss"] if self.history else None,
-            "start_affine_px": None if self.affine is None else self.affine.tolist(),
-            "landmarks": self.landmarks,
-        })
-
-    def transform_points(self, points: Any, inverse: bool = False, units: str = "physical") -> torch.Tensor:
-        """``points (N, 2)`` ``(x, y)`` of the fixed image -> the moving image (``f``), or back
-        (``inverse=True``: the Newton inverse ``f^-1``; NaN where a point has none), in the
-        domain's physical units (pixels for unit spacing) or ``units="pixel"``:
-        :func:`torchppm.transforms.transform_points`. ``(N, 2)``, or ``(B, N, 2)`` for ``B`` maps.
-        """
-        from .transforms import transform_points
-
-        return transform_points(self.map, points, inverse=inverse, units=units)
-
-    def to_itk(self, path: str, meta: Any = None, moving_meta: Any = None, item: int = 0) -> None:
-        """Write map ``item``'s displacement as an ITK displacement-field transform (``.nii.gz``,
-        ``.nii``, ``.mha``, ``.nrrd``) that SimpleITK and ANTs apply: physical displacement from
-        the fixed image's points to the moving image's, on the fixed image's grid
-        (:func:`torchppm.itk_io.write_itk_displacement`). ``meta``: the fixed image's
-        :class:`~torchppm.images.ImageMeta` (``read_image(..., with_meta=True)``; default: the
-        domain's spacing, zero origin, identity direction); ``moving_meta`` when it differs.
-        """
-        from .images import ImageMeta
-        from .itk_io import write_itk_displacement
-
-        for name, m in (("meta", meta), ("moving_meta", moving_meta)):
-            if m is not None and not isinstance(m, ImageMeta):
-                raise TypeError(f"{name}: expected an ImageMeta, got {type(m).__name__}")
-        item = check_int(item, "item", lo=0, hi=self.displacement.shape[0] - 1)
-        spacing = meta.spacing if meta is not None else getattr(self.map.domain, "spacing", (1.0, 1.0))
-        origin = meta.origin if meta is not None else (0.0, 0.0)
-        direction = meta.direction if meta is not None else None
-        write_itk_displacement(path, self.displacement[item].detach(), spacing=spacing, origin=origin,
-                               direction=direction, moving=moving_meta)
+#: hard landmarks are met by the returned map to this many pixels (the projection's equality
+#: constraints hold to the solver's tolerance, ~1e-8 model units)
+HARD_TOL_PX = 0.1
 
 
 class Registration:
@@ -202,8 +99,14 @@ class Registration:
             ``s`` (iso), an anisotropic affine eats into ``K``.
         landmarks: optional ``(fixed_points, moving_points)``, ``(L, 2)`` pixel ``(x, y)``;
             landmark_weight: the weight ``lambda`` of the soft term
-            ``lambda * mean_l |f(p_l) - q_l|^2`` (model units). The result's report has the
-            target registration error of every landmark before and after.
+            ``lambda * mean_l |f(p_l) - q_l|^2`` (model units), or ``"hard"``: the paper's
+            positional constraints ``f(p_l) = q_l`` inside every projection (each level starts
+            projected, and the returned map meets them to <= 0.1 px; needs ``K``). Hard
+            landmarks ``K`` cannot meet raise :class:`~torchppm.registration.inputs.LandmarkError`
+            (a ``ValueError`` and an :class:`~torchppm.socp.InfeasibleError`) naming them --
+            up front when two of them ask for a stretch above ``K`` (``kind="iso"``), else from
+            the projection. Every projection then runs the cone program (slower per step). The
+            result's report has the target registration error of every landmark before and after.
         spacing: ``(sx, sy)`` physical size of a pixel (default square): the model frame, the
             distortion, ``K`` and the certificate are in physical units; displacements and
             landmarks stay in pixels.
@@ -252,14 +155,14 @@ class Registration:
                  callback: Optional[Callable[[Dict[str, Any]], None]] = None,
                  device: Optional[Union[str, torch.device]] = None, threads: Optional[int] = None,
                  samples: Optional[int] = None, eval_every: int = 5, seed: int = 0) -> None:
-        fx, mv = _image_pair(fixed, moving)
+        fx, mv = image_pair(fixed, moving)
         self.device = torch.device(device) if device is not None else fx.device
         self.fixed = fx.to(self.device, torch.float32)
         self.moving = mv.to(self.device, torch.float32)
         self.K = None if K is None else check_K(K)
         self.kind = check_kind(kind)
         self.metric_name = check_choice(metric, "metric", _METRICS)
-        self.metric = _metric(metric, metric_kwargs)
+        self.metric = metric_function(metric, metric_kwargs)
         cw = check_channel_weights(channel_weights, int(fx.shape[1]))
         if cw is not None:
             self.metric = functools.partial(self.metric, channel_weights=cw)
@@ -273,6 +176,10 @@ class Registration:
         self.domain = Domain.from_shape(int(H), int(W), spacing=spacing)
         self.landmark_weight = check_landmark_weight(landmark_weight)
         self.landmarks = None if landmarks is None else check_landmarks(landmarks, self.domain)
+        self._handles = None  # hard landmarks: positional constraints of every projection
+        if self.landmarks is not None and self.landmark_weight == "hard":
+            check_hard_landmarks(*self.landmarks, self.K, self.kind, self.domain)
+            self._handles = self.landmarks
         self.init = check_init(init, int(self.fixed.shape[0]))
         if not isinstance(overlap, bool):
             raise TypeError(f"overlap: expected a bool, got {type(overlap).__name__}")
@@ -281,7 +188,7 @@ class Registration:
             raise ValueError("fixed_mask: give mask or fixed_mask (the same argument), not both")
         mask = fixed_mask if fixed_mask is not None else mask
         self.moving_mask = None if moving_mask is None else check_mask_shape(
-            _as_mask(moving_mask), tuple(self.fixed.shape), "moving_mask").to(self.device)
+            as_mask(moving_mask), tuple(self.fixed.shape), "moving_mask").to(self.device)
         self.alpha = check_nonneg(alpha, "alpha")
         self.adam_eps = check_positive(adam_eps, "adam_eps")
         self.optimizer = check_choice(optimizer, "optimizer", ("lbfgs", "adam"))
@@ -295,7 +202,7 @@ class Registration:
         self.collocation = check_int(collocation, "collocation", lo=2)
         self.delta = check_number(delta, "delta", lo=0.0, lo_open=True, allow_none=True)
         self.certify_kwargs = check_certify_kwargs(certify_kwargs)
-        self.mask = None if mask is None else check_mask_shape(_as_mask(mask), tuple(self.fixed.shape)).to(self.device)
+        self.mask = None if mask is None else check_mask_shape(as_mask(mask), tuple(self.fixed.shape)).to(self.device)
         # SSD is in squared intensity units: both images in units of the fixed image's robust
         # range, so that its loss and stopping tests do not depend on the contrast
         self._iscale = intensity_scale(self.fixed) if self.metric_name == "ssd" else None
@@ -347,7 +254,12 @@ class Registration:
         self.projection = None
         if self.K is not None:
             self.projection = LevelProjection(basis, theta, K=self.K, kind=self.kind, collocation=self.collocation,
-                                              delta=self.delta, optimise_affine=optimise_affine)
+                                              delta=self.delta, optimise_affine=optimise_affine, handles=self._handles)
+            if self._handles is not None:  # the level starts from a map that meets the hard landmarks
+                for b in range(self.B):
+                    t, _ = self.projection.project(b, theta[b])
+                    theta[b] = theta[b] if t is None else t.to(theta)
+                self.pmap.set_theta(theta.to(self.device))
         self.objective = self._objective(spec)
         with torch.no_grad():
             probe = basis.values(self.domain.grid(33, 33)).abs().sum(1)
@@ -371,8 +283,8 @@ class Registration:
         if self._iscale is not None:
             fixed, moving = fixed / self._iscale, moving / self._iscale
         lm = None
-        if self.landmarks is not None:
-            w = 100.0 if self.landmark_weight == "hard" else float(self.landmark_weight)
+        if self.landmarks is not None and self._handles is None:  # soft; hard ones are met by the projection
+            w = float(self.landmark_weight)
             lm = (self.landmarks[0].to(self.device), self.landmarks[1].to(self.device), w) if w > 0 else None
         return LevelObjective(spec, fixed, moving, self.mask, self.metric, float32_metric=self.metric_name == "mi",
                               alpha=self.alpha, moving_mask=self.moving_mask, overlap=self.overlap, landmarks=lm)
@@ -479,13 +391,12 @@ class Registration:
                 log.warning("registration%s: %s", f" (pair {b})" if self.B > 1 else "",
                             "the map did not move (the identity)" if st == "no_motion"
                             else "max_iter reached while the loss was still improving")
-        lms = None
-        if self.landmarks is not None:
-            before = landmark_errors(PlanarMap(pmap.basis, batch_size=self.B), *self.landmarks)
-            after = landmark_errors(pmap, *self.landmarks)
-            lms = {"tre_before_px": before.tolist(), "tre_px": after.tolist(),
-                   "tre_mean_px": after.mean(1).tolist(), "tre_max_px": after.amax(1).tolist(),
-                   "weight": self.landmark_weight}
+        if self._handles is not None:  # every projection met them; never return a silent violation
+            worst = float(landmark_errors(pmap, *self._handles).max())
+            if not worst <= HARD_TOL_PX:
+                raise LandmarkError(f"landmarks: the final map misses a hard landmark by {worst:.3g} px "
+                                    f"(> {HARD_TOL_PX} px)")
+        lms = None if self.landmarks is None else landmark_summary(pmap, *self.landmarks, self.landmark_weight)
         return RegistrationResult(map=pmap, warped=warped, displacement=disp, certificates=certs, qcs=qcs,
                                   history=self.history, seconds=time.perf_counter() - self._t0,
                                   settings=self.settings, statuses=statuses, affine=self.start_affine,
@@ -496,54 +407,6 @@ def _item_loss(objective: LevelObjective, b: int, coeffs: torch.Tensor, affine: 
                sub: Any = None) -> torch.Tensor:
     """The level loss of pair ``b`` alone, ``(1,)`` (on the sub-lattice ``sub`` when given)."""
     return objective(coeffs, affine, slice(b, b + 1), sub)
-
-
-def _image_pair(fixed: Any, moving: Any):
-    """``(B, C, H, W)`` fixed and moving images of one shape (a batch of 1 is broadcast),
-    detached from any autograd graph."""
-    fx, _ = as_image_batch(check_image(fixed, "fixed"), "fixed")
-    mv, _ = as_image_batch(check_image(moving, "moving"), "moving")
-    if fx.shape[-2:] != mv.shape[-2:] or fx.shape[1] != mv.shape[1]:
-        raise ValueError(f"moving: shape {tuple(mv.shape)} does not match fixed {tuple(fx.shape)}")
-    if fx.shape[0] != mv.shape[0]:
-        if fx.shape[0] == 1:
-            fx = fx.expand(mv.shape[0], -1, -1, -1)
-        elif mv.shape[0] == 1:
-            mv = mv.expand(fx.shape[0], -1, -1, -1)
-        else:
-            raise ValueError(f"moving: batch {mv.shape[0]} does not match fixed batch {fx.shape[0]}")
-    for name, im in (("fixed", fx), ("moving", mv)):
-        spread = im.flatten(1).amax(1) - im.flatten(1).amin(1)
-        if bool((spread <= 1e-8).any()):
-            raise ValueError(f"{name}: image is constant; the similarity (and the registration) is undefined")
-    return fx, mv
-
-
-def _metric(metric: str, metric_kwargs: Optional[Dict[str, Any]]) -> Callable[..., torch.Tensor]:
-    """The metric function, with ``metric_kwargs`` (checked against its signature) bound."""
-    fn = get_metric(metric)
-    if metric_kwargs is None:
-        return fn
-    if not isinstance(metric_kwargs, dict):
-        raise TypeError(f"metric_kwargs: expected a dict, got {type(metric_kwargs).__name__}")
-    if metric_kwargs:  # e.g. {"bins": 48} for "mi", {"window": 7} for "lncc"
-        known = set(inspect.signature(fn).parameters) - {"a", "b", "mask"}
-        bad = sorted(set(metric_kwargs) - known)
-        if bad:
-            raise ValueError(f"metric_kwargs: {bad} are not arguments of the {metric!r} metric "
-                             f"(known: {sorted(known)})")
-        fn = functools.partial(fn, **dict(metric_kwargs))
-    return fn
-
-
-def _as_mask(mask: Any) -> torch.Tensor:
-    """``(H, W)`` / ``(C, H, W)`` / ``(B, 1, H, W)`` weights (bool or numbers) -> float32 4D."""
-    m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask).float()
-    if not bool(torch.isfinite(m).all()):
-        raise ValueError("mask: contains NaN or inf")
-    while m.ndim < 4:
-        m = m.unsqueeze(0)
-    return m
 
 
 def register(fixed: Any, moving: Any, metric: str = "ncc", K: Optional[float] = 3.0, kind: str = "iso",

@@ -23,6 +23,8 @@ import torch
 
 from ..bases import Basis
 from ..projection import ProjectionReport, Projector
+from ..socp import InfeasibleError
+from .inputs import LandmarkError, largest_stretch
 
 __all__ = ["LevelProjection"]
 
@@ -34,6 +36,9 @@ class LevelProjection:
         basis: the level's basis.
         theta: ``(B, n + 3, 2)`` the maps the level starts from (their frames start the states).
         K, kind, collocation, delta, optimise_affine: see :class:`~torchppm.projection.Projector`.
+        handles: hard landmarks ``(p, q)``, ``(L, 2)`` model units: every projection enforces
+            ``f(p_l) = q_l`` (never skipped while they are not met); a conflict with ``K`` raises
+            :class:`~torchppm.registration.inputs.LandmarkError`.
 
     >>> from torchppm import BSplineBasis, Domain
     >>> b = BSplineBasis(Domain.from_shape(16, 16), (4, 4))
@@ -45,9 +50,12 @@ class LevelProjection:
     """
 
     def __init__(self, basis: Basis, theta: torch.Tensor, K: float, kind: str = "iso", collocation: Any = 64,
-                 delta: Optional[float] = None, optimise_affine: bool = False) -> None:
+                 delta: Optional[float] = None, optimise_affine: bool = False,
+                 handles: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> None:
         self.projector = Projector(basis, K=K, kind=kind, collocation=collocation, delta=delta,
                                    optimise_affine=optimise_affine)
+        #: hard landmarks ``(p, q)`` (model units): ``f(p_l) = q_l`` in every projection
+        self.handles = handles
         self.states = [self.projector.new_state(theta[b].cpu()) for b in range(theta.shape[0])]
         self.K = float(K)
         self.gain = _jacobian_gain(self.projector) if kind == "iso" else None
@@ -60,11 +68,22 @@ class LevelProjection:
         (``None`` when the solve was skipped: the map is kept) and the
         :class:`~torchppm.projection.ProjectionReport`."""
         theta = theta.detach().cpu()
-        bound = self.distortion_bound(b, theta)
+        bound = None if self.handles is not None else self.distortion_bound(b, theta)
         if bound is not None and bound <= self.K:
             self.bound_skips += 1
             return None, ProjectionReport(True, "skipped", 0, len(self.states[b].active), bound, bound, 0.0)
-        t, r = self.projector.project(theta, self.states[b])
+        try:
+            t, r = self.projector.project(theta, self.states[b], handles=self.handles)
+        except InfeasibleError as exc:
+            if self.handles is None or isinstance(exc, LandmarkError):
+                raise
+            ratio, i, j = largest_stretch(*self.handles)
+            pair = f"; the largest stretch they ask is {ratio:.3g} (landmarks {i} and {j})" if i >= 0 else ""
+            raise LandmarkError(
+                f"landmarks: the {len(self.handles[0])} hard landmarks cannot be met within the "
+                f"{self.projector.kind} distortion bound K={self.K:g} on the {self.projector.basis.n}-function "
+                f"level{pair}: they ask for more local distortion than K allows where they are (paper Sec. 7); "
+                f"raise K, a finer grid, fewer landmarks, or a soft landmark_weight. ({exc})") from exc
         ok = r.solved and not getattr(r, "kept_previous", False) and r.max_distortion_after is not None
         self._checked[b] = (t.detach().to(torch.float64).clone(), float(r.max_distortion_after)) if ok else None
         return (None if r.status == "skipped" else t), r

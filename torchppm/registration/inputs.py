@@ -1,4 +1,5 @@
-"""Checks of the inputs of registration on real pairs: landmarks, masks, the start, channels.
+"""Checks of the inputs of registration on real pairs: landmarks, masks, the start, channels;
+landmark errors and the refusal of hard landmarks the distortion bound cannot meet.
 
 Everything runs before any expensive work; a wrong type raises ``TypeError``, a wrong value
 ``ValueError``, both naming the argument. Landmarks are pixel ``(x, y)`` coordinates and are
@@ -6,7 +7,7 @@ converted to model units by the domain (:meth:`torchppm.domain.Domain.pixel_to_m
 """
 from __future__ import annotations
 
-from typing import Any, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -14,9 +15,10 @@ import torch
 from .._checks import check_number
 from ..domain import Domain
 from ..mapping import PlanarMap
+from ..socp import InfeasibleError
 
 __all__ = ["INIT_CHOICES", "check_init", "check_landmarks", "check_landmark_weight", "check_channel_weights",
-           "landmark_errors"]
+           "landmark_errors", "landmark_summary", "LandmarkError", "largest_stretch", "check_hard_landmarks"]
 
 #: the named starts of registration (``init=``); a ``(2, 3)`` matrix or a PlanarMap also work
 INIT_CHOICES = ("none", "rigid", "similarity", "affine")
@@ -108,19 +110,88 @@ def check_landmarks(landmarks: Any, domain: Domain) -> Tuple[torch.Tensor, torch
 
 
 def check_landmark_weight(weight: Any) -> Union[float, str]:
-    """``landmark_weight``: a number ``>= 0`` (soft landmarks). Hard positional constraints in
-    the projection (``"hard"``) are not available yet and are refused rather than silently
-    replaced by a soft term.
+    """``landmark_weight``: a number ``>= 0`` (soft landmarks) or ``"hard"`` (positional
+    constraints ``f(p_l) = q_l`` in every projection).
 
-    >>> check_landmark_weight(10)
-    10.0
+    >>> check_landmark_weight(10), check_landmark_weight("Hard")
+    (10.0, 'hard')
     """
     if isinstance(weight, str):
         if weight.strip().lower() == "hard":
-            raise NotImplementedError("landmark_weight: 'hard' landmarks (positional constraints in the "
-                                      "projection) are not available yet; use a soft weight, e.g. 1e4")
-        raise ValueError(f"landmark_weight: expected a number >= 0, got {weight!r}")
+            return "hard"
+        raise ValueError(f"landmark_weight: expected a number >= 0 or 'hard', got {weight!r}")
     return check_number(weight, "landmark_weight", lo=0.0)
+
+
+class LandmarkError(InfeasibleError, ValueError):
+    """Hard landmarks that no map within the distortion bound meets (the message names them
+    and says why). A :class:`~torchppm.socp.InfeasibleError` and a ``ValueError``.
+
+    >>> issubclass(LandmarkError, ValueError) and issubclass(LandmarkError, InfeasibleError)
+    True
+    """
+
+
+def largest_stretch(p: torch.Tensor, q: torch.Tensor) -> Tuple[float, int, int]:
+    """The largest ratio ``|q_i - q_j| / |p_i - p_j|`` over pairs of landmarks (model units, so
+    physical) and its pair ``(ratio, i, j)``; ``(1.0, -1, -1)`` for one landmark. Any map with
+    singular values at most ``K`` on the (convex) domain has ``|f(a) - f(b)| <= K |a - b|``.
+
+    >>> largest_stretch(torch.tensor([[0.0, 0.0], [0.1, 0.0]]), torch.tensor([[0.0, 0.0], [0.4, 0.0]]))
+    (4.0, 0, 1)
+    """
+    if p.shape[0] < 2:
+        return 1.0, -1, -1
+    dp = torch.cdist(p.to(torch.float64), p.to(torch.float64))
+    dq = torch.cdist(q.to(torch.float64), q.to(torch.float64))
+    ratio = torch.where(dp > 0, dq / dp.clamp_min(1e-300), torch.zeros_like(dp))
+    k = int(torch.argmax(ratio))
+    i, j = divmod(k, p.shape[0])
+    return round(float(ratio[i, j]), 12), min(i, j), max(i, j)
+
+
+def check_hard_landmarks(p: torch.Tensor, q: torch.Tensor, K: Optional[float], kind: str, domain: Domain) -> None:
+    """Refuse hard landmarks (model units ``p -> q``) that ``K`` cannot meet, before any work:
+    ``K=None`` (no projection to hold them), and for ``kind="iso"`` two landmarks whose
+    distance must grow by more than ``K`` (singular values are at most ``K``).
+
+    >>> d = Domain.from_shape(64, 64)
+    >>> p = d.pixel_to_model(torch.tensor([[20.0, 30.0], [30.0, 30.0]], dtype=torch.float64))
+    >>> q = d.pixel_to_model(torch.tensor([[10.0, 30.0], [50.0, 30.0]], dtype=torch.float64))
+    >>> try:
+    ...     check_hard_landmarks(p, q, 2.0, "iso", d)
+    ... except LandmarkError as e:
+    ...     print(str(e)[:60])
+    landmarks: hard landmarks 0 and 1 are incompatible with K=2:
+    """
+    if K is None:
+        raise ValueError("landmark_weight: 'hard' landmarks are positional constraints of the projection "
+                         "onto the distortion bound; give K (a number) or use a soft weight")
+    if kind != "iso":
+        return
+    ratio, i, j = largest_stretch(p, q)
+    if ratio > K:
+        pp, qq = domain.model_to_pixel(p), domain.model_to_pixel(q)
+        raise LandmarkError(
+            f"landmarks: hard landmarks {i} and {j} are incompatible with K={K:g}: their fixed points "
+            f"{pp[i].tolist()} and {pp[j].tolist()} (px) must map to {qq[i].tolist()} and {qq[j].tolist()}, "
+            f"a local stretch of {ratio:.3g} > K between them (a map of iso distortion <= K stretches "
+            "distances by at most K); raise K, drop one of them, or use a soft landmark_weight")
+
+
+def landmark_summary(pmap: PlanarMap, p: torch.Tensor, q: torch.Tensor, weight: Union[float, str]) -> Dict[str, Any]:
+    """The landmark part of a registration report: per map the target registration errors
+    (px) before (the identity) and after ``pmap``, their mean and max, and the weight.
+
+    >>> from torchppm import BSplineBasis
+    >>> m = PlanarMap(BSplineBasis(Domain.from_shape(9, 9), (4, 4)))
+    >>> landmark_summary(m, torch.tensor([[0.5, 0.5]]), torch.tensor([[0.5, 0.875]]), 1.0)["tre_px"]
+    [[3.0]]
+    """
+    before = landmark_errors(PlanarMap(pmap.basis, batch_size=pmap.batch_size), p, q)
+    after = landmark_errors(pmap, p, q)
+    return {"tre_before_px": before.tolist(), "tre_px": after.tolist(), "tre_mean_px": after.mean(1).tolist(),
+            "tre_max_px": after.amax(1).tolist(), "weight": weight}
 
 
 def check_channel_weights(weights: Any, channels: int) -> Optional[Tuple[float, ...]]:

@@ -1,0 +1,83 @@
+"""The images, masks and metric of a registration, as the loop uses them.
+
+* :func:`image_pair`: the fixed and moving images as one ``(B, C, H, W)`` batch pair;
+* :func:`as_mask`: a mask argument as float32 4D weights;
+* :func:`metric_function`: the metric by name with its extra arguments bound (checked).
+
+Shape checks against the images are in :mod:`.validation`.
+"""
+from __future__ import annotations
+
+import functools
+import inspect
+from typing import Any, Callable, Dict, Optional, Tuple
+
+import numpy as np
+import torch
+
+from ..images import as_image_batch
+from ..metrics import get_metric
+from .validation import check_image
+
+__all__ = ["image_pair", "as_mask", "metric_function"]
+
+
+def image_pair(fixed: Any, moving: Any) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``(B, C, H, W)`` fixed and moving images of one shape (a batch of 1 is broadcast),
+    detached from any autograd graph; constant images are refused.
+
+    >>> fx, mv = image_pair(torch.rand(8, 8), torch.rand(3, 1, 8, 8))
+    >>> fx.shape, mv.shape
+    (torch.Size([3, 1, 8, 8]), torch.Size([3, 1, 8, 8]))
+    """
+    fx, _ = as_image_batch(check_image(fixed, "fixed"), "fixed")
+    mv, _ = as_image_batch(check_image(moving, "moving"), "moving")
+    if fx.shape[-2:] != mv.shape[-2:] or fx.shape[1] != mv.shape[1]:
+        raise ValueError(f"moving: shape {tuple(mv.shape)} does not match fixed {tuple(fx.shape)}")
+    if fx.shape[0] != mv.shape[0]:
+        if fx.shape[0] == 1:
+            fx = fx.expand(mv.shape[0], -1, -1, -1)
+        elif mv.shape[0] == 1:
+            mv = mv.expand(fx.shape[0], -1, -1, -1)
+        else:
+            raise ValueError(f"moving: batch {mv.shape[0]} does not match fixed batch {fx.shape[0]}")
+    for name, im in (("fixed", fx), ("moving", mv)):
+        spread = im.flatten(1).amax(1) - im.flatten(1).amin(1)
+        if bool((spread <= 1e-8).any()):
+            raise ValueError(f"{name}: image is constant; the similarity (and the registration) is undefined")
+    return fx, mv
+
+
+def metric_function(metric: str, metric_kwargs: Optional[Dict[str, Any]]) -> Callable[..., torch.Tensor]:
+    """The metric function, with ``metric_kwargs`` (checked against its signature) bound.
+
+    >>> metric_function("mi", {"bins": 48}).keywords
+    {'bins': 48}
+    """
+    fn = get_metric(metric)
+    if metric_kwargs is None:
+        return fn
+    if not isinstance(metric_kwargs, dict):
+        raise TypeError(f"metric_kwargs: expected a dict, got {type(metric_kwargs).__name__}")
+    if metric_kwargs:  # e.g. {"bins": 48} for "mi", {"window": 7} for "lncc"
+        known = set(inspect.signature(fn).parameters) - {"a", "b", "mask"}
+        bad = sorted(set(metric_kwargs) - known)
+        if bad:
+            raise ValueError(f"metric_kwargs: {bad} are not arguments of the {metric!r} metric "
+                             f"(known: {sorted(known)})")
+        fn = functools.partial(fn, **dict(metric_kwargs))
+    return fn
+
+
+def as_mask(mask: Any) -> torch.Tensor:
+    """``(H, W)`` / ``(C, H, W)`` / ``(B, 1, H, W)`` weights (bool or numbers) -> float32 4D.
+
+    >>> as_mask(np.ones((4, 5), bool)).shape
+    torch.Size([1, 1, 4, 5])
+    """
+    m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask).float()
+    if not bool(torch.isfinite(m).all()):
+        raise ValueError("mask: contains NaN or inf")
+    while m.ndim < 4:
+        m = m.unsqueeze(0)
+    return m

@@ -1,0 +1,118 @@
+"""The outcome of a registration: :class:`RegistrationResult` (maps, warped images, pixel
+displacements, certificates, QC, history, landmark errors) and its exports (JSON report,
+point transforms, ITK displacement-field transforms)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional
+
+import torch
+
+from .._checks import check_int
+from .._json import to_jsonable
+from ..mapping import PlanarMap
+from ..qc import QCReport
+
+__all__ = ["RegistrationResult"]
+
+@dataclass
+class RegistrationResult:
+    """Outcome of :func:`register`.
+
+    Attributes:
+        map: the :class:`PlanarMap` (``B`` maps), fixed -> moving coordinates.
+        warped: ``(B, C, H, W)`` moving image resampled by the map, ``moving(f(x))``.
+        displacement: ``(B, H, W, 2)`` in pixels, ``(x, y)`` order, ``f(x) - x``.
+        certificate: certificate of the first (or only) map; ``certificates`` has all.
+        qc: quality report of the first (or only) map's displacement; ``qcs`` has all.
+        history: per iteration: level, iteration, loss per item, seconds, active-set size,
+            projections.
+        seconds: wall time of the whole registration.
+        settings: the arguments of the run.
+        statuses: per map, how the run ended: ``"converged"`` (the finest level's loss
+            stopped improving), ``"max_iter"`` (it was still improving when ``max_iter`` ran
+            out: raise it), or ``"no_motion"`` (the map is the identity to within 1e-3 px:
+            nothing was found to improve, e.g. identical images). ``status`` is the first.
+
+    >>> from torchppm.register import register
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> res = register(img, img, metric="ssd", grid=5, levels=1, max_iter=3)
+    >>> res.certificate.globally_injective, sorted(res.report())[:3]
+    (True, ['certificates', 'final_loss', 'iterations'])
+    """
+
+    map: PlanarMap
+    warped: torch.Tensor
+    displacement: torch.Tensor
+    certificates: List[Any]
+    qcs: List[QCReport]
+    history: List[Dict[str, Any]]
+    seconds: float
+    settings: Dict[str, Any] = field(default_factory=dict)
+    #: the start affine ``(B, 2, 3)`` in pixels (fixed -> moving) of ``init``, or ``None``
+    affine: Optional[torch.Tensor] = None
+    #: landmarks: per map the target registration errors (px) before and after, or ``None``
+    landmarks: Optional[Dict[str, Any]] = None
+    statuses: List[str] = field(default_factory=list)
+
+    @property
+    def status(self) -> Optional[str]:
+        """How the run of the first (or only) map ended (see ``statuses``)."""
+        return self.statuses[0] if self.statuses else None
+
+    @property
+    def certificate(self):
+        """The certificate of the first (or only) map."""
+        return self.certificates[0]
+
+    @property
+    def qc(self) -> QCReport:
+        """The quality report of the first (or only) map's displacement."""
+        return self.qcs[0]
+
+    def report(self) -> Dict[str, Any]:
+        """JSON-safe summary (:func:`torchppm._json.to_jsonable`, non-finite -> ``None``):
+        settings, certificates, QC, timings."""
+        return to_jsonable({
+            "settings": self.settings,
+            "status": self.status,
+            "statuses": list(self.statuses),
+            "seconds": self.seconds,
+            "iterations": len(self.history),
+            "certificates": [c.as_dict() for c in self.certificates],
+            "qc": [q.as_dict() for q in self.qcs],
+            "final_loss": self.history[-1]["loss"] if self.history else None,
+            "start_affine_px": None if self.affine is None else self.affine.tolist(),
+            "landmarks": self.landmarks,
+        })
+
+    def transform_points(self, points: Any, inverse: bool = False, units: str = "physical") -> torch.Tensor:
+        """``points (N, 2)`` ``(x, y)`` of the fixed image -> the moving image (``f``), or back
+        (``inverse=True``: the Newton inverse ``f^-1``; NaN where a point has none), in the
+        domain's physical units (pixels for unit spacing) or ``units="pixel"``:
+        :func:`torchppm.transforms.transform_points`. ``(N, 2)``, or ``(B, N, 2)`` for ``B`` maps.
+        """
+        from ..transforms import transform_points
+
+        return transform_points(self.map, points, inverse=inverse, units=units)
+
+    def to_itk(self, path: str, meta: Any = None, moving_meta: Any = None, item: int = 0) -> None:
+        """Write map ``item``'s displacement as an ITK displacement-field transform (``.nii.gz``,
+        ``.nii``, ``.mha``, ``.nrrd``) that SimpleITK and ANTs apply: physical displacement from
+        the fixed image's points to the moving image's, on the fixed image's grid
+        (:func:`torchppm.itk_io.write_itk_displacement`). ``meta``: the fixed image's
+        :class:`~torchppm.images.ImageMeta` (``read_image(..., with_meta=True)``; default: the
+        domain's spacing, zero origin, identity direction); ``moving_meta`` when it differs.
+        """
+        from ..images import ImageMeta
+        from ..itk_io import write_itk_displacement
+
+        for name, m in (("meta", meta), ("moving_meta", moving_meta)):
+            if m is not None and not isinstance(m, ImageMeta):
+                raise TypeError(f"{name}: expected an ImageMeta, got {type(m).__name__}")
+        item = check_int(item, "item", lo=0, hi=self.displacement.shape[0] - 1)
+        spacing = meta.spacing if meta is not None else getattr(self.map.domain, "spacing", (1.0, 1.0))
+        origin = meta.origin if meta is not None else (0.0, 0.0)
+        direction = meta.direction if meta is not None else None
+        write_itk_displacement(path, self.displacement[item].detach(), spacing=spacing, origin=origin,
+                               direction=direction, moving=moving_meta)
