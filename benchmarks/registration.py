@@ -212,6 +212,8 @@ METHODS: Tuple[str, ...] = tuple(_RUNNERS)
 MULTIMODAL_AWARE: Tuple[str, ...] = ("torchppm", "sitk_bspline", "elastix", "ants_syn")
 #: methods run only on some pairs (an affine stage is for the pairs with a global misalignment)
 ONLY_ON: Dict[str, Tuple[str, ...]] = {"elastix_affine_bspline": ("affine", "misaligned")}
+#: per pair, extra options of a method (torchppm's affine stage where elastix runs affine + B-spline)
+PAIR_OPTIONS: Dict[str, Dict[str, Dict[str, Any]]] = {"misaligned": {"torchppm": {"init": "affine"}}}
 #: the time ratios of every record are against these methods (when they ran on the pair)
 TIME_REFERENCES: Tuple[str, ...] = ("elastix", "sitk_bspline", "tvl1")
 #: small settings of the untimed warm-up run
@@ -286,7 +288,9 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
                                "loadavg_1min_before": round(os.getloadavg()[0], 2)}
         try:
             c0 = time.process_time()
-            r = run_method(m, fixed, moving, multimodal, options)
+            opts = {k: dict(v) for k, v in (options or {}).items()}
+            opts.setdefault(m, {}).update(PAIR_OPTIONS.get(pair, {}).get(m, {}))
+            r = run_method(m, fixed, moving, multimodal, opts)
             cpu = time.process_time() - c0
         except Exception as exc:  # report, do not hide, a failing method
             log.exception("pair %s: %s failed", pair, m)
