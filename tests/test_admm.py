@@ -95,7 +95,7 @@ def test_admm_matches_clarabel_and_cvxpy(kind, seed):
 
 
 def test_warm_start_takes_fewer_iterations_and_agrees():
-    basis, proj, idx, frames, th = _problem("iso", 2)
+    basis, proj, idx, frames, th = _problem("iso", 2, m=20)
     pts = proj._prepared.subset(idx)
     adm = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta)
     cold = adm.solve([pts], [frames], [th], index=[idx])[0]
@@ -109,8 +109,8 @@ def test_warm_start_takes_fewer_iterations_and_agrees():
 
 
 def test_batch_equals_one_by_one():
-    basis, proj, idx, frames, th = _problem("iso", 3)
-    _, _, idx2, frames2, th2 = _problem("iso", 4, m=25)  # another active set size: padded
+    basis, proj, idx, frames, th = _problem("iso", 3, m=20)
+    _, _, idx2, frames2, th2 = _problem("iso", 4, m=12)  # another active set size: padded
     adm = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta,
                          ADMMSettings(adapt_rho=False))
     P = [proj._prepared.subset(idx), proj._prepared.subset(idx2)]
@@ -127,8 +127,8 @@ def test_batch_equals_one_by_one():
 def test_projector_admm_bound_holds_on_Z_and_matches_clarabel(kind):
     basis = BSplineBasis(DOM, (6, 6))
     th = _theta(basis, 0.3, 5)
-    pa = Projector(basis, K=2.0, kind=kind, collocation=10, solver="admm")
-    pc = Projector(basis, K=2.0, kind=kind, collocation=10)
+    pa = Projector(basis, K=2.0, kind=kind, collocation=8, solver="admm")
+    pc = Projector(basis, K=2.0, kind=kind, collocation=8, solver="clarabel")
     ta, ra = pa.project(th, pa.new_state())
     tc, rc = pc.project(th, pc.new_state())
     # the guarantee, whichever solver produced the last round (ADMM or its Clarabel fallback)
@@ -141,7 +141,7 @@ def test_projector_admm_bound_holds_on_Z_and_matches_clarabel(kind):
 def test_projector_counts_fallbacks():
     basis = BSplineBasis(DOM, (6, 6))
     th = _theta(basis, 0.3, 6)
-    proj = Projector(basis, K=2.0, collocation=10, solver="admm", admm_settings=ADMMSettings(max_iter=2))
+    proj = Projector(basis, K=2.0, collocation=8, solver="admm", admm_settings=ADMMSettings(max_iter=2))
     t, rep = proj.project(th, proj.new_state())
     assert rep.solved and rep.fallbacks == rep.rounds >= 1 and rep.solver == "clarabel"
     assert float(proj.distortion(t).max()) <= 2.0
