@@ -97,3 +97,19 @@ def test_projector_hard_handles():
         proj.project(th, proj.new_state(th), handles=(far, dst))
     with pytest.raises(ValueError, match="handles"):
         proj.project(th, st, handles=(src, dst[:1]))
+
+
+def test_cli_landmark_weight_hard(tmp_path):
+    import argparse
+
+    from torchppm.cli.common import CLIError
+    from torchppm.cli.register_cmd import _real_pair_options
+
+    csv = tmp_path / "pairs.csv"
+    csv.write_text("fixed_x,fixed_y,moving_x,moving_y\n10,12,11,12\n")
+    ns = argparse.Namespace(init="none", landmarks=str(csv), landmark_weight="hard", moving_mask=None)
+    kw = _real_pair_options(ns)
+    assert kw["landmark_weight"] == "hard" and kw["landmarks"][1].tolist() == [[11.0, 12.0]]
+    ns.landmark_weight = "strong"
+    with pytest.raises(CLIError, match="number or 'hard'"):
+        _real_pair_options(ns)

@@ -159,7 +159,8 @@ def add_parsers(sub: Any) -> None:
                    help="affine stage before the certified non-rigid one (for globally misaligned pairs)")
     p.add_argument("--landmarks", help="CSV with columns fixed_x,fixed_y,moving_x,moving_y (pixels)")
     p.add_argument("--landmark-weight", dest="landmark_weight", default="100",
-                   help="weight of the soft landmark term (model units)")
+                   help="weight of the soft landmark term (model units), or 'hard': positional constraints "
+                        "met to 0.1 px in every projection (an error when K cannot meet them)")
     p.add_argument("--moving-mask", dest="moving_mask", help="mask image of the moving image (non-zero: used)")
     add_reg_options(p)
     p.set_defaults(func=cmd_register)
@@ -192,9 +193,9 @@ def _real_pair_options(args) -> Dict[str, Any]:
         kw["landmarks"] = _landmarks_csv(args.landmarks)
         w = args.landmark_weight
         try:
-            kw["landmark_weight"] = float(w)
+            kw["landmark_weight"] = "hard" if w.strip().lower() == "hard" else float(w)
         except ValueError as exc:
-            raise CLIError(f"--landmark-weight: expected a number, got {w!r}") from exc
+            raise CLIError(f"--landmark-weight: expected a number or 'hard', got {w!r}") from exc
     if args.moving_mask:
         m = read(args.moving_mask, "--moving-mask")
         kw["moving_mask"] = (m.amax(0) if m.ndim == 3 else m) > 0
