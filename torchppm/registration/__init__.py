@@ -5,7 +5,11 @@
 * :mod:`.objective`: the loss of one level, similarity plus bending (:class:`LevelObjective`);
 * :mod:`.optimizer`: the per-level optimiser with its convergence, best-iterate and plateau
   logic (:class:`LevelOptimizer`);
-* :mod:`.constraint`: the projection onto the certified-distortion set (:class:`LevelProjection`).
+* :mod:`.constraint`: the projection onto the certified-distortion set (:class:`LevelProjection`),
+  hard landmarks included;
+* :mod:`.images`, :mod:`.inputs`, :mod:`.validation`: the images, masks and metric; the checks of
+  the inputs (landmarks, start, channels) and of the resources;
+* :mod:`.result`: :class:`~torchppm.registration.result.RegistrationResult`.
 """
 from __future__ import annotations
 
