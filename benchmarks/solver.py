@@ -17,6 +17,14 @@ first step, which also pays Clarabel's symbolic KKT setup)::
     .venv/bin/python benchmarks/solver.py --quick
     .venv/bin/python benchmarks/solver.py --jsonl benchmarks/results/solver.jsonl --table out.md
 
+A second record type, ``"projection"``, times the projection problem of
+:class:`torchppm.projection.Projector` (proximity objective only, 256 bases and 400 active points
+of a 40 x 40 collocation grid; the quick run adds nothing else, the full run also 1024 / 1600)
+for random maps of a few amplitudes (few to many points at the bound): the default
+working-set solver (:class:`torchppm.socp.ReducedProjection`) next to Clarabel on the whole
+active set and the cvxpy model, in the same run (median ms over repeats; objective relative
+differences; map differences on a 40 x 40 grid, absolute and relative to the displacement).
+
 The constrained points are a random subset (seeded) of a dense collocation grid; the problem
 is iso, ``K = 2``, ARAP + biharmonic regulariser, four soft handles (eq. 30) stretching the
 domain beyond ``K`` so that constraints are active.
@@ -26,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import platform
 import statistics
@@ -37,7 +46,7 @@ import torch
 
 from torchppm import BSplineBasis, Domain
 from torchppm.collocation import normalized_frames
-from torchppm.socp import DistortionSOCP, InfeasibleError
+from torchppm.socp import DistortionSOCP, InfeasibleError, Prox, ReducedProjection
 
 log = logging.getLogger("benchmarks.solver")
 
@@ -147,6 +156,66 @@ def run_config(kind: str, n: int, m: int, steps: int, cvxpy_steps: int, dom: Dom
     return out
 
 
+def projection_config(n: int, m: int, amp: float, repeats: int, seed: int = 0) -> Dict[str, Any]:
+    """One ``"projection"`` record: reduced vs Clarabel (whole active set) vs cvxpy."""
+    from torchppm import Projector
+    from torchppm.mapping import evaluate
+
+    dom = Domain.from_shape(257, 257)
+    g_ = BSPLINE_GRIDS[n]
+    basis = BSplineBasis(dom, (g_, g_))
+    proj = Projector(basis, K=2.0, collocation=int(round(math.sqrt(max(m, 4) * 4))), solver="clarabel")
+    g = torch.Generator().manual_seed(seed)
+    th = proj.identity()
+    th[: basis.n] += amp * torch.randn(basis.n, 2, generator=g, dtype=torch.float64)
+    idx = torch.randperm(proj.colloc.num_points, generator=g)[:m].sort().values
+    pts = proj._prepared.subset(idx)
+    JS, _ = proj.socp.similarity(th, pts)
+    frames = normalized_frames(JS)
+    prox = Prox(th, proj.gram, 1.0)
+    rp = ReducedProjection(proj.socp, proj.gram)
+    G = dom.grid(40, 40)
+
+    def fv(t: torch.Tensor) -> torch.Tensor:
+        return evaluate(basis, t[None, :basis.n], t[None, basis.n:].transpose(1, 2).contiguous(), G,
+                        jacobian=False)[0][0]
+
+    def timed(fn):
+        ms, cpu, res = [], [], None
+        for _ in range(repeats):
+            t, tc = time.perf_counter(), time.process_time()
+            res = fn()
+            ms.append(1e3 * (time.perf_counter() - t))
+            cpu.append(1e3 * (time.process_time() - tc))
+        return res, statistics.median(ms), statistics.median(cpu)
+
+    r, r_ms, r_cpu = timed(lambda: rp.solve(pts, frames, th))
+    c, c_ms, c_cpu = timed(lambda: proj.socp.solve(pts, frames, prox=prox))
+    t, tc = time.perf_counter(), time.process_time()
+    ref = proj.socp.reference(pts, frames, prox=prox)
+    ref_ms, ref_cpu = 1e3 * (time.perf_counter() - t), 1e3 * (time.process_time() - tc)
+    out: Dict[str, Any] = {"bench": "projection", "basis": "bspline", "n": n, "m": m, "amplitude": amp,
+                           "repeats": repeats, "reduced_ms_median": round(r_ms, 2),
+                           "reduced_cpu_ms_median": round(r_cpu, 2), "clarabel_ms_median": round(c_ms, 2),
+                           "clarabel_cpu_ms_median": round(c_cpu, 2), "cvxpy_ms": round(ref_ms, 1),
+                           "cvxpy_cpu_ms": round(ref_cpu, 1), "speedup_vs_clarabel_cpu": round(c_cpu / r_cpu, 1),
+                           "status": [r.status, c.status, ref.status], "ok": [r.ok, c.ok, ref.ok],
+                           "rounds": r.info.get("rounds"), "working_set": r.info.get("working_set"),
+                           "eliminated": r.info.get("rank", 0) > 0, "violation": r.violation}
+    if r.ok and c.ok:
+        fr, fc = fv(r.theta), fv(c.theta)
+        disp = float((fc - G).abs().max())
+        out.update(objective=[r.objective, c.objective, ref.objective if ref.ok else None],
+                   objective_rel_diff_vs_clarabel=(r.objective - c.objective) / max(1e-300, abs(c.objective)),
+                   map_abs_diff_vs_clarabel=float((fr - fc).abs().max()), displacement_max=disp,
+                   map_rel_diff_vs_clarabel=float((fr - fc).abs().max()) / max(disp, 1e-300))
+        if ref.ok:
+            out.update(map_abs_diff_vs_cvxpy=float((fr - fv(ref.theta)).abs().max()),
+                       clarabel_map_abs_diff_vs_cvxpy=float((fc - fv(ref.theta)).abs().max()))
+    out["loadavg_1min"] = round(os.getloadavg()[0], 2)
+    return out
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="few configurations and steps (about a minute)")
@@ -179,6 +248,13 @@ def main(argv: Optional[List[str]] = None) -> int:
         pass
     lines = [header]
     print(json.dumps(header), flush=True)
+    proj_configs = [(256, 400, a) for a in (0.02, 0.03, 0.04, 0.06)]
+    if not args.quick:
+        proj_configs += [(1024, 1600, a) for a in (0.01, 0.02)]
+    for n, m, amp in proj_configs:
+        rec = projection_config(n, m, amp, 3 if args.quick else 5)
+        lines.append(rec)
+        print(json.dumps(rec), flush=True)
     for kind, n, m in configs:
         try:
             rec = run_config(kind, n, m, steps, cv_steps, dom, Zall)
@@ -195,7 +271,7 @@ def main(argv: Optional[List[str]] = None) -> int:
                 "speedup (wall) | speedup (CPU) |",
                 "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in lines[1:]:
-            if "skipped" in r:
+            if "skipped" in r or r.get("bench") != "socp_step":
                 continue
             rows.append(f"| {r['basis']} | {r['n']} | {r['m']} | {r['direct_ms_median']} | {r['direct_cpu_ms_median']} | "
                         f"{r['direct_cold_ms']} | {r['direct_clarabel_solve_ms_median']} | {r['iterations_median']} | "

@@ -9,7 +9,8 @@ objective,
 shared by ``u`` and ``v``; ``g_i = (u_x, u_y, v_x, v_y)(z_i)``; ``C_i`` the per-point cones of
 eqs. 23 + 26 or 28). Two exact reductions make it small:
 
-* **working set**: the problem restricted to a subset ``W`` of the points is a relaxation; if
+* **working set** (up to :data:`DENSE_MAX` points; with more points near their bound the whole
+  active set goes to Clarabel at once, as ``solver="clarabel"``): the problem restricted to a subset ``W`` of the points is a relaxation; if
   its solution satisfies the constraints at every point, it solves the full problem. Start
   with the points violated (or nearly) at ``x_hat``, add the points the solution violates,
   repeat (the set only grows: at most ``m`` rounds, typically one or two);
@@ -74,8 +75,8 @@ class ReducedProjection:
         gram: ``(n + 3, n + 3)`` the L2 Gram matrix ``M`` (SPD on the free rows).
         solver_settings: Clarabel settings of the eliminated problems.
         dense_max: largest working set solved with ``x`` eliminated (the eliminated problem is
-            dense); larger sets are solved by ``socp`` in the sparse form, restricted to the
-            set, with the objective scaled to order 1.
+            dense); with more points near their bound ``socp`` (Clarabel) solves the whole
+            active set at once, as ``solver="clarabel"`` does.
 
     ``solve(points, frames, theta_hat)`` returns a :class:`~torchppm.socp.SolveResult` like
     :meth:`DistortionSOCP.solve` with ``prox=Prox(theta_hat, gram, 1)`` (``info``: ``rounds``,
@@ -155,14 +156,6 @@ class ReducedProjection:
         dx = sigma * np.stack([Z @ w[:r], Z @ w[r:]], 1)
         return raw, dx, r
 
-    def _sparse(self, pts: PreparedPoints, d: np.ndarray, th: np.ndarray, scale: float) -> SolveResult:
-        """The full (sparse) form restricted to ``pts``, objective scaled to about 1: the weight
-        ``1 / (mean diag M * scale^2)`` (``scale``: the largest violation at ``x_hat``)."""
-        Mc = self._chol[0]
-        mdiag = float(np.mean(np.diag(Mc) ** 2))  # about the mean diagonal of M (Cholesky diagonal squared)
-        weight = 1.0 / (max(mdiag, 1e-300) * scale * scale)
-        return self.socp.solve(pts, d, prox=Prox(torch.from_numpy(th), self._gram, weight))
-
     # ------------------------------------------------------------------ solve
     def solve(self, points: PreparedPoints, frames: Any, theta_hat: Any) -> SolveResult:
         """Project ``theta_hat: (n + 3, 2)`` subject to the constraints at ``points`` with
@@ -187,8 +180,6 @@ class ReducedProjection:
         v = self._violations(ghat, d)
         x = xhat
         inW = v > -NEAR * self.settings.K
-        if 3 * int(inW.sum()) > m:  # most points near their bound: one solve with all of them
-            inW[:] = True
         status, iters, rounds, rank, secs = "solved", 0, 0, 0, 0.0
         viol = float(max(0.0, v.max())) if m else 0.0
         scale = max(viol, 1e-3)
@@ -206,14 +197,15 @@ class ReducedProjection:
                 if dx is None:
                     break
                 x = xhat + dx
-            else:
-                res = self._sparse(points.subset(torch.from_numpy(W)), d[W], th, scale)
+            else:  # many points at the bound: Clarabel on all of them is faster than rounds
+                res = self.socp.solve(points, d, prox=Prox(torch.from_numpy(th), self._gram, 1.0))
                 iters += res.iterations
                 secs += res.seconds
                 status, rank = res.status, -1
                 if status not in ("solved", "almost_solved"):
                     break
                 x = res.theta.numpy()[fc]
+                inW[:] = True
             g = grads(x)
             v = self._violations(g, d)
             viol = float(max(0.0, v.max()))
