@@ -123,8 +123,8 @@ def test_planar_map_keeps_the_graph():
 
 
 # --------------------------------------------------------------------------- certified projection
-def _proj(K=1.5, kind="iso", colloc=3):
-    return Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), K=K, kind=kind, collocation=colloc)
+def _proj(K=1.5, kind="iso", colloc=3, solver="clarabel"):
+    return Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), K=K, kind=kind, collocation=colloc, solver=solver)
 
 
 def test_projection_gradcheck_curved_active_set():

@@ -428,8 +428,13 @@ class CertifiedProjection(nn.Module):
                  **projector_kw: Any) -> None:
         super().__init__()
         K = check_number(K, "K", lo=1.0, lo_open=True)  # K = 1 leaves only similarities: no room to project
-        self.projector = Projector(basis, K=K, kind=kind, collocation=collocation, **projector_kw)
         self.mode = check_choice(mode, "mode", MODES)
+        # the implicit derivative needs the strictly complementary multipliers of the exact
+        # (interior-point) solution; the working-set solver can leave degenerate ones (~ -1e-9)
+        # on which the Newton polish, and so the derivative, is refused
+        if self.mode == "implicit":
+            projector_kw.setdefault("solver", "clarabel")
+        self.projector = Projector(basis, K=K, kind=kind, collocation=collocation, **projector_kw)
         self.polish = check_bool(polish, "polish")
         self.certify = check_bool(certify, "certify")
         if certify_kwargs is not None and not isinstance(certify_kwargs, dict):
