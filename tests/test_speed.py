@@ -102,8 +102,9 @@ def test_subsampled_registration_matches_full_on_a_shift():
         res[s] = np.asarray(d)
         assert r.certificate.globally_injective
     np.testing.assert_allclose(res[None], (1.5, -1.0), atol=0.1)
-    # the stochastic steps end less precisely (fixed Adam step; see Registration's samples)
-    np.testing.assert_allclose(res[2048], res[None], atol=0.15)
+    # the decaying step of the stochastic phase settles on the same shift
+    np.testing.assert_allclose(res[2048], res[None], atol=0.03)
+    np.testing.assert_allclose(res[2048], (1.5, -1.0), atol=0.03)
 
 
 # --------------------------------------------------------------------------- check skipped by a bound
@@ -127,3 +128,17 @@ def test_distortion_bound_is_an_upper_bound_and_skips_only_feasible_steps():
     before = proj.bound_skips
     t, rep = proj.project(0, big)  # far beyond the bound: checked (and projected)
     assert proj.bound_skips == before and float(proj.projector.distortion(t if t is not None else big).max()) <= 1.5
+
+
+def test_stochastic_steps_halve_on_observations_without_progress_and_end_small():
+    from torchppm import BSplineBasis
+    from torchppm.registration import LevelOptimizer
+
+    pm = PlanarMap(BSplineBasis(Domain.from_shape(16, 16), (4, 4)))
+    opt = LevelOptimizer(pm, lr=0.01, gain=1.0, tol=1e-3, patience=2, max_iter=100, stochastic=True)
+    lr = lambda: opt._opts[0].param_groups[0]["lr"]  # noqa: E731
+    assert not opt.finished(0, 1.0, 0) and lr() == 0.01  # first observation: the reference
+    assert not opt.finished(0, 0.5, 5) and lr() == 0.01  # progress: the step is kept
+    assert not opt.finished(0, 0.4999, 10) and lr() == 0.005  # < tol: halved
+    ends = [opt.finished(0, 0.6, 15 + 5 * k) for k in range(5)]  # no progress: below 1/32 of lr ends it
+    assert ends == [False, False, False, False, True] and opt.reasons[0] == "converged"

@@ -6,6 +6,8 @@ reproduce affine maps), with
 * a step of about ``lr`` in displacement for every basis (the coefficient step is divided by
   the basis' overlap gain ``max sum_i |f_i|``; B-splines: 1);
 * Adam's step halved when the loss stalls (``ReduceLROnPlateau``: a fixed step never settles);
+  with stochastic steps, halved at every observed full loss without progress (a decaying gain,
+  as in stochastic approximation), and the level ends when the step is small;
 * the best iterate: each loss is measured at the map before the step, and the level ends at
   the best map seen (every one of them was projected, so feasible);
 * convergence per pair: the loss improved by less than ``tol`` (relative) over ``patience``
@@ -22,6 +24,7 @@ import torch
 from ..mapping import PlanarMap
 
 __all__ = ["LevelOptimizer"]
+
 
 
 class LevelOptimizer:
@@ -67,8 +70,10 @@ class LevelOptimizer:
             self.leaves.append(lv)
         self._opts = [self._make(b) for b in range(self.B)]
         # Adam: halve the step when the loss stalls (a fixed step never settles)
+        # (stochastic steps: see :meth:`_decay`)
         self._scheds = [torch.optim.lr_scheduler.ReduceLROnPlateau(o, factor=0.5, patience=3, threshold=1e-4)
-                        if optimizer == "adam" else None for o in self._opts]
+                        if optimizer == "adam" and not self.stochastic else None for o in self._opts]
+        self._ref = [math.inf] * self.B  # stochastic steps: the full loss that counts as progress
         self.losses: List[List[float]] = [[] for _ in range(self.B)]
         self._stationary = [False] * self.B
         self._best: List[Optional[torch.Tensor]] = [None] * self.B
@@ -138,6 +143,19 @@ class LevelOptimizer:
             self._min[b] = value
             self._best[b] = self.theta(b)
 
+    def _decay(self, b: int, value: float) -> None:
+        """The decaying gain of stochastic steps: the full loss ``value`` is observed only every
+        few iterations and, near the optimum, sits on the noise floor of the estimated gradient
+        (a fixed step keeps the iterate a step's size away from it); every observation that does
+        not improve on the last reference by ``tol`` (relative) halves the step, so the level ends
+        (step below 1/32 of ``lr``) after a few observations without progress."""
+        ref = self._ref[b]
+        if value < ref - self.tol * max(abs(ref), 1e-12) if math.isfinite(ref) else True:
+            self._ref[b] = value
+            return
+        for g in self._opts[b].param_groups:
+            g["lr"] *= 0.5
+
     def finished(self, b: int, value: float, iteration: int) -> bool:
         """Record the loss ``value`` of pair ``b`` at ``iteration`` (0-based) and test convergence;
         a finished pair is reset to its best iterate."""
@@ -145,9 +163,12 @@ class LevelOptimizer:
         L.append(value)
         if self._scheds[b] is not None:
             self._scheds[b].step(value)
+        elif self.stochastic and self.kind == "adam":
+            self._decay(b, value)
         small = self._opts[b].param_groups[0]["lr"] < self.lr / self.gain / 32
         p = self.patience
         stalled = len(L) > p and L[-p - 1] - min(L[-p:]) < self.tol * max(abs(L[-p - 1]), 1e-12)
+        stalled = stalled and not (self.stochastic and self.kind == "adam")  # the step decides (:meth:`_decay`)
         if stalled or small or self._stationary[b] or iteration + 1 >= self.max_iter:
             self.reasons[b] = "converged" if (stalled or small or self._stationary[b]) else "max_iter"
             if self._best[b] is not None:
