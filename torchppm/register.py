@@ -127,9 +127,12 @@ class Registration:
         samples: pixels of the random sub-lattice on which each step evaluates the similarity
             and its gradient on the levels with more than twice as many pixels
             (:mod:`torchppm.registration.sampling`; ``None``, the default: every pixel, every
-            step; not for ``"lncc"``). Off by default: with Adam's fixed step the estimate's noise
-            (20x the full gradient at the optimum of the bundled ``smooth`` pair) undoes the
-            finer levels (EPE 0.35 px instead of 0.027 px). eval_every: the full loss is
+            step; not for ``"lncc"``); the step is halved at every full evaluation without
+            progress (:class:`~torchppm.registration.optimizer.LevelOptimizer`). Off by default;
+            measured on the bundled pairs (CPU time, 1 thread): ``samples=4096`` with ``"mi"``
+            on ``multimodal`` 2.9x faster at the same EPE (0.106 px), ``samples=16384`` with
+            ``"ncc"`` on ``smooth`` 1.8x faster (EPE 0.028 instead of 0.027 px), on ``swirl`` no
+            faster (its projections dominate). eval_every: the full loss is
             evaluated every ``eval_every`` iterations there (best iterate, convergence;
             ``patience`` counts iterations); seed: of the draws.
 
