@@ -47,7 +47,12 @@ from .registration.validation import (check_certify_kwargs, check_mask_shape, ch
                                       intensity_scale)
 from .warp import ALIGN_CORNERS, sampling_grid
 
-__all__ = ["register", "Registration", "RegistrationResult", "LevelSpec"]
+__all__ = ["register", "Registration", "RegistrationResult", "LevelSpec", "AUTO_SAMPLES"]
+
+#: default ``samples=`` per metric (``samples="auto"``): mutual information's histogram pass is
+#: the costly step and a 4096-pixel random sub-lattice per step gives the same map (bundled
+#: ``multimodal``: EPE 0.106 px either way, 2.9x less CPU); NCC / SSD / LNCC use every pixel
+AUTO_SAMPLES: Dict[str, int] = {"mi": 4096}
 
 log = logging.getLogger(__name__)
 
@@ -126,10 +131,10 @@ class Registration:
             torch's own setting is restored after each call).
         samples: pixels of the random sub-lattice on which each step evaluates the similarity
             and its gradient on the levels with more than twice as many pixels
-            (:mod:`torchppm.registration.sampling`; ``None``, the default: every pixel, every
-            step; not for ``"lncc"``); the step is halved at every full evaluation without
-            progress (:class:`~torchppm.registration.optimizer.LevelOptimizer`). Off by default;
-            measured on the bundled pairs (CPU time, 1 thread): ``samples=4096`` with ``"mi"``
+            (:mod:`torchppm.registration.sampling`; ``None``: every pixel, every step; not for
+            ``"lncc"``; ``"auto"``, the default: :data:`AUTO_SAMPLES` -- 4096 for ``"mi"``, every
+            pixel for the other metrics); the step is halved at every full evaluation without
+            progress (:class:`~torchppm.registration.optimizer.LevelOptimizer`); measured on the bundled pairs (CPU time, 1 thread): ``samples=4096`` with ``"mi"``
             on ``multimodal`` 2.9x faster at the same EPE (0.106 px), ``samples=16384`` with
             ``"ncc"`` on ``smooth`` 1.8x faster (EPE 0.028 instead of 0.027 px), on ``swirl`` no
             faster (its projections dominate). eval_every: the full loss is
@@ -157,7 +162,7 @@ class Registration:
                  certify_kwargs: Optional[Dict[str, Any]] = None,
                  callback: Optional[Callable[[Dict[str, Any]], None]] = None,
                  device: Optional[Union[str, torch.device]] = None, threads: Optional[int] = None,
-                 samples: Optional[int] = None, eval_every: int = 5, seed: int = 0) -> None:
+                 samples: Union[int, str, None] = "auto", eval_every: int = 5, seed: int = 0) -> None:
         fx, mv = image_pair(fixed, moving)
         self.device = torch.device(device) if device is not None else fx.device
         self.fixed = fx.to(self.device, torch.float32)
@@ -221,6 +226,9 @@ class Registration:
         self.levels: List[LevelSpec] = level_schedule(self.domain, basis, grid, levels)
         self.B = self.fixed.shape[0]
         self.threads = choose_threads(int(self.B * H * W), threads)
+        if isinstance(samples, str):
+            check_choice(samples, "samples", ("auto",))
+            samples = AUTO_SAMPLES.get(self.metric_name)
         self.samples = check_int(samples, "samples", lo=16) if samples is not None else None
         self.eval_every = check_int(eval_every, "eval_every", lo=1)
         self.seed = check_int(seed, "seed", lo=0)
