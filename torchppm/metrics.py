@@ -68,6 +68,9 @@ logger = logging.getLogger(__name__)
 Window = Union[int, Sequence[int]]
 
 _LOG_EPS = 1e-12  # added inside the logs of the entropy terms
+#: Gaussian Parzen weights below this are 0 (no subnormal products in the joint histogram)
+_PARZEN_CUT = 1e-15
+_PARZEN_LOG_CUT = math.log(_PARZEN_CUT)
 
 
 # --------------------------------------------------------------------------- checks
@@ -339,16 +342,24 @@ def _parzen(x: Tensor, bins: int, kernel: str, sigma: Optional[float]) -> Tensor
     """Soft bin memberships ``(N, P) -> (N, P, bins)``, each row summing to 1."""
     spacing = 1.0 / (bins - 1)
     centres = torch.linspace(0.0, 1.0, bins, dtype=x.dtype, device=x.device)
-    u = x[..., None] - centres
     if kernel == "gaussian":
         s = 0.5 * spacing if sigma is None else sigma
-        k = torch.exp(-0.5 * (u / s) ** 2)
+        k = _gauss(x[..., None] - centres, s)
     else:  # cubic B-spline of width 4 bins (Mattes et al.)
+        u = x[..., None] - centres
         t = (u / (spacing if sigma is None else sigma)).abs()
         k = torch.where(t < 1.0, 2.0 / 3.0 - t ** 2 + 0.5 * t ** 3,
                         torch.where(t < 2.0, (2.0 - t).clamp_min(0.0) ** 3 / 6.0,
                                     torch.zeros_like(t)))
     return k / k.sum(dim=-1, keepdim=True)
+
+
+def _gauss(u: Tensor, s: float) -> Tensor:
+    """``exp(-u^2 / (2 s^2))``, 0 where below :data:`_PARZEN_CUT`: the tails would be subnormal
+    floats, whose arithmetic (here and in the joint histogram's matmul) is 10-40x slower on
+    CPUs, for a change of the histogram below float32 rounding (``bins * _PARZEN_CUT`` a pixel)."""
+    z = (u * u * (-0.5 / s ** 2)).clamp_min(_PARZEN_LOG_CUT)
+    return torch.exp(z).masked_fill(z <= _PARZEN_LOG_CUT, 0.0)
 
 
 def _entropy(p: Tensor, dims: Tuple[int, ...]) -> Tensor:
