@@ -56,6 +56,7 @@ __all__ = [
     "lncc_similarity",
     "mutual_information",
     "mi_similarity",
+    "mi_memberships",
     "SSD",
     "NCC",
     "LocalNCC",
@@ -366,9 +367,27 @@ def _entropy(p: Tensor, dims: Tuple[int, ...]) -> Tensor:
     return -(p * torch.log(p + _LOG_EPS)).sum(dim=dims)
 
 
+def mi_memberships(b: Tensor, bins: int = 32, sigma: Optional[float] = None, kernel: str = "gaussian") -> Tensor:
+    """The Parzen bin memberships of an unmasked image ``b: (B, C, H, W)`` exactly as
+    :func:`mi_similarity` computes them for its second image, ``(B * C, H * W, bins)``: computed
+    once, they can be passed back as its ``b_memberships`` (a fixed image reused across calls).
+
+    >>> b = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(2))
+    >>> a = b ** 2
+    >>> pb = mi_memberships(b, bins=8)
+    >>> bool(mi_similarity(a, b, bins=8, b_memberships=pb) == mi_similarity(a, b, bins=8))
+    True
+    """
+    bins = check_int(bins, "bins", lo=2)
+    B, C, H, W = b.shape
+    return _parzen(_normalise01(b, None).reshape(B * C, H * W), bins, check_choice(kernel, "kernel", _KERNELS),
+                   _check_sigma(sigma))
+
+
 def mi_similarity(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] = None,
                   sigma: Optional[float] = None, kernel: str = "gaussian",
-                  channel_weights: Optional[Sequence[float]] = None) -> Tensor:
+                  channel_weights: Optional[Sequence[float]] = None,
+                  b_memberships: Optional[Tensor] = None) -> Tensor:
     """Parzen-window mutual information ``H(a) + H(b) - H(a, b)`` in nats, ``(B,)``.
 
     Intensities are min-max normalised to ``[0, 1]`` per batch item and channel
@@ -380,7 +399,9 @@ def mi_similarity(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] =
     differentiable w.r.t. both images.  Memory is ``O(B * C * H * W * bins)``.
     MI is invariant to any increasing or decreasing affine intensity change;
     a constant image gives MI = 0. Channels are averaged (or weighted by
-    ``channel_weights``).
+    ``channel_weights``). ``b_memberships``: ``b``'s memberships from :func:`mi_memberships`
+    (the caller vouches that they are ``b``'s where ``mask > 0``, under the normalisation over
+    those pixels; rows of weight 0 add nothing to the joint histogram).
 
     >>> a = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(2))
     >>> bool(mi_similarity(a, 1 - a, bins=8) == mi_similarity(a, a, bins=8))
@@ -395,7 +416,7 @@ def mi_similarity(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] =
     B, C, H, W = a.shape
     n = B * C
     pa = _parzen(_normalise01(a, w).reshape(n, H * W), bins, kernel, sigma)
-    pb = _parzen(_normalise01(b, w).reshape(n, H * W), bins, kernel, sigma)
+    pb = _parzen(_normalise01(b, w).reshape(n, H * W), bins, kernel, sigma) if b_memberships is None else b_memberships
     if w is None:
         pw = torch.full((n, H * W), 1.0 / (H * W), dtype=a.dtype, device=a.device)
     else:
@@ -409,7 +430,8 @@ def mi_similarity(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] =
 
 def mutual_information(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] = None,
                        sigma: Optional[float] = None, kernel: str = "gaussian",
-                       channel_weights: Optional[Sequence[float]] = None) -> Tensor:
+                       channel_weights: Optional[Sequence[float]] = None,
+                       b_memberships: Optional[Tensor] = None) -> Tensor:
     """MI loss ``-MI`` (nats) per batch item, ``(B,)``: smaller is better.
     See :func:`mi_similarity`.
 
@@ -418,7 +440,7 @@ def mutual_information(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tens
     True
     """
     return -mi_similarity(a, b, bins=bins, mask=mask, sigma=sigma, kernel=kernel,
-                          channel_weights=channel_weights)
+                          channel_weights=channel_weights, b_memberships=b_memberships)
 
 
 # --------------------------------------------------------------------------- modules

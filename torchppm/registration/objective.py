@@ -20,6 +20,7 @@ import torch.nn.functional as F
 
 from ..energies import biharmonic_form
 from ..mapping import evaluate
+from ..metrics import mi_memberships, mutual_information
 from ..warp import ALIGN_CORNERS, grid_field
 from .sampling import crop
 from .schedule import LevelSpec, pyramid_level
@@ -75,6 +76,12 @@ class LevelObjective:
         self.metric_dtype = torch.float32 if float32_metric else torch.float64
         self.alpha = float(alpha)
         self.interp = interp
+        # mutual information: the fixed image's Parzen memberships and intensity range, computed
+        # once per level; reused at every step whose pixels span the same range (the common case)
+        self._fixed_mi = None
+        if metric is mutual_information:
+            f = self.fixed.to(self.metric_dtype)
+            self._fixed_mi = (mi_memberships(f), f.amin(dim=(-2, -1)), f.amax(dim=(-2, -1)))
         Q = biharmonic_form(spec.basis)
         self.Q = torch.as_tensor(Q.toarray() if hasattr(Q, "toarray") else np.asarray(Q),
                                  dtype=torch.float64, device=fixed.device)
@@ -92,11 +99,40 @@ class LevelObjective:
                                align_corners=ALIGN_CORNERS)
         warped, fixed = warped.to(self.metric_dtype), crop(self.fixed[items], sub).to(self.metric_dtype)
         m = self.weights(grid.detach(), items, sub)
-        sim = self.metric(warped, fixed) if m is None else self.metric(warped, fixed, mask=m.to(self.metric_dtype))
+        kw = {} if m is None else {"mask": m.to(self.metric_dtype)}
+        pf = self._fixed_memberships(fixed, m, items, sub)
+        if pf is not None:
+            kw["b_memberships"] = pf
+        sim = self.metric(warped, fixed, **kw)
         loss = sim.to(torch.float64) + self.alpha * self.bending(coeffs, affine)
         if self.landmarks is not None:
             loss = loss + self.landmark_term(coeffs, affine, items)
         return loss
+
+    def _fixed_memberships(self, fixed: torch.Tensor, m: Optional[torch.Tensor], items: slice,
+                           sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Optional[torch.Tensor]:
+        """The cached Parzen memberships of ``fixed`` (the level's fixed image on ``sub``) for
+        :func:`~torchppm.metrics.mutual_information`, ``(b C, h w, bins)``, when the intensity
+        range of its pixels of positive weight ``m`` is that of the whole level: its min-max
+        normalisation is then the same there, and pixels of weight 0 add nothing to the joint
+        histogram, so the MI is exactly the one computed afresh; else ``None``."""
+        if self._fixed_mi is None:
+            return None
+        P, lo, hi = self._fixed_mi
+        if m is None:
+            flo, fhi = fixed.amin(dim=(-2, -1)), fixed.amax(dim=(-2, -1))
+        else:
+            sel = m.expand_as(fixed) > 0
+            flo = torch.where(sel, fixed, torch.full_like(fixed, float("inf"))).amin(dim=(-2, -1))
+            fhi = torch.where(sel, fixed, torch.full_like(fixed, -float("inf"))).amax(dim=(-2, -1))
+        if not (torch.equal(flo, lo[items]) and torch.equal(fhi, hi[items])):
+            return None
+        b, c, H, W = self.fixed[items].shape
+        P = P.reshape(self.fixed.shape[0], c, H, W, -1)[items]
+        if sub is not None:
+            rows, cols = sub
+            P = P.index_select(2, rows.to(P.device)).index_select(3, cols.to(P.device))
+        return P.reshape(b * c, P.shape[2] * P.shape[3], -1)
 
     def weights(self, grid: torch.Tensor, items: slice,
                 sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Optional[torch.Tensor]:
