@@ -228,20 +228,14 @@ class Domain:
         >>> d.affine_to_model(torch.tensor([[1.0, 0, 4], [0, 1, 0]])).tolist()  # 4 px right
         [[1.0, 0.0, 0.5], [0.0, 1.0, 0.0]]
         """
-        m = torch.as_tensor(np.asarray(matrix) if not isinstance(matrix, torch.Tensor) else matrix,
-                            dtype=torch.float64)
-        if m.ndim < 2 or tuple(m.shape[-2:]) != (2, 3):
-            raise ValueError(f"matrix: expected an affine map of shape (2, 3) as [M | t], got {tuple(m.shape)}")
+        m = _as_affine(matrix)
         D = torch.tensor(self.pixel_scale, dtype=torch.float64, device=m.device)
         lin = m[..., :2] * D[None, :] / D[:, None]
         return torch.cat([lin, (m[..., 2] / D).unsqueeze(-1)], -1)
 
     def affine_to_pixel(self, matrix: Any) -> torch.Tensor:
         """Inverse of :meth:`affine_to_model`: ``(..., 2, 3)`` model units -> pixels (float64)."""
-        m = torch.as_tensor(np.asarray(matrix) if not isinstance(matrix, torch.Tensor) else matrix,
-                            dtype=torch.float64)
-        if m.ndim < 2 or tuple(m.shape[-2:]) != (2, 3):
-            raise ValueError(f"matrix: expected an affine map of shape (2, 3) as [M | t], got {tuple(m.shape)}")
+        m = _as_affine(matrix)
         D = torch.tensor(self.pixel_scale, dtype=torch.float64, device=m.device)
         lin = m[..., :2] * D[:, None] / D[None, :]
         return torch.cat([lin, (m[..., 2] * D).unsqueeze(-1)], -1)
@@ -303,19 +297,7 @@ class Domain:
         inside = (p[..., 0] >= -eps) & (p[..., 0] <= xm + eps) & (p[..., 1] >= -eps) & (p[..., 1] <= ym + eps)
         if self.mask is None:
             return inside
-        # union of closed pixel cells [i - 1/2, i + 1/2]^2 of the mask pixels
-        pix = p * self.scale
-        m = self.mask.to(p.device)
-        res = torch.zeros_like(inside)
-        for ox in (-1e-9, 1e-9):
-            for oy in (-1e-9, 1e-9):
-                ix = torch.floor(pix[..., 0] + 0.5 + ox).long()
-                iy = torch.floor(pix[..., 1] + 0.5 + oy).long()
-                ok = (ix >= 0) & (ix < self.width) & (iy >= 0) & (iy < self.height)
-                v = torch.zeros_like(ok)
-                v[ok] = m[iy[ok], ix[ok]]
-                res |= v
-        return res
+        return _in_mask_cells(self, p)
 
     def collocation_grid(self, n: Optional[int] = None, spacing: Optional[float] = None,
                          dtype: torch.dtype = torch.float64,
@@ -329,62 +311,7 @@ class Domain:
         (the mask dilated by one spacing); every point of ``Omega`` lies in a cell whose four
         corners are in ``Z``, so ``h = spacing / sqrt(2)`` is proved, not assumed.
         """
-        xm, ym = self.extent
-        if (n is None) == (spacing is None):
-            raise ValueError("collocation_grid: give exactly one of n or spacing")
-        if self.mask is None:
-            if n is not None:
-                if int(n) < 2:
-                    raise ValueError(f"n: at least 2 points per side, got {n!r}")
-                longest = max(xm, ym)
-                step = longest / (int(n) - 1)
-            else:
-                step = check_positive(spacing, "spacing")
-            nx = max(2, int(math.ceil(xm / step - 1e-9)) + 1)
-            ny = max(2, int(math.ceil(ym / step - 1e-9)) + 1)
-            xs, ys = self.grid_axes(nx, ny, dtype=dtype, device=device)
-            dx, dy = xm / (nx - 1), ym / (ny - 1)
-            h = 0.5 * math.hypot(dx, dy)
-            return CollocationGrid(mesh(xs, ys), h, (dx, dy), (ny, nx), None)
-        # masked domain: cells of a uniform grid anchored at (-1/2 px, -1/2 px)
-        if n is not None:
-            if int(n) < 2:
-                raise ValueError(f"n: at least 2 points per side, got {n!r}")
-            step = max(xm, ym) / (int(n) - 1)
-        else:
-            step = check_positive(spacing, "spacing")
-        half = 0.5 / self.scale
-        x0, y0 = -half, -half
-        nx = int(math.ceil((xm + 2 * half) / step - 1e-9)) + 1
-        ny = int(math.ceil((ym + 2 * half) / step - 1e-9)) + 1
-        # For each mask pixel cell [px-1/2, px+1/2] (pixel units) mark every grid cell it meets.
-        iy, ix = torch.nonzero(self.mask, as_tuple=True)
-        lo_x = ((ix.double() - 0.5) / self.scale - x0) / step
-        hi_x = ((ix.double() + 0.5) / self.scale - x0) / step
-        lo_y = ((iy.double() - 0.5) / self.scale - y0) / step
-        hi_y = ((iy.double() + 0.5) / self.scale - y0) / step
-        cells = torch.zeros(ny - 1 + 1, nx - 1 + 1, dtype=torch.bool)
-        # a pixel cell spans at most ceil(1px/step)+1 grid cells per axis
-        span = int(math.ceil((1.0 / self.scale) / step)) + 1
-        for a in range(span + 1):
-            cx = torch.floor(lo_x).long() + a
-            okx = (cx >= 0) & (cx < nx - 1) & (cx.double() <= hi_x)
-            for b in range(span + 1):
-                cy = torch.floor(lo_y).long() + b
-                ok = okx & (cy >= 0) & (cy < ny - 1) & (cy.double() <= hi_y)
-                cells[cy[ok], cx[ok]] = True
-        cells = cells[: ny - 1, : nx - 1]
-        corners = torch.zeros(ny, nx, dtype=torch.bool)
-        corners[:-1, :-1] |= cells
-        corners[1:, :-1] |= cells
-        corners[:-1, 1:] |= cells
-        corners[1:, 1:] |= cells
-        xs = x0 + step * torch.arange(nx, dtype=torch.float64)
-        ys = y0 + step * torch.arange(ny, dtype=torch.float64)
-        pts = mesh(xs, ys)
-        idx = torch.nonzero(corners.reshape(-1), as_tuple=True)[0]
-        return CollocationGrid(pts[idx].to(dtype=dtype, device=device), step / math.sqrt(2.0),
-                               (step, step), (ny, nx), idx.to(device))
+        return collocation_grid(self, n=n, spacing=spacing, dtype=dtype, device=device)
 
     def describe(self) -> dict:
         """JSON-safe description (the mask is stored separately by :mod:`torchppm.mapping`);
@@ -393,6 +320,98 @@ class Domain:
         if self.spacing != (1.0, 1.0):
             d["spacing"] = list(self.spacing)
         return d
+
+
+def collocation_grid(domain: Domain, n: Optional[int] = None, spacing: Optional[float] = None,
+                     dtype: torch.dtype = torch.float64,
+                     device: Optional[torch.device] = None) -> CollocationGrid:
+    """The construction of :meth:`Domain.collocation_grid` (see there; eq. 5).
+
+    >>> collocation_grid(Domain.from_shape(9, 9), n=5).shape
+    (5, 5)
+    """
+    xm, ym = domain.extent
+    if (n is None) == (spacing is None):
+        raise ValueError("collocation_grid: give exactly one of n or spacing")
+    if domain.mask is None:
+        if n is not None:
+            if int(n) < 2:
+                raise ValueError(f"n: at least 2 points per side, got {n!r}")
+            longest = max(xm, ym)
+            step = longest / (int(n) - 1)
+        else:
+            step = check_positive(spacing, "spacing")
+        nx = max(2, int(math.ceil(xm / step - 1e-9)) + 1)
+        ny = max(2, int(math.ceil(ym / step - 1e-9)) + 1)
+        xs, ys = domain.grid_axes(nx, ny, dtype=dtype, device=device)
+        dx, dy = xm / (nx - 1), ym / (ny - 1)
+        h = 0.5 * math.hypot(dx, dy)
+        return CollocationGrid(mesh(xs, ys), h, (dx, dy), (ny, nx), None)
+    # masked domain: cells of a uniform grid anchored at (-1/2 px, -1/2 px)
+    if n is not None:
+        if int(n) < 2:
+            raise ValueError(f"n: at least 2 points per side, got {n!r}")
+        step = max(xm, ym) / (int(n) - 1)
+    else:
+        step = check_positive(spacing, "spacing")
+    half = 0.5 / domain.scale
+    x0, y0 = -half, -half
+    nx = int(math.ceil((xm + 2 * half) / step - 1e-9)) + 1
+    ny = int(math.ceil((ym + 2 * half) / step - 1e-9)) + 1
+    # For each mask pixel cell [px-1/2, px+1/2] (pixel units) mark every grid cell it meets.
+    iy, ix = torch.nonzero(domain.mask, as_tuple=True)
+    lo_x = ((ix.double() - 0.5) / domain.scale - x0) / step
+    hi_x = ((ix.double() + 0.5) / domain.scale - x0) / step
+    lo_y = ((iy.double() - 0.5) / domain.scale - y0) / step
+    hi_y = ((iy.double() + 0.5) / domain.scale - y0) / step
+    cells = torch.zeros(ny - 1 + 1, nx - 1 + 1, dtype=torch.bool)
+    # a pixel cell spans at most ceil(1px/step)+1 grid cells per axis
+    span = int(math.ceil((1.0 / domain.scale) / step)) + 1
+    for a in range(span + 1):
+        cx = torch.floor(lo_x).long() + a
+        okx = (cx >= 0) & (cx < nx - 1) & (cx.double() <= hi_x)
+        for b in range(span + 1):
+            cy = torch.floor(lo_y).long() + b
+            ok = okx & (cy >= 0) & (cy < ny - 1) & (cy.double() <= hi_y)
+            cells[cy[ok], cx[ok]] = True
+    cells = cells[: ny - 1, : nx - 1]
+    corners = torch.zeros(ny, nx, dtype=torch.bool)
+    corners[:-1, :-1] |= cells
+    corners[1:, :-1] |= cells
+    corners[:-1, 1:] |= cells
+    corners[1:, 1:] |= cells
+    xs = x0 + step * torch.arange(nx, dtype=torch.float64)
+    ys = y0 + step * torch.arange(ny, dtype=torch.float64)
+    pts = mesh(xs, ys)
+    idx = torch.nonzero(corners.reshape(-1), as_tuple=True)[0]
+    return CollocationGrid(pts[idx].to(dtype=dtype, device=device), step / math.sqrt(2.0),
+                           (step, step), (ny, nx), idx.to(device))
+
+
+def _in_mask_cells(domain: Domain, p: torch.Tensor) -> torch.Tensor:
+    """``p: (..., 2)`` model units -> ``(...)`` bool, in the union of the closed mask pixel cells."""
+    # union of closed pixel cells [i - 1/2, i + 1/2]^2 of the mask pixels
+    pix = p * domain.scale
+    m = domain.mask.to(p.device)
+    res = torch.zeros(p.shape[:-1], dtype=torch.bool, device=p.device)
+    for ox in (-1e-9, 1e-9):
+        for oy in (-1e-9, 1e-9):
+            ix = torch.floor(pix[..., 0] + 0.5 + ox).long()
+            iy = torch.floor(pix[..., 1] + 0.5 + oy).long()
+            ok = (ix >= 0) & (ix < domain.width) & (iy >= 0) & (iy < domain.height)
+            v = torch.zeros_like(ok)
+            v[ok] = m[iy[ok], ix[ok]]
+            res |= v
+    return res
+
+
+def _as_affine(matrix: Any) -> torch.Tensor:
+    """``matrix: (..., 2, 3)`` as ``[M | t]`` -> float64 tensor; any other shape raises."""
+    m = torch.as_tensor(np.asarray(matrix) if not isinstance(matrix, torch.Tensor) else matrix,
+                        dtype=torch.float64)
+    if m.ndim < 2 or tuple(m.shape[-2:]) != (2, 3):
+        raise ValueError(f"matrix: expected an affine map of shape (2, 3) as [M | t], got {tuple(m.shape)}")
+    return m
 
 
 def check_spacing(spacing: Any, name: str = "spacing") -> Tuple[float, float]:
