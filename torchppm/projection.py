@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import List, Optional, Tuple, Union
+from typing import Any, List, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -245,15 +245,6 @@ class Projector:
                                              optimise_affine=self.optimise_affine, positional="hard")
         return self._hard_socp
 
-    def _handles(self, handles: Tuple[torch.Tensor, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
-        if not isinstance(handles, (tuple, list)) or len(handles) != 2:
-            raise TypeError(f"handles: expected a pair (src, dst) of (L, 2) points, got {type(handles).__name__}")
-        src = check_points(handles[0], "handles (src)", allow_batch=False).to(torch.float64).cpu()
-        dst = check_points(handles[1], "handles (dst)", allow_batch=False).to(torch.float64).cpu()
-        if src.shape != dst.shape:
-            raise ValueError(f"handles: src {tuple(src.shape)} and dst {tuple(dst.shape)} differ in shape")
-        return src, dst
-
     def handle_residual(self, theta: torch.Tensor, handles: Tuple[torch.Tensor, torch.Tensor]) -> float:
         """``max_l |f_theta(src_l) - dst_l|`` (model units) of ``theta: (n + 3, 2)``.
 
@@ -263,7 +254,7 @@ class Projector:
         >>> proj.handle_residual(proj.identity(), (p, p + torch.tensor([0.25, 0.0], dtype=torch.float64)))
         0.25
         """
-        src, dst = self._handles(handles)
+        src, dst = _check_handles(handles)
         Phi = self.hard_socp._handle_rows(src.numpy())  # feature rows at src (cached)
         f = Phi @ theta.detach().to(torch.float64).cpu().numpy()
         return float(np.linalg.norm(f - dst.numpy(), axis=1).max())
@@ -287,7 +278,7 @@ class Projector:
         th = self._theta(theta_hat, "theta_hat")
         if not isinstance(state, ProjectionState):
             raise TypeError(f"state: expected a ProjectionState (Projector.new_state), got {type(state).__name__}")
-        hard = None if handles is None else self._handles(handles)
+        hard = None if handles is None else _check_handles(handles)
         coll = self.colloc
         J = self.jacobians(th)
         D = self.distortion(th, J)
@@ -304,29 +295,8 @@ class Projector:
         for rounds in range(1, self.max_rounds + 1):
             idx = coll.constrained(state.active)
             pts, frames = self._prepared.subset(idx), state.active.frames[idx]
-            res = None
-            if hard is not None:  # hard handles: Clarabel with equality constraints
-                res = self.hard_socp.solve(pts, frames, *hard, prox=prox)
-                used = "clarabel"
-            elif self.admm is not None:
-                res = self.admm.solve([pts], [frames], [th], warm=[state.warm], index=[idx])[0]
-                state.warm = res.warm
-                used = "admm"
-                if not res.ok:
-                    log.info("projection: ADMM %s (violation %.3g); falling back to Clarabel", res.status, res.violation)
-                    fallbacks += 1
-                    res = None
-            elif self.reduced is not None:
-                res = self.reduced.solve(pts, frames, th)
-                used = "reduced"
-                if not res.ok:
-                    log.info("projection: reduced solver %s (violation %.3g); solving the whole active set with "
-                             "Clarabel", res.status, res.violation)
-                    fallbacks += 1
-                    res = None
-            if res is None:
-                res = self.socp.solve(pts, frames, prox=prox)
-                used = "clarabel"
+            res, used, fell_back = _solve_round(self, state, pts, frames, idx, th, hard, prox)
+            fallbacks += fell_back
             status = res.status
             if not res.ok:
                 break
@@ -354,6 +324,54 @@ class Projector:
         return keep.clone(), ProjectionReport(False, status, rounds, len(state.active), before,
                                               float(self.distortion(keep).max()), secs, kept_previous=True,
                                               solver=used, fallbacks=fallbacks)
+
+
+def _check_handles(handles: Tuple[torch.Tensor, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``handles = (src, dst)``: two ``(L, 2)`` point sets of one shape -> float64 CPU tensors."""
+    if not isinstance(handles, (tuple, list)) or len(handles) != 2:
+        raise TypeError(f"handles: expected a pair (src, dst) of (L, 2) points, got {type(handles).__name__}")
+    src = check_points(handles[0], "handles (src)", allow_batch=False).to(torch.float64).cpu()
+    dst = check_points(handles[1], "handles (dst)", allow_batch=False).to(torch.float64).cpu()
+    if src.shape != dst.shape:
+        raise ValueError(f"handles: src {tuple(src.shape)} and dst {tuple(dst.shape)} differ in shape")
+    return src, dst
+
+
+def _solve_round(proj: Projector, state: ProjectionState, pts: PreparedPoints, frames: torch.Tensor,
+                 idx: torch.Tensor, th: torch.Tensor, hard: Optional[Tuple[torch.Tensor, torch.Tensor]],
+                 prox: Prox) -> Tuple[Any, str, int]:
+    """One active-set round of :meth:`Projector.project`: solve on the constrained points
+    ``idx`` with the projector's solver (Clarabel with equalities for hard handles);
+    a ``"reduced"`` or ``"admm"`` result that does not pass falls back to Clarabel.
+
+    Returns ``(result, solver used, 1 if it fell back else 0)`` (the result a
+    :class:`~torchppm.socp.SolveResult`, or the ADMM result); ``state.warm`` is updated
+    for ADMM.
+    """
+    res, used, fell_back = None, proj.solver, 0
+    if hard is not None:  # hard handles: Clarabel with equality constraints
+        res = proj.hard_socp.solve(pts, frames, *hard, prox=prox)
+        used = "clarabel"
+    elif proj.admm is not None:
+        res = proj.admm.solve([pts], [frames], [th], warm=[state.warm], index=[idx])[0]
+        state.warm = res.warm
+        used = "admm"
+        if not res.ok:
+            log.info("projection: ADMM %s (violation %.3g); falling back to Clarabel", res.status, res.violation)
+            fell_back = 1
+            res = None
+    elif proj.reduced is not None:
+        res = proj.reduced.solve(pts, frames, th)
+        used = "reduced"
+        if not res.ok:
+            log.info("projection: reduced solver %s (violation %.3g); solving the whole active set with "
+                     "Clarabel", res.status, res.violation)
+            fell_back = 1
+            res = None
+    if res is None:
+        res = proj.socp.solve(pts, frames, prox=prox)
+        used = "clarabel"
+    return res, used, fell_back
 
 
 def project_(pmap: PlanarMap, K: float = 3.0, kind: str = "iso", collocation: Union[int, CollocationGrid] = 64,
