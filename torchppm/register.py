@@ -27,25 +27,23 @@ import time
 from typing import Any, Callable, Dict, List, Optional, Union
 
 import torch
-import torch.nn.functional as F
 
 from ._checks import (check_choice, check_int, check_K, check_kind, check_nonneg, check_number,
                       check_positive)
 from ._threads import choose_threads, torch_threads
 from .domain import Domain
 from .mapping import PlanarMap
-from .qc import qc_report
-from .registration.sampling import SubLattice
-from .registration import LevelObjective, LevelOptimizer, LevelProjection, LevelSpec, level_schedule, transfer
+from .registration import LevelObjective, LevelSpec, level_schedule
+from .registration.finish import assemble_result
 from .registration.images import as_mask, image_pair, metric_function
 from .registration.initial import initial_theta
-from .registration.inputs import (LandmarkError, check_channel_weights, check_hard_landmarks, check_init,
-                                  check_landmark_weight, check_landmarks, landmark_errors, landmark_summary)
-from .registration.result import RegistrationResult
+from .registration.inputs import (check_channel_weights, check_hard_landmarks, check_init, check_landmark_weight,
+                                  check_landmarks)
+from .registration.levels import build_level, level_objective, step_items
+from .registration.result import RegistrationResult, settings_record
 from .registration.schedule import check_grid_fits
 from .registration.validation import (check_certify_kwargs, check_mask_shape, check_memory, clamp_levels,
                                       intensity_scale)
-from .warp import ALIGN_CORNERS, sampling_grid
 
 __all__ = ["register", "Registration", "RegistrationResult", "LevelSpec", "AUTO_SAMPLES"]
 
@@ -58,9 +56,6 @@ log = logging.getLogger(__name__)
 
 _METRICS = ("ncc", "ssd", "lncc", "mi")
 _BASES = ("bspline", "gaussian", "tps")
-#: hard landmarks are met by the returned map to this many pixels (the projection's equality
-#: constraints hold to the solver's tolerance, ~1e-8 model units)
-HARD_TOL_PX = 0.1
 
 
 class Registration:
@@ -214,15 +209,7 @@ class Registration:
         # SSD is in squared intensity units: both images in units of the fixed image's robust
         # range, so that its loss and stopping tests do not depend on the contrast
         self._iscale = intensity_scale(self.fixed) if self.metric_name == "ssd" else None
-        self.settings = dict(metric=metric, K=self.K, kind=kind, basis=basis, grid=grid, levels=levels,
-                             alpha=self.alpha, lr=self.lr_px, optimizer=optimizer,
-                             metric_kwargs=dict(metric_kwargs or {}), max_iter=self.max_iter, tol=self.tol,
-                             collocation=self.collocation)
-        self.settings.update(init=self.init if isinstance(self.init, str) else type(self.init).__name__,
-                             overlap=self.overlap, spacing=list(self.domain.spacing),
-                             channel_weights=None if cw is None else list(cw),
-                             landmarks=0 if self.landmarks is None else len(self.landmarks[0]),
-                             landmark_weight=self.landmark_weight)
+        self.settings = settings_record(self, metric, kind, basis, grid, levels, optimizer, metric_kwargs, cw)
         self.levels: List[LevelSpec] = level_schedule(self.domain, basis, grid, levels)
         self.B = self.fixed.shape[0]
         self.threads = choose_threads(int(self.B * H * W), threads)
@@ -253,52 +240,15 @@ class Registration:
         if self.level >= len(self.levels):
             self.done = True
             return
-        spec = self.levels[self.level]
-        basis = spec.basis
-        if self.pmap is None:
-            theta = PlanarMap(basis, batch_size=self.B).theta().detach() if self._theta0 is None else self._theta0
-        else:
-            theta = transfer(self.pmap.theta().detach(), self.pmap.basis, basis)
-        self.pmap = PlanarMap(basis, batch_size=self.B, device=self.device)
-        self.pmap.set_theta(theta.to(self.device))
-        optimise_affine = not basis.reproduces_affine
-        self.projection = None
-        if self.K is not None:
-            self.projection = LevelProjection(basis, theta, K=self.K, kind=self.kind, collocation=self.collocation,
-                                              delta=self.delta, optimise_affine=optimise_affine, handles=self._handles)
-            if self._handles is not None:  # the level starts from a map that meets the hard landmarks
-                for b in range(self.B):
-                    t, _ = self.projection.project(b, theta[b])
-                    theta[b] = theta[b] if t is None else t.to(theta)
-                self.pmap.set_theta(theta.to(self.device))
-        self.objective = self._objective(spec)
-        with torch.no_grad():
-            probe = basis.values(self.domain.grid(33, 33)).abs().sum(1)
-        # stochastic similarity on the large levels (not for neighbourhood metrics); the full loss
-        # is evaluated every ``eval_every`` iterations for the best iterate and convergence
-        self.sampler = SubLattice(spec.shape, None if self.metric_name == "lncc" else self.samples,
-                                  seed=self.seed + self.level)
-        sampled = self.sampler.enabled
-        self.level_optimizer = LevelOptimizer(
-            self.pmap, lr=self.lr_px * spec.factor / self.domain.scale, gain=max(1.0, float(probe.max())),
-            optimizer=self.optimizer, adam_eps=self.adam_eps, optimise_affine=optimise_affine, tol=self.tol,
-            patience=max(2, -(-self.patience // self.eval_every)) if sampled else self.patience,
-            max_iter=self.max_iter, stochastic=sampled)
+        lv = build_level(self, self.level)
+        self.pmap, self.projection, self.objective, self.sampler, self.level_optimizer = lv
         self.active = torch.ones(self.B, dtype=torch.bool)
         self._it = 0
         self.reasons: List[Optional[str]] = [None] * self.B  # of the level that ran last
 
     def _objective(self, spec: LevelSpec) -> LevelObjective:
         """The loss of a level: similarity (masks, overlap) + bending + soft landmarks."""
-        fixed, moving = self.fixed, self.moving
-        if self._iscale is not None:
-            fixed, moving = fixed / self._iscale, moving / self._iscale
-        lm = None
-        if self.landmarks is not None and self._handles is None:  # soft; hard ones are met by the projection
-            w = float(self.landmark_weight)
-            lm = (self.landmarks[0].to(self.device), self.landmarks[1].to(self.device), w) if w > 0 else None
-        return LevelObjective(spec, fixed, moving, self.mask, self.metric, float32_metric=self.metric_name == "mi",
-                              alpha=self.alpha, moving_mask=self.moving_mask, overlap=self.overlap, landmarks=lm)
+        return level_objective(self, spec)
 
     # ------------------------------------------------------------------ the loop
     def loss(self) -> torch.Tensor:
@@ -319,30 +269,11 @@ class Registration:
             raise RuntimeError("registration has finished; read result()")
         t0 = time.perf_counter()
         opt = self.level_optimizer
-        lv: List[Optional[float]] = [None] * self.B
-        reps: List[Any] = [None] * self.B
-        loss = functools.partial(_item_loss, self.objective)
         sub = self.sampler.draw()  # None: the full lattice
         # sub-sampled: the full loss of the map before the step every ``eval_every`` iterations
         # decides the best iterate and convergence (before the step, as the full path does)
         evaluate = sub is None or self._it % self.eval_every == 0
-        for b in range(self.B):
-            if not bool(self.active[b]):
-                continue
-            if sub is not None and evaluate:
-                with torch.no_grad():
-                    lv[b] = float(loss(b, opt.leaves[b][0][None], opt.affine(b)[None]).sum())
-                opt.observe(b, lv[b])
-                if opt.finished(b, lv[b], self._it):
-                    self.active[b] = False
-                    self.reasons[b] = opt.reasons[b]
-                    continue
-            value = opt.step(b, loss if sub is None else functools.partial(loss, sub=sub))
-            lv[b] = value if lv[b] is None else lv[b]
-            if self.projection is not None:
-                t, reps[b] = self.projection.project(b, opt.theta(b))
-                if t is not None:
-                    opt.set_theta(b, t)
+        lv, reps = step_items(self, sub, evaluate)
         # convergence per item (on the loss before this iteration's step)
         for b in range(self.B):
             if sub is None and bool(self.active[b]) and opt.finished(b, lv[b], self._it):
@@ -373,51 +304,7 @@ class Registration:
     def result(self) -> RegistrationResult:
         """Certify the final map(s) and assemble the :class:`RegistrationResult`."""
         with torch_threads(self.threads):
-            return self._result()
-
-    def _result(self) -> RegistrationResult:
-        from .certificate import certify
-
-        pmap = self.pmap.detached_copy()
-        with torch.no_grad():
-            grid = sampling_grid(pmap, self.domain.shape).to(torch.float32)
-            warped = F.grid_sample(self.moving, grid, mode="bilinear", padding_mode="border",
-                                   align_corners=ALIGN_CORNERS)
-            disp = pmap.displacement()
-        certs = []
-        for b in range(self.B):
-            one = PlanarMap(pmap.basis, pmap.coeffs[b:b + 1], pmap.affine[b:b + 1])
-            # unconstrained runs (K=None) are still certified; K only plans the check grid there
-            kw = dict(K=self.K if self.K is not None else 10.0, kind=self.kind)
-            if self.delta is not None:
-                kw["delta"] = self.delta
-            kw.update(self.certify_kwargs)
-            certs.append(certify(one, self.domain, **kw))
-        qcs = [qc_report(disp[b].cpu()) for b in range(self.B)]
-        moved = disp.flatten(1).abs().amax(1)
-        statuses = ["no_motion" if float(moved[b]) < 1e-3 else (self.reasons[b] or "max_iter")
-                    for b in range(self.B)]
-        for b, st in enumerate(statuses):
-            if st != "converged":
-                log.warning("registration%s: %s", f" (pair {b})" if self.B > 1 else "",
-                            "the map did not move (the identity)" if st == "no_motion"
-                            else "max_iter reached while the loss was still improving")
-        if self._handles is not None:  # every projection met them; never return a silent violation
-            worst = float(landmark_errors(pmap, *self._handles).max())
-            if not worst <= HARD_TOL_PX:
-                raise LandmarkError(f"landmarks: the final map misses a hard landmark by {worst:.3g} px "
-                                    f"(> {HARD_TOL_PX} px)")
-        lms = None if self.landmarks is None else landmark_summary(pmap, *self.landmarks, self.landmark_weight)
-        return RegistrationResult(map=pmap, warped=warped, displacement=disp, certificates=certs, qcs=qcs,
-                                  history=self.history, seconds=time.perf_counter() - self._t0,
-                                  settings=self.settings, statuses=statuses, affine=self.start_affine,
-                                  landmarks=lms)
-
-
-def _item_loss(objective: LevelObjective, b: int, coeffs: torch.Tensor, affine: torch.Tensor,
-               sub: Any = None) -> torch.Tensor:
-    """The level loss of pair ``b`` alone, ``(1,)`` (on the sub-lattice ``sub`` when given)."""
-    return objective(coeffs, affine, slice(b, b + 1), sub)
+            return assemble_result(self)
 
 
 def register(fixed: Any, moving: Any, metric: str = "ncc", K: Optional[float] = 3.0, kind: str = "iso",

@@ -13,7 +13,7 @@ from .._json import to_jsonable
 from ..mapping import PlanarMap
 from ..qc import QCReport
 
-__all__ = ["RegistrationResult"]
+__all__ = ["RegistrationResult", "settings_record"]
 
 @dataclass
 class RegistrationResult:
@@ -116,3 +116,29 @@ class RegistrationResult:
         direction = meta.direction if meta is not None else None
         write_itk_displacement(path, self.displacement[item].detach(), spacing=spacing, origin=origin,
                                direction=direction, moving=moving_meta)
+
+
+def settings_record(reg: Any, metric: str, kind: str, basis: str, grid: int, levels: int, optimizer: str,
+                    metric_kwargs: Optional[Dict[str, Any]], channel_weights: Any) -> Dict[str, Any]:
+    """:attr:`RegistrationResult.settings`: the arguments of the run of ``reg`` (a
+    :class:`~torchppm.register.Registration`; the checked values it holds, and the checked
+    ``grid`` / ``levels`` / ``channel_weights`` not stored on it).
+
+    >>> from torchppm.register import Registration
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> reg = Registration(img, img, metric="ssd", grid=5, levels=1)
+    >>> s = settings_record(reg, "ssd", "iso", "bspline", 5, 1, "adam", None, None)
+    >>> s == reg.settings, s["grid"], s["landmarks"]
+    (True, 5, 0)
+    """
+    cw = channel_weights
+    settings = dict(metric=metric, K=reg.K, kind=kind, basis=basis, grid=grid, levels=levels,
+                    alpha=reg.alpha, lr=reg.lr_px, optimizer=optimizer,
+                    metric_kwargs=dict(metric_kwargs or {}), max_iter=reg.max_iter, tol=reg.tol,
+                    collocation=reg.collocation)
+    settings.update(init=reg.init if isinstance(reg.init, str) else type(reg.init).__name__,
+                    overlap=reg.overlap, spacing=list(reg.domain.spacing),
+                    channel_weights=None if cw is None else list(cw),
+                    landmarks=0 if reg.landmarks is None else len(reg.landmarks[0]),
+                    landmark_weight=reg.landmark_weight)
+    return settings

@@ -1,0 +1,81 @@
+"""The end of a registration: certify the final map(s) and assemble the result.
+
+:meth:`torchppm.register.Registration.result` calls :func:`assemble_result`: the warped moving
+image and the displacement (pixels) of the final map, one certificate
+(:func:`torchppm.certificate.certify`) and one QC report per pair, the stopping status of each
+pair, the hard-landmark check and the landmark summary.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from ..mapping import PlanarMap
+from ..qc import qc_report
+from ..warp import ALIGN_CORNERS, sampling_grid
+from .inputs import LandmarkError, landmark_errors, landmark_summary
+from .result import RegistrationResult
+
+__all__ = ["assemble_result", "HARD_TOL_PX"]
+
+#: the registration's messages keep the logger of :mod:`torchppm.register`
+log = logging.getLogger("torchppm.register")
+
+#: hard landmarks are met by the returned map to this many pixels (the projection's equality
+#: constraints hold to the solver's tolerance, ~1e-8 model units)
+HARD_TOL_PX = 0.1
+
+
+def assemble_result(reg: Any) -> RegistrationResult:
+    """Certify the final map(s) of ``reg`` (a finished or stopped
+    :class:`~torchppm.register.Registration`) and assemble the :class:`RegistrationResult`.
+
+    The warped image is ``(B, C, H, W)`` float32, the displacement ``(B, H, W, 2)`` pixels.
+    Raises :class:`~torchppm.registration.inputs.LandmarkError` when the map misses a hard
+    landmark by more than :data:`HARD_TOL_PX` pixels.
+
+    >>> from torchppm.register import Registration
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> assemble_result(Registration(img, img, metric="ssd", grid=5, levels=1, max_iter=1)).statuses
+    ['no_motion']
+    """
+    from ..certificate import certify
+
+    pmap = reg.pmap.detached_copy()
+    with torch.no_grad():
+        grid = sampling_grid(pmap, reg.domain.shape).to(torch.float32)
+        warped = F.grid_sample(reg.moving, grid, mode="bilinear", padding_mode="border",
+                               align_corners=ALIGN_CORNERS)
+        disp = pmap.displacement()
+    certs = []
+    for b in range(reg.B):
+        one = PlanarMap(pmap.basis, pmap.coeffs[b:b + 1], pmap.affine[b:b + 1])
+        # unconstrained runs (K=None) are still certified; K only plans the check grid there
+        kw = dict(K=reg.K if reg.K is not None else 10.0, kind=reg.kind)
+        if reg.delta is not None:
+            kw["delta"] = reg.delta
+        kw.update(reg.certify_kwargs)
+        certs.append(certify(one, reg.domain, **kw))
+    qcs = [qc_report(disp[b].cpu()) for b in range(reg.B)]
+    moved = disp.flatten(1).abs().amax(1)
+    statuses = ["no_motion" if float(moved[b]) < 1e-3 else (reg.reasons[b] or "max_iter")
+                for b in range(reg.B)]
+    for b, st in enumerate(statuses):
+        if st != "converged":
+            log.warning("registration%s: %s", f" (pair {b})" if reg.B > 1 else "",
+                        "the map did not move (the identity)" if st == "no_motion"
+                        else "max_iter reached while the loss was still improving")
+    if reg._handles is not None:  # every projection met them; never return a silent violation
+        worst = float(landmark_errors(pmap, *reg._handles).max())
+        if not worst <= HARD_TOL_PX:
+            raise LandmarkError(f"landmarks: the final map misses a hard landmark by {worst:.3g} px "
+                                f"(> {HARD_TOL_PX} px)")
+    lms = None if reg.landmarks is None else landmark_summary(pmap, *reg.landmarks, reg.landmark_weight)
+    return RegistrationResult(map=pmap, warped=warped, displacement=disp, certificates=certs, qcs=qcs,
+                              history=reg.history, seconds=time.perf_counter() - reg._t0,
+                              settings=reg.settings, statuses=statuses, affine=reg.start_affine,
+                              landmarks=lms)

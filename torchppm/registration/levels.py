@@ -1,0 +1,152 @@
+"""One level of a registration: its set-up (map, projection, loss, sub-lattice, optimiser)
+and the per-pair step.
+
+:meth:`torchppm.register.Registration` moves coarse to fine over the levels of
+:mod:`torchppm.registration.schedule`; at the start of each it calls :func:`build_level`, which
+transfers the map to the level's basis, builds its projection onto the certified-distortion
+set (:class:`~torchppm.registration.constraint.LevelProjection`; hard landmarks: the level
+starts projected), its loss (:func:`level_objective`), the random sub-lattice of the
+stochastic steps and the per-level optimiser; each iteration, :func:`step_items` steps and
+projects every unconverged pair.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any, List, NamedTuple, Optional, Tuple
+
+import torch
+
+from ..mapping import PlanarMap
+from .constraint import LevelProjection
+from .objective import LevelObjective
+from .optimizer import LevelOptimizer
+from .sampling import SubLattice
+from .schedule import LevelSpec, transfer
+
+__all__ = ["Level", "build_level", "level_objective", "step_items"]
+
+
+class Level(NamedTuple):
+    """What :func:`build_level` returns: the parts of one level of a registration."""
+
+    pmap: PlanarMap
+    projection: Optional[LevelProjection]
+    objective: LevelObjective
+    sampler: SubLattice
+    optimizer: LevelOptimizer
+
+
+def level_objective(reg: Any, spec: LevelSpec) -> LevelObjective:
+    """The loss of a level of ``reg`` (a :class:`~torchppm.register.Registration`):
+    similarity (masks, overlap) + bending + soft landmarks.
+
+    >>> from torchppm.register import Registration
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> reg = Registration(img, img, metric="ssd", grid=5, levels=1)
+    >>> type(level_objective(reg, reg.levels[0])).__name__
+    'LevelObjective'
+    """
+    fixed, moving = reg.fixed, reg.moving
+    if reg._iscale is not None:
+        fixed, moving = fixed / reg._iscale, moving / reg._iscale
+    lm = None
+    if reg.landmarks is not None and reg._handles is None:  # soft; hard ones are met by the projection
+        w = float(reg.landmark_weight)
+        lm = (reg.landmarks[0].to(reg.device), reg.landmarks[1].to(reg.device), w) if w > 0 else None
+    return LevelObjective(spec, fixed, moving, reg.mask, reg.metric, float32_metric=reg.metric_name == "mi",
+                          alpha=reg.alpha, moving_mask=reg.moving_mask, overlap=reg.overlap, landmarks=lm)
+
+
+def build_level(reg: Any, level: int) -> Level:
+    """The parts of level ``level`` of ``reg`` (a :class:`~torchppm.register.Registration`),
+    starting from ``reg.pmap`` (transferred to the level's basis) or, on the first level,
+    from the start map of ``reg``.
+
+    >>> from torchppm.register import Registration
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> lv = build_level(Registration(img, img, metric="ssd", grid=5, levels=1), 0)
+    >>> lv.pmap.coeffs.shape, lv.projection is not None
+    (torch.Size([1, 25, 2]), True)
+    """
+    spec = reg.levels[level]
+    basis = spec.basis
+    if reg.pmap is None:
+        theta = PlanarMap(basis, batch_size=reg.B).theta().detach() if reg._theta0 is None else reg._theta0
+    else:
+        theta = transfer(reg.pmap.theta().detach(), reg.pmap.basis, basis)
+    pmap = PlanarMap(basis, batch_size=reg.B, device=reg.device)
+    pmap.set_theta(theta.to(reg.device))
+    optimise_affine = not basis.reproduces_affine
+    projection = None
+    if reg.K is not None:
+        projection = LevelProjection(basis, theta, K=reg.K, kind=reg.kind, collocation=reg.collocation,
+                                     delta=reg.delta, optimise_affine=optimise_affine, handles=reg._handles)
+        if reg._handles is not None:  # the level starts from a map that meets the hard landmarks
+            for b in range(reg.B):
+                t, _ = projection.project(b, theta[b])
+                theta[b] = theta[b] if t is None else t.to(theta)
+            pmap.set_theta(theta.to(reg.device))
+    objective = level_objective(reg, spec)
+    with torch.no_grad():
+        probe = basis.values(reg.domain.grid(33, 33)).abs().sum(1)
+    # stochastic similarity on the large levels (not for neighbourhood metrics); the full loss
+    # is evaluated every ``eval_every`` iterations for the best iterate and convergence
+    sampler = SubLattice(spec.shape, None if reg.metric_name == "lncc" else reg.samples,
+                         seed=reg.seed + level)
+    sampled = sampler.enabled
+    optimizer = LevelOptimizer(
+        pmap, lr=reg.lr_px * spec.factor / reg.domain.scale, gain=max(1.0, float(probe.max())),
+        optimizer=reg.optimizer, adam_eps=reg.adam_eps, optimise_affine=optimise_affine, tol=reg.tol,
+        patience=max(2, -(-reg.patience // reg.eval_every)) if sampled else reg.patience,
+        max_iter=reg.max_iter, stochastic=sampled)
+    return Level(pmap, projection, objective, sampler, optimizer)
+
+
+def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]], List[Any]]:
+    """One optimiser step and projection for every unconverged pair of ``reg`` (a
+    :class:`~torchppm.register.Registration`) at its current level.
+
+    Args:
+        reg: the registration; its level optimiser, projection, ``active`` and ``reasons``
+            are updated in place.
+        sub: the sub-lattice of this step (``None``: the full lattice).
+        evaluate: sub-sampled steps: evaluate the full loss of the map before the step (for
+            the best iterate and convergence; a pair that has finished is not stepped).
+    Returns:
+        ``(loss, reports)``: per pair, the loss ``(B,)`` of this iteration (``None`` for
+        pairs not stepped) and the projection report (``None``: not projected).
+
+    >>> from torchppm.register import Registration
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> lv, reps = step_items(Registration(img, img, metric="ssd", grid=5, levels=1), None, True)
+    >>> len(lv), reps[0].status
+    (1, 'skipped')
+    """
+    opt = reg.level_optimizer
+    lv: List[Optional[float]] = [None] * reg.B
+    reps: List[Any] = [None] * reg.B
+    loss = functools.partial(_item_loss, reg.objective)
+    for b in range(reg.B):
+        if not bool(reg.active[b]):
+            continue
+        if sub is not None and evaluate:
+            with torch.no_grad():
+                lv[b] = float(loss(b, opt.leaves[b][0][None], opt.affine(b)[None]).sum())
+            opt.observe(b, lv[b])
+            if opt.finished(b, lv[b], reg._it):
+                reg.active[b] = False
+                reg.reasons[b] = opt.reasons[b]
+                continue
+        value = opt.step(b, loss if sub is None else functools.partial(loss, sub=sub))
+        lv[b] = value if lv[b] is None else lv[b]
+        if reg.projection is not None:
+            t, reps[b] = reg.projection.project(b, opt.theta(b))
+            if t is not None:
+                opt.set_theta(b, t)
+    return lv, reps
+
+
+def _item_loss(objective: LevelObjective, b: int, coeffs: torch.Tensor, affine: torch.Tensor,
+               sub: Any = None) -> torch.Tensor:
+    """The level loss of pair ``b`` alone, ``(1,)`` (on the sub-lattice ``sub`` when given)."""
+    return objective(coeffs, affine, slice(b, b + 1), sub)
