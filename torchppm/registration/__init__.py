@@ -7,6 +7,8 @@
   logic (:class:`LevelOptimizer`);
 * :mod:`.constraint`: the projection onto the certified-distortion set (:class:`LevelProjection`),
   hard landmarks included;
+* :mod:`.levels`: the set-up of one level (map, projection, loss, sub-lattice, optimiser) and the
+  per-pair step; :mod:`.finish`: the certified result of a run;
 * :mod:`.images`, :mod:`.inputs`, :mod:`.validation`: the images, masks and metric; the checks of
   the inputs (landmarks, start, channels) and of the resources;
 * :mod:`.result`: :class:`~torchppm.registration.result.RegistrationResult`.
