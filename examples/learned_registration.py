@@ -180,7 +180,7 @@ def main(argv=None) -> int:
     ap.add_argument("--grid", type=int, default=8)
     ap.add_argument("--amp", type=float, default=0.25, help="max coefficient of the true maps (model units)")
     ap.add_argument("--K", type=float, default=1.25)
-    ap.add_argument("--margin", type=float, default=0.05, help="the projection targets K (1 - margin) on its grid")
+    ap.add_argument("--margin", type=float, default=0.1, help="the projection bounds D by K (1 - margin) on its grid")
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--modes", default="inference,train")
@@ -191,8 +191,8 @@ def main(argv=None) -> int:
     images = load_images(args.size)
     basis = BSplineBasis(Domain.from_shape(args.size, args.size), args.grid)
     layer = WarpLayer(basis)
-    # K (1 - margin) on the collocation grid leaves room for the whole-domain proof of K
-    proj = CertifiedProjection(basis, K=args.K, collocation=24, margin=args.margin)
+    # D <= K (1 - margin) on the collocation grid leaves room for the whole-domain proof of K
+    proj = CertifiedProjection(basis, K=args.K * (1.0 - args.margin), collocation=24)
     lines = []
     for mode in args.modes.split(","):
         lines.append(dumps(run(mode, args, images, layer, proj)))
