@@ -26,7 +26,7 @@ import torch
 from .._checks import check_choice, check_int, check_K
 from ..bases import BSplineBasis
 from .bounds import strategy2, strategy3
-from .certifier import Certificate, certify
+from .certifier import METHODS, Certificate, certify
 from .local_bound import local_modulus
 from .moduli import Modulus, paper_modulus
 
@@ -34,7 +34,6 @@ __all__ = ["certify_deformation"]
 
 log = logging.getLogger(__name__)
 
-_METHODS = ("local", "paper")
 
 
 def certify_deformation(deformer: Any, K_max: Optional[float] = None, strategy: Optional[int] = None,
@@ -67,7 +66,7 @@ def certify_deformation(deformer: Any, K_max: Optional[float] = None, strategy: 
     if strategy is None:
         strategy = 1 if K_max is None else 2
     strategy = check_int(strategy, "strategy", lo=1, hi=3)
-    method = check_choice(method, "method", _METHODS)
+    method = check_choice(method, "method", METHODS)
     max_rounds = check_int(max_rounds, "max_rounds", lo=1)
     if strategy in (2, 3):
         if K_max is None:
