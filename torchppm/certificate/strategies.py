@@ -35,7 +35,6 @@ __all__ = ["certify_deformation"]
 log = logging.getLogger(__name__)
 
 
-
 def certify_deformation(deformer: Any, K_max: Optional[float] = None, strategy: Optional[int] = None,
                         method: str = "local", max_rounds: int = 3, **kw: Any) -> Certificate:
     """Certify the current map of ``deformer`` on the whole domain (paper Sec. 4).
