@@ -21,7 +21,8 @@ import torch.nn.functional as F
 from ..energies import biharmonic_form
 from ..mapping import evaluate
 from ..metrics import mi_memberships, mutual_information
-from ..warp import ALIGN_CORNERS, grid_field
+from ..bases.bspline import BSplineBasis
+from ..warp import ALIGN_CORNERS, field_from_tables, field_tables, grid_field
 from .sampling import crop
 from .schedule import LevelSpec, pyramid_level
 
@@ -82,9 +83,25 @@ class LevelObjective:
         if metric is mutual_information:
             f = self.fixed.to(self.metric_dtype)
             self._fixed_mi = (mi_memberships(f), f.amin(dim=(-2, -1)), f.amax(dim=(-2, -1)))
+        # B-splines: the separable factor tables of the level's lattice are constant, built
+        # once here (float64, the numbers of grid_field) instead of at every step
+        self._tables = (field_tables(self.basis, spec.shape, dtype=torch.float64, device=fixed.device)
+                        if isinstance(self.basis, BSplineBasis) else None)
         Q = biharmonic_form(spec.basis)
         self.Q = torch.as_tensor(Q.toarray() if hasattr(Q, "toarray") else np.asarray(Q),
                                  dtype=torch.float64, device=fixed.device)
+
+    def _field(self, coeffs: torch.Tensor, affine: torch.Tensor,
+               sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        """The ``grid_sample`` field of the maps on the level's lattice (or its sub-lattice)."""
+        rows, cols = (None, None) if sub is None else sub
+        if self._tables is None or coeffs.dtype != torch.float64:
+            return grid_field(self.basis, coeffs, affine, self.spec.shape, rows, cols)
+        tab = self._tables
+        if sub is not None:
+            r, c = rows.to(tab["by"].device), cols.to(tab["by"].device)
+            tab = dict(tab, by=tab["by"][r], bxt=tab["bxt"][:, c], pts=tab["pts"][r][:, c])
+        return field_from_tables(coeffs, affine, tab, self.basis.grid)
 
     def __call__(self, coeffs: torch.Tensor, affine: torch.Tensor, items: slice,
                  sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
@@ -93,8 +110,7 @@ class LevelObjective:
         pixels only (:class:`~torchppm.registration.sampling.SubLattice`)."""
         # the field in the coefficients' dtype (float64), cast for grid_sample: a float32 field
         # saves ~1% of the bundled demo's time (measured), so it is not worth its rounding
-        rows, cols = (None, None) if sub is None else sub
-        grid = grid_field(self.basis, coeffs, affine, self.spec.shape, rows, cols).to(torch.float32)
+        grid = self._field(coeffs, affine, sub).to(torch.float32)
         warped = F.grid_sample(self.moving[items], grid, mode=self.interp, padding_mode="border",
                                align_corners=ALIGN_CORNERS)
         warped, fixed = warped.to(self.metric_dtype), crop(self.fixed[items], sub).to(self.metric_dtype)
