@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from typing import Any, Optional, Sequence
+from typing import Any, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -33,6 +33,7 @@ __all__ = [
     "check_nonneg",
     "check_K",
     "check_int",
+    "check_int_pair",
     "check_choice",
     "check_kind",
     "check_bool",
@@ -177,6 +178,20 @@ def check_int(value: Any, name: str, lo: Optional[int] = None, hi: Optional[int]
     if hi is not None and v > hi:
         raise ValueError(f"{name}: must be <= {hi}, got {v}")
     return v
+
+
+def check_int_pair(value: Any, name: str, lo: Optional[int] = None) -> Tuple[int, int]:
+    """An integer ``k`` (meaning ``(k, k)``) or a pair of integers, each ``>= lo``.
+
+    >>> check_int_pair(3, "grid"), check_int_pair((4, 5), "grid")
+    ((3, 3), (4, 5))
+    """
+    if isinstance(value, (tuple, list)):
+        if len(value) != 2:
+            raise ValueError(f"{name}: expected an int or a pair of ints, got {value!r}")
+        return check_int(value[0], name, lo=lo), check_int(value[1], name, lo=lo)
+    k = check_int(value, name, lo=lo)
+    return k, k
 
 
 def check_choice(value: Any, name: str, choices: Sequence[str]) -> str:

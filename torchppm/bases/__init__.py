@@ -51,16 +51,10 @@ def make_basis(name: str, domain: Domain, grid: Any = 16, **kwargs: Any) -> Basi
     >>> make_basis("bspline", Domain.from_shape(64, 64), grid=8).n
     64
     """
-    from .._checks import check_choice, check_int
+    from .._checks import check_choice, check_int_pair
 
     check_choice(name, "basis", BASIS_NAMES)
-    if isinstance(grid, (tuple, list)):
-        if len(grid) != 2:
-            raise ValueError(f"grid: expected an int or a pair (gx, gy), got {grid!r}")
-        g = (check_int(grid[0], "grid", lo=2), check_int(grid[1], "grid", lo=2))
-    else:
-        gi = check_int(grid, "grid", lo=2)
-        g = (gi, gi)
+    g = check_int_pair(grid, "grid", lo=2)
     if name == "bspline":
         return BSplineBasis(domain, g, **kwargs)
     if name == "gaussian":

@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .._checks import check_int, check_positive
+from .._checks import check_int_pair, check_positive
 from ._common import Window, _TINY, _channel_mean, _prepare, _range2, _wmean
 
 __all__ = ["lncc_similarity", "lncc"]
@@ -15,13 +15,7 @@ __all__ = ["lncc_similarity", "lncc"]
 
 def _check_window(window: Any) -> Tuple[int, int]:
     """An odd box size ``k`` or a pair ``(wy, wx)`` of odd sizes (``>= 1``)."""
-    if isinstance(window, (tuple, list)):
-        if len(window) != 2:
-            raise ValueError(f"window: expected an odd int or a pair (wy, wx) of odd ints, got {window!r}")
-        ks = (check_int(window[0], "window", lo=1), check_int(window[1], "window", lo=1))
-    else:
-        k = check_int(window, "window", lo=1)
-        ks = (k, k)
+    ks = check_int_pair(window, "window", lo=1)
     if any(k % 2 == 0 for k in ks):
         raise ValueError(f"window: sizes must be odd and >= 1, got {window!r}")
     return ks
