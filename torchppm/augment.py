@@ -464,14 +464,13 @@ class RandomCertifiedWarp(nn.Module):
     def _grid(self, c: torch.Tensor, basis: BSplineBasis, dtype: torch.dtype, inverse: bool) -> torch.Tensor:
         """Normalized ``grid_sample`` field ``(b, H, W, 2)``: ``f`` (forward) or ``f^-1`` (inverse)."""
         H, W = basis.domain.shape
-        ys, xs = torch.meshgrid(torch.arange(H, dtype=dtype, device=c.device),
-                                torch.arange(W, dtype=dtype, device=c.device), indexing="ij")
-        base = torch.stack([xs, ys], -1)  # (H, W, 2) pixels
-        to_norm, s = basis.domain.model_to_normalized, basis.domain.scale
+        s = basis.domain.scale
         if inverse:
-            pts = base.reshape(1, -1, 2).expand(c.shape[0], -1, -1).to(torch.float64)
+            ys, xs = torch.meshgrid(torch.arange(H, dtype=dtype, device=c.device),
+                                    torch.arange(W, dtype=dtype, device=c.device), indexing="ij")
+            pts = torch.stack([xs, ys], -1).reshape(1, -1, 2).expand(c.shape[0], -1, -1).to(torch.float64)
             pos = invert_displacement(c.to(torch.float64), basis, pts)[0].reshape(-1, H, W, 2).to(dtype)
-            return to_norm(pos / s)
+            return basis.domain.model_to_normalized(pos / s)
         # the field of x + u (u in pixels = model units * s) from warp's separable tables
         tab = field_tables(basis, (H, W), dtype, c.device)
         return field_from_tables(c.reshape(c.shape[0], -1, 2).to(dtype) / s, None, tab, basis.grid)
