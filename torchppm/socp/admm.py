@@ -192,6 +192,17 @@ class ProjectionADMM:
         self._Mfc = self.gram[self.fc]                         # (nc, p)
         self.th0 = param.theta0.reshape(2, p).T.copy()         # (p, 2)
         self.W = torch.as_tensor(2.0 * self._Mfc[:, self.fc].toarray(), device=self.device)
+        self._trW = float(torch.diagonal(self.W).sum())
+        self._L0: Optional[torch.Tensor] = None   # Cholesky factor of W (+ a tiny ridge), on first use
+
+    def _cold_factor(self) -> torch.Tensor:
+        """Cholesky factor of ``2 w M`` (plus ``1e-12 trace / nc``): the unconstrained x of a cold
+        start. ``W`` is fixed, so it is factorised once per solver, not per solve."""
+        if self._L0 is None:
+            nc = self.W.shape[0]
+            eye = torch.eye(nc, dtype=torch.float64, device=self.device)
+            self._L0 = torch.linalg.cholesky(self.W + 1e-12 * self._trW / nc * eye)
+        return self._L0
 
     # ------------------------------------------------------------------ data
     def _data(self, points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat: Sequence[Any]):
@@ -281,7 +292,7 @@ class ProjectionADMM:
         index = [torch.arange(len(pp)) if index is None or index[b] is None else torch.as_tensor(index[b]).long().cpu()
                  for b, pp in enumerate(points)]
         H, rhs0, mask = D["H"], D["rhs"], D["mask"]
-        trW = float(torch.diagonal(self.W).sum())
+        trW = self._trW
         rho = torch.empty(B, dtype=torch.float64, device=dev)
         x = torch.zeros(B, nc, 2, dtype=torch.float64, device=dev)
         z = torch.zeros(B, m, 4, dtype=torch.float64, device=dev)
@@ -303,8 +314,7 @@ class ProjectionADMM:
                     u[b, sel.to(dev)] = w.u[frm].to(dev)
                     have[b, sel] = True
             elif w is None:
-                x[b] = self._solve(torch.linalg.cholesky(self.W + 1e-12 * trW / nc * torch.eye(nc, dtype=torch.float64, device=dev)),
-                                   rhs0[b]) if nc else x[b]
+                x[b] = self._solve(self._cold_factor(), rhs0[b]) if nc else x[b]
         # rows without a warm value start at the projection of the current gradients
         g = self._G(x, D)
         zp = torch.where(mask[..., None], project_distortion_set(g, D["frames"], self.kind, self.K, self.delta), g)
