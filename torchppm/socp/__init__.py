@@ -193,10 +193,7 @@ class DistortionSOCP:
         ([1.0, 0.0], 0.0)
         """
         pp = self.prepare(points)
-        flat = theta_to_numpy(theta, self.p).T.reshape(-1)
-        JS1, JS2, JA1, JA2 = similarity_rows(pp.Dx, pp.Dy)
-        JS = np.stack([JS1 @ flat, JS2 @ flat], 1)
-        JA = np.stack([JA1 @ flat, JA2 @ flat], 1)
+        JS, JA = _similarity_flat(theta_to_numpy(theta, self.p).T.reshape(-1), pp)
         return torch.from_numpy(JS), torch.from_numpy(JA)
 
     def violation(self, theta: Any, points: Any, frames: Optional[Any] = None) -> float:
@@ -279,9 +276,7 @@ class DistortionSOCP:
             theta[:] = np.nan
         viol = float("nan")
         if np.isfinite(theta).all():
-            JS1, JS2, JA1, JA2 = similarity_rows(step.points.Dx, step.points.Dy)
-            JS = np.stack([JS1 @ flat, JS2 @ flat], 1)
-            JA = np.stack([JA1 @ flat, JA2 @ flat], 1)
+            JS, JA = _similarity_flat(flat, step.points)
             viol = constraint_violation(self.kind, self.K, self.delta, JS, JA, step.frames)
             if self.positional == "hard" and s.shape[0]:
                 viol = max(viol, float(np.abs(step.handle_rows @ theta - step.dst).max()))
@@ -295,3 +290,9 @@ class DistortionSOCP:
             log.info("DistortionSOCP: %s status %s (violation %.3g)", backend, status, viol)
         return SolveResult(torch.from_numpy(theta), status, bool(good), raw.iterations, float(raw.seconds),
                            float(setup), obj, int(ncons), viol, {"backend": backend, **info})
+
+
+def _similarity_flat(flat: np.ndarray, pp: PreparedPoints) -> Tuple[np.ndarray, np.ndarray]:
+    """``J_S``, ``J_A`` (eq. 19), ``(m, 2)`` each, of the flat ``theta`` (``2p``) at ``pp``."""
+    JS1, JS2, JA1, JA2 = similarity_rows(pp.Dx, pp.Dy)
+    return np.stack([JS1 @ flat, JS2 @ flat], 1), np.stack([JA1 @ flat, JA2 @ flat], 1)
