@@ -42,7 +42,7 @@ import scipy.sparse as sp
 import torch
 
 from .._checks import check_bool, check_int, check_number
-from .assembly import constraint_violation
+from .assembly import constraint_violation, lifted_parts
 from .cones import project_distortion_set
 from .objective import Parametrisation
 from .problem import PreparedPoints
@@ -375,8 +375,7 @@ class ProjectionADMM:
             if mb:
                 Dx, Dy = sp.csr_matrix(pp.Dx), sp.csr_matrix(pp.Dy)
                 gx, gy = Dx @ theta, Dy @ theta          # (m, 2): (u_x, v_x), (u_y, v_y)
-                JS = 0.5 * np.stack([gx[:, 0] + gy[:, 1], gy[:, 0] - gx[:, 1]], 1)   # eq. (19)
-                JA = 0.5 * np.stack([gx[:, 0] - gy[:, 1], gy[:, 0] + gx[:, 1]], 1)
+                JS, JA = lifted_parts(np.stack([gx[:, 0], gy[:, 0], gx[:, 1], gy[:, 1]], 1))   # eq. (19)
                 d = np.asarray(frames[b], dtype=np.float64).reshape(mb, 2)
                 viol = constraint_violation(self.kind, self.K, self.delta, JS, JA, d)
             th_hat = np.asarray(theta_hat[b].detach().cpu() if isinstance(theta_hat[b], torch.Tensor)

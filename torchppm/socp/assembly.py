@@ -44,7 +44,7 @@ from .settings import SOCPSettings
 if TYPE_CHECKING:  # pragma: no cover
     from .objective import Objective, Parametrisation
 
-__all__ = ["ConeData", "assemble", "similarity_rows", "point_violations", "constraint_violation"]
+__all__ = ["ConeData", "assemble", "similarity_rows", "lifted_parts", "point_violations", "constraint_violation"]
 
 
 @dataclass(eq=False)
@@ -103,6 +103,17 @@ def similarity_rows(Dx: sp.spmatrix, Dy: sp.spmatrix) -> Tuple[sp.csr_matrix, ..
     JA1 = sp.hstack([hx, -hy], format="csr")   # (u_x - v_y) / 2
     JA2 = sp.hstack([hy, hx], format="csr")    # (u_y + v_x) / 2
     return JS1, JS2, JA1, JA2
+
+
+def lifted_parts(g: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """``J_S``, ``J_A`` (eq. 19), ``(m, 2)`` each, of lifted gradients ``g = (u_x, u_y, v_x, v_y): (m, 4)``.
+
+    >>> [a.tolist() for a in lifted_parts(np.array([[2.0, 0.0, 0.0, 1.0]]))]  # diag(2, 1)
+    [[[1.5, 0.0]], [[0.5, 0.0]]]
+    """
+    JS = np.stack([0.5 * (g[:, 0] + g[:, 3]), 0.5 * (g[:, 1] - g[:, 2])], 1)
+    JA = np.stack([0.5 * (g[:, 0] - g[:, 3]), 0.5 * (g[:, 1] + g[:, 2])], 1)
+    return JS, JA
 
 
 def point_violations(kind: str, K: float, delta: float, JS: np.ndarray, JA: np.ndarray, d: np.ndarray) -> np.ndarray:

@@ -48,7 +48,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import torch
 
-from .assembly import ConeData, _distortion_cones, _Rows, point_violations
+from .assembly import ConeData, _distortion_cones, _Rows, lifted_parts, point_violations
 from .clarabel_backend import ClarabelBackend
 from .objective import Parametrisation
 from .problem import PreparedPoints, Prox, SolveResult, unit_frames
@@ -109,8 +109,7 @@ class ReducedProjection:
     # ------------------------------------------------------------------ pieces
     def _violations(self, g: np.ndarray, d: np.ndarray) -> np.ndarray:
         """``g: (m, 4)`` -> per-point violations ``(m,)`` (eq. 19 then (23)+(26) or (28))."""
-        JS = np.stack([0.5 * (g[:, 0] + g[:, 3]), 0.5 * (g[:, 1] - g[:, 2])], 1)
-        JA = np.stack([0.5 * (g[:, 0] - g[:, 3]), 0.5 * (g[:, 1] + g[:, 2])], 1)
+        JS, JA = lifted_parts(g)
         s = self.settings
         return point_violations(s.kind, s.K, s.delta, JS, JA, d)
 
