@@ -95,16 +95,20 @@ def _check_channel_weights(weights: Any, channels: int) -> Tensor:
     return w / w.sum()
 
 
+def _masked_range(x: Tensor, w: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
+    """Min and max ``(B, C)`` of each (batch, channel) of ``x: (B, C, H, W)`` over the pixels
+    of positive weight ``w`` (all pixels without ``w``; not differentiated through ``w``)."""
+    if w is None:
+        return x.amin(dim=(-2, -1)), x.amax(dim=(-2, -1))
+    sel = w.detach().expand_as(x) > 0
+    inf = torch.full_like(x, float("inf"))
+    return torch.where(sel, x, inf).amin(dim=(-2, -1)), torch.where(sel, x, -inf).amax(dim=(-2, -1))
+
+
 def _range2(x: Tensor, w: Optional[Tensor]) -> Tensor:
     """Squared intensity range ``(max - min)^2`` of each (batch, channel) over the selected
     pixels, ``(B, C)``: the unit of the relative ``eps`` of NCC and LNCC."""
-    if w is None:
-        lo, hi = x.amin(dim=(-2, -1)), x.amax(dim=(-2, -1))
-    else:
-        sel = w.detach().expand_as(x) > 0
-        inf = torch.full_like(x, float("inf"))
-        lo = torch.where(sel, x, inf).amin(dim=(-2, -1))
-        hi = torch.where(sel, x, -inf).amax(dim=(-2, -1))
+    lo, hi = _masked_range(x, w)
     return (hi - lo) ** 2
 
 

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_choice, check_int, check_positive
-from ._common import _channel_mean, _prepare
+from ._common import _channel_mean, _masked_range, _prepare
 
 __all__ = ["mi_memberships", "mi_similarity", "mutual_information"]
 
@@ -29,14 +29,7 @@ _KERNELS = ("gaussian", "bspline")
 # --------------------------------------------------------------------------- MI
 def _normalise01(x: Tensor, w: Optional[Tensor]) -> Tensor:
     """Min-max normalise each (batch, channel) to [0, 1] over the selected pixels."""
-    if w is None:
-        lo = x.amin(dim=(-2, -1), keepdim=True)
-        hi = x.amax(dim=(-2, -1), keepdim=True)
-    else:
-        sel = w.expand_as(x) > 0
-        inf = torch.full_like(x, float("inf"))
-        lo = torch.where(sel, x, inf).amin(dim=(-2, -1), keepdim=True)
-        hi = torch.where(sel, x, -inf).amax(dim=(-2, -1), keepdim=True)
+    lo, hi = (t[..., None, None] for t in _masked_range(x, w))
     rng = hi - lo
     rng = torch.where(rng > 0, rng, torch.ones_like(rng))  # constant image -> all zeros
     out = (x - lo) / rng

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 from ..energies import biharmonic_form
 from ..mapping import evaluate
 from ..metrics import mi_memberships, mutual_information
+from ..metrics._common import _masked_range
 from ..bases.bspline import BSplineBasis
 from ..warp import ALIGN_CORNERS, field_from_tables, field_tables, grid_field
 from .sampling import crop
@@ -135,12 +136,7 @@ class LevelObjective:
         if self._fixed_mi is None:
             return None
         P, lo, hi = self._fixed_mi
-        if m is None:
-            flo, fhi = fixed.amin(dim=(-2, -1)), fixed.amax(dim=(-2, -1))
-        else:
-            sel = m.expand_as(fixed) > 0
-            flo = torch.where(sel, fixed, torch.full_like(fixed, float("inf"))).amin(dim=(-2, -1))
-            fhi = torch.where(sel, fixed, torch.full_like(fixed, -float("inf"))).amax(dim=(-2, -1))
+        flo, fhi = _masked_range(fixed, m)
         if not (torch.equal(flo, lo[items]) and torch.equal(fhi, hi[items])):
             return None
         b, c, H, W = self.fixed[items].shape
