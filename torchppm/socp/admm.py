@@ -139,6 +139,19 @@ class ADMMResult:
     factorizations: int
 
 
+def _match(old: torch.Tensor, new: torch.Tensor):
+    """Rows of ``new`` whose identifier is in ``old`` and where (the last one if repeated): ``(sel, frm)`` long
+    tensors with ``new[sel] == old[frm]``, ``sel`` increasing."""
+    o, n = old.cpu().numpy().astype(np.int64), new.cpu().numpy().astype(np.int64)
+    if o.size == 0 or n.size == 0:
+        e = torch.zeros(0, dtype=torch.long)
+        return e, e
+    order = np.argsort(o, kind="stable")
+    loc = np.maximum(np.searchsorted(o[order], n, side="right") - 1, 0)   # the last equal id
+    hit = o[order][loc] == n
+    return torch.from_numpy(np.nonzero(hit)[0]), torch.from_numpy(order[loc[hit]])
+
+
 def _ell2(Dx: sp.csr_matrix, Dy: sp.csr_matrix, k: int):
     """Two CSR ``(m, nc)`` matrices -> their common padded pattern ``(m, k)`` (column indices)
     and the values of each on it (padding: column 0, value 0)."""
@@ -305,11 +318,8 @@ class ProjectionADMM:
             if w is not None and w.x.shape == (nc, 2):
                 x[b] = w.x.to(dev)
                 rho[b] = w.rho
-                pos = {int(i): j for j, i in enumerate(w.index.tolist())}
-                src = [pos.get(int(i), -1) for i in index[b].tolist()]
-                sel = torch.tensor([j for j, s in enumerate(src) if s >= 0], dtype=torch.long)
+                sel, frm = _match(w.index, index[b])
                 if sel.numel():
-                    frm = torch.tensor([s for s in src if s >= 0], dtype=torch.long)
                     z[b, sel.to(dev)] = w.z[frm].to(dev)
                     u[b, sel.to(dev)] = w.u[frm].to(dev)
                     have[b, sel] = True
