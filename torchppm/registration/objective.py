@@ -79,13 +79,14 @@ class LevelObjective:
         self.landmarks = landmarks
         self.metric = metric
         self.metric_dtype = torch.float32 if float32_metric else torch.float64
+        self._fixed_metric = self.fixed.to(self.metric_dtype)  # cast once, not at every step
         self.alpha = float(alpha)
         self.interp = interp
         # mutual information: the fixed image's Parzen memberships and intensity range, computed
         # once per level; reused at every step whose pixels span the same range (the common case)
         self._fixed_mi = None
         if metric is mutual_information:
-            f = self.fixed.to(self.metric_dtype)
+            f = self._fixed_metric
             self._fixed_mi = (mi_memberships(f), f.amin(dim=(-2, -1)), f.amax(dim=(-2, -1)))
         # B-splines: the separable factor tables of the level's lattice are constant, built
         # once here (float64, the numbers of grid_field) instead of at every step
@@ -117,7 +118,7 @@ class LevelObjective:
         grid = self._field(coeffs, affine, sub).to(torch.float32)
         warped = F.grid_sample(self.moving[items], grid, mode=self.interp, padding_mode="border",
                                align_corners=ALIGN_CORNERS)
-        warped, fixed = warped.to(self.metric_dtype), crop(self.fixed[items], sub).to(self.metric_dtype)
+        warped, fixed = warped.to(self.metric_dtype), crop(self._fixed_metric[items], sub)
         m = self.weights(grid.detach(), items, sub)
         kw = {} if m is None else {"mask": m.to(self.metric_dtype)}
         pf = self._fixed_memberships(fixed, m, items, sub)
