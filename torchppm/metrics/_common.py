@@ -97,12 +97,15 @@ def _check_channel_weights(weights: Any, channels: int) -> Tensor:
 
 def _masked_range(x: Tensor, w: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
     """Min and max ``(B, C)`` of each (batch, channel) of ``x: (B, C, H, W)`` over the pixels
-    of positive weight ``w`` (all pixels without ``w``; not differentiated through ``w``)."""
-    if w is None:
-        return x.amin(dim=(-2, -1)), x.amax(dim=(-2, -1))
-    sel = w.detach().expand_as(x) > 0
-    inf = torch.full_like(x, float("inf"))
-    return torch.where(sel, x, inf).amin(dim=(-2, -1)), torch.where(sel, x, -inf).amax(dim=(-2, -1))
+    of positive weight ``w`` (all pixels without ``w``, or when every weight is positive;
+    not differentiated through ``w``)."""
+    if w is not None:
+        sel = w.detach() > 0
+        if not bool(sel.all()):
+            off = ~sel.expand_as(x)
+            return x.masked_fill(off, float("inf")).amin(dim=(-2, -1)), \
+                x.masked_fill(off, float("-inf")).amax(dim=(-2, -1))
+    return x.amin(dim=(-2, -1)), x.amax(dim=(-2, -1))
 
 
 def _range2(x: Tensor, w: Optional[Tensor]) -> Tensor:
@@ -116,9 +119,10 @@ def _range2(x: Tensor, w: Optional[Tensor]) -> Tensor:
 _TINY = 1e-30
 
 
-def _wmean(x: Tensor, w: Optional[Tensor]) -> Tensor:
-    """Weighted mean over (H, W): ``(B, C, H, W) -> (B, C)``."""
+def _wmean(x: Tensor, w: Optional[Tensor], wsum: Optional[Tensor] = None) -> Tensor:
+    """Weighted mean over (H, W): ``(B, C, H, W) -> (B, C)``; ``wsum``: ``w``'s sum over
+    (H, W) when already computed (the same number)."""
     if w is None:
         return x.mean(dim=(-2, -1))
     w = w.expand_as(x)
-    return (x * w).sum(dim=(-2, -1)) / w.sum(dim=(-2, -1))
+    return (x * w).sum(dim=(-2, -1)) / (w.sum(dim=(-2, -1)) if wsum is None else wsum)

@@ -51,11 +51,12 @@ def ncc_similarity(a: Tensor, b: Tensor, mask: Optional[Tensor] = None,
     """
     eps = check_positive(eps, "eps")
     a, b, w = _prepare(a, b, mask)
-    da = a - _wmean(a, w)[..., None, None]
-    db = b - _wmean(b, w)[..., None, None]
-    va = _wmean(da * da, w) + eps * _range2(a, w) + _TINY
-    vb = _wmean(db * db, w) + eps * _range2(b, w) + _TINY
-    cov = _wmean(da * db, w)
+    ws = None if w is None else w.expand_as(a).sum(dim=(-2, -1))  # one weight sum for the five means
+    da = a - _wmean(a, w, ws)[..., None, None]
+    db = b - _wmean(b, w, ws)[..., None, None]
+    va = _wmean(da * da, w, ws) + eps * _range2(a, w) + _TINY
+    vb = _wmean(db * db, w, ws) + eps * _range2(b, w) + _TINY
+    cov = _wmean(da * db, w, ws)
     r = cov / torch.sqrt(va * vb)
     return _channel_mean(r, channel_weights)
 

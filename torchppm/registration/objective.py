@@ -160,6 +160,10 @@ class LevelObjective:
             m = crop(self.mask if self.mask.shape[0] == 1 else self.mask[items], sub)
         if not self.overlap:
             return m
+        if self.moving_mask is None and bool((grid.abs() <= 1.0).all()):
+            # every f(x) inside the moving image (corner pixel centres at +-1): the bilinear
+            # sample of ones is exactly 1 everywhere, so the weight is the fixed mask alone
+            return m
         b = grid.shape[0]
         src = self._inside_src if self._inside_src.shape[0] == 1 else self._inside_src[items]
         inside = F.grid_sample(src.expand(b, -1, -1, -1).to(grid.dtype), grid, mode="bilinear",

@@ -45,7 +45,7 @@ import torch
 from .._checks import check_points
 from ..bases.base import Basis
 from ..energies import feature_design, theta_to_numpy
-from .assembly import ConeData, assemble, constraint_violation, similarity_rows
+from .assembly import ConeData, assemble, constraint_violation, lifted_parts, similarity_rows
 from .admm import ADMMResult, ADMMSettings, ADMMWarm, ProjectionADMM
 from .clarabel_backend import ClarabelBackend
 from .cones import project_distortion_set
@@ -293,6 +293,8 @@ class DistortionSOCP:
 
 
 def _similarity_flat(flat: np.ndarray, pp: PreparedPoints) -> Tuple[np.ndarray, np.ndarray]:
-    """``J_S``, ``J_A`` (eq. 19), ``(m, 2)`` each, of the flat ``theta`` (``2p``) at ``pp``."""
-    JS1, JS2, JA1, JA2 = similarity_rows(pp.Dx, pp.Dy)
-    return np.stack([JS1 @ flat, JS2 @ flat], 1), np.stack([JA1 @ flat, JA2 @ flat], 1)
+    """``J_S``, ``J_A`` (eq. 19), ``(m, 2)`` each, of the flat ``theta`` (``2p``) at ``pp``
+    (four sparse products for the lifted gradients, then :func:`~torchppm.socp.assembly.lifted_parts`)."""
+    p = pp.Dx.shape[1]
+    u, v = flat[:p], flat[p:]
+    return lifted_parts(np.stack([pp.Dx @ u, pp.Dy @ u, pp.Dx @ v, pp.Dy @ v], 1))

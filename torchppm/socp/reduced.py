@@ -198,6 +198,11 @@ class ReducedProjection:
                 x = xhat + dx
             else:  # many points at the bound: Clarabel on all of them is faster than rounds
                 res = self.socp.solve(points, d, prox=Prox(torch.from_numpy(th), self._gram, 1.0))
+                if rounds == 1:  # the whole problem, checked at every point by the backend: its result
+                    info = {**res.info, "backend": self.name, "rounds": 1, "working_set": int(m), "rank": -1}
+                    return SolveResult(res.theta, res.status, res.ok, res.iterations, res.seconds,
+                                       time.perf_counter() - t0 - res.seconds, res.objective, int(m),
+                                       res.violation, info)
                 iters += res.iterations
                 secs += res.seconds
                 status, rank = res.status, -1
