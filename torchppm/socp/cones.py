@@ -9,140 +9,255 @@ must lie in
 * ``kind="conf"``: ``{ |J_A| <= (K-1)/(K+1) J_S . d,  |J_A| <= J_S . d - delta }`` -- (28a, b),
 
 with ``J_S``, ``J_A`` of eq. (19). ``g -> (J_S, J_A)`` is ``1/sqrt(2)`` times an orthogonal
-map, so the projection in ``g`` is the projection in ``(J_S, J_A)`` mapped back. Both sets
-depend on ``J_A`` only through ``rho = |J_A|`` (its direction is kept), and write ``J_S`` in
-the frame, ``J_S = alpha d + beta d_perp``:
+map, and so is ``g -> y = (alpha, beta, J_A)`` with ``J_S = alpha d + beta d_perp`` (the
+*frame coordinates*, :func:`to_frame`): the projection in ``g`` is the projection in ``y``
+mapped back. Both sets depend on ``J_A`` only through ``rho = |J_A|`` (its direction is kept):
 
 * conf: ``beta`` is free and ``(alpha, rho)`` is projected onto a polygon with two vertices
   (the closest of the three boundary pieces);
-* iso: ``(alpha, beta, rho)`` is projected onto the intersection of the second-order cone
-  ``rho + |(alpha, beta)| <= K`` (a size-3 cone in ``(K - rho, J_S)``, closed-form projection),
-  the half-space ``rho - alpha <= -1/K`` of (26) and ``rho >= 0``. The projection is the
-  closest feasible point among the stationary points of every active set: each face in
-  closed form, the curve where cone and half-space meet through the roots of the depressed
-  cubic ``w^3 + c (alpha + 1/K + rho) w - c^2 |beta| = 0`` (``c = K + 1/K``, ``w = |beta|`` on
-  the curve).
+* iso: ``(alpha, beta, rho)`` is projected onto ``F = A ∩ B``, ``A = {rho + |(alpha, beta)| <= K,
+  rho >= 0}`` (the cone (23a+c), a triangle in ``(|(alpha, beta)|, rho)``) and
+  ``B = {rho - alpha <= -1/K, rho >= 0}`` (the half-space (26), a wedge in ``(alpha, rho)``),
+  both projections in closed form. If ``P_A(y)`` lies in ``B`` it is the answer, else if
+  ``P_B(y)`` lies in ``A``; otherwise the answer is on both boundaries: the closest of the
+  points of the curve where cone and half-space meet (roots of the depressed cubic
+  ``w^3 + c (alpha + 1/K + rho) w - c^2 |beta| = 0``, ``c = K + 1/K``, ``w = |beta|`` on the
+  curve) and the projection onto the face ``rho = 0``.
 
-Everything is vectorised over leading dimensions and runs on any device.
+:class:`~torchppm.socp.ProjectionADMM` works in frame coordinates throughout
+(:func:`project_frame_set`, a few dozen array operations per call). Everything is vectorised
+over leading dimensions and written once against the few array functions of :class:`Ops`:
+torch tensors (any device) or numpy arrays (on the CPU a numpy operation costs about a third
+of a torch one at these sizes, which is what an iteration of ADMM is made of).
 """
 from __future__ import annotations
 
 import math
+from typing import Any, Union
 
+import numpy as np
 import torch
 
-__all__ = ["project_distortion_set"]
+__all__ = ["project_distortion_set", "project_frame_set", "to_frame", "from_frame", "Ops", "ops"]
 
 _TOL = 1e-12
 
+Array = Union[np.ndarray, torch.Tensor]
 
-def _to_frame(g: torch.Tensor, d: torch.Tensor):
-    """``g: (..., 4)``, ``d: (..., 2)`` -> ``alpha, beta, rho`` and the unit direction of ``J_A``."""
+
+class Ops:
+    """The array functions the projections and :class:`~torchppm.socp.ProjectionADMM` use,
+    for one array library (``"numpy"`` or ``"torch"``); elementwise arithmetic and comparisons
+    are the arrays' own operators.
+
+    >>> ops(np.zeros(2)).name, ops(torch.zeros(2)).name
+    ('numpy', 'torch')
+    >>> float(ops(np.ones(3)).clip(np.arange(3.0), 0.5, 1.5).sum())
+    3.0
+    """
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        t = name == "torch"
+        self.where = torch.where if t else np.where
+        self.hypot = torch.hypot if t else np.hypot
+        self.sqrt = torch.sqrt if t else np.sqrt
+        self.abs = torch.abs if t else np.abs
+        self.acos = torch.acos if t else np.arccos
+        self.cos = torch.cos if t else np.cos
+        self.isfinite = torch.isfinite if t else np.isfinite
+        self.maximum = torch.maximum if t else np.maximum
+        self.zeros_like = torch.zeros_like if t else np.zeros_like
+        self.full_like = torch.full_like if t else np.full_like
+
+    def clip(self, x: Array, lo: Any = None, hi: Any = None) -> Array:
+        return x.clamp(lo, hi) if self.name == "torch" else np.clip(x, lo, hi)
+
+    def stack(self, xs: Any, axis: int = -1) -> Array:
+        return torch.stack(xs, axis) if self.name == "torch" else np.stack(xs, axis)
+
+    def cat(self, xs: Any, axis: int = -1) -> Array:
+        return torch.cat(xs, axis) if self.name == "torch" else np.concatenate(xs, axis)
+
+    def amax(self, x: Array, axis: Any) -> Array:
+        return x.amax(dim=axis) if self.name == "torch" else x.max(axis=axis)
+
+    def norm(self, x: Array, axis: int) -> Array:
+        return torch.linalg.vector_norm(x, dim=axis) if self.name == "torch" else np.linalg.norm(x, axis=axis)
+
+    def argmin_take(self, dist: Array, *cands: Array):
+        """Per row (last axis) the entries of ``cands`` where ``dist`` is smallest."""
+        if self.name == "torch":
+            k = dist.argmin(dim=-1, keepdim=True)
+            return tuple(c.gather(-1, k)[..., 0] for c in cands)
+        k = dist.argmin(axis=-1)[..., None]
+        return tuple(np.take_along_axis(c, k, -1)[..., 0] for c in cands)
+
+    def constant(self, values: Any, like: Array) -> Array:
+        """``values`` as an array of ``like``'s dtype (and device)."""
+        return like.new_tensor(values) if self.name == "torch" else np.asarray(values, dtype=like.dtype)
+
+    def nonzero(self, mask: Array) -> Array:
+        """Indices of the true entries of a 1D ``mask``."""
+        return mask.nonzero()[:, 0] if self.name == "torch" else np.flatnonzero(mask)
+
+
+_OPS = {"numpy": Ops("numpy"), "torch": Ops("torch")}
+
+
+def ops(x: Array) -> Ops:
+    """The :class:`Ops` of ``x``'s array library.
+
+    >>> ops(torch.ones(1)).name
+    'torch'
+    """
+    return _OPS["torch" if isinstance(x, torch.Tensor) else "numpy"]
+
+
+def to_frame(g: Array, d: Array) -> Array:
+    """Frame coordinates ``y = (alpha, beta, A_1, A_2): (..., 4)`` of lifted gradients
+    ``g: (..., 4)`` at unit frames ``d: (..., 2)``: ``J_S = alpha d + beta d_perp`` (eq. 19).
+
+    >>> to_frame(torch.tensor([[2.0, 0.0, 0.0, 1.0]]), torch.tensor([[0.0, 1.0]])).tolist()  # diag(2, 1)
+    [[0.0, -1.5, 0.5, 0.0]]
+    """
     S1, S2 = 0.5 * (g[..., 0] + g[..., 3]), 0.5 * (g[..., 1] - g[..., 2])   # eq. (19)
-    A1, A2 = 0.5 * (g[..., 0] - g[..., 3]), 0.5 * (g[..., 1] + g[..., 2])
     d1, d2 = d[..., 0], d[..., 1]
-    alpha, beta = S1 * d1 + S2 * d2, -S1 * d2 + S2 * d1
-    rho = torch.sqrt(A1 * A1 + A2 * A2)
-    pos = rho > 0
-    safe = torch.where(pos, rho, torch.ones_like(rho))
-    e1 = torch.where(pos, A1 / safe, torch.ones_like(rho))
-    e2 = torch.where(pos, A2 / safe, torch.zeros_like(rho))
-    return alpha, beta, rho, e1, e2
+    return ops(g).stack([S1 * d1 + S2 * d2, S2 * d1 - S1 * d2,
+                         0.5 * (g[..., 0] - g[..., 3]), 0.5 * (g[..., 1] + g[..., 2])], -1)
 
 
-def _from_frame(alpha, beta, rho, e1, e2, d: torch.Tensor) -> torch.Tensor:
+def from_frame(y: Array, d: Array) -> Array:
+    """Inverse of :func:`to_frame`: ``y: (..., 4)``, ``d: (..., 2)`` -> ``g: (..., 4)``.
+
+    >>> d = torch.tensor([[0.6, 0.8]])
+    >>> g = torch.tensor([[1.0, 2.0, 3.0, 4.0]])
+    >>> torch.allclose(from_frame(to_frame(g, d), d), g)
+    True
+    """
+    a, b, A1, A2 = y[..., 0], y[..., 1], y[..., 2], y[..., 3]
     d1, d2 = d[..., 0], d[..., 1]
-    S1, S2 = alpha * d1 - beta * d2, alpha * d2 + beta * d1
-    A1, A2 = rho * e1, rho * e2
-    return torch.stack([S1 + A1, S2 + A2, A2 - S2, S1 - A1], dim=-1)
+    S1, S2 = a * d1 - b * d2, a * d2 + b * d1
+    return ops(y).stack([S1 + A1, S2 + A2, A2 - S2, S1 - A1], -1)
 
 
-def _pick(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, av, bv, rv, feasible: torch.Tensor):
-    """The feasible candidate (last dim) closest to ``(av, bv, rv)``."""
-    dist = (a - av[..., None]) ** 2 + (b - bv[..., None]) ** 2 + (r - rv[..., None]) ** 2
-    dist = torch.where(feasible, dist, torch.full_like(dist, math.inf))
-    k = dist.argmin(dim=-1, keepdim=True)
-    return a.gather(-1, k)[..., 0], b.gather(-1, k)[..., 0], r.gather(-1, k)[..., 0]
+def _closest(xp: Ops, a, b, r, A, B, R, feasible):
+    """Among the candidates ``A, B, R: (..., c)`` (``feasible`` ones) the one closest to ``(a, b, r)``."""
+    dist = (A - a[..., None]) ** 2 + (B - b[..., None]) ** 2 + (R - r[..., None]) ** 2
+    return xp.argmin_take(xp.where(feasible, dist, math.inf), A, B, R)
 
 
-def _conf(alpha, beta, rho, K: float, delta: float):
+def _conf(xp: Ops, a, b, r, K: float, delta: float):
     """Projection of ``(alpha, rho)`` onto ``{0 <= rho <= kk alpha, rho <= alpha - delta}`` (28a, b)."""
     kk = (K - 1.0) / (K + 1.0)
     a1 = delta / (1.0 - kk)                                   # where the two lines meet
-    inside = (rho <= kk * alpha) & (rho <= alpha - delta)
-    # ray rho = 0, alpha >= delta
-    a_0, r_0 = torch.clamp(alpha, min=delta), torch.zeros_like(rho)
-    # segment rho = alpha - delta, delta <= alpha <= a1
-    a_1 = torch.clamp(delta + 0.5 * (alpha - delta + rho), min=delta, max=a1)
-    r_1 = a_1 - delta
-    # ray rho = kk alpha, alpha >= a1
-    a_2 = torch.clamp((alpha + kk * rho) / (1.0 + kk * kk), min=a1)
-    r_2 = kk * a_2
-    A = torch.stack([alpha, a_0, a_1, a_2], -1)
-    R = torch.stack([rho, r_0, r_1, r_2], -1)
-    feas = torch.stack([inside, torch.ones_like(inside), torch.ones_like(inside), torch.ones_like(inside)], -1)
-    a, _, r = _pick(A, torch.zeros_like(A), R, alpha, torch.zeros_like(alpha), rho, feas)
-    return a, beta, r
+    inside = (r <= kk * a) & (r <= a - delta)
+    # the ray rho = 0 (alpha >= delta), the segment rho = alpha - delta (delta <= alpha <= a1),
+    # the ray rho = kk alpha (alpha >= a1): every piece is feasible, the closest wins
+    A = xp.stack([xp.clip(a, delta), xp.clip(delta + 0.5 * (a - delta + r), delta, a1),
+                  xp.clip((a + kk * r) / (1.0 + kk * kk), a1)], -1)
+    R = xp.stack([xp.zeros_like(r), A[..., 1] - delta, kk * A[..., 2]], -1)
+    ap, rp = xp.argmin_take((A - a[..., None]) ** 2 + (R - r[..., None]) ** 2, A, R)
+    return xp.where(inside, a, ap), b, xp.where(inside, r, rp)
 
 
-def _cubic_roots(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+def _cubic_roots(xp: Ops, p, q):
     """Real roots of ``w^3 + p w + q = 0`` (``q <= 0``) as ``(..., 3)``, NaN where fewer exist."""
-    disc = (0.5 * q) ** 2 + (p / 3.0) ** 3
+    p3 = p / 3.0
+    disc = (0.5 * q) ** 2 + p3 ** 3
     one = disc >= 0
-    sq = torch.sqrt(torch.clamp(disc, min=0.0))
-    A = torch.pow(torch.clamp(-0.5 * q + sq, min=0.0), 1.0 / 3.0)
-    denom = A * A + p / 3.0 + (p / 3.0) ** 2 / torch.where(A > 0, A * A, torch.ones_like(A))
-    w_one = torch.where(A > 0, -q / torch.where(denom > 0, denom, torch.ones_like(denom)), torch.zeros_like(A))
-    mp = torch.clamp(-p / 3.0, min=0.0)
-    m = 2.0 * torch.sqrt(mp)
-    arg = torch.where(mp > 0, (-0.5 * q) / torch.where(mp > 0, mp * torch.sqrt(mp), torch.ones_like(mp)),
-                      torch.zeros_like(mp))
-    th = torch.acos(torch.clamp(arg, -1.0, 1.0)) / 3.0
-    nan = torch.full_like(p, math.nan)
-    roots = [torch.where(one, w_one, m * torch.cos(th)),
-             torch.where(one, nan, m * torch.cos(th - 2.0 * math.pi / 3.0)),
-             torch.where(one, nan, m * torch.cos(th - 4.0 * math.pi / 3.0))]
-    W = torch.stack(roots, -1)
+    # one real root (Cardano, written without cancellation for q <= 0)
+    A = xp.clip(-0.5 * q + xp.sqrt(xp.clip(disc, 0.0)), 0.0) ** (1.0 / 3.0)
+    A2 = A * A
+    denom = A2 + p3 + p3 * p3 / xp.where(A > 0, A2, 1.0)
+    w_one = xp.where(A > 0, -q / xp.where(denom > 0, denom, 1.0), 0.0)
+    # three real roots (trigonometric form; here p < 0)
+    mp = xp.clip(-p3, 0.0)
+    arg = (-0.5 * q) / xp.where(mp > 0, mp * xp.sqrt(mp), 1.0)
+    th = xp.acos(xp.clip(arg, -1.0, 1.0))[..., None] / 3.0 - xp.constant([0.0, 2.0 * math.pi / 3.0,
+                                                                          4.0 * math.pi / 3.0], p)
+    W3 = 2.0 * xp.sqrt(mp)[..., None] * xp.cos(th)
+    nan = xp.full_like(w_one, math.nan)
+    W = xp.where(one[..., None], xp.stack([w_one, nan, nan], -1), W3)
+    pp, qq = p[..., None], q[..., None]
     for _ in range(2):  # Newton polish
-        f = W ** 3 + p[..., None] * W + q[..., None]
-        fp = 3.0 * W * W + p[..., None]
-        W = torch.where(fp.abs() > 1e-300, W - f / torch.where(fp.abs() > 1e-300, fp, torch.ones_like(fp)), W)
+        fp = 3.0 * W * W + pp
+        ok = xp.abs(fp) > 1e-300
+        W = xp.where(ok, W - (W * W * W + pp * W + qq) / xp.where(ok, fp, 1.0), W)
     return W
 
 
-def _iso(alpha, beta, rho, K: float):
-    """Projection of ``(alpha, beta, rho)`` onto ``{rho + |(alpha, beta)| <= K, rho - alpha <= -1/K, rho >= 0}``."""
+def _both(xp: Ops, a, b, r, s, K: float):
+    """The projection where it lies on both boundaries (or on ``rho = 0``): the closest of the
+    curve points and the projection onto the face ``rho = 0`` (see the module doc)."""
     iK, c = 1.0 / K, K + 1.0 / K
-    r = torch.sqrt(alpha * alpha + beta * beta)
-    rs = torch.where(r > 0, r, torch.ones_like(r))
-    ua = torch.where(r > 0, alpha / rs, torch.ones_like(r))   # direction of J_S in the frame
-    ub = torch.where(r > 0, beta / rs, torch.zeros_like(r))
-    sb = torch.where(beta >= 0, torch.ones_like(beta), -torch.ones_like(beta))
-    zero = torch.zeros_like(rho)
-    cand_a, cand_b, cand_r = [alpha], [beta], [rho]
-    # cone (23a+c): project (t, J_S) with t = K - rho onto |J_S| <= t
-    t = K - rho
-    tc = torch.where(r <= t, t, torch.where(r <= -t, zero, 0.5 * (t + r)))
-    sc = torch.where(r <= t, r, tc)
-    cand_a.append(sc * ua), cand_b.append(sc * ub), cand_r.append(K - tc)
-    # half-space (26): rho - alpha <= -1/K
-    lam = torch.clamp(0.5 * (rho - alpha + iK), min=0.0)
-    cand_a.append(alpha + lam), cand_b.append(beta), cand_r.append(rho - lam)
-    # rho >= 0 alone, with the cone, with the half-space, with both
-    cand_a += [alpha, K * ua, torch.full_like(alpha, iK), torch.full_like(alpha, iK)]
-    cand_b += [beta, K * ub, beta, sb * math.sqrt(max(K * K - iK * iK, 0.0))]
-    cand_r += [zero, zero, zero, zero]
-    # the curve where cone and half-space meet: alpha = (c^2 - w^2) / (2c), |beta| = w
-    W = _cubic_roots(c * (alpha + iK + rho), -c * c * beta.abs())
-    aw = (c * c - W * W) / (2.0 * c)
-    A = torch.cat([torch.stack(cand_a, -1), aw], -1)
-    B = torch.cat([torch.stack(cand_b, -1), sb[..., None] * W], -1)
-    R = torch.cat([torch.stack(cand_r, -1), aw - iK], -1)
+    bm = math.sqrt(max(K * K - iK * iK, 0.0))
+    sb = xp.where(b >= 0, 1.0, -1.0)
+    W = _cubic_roots(xp, c * (a + iK + r), -c * c * xp.abs(b))
+    aw = (c * c - W * W) / (2.0 * c)             # the curve: alpha, |beta| = w, rho = alpha - 1/K
+    t = xp.clip(K / xp.clip(s, K), None, 1.0)    # face: (alpha, beta) onto {|.| <= K, alpha >= 1/K}
+    on_arc = a * t >= iK
+    af = xp.where(on_arc, a * t, iK)
+    bf = xp.where(on_arc, b * t, xp.clip(b, -bm, bm))
+    A = xp.cat([aw, af[..., None]], -1)
+    B = xp.cat([sb[..., None] * W, bf[..., None]], -1)
+    R = xp.cat([aw - iK, xp.zeros_like(af)[..., None]], -1)
+    feas = (R >= -_TOL * max(1.0, K)) & xp.isfinite(A)
+    return _closest(xp, a, b, r, A, B, R, feas)
+
+
+def _iso(xp: Ops, a, b, r, K: float):
+    """Projection of ``(alpha, beta, rho)`` onto ``{rho + |(alpha, beta)| <= K, rho - alpha <= -1/K, rho >= 0}``."""
+    iK = 1.0 / K
     tol = _TOL * max(1.0, K)
-    feas = (R >= -tol) & (R + torch.sqrt(A * A + B * B) <= K + tol) & (R - A <= -iK + tol) & (W.new_ones(()) > 0)
-    feas = feas & torch.isfinite(A) & torch.isfinite(B)
-    a, b, rr = _pick(A, B, R, alpha, beta, rho, feas)
-    return a, b, torch.clamp(rr, min=0.0)
+    s = xp.hypot(a, b)
+    keep_a, keep_b = s + r <= K + tol, a - r >= iK - tol
+    # P_A: the triangle {s + rho <= K, s, rho >= 0} in (s, rho), the direction of (alpha, beta) kept
+    s1 = xp.clip((s - r + K) * 0.5, 0.0, K)
+    f1 = s1 / xp.clip(s, 1e-300)
+    a1, b1, r1 = a * f1, b * f1, K - s1
+    use_a = (a1 - r1 >= iK - tol) & ~keep_a
+    # P_B: the wedge {alpha - rho >= 1/K, rho >= 0} in (alpha, rho), beta kept
+    r2 = xp.clip((a + r - iK) * 0.5, 0.0)
+    a2 = r2 + iK
+    use_b = (r2 + xp.hypot(a2, b) <= K + tol) & ~keep_b
+    a_ = xp.where(use_a, a1, xp.where(use_b, a2, a))
+    b_ = xp.where(use_a, b1, b)
+    r_ = xp.where(use_a, r1, xp.where(use_b, r2, r))
+    rest = ~((keep_a & keep_b) | use_a | use_b)
+    if bool(rest.any()):   # on both boundaries: only these points pay for the cubic
+        i = xp.nonzero(rest.reshape(-1))
+        a_, b_, r_ = a_.reshape(-1), b_.reshape(-1), r_.reshape(-1)
+        a_[i], b_[i], r_[i] = _both(xp, a.reshape(-1)[i], b.reshape(-1)[i], r.reshape(-1)[i], s.reshape(-1)[i], K)
+        a_, b_, r_ = a_.reshape(a.shape), b_.reshape(a.shape), r_.reshape(a.shape)
+    return a_, b_, xp.clip(r_, 0.0)
+
+
+def project_frame_set(y: Array, kind: str, K: float, delta: float) -> Array:
+    """Euclidean projection onto the per-point sets in frame coordinates (see the module doc).
+
+    Args:
+        y: ``(..., 4)`` ``(alpha, beta, A_1, A_2)`` per point (:func:`to_frame`), a torch
+            tensor or a numpy array.
+        kind: ``"iso"`` or ``"conf"``; K: the bound; delta: the conformal lower bound (28b).
+    Returns:
+        ``(..., 4)`` the closest point of the set (same type, dtype and device as ``y``).
+
+    >>> y = torch.tensor([[2.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    >>> project_frame_set(y, "iso", 2.0, 0.1).tolist()  # diag(3, 1) becomes diag(2, 1); the identity stays
+    [[1.5, 0.0, 0.5, 0.0], [1.0, 0.0, 0.0, 0.0]]
+    >>> project_frame_set(y.numpy(), "iso", 2.0, 0.1).tolist() == _
+    True
+    """
+    xp = ops(y)
+    a, b, A1, A2 = y[..., 0], y[..., 1], y[..., 2], y[..., 3]
+    r = xp.hypot(A1, A2)
+    if kind == "iso":
+        a_, b_, r_ = _iso(xp, a, b, r, float(K))
+    else:
+        a_, b_, r_ = _conf(xp, a, b, r, float(K), float(delta))
+    f = r_ / xp.clip(r, 1e-300)     # J_A's direction kept (rho = 0 stays 0)
+    return xp.stack([a_, b_, A1 * f, A2 * f], -1)
 
 
 def project_distortion_set(g: torch.Tensor, d: torch.Tensor, kind: str, K: float, delta: float) -> torch.Tensor:
@@ -159,9 +274,4 @@ def project_distortion_set(g: torch.Tensor, d: torch.Tensor, kind: str, K: float
     >>> project_distortion_set(g, d, "iso", 2.0, 0.1).tolist()  # a stretch by 3 becomes 2, the identity stays
     [[2.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 1.0]]
     """
-    alpha, beta, rho, e1, e2 = _to_frame(g, d)
-    if kind == "iso":
-        a, b, r = _iso(alpha, beta, rho, float(K))
-    else:
-        a, b, r = _conf(alpha, beta, rho, float(K), float(delta))
-    return _from_frame(a, b, r, e1, e2, d)
+    return from_frame(project_frame_set(to_frame(g, d), kind, K, delta), d)
