@@ -19,6 +19,7 @@ from benchmarks.batch import make_pairs
 from torchppm import BSplineBasis, Domain, PlanarMap, certify
 from torchppm.batch import SUMMARY_FIELDS, certify_tiled, read_manifest, register_many
 from torchppm.batch import manifest as manifest_mod
+from torchppm.batch.backends import connect
 from torchppm.batch.runner import LOCK_NAME
 from torchppm.cli import main
 
@@ -40,10 +41,15 @@ def reference(pairs, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cluster():
-    distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=":0") as lc, distributed.Client(lc) as client:
+    """The LocalCluster of ``--scheduler local`` (:func:`torchppm.batch.backends.connect`)."""
+    pytest.importorskip("distributed")
+    client = connect("local", 2)
+    try:
         yield client
+    finally:
+        lc = client.cluster
+        client.close()
+        lc.close()
 
 
 def _same(a, b):
@@ -83,6 +89,27 @@ def test_pool_and_dask_match_loop(pairs, reference, cluster, tmp_path):
     dask = register_many(pairs, str(tmp_path / "dask"), client=cluster, progress=False, **OPTS)
     assert dask.backend.startswith("dask(")
     _same(dask.records, reference.records)
+    for r in reference.records:  # the same bits, whichever process and allocator settings ran the pair
+        ref = np.load(os.path.join(reference.out_dir, r["id"], "displacement.npy"))
+        for s in (pool, dask):
+            assert np.array_equal(np.load(os.path.join(s.out_dir, r["id"], "displacement.npy")), ref)
+
+
+def _worker_settings(dask_worker):
+    import dask
+
+    return (os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ.get("OMP_NUM_THREADS"),
+            dask.config.get("distributed.worker.profile.enabled"), dask.config.get("distributed.admin.tick.interval"))
+
+
+def test_local_cluster_settings(cluster):
+    """connect("local") workers: glibc's malloc defaults, one OpenMP thread, no profiler, a 500 ms
+    tick; the settings apply to that cluster only (this process's Dask config is unchanged)."""
+    import dask
+
+    assert set(cluster.run(_worker_settings).values()) == {(None, "1", False, "500ms")}
+    assert dask.config.get("distributed.worker.profile.enabled") is True
+    assert dask.config.get("distributed.nanny.pre-spawn-environ")["MALLOC_TRIM_THRESHOLD_"] == 65536
 
 
 def test_resume(pairs, reference, tmp_path):
@@ -119,12 +146,12 @@ def test_failing_pair_is_recorded(pairs, tmp_path):
 # ------------------------------------------------------------------ a worker dies
 @pytest.mark.slow  # ~80 s on a loaded 2-core machine: a worker process is restarted (torch import)
 def test_dask_worker_killed_mid_run(pairs, reference, tmp_path):
-    distributed = pytest.importorskip("distributed")
+    pytest.importorskip("distributed")
     rows = read_manifest(pairs) * 1
     rows = [dict(r, id=f"{r['id']}_{k}") for k in range(3) for r in rows]  # 9 pairs
     out = str(tmp_path / "out")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=":0") as lc, distributed.Client(lc) as client:
+    client = connect("local", 2)  # the cluster of --scheduler local: its nanny restarts the killed worker
+    with client.cluster, client:
         client.wait_for_workers(2)
         pids = sorted(client.run(os.getpid).values())
         killed = []

@@ -14,12 +14,34 @@ import multiprocessing
 import os
 from typing import Any, Callable, Iterator, List, Optional, Sequence, Tuple
 
-__all__ = ["run_local", "run_pool", "run_dask", "import_distributed", "connect", "DEFAULT_RETRIES"]
+__all__ = ["run_local", "run_pool", "run_dask", "import_distributed", "connect", "DEFAULT_RETRIES",
+           "LOCAL_CLUSTER_CONFIG"]
 
 log = logging.getLogger(__name__)
 
 #: times a task is re-run after its worker died (pool and Dask)
 DEFAULT_RETRIES = 2
+
+#: Dask settings under which :func:`connect` starts its ``LocalCluster``, so that a Dask worker
+#: spends on a pair the CPU a pool worker does (measured on 128 x 128 pairs, 1 thread each):
+#:
+#: * the nanny's default ``MALLOC_TRIM_THRESHOLD_=65536`` in the worker's environment is dropped:
+#:   setting it also fixes glibc's mmap threshold at 128 KiB, so every freed tensor buffer above
+#:   that goes back to the kernel and is faulted in again on the next allocation (~37,000 page
+#:   faults and ~0.05 s of system time per pair, ~50 % more CPU in the task). The workers get
+#:   glibc's defaults, as pool workers do; the nanny's ``OMP/MKL/OPENBLAS_NUM_THREADS=1`` stay.
+#: * the worker's statistical profiler (a thread sampling every thread's stack every 10 ms) is
+#:   off: only the dashboard reads its samples, and the dashboard is off.
+#: * the event-loop tick of every server (a diagnostic: it logs a loop blocked for over 3 s)
+#:   every 500 ms instead of 20 ms, and the memory monitors of the workers and nannies every
+#:   500 ms instead of 100 ms: together the idle cluster of 2 workers used ~120 ms of CPU per
+#:   second (6 % of 2 cores), now ~30 ms.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "500ms",
+    "distributed.worker.memory.monitor-interval": "500ms",
+}
 
 
 def run_local(fn: Callable[..., Any], args: Sequence[Tuple[Any, ...]]) -> Iterator[Tuple[int, Any]]:
@@ -77,14 +99,17 @@ def import_distributed():
 
 def connect(scheduler: str, workers: Optional[int], timeout: float = 10.0):
     """A ``distributed.Client``: ``"local"`` starts a ``LocalCluster`` of ``workers`` processes
-    with one thread each; anything else is a scheduler address (``tcp://host:8786``), and one
+    with one thread each, no dashboard, under :data:`LOCAL_CLUSTER_CONFIG`; anything else is a scheduler address (``tcp://host:8786``), and one
     that does not answer within ``timeout`` seconds raises ``ValueError``. The caller closes the
     client (and, for ``"local"``, its cluster: ``client.cluster``)."""
     distributed = import_distributed()
     if scheduler == "local":
+        import dask
+
         n = workers or os.cpu_count() or 1
-        cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                           dashboard_address=None)
+        with dask.config.set(LOCAL_CLUSTER_CONFIG):  # read by each nanny when it is created
+            cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                               dashboard_address=None)
         return distributed.Client(cluster)
     if "://" not in scheduler and ":" not in scheduler:
         raise ValueError(f"scheduler: expected 'local' or an address like tcp://host:8786, got {scheduler!r}")
