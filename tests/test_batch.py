@@ -143,6 +143,17 @@ def test_failing_pair_is_recorded(pairs, tmp_path):
     assert sorted(os.listdir(tmp_path / "out")) == ["good", "summary.csv", "summary.jsonl"]
 
 
+def test_benchmark_result_times(pairs, tmp_path):
+    """benchmarks/batch.py times each result by wrapping the backend functions, then restores them."""
+    from benchmarks.batch import result_times
+    from torchppm.batch import backends
+
+    orig = backends.run_local
+    with result_times() as stamps:
+        register_many(pairs, str(tmp_path / "o"), workers=1, progress=False, **OPTS)
+    assert len(stamps) == 3 and stamps == sorted(stamps) and backends.run_local is orig
+
+
 # ------------------------------------------------------------------ a worker dies
 @pytest.mark.slow  # ~80 s on a loaded 2-core machine: a worker process is restarted (torch import)
 def test_dask_worker_killed_mid_run(pairs, reference, tmp_path):
