@@ -27,8 +27,8 @@ DEFAULT_RETRIES = 2
 #:
 #: * the nanny's default ``MALLOC_TRIM_THRESHOLD_=65536`` in the worker's environment is dropped:
 #:   setting it also fixes glibc's mmap threshold at 128 KiB, so every freed tensor buffer above
-#:   that goes back to the kernel and is faulted in again on the next allocation (~37,000 page
-#:   faults and ~0.05 s of system time per pair, ~50 % more CPU in the task). The workers get
+#:   that goes back to the kernel and is faulted in again on the next allocation (~40,000 page
+#:   faults and ~0.05 s of system time per pair, 30-60 % more CPU in the task). The workers get
 #:   glibc's defaults, as pool workers do; the nanny's ``OMP/MKL/OPENBLAS_NUM_THREADS=1`` stay.
 #: * the worker's statistical profiler (a thread sampling every thread's stack every 10 ms) is
 #:   off: only the dashboard reads its samples, and the dashboard is off.
