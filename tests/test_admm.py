@@ -78,6 +78,12 @@ def test_cone_projection_is_idempotent(kind):
 
 
 # ---------------------------------------------------------------------- ADMM vs Clarabel / cvxpy
+def _tight(proj, kind, **kw):
+    """ADMM converged far below the defaults and without the margin: the reference solution."""
+    return ProjectionADMM(proj.socp.param, proj.gram, kind, proj.socp.K, proj.delta,
+                          ADMMSettings(margin=0.0, eps_prim=1e-10, eps_dual=1e-9, max_iter=20000), **kw)
+
+
 @pytest.mark.parametrize("kind", ["iso", "conf"])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_admm_matches_clarabel_and_cvxpy(kind, seed):
@@ -85,13 +91,57 @@ def test_admm_matches_clarabel_and_cvxpy(kind, seed):
     pts = proj._prepared.subset(idx)
     adm = ProjectionADMM(proj.socp.param, proj.gram, kind, proj.socp.K, proj.delta)
     a = adm.solve([pts], [frames], [th])[0]
+    t = _tight(proj, kind).solve([pts], [frames], [th])[0]
     c = proj.socp.solve(pts, frames, prox=Prox(th, proj.gram, 1.0))
-    assert a.ok and c.ok and a.violation <= 1e-6 * 2.0
-    assert c.objective > 1e-4  # the bound is active
-    assert abs(a.objective - c.objective) / c.objective < 1e-3
-    assert float((_f(basis, a.theta) - _f(basis, c.theta)).abs().max()) < 1e-4
     r = proj.socp.reference(pts, frames, prox=Prox(th, proj.gram, 1.0))
-    assert float((_f(basis, a.theta) - _f(basis, r.theta)).abs().max()) < 1e-4
+    assert a.ok and t.ok and c.ok and a.violation <= 1e-6 * 2.0
+    assert c.objective > 1e-4  # the bound is active
+    # the reference is the optimum: feasible, at most the interior-point objectives, within their accuracy
+    assert t.violation <= 1e-9 and t.objective <= min(c.objective, r.objective) * (1 + 1e-9)
+    for other in (c, r):
+        assert float((_f(basis, other.theta) - _f(basis, t.theta)).abs().max()) < 2e-4
+    # the default solve: feasible (so not below the optimum), close to it (the margin 1e-4 costs ~1e-3 of it)
+    assert t.objective <= a.objective <= t.objective * (1 + 2e-3)
+    assert float((_f(basis, a.theta) - _f(basis, t.theta)).abs().max()) < 1e-4
+    assert abs(a.objective - c.objective) / c.objective < 2e-3
+
+
+def test_numpy_and_torch_backends_agree():
+    basis, proj, idx, frames, th = _problem("iso", 0)
+    pts = proj._prepared.subset(idx)
+    res = [ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta, backend=be)
+           .solve([pts], [frames], [th])[0] for be in ("numpy", "torch")]
+    assert res[0].ok and res[1].ok and res[0].iterations == res[1].iterations
+    assert float((res[0].theta - res[1].theta).abs().max()) < 1e-9
+
+
+def test_free_affine_part_uses_the_general_row_pattern():
+    # with the affine part free, u_x and u_y rows have different columns: the padded union pattern
+    basis = BSplineBasis(DOM, (6, 6))
+    proj = Projector(basis, K=2.0, collocation=12, optimise_affine=True)
+    g = torch.Generator().manual_seed(11)
+    idx = torch.randperm(proj.colloc.num_points, generator=g)[:40].sort().values
+    frames = torch.tensor([[1.0, 0.0]], dtype=F64).repeat(40, 1)
+    th = _theta(basis, 0.3, 11)
+    pts = proj._prepared.subset(idx)
+    a = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta).solve([pts], [frames], [th])[0]
+    t = _tight(proj, "iso").solve([pts], [frames], [th])[0]
+    c = proj.socp.solve(pts, frames, prox=Prox(th, proj.gram, 1.0))
+    assert a.ok and c.ok and c.objective > 1e-4
+    assert float((_f(basis, a.theta) - _f(basis, t.theta)).abs().max()) < 1e-4
+    assert float((_f(basis, t.theta) - _f(basis, c.theta)).abs().max()) < 2e-4
+
+
+def test_settings_are_validated():
+    with pytest.raises(ValueError, match="anderson"):
+        ADMMSettings(anderson=-1)
+    with pytest.raises(ValueError, match="margin"):
+        ADMMSettings(margin=0.5)
+    with pytest.raises(TypeError, match="max_iter"):
+        ADMMSettings(max_iter="10")
+    basis, proj, idx, frames, th = _problem("iso", 0, m=5)
+    with pytest.raises(ValueError, match="backend"):
+        ProjectionADMM(proj.socp.param, proj.gram, "iso", 2.0, backend="jax")
 
 
 def test_warm_start_takes_fewer_iterations_and_agrees():
@@ -103,9 +153,12 @@ def test_warm_start_takes_fewer_iterations_and_agrees():
     th2[: basis.n] += 1e-3 * torch.randn(basis.n, 2, dtype=F64, generator=torch.Generator().manual_seed(9))
     cold2 = adm.solve([pts], [frames], [th2], index=[idx])[0]
     warm2 = adm.solve([pts], [frames], [th2], warm=[cold.warm], index=[idx])[0]
+    ref = _tight(proj, "iso").solve([pts], [frames], [th2])[0]
     assert cold.ok and cold2.ok and warm2.ok
     assert warm2.iterations < cold2.iterations
-    assert float((_f(basis, warm2.theta) - _f(basis, cold2.theta)).abs().max()) < 1e-5
+    for r in (cold2, warm2):   # both within the solver's accuracy of the optimum (strong correction here:
+        # the margin 1e-4 of the bound moves the map by ~1e-4)
+        assert float((_f(basis, r.theta) - _f(basis, ref.theta)).abs().max()) < 2e-4
 
 
 def test_batch_equals_one_by_one():
@@ -118,8 +171,9 @@ def test_batch_equals_one_by_one():
     single = [adm.solve([P[b]], [[frames, frames2][b]], [[th, th2][b]])[0] for b in range(2)]
     for a, s in zip(batch, single):
         assert a.ok and s.ok
-        # items that converged early keep iterating with the batch: equal to the tolerance
-        assert float((_f(basis, a.theta) - _f(basis, s.theta)).abs().max()) < 1e-5
+        # per-map rho, factors, Anderson memory and stopping: the same iterates as one by one
+        assert a.iterations == s.iterations
+        assert float((_f(basis, a.theta) - _f(basis, s.theta)).abs().max()) < 1e-9
 
 
 # ---------------------------------------------------------------------- Projector with ADMM
@@ -135,7 +189,8 @@ def test_projector_admm_bound_holds_on_Z_and_matches_clarabel(kind):
     assert ra.solved and rc.solved and ra.solver in ("admm", "clarabel") and ra.fallbacks <= ra.rounds
     assert float(pa.distortion(ta).max()) <= 2.0
     assert ra.max_distortion_before > 2.0
-    assert float((_f(basis, ta) - _f(basis, tc)).abs().max()) < 1e-4
+    # each within ~1e-4 of the optimum (test_admm_matches_clarabel_and_cvxpy): within 2e-4 of each other
+    assert float((_f(basis, ta) - _f(basis, tc)).abs().max()) < 2e-4
 
 
 def test_projector_counts_fallbacks():

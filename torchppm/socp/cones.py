@@ -67,11 +67,16 @@ class Ops:
         self.cos = torch.cos if t else np.cos
         self.isfinite = torch.isfinite if t else np.isfinite
         self.maximum = torch.maximum if t else np.maximum
+        self.cbrt = (lambda x: x ** (1.0 / 3.0)) if t else np.cbrt      # of non-negative values
         self.zeros_like = torch.zeros_like if t else np.zeros_like
         self.full_like = torch.full_like if t else np.full_like
 
     def clip(self, x: Array, lo: Any = None, hi: Any = None) -> Array:
-        return x.clamp(lo, hi) if self.name == "torch" else np.clip(x, lo, hi)
+        if self.name == "torch":
+            return x.clamp(lo, hi)
+        if lo is not None:                      # the ufuncs: np.clip's wrapper costs more than the work here
+            x = np.maximum(x, lo)
+        return x if hi is None else np.minimum(x, hi)
 
     def stack(self, xs: Any, axis: int = -1) -> Array:
         return torch.stack(xs, axis) if self.name == "torch" else np.stack(xs, axis)
@@ -90,8 +95,9 @@ class Ops:
         if self.name == "torch":
             k = dist.argmin(dim=-1, keepdim=True)
             return tuple(c.gather(-1, k)[..., 0] for c in cands)
-        k = dist.argmin(axis=-1)[..., None]
-        return tuple(np.take_along_axis(c, k, -1)[..., 0] for c in cands)
+        k = dist.argmin(axis=-1).ravel()
+        rows = np.arange(k.size)
+        return tuple(c.reshape(k.size, -1)[rows, k].reshape(dist.shape[:-1]) for c in cands)
 
     def constant(self, values: Any, like: Array) -> Array:
         """``values`` as an array of ``like``'s dtype (and device)."""
@@ -162,23 +168,27 @@ def _conf(xp: Ops, a, b, r, K: float, delta: float):
 
 
 def _cubic_roots(xp: Ops, p, q):
-    """Real roots of ``w^3 + p w + q = 0`` (``q <= 0``) as ``(..., 3)``, NaN where fewer exist."""
+    """Real roots of ``w^3 + p w + q = 0`` (``q <= 0``) for 1D ``p, q``: ``(n, 1)`` if every
+    cubic has one, else ``(n, 3)`` with NaN where fewer exist (the trigonometric form is
+    evaluated only where there are three)."""
     p3 = p / 3.0
     disc = (0.5 * q) ** 2 + p3 ** 3
-    one = disc >= 0
     # one real root (Cardano, written without cancellation for q <= 0)
-    A = xp.clip(-0.5 * q + xp.sqrt(xp.clip(disc, 0.0)), 0.0) ** (1.0 / 3.0)
+    A = xp.cbrt(xp.clip(-0.5 * q + xp.sqrt(xp.clip(disc, 0.0)), 0.0))
     A2 = A * A
     denom = A2 + p3 + p3 * p3 / xp.where(A > 0, A2, 1.0)
-    w_one = xp.where(A > 0, -q / xp.where(denom > 0, denom, 1.0), 0.0)
-    # three real roots (trigonometric form; here p < 0)
-    mp = xp.clip(-p3, 0.0)
-    arg = (-0.5 * q) / xp.where(mp > 0, mp * xp.sqrt(mp), 1.0)
-    th = xp.acos(xp.clip(arg, -1.0, 1.0))[..., None] / 3.0 - xp.constant([0.0, 2.0 * math.pi / 3.0,
-                                                                          4.0 * math.pi / 3.0], p)
-    W3 = 2.0 * xp.sqrt(mp)[..., None] * xp.cos(th)
-    nan = xp.full_like(w_one, math.nan)
-    W = xp.where(one[..., None], xp.stack([w_one, nan, nan], -1), W3)
+    w = xp.where(A > 0, -q / xp.where(denom > 0, denom, 1.0), 0.0)
+    W = w[..., None]
+    three = disc < 0
+    if bool(three.any()):   # three real roots (trigonometric form; here p < 0)
+        i = xp.nonzero(three)
+        nan = xp.full_like(w, math.nan)
+        W = xp.stack([w, nan, nan], -1)
+        mp = -p3[i]
+        arg = (-0.5 * q[i]) / (mp * xp.sqrt(mp))
+        th = xp.acos(xp.clip(arg, -1.0, 1.0))[..., None] / 3.0 - xp.constant([0.0, 2.0 * math.pi / 3.0,
+                                                                              4.0 * math.pi / 3.0], p)
+        W[i] = 2.0 * xp.sqrt(mp)[..., None] * xp.cos(th)
     pp, qq = p[..., None], q[..., None]
     for _ in range(2):  # Newton polish
         fp = 3.0 * W * W + pp
@@ -189,7 +199,7 @@ def _cubic_roots(xp: Ops, p, q):
 
 def _both(xp: Ops, a, b, r, s, K: float):
     """The projection where it lies on both boundaries (or on ``rho = 0``): the closest of the
-    curve points and the projection onto the face ``rho = 0`` (see the module doc)."""
+    curve points and the projection onto the face ``rho = 0`` (see the module doc); 1D inputs."""
     iK, c = 1.0 / K, K + 1.0 / K
     bm = math.sqrt(max(K * K - iK * iK, 0.0))
     sb = xp.where(b >= 0, 1.0, -1.0)
@@ -199,10 +209,17 @@ def _both(xp: Ops, a, b, r, s, K: float):
     on_arc = a * t >= iK
     af = xp.where(on_arc, a * t, iK)
     bf = xp.where(on_arc, b * t, xp.clip(b, -bm, bm))
+    tol = _TOL * max(1.0, K)
+    if W.shape[-1] == 1:    # one curve point: it or the face point, whichever is feasible and closer
+        aw, bw = aw[..., 0], sb * W[..., 0]
+        rw = aw - iK
+        closer = (aw - a) ** 2 + (bw - b) ** 2 + (rw - r) ** 2 <= (af - a) ** 2 + (bf - b) ** 2 + r * r
+        use = closer & (rw >= -tol)
+        return xp.where(use, aw, af), xp.where(use, bw, bf), xp.where(use, rw, 0.0)
     A = xp.cat([aw, af[..., None]], -1)
     B = xp.cat([sb[..., None] * W, bf[..., None]], -1)
     R = xp.cat([aw - iK, xp.zeros_like(af)[..., None]], -1)
-    feas = (R >= -_TOL * max(1.0, K)) & xp.isfinite(A)
+    feas = (R >= -tol) & xp.isfinite(A)
     return _closest(xp, a, b, r, A, B, R, feas)
 
 
