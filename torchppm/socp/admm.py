@@ -45,7 +45,6 @@ path (``1e-6 max(1, K)``); callers fall back to Clarabel otherwise
 from __future__ import annotations
 
 import logging
-import math
 import time
 import warnings
 from dataclasses import dataclass
@@ -54,10 +53,10 @@ from typing import Any, List, Optional, Sequence
 import numpy as np
 import scipy.sparse as sp
 import torch
-from scipy.linalg import lapack
 
 from .._checks import check_bool, check_choice, check_int, check_number
 from .assembly import constraint_violation, lifted_parts
+from .admm_parts import Anderson, XUpdate, _match, assemble, host
 from .cones import from_frame, ops, project_frame_set, to_frame
 from .objective import Parametrisation
 from .problem import PreparedPoints
@@ -66,8 +65,6 @@ __all__ = ["ADMMSettings", "ADMMWarm", "ADMMResult", "ProjectionADMM"]
 
 log = logging.getLogger(__name__)
 
-#: band Cholesky (CPU) when the bandwidth is below this fraction of the size
-_BAND_FRACTION = 0.25
 #: rho adaptation every this many residual checks
 _ADAPT_EVERY = 4
 
@@ -168,175 +165,6 @@ class ADMMResult:
     factorizations: int
 
 
-def _match(old: torch.Tensor, new: torch.Tensor):
-    """Rows of ``new`` whose identifier is in ``old`` and where (the last one if repeated): ``(sel, frm)`` long
-    tensors with ``new[sel] == old[frm]``, ``sel`` increasing."""
-    o, n = old.cpu().numpy().astype(np.int64), new.cpu().numpy().astype(np.int64)
-    if o.size == 0 or n.size == 0:
-        e = torch.zeros(0, dtype=torch.long)
-        return e, e
-    order = np.argsort(o, kind="stable")
-    loc = np.maximum(np.searchsorted(o[order], n, side="right") - 1, 0)   # the last equal id
-    hit = o[order][loc] == n
-    return torch.from_numpy(np.nonzero(hit)[0]), torch.from_numpy(order[loc[hit]])
-
-
-def _ell(Dx: sp.csr_matrix, Dy: sp.csr_matrix, colmap: np.ndarray):
-    """The free columns (``colmap``: column -> free index or -1) of two CSR ``(m, p)`` matrices
-    as one padded pattern with increasing columns per row: ``idx (m, k)`` and the values of
-    each on it (padding: the row's last column, value 0)."""
-    m = Dx.shape[0]
-    parts = []
-    for D in (Dx, Dy):
-        D.sort_indices()
-        cols = colmap[D.indices]
-        keep = cols >= 0
-        cnt = np.add.reduceat(keep, D.indptr[:-1]) if D.nnz else np.zeros(m, np.int64)
-        cnt = np.where(np.diff(D.indptr) > 0, cnt, 0)
-        parts.append((cols[keep], D.data[keep], cnt))
-    (cx, vx, nx), (cy, vy, ny) = parts
-    if np.array_equal(nx, ny) and np.array_equal(cx, cy) and m and (nx == nx[0]).all() and nx[0] > 0:
-        k = int(nx[0])                                       # the common case: one pattern, as many per row
-        return cx.reshape(m, k), vx.reshape(m, k), vy.reshape(m, k)
-    U = sp.csr_matrix((np.ones(cx.size + cy.size), (np.concatenate([np.repeat(np.arange(m), nx), np.repeat(np.arange(m), ny)]),
-                                                      np.concatenate([cx, cy]))), shape=(m, int(colmap.max()) + 1))
-    U.sum_duplicates()
-    cnt = np.diff(U.indptr)
-    k = max(int(cnt.max()) if m else 1, 1)
-    rows = np.repeat(np.arange(m), cnt)
-    pos = np.arange(U.nnz) - np.repeat(U.indptr[:-1], cnt)
-    last = np.zeros(m, np.int64)
-    last[cnt > 0] = U.indices[U.indptr[1:][cnt > 0] - 1]
-    idx = np.repeat(last[:, None], k, 1)
-    idx[rows, pos] = U.indices
-    out = []
-    for c, v, n in ((cx, vx, nx), (cy, vy, ny)):
-        A = sp.csr_matrix((v, (np.repeat(np.arange(m), n), c)), shape=U.shape)
-        vals = np.zeros((m, k))
-        vals[rows, pos] = np.asarray(A[rows, U.indices]).ravel()
-        out.append(vals)
-    return idx, out[0], out[1]
-
-
-class _XUpdate:
-    """Factorisations and solves of ``(W + rho_b H_b) X_b^T = R_b^T`` for a batch of maps.
-
-    Modes: ``"band"`` (numpy, LAPACK band Cholesky ``pbtrf``/``pbtrs``: ``W``'s bandwidth is
-    small), ``"dense"`` (numpy, LAPACK ``potrf``/``potrs``) or ``"torch"`` (batched dense
-    Cholesky, any device). ``H_b`` arrive as band arrays ``(bw + 1, nc)`` (band mode), dense
-    arrays ``(nc, nc)`` or a tensor ``(B, nc, nc)``.
-    """
-
-    def __init__(self, W: np.ndarray, backend: str, device: torch.device) -> None:
-        nc = W.shape[0]
-        self.nc, self.device = nc, device
-        r, c = np.nonzero(W)
-        self.bw = int(np.abs(r - c).max()) if r.size else 0
-        if backend == "torch":
-            self.mode = "torch"
-        else:
-            self.mode = "band" if nc > 0 and self.bw < max(8, _BAND_FRACTION * nc) else "dense"
-        self.W = W
-        self.Wt = torch.as_tensor(W, device=device) if self.mode == "torch" else None
-        self._wb: Optional[np.ndarray] = None
-
-    def _Wband(self, bw: int) -> np.ndarray:
-        """Lower band storage ``(bw + 1, nc)`` of ``W``."""
-        if self._wb is None or self._wb.shape[0] != bw + 1:
-            nc = self.nc
-            self._wb = np.zeros((bw + 1, nc))
-            for k in range(min(bw, nc - 1) + 1):
-                self._wb[k, :nc - k] = np.diagonal(self.W, -k)
-        return self._wb
-
-    def factor(self, H: Any, rho: np.ndarray, which: Sequence[int], old: Optional[list] = None) -> Optional[list]:
-        """Factors of ``W + rho_b H_b`` for the maps ``which`` (the others kept from ``old``);
-        ``None`` if one is not positive definite."""
-        out = list(old) if old is not None else [None] * len(rho)
-        if self.mode == "torch":
-            sel = torch.as_tensor(list(which), dtype=torch.long, device=self.device)
-            r = torch.as_tensor(rho, device=self.device)[sel, None, None]
-            L, info = torch.linalg.cholesky_ex(self.Wt + r * H[sel])
-            if bool((info != 0).any()):
-                return None
-            for j, b in enumerate(which):
-                out[b] = L[j]
-            return out
-        for b in which:
-            if self.mode == "band":
-                c, info = lapack.dpbtrf(self._Wband(H[b].shape[0] - 1) + rho[b] * H[b], lower=1)
-            else:
-                c, info = lapack.dpotrf(self.W + rho[b] * H[b], lower=1, clean=0)
-            if info != 0:
-                return None
-            out[b] = c
-        return out
-
-    def solve(self, F: list, R: Any) -> Any:
-        """``R: (B, 2, nc)`` -> ``X`` with ``(W + rho_b H_b) X_b^T = R_b^T`` (same array type)."""
-        if self.mode == "torch":
-            return torch.cholesky_solve(R.mT, torch.stack(F)).mT
-        out = np.empty_like(R)
-        trs = lapack.dpbtrs if self.mode == "band" else lapack.dpotrs
-        for b, c in enumerate(F):
-            out[b] = trs(c, R[b].T, lower=1)[0].T
-        return out
-
-
-class _Anderson:
-    """Type-II Anderson acceleration of a fixed-point map ``w -> T(w)`` for ``B`` maps at once
-    (``w: (B, N)``, numpy or torch): a ring of ``mem`` secant pairs ``(dF, dT)`` (differences
-    of residuals ``f = T(w) - w`` and of images ``T(w)``) with their Gram matrix updated one
-    row per step; a map's memory restarts when its residual norm grows or on request."""
-
-    def __init__(self, w: Any, mem: int) -> None:
-        B, N = w.shape
-        self.xp, self.mem = ops(w), mem
-        t = self.xp.name == "torch"
-        z3 = (lambda *s: w.new_zeros(*s)) if t else (lambda *s: np.zeros(s))  # noqa: E731
-        self.dF, self.dT, self.Gm = z3(B, mem, N), z3(B, mem, N), z3(B, mem, mem)
-        self.valid = w.new_zeros(B, mem, dtype=torch.bool) if t else np.zeros((B, mem), bool)
-        self.eye = torch.eye(mem, dtype=w.dtype, device=w.device)[None] if t else np.eye(mem)[None]
-        self.pos = 0
-        self.prev: Any = None                   # (T(w), f, |f|) of the last step
-        self.skip = self.valid[:, 0] & False     # maps whose next pair is not a secant of the current map
-
-    def reset(self, maps: Any) -> None:
-        """Forget the memory of the maps ``maps`` (bool ``(B,)``), including the next pair."""
-        self.valid &= ~maps[:, None]
-        self.skip |= maps
-
-    def step(self, w: Any, Tw: Any) -> Any:
-        """The next iterate from ``w: (B, N)`` and ``T(w)``."""
-        f = Tw - w
-        nf = (f * f).sum(1)
-        if self.prev is not None:
-            T0, f0, nf0 = self.prev
-            self.reset(nf > nf0)                                    # the residual grew: restart
-            p = self.pos
-            self.dF[:, p] = f - f0
-            self.dT[:, p] = Tw - T0
-            row = (self.dF @ self.dF[:, p, :, None])[..., 0]        # (B, mem)
-            self.Gm[:, p, :] = row
-            self.Gm[:, :, p] = row
-            self.valid[:, p] = ~self.skip
-            self.pos = (p + 1) % self.mem
-        self.skip = self.skip & False
-        self.prev = (Tw, f, nf)
-        if not bool(self.valid.any()):
-            return Tw
-        live = self.valid * 1.0                                      # (B, mem)
-        h = (self.dF @ f[..., None])[..., 0] * live                  # (B, mem)
-        G = self.Gm * (live[:, :, None] * live[:, None, :])
-        eye = self.eye
-        G = G + eye * (1e-10 * (G * eye).sum((1, 2))[:, None, None] + 1e-300) + eye * (1.0 - live)[:, None, :]
-        if self.xp.name == "torch":
-            gam = torch.linalg.solve(G, h)
-        else:                                                        # LAPACK directly: the gufunc costs 10x more
-            gam = np.stack([lapack.dposv(G[b], h[b])[1] for b in range(G.shape[0])])
-        return Tw - (gam[:, None, :] @ self.dT)[:, 0]
-
-
 class ProjectionADMM:
     """Batched ADMM for the projection cone program (see the module doc).
 
@@ -381,7 +209,7 @@ class ProjectionADMM:
         self._Mfc = self.gram[self.fc]                         # (nc, p)
         self.th0 = param.theta0.reshape(2, p).T.copy()         # (p, 2)
         W = 2.0 * self._Mfc[:, self.fc].toarray()
-        self._lin = _XUpdate(W, self.backend, self.device)
+        self._lin = XUpdate(W, self.backend, self.device)
         self._trW = float(np.trace(W))
         dW = np.diag(W)
         self._iW = np.where(dW > 0, 1.0 / np.where(dW > 0, dW, 1.0), 0.0)
@@ -405,64 +233,12 @@ class ProjectionADMM:
                                            size=A.shape, device=self.device, check_invariants=False)
 
     def _data(self, points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat: Sequence[Any]) -> dict:
-        """Padded per-map data: ``G`` (frame rows, CSR), ``G^T E^2``, ``y0``, ``H`` (band or dense), ``rhs``."""
-        B = len(points)
-        nc = len(self.fc)
-        m = max([len(pp) for pp in points] + [1])
-        ells = [_ell(sp.csr_matrix(pp.Dx), sp.csr_matrix(pp.Dy), self._colmap) if len(pp) else None
-                for pp in points]
-        k = max([e[0].shape[1] for e in ells if e is not None] + [1])
-        idx = np.zeros((B, m, k), np.int64)
-        vx, vy = np.zeros((B, m, k)), np.zeros((B, m, k))
-        g0 = np.tile(np.array([1.0, 0.0, 0.0, 1.0]), (B, m, 1))   # padded points: the identity
-        d = np.tile(np.array([1.0, 0.0]), (B, m, 1))
-        rhs = np.zeros((B, 2, nc))
-        ths = []
-        for b, (pp, e) in enumerate(zip(points, ells)):
-            mb = len(pp)
-            if mb:
-                kb = e[0].shape[1]
-                idx[b, :mb, :kb], vx[b, :mb, :kb], vy[b, :mb, :kb] = e
-                idx[b, :mb, kb:] = e[0][:, -1:]
-                gx, gy = sp.csr_matrix(pp.Dx) @ self.th0, sp.csr_matrix(pp.Dy) @ self.th0
-                g0[b, :mb] = np.stack([gx[:, 0], gy[:, 0], gx[:, 1], gy[:, 1]], 1)
-                d[b, :mb] = self._host(frames[b]).reshape(mb, 2)
-            th = self._host(theta_hat[b]).astype(np.float64)
-            rhs[b] = (2.0 * (self._Mfc @ (th - self.th0))).T
-            ths.append(th)
-        # Jacobi scaling of the dual: every frame row of point i has sum_j G_ij^2 / W_jj = q_i
-        q = 0.25 * ((vx * vx + vy * vy) * self._iW[idx]).sum(-1)            # (B, m)
-        e2 = np.where(q > 0, 1.0 / np.where(q > 0, q, 1.0), 0.0)
-        d1, d2 = d[..., 0:1], d[..., 1:2]
-        P, Q = 0.5 * (d1 * vx + d2 * vy), 0.5 * (d1 * vy - d2 * vx)
-        hx, hy = 0.5 * vx, 0.5 * vy
-        vals = np.stack([np.concatenate([P, Q], -1), np.concatenate([Q, -P], -1),
-                         np.concatenate([hx, -hy], -1), np.concatenate([hy, hx], -1)], 2)   # (B, m, 4, 2k)
-        cols = np.concatenate([idx, idx + nc], -1)[:, :, None, :] + (2 * nc * np.arange(B))[:, None, None, None]
-        cols = np.broadcast_to(cols, vals.shape).ravel().astype(np.int32)
-        nrow, nnz = B * m * 4, 2 * k
-        crow = np.arange(0, nrow * nnz + 1, nnz, dtype=np.int32)
-        G = sp.csr_matrix((vals.ravel(), cols, crow), shape=(nrow, 2 * nc * B))
-        GT = sp.csr_matrix(((vals * e2[..., None, None]).ravel(), cols, crow), shape=(nrow, 2 * nc * B)).T.tocsr()
-        # H = G^T E^2 G, u-u block (= v-v block; the u-v blocks cancel): 1/2 sum_i e_i^2 (dx dx^T + dy dy^T),
-        # summed over the pairs a <= b of a row's (increasing) columns
-        ia, ib = np.triu_indices(k)
-        wab = 0.5 * e2[..., None] * (vx[..., ia] * vx[..., ib] + vy[..., ia] * vy[..., ib])     # (B, m, k(k+1)/2)
-        lo, off = idx[..., ia], idx[..., ib] - idx[..., ia]
-        if self._lin.mode == "band":
-            bw = max(self._lin.bw, int(off.max()))
-            H = [np.bincount((off[b] * nc + lo[b]).ravel(), wab[b].ravel(), minlength=(bw + 1) * nc).reshape(bw + 1, nc)
-                 for b in range(B)]
-            trH = np.array([h[0].sum() for h in H])
-        else:
-            H = np.stack([np.bincount((lo[b] * nc + lo[b] + off[b]).ravel(), wab[b].ravel(), minlength=nc * nc)
-                          .reshape(nc, nc) for b in range(B)])
-            H = H + np.triu(H, 1).swapaxes(1, 2)              # the pairs filled the upper triangle
-            trH = np.trace(H, axis1=1, axis2=2)
-            H = self._arr(H) if self.backend == "torch" else list(H)
-        y0 = to_frame(g0, d)
-        return dict(G=self._sparse(G), GT=self._sparse(GT), y0=self._arr(y0), d=d, H=H, rhs=self._arr(rhs), m=m,
-                    th=ths, trH=trH)
+        """Padded per-map data (:func:`~torchppm.socp.admm_parts.assemble`) in this solver's backend."""
+        D = assemble(points, frames, theta_hat, self)
+        D["G"], D["GT"], D["y0"], D["rhs"] = self._sparse(D["G"]), self._sparse(D["GT"]), self._arr(D["y0"]), self._arr(D["rhs"])
+        if self._lin.mode == "torch":
+            D["H"] = self._arr(np.stack(D["H"]))
+        return D
 
     def _cold_x(self, rhs: Any) -> Any:
         """The unconstrained minimiser ``W^-1 rhs`` (``W`` plus ``1e-12 trace / nc``), factorised once."""
@@ -485,9 +261,7 @@ class ProjectionADMM:
             return A @ (v.reshape(-1) if v.ndim != 2 else v)
         return torch.mv(A, v.reshape(-1)) if v.ndim != 2 else torch.mm(A, v)
 
-    @staticmethod
-    def _host(a: Any) -> np.ndarray:
-        return a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else np.asarray(a)
+    _host = staticmethod(host)
 
     # ------------------------------------------------------------------ solve
     def solve(self, points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat: Sequence[Any],
@@ -541,7 +315,7 @@ class ProjectionADMM:
             return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D)
         a, tol = S.alpha, 1e-6 * max(1.0, self.K)
         w = xp.cat([z, u], 1).reshape(B, -1)
-        AA = _Anderson(w, S.anderson) if S.anderson else None
+        AA = Anderson(w, S.anderson) if S.anderson else None
         rho_a = self._arr(rho)
         it, zn, un, x_it = 0, z, u, x
         for it in range(1, S.max_iter + 1):
