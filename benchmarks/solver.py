@@ -21,9 +21,15 @@ A second record type, ``"projection"``, times the projection problem of
 :class:`torchppm.projection.Projector` (proximity objective only, 256 bases and 400 active points
 of a 40 x 40 collocation grid; the quick run adds nothing else, the full run also 1024 / 1600)
 for random maps of a few amplitudes (few to many points at the bound): the default
-working-set solver (:class:`torchppm.socp.ReducedProjection`) next to Clarabel on the whole
-active set and the cvxpy model, in the same run (median ms over repeats; objective relative
-differences; map differences on a 40 x 40 grid, absolute and relative to the displacement).
+working-set solver (:class:`torchppm.socp.ReducedProjection`) and the ADMM solver
+(:class:`torchppm.socp.ProjectionADMM`, cold starts) next to Clarabel on the whole active set
+and the cvxpy model, in the same run (median ms over repeats; objective relative differences;
+map differences on a 40 x 40 grid, absolute and relative to the displacement). A third record,
+``"projection_batch"``, projects 8 maps (random point subsets and perturbations) with one
+batched ADMM call and with 8 single calls.
+
+``--projection-only`` skips the interactive-step records; ``--threads`` (default 1) limits torch
+and the BLAS threads.
 
 The constrained points are a random subset (seeded) of a dense collocation grid; the problem
 is iso, ``K = 2``, ARAP + biharmonic regulariser, four soft handles (eq. 30) stretching the
@@ -46,7 +52,7 @@ import torch
 
 from torchppm import BSplineBasis, Domain
 from torchppm.collocation import normalized_frames
-from torchppm.socp import DistortionSOCP, InfeasibleError, Prox, ReducedProjection
+from torchppm.socp import DistortionSOCP, InfeasibleError, ProjectionADMM, Prox, ReducedProjection
 
 log = logging.getLogger("benchmarks.solver")
 
@@ -189,19 +195,25 @@ def projection_config(n: int, m: int, amp: float, repeats: int, seed: int = 0) -
             cpu.append(1e3 * (time.process_time() - tc))
         return res, statistics.median(ms), statistics.median(cpu)
 
+    adm = ProjectionADMM(proj.socp.param, proj.gram, proj.kind, proj.socp.K, proj.delta)
     r, r_ms, r_cpu = timed(lambda: rp.solve(pts, frames, th))
+    a, a_ms, a_cpu = timed(lambda: adm.solve([pts], [frames], [th])[0])
     c, c_ms, c_cpu = timed(lambda: proj.socp.solve(pts, frames, prox=prox))
     t, tc = time.perf_counter(), time.process_time()
     ref = proj.socp.reference(pts, frames, prox=prox)
     ref_ms, ref_cpu = 1e3 * (time.perf_counter() - t), 1e3 * (time.process_time() - tc)
     out: Dict[str, Any] = {"bench": "projection", "basis": "bspline", "n": n, "m": m, "amplitude": amp,
                            "repeats": repeats, "reduced_ms_median": round(r_ms, 2),
-                           "reduced_cpu_ms_median": round(r_cpu, 2), "clarabel_ms_median": round(c_ms, 2),
+                           "reduced_cpu_ms_median": round(r_cpu, 2), "admm_ms_median": round(a_ms, 2),
+                           "admm_cpu_ms_median": round(a_cpu, 2), "admm_iterations": a.iterations,
+                           "clarabel_ms_median": round(c_ms, 2),
                            "clarabel_cpu_ms_median": round(c_cpu, 2), "cvxpy_ms": round(ref_ms, 1),
                            "cvxpy_cpu_ms": round(ref_cpu, 1), "speedup_vs_clarabel_cpu": round(c_cpu / r_cpu, 1),
-                           "status": [r.status, c.status, ref.status], "ok": [r.ok, c.ok, ref.ok],
+                           "admm_speedup_vs_clarabel_cpu": round(c_cpu / a_cpu, 1),
+                           "status": [r.status, a.status, c.status, ref.status], "ok": [r.ok, a.ok, c.ok, ref.ok],
                            "rounds": r.info.get("rounds"), "working_set": r.info.get("working_set"),
-                           "eliminated": r.info.get("rank", 0) > 0, "violation": r.violation}
+                           "eliminated": r.info.get("rank", 0) > 0, "violation": r.violation,
+                           "admm_violation": a.violation}
     if r.ok and c.ok:
         fr, fc = fv(r.theta), fv(c.theta)
         disp = float((fc - G).abs().max())
@@ -212,8 +224,59 @@ def projection_config(n: int, m: int, amp: float, repeats: int, seed: int = 0) -
         if ref.ok:
             out.update(map_abs_diff_vs_cvxpy=float((fr - fv(ref.theta)).abs().max()),
                        clarabel_map_abs_diff_vs_cvxpy=float((fc - fv(ref.theta)).abs().max()))
+    if a.ok and c.ok:
+        fa, fc = fv(a.theta), fv(c.theta)
+        out.update(admm_objective=a.objective,
+                   admm_objective_rel_diff_vs_clarabel=(a.objective - c.objective) / max(1e-300, abs(c.objective)),
+                   admm_map_abs_diff_vs_clarabel=float((fa - fc).abs().max()))
+        if ref.ok:
+            out.update(admm_map_abs_diff_vs_cvxpy=float((fa - fv(ref.theta)).abs().max()))
     out["loadavg_1min"] = round(os.getloadavg()[0], 2)
     return out
+
+
+def batch_config(n: int, m: int, amp: float, B: int, repeats: int, seed: int = 0) -> Dict[str, Any]:
+    """One ``"projection_batch"`` record: ``B`` maps by one batched ADMM call and by ``B`` single calls."""
+    from torchppm import Projector
+
+    dom = Domain.from_shape(257, 257)
+    g_ = BSPLINE_GRIDS[n]
+    basis = BSplineBasis(dom, (g_, g_))
+    proj = Projector(basis, K=2.0, collocation=int(round(math.sqrt(max(m, 4) * 4))), solver="clarabel")
+    g = torch.Generator().manual_seed(seed)
+    P, Fr, Th = [], [], []
+    for _ in range(B):
+        th = proj.identity()
+        th[: basis.n] += amp * torch.randn(basis.n, 2, generator=g, dtype=torch.float64)
+        idx = torch.randperm(proj.colloc.num_points, generator=g)[:m].sort().values
+        pts = proj._prepared.subset(idx)
+        P.append(pts)
+        Fr.append(normalized_frames(proj.socp.similarity(th, pts)[0]))
+        Th.append(th)
+    adm = ProjectionADMM(proj.socp.param, proj.gram, proj.kind, proj.socp.K, proj.delta)
+
+    def cpu(fn):
+        ts, res = [], None
+        for _ in range(repeats):
+            t = time.process_time()
+            res = fn()
+            ts.append(1e3 * (time.process_time() - t))
+        return res, statistics.median(ts)
+
+    batch, b_cpu = cpu(lambda: adm.solve(P, Fr, Th))
+    singles, one_cpu = [], []
+    for b in range(B):
+        r, c = cpu(lambda: adm.solve([P[b]], [Fr[b]], [Th[b]])[0])
+        singles.append(r)
+        one_cpu.append(c)
+    diff = max(float((a.theta - s_.theta).abs().max()) for a, s_ in zip(batch, singles))
+    return {"bench": "projection_batch", "basis": "bspline", "n": n, "m": m, "amplitude": amp, "B": B,
+            "repeats": repeats, "batch_cpu_ms_median": round(b_cpu, 2),
+            "single_cpu_ms_median": round(statistics.median(one_cpu), 2), "singles_cpu_ms_sum": round(sum(one_cpu), 2),
+            "batch_over_one": round(b_cpu / statistics.median(one_cpu), 2),
+            "batch_over_sum": round(b_cpu / sum(one_cpu), 2),
+            "iterations": [r.iterations for r in batch], "ok": [r.ok for r in batch],
+            "theta_max_diff_batch_vs_single": diff, "loadavg_1min": round(os.getloadavg()[0], 2)}
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -224,9 +287,16 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--jsonl", default=None, help="also append the JSON lines to this file")
     ap.add_argument("--table", default=None, help="write a markdown table here")
     ap.add_argument("--no-gaussian", action="store_true")
+    ap.add_argument("--projection-only", action="store_true", help="only the projection records")
+    ap.add_argument("--threads", type=int, default=1, help="torch and BLAS threads (default 1)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    torch.set_num_threads(max(1, torch.get_num_threads()))
+    torch.set_num_threads(max(1, args.threads))
+    try:  # scipy's LAPACK (band Cholesky of the ADMM x-update) threads as well
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(max(1, args.threads))
+    except ImportError:  # pragma: no cover
+        pass
     if args.quick:
         configs = [("bspline", n, m) for n in (36, 256) for m in (20, 100, 400)] + [("gaussian", 64, 100)]
         steps, cv_steps = args.steps or 4, args.cvxpy_steps or 3
@@ -239,7 +309,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     dom = Domain.from_shape(257, 257)
     Zall = dom.collocation_grid(n=40).points  # 1600 collocation points
     header = {"bench": "socp_step_env", "python": platform.python_version(), "torch": torch.__version__,
-              "cpus": os.cpu_count(), "machine": platform.machine(), "quick": bool(args.quick)}
+              "cpus": os.cpu_count(), "machine": platform.machine(), "quick": bool(args.quick),
+              "threads": args.threads}
     try:
         import clarabel
         import cvxpy
@@ -255,6 +326,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         rec = projection_config(n, m, amp, 3 if args.quick else 5)
         lines.append(rec)
         print(json.dumps(rec), flush=True)
+    rec = batch_config(256, 400, 0.04, 8, 3 if args.quick else 5)
+    lines.append(rec)
+    print(json.dumps(rec), flush=True)
+    if args.projection_only:
+        configs = []
     for kind, n, m in configs:
         try:
             rec = run_config(kind, n, m, steps, cv_steps, dom, Zall)

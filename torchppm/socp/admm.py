@@ -1,4 +1,6 @@
-"""A structure-exploiting torch solver for the projection cone program (ADMM).
+"""A structure-exploiting solver for the projection cone program (ADMM), numpy / scipy on the
+CPU, torch on other devices (the data assembly, x-update solves and Anderson acceleration are in
+:mod:`torchppm.socp.admm_parts`).
 
 The projection of :class:`torchppm.projection.Projector` is the cone program of eq. (18)
 with only a proximity objective,
@@ -27,7 +29,13 @@ socp.cones.to_frame`, so the rows of ``G`` already hold the frames and the z-upd
   ``margin`` (``K (1 - margin)``), so the approximate solution lands inside the true set;
 * **Anderson acceleration** (type II, memory ``anderson``) of the fixed-point map
   ``(z, u) -> (z+, u+)``, restarted when the fixed-point residual grows or ``rho`` changes;
-* **rho** adapts to the ratio of the relative primal and dual residuals (OSQP rule, factor >= 5).
+* **rho** adapts to the ratio of the relative primal and dual residuals (OSQP rule, factor >= 5;
+  at the first residual check and every fourth after it).
+
+Cost per iteration: two sparse products (``16`` columns per gradient row for cubic
+B-splines), one band solve, the projection (a few dozen array operations) and the Anderson
+step; on the CPU a numpy operation on a few hundred points costs about a third of a torch one,
+hence the numpy backend there (``backend="torch"`` runs the same code with torch tensors).
 
 Stopping: the constraints hold at the points at the true ``K`` to half the acceptance
 tolerance, and the relative dual residual is below ``eps_dual`` (and the primal one below
