@@ -30,6 +30,7 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 import torch
 
+from ._optim import Adam, ReduceOnPlateau
 from .bases import Basis
 from .domain import Domain
 
@@ -184,8 +185,8 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
         """Adam on one level from ``params (B, P)``: the best parameters, their losses ``(B,)``."""
         scale = unit * 2 ** (L - 1 - level)  # coarser levels take larger steps
         u = (params.to(dev) / scale).requires_grad_(True)  # Adam steps of about 1 in u
-        opt = torch.optim.Adam([u], lr=1.0)
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=3, threshold=1e-4)
+        opt = Adam([u], lr=1.0)  # torch.optim.Adam's update without its import cost (torchppm._optim)
+        sched = ReduceOnPlateau(opt, factor=0.5, patience=3, threshold=1e-4)
         values: List[float] = []
         best, best_v, it = params.to(dev).clone(), torch.full((batch,), math.inf, dtype=torch.float64), 0
         for it in range(1, iters + 1):

@@ -17,10 +17,11 @@ reproduce affine maps), with
 from __future__ import annotations
 
 import math
-from typing import Callable, List, Optional
+from typing import Any, Callable, List, Optional
 
 import torch
 
+from .._optim import Adam, ReduceOnPlateau
 from ..mapping import PlanarMap
 
 __all__ = ["LevelOptimizer"]
@@ -71,7 +72,7 @@ class LevelOptimizer:
         self._opts = [self._make(b) for b in range(self.B)]
         # Adam: halve the step when the loss stalls (a fixed step never settles)
         # (stochastic steps: see :meth:`_decay`)
-        self._scheds = [torch.optim.lr_scheduler.ReduceLROnPlateau(o, factor=0.5, patience=3, threshold=1e-4)
+        self._scheds = [ReduceOnPlateau(o, factor=0.5, patience=3, threshold=1e-4)
                         if optimizer == "adam" and not self.stochastic else None for o in self._opts]
         self._ref = [math.inf] * self.B  # stochastic steps: the full loss that counts as progress
         self.losses: List[List[float]] = [[] for _ in range(self.B)]
@@ -82,7 +83,7 @@ class LevelOptimizer:
         #: ``"max_iter"``, or ``None`` while it runs
         self.reasons: List[Optional[str]] = [None] * self.B
 
-    def _make(self, b: int) -> torch.optim.Optimizer:
+    def _make(self, b: int) -> Any:
         leaves = self.leaves[b]
         if self.kind == "lbfgs":
             return torch.optim.LBFGS(leaves, lr=1.0, max_iter=1, max_eval=8, history_size=10,
@@ -93,7 +94,7 @@ class LevelOptimizer:
         groups = [{"params": [leaves[0]], "lr": self.lr / self.gain}]
         if len(leaves) > 1:
             groups.append({"params": leaves[1:], "lr": self.lr})
-        return torch.optim.Adam(groups, lr=self.lr, eps=self.adam_eps)
+        return Adam(groups, lr=self.lr, eps=self.adam_eps)  # torch.optim.Adam's update (torchppm._optim)
 
     def affine(self, b: int) -> torch.Tensor:
         """``(2, 3)`` affine part of pair ``b`` (a variable when optimised, else fixed)."""
