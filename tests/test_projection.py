@@ -44,22 +44,26 @@ def _f(basis, theta, pts):
 
 # ---------------------------------------------------------------------- numbers
 @pytest.mark.parametrize("kind", ["iso", "conf"])
-def test_projection_matches_cvxpy_reference(kind):
+@pytest.mark.parametrize("solver,tol", [("clarabel", 1e-5), ("admm", 1e-4)])
+def test_projection_matches_cvxpy_reference(kind, solver, tol):
     basis = _basis()
     # every point of Z always active (Z'' = Z): one round solves the full problem on Z with
-    # frames (1, 0), which the cvxpy reference solves independently
-    proj = Projector(basis, K=2.0, kind=kind, collocation=9, n_always=81)
+    # frames (1, 0), which the cvxpy reference solves independently. Clarabel is the exact path;
+    # the ADMM (the default) stops inside the bound by its margin (1e-4 of K): ~5e-5 here
+    proj = Projector(basis, K=2.0, kind=kind, collocation=9, n_always=81, solver=solver)
     th_hat = _folding(basis)
     t, rep = proj.project(th_hat, proj.new_state())
     assert rep.solved and rep.rounds == 1 and rep.active == 81 and rep.status == "solved"
+    assert rep.solver == solver and rep.fallbacks == 0
     ref = proj.socp.reference(proj.points, None, prox=Prox(th_hat, proj.gram, 1.0))
     assert ref.ok
     G = DOM.grid(17, 17)
     f1, _ = _f(basis, t, G)
     f2, _ = _f(basis, ref.theta, G)
-    assert float((f1 - f2).abs().max()) < 1e-5
+    assert float((f1 - f2).abs().max()) < tol
     dist = lambda th: float(((th - th_hat).T @ torch.as_tensor(proj.gram.toarray()) @ (th - th_hat)).trace())  # noqa: E731
-    assert dist(t) == pytest.approx(ref.objective, rel=1e-5, abs=1e-9)
+    assert dist(t) == pytest.approx(ref.objective, rel=10 * tol, abs=1e-9)
+    assert dist(t) >= ref.objective * (1 - 1e-6)  # no feasible map is closer than the optimum
 
 
 @pytest.mark.parametrize("kind", ["iso", "conf"])

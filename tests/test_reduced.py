@@ -80,11 +80,11 @@ def test_infeasible_is_reported():
     assert not r.ok and r.status == "infeasible" and torch.isnan(r.theta).all()
 
 
-def test_projector_default_and_bound_on_Z():
+def test_projector_reduced_and_bound_on_Z():
     basis = BSplineBasis(DOM, (6, 6))
-    pr = Projector(basis, K=2.0, collocation=8)
+    pr = Projector(basis, K=2.0, collocation=8, solver="reduced")
     pc = Projector(basis, K=2.0, collocation=8, solver="clarabel")
-    assert pr.solver == "reduced"
+    assert Projector(basis, K=2.0, collocation=8).solver == "admm"  # the default
     g = torch.Generator().manual_seed(5)
     th = pr.identity()
     th[: basis.n] += 0.3 * torch.randn(basis.n, 2, generator=g, dtype=F64)
@@ -98,7 +98,7 @@ def test_projector_default_and_bound_on_Z():
 
 def test_projector_falls_back_and_counts(monkeypatch):
     basis = BSplineBasis(DOM, (6, 6))
-    pr = Projector(basis, K=2.0, collocation=8)
+    pr = Projector(basis, K=2.0, collocation=8, solver="reduced")
     g = torch.Generator().manual_seed(5)
     th = pr.identity()
     th[: basis.n] += 0.3 * torch.randn(basis.n, 2, generator=g, dtype=F64)

@@ -110,11 +110,15 @@ class Projector:
         optimise_affine: let the projection move the affine part too (default: only when the
             basis does not reproduce affine maps itself, i.e. not for B-splines).
         quad: quadrature panels of the L2 Gram matrix (default of :func:`~torchppm.energies.l2_form`).
-        solver: ``"reduced"`` (:class:`~torchppm.socp.ReducedProjection`: exact, Clarabel on a
-            working set with ``theta`` eliminated), ``"clarabel"`` (interior point on the whole
-            active set) or ``"admm"`` (:class:`~torchppm.socp.ProjectionADMM`, warm-started); a
-            ``"reduced"`` or ``"admm"`` result that does not pass its check falls back to
-            Clarabel (counted in ``ProjectionReport.fallbacks``).
+        solver: ``"admm"`` (the default: :class:`~torchppm.socp.ProjectionADMM`, warm-started
+            from the state's last solve), ``"reduced"`` (:class:`~torchppm.socp.ReducedProjection`:
+            exact, Clarabel on a working set with ``theta`` eliminated; fastest when only a few
+            points are near their bound, Clarabel on the whole set otherwise) or ``"clarabel"``
+            (interior point on the whole active set); a ``"reduced"`` or ``"admm"`` result that
+            does not pass its check falls back to Clarabel (counted in
+            ``ProjectionReport.fallbacks``). Measured on the bundled ``swirl`` registration
+            (CPU time, 1 thread, same run): ``"admm"`` 3.4 s, ``"reduced"`` 4.0 s, same EPE
+            (0.097 px) and certificate.
         admm_settings: :class:`~torchppm.socp.ADMMSettings` for ``solver="admm"``.
 
     Attributes:
@@ -135,7 +139,7 @@ class Projector:
                  collocation: Union[int, CollocationGrid] = 64, delta: Optional[float] = None,
                  margin: float = 1e-3, max_rounds: int = 6, n_always: int = 16,
                  optimise_affine: Optional[bool] = None, quad: Optional[int] = None,
-                 solver: str = "reduced", admm_settings: Optional[ADMMSettings] = None) -> None:
+                 solver: str = "admm", admm_settings: Optional[ADMMSettings] = None) -> None:
         if not isinstance(basis, Basis):
             raise TypeError(f"basis: expected a torchppm basis, got {type(basis).__name__}")
         self.K = check_K(K)

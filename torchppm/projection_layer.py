@@ -232,7 +232,9 @@ def projection_jacobian(proj: Projector, theta: torch.Tensor, theta_hat: torch.T
     """Implicit derivative of a projection at its solution (module doc), optionally polishing it.
 
     Args:
-        proj: the projector; theta: ``(p, 2)`` its solution for ``theta_hat: (p, 2)``;
+        proj: the projector (an exact solver: ``solver="clarabel"`` or ``"reduced"``; the
+            ADMM stops inside the bound by its margin, so its active set is not read from its
+            solution); theta: ``(p, 2)`` its solution for ``theta_hat: (p, 2)``;
         frames: ``(M, 2)`` the frames the solve used (the state's before :meth:`Projector.project`).
         polish: refine ``theta`` by Newton steps on the active KKT system first.
         active_tol: a constraint with ``g > -active_tol`` is active.
@@ -246,7 +248,7 @@ def projection_jacobian(proj: Projector, theta: torch.Tensor, theta_hat: torch.T
         and ``info`` (``active`` rows, ``polished``, ``kkt_residual``, ``min_multiplier``).
 
     >>> from torchppm import BSplineBasis, Domain
-    >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), K=1.5, collocation=6)
+    >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), K=1.5, collocation=6, solver="clarabel")
     >>> th_hat = proj.identity(); th_hat[:16] *= 0.0; th_hat[16:18] *= 0.5  # f = x / 2
     >>> st = proj.new_state(); fr = st.active.frames.clone()
     >>> th, rep = proj.project(th_hat, st)
@@ -367,7 +369,7 @@ def certified_projection(coeffs: torch.Tensor, affine: Optional[torch.Tensor], p
         ``coeffs``, differentiable w.r.t. ``coeffs`` and ``affine``.
 
     >>> from torchppm import BSplineBasis, Domain
-    >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), K=1.5, collocation=6)
+    >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), K=1.5, collocation=6, solver="clarabel")
     >>> c = torch.zeros(1, 16, 2, dtype=torch.float64, requires_grad=True)
     >>> A = torch.tensor([[[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]]], dtype=torch.float64)  # f = x / 2
     >>> out, aff, reps = certified_projection(c, A, proj)
@@ -378,6 +380,10 @@ def certified_projection(coeffs: torch.Tensor, affine: Optional[torch.Tensor], p
         raise TypeError(f"projector: expected a Projector, got {type(projector).__name__}")
     check_choice(mode, "mode", MODES)
     polish = check_bool(polish, "polish")
+    if mode == "implicit" and projector.solver == "admm":
+        raise ValueError("projector: the implicit derivative reads the active set from an exact solution; "
+                         "build it with solver='clarabel' (or 'reduced'), not the ADMM (its answer lies "
+                         "inside the bound by a margin), or use mode='straight_through'")
     n = projector.basis.n
     if not isinstance(coeffs, torch.Tensor):
         raise TypeError(f"coeffs: expected a tensor, got {type(coeffs).__name__}")
