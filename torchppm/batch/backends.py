@@ -99,9 +99,10 @@ def import_distributed():
 
 def connect(scheduler: str, workers: Optional[int], timeout: float = 10.0):
     """A ``distributed.Client``: ``"local"`` starts a ``LocalCluster`` of ``workers`` processes
-    with one thread each, no dashboard, under :data:`LOCAL_CLUSTER_CONFIG`; anything else is a scheduler address (``tcp://host:8786``), and one
-    that does not answer within ``timeout`` seconds raises ``ValueError``. The caller closes the
-    client (and, for ``"local"``, its cluster: ``client.cluster``)."""
+    with one thread each, no dashboard, under :data:`LOCAL_CLUSTER_CONFIG`; anything else is a
+    scheduler address (``tcp://host:8786``), and one that does not answer within ``timeout``
+    seconds raises ``ValueError``. The caller closes the client (and, for ``"local"``, its
+    cluster: ``client.cluster``)."""
     distributed = import_distributed()
     if scheduler == "local":
         import dask
