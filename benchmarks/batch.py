@@ -15,9 +15,9 @@ One JSON line per run, each with ``machine`` (CPU count and model, Python, torch
   "dask_local", "workers": 2}`` (``connect("local", 2)``: a LocalCluster):
   ``wall_s`` and ``pairs_per_s`` **with start-up**: from the call to the end, so the pool's
   worker processes (spawn, imports) and the LocalCluster (scheduler, nannies, workers; its
-  start and close) are part of the run; the in-process run has no process to start. In every
-  backend the first pair of each process also pays the lazy imports of the registration
-  (``torch.optim`` imports ``torch._dynamo``: ~1.7 s). ``first_result_s``: until the first
+  start and close) are part of the run; the in-process run has no process to start (the
+  registration's Adam is :mod:`torchppm._optim`: ``torch.optim.Adam`` would import
+  ``torch._dynamo`` in every process, ~1.3 s). ``first_result_s``: until the first
   result. ``steady_pairs_per_s`` **without start-up**, the same for every backend: the pairs
   after the first ``2 x workers`` results divided by the time between that result and the last.
   ``cpu_s_per_pair``: CPU seconds of this process and its children (workers; Dask's scheduler
