@@ -6,13 +6,17 @@ align the pair globally with a map ``f(x) = c + t + M (x - c)`` (fixed -> moving
 
 * ``"rigid"``: ``M = R(phi)``; ``"similarity"``: ``M = s R(phi)``; ``"affine"``:
   ``M = R(phi) [[sx, h], [0, sy]]`` (6 parameters);
-* start: the best (lowest loss at the coarsest level) of a few rotations (``0, +-15, +-30,
-  +-45`` degrees for rigid, similarity and affine) combined with no shift or with the shift of
-  the intensity centres of mass (:func:`centre_of_mass`);
+* start: the best (lowest loss at the coarsest level after :data:`START_ITERS` Adam steps) of
+  a few rotations (``0, +-15, +-30, +-45`` degrees for rigid, similarity and affine) combined
+  with no shift or with the shift of the intensity centres of mass (:func:`centre_of_mass`);
+  all starts of all pairs are stepped together, one batched loss per step;
 * then Adam on the parameters, coarse to fine over the image pyramid of the registration,
   with the same loss (:class:`torchppm.registration.LevelObjective`: the same metric, masks and
-  overlap weighting) evaluated on the zero non-rigid part -- torch autograd on at most 6
-  numbers per pair, so the stage is fast.
+  overlap weighting) evaluated on the zero non-rigid part, on a regular sub-lattice of at most
+  :data:`AFFINE_PIXELS` pixels per level; the finer levels take steps of :data:`REFINE_STEP`
+  times the coarsest's. Torch autograd on at most 6 numbers per pair, so the stage is fast
+  (bundled ``misaligned``, 256 x 256, ``init="affine"``: 0.35 s of CPU instead of 0.75 s, 1
+  thread).
 
 The result is one affine ``(B, 2, 3)`` ``[M | b]`` per pair; :func:`fold_affine` writes it into
 the starting map of the non-rigid stage. For a basis that reproduces affine maps (B-splines)
@@ -34,7 +38,8 @@ from ._optim import Adam, ReduceOnPlateau
 from .bases import Basis
 from .domain import Domain
 
-__all__ = ["AFFINE_KINDS", "affine_matrix", "centre_of_mass", "fold_affine", "affine_align", "n_params"]
+__all__ = ["AFFINE_KINDS", "AFFINE_PIXELS", "REFINE_STEP", "START_ITERS", "affine_matrix", "centre_of_mass",
+           "fold_affine", "affine_align", "n_params"]
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +47,17 @@ log = logging.getLogger(__name__)
 AFFINE_KINDS = ("rigid", "similarity", "affine")
 
 _START_ANGLES_DEG = (0.0, 15.0, -15.0, 30.0, -30.0, 45.0, -45.0)
+#: Adam steps of each start of the start search (all starts in one batched loss per step)
+START_ITERS = 15
+#: Adam's step (in units of the per-parameter step) on the levels after the first: they refine
+#: an alignment, and a full first step (Adam moves every parameter by its whole step) left the
+#: finer levels above their start loss, so they ended at it (bundled ``misaligned``: the
+#: finer levels then refine, EPE after registration 0.095 -> 0.047 px)
+REFINE_STEP = 0.5
+#: the affine stage's loss is evaluated on a regular sub-lattice of at most this many pixels
+#: per level (stride ``s``: every ``s``-th row and column): six parameters need far fewer
+#: pixels than the non-rigid stage
+AFFINE_PIXELS = 5000
 
 
 def n_params(kind: str) -> int:
@@ -136,20 +152,27 @@ def fold_affine(basis: Basis, theta: torch.Tensor) -> torch.Tensor:
 
 def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Sequence[Basis], domain: Domain,
                  kind: str, batch: int, start: Optional[torch.Tensor] = None, lr_px: float = 0.5,
-                 max_iter: int = 100, tol: float = 1e-4, patience: int = 10,
+                 max_iter: int = 100, tol: float = 1e-3, patience: int = 10,
                  com_shift: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, List[dict]]:
     """The affine stage: ``(B, 2, 3)`` model-unit affines ``[M | b]`` (fixed -> moving).
 
     Args:
-        objectives: the level losses, coarse to fine, ``loss(coeffs (B, n, 2), affine (B, 2, 3),
-            items) -> (B,)`` (:class:`~torchppm.registration.LevelObjective`).
+        objectives: the level losses, coarse to fine, ``loss(coeffs (m, n, 2), affine (m, 2, 3),
+            items[, sub]) -> (m,)`` (:class:`~torchppm.registration.LevelObjective`): ``items``
+            a slice or an ``(m,)`` index tensor of the pairs (the start search evaluates every
+            start of every pair in one call), ``sub`` the ``(rows, cols)`` of a sub-lattice
+            (passed to objectives with a ``spec`` whose lattice exceeds :data:`AFFINE_PIXELS`).
         bases: the basis of each level (the non-rigid part is held at zero).
         domain: the images' domain; kind: one of :data:`AFFINE_KINDS`; batch: ``B``.
         start: optional ``(B, P)`` starting parameters (skips the start search).
         lr_px: Adam's step for the translation in pixels of the finest level (the angle and
             the log-scales take the same step divided by the domain's radius).
         max_iter, tol, patience: per level: at most ``max_iter`` steps; a level ends when the
-            summed loss improved by less than ``tol`` (relative) over ``patience`` steps.
+            summed loss improved by less than ``tol`` times the level's first loss over
+            ``patience`` steps (relative to the first loss, not to the current one: an NCC loss
+            ``1 - NCC`` tends to 0 at a good alignment, where a relative gain asks for ever
+            smaller absolute ones -- the bundled ``misaligned`` pair's coarsest level ran all
+            of its 100 steps, now 46).
         com_shift: optional ``(B, 2)`` centre-of-mass shift tried as a starting translation.
     Returns:
         the affines and one record per level (``level``, ``iterations``, ``loss``).
@@ -171,27 +194,35 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
     centre = torch.tensor(domain.extent, dtype=torch.float64, device=dev) / 2
     radius = max(domain.extent) / 2
     step = lr_px / domain.scale
-    zeros = [torch.zeros(batch, b.n, 2, dtype=torch.float64, device=dev) for b in bases]
+    zeros = [torch.zeros(1, b.n, 2, dtype=torch.float64, device=dev) for b in bases]
+    subs = [_stride_lattice(getattr(o, "spec", None), AFFINE_PIXELS) for o in objectives]
 
-    def loss_of(level: int, params: torch.Tensor) -> torch.Tensor:
-        return objectives[level](zeros[level], affine_matrix(params, kind, centre), slice(None))
+    def loss_of(level: int, params: torch.Tensor, items: Any) -> torch.Tensor:
+        A = affine_matrix(params, kind, centre)
+        c = zeros[level].expand(params.shape[0], -1, -1)
+        if subs[level] is None:
+            return objectives[level](c, A, items)
+        return objectives[level](c, A, items, subs[level])
 
     # per-parameter steps: the translation ``step``, the angle / log-scales / shear ``step / radius``
     unit = torch.full((1, P), step / radius, dtype=torch.float64, device=dev)
     unit[:, P - 2:] = step
     L = len(objectives)
 
-    def run_level(level: int, params: torch.Tensor, iters: int) -> Tuple[torch.Tensor, torch.Tensor, int]:
-        """Adam on one level from ``params (B, P)``: the best parameters, their losses ``(B,)``."""
+    def run_level(level: int, params: torch.Tensor, iters: int, lr: float = 1.0, items: Any = slice(None)
+                  ) -> Tuple[torch.Tensor, torch.Tensor, int]:
+        """Adam on one level from ``params (m, P)`` (the maps of the pairs ``items``): the best
+        parameters, their losses ``(m,)``."""
         scale = unit * 2 ** (L - 1 - level)  # coarser levels take larger steps
-        u = (params.to(dev) / scale).requires_grad_(True)  # Adam steps of about 1 in u
-        opt = Adam([u], lr=1.0)  # torch.optim.Adam's update without its import cost (torchppm._optim)
+        u = (params.to(dev) / scale).requires_grad_(True)  # Adam steps of about ``lr`` in u
+        opt = Adam([u], lr=lr)  # torch.optim.Adam's update without its import cost (torchppm._optim)
         sched = ReduceOnPlateau(opt, factor=0.5, patience=3, threshold=1e-4)
         values: List[float] = []
-        best, best_v, it = params.to(dev).clone(), torch.full((batch,), math.inf, dtype=torch.float64), 0
+        m = params.shape[0]
+        best, best_v, it = params.to(dev).clone(), torch.full((m,), math.inf, dtype=torch.float64), 0
         for it in range(1, iters + 1):
             opt.zero_grad()
-            v = loss_of(level, u * scale)
+            v = loss_of(level, u * scale, items)
             v.sum().backward()
             vb = v.detach().cpu().to(torch.float64)
             better = vb < best_v
@@ -202,28 +233,49 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
             opt.step()
             sched.step(fv)
             stalled = len(values) > patience and values[-patience - 1] - min(values[-patience:]) < tol * max(
-                abs(values[-patience - 1]), 1e-12)
-            if stalled or opt.param_groups[0]["lr"] < 1.0 / 64:
+                abs(values[0]), 1e-12)
+            if stalled or opt.param_groups[0]["lr"] < lr / 64:
                 break
         return best, best_v, it
 
     if start is None:  # a short run at the coarsest level from each start; the best one goes on
-        best, best_v = None, None
-        for p0 in _starts(kind, batch, com_shift):
-            p1, v1, _ = run_level(0, p0, min(15, max_iter))
-            if best is None:
-                best, best_v = p1, v1
-            else:
-                better = v1 < best_v - 1e-9 * best_v.abs()  # ties keep the earlier (smaller) rotation
-                best = torch.where(better[:, None].to(dev), p1, best)
-                best_v = torch.minimum(v1, best_v)
+        starts = _starts(kind, batch, com_shift)
+        S = len(starts)
+        # one batched loss of the S x B maps per step (start-major); the step schedule and the
+        # stopping test follow their summed loss
+        p1, v1, _ = run_level(0, torch.cat(starts, 0), min(START_ITERS, max_iter),
+                              items=torch.arange(batch, device=dev).repeat(S))
+        runs = list(zip(p1.reshape(S, batch, P), v1.reshape(S, batch)))
+        best, best_v = runs[0]
+        for p1, v1 in runs[1:]:
+            better = v1 < best_v - 1e-9 * best_v.abs()  # ties keep the earlier (smaller) rotation
+            best = torch.where(better[:, None].to(dev), p1, best)
+            best_v = torch.minimum(v1, best_v)
         start = best
     params = start.detach().clone().to(torch.float64)
     history: List[dict] = []
     for level in range(L):
-        params, v, it = run_level(level, params, max_iter)
+        params, v, it = run_level(level, params, max_iter, lr=1.0 if level == 0 else REFINE_STEP)
         history.append({"level": level, "iterations": it, "loss": v.tolist()})
     return affine_matrix(params.to(dev), kind, centre), history
+
+
+def _stride_lattice(spec: Any, max_pixels: int) -> Optional[Tuple[torch.Tensor, torch.Tensor]]:
+    """Rows and columns of the regular sub-lattice of stride ``s`` (the smallest with at most
+    ``max_pixels`` pixels) of a level's ``(h, w)`` lattice, or ``None`` (the full lattice).
+
+    >>> from torchppm.registration import level_schedule
+    >>> spec = level_schedule(Domain.from_shape(256, 256), "bspline", 19, 3)[2]
+    >>> [len(t) for t in _stride_lattice(spec, 5000)], _stride_lattice(spec, 10 ** 5)
+    ([64, 64], None)
+    """
+    if spec is None:
+        return None
+    h, w = spec.shape
+    s = 1
+    while -(-h // s) * -(-w // s) > max_pixels:
+        s += 1
+    return None if s == 1 else (torch.arange(0, h, s), torch.arange(0, w, s))
 
 
 def _starts(kind: str, batch: int, com_shift: Optional[torch.Tensor]) -> List[torch.Tensor]:
