@@ -89,8 +89,9 @@ def build_level(reg: Any, level: int) -> Level:
     objective = level_objective(reg, spec)
     with torch.no_grad():
         probe = basis.values(reg.domain.grid(33, 33)).abs().sum(1)
-    # stochastic similarity on the large levels (not for neighbourhood metrics); the full loss
-    # is evaluated every ``eval_every`` iterations for the best iterate and convergence
+    # stochastic similarity on the large levels (not for neighbourhood metrics); the loss is
+    # observed on a fixed lattice every ``eval_every`` iterations for the best iterate and
+    # convergence (:attr:`SubLattice.observed`)
     sampler = SubLattice(spec.shape, None if reg.metric_name == "lncc" else reg.samples,
                          seed=reg.seed + level)
     sampled = sampler.enabled
@@ -110,8 +111,10 @@ def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]
         reg: the registration; its level optimiser, projection, ``active`` and ``reasons``
             are updated in place.
         sub: the sub-lattice of this step (``None``: the full lattice).
-        evaluate: sub-sampled steps: evaluate the full loss of the map before the step (for
-            the best iterate and convergence; a pair that has finished is not stepped).
+        evaluate: sub-sampled steps: observe the loss of the map before the step on the
+            sampler's fixed observed lattice (:attr:`~torchppm.registration.sampling.SubLattice.observed`,
+            the full lattice on smaller levels), for the best iterate and convergence; a pair
+            that has finished is not stepped.
     Returns:
         ``(loss, reports)``: per pair, the loss ``(B,)`` of this iteration (``None`` for
         pairs not stepped) and the projection report (``None``: not projected).
@@ -130,8 +133,9 @@ def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]
         if not bool(reg.active[b]):
             continue
         if sub is not None and evaluate:
-            with torch.no_grad():
-                lv[b] = float(loss(b, opt.leaves[b][0][None], opt.affine(b)[None]).sum())
+            with torch.no_grad():  # on the level's fixed observed lattice
+                lv[b] = float(loss(b, opt.leaves[b][0][None], opt.affine(b)[None],
+                                   sub=reg.sampler.observed).sum())
             opt.observe(b, lv[b])
             if opt.finished(b, lv[b], reg._it):
                 reg.active[b] = False

@@ -1,8 +1,11 @@
 """Stochastic similarity of registration: random sub-lattices of a level's pixels.
 
 As elastix's random sampler does, each optimiser step may evaluate the similarity (and its
-gradient) on a random subset of about ``samples`` pixels instead of all of them; the full
-evaluation still decides convergence, the best iterate and the result. The subset here is a
+gradient) on a random subset of about ``samples`` pixels instead of all of them; every
+``eval_every`` steps the loss is observed on a larger, fixed subset (:attr:`SubLattice.observed`:
+the whole level up to ``2 x`` :data:`OBSERVED_PIXELS` pixels) -- it decides convergence, the best
+iterate and the result, and being fixed, it compares the iterates of a level on the same
+pixels. The subset here is a
 random *sub-lattice*: ``r`` distinct rows and ``c`` distinct columns drawn uniformly without
 replacement (``r c ~ samples``, the level's aspect ratio kept), so every pixel is included
 with the same probability ``r c / (h w)`` (a mean over the subset is an unbiased estimate of
@@ -10,6 +13,24 @@ the mean over the image), and the map is still evaluated by the separable grid p
 basis (dense products, no scatter in the backward pass) and the images stay images (masks,
 ``grid_sample``, every pixel-wise metric apply unchanged). Neighbourhood metrics (``"lncc"``)
 need the full lattice.
+
+Measured on the bundled 256 x 256 pairs (CPU time of the registration, 1 thread, pinned core;
+``K=3, grid=19, levels=3``; NCC, MI for ``multimodal``), default ``samples`` and observed
+lattice against every pixel at every step:
+
+========== ===================== ================== =====================
+pair       every pixel           ``samples="auto"`` EPE (px) before/after
+========== ===================== ================== =====================
+smooth     1.05 s                0.87 s             0.027 / 0.027
+affine     0.51 s                0.81 s             0.085 / 0.032
+misaligned 2.82 s (with init)    1.17 s             0.095 / 0.046
+multimodal 1.59 s (4096 samples) 1.32 s             0.106 / 0.091
+========== ===================== ================== =====================
+
+(``misaligned`` with ``init="affine"``, its affine stage included; on ``affine`` the finest
+level ended at its start with every pixel -- its first full steps left it above -- and refines
+now, hence more time and a third of the error.) Sub-lattices smaller than 16384 pixels with NCC
+(8192, 4096) ended the finest level before it improved (EPE 0.066-0.30 px).
 """
 from __future__ import annotations
 
@@ -24,6 +45,10 @@ __all__ = ["SubLattice", "crop"]
 
 #: use a sub-lattice only when it has at most this fraction of the level's pixels
 MAX_FRACTION = 0.5
+#: pixels of the fixed random sub-lattice on which a sub-sampled level observes its loss (best
+#: iterate, convergence) where the level has at least twice as many; the full lattice below
+OBSERVED_PIXELS = 32768
+_OBSERVED_SEED = 7919  # the observed sub-lattice's draws: apart from the steps' (seed + level)
 
 
 def crop(img: torch.Tensor, sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
@@ -52,6 +77,9 @@ class SubLattice:
         enabled: a draw is smaller than :data:`MAX_FRACTION` of the lattice (else the full
             lattice is used and :meth:`draw` returns ``None``).
         size: ``(r, c)`` rows and columns of a draw.
+        observed: ``(rows, cols)`` of the fixed sub-lattice of the observed losses (about
+            :data:`OBSERVED_PIXELS` pixels, drawn once), or ``None``: the full lattice (a
+            lattice of fewer than ``OBSERVED_PIXELS / MAX_FRACTION`` pixels, or no sub-sampling).
 
     >>> s = SubLattice((256, 256), 4096, seed=0)
     >>> s.enabled, s.size
@@ -61,26 +89,39 @@ class SubLattice:
     (torch.Size([64]), True)
     >>> SubLattice((65, 65), 4096).draw() is None  # small level: the full lattice
     True
+    >>> [len(t) for t in s.observed], SubLattice((129, 129), 2048).observed is None
+    ([181, 181], True)
     """
 
     def __init__(self, shape: Tuple[int, int], samples: Optional[int], seed: int = 0) -> None:
         h, w = int(shape[0]), int(shape[1])
         self.shape = (h, w)
         self.samples = None if samples is None else check_int(samples, "samples", lo=16)
-        if self.samples is None:
-            self.size = (h, w)
-        else:
-            r = math.sqrt(self.samples / float(h * w))
-            self.size = (max(4, min(h, round(h * r))), max(4, min(w, round(w * r))))
+        self.size = (h, w) if self.samples is None else self._size(self.samples)
         self.enabled = self.size[0] * self.size[1] <= MAX_FRACTION * h * w
+        #: the fixed sub-lattice of the observed ("full") losses: on lattices of more than
+        #: ``OBSERVED_PIXELS / MAX_FRACTION`` pixels, one random draw of about
+        #: :data:`OBSERVED_PIXELS` pixels kept for the whole level; ``None``: the full lattice
+        self.observed = None
+        if self.enabled and OBSERVED_PIXELS <= MAX_FRACTION * h * w:
+            gen = torch.Generator().manual_seed(check_int(seed, "seed") + _OBSERVED_SEED)
+            self.observed = self._draw(self._size(OBSERVED_PIXELS), gen)
         self._gen = torch.Generator().manual_seed(check_int(seed, "seed"))
+
+    def _size(self, samples: int) -> Tuple[int, int]:
+        """``(r, c)`` rows and columns of a sub-lattice of about ``samples`` pixels."""
+        (h, w), r = self.shape, math.sqrt(samples / float(self.shape[0] * self.shape[1]))
+        return max(4, min(h, round(h * r))), max(4, min(w, round(w * r)))
+
+    def _draw(self, size: Tuple[int, int], gen: torch.Generator) -> Tuple[torch.Tensor, torch.Tensor]:
+        (h, w), (r, c) = self.shape, size
+        rows = torch.randperm(h, generator=gen)[:r].sort().values
+        cols = torch.randperm(w, generator=gen)[:c].sort().values
+        return rows, cols
 
     def draw(self) -> Optional[Tuple[torch.Tensor, torch.Tensor]]:
         """Sorted row and column indices ``((r,), (c,))`` of a fresh random sub-lattice, or
         ``None`` when sub-sampling is off for this lattice."""
         if not self.enabled:
             return None
-        (h, w), (r, c) = self.shape, self.size
-        rows = torch.randperm(h, generator=self._gen)[:r].sort().values
-        cols = torch.randperm(w, generator=self._gen)[:c].sort().values
-        return rows, cols
+        return self._draw(self.size, self._gen)
