@@ -47,10 +47,13 @@ from .registration.validation import (check_certify_kwargs, check_mask_shape, ch
 
 __all__ = ["register", "Registration", "RegistrationResult", "LevelSpec", "AUTO_SAMPLES"]
 
-#: default ``samples=`` per metric (``samples="auto"``): mutual information's histogram pass is
-#: the costly step and a 4096-pixel random sub-lattice per step gives the same map (bundled
-#: ``multimodal``: EPE 0.106 px either way, 2.9x less CPU); NCC / SSD / LNCC use every pixel
-AUTO_SAMPLES: Dict[str, int] = {"mi": 4096}
+#: default ``samples=`` per metric (``samples="auto"``; :mod:`torchppm.registration.sampling`
+#: has the measurements): a 2048-pixel random sub-lattice per step for mutual information
+#: (bundled ``multimodal``: EPE 0.091 px, 4096: 0.106 px, every pixel: 0.106 px at 2.9x the
+#: CPU time of 4096), 16384 for NCC (on the levels of at least 32768 pixels; bundled pairs:
+#: ``smooth`` 0.027 px at 0.83x the time of every pixel, ``affine`` 0.032 px instead of 0.085,
+#: ``misaligned`` 0.046 px instead of 0.095); SSD and LNCC use every pixel
+AUTO_SAMPLES: Dict[str, int] = {"mi": 2048, "ncc": 16384}
 
 log = logging.getLogger(__name__)
 
@@ -127,13 +130,18 @@ class Registration:
         samples: pixels of the random sub-lattice on which each step evaluates the similarity
             and its gradient on the levels with more than twice as many pixels
             (:mod:`torchppm.registration.sampling`; ``None``: every pixel, every step; not for
-            ``"lncc"``; ``"auto"``, the default: :data:`AUTO_SAMPLES` -- 4096 for ``"mi"``, every
-            pixel for the other metrics); the step is halved at every full evaluation without
-            progress (:class:`~torchppm.registration.optimizer.LevelOptimizer`); measured on the bundled pairs (CPU time, 1 thread): ``samples=4096`` with ``"mi"``
-            on ``multimodal`` 2.9x faster at the same EPE (0.106 px), ``samples=16384`` with
-            ``"ncc"`` on ``smooth`` 1.8x faster (EPE 0.028 instead of 0.027 px), on ``swirl`` no
-            faster (its projections dominate). eval_every: the full loss is
-            evaluated every ``eval_every`` iterations there (best iterate, convergence;
+            ``"lncc"``; ``"auto"``, the default: :data:`AUTO_SAMPLES` -- 2048 for ``"mi"``,
+            16384 for ``"ncc"``, every pixel for ``"ssd"``); the step is halved at every observed
+            loss without progress (:class:`~torchppm.registration.optimizer.LevelOptimizer`).
+            Measured on the bundled 256 x 256 pairs (CPU time, 1 thread): ``"auto"`` against
+            every pixel, ``smooth`` 0.87 s / 1.05 s at EPE 0.027 px either way, ``affine``
+            0.81 s / 0.51 s at EPE 0.032 / 0.085 px (every pixel: the finest level ends at its
+            start), ``misaligned`` (``init="affine"``) 1.17 s / 2.82 s at 0.046 / 0.095 px,
+            ``multimodal`` 1.32 s / 1.59 s (4096 samples) at 0.091 / 0.106 px; ``swirl`` no
+            faster (its projections dominate). eval_every: the loss is
+            observed every ``eval_every`` iterations there, on a fixed random sub-lattice of
+            :data:`~torchppm.registration.sampling.OBSERVED_PIXELS` pixels on the levels of
+            twice as many, else on every pixel (best iterate, convergence;
             ``patience`` counts iterations); seed: of the draws.
 
     >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
