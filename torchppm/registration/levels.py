@@ -12,7 +12,7 @@ projects every unconverged pair.
 from __future__ import annotations
 
 import functools
-from typing import Any, List, NamedTuple, Optional, Tuple
+from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 
 import torch
 
@@ -23,7 +23,11 @@ from .optimizer import LevelOptimizer
 from .sampling import SubLattice
 from .schedule import LevelSpec, transfer
 
-__all__ = ["Level", "build_level", "level_objective", "step_items"]
+__all__ = ["Level", "MAX_PROJECTED", "build_level", "level_objective", "projected_fraction", "step_items"]
+
+#: a level sub-samples its similarity (``samples=``) only when at most this fraction of the
+#: previous level's iterations ran a projection
+MAX_PROJECTED = 0.1
 
 
 class Level(NamedTuple):
@@ -55,6 +59,18 @@ def level_objective(reg: Any, spec: LevelSpec) -> LevelObjective:
         lm = (reg.landmarks[0].to(reg.device), reg.landmarks[1].to(reg.device), w) if w > 0 else None
     return LevelObjective(spec, fixed, moving, reg.mask, reg.metric, float32_metric=reg.metric_name == "mi",
                           alpha=reg.alpha, moving_mask=reg.moving_mask, overlap=reg.overlap, landmarks=lm)
+
+
+def projected_fraction(history: List[Dict[str, Any]], level: int) -> float:
+    """The fraction of the iterations of ``level`` in a registration's ``history`` (its records,
+    :attr:`~torchppm.registration.result.RegistrationResult.history`) in which a pair was
+    projected; 0 for a level without records (``level < 0``).
+
+    >>> projected_fraction([{"level": 0, "projected": [True]}, {"level": 0, "projected": [False]}], 0)
+    0.5
+    """
+    rec = [h for h in history if h["level"] == level]
+    return sum(any(h["projected"]) for h in rec) / len(rec) if rec else 0.0
 
 
 def build_level(reg: Any, level: int) -> Level:
@@ -92,8 +108,12 @@ def build_level(reg: Any, level: int) -> Level:
     # stochastic similarity on the large levels (not for neighbourhood metrics); the loss is
     # observed on a fixed lattice every ``eval_every`` iterations for the best iterate and
     # convergence (:attr:`SubLattice.observed`)
-    sampler = SubLattice(spec.shape, None if reg.metric_name == "lncc" else reg.samples,
-                         seed=reg.seed + level)
+    # a level after one that was projected on many of its steps keeps every pixel: its steps
+    # sit on the distortion bound, each noisy sub-sampled step is projected (a cone program,
+    # far costlier than the similarity it saves) and more of them are taken (bundled ``swirl``:
+    # 146 steps with 15 projections at its finest level, against 96 with 2 on every pixel)
+    sampled = reg.metric_name != "lncc" and projected_fraction(reg.history, level - 1) <= MAX_PROJECTED
+    sampler = SubLattice(spec.shape, reg.samples if sampled else None, seed=reg.seed + level)
     sampled = sampler.enabled
     optimizer = LevelOptimizer(
         pmap, lr=reg.lr_px * spec.factor / reg.domain.scale, gain=max(1.0, float(probe.max())),
