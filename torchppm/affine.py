@@ -15,7 +15,7 @@ align the pair globally with a map ``f(x) = c + t + M (x - c)`` (fixed -> moving
   overlap weighting) evaluated on the zero non-rigid part, on a regular sub-lattice of at most
   :data:`AFFINE_PIXELS` pixels per level; the finer levels take steps of :data:`REFINE_STEP`
   times the coarsest's. Torch autograd on at most 6 numbers per pair, so the stage is fast
-  (bundled ``misaligned``, 256 x 256, ``init="affine"``: 0.35 s of CPU instead of 0.75 s, 1
+  (bundled ``misaligned``, 256 x 256, ``init="affine"``: 0.36 s of CPU instead of 0.95 s, 1
   thread).
 
 The result is one affine ``(B, 2, 3)`` ``[M | b]`` per pair; :func:`fold_affine` writes it into
@@ -52,7 +52,7 @@ START_ITERS = 15
 #: Adam's step (in units of the per-parameter step) on the levels after the first: they refine
 #: an alignment, and a full first step (Adam moves every parameter by its whole step) left the
 #: finer levels above their start loss, so they ended at it (bundled ``misaligned``: the
-#: finer levels then refine, EPE after registration 0.095 -> 0.047 px)
+#: finer levels then refine, EPE after registration 0.095 -> 0.046 px)
 REFINE_STEP = 0.5
 #: the affine stage's loss is evaluated on a regular sub-lattice of at most this many pixels
 #: per level (stride ``s``: every ``s``-th row and column): six parameters need far fewer

@@ -49,10 +49,10 @@ __all__ = ["register", "Registration", "RegistrationResult", "LevelSpec", "AUTO_
 
 #: default ``samples=`` per metric (``samples="auto"``; :mod:`torchppm.registration.sampling`
 #: has the measurements): a 2048-pixel random sub-lattice per step for mutual information
-#: (bundled ``multimodal``: EPE 0.091 px, 4096: 0.106 px, every pixel: 0.106 px at 2.9x the
-#: CPU time of 4096), 16384 for NCC (on the levels of at least 32768 pixels; bundled pairs:
-#: ``smooth`` 0.027 px at 0.83x the time of every pixel, ``affine`` 0.032 px instead of 0.085,
-#: ``misaligned`` 0.046 px instead of 0.095); SSD and LNCC use every pixel
+#: (bundled ``multimodal``: EPE 0.091 px; 4096: 0.106 px at 1.1x the CPU time; every pixel:
+#: 0.106 px at 2.9x), 16384 for NCC (on levels of at least 32768 pixels; bundled pairs:
+#: ``smooth`` 0.027 px either way at 0.9x the time of every pixel, ``affine`` 0.032 px instead
+#: of 0.085, ``misaligned`` 0.046 px instead of 0.095); SSD and LNCC use every pixel
 AUTO_SAMPLES: Dict[str, int] = {"mi": 2048, "ncc": 16384}
 
 log = logging.getLogger(__name__)
@@ -133,11 +133,12 @@ class Registration:
             ``"lncc"``; ``"auto"``, the default: :data:`AUTO_SAMPLES` -- 2048 for ``"mi"``,
             16384 for ``"ncc"``, every pixel for ``"ssd"``); the step is halved at every observed
             loss without progress (:class:`~torchppm.registration.optimizer.LevelOptimizer`).
-            Measured on the bundled 256 x 256 pairs (CPU time, 1 thread): ``"auto"`` against
-            every pixel, ``smooth`` 0.87 s / 1.05 s at EPE 0.027 px either way, ``affine``
-            0.81 s / 0.51 s at EPE 0.032 / 0.085 px (every pixel: the finest level ends at its
-            start), ``misaligned`` (``init="affine"``) 1.17 s / 2.82 s at 0.046 / 0.095 px,
-            ``multimodal`` 1.32 s / 1.59 s (4096 samples) at 0.091 / 0.106 px; ``swirl`` no
+            Measured on the bundled 256 x 256 pairs (CPU time, 1 thread; the table in
+            :mod:`torchppm.registration.sampling`), the defaults against NCC on every pixel and
+            MI on 4096: ``smooth`` 0.94 s / 1.03 s at EPE 0.027 px either way, ``affine``
+            0.75 s / 0.71 s at EPE 0.032 / 0.085 px (every pixel: the finest level ends at its
+            start), ``misaligned`` (``init="affine"``) 1.08 s / 2.54 s at 0.046 / 0.095 px,
+            ``multimodal`` 1.35 s / 1.89 s at 0.091 / 0.106 px; ``swirl`` (projected) no
             faster (its projections dominate). eval_every: the loss is
             observed every ``eval_every`` iterations there, on a fixed random sub-lattice of
             :data:`~torchppm.registration.sampling.OBSERVED_PIXELS` pixels on the levels of

@@ -14,23 +14,30 @@ basis (dense products, no scatter in the backward pass) and the images stay imag
 ``grid_sample``, every pixel-wise metric apply unchanged). Neighbourhood metrics (``"lncc"``)
 need the full lattice.
 
-Measured on the bundled 256 x 256 pairs (CPU time of the registration, 1 thread, pinned core;
-``K=3, grid=19, levels=3``; NCC, MI for ``multimodal``), default ``samples`` and observed
-lattice against every pixel at every step:
+Measured on the bundled 256 x 256 pairs (CPU time of the registration, min of 3, 1 thread,
+one pinned core of a loaded 2-core machine; ``K=3, grid=19, levels=3``, NCC, MI for
+``multimodal``, ``init="affine"`` for ``misaligned``): before, NCC on every pixel and MI on
+4096 (with the earlier affine stage), against the defaults now (``samples="auto"``, the
+observed lattice, :mod:`torchppm.affine`'s sub-lattices):
 
-========== ===================== ================== =====================
-pair       every pixel           ``samples="auto"`` EPE (px) before/after
-========== ===================== ================== =====================
-smooth     1.05 s                0.87 s             0.027 / 0.027
-affine     0.51 s                0.81 s             0.085 / 0.032
-misaligned 2.82 s (with init)    1.17 s             0.095 / 0.046
-multimodal 1.59 s (4096 samples) 1.32 s             0.106 / 0.091
-========== ===================== ================== =====================
+========== ========= ======== =====================
+pair       before    now      EPE (px) before / now
+========== ========= ======== =====================
+identity   0.14 s    0.22 s   0 / 0
+smooth     1.03 s    0.94 s   0.027 / 0.027
+multimodal 1.89 s    1.35 s   0.106 / 0.091
+affine     0.71 s    0.75 s   0.085 / 0.032
+misaligned 2.54 s    1.08 s   0.095 / 0.046
+swirl      4.16 s    3.50 s   0.098 / 0.098 (the same steps: every pixel, see below)
+========== ========= ======== =====================
 
-(``misaligned`` with ``init="affine"``, its affine stage included; on ``affine`` the finest
-level ended at its start with every pixel -- its first full steps left it above -- and refines
-now, hence more time and a third of the error.) Sub-lattices smaller than 16384 pixels with NCC
-(8192, 4096) ended the finest level before it improved (EPE 0.066-0.30 px).
+0 folds and a certificate on every pair. On ``affine`` the finest level ended at its start with
+every pixel (its first full steps left it above its start loss) and refines now; on
+``identity`` the sub-sampled finest level takes 31 steps before its step has halved away (one
+before). NCC sub-lattices below 16384 pixels (8192, 4096) ended the finest level before it
+improved (EPE 0.066-0.30 px); ``eval_every=3`` ended ``affine``'s at its start, 8 took longer.
+A level after one projected on many of its steps keeps every pixel
+(:data:`torchppm.registration.levels.MAX_PROJECTED`: ``swirl``).
 """
 from __future__ import annotations
 
