@@ -81,7 +81,7 @@ def test_cone_projection_is_idempotent(kind):
 def _tight(proj, kind, **kw):
     """ADMM converged far below the defaults and without the margin: the reference solution."""
     return ProjectionADMM(proj.socp.param, proj.gram, kind, proj.socp.K, proj.delta,
-                          ADMMSettings(margin=0.0, eps_prim=1e-10, eps_dual=1e-9, max_iter=20000), **kw)
+                          ADMMSettings(margin=0.0, eps_prim=1e-10, eps_dual=1e-9, max_iter=20000, polish=False), **kw)
 
 
 @pytest.mark.parametrize("kind", ["iso", "conf"])
@@ -139,6 +139,10 @@ def test_settings_are_validated():
         ADMMSettings(margin=0.5)
     with pytest.raises(TypeError, match="max_iter"):
         ADMMSettings(max_iter="10")
+    with pytest.raises(TypeError, match="polish"):
+        ADMMSettings(polish=1)
+    with pytest.raises(ValueError, match="polish_every"):
+        ADMMSettings(polish_every=0)
     basis, proj, idx, frames, th = _problem("iso", 0, m=5)
     with pytest.raises(ValueError, match="backend"):
         ProjectionADMM(proj.socp.param, proj.gram, "iso", 2.0, backend="jax")
@@ -159,6 +163,42 @@ def test_warm_start_takes_fewer_iterations_and_agrees():
     for r in (cold2, warm2):   # both within the solver's accuracy of the optimum (strong correction here:
         # the margin 1e-4 of the bound moves the map by ~1e-4)
         assert float((_f(basis, r.theta) - _f(basis, ref.theta)).abs().max()) < 2e-4
+
+
+def test_warm_polish_along_a_projected_descent():
+    # the registration's situation: each map to project is the last answer plus one optimiser step
+    # (small corrections, the same pieces on the boundary): the moved warm start polishes at once
+    basis, proj, idx, frames, th = _problem("iso", 2, m=40)
+    pts = proj._prepared.subset(idx)
+    adm = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta)
+    plain = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta, ADMMSettings(polish=False))
+    step = 3e-3 * torch.randn(basis.n, 2, dtype=F64, generator=torch.Generator().manual_seed(4))
+    r = adm.solve([pts], [frames], [th], index=[idx])[0]
+    for k in range(3):
+        thk = r.theta.clone()
+        thk[: basis.n] += step
+        q = plain.solve([pts], [frames], [thk], warm=[r.warm], index=[idx])[0]
+        r = adm.solve([pts], [frames], [thk], warm=[r.warm], index=[idx])[0]
+        ref = _tight(proj, "iso").solve([pts], [frames], [thk])[0]
+        assert r.ok and q.ok and not q.polished
+        if k:   # the pieces of the previous answer are those of this one
+            assert r.polished and r.iterations == 0 < q.iterations
+        # as accurate as the iterations: within the margin's effect of the optimum, feasible
+        assert float((_f(basis, r.theta) - _f(basis, ref.theta)).abs().max()) < 1e-4
+        assert ref.objective <= r.objective <= ref.objective * 1.05 and r.violation <= 1e-6 * 2.0
+        assert torch.equal(r.warm.theta_hat, thk)
+
+
+def test_polish_is_left_to_the_iterations_when_it_cannot_finish():
+    # a strong correction: the linearised pieces do not settle early; the answer then comes from
+    # the iterations, as without the polish
+    basis, proj, idx, frames, th = _problem("iso", 0)
+    pts = proj._prepared.subset(idx)
+    a = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta).solve([pts], [frames], [th])[0]
+    b = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta,
+                       ADMMSettings(polish=False)).solve([pts], [frames], [th])[0]
+    assert a.ok and not a.polished and a.iterations == b.iterations
+    assert torch.equal(a.theta, b.theta)
 
 
 def test_batch_equals_one_by_one():

@@ -30,7 +30,15 @@ socp.cones.to_frame`, so the rows of ``G`` already hold the frames and the z-upd
 * **Anderson acceleration** (type II, memory ``anderson``) of the fixed-point map
   ``(z, u) -> (z+, u+)``, restarted when the fixed-point residual grows or ``rho`` changes;
 * **rho** adapts to the ratio of the relative primal and dual residuals (OSQP rule, factor >= 5;
-  at the first residual check and every fourth after it).
+  at the first residual check and every fourth after it);
+* **polish** (OSQP style, :class:`~torchppm.socp.admm_parts.Polish`): the pieces of the point
+  sets (cone (23a+c) and half-space (26), or (28a, b)) where the iterate's ``z`` lies on the
+  boundary with a dual above 1e-2 of the largest are linearised at ``z`` and the
+  equality-constrained problem is solved through its Schur complement (``W^-1`` dense, a few
+  dozen pieces); pieces with negative multipliers leave, violated points enter, and the
+  linearisation moves to the projection of the answer (a sequential QP, up to 10 solves,
+  abandoned when the violation grows tenfold). Tried on the warm start itself, after the
+  first iteration and every ``polish_every`` iterations.
 
 Cost per iteration: two sparse products (``16`` columns per gradient row for cubic
 B-splines), one band solve, the projection (a few dozen array operations) and the Anderson
@@ -39,12 +47,23 @@ hence the numpy backend there (``backend="torch"`` runs the same code with torch
 
 Stopping: the constraints hold at the points at the true ``K`` to half the acceptance
 tolerance, and the relative dual residual is below ``eps_dual`` (and the primal one below
-``eps_prim``). A batch of maps with different active sets is padded to a common point count
+``eps_prim``); or a polish answer has every multiplier ``>= 0``, the constraints at the points
+to half the acceptance tolerance, and lies within ``eps_prim`` of the points of its last
+linearisation (so it is the optimum of the problem at ``K (1 - margin)`` up to a second-order
+linearisation error, inside the true set by the margin). A batch of maps with different active sets is padded to a common point count
 (padded points have zero rows; their ``y`` stays the identity, inside every set) and
 iterated together with per-map ``rho``, factors, Anderson memory and stopping; a map's
 result is its iterate at its own stopping iteration, so a batch gives the same maps as one
 by one. Warm starts carry ``x``, ``z``, ``u`` (in gradient coordinates, so new frames are
-fine) and ``rho`` of the previous solve, matched point by point through collocation indices.
+fine), ``rho`` and ``theta_hat`` of the previous solve, matched point by point through
+collocation indices: ``x`` moves by the change of ``theta_hat`` (consecutive projections of a
+registration differ by an optimiser step, mostly along the boundary: the moved ``x`` is about
+ten times closer to the new answer than ``theta_hat`` is), and ``(z, u)`` become one
+projection of ``G x + y0 + u`` (new points: ``u = 0``). Measured on the projections of the
+bundled swirl registration at ``K = 2`` (1 thread, replayed): the iterations alone needed a
+median of 130 per solve at the finest level (from 10-60 on cold problems) because the
+constraints at a few points converge slowly to the ``1e-6`` tolerance; with the polish the
+median is 0-1 iterations and the total 5x fewer iterations, 2.5x less CPU time.
 
 A result is ``ok`` only if the constraints hold at the points to the tolerance of the Clarabel
 path (``1e-6 max(1, K)``); callers fall back to Clarabel otherwise
@@ -64,8 +83,8 @@ import torch
 
 from .._checks import check_bool, check_choice, check_int, check_number
 from .assembly import constraint_violation, lifted_parts
-from .admm_parts import Anderson, XUpdate, _match, assemble, host
-from .cones import from_frame, ops, project_frame_set, to_frame
+from .admm_parts import Anderson, Polish, XUpdate, assemble, host, warm_start
+from .cones import from_frame, ops, project_frame_set
 from .objective import Parametrisation
 from .problem import PreparedPoints
 
@@ -93,6 +112,8 @@ class ADMMSettings:
         anderson: memory of the Anderson acceleration (``0``: plain ADMM).
         margin: the bound inside the iterations is ``K (1 - margin)`` (``delta (1 + margin)``),
             in ``[0, 0.1]``.
+        polish: try the KKT solve on the boundary pieces of the iterate (:class:`~torchppm.socp.
+            admm_parts.Polish`) after the first iteration and every ``polish_every`` after it.
 
     >>> ADMMSettings().alpha, ADMMSettings(max_iter=50).max_iter
     (1.6, 50)
@@ -107,6 +128,8 @@ class ADMMSettings:
     adapt_rho: bool = True
     anderson: int = 5
     margin: float = 1e-4
+    polish: bool = True
+    polish_every: int = 25
 
     def __post_init__(self) -> None:
         if self.rho is not None:
@@ -124,6 +147,8 @@ class ADMMSettings:
         object.__setattr__(self, "adapt_rho", check_bool(self.adapt_rho, "adapt_rho"))
         object.__setattr__(self, "anderson", check_int(self.anderson, "anderson", lo=0, hi=50))
         object.__setattr__(self, "margin", check_number(self.margin, "margin", lo=0.0, hi=0.1))
+        object.__setattr__(self, "polish", check_bool(self.polish, "polish"))
+        object.__setattr__(self, "polish_every", check_int(self.polish_every, "polish_every", lo=1))
 
 
 @dataclass
@@ -133,7 +158,9 @@ class ADMMWarm:
     Attributes:
         index: ``(m,)`` long identifiers of the constrained points (collocation indices).
         x: ``(nc, 2)`` free rows of ``theta`` per component; z, u: ``(m, 4)`` in gradient
-            coordinates ``(u_x, u_y, v_x, v_y)``; rho: penalty.
+            coordinates ``(u_x, u_y, v_x, v_y)``; rho: penalty; theta_hat: ``(n + 3, 2)`` the
+            map that solve projected (the next solve starts from ``x`` moved by the change of
+            ``theta_hat``), or ``None``.
 
     >>> w = ADMMWarm(torch.arange(3), torch.zeros(4, 2), torch.zeros(3, 4), torch.zeros(3, 4), 1.0)
     >>> w.rho
@@ -145,6 +172,7 @@ class ADMMWarm:
     z: torch.Tensor
     u: torch.Tensor
     rho: float
+    theta_hat: Optional[torch.Tensor] = None
 
 
 @dataclass
@@ -154,9 +182,10 @@ class ADMMResult:
     Attributes:
         theta: ``(n + 3, 2)`` float64 (CPU); status: ``'solved'`` or ``'max_iterations'``;
         ok: converged and the constraints hold at the points (``violation <= 1e-6 max(1, K)``);
-        iterations (this map's), seconds (the batch's); objective: ``w |theta - theta_hat|_M^2``;
+        iterations (this map's; ``0``: polished from the warm start), seconds (the batch's); objective: ``w |theta - theta_hat|_M^2``;
         violation: as :func:`~torchppm.socp.constraint_violation`; warm: the iterates for the
-        next solve; factorizations: Cholesky factorisations of the solve (batch-wide).
+        next solve; factorizations: Cholesky factorisations of the solve (batch-wide);
+        polished: the answer is the KKT solve on the iterate's boundary pieces.
 
     >>> ADMMResult(torch.zeros(3, 2), "solved", True, 10, 0.01, 0.0, 0.0, None, 1).ok
     True
@@ -171,6 +200,7 @@ class ADMMResult:
     violation: float
     warm: Optional[ADMMWarm]
     factorizations: int
+    polished: bool = False
 
 
 class ProjectionADMM:
@@ -224,6 +254,7 @@ class ProjectionADMM:
         self._colmap = np.full(p, -1, np.int64)
         self._colmap[self.fc] = np.arange(nc)
         self._F0: Optional[list] = None                        # factor of W (+ a tiny ridge), on first use
+        self._pol: Optional[Polish] = None                     # its host factor for the polish, on first use
         self.K_in = max(1.0, self.K * (1.0 - S.margin))        # the bound inside the iterations
         self.delta_in = self.delta * (1.0 + S.margin)
 
@@ -243,6 +274,7 @@ class ProjectionADMM:
     def _data(self, points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat: Sequence[Any]) -> dict:
         """Padded per-map data (:func:`~torchppm.socp.admm_parts.assemble`) in this solver's backend."""
         D = assemble(points, frames, theta_hat, self)
+        D["G_host"], D["y0_host"], D["rhs_host"] = D["G"], D["y0"], D["rhs"]
         D["G"], D["GT"], D["y0"], D["rhs"] = self._sparse(D["G"]), self._sparse(D["GT"]), self._arr(D["y0"]), self._arr(D["rhs"])
         if self._lin.mode == "torch":
             D["H"] = self._arr(np.stack(D["H"]))
@@ -298,30 +330,24 @@ class ProjectionADMM:
         if S.rho is not None:
             rho[:] = S.rho
         x = self._cold_x(rhs) if nc else rhs * 0.0
-        z, u = xp.zeros_like(y0), xp.zeros_like(y0)
-        have = np.zeros((B, m), bool)
-        for b in range(B):
-            w = None if warm is None else warm[b]
-            if w is not None and tuple(w.x.shape) == (nc, 2):
-                x[b] = self._arr(self._host(w.x).T.copy())
-                rho[b] = w.rho
-                sel, frm = _match(w.index, index[b])
-                if sel.numel():
-                    sel, frm = sel.numpy(), frm.numpy()
-                    db = D["d"][b, sel]
-                    z[b, sel] = self._arr(to_frame(self._host(w.z)[frm], db))
-                    u[b, sel] = self._arr(to_frame(self._host(w.u)[frm], db))
-                    have[b, sel] = True
-        y = self._mv(G, x).reshape(B, m, 4) + y0
-        z = xp.where(self._arr(have)[..., None], z, project_frame_set(y, self.kind, self.K_in, self.delta_in))
+        polishing, xu = S.polish and nc > 0, []
+        if polishing:
+            self._pol = Polish(self._lin) if self._pol is None else self._pol
+            xu = [self._pol.unconstrained(D["rhs_host"][b]) for b in range(B)]
+        polished = np.zeros(B, bool)
+        x, z, u, warmed = warm_start(self, D, x, rho, warm, index)
         F = self._lin.factor(D["H"], rho, range(B))
         nfact = 1
         res = dict(x=x * 1.0, z=z * 1.0, u=u * 1.0, it=np.zeros(B, np.int64))
         done = np.zeros(B, bool)
         if F is None:
             log.info("ProjectionADMM: the x-update matrix is not positive definite")
-            return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D)
+            return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D, polished)
         a, tol = S.alpha, 1e-6 * max(1.0, self.K)
+        if polishing and warmed.any():   # the warm start's own pieces first
+            self._try_polish(warmed, D, xu, z, u, rho, points, res, done, polished, 0)
+            if done.all():
+                return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D, polished)
         w = xp.cat([z, u], 1).reshape(B, -1)
         AA = Anderson(w, S.anderson) if S.anderson else None
         rho_a = self._arr(rho)
@@ -336,6 +362,10 @@ class ProjectionADMM:
             un = v - zn
             Tw = xp.cat([zn, un], 1).reshape(B, -1)
             w_next = Tw if AA is None else AA.step(w, Tw)
+            if polishing and (it == 1 or it % S.polish_every == 0):
+                self._try_polish(~done, D, xu, zn, un, rho, points, res, done, polished, it)
+                if done.all():
+                    break
             if it % S.check_every == 0 or it == 1 or it == S.max_iter:
                 # cheap tests first; the dual residual (two more products) only when it can decide
                 rp = xp.amax(xp.abs(y - zn), (1, 2))
@@ -376,21 +406,38 @@ class ProjectionADMM:
             lb = self._arr(left)[:, None, None]
             res["x"], res["z"], res["u"] = xp.where(lb, x_it, res["x"]), xp.where(lb, zn, res["z"]), xp.where(lb, un, res["u"])
             res["it"][left] = it
-        return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D)
+        return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D, polished)
 
-    def _violation(self, y: Any) -> Any:
-        """Largest violation per map of the true constraints at frame coordinates ``y: (B, m, 4)``."""
-        xp = self.xp
+    def _point_violation(self, y: Any) -> Any:
+        """Violation of the true constraints at frame coordinates ``y: (..., m, 4)`` per point ``(..., m)``."""
+        xp = ops(y)
         a, b = y[..., 0], y[..., 1]
         r = xp.hypot(y[..., 2], y[..., 3])
         if self.kind == "iso":
-            v = xp.maximum(xp.hypot(a, b) + r - self.K, 1.0 / self.K - (a - r))
-        else:
-            v = xp.maximum(r - (self.K - 1.0) / (self.K + 1.0) * a, r - a + self.delta)
-        return xp.clip(xp.amax(v, 1), 0.0)
+            return xp.maximum(xp.hypot(a, b) + r - self.K, 1.0 / self.K - (a - r))
+        return xp.maximum(r - (self.K - 1.0) / (self.K + 1.0) * a, r - a + self.delta)
+
+    def _violation(self, y: Any) -> Any:
+        """Largest violation per map of the true constraints at frame coordinates ``y: (B, m, 4)``."""
+        return self.xp.clip(self.xp.amax(self._point_violation(y), 1), 0.0)
+
+    def _try_polish(self, which: np.ndarray, D: dict, xu: list, z: Any, u: Any, rho: np.ndarray,
+                    points: Sequence[PreparedPoints], res: dict, done: np.ndarray, polished: np.ndarray, it: int) -> None:
+        """:meth:`Polish.run <torchppm.socp.admm_parts.Polish.run>` the maps ``which`` from the iterate ``(z, u)``; an answer becomes the
+        map's result (``res``, ``done``, ``polished`` updated in place) with the scaled duals
+        ``u = lambda / (rho e^2)`` of its multipliers (the next solve's warm start)."""
+        nc = len(self.fc)
+        for b in np.nonzero(which)[0]:
+            P = self._pol.run(self, D, b, xu[b], self._host(z[b]), self._host(u[b]), len(points[b]))
+            if P is not None:
+                lam = P[2] / (rho[b] * np.where(D["e2"][b] > 0, D["e2"][b], 1.0))[:, None]
+                res["x"][b], res["z"][b], res["u"][b] = self._arr(P[0].reshape(2, nc)), self._arr(P[1]), self._arr(lam)
+                res["it"][b] = it
+                done[b] = polished[b] = True
 
     def _results(self, res: dict, done: np.ndarray, rho: np.ndarray, secs: float, nfact: int,
-                 points: Sequence[PreparedPoints], index: Sequence[torch.Tensor], D: dict) -> List[ADMMResult]:
+                 points: Sequence[PreparedPoints], index: Sequence[torch.Tensor], D: dict,
+                 polished: Optional[np.ndarray] = None) -> List[ADMMResult]:
         out = []
         p, free = self.param.p, self.param.free
         tol = 1e-6 * max(1.0, self.K)
@@ -411,7 +458,9 @@ class ProjectionADMM:
             conv = bool(done[b])
             warm = ADMMWarm(index[b].clone(), torch.from_numpy(X[b].T.copy()).to(self.device),
                             torch.from_numpy(from_frame(Z[b, :mb], db)).to(self.device),
-                            torch.from_numpy(from_frame(U[b, :mb], db)).to(self.device), float(rho[b]))
+                            torch.from_numpy(from_frame(U[b, :mb], db)).to(self.device), float(rho[b]),
+                            torch.from_numpy(D["th"][b].copy()))
             out.append(ADMMResult(torch.from_numpy(theta), "solved" if conv else "max_iterations", conv and viol <= tol,
-                                  int(res["it"][b]), secs, obj, viol, warm, nfact))
+                                  int(res["it"][b]), secs, obj, viol, warm, nfact,
+                                  bool(polished is not None and polished[b])))
         return out

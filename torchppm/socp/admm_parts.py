@@ -8,13 +8,17 @@ acceleration.
   linear term;
 * :class:`XUpdate`: factorisations and solves of ``(W + rho H) X = R`` (LAPACK band or dense
   Cholesky on numpy arrays, batched dense Cholesky in torch);
-* :class:`Anderson`: type-II Anderson acceleration of the ADMM fixed-point map.
+* :class:`Anderson`: type-II Anderson acceleration of the ADMM fixed-point map;
+* :class:`Polish`, :func:`pieces`: the KKT solve on the boundary pieces of an iterate (the
+  finish of a solve).
 
 >>> XUpdate(np.eye(3), "numpy", torch.device("cpu")).mode
 'band'
 """
 from __future__ import annotations
 
+import logging
+import math
 from typing import Any, Optional, Sequence
 
 import numpy as np
@@ -22,13 +26,19 @@ import scipy.sparse as sp
 import torch
 from scipy.linalg import lapack
 
-from .cones import ops, to_frame
+from .cones import ops, project_frame_set, to_frame
 from .problem import PreparedPoints
 
-__all__ = ["assemble", "XUpdate", "Anderson", "host"]
+__all__ = ["assemble", "warm_start", "XUpdate", "Anderson", "Polish", "pieces", "host"]
+
+log = logging.getLogger(__name__)
 
 #: band Cholesky (CPU) when the bandwidth is below this fraction of the size
 _BAND_FRACTION = 0.25
+#: the polish keeps ``W^-1`` densely up to this size
+_DENSE_INVERSE = 2000
+#: the polish starts from the pieces whose point has a dual above this fraction of the largest
+_POLISH_DUAL = 1e-2
 
 
 def host(a: Any) -> np.ndarray:
@@ -212,7 +222,8 @@ class Anderson:
 def assemble(points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat: Sequence[Any], solver: Any) -> dict:
     """The padded data of ``B`` maps for ``solver`` (a :class:`~torchppm.socp.ProjectionADMM`),
     numpy arrays and scipy CSR matrices (see the module doc); keys ``G, GT, y0 (B, m, 4), d
-    (B, m, 2), H (B band or dense arrays), rhs (B, 2, nc), m, th (the B theta_hat), trH``.
+    (B, m, 2), H (B band or dense arrays), rhs (B, 2, nc), m, th (the B theta_hat), trH, e2
+    (B, m)`` (the Jacobi weights ``e_i^2``).
     Padded points have zero rows, frame ``(1, 0)`` and ``y0`` the identity."""
     B = len(points)
     nc = len(solver.fc)
@@ -268,5 +279,202 @@ def assemble(points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat:
         H = H + np.triu(H, 1).swapaxes(1, 2)              # the pairs filled the upper triangle
         trH = np.trace(H, axis1=1, axis2=2)
         H = list(H)
-    return dict(G=G, GT=GT, y0=to_frame(g0, d), d=d, H=H, rhs=rhs, m=m, th=ths, trH=trH)
+    return dict(G=G, GT=GT, y0=to_frame(g0, d), d=d, H=H, rhs=rhs, m=m, th=ths, trH=trH, e2=e2)
 
+
+
+def pieces(z: np.ndarray, kind: str, K: float, delta: float):
+    """The two constraint functions of each point's set at frame coordinates ``z: (m, 4)`` and
+    their gradients: ``c (m, 2)``, ``n (m, 2, 4)`` (iso: ``|(alpha, beta)| + |J_A| - K`` (23a+c),
+    ``1/K - alpha + |J_A|`` (26); conf: ``|J_A| - k alpha``, ``|J_A| - alpha + delta`` (28a, b)),
+    and ``apex (m,)``: ``J_A = 0``, where the gradients do not exist."""
+    a, b, A1, A2 = z[:, 0], z[:, 1], z[:, 2], z[:, 3]
+    r = np.hypot(A1, A2)
+    apex = r <= 1e-12
+    ir = 1.0 / np.where(apex, 1.0, r)
+    n = np.zeros((len(z), 2, 4))
+    n[:, :, 2], n[:, :, 3] = (A1 * ir)[:, None], (A2 * ir)[:, None]
+    if kind == "iso":
+        s = np.hypot(a, b)
+        i_s = 1.0 / np.where(s > 0, s, 1.0)
+        c = np.stack([s + r - K, 1.0 / K - a + r], 1)
+        n[:, 0, 0], n[:, 0, 1], n[:, 1, 0] = a * i_s, b * i_s, -1.0
+    else:
+        kk = (K - 1.0) / (K + 1.0)
+        c = np.stack([r - kk * a, r - a + delta], 1)
+        n[:, 0, 0], n[:, 1, 0] = -kk, -1.0
+    return c, n, apex
+
+
+class Polish:
+    """The equality-constrained finish of an ADMM solve (OSQP-style polishing): with the pieces
+    of the point sets an iterate has on its boundary (rows ``N`` of their linearisations at the
+    iterate's ``z``, ``N x <= h``), solve the KKT system
+
+        W x + N^T nu = r,   N x = h      (the objective ``1/2 x^T W x - r^T x``)
+
+    through its Schur complement ``(N W^-1 N^T) nu = N W^-1 r - h`` (``W^-1`` by the host band
+    or dense factor of ``W`` + a ``1e-12 trace / nc`` ridge, ``W`` block diagonal in ``u``,
+    ``v``). Host numpy throughout (the pieces are few).
+
+    >>> Polish(XUpdate(np.eye(3), "numpy", torch.device("cpu"))).band
+    True
+    """
+
+    def __init__(self, lin: XUpdate) -> None:
+        nc = self.nc = lin.nc
+        ridge = 1e-12 * float(np.trace(lin.W)) / max(nc, 1)
+        self.band = nc > 0 and lin.bw < max(8, _BAND_FRACTION * nc)
+        if self.band:
+            Wb = lin._Wband(lin.bw).copy()
+            Wb[0] += ridge
+            self.F, info = lapack.dpbtrf(Wb, lower=1)
+        else:
+            self.F, info = lapack.dpotrf(lin.W + ridge * np.eye(nc), lower=1, clean=0)
+        self.ok = info == 0
+        # W^-1 itself when it is small: the Schur complement is then sparse-times-dense products
+        self.Winv = self._solve(np.eye(nc)) if self.ok and nc <= _DENSE_INVERSE else None
+
+    def unconstrained(self, r: np.ndarray) -> np.ndarray:
+        """``W^-1 r`` for ``r: (2, nc)`` -> ``(2 nc,)`` (``u`` then ``v``)."""
+        return self._solve(r.T).T.reshape(-1)
+
+    def _solve(self, R: np.ndarray) -> np.ndarray:
+        """``W^-1 R`` for ``R: (nc, k)``."""
+        return (lapack.dpbtrs if self.band else lapack.dpotrs)(self.F, R, lower=1)[0]
+
+    def kkt(self, Gu: sp.csr_matrix, Gv: sp.csr_matrix, y0: np.ndarray, xu: np.ndarray, z: np.ndarray,
+            act: np.ndarray, c: np.ndarray, n: np.ndarray):
+        """One KKT solve: ``Gu, Gv (4m, nc)`` the map's frame rows (``u`` and ``v`` columns),
+        ``y0 (m, 4)``, ``xu (2 nc,)`` the unconstrained minimiser ``W^-1 r``, pieces ``act
+        (m, 2)`` linearised at ``z (m, 4)`` with values ``c`` and gradients ``n`` (:func:`pieces`).
+        Returns ``(x (2 nc,), nu (na,))`` or ``None`` (a singular Schur complement)."""
+        nc = self.nc
+        pi, pj = np.nonzero(act)
+        na = len(pi)
+        if na == 0:
+            return xu.copy(), np.zeros(0)
+        sel = sp.csr_matrix((n[pi, pj].ravel(), (np.repeat(np.arange(na), 4), (4 * pi[:, None] + np.arange(4)).ravel())),
+                            shape=(na, Gu.shape[0]))
+        Nu, Nv = (sel @ Gu).tocsr(), (sel @ Gv).tocsr()                 # (na, nc) each
+        h = np.einsum("ak,ak->a", n[pi, pj], z[pi] - y0[pi]) - c[pi, pj]
+        if self.Winv is not None:                                       # W^-1 N^T (W symmetric)
+            Yu, Yv = (Nu @ self.Winv).T, (Nv @ self.Winv).T
+        else:
+            Y = self._solve(np.concatenate([Nu.T.toarray(), Nv.T.toarray()], 1))
+            Yu, Yv = Y[:, :na], Y[:, na:]
+        Sc = Nu @ Yu + Nv @ Yv
+        Sc = 0.5 * (Sc + Sc.T)
+        Sc[np.diag_indices(na)] += 1e-12 * max(float(np.trace(Sc)) / na, 1e-300)
+        Lc, info = lapack.dpotrf(Sc, lower=1, clean=0)
+        if info != 0:
+            return None
+        nu = lapack.dpotrs(Lc, Nu @ xu[:nc] + Nv @ xu[nc:] - h, lower=1)[0]
+        return xu - np.concatenate([Yu @ nu, Yv @ nu]), nu
+
+    def run(self, solver: Any, D: dict, b: int, xu: np.ndarray, z: np.ndarray, u: np.ndarray, mb: int,
+            rounds: int = 10) -> Optional[tuple]:
+        """The polish of map ``b`` of ``solver`` (a :class:`~torchppm.socp.ProjectionADMM`, data
+        ``D`` of :func:`assemble` with host copies) from the pieces where its iterate ``(z, u)``
+        (frame coordinates, ``(m, 4)``, host) lies on the boundary with a dual above
+        ``_POLISH_DUAL`` of the largest: pieces with a negative multiplier leave and violated
+        points' pieces enter, all linearised again at the projection of the answer (a
+        sequential QP), for up to ``rounds`` solves. Returns ``(x (2 nc,), z (m, 4), lambda
+        (m, 4))`` (``z`` the projection of the answer, ``lambda`` the multipliers in frame
+        coordinates) once every multiplier is ``>= 0``, the true constraints hold at the points
+        to half the acceptance tolerance and the answer lies within ``eps_prim`` of the points
+        it was linearised at (the linearisation error is of second order in that distance);
+        ``None`` when that does not happen (the violation grows tenfold, the linearisation does
+        not contract, an active piece at ``J_A = 0``, or ``rounds``)."""
+        S, m, nc = solver.settings, len(z), self.nc
+        if not self.ok or mb == 0:
+            return None
+        kind, K_in, d_in = solver.kind, solver.K_in, solver.delta_in
+        rows = D.setdefault("polish_rows", {})
+        if b not in rows:   # this map's frame rows, u and v columns (once per solve)
+            Gb = D["G_host"][4 * m * b:4 * m * (b + 1), 2 * nc * b:2 * nc * (b + 1)]
+            rows[b] = (Gb[:, :nc].tocsr(), Gb[:, nc:].tocsr())
+        Gu, Gv = rows[b]
+        y0 = D["y0_host"][b]
+        tol = 1e-6 * max(1.0, solver.K)
+        real = np.arange(m) < mb
+        c, n, apex = pieces(z, kind, K_in, d_in)
+        un = np.abs(u).max(1)
+        act = (c >= -1e-9 * max(1.0, solver.K)) & ((un > _POLISH_DUAL * max(float(un.max()), 1e-300)) & real)[:, None]
+        prev = prev_step = math.inf
+        for _ in range(rounds):
+            if (act.any(1) & apex).any():      # J_A = 0 on an active piece: no gradient, leave it to the iterations
+                log.debug("polish: an active piece at J_A = 0")
+                return None
+            out = self.kkt(Gu, Gv, y0, xu, z, act, c, n)
+            if out is None:
+                log.debug("polish: singular Schur complement")
+                return None
+            x, nu = out
+            y = (Gu @ x[:nc] + Gv @ x[nc:]).reshape(m, 4) + y0
+            neg = nu < -1e-9 * max(float(np.abs(nu).max()) if nu.size else 0.0, 1e-300)
+            viol = solver._point_violation(y)
+            bad = (viol > 0.5 * tol) & real
+            pi, pj = np.nonzero(act)
+            step = float(np.abs(y[pi] - z[pi]).max()) if pi.size else 0.0
+            settled = not neg.any() and not bad.any()
+            if settled and step <= S.eps_prim:
+                lam = np.zeros((m, 4))
+                np.add.at(lam, pi, nu[:, None] * n[pi, pj])
+                return x, project_frame_set(y, kind, K_in, d_in), lam
+            worst = float(viol[:mb].max())
+            log.debug("polish: %d pieces, %d negative, %d points violated (max %.3g), step %.3g",
+                      pi.size, int(neg.sum()), int(bad.sum()), worst, step)
+            if worst > max(tol, 10.0 * prev):   # diverging: the pieces are not those of the answer
+                log.debug("polish: diverging")
+                return None
+            if settled and step > 0.5 * prev_step:
+                # the pieces are settled but the linearisation does not contract (the curvature of
+                # the boundaries times the multipliers is not small against W): leave it to the iterations
+                log.debug("polish: the linearisation does not contract")
+                return None
+            prev, prev_step = worst, step if settled else math.inf
+            act[pi[neg], pj[neg]] = False
+            act |= (pieces(y, kind, K_in, d_in)[0] > 0) & bad[:, None]   # violated points enter
+            z = project_frame_set(y, kind, K_in, d_in)
+            c, n, apex = pieces(z, kind, K_in, d_in)
+        log.debug("polish: no answer in %d rounds", rounds)
+        return None
+
+
+def warm_start(solver: Any, D: dict, x: Any, rho: np.ndarray, warm: Optional[Sequence[Any]],
+               index: Sequence[torch.Tensor]):
+    """The first iterate of ``solver`` (a :class:`~torchppm.socp.ProjectionADMM`) for the data
+    ``D`` of :func:`assemble`: ``x (B, 2, nc)`` (the unconstrained minimisers) and ``rho (B,)``
+    are overwritten (in place) for the maps with an :class:`~torchppm.socp.ADMMWarm`: its ``x``
+    moved by the change of ``theta_hat``, its ``rho``, its ``z``, ``u`` on the rows matched by
+    identifier (``index``) and re-expressed in the new frames, then one projection of
+    ``G x + y0 + u``; cold maps get ``z = P(G x + y0)``, ``u = 0``. Returns ``(x, z, u, warmed
+    (B,) bool)`` in the solver's backend."""
+    xp, nc, m = solver.xp, len(solver.fc), D["m"]
+    B = len(index)
+    y0 = D["y0"]
+    z, u = xp.zeros_like(y0), xp.zeros_like(y0)
+    warmed = np.zeros(B, bool)
+    for b in range(B):
+        w = None if warm is None else warm[b]
+        if w is None or tuple(w.x.shape) != (nc, 2):
+            continue
+        xw = host(w.x).T.copy()
+        if w.theta_hat is not None and tuple(w.theta_hat.shape) == D["th"][b].shape:
+            xw += (D["th"][b][solver.fc] - host(w.theta_hat)[solver.fc]).T   # the step of theta_hat
+        x[b] = solver._arr(xw)
+        warmed[b] = True
+        rho[b] = w.rho
+        sel, frm = _match(w.index, index[b])
+        if sel.numel():
+            sel, frm = sel.numpy(), frm.numpy()
+            db = D["d"][b, sel]
+            z[b, sel] = solver._arr(to_frame(host(w.z)[frm], db))
+            u[b, sel] = solver._arr(to_frame(host(w.u)[frm], db))
+    y = solver._mv(D["G"], x).reshape(B, m, 4) + y0
+    v = y + u
+    zw = project_frame_set(v, solver.kind, solver.K_in, solver.delta_in)
+    wm = solver._arr(warmed)[:, None, None]
+    z = xp.where(wm, zw, project_frame_set(y, solver.kind, solver.K_in, solver.delta_in))
+    return x, z, xp.where(wm, v - zw, u * 0.0), warmed
