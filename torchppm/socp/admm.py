@@ -59,11 +59,13 @@ fine), ``rho`` and ``theta_hat`` of the previous solve, matched point by point t
 collocation indices: ``x`` moves by the change of ``theta_hat`` (consecutive projections of a
 registration differ by an optimiser step, mostly along the boundary: the moved ``x`` is about
 ten times closer to the new answer than ``theta_hat`` is), and ``(z, u)`` become one
-projection of ``G x + y0 + u`` (new points: ``u = 0``). Measured on the projections of the
-bundled swirl registration at ``K = 2`` (1 thread, replayed): the iterations alone needed a
-median of 130 per solve at the finest level (from 10-60 on cold problems) because the
-constraints at a few points converge slowly to the ``1e-6`` tolerance; with the polish the
-median is 0-1 iterations and the total 5x fewer iterations, 2.5x less CPU time.
+projection of ``G x + y0 + u`` (new points: ``u = 0``). Measured on the 180 projections of
+the bundled swirl registration at ``K = 2`` (1 thread, recorded and replayed): without the
+polish the finest level needed a median of 207 iterations per solve (10-60 on cold problems)
+because the constraints at a few points converge slowly to the ``1e-6`` tolerance; with it
+the median is 25 (0 on the coarser levels), 27535 iterations in all become 6092 and the CPU
+time 10.6 s becomes 4.9 s (``K = 3``: 8630 iterations, 1.6 s, 2 fallbacks become 314, 0.7 s,
+none).
 
 A result is ``ok`` only if the constraints hold at the points to the tolerance of the Clarabel
 path (``1e-6 max(1, K)``); callers fall back to Clarabel otherwise
