@@ -206,6 +206,7 @@ def projection_config(n: int, m: int, amp: float, repeats: int, seed: int = 0) -
                            "repeats": repeats, "reduced_ms_median": round(r_ms, 2),
                            "reduced_cpu_ms_median": round(r_cpu, 2), "admm_ms_median": round(a_ms, 2),
                            "admm_cpu_ms_median": round(a_cpu, 2), "admm_iterations": a.iterations,
+                           "admm_polished": a.polished,
                            "clarabel_ms_median": round(c_ms, 2),
                            "clarabel_cpu_ms_median": round(c_cpu, 2), "cvxpy_ms": round(ref_ms, 1),
                            "cvxpy_cpu_ms": round(ref_cpu, 1), "speedup_vs_clarabel_cpu": round(c_cpu / r_cpu, 1),
