@@ -86,7 +86,7 @@ import torch
 from .._checks import check_bool, check_choice, check_int, check_number
 from .assembly import constraint_violation, lifted_parts
 from .admm_parts import Anderson, Polish, XUpdate, assemble, host, warm_start
-from .cones import from_frame, ops, project_frame_set
+from .cones import frame_violation, from_frame, ops, project_frame_set
 from .objective import Parametrisation
 from .problem import PreparedPoints
 
@@ -410,18 +410,9 @@ class ProjectionADMM:
             res["it"][left] = it
         return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D, polished)
 
-    def _point_violation(self, y: Any) -> Any:
-        """Violation of the true constraints at frame coordinates ``y: (..., m, 4)`` per point ``(..., m)``."""
-        xp = ops(y)
-        a, b = y[..., 0], y[..., 1]
-        r = xp.hypot(y[..., 2], y[..., 3])
-        if self.kind == "iso":
-            return xp.maximum(xp.hypot(a, b) + r - self.K, 1.0 / self.K - (a - r))
-        return xp.maximum(r - (self.K - 1.0) / (self.K + 1.0) * a, r - a + self.delta)
-
     def _violation(self, y: Any) -> Any:
         """Largest violation per map of the true constraints at frame coordinates ``y: (B, m, 4)``."""
-        return self.xp.clip(self.xp.amax(self._point_violation(y), 1), 0.0)
+        return self.xp.clip(self.xp.amax(frame_violation(y, self.kind, self.K, self.delta), 1), 0.0)
 
     def _try_polish(self, which: np.ndarray, D: dict, xu: list, z: Any, u: Any, rho: np.ndarray,
                     points: Sequence[PreparedPoints], res: dict, done: np.ndarray, polished: np.ndarray, it: int) -> None:

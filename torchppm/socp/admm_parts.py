@@ -26,7 +26,7 @@ import scipy.sparse as sp
 import torch
 from scipy.linalg import lapack
 
-from .cones import ops, project_frame_set, to_frame
+from .cones import frame_violation, ops, project_frame_set, to_frame
 from .problem import PreparedPoints
 
 __all__ = ["assemble", "warm_start", "XUpdate", "Anderson", "Polish", "pieces", "host"]
@@ -413,7 +413,7 @@ class Polish:
             x, nu = out
             y = (Gu @ x[:nc] + Gv @ x[nc:]).reshape(m, 4) + y0
             neg = nu < -1e-9 * max(float(np.abs(nu).max()) if nu.size else 0.0, 1e-300)
-            viol = solver._point_violation(y)
+            viol = frame_violation(y, solver.kind, solver.K, solver.delta)
             bad = (viol > 0.5 * tol) & real
             pi, pj = np.nonzero(act)
             step = float(np.abs(y[pi] - z[pi]).max()) if pi.size else 0.0

@@ -38,7 +38,7 @@ from typing import Any, Union
 import numpy as np
 import torch
 
-__all__ = ["project_distortion_set", "project_frame_set", "to_frame", "from_frame", "Ops", "ops"]
+__all__ = ["project_distortion_set", "project_frame_set", "frame_violation", "to_frame", "from_frame", "Ops", "ops"]
 
 _TOL = 1e-12
 
@@ -275,6 +275,22 @@ def project_frame_set(y: Array, kind: str, K: float, delta: float) -> Array:
         a_, b_, r_ = _conf(xp, a, b, r, float(K), float(delta))
     f = r_ / xp.clip(r, 1e-300)     # J_A's direction kept (rho = 0 stays 0)
     return xp.stack([a_, b_, A1 * f, A2 * f], -1)
+
+
+def frame_violation(y: Array, kind: str, K: float, delta: float) -> Array:
+    """Violation per point ``(..., m)`` of the bound (eqs. 23 + 26, or 28) at frame coordinates
+    ``y: (..., m, 4)`` = ``(alpha, beta, J_A)`` (:func:`to_frame`; ``alpha = J_S . d``,
+    ``|J_S| = |(alpha, beta)|``): positive outside, ``<= 0`` inside.
+
+    >>> frame_violation(np.array([[1.0, 0.0, 0.0, 0.0], [3.0, 0.0, 0.0, 0.0]]), "iso", 2.0, 0.1).tolist()
+    [-0.5, 1.0]
+    """
+    xp = ops(y)
+    a, b = y[..., 0], y[..., 1]
+    r = xp.hypot(y[..., 2], y[..., 3])
+    if kind == "iso":
+        return xp.maximum(xp.hypot(a, b) + r - K, 1.0 / K - (a - r))
+    return xp.maximum(r - (K - 1.0) / (K + 1.0) * a, r - a + delta)
 
 
 def project_distortion_set(g: torch.Tensor, d: torch.Tensor, kind: str, K: float, delta: float) -> torch.Tensor:
