@@ -137,3 +137,14 @@ def test_defaults_on_bundled_pairs(pair, kw, measured, elastix):
     assert res.qc.folds == 0 and res.certificate.locally_injective
     levels = [h["level"] for h in res.history]
     assert levels.count(2) > 20  # the finest level refines (it does not end at its start)
+
+
+def test_stationary_subsampled_level_ends_without_moving():
+    # identical images: the sub-sampled gradient at the identity is below Adam's eps; the step is
+    # not taken (Adam would turn the noise into a full step) and the level ends at its next
+    # observation, so the map stays the identity exactly
+    g = torch.Generator().manual_seed(7)
+    img = torch.nn.functional.avg_pool2d(torch.rand(1, 1, 160, 160, generator=g), 5, 1, 2)[0]
+    res = register(img, img, metric="ncc", grid=6, levels=1, samples=2048, eval_every=5, max_iter=60)
+    assert len(res.history) <= 6
+    assert float(res.displacement.abs().max()) == 0.0

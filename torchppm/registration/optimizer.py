@@ -126,12 +126,21 @@ class LevelOptimizer:
             return value
 
         before = self.theta(b)
-        value = float(opt.step(closure).detach())
-        if self.stochastic:  # an estimate: the best iterate comes from :meth:`observe`
-            return value
-        # a gradient below Adam's eps is resampling noise: the pair is at a stationary point
+        if self.kind == "adam":
+            with torch.enable_grad():
+                value = float(closure().detach())
+        else:
+            value = float(opt.step(closure).detach())
+        # a gradient below Adam's eps is resampling noise: the pair is at a stationary point (a
+        # sub-sampled gradient is a mean over thousands of pixels too: the same test holds)
         grads = [p.grad for p in leaves if p.grad is not None]
         self._stationary[b] = bool(grads) and max(float(g.abs().max()) for g in grads) < self.adam_eps
+        if self.kind == "adam" and not (self.stochastic and self._stationary[b]):
+            # (a stationary sub-sampled step is not taken: Adam would turn the noise into a full
+            # step, and the level ends at its next observation, see :meth:`finished`)
+            opt.step()
+        if self.stochastic:  # an estimate: the best iterate comes from :meth:`observe`
+            return value
         if value < self._min[b]:
             self._min[b] = value
             self._best[b] = before  # the loss was measured at the map before the step
