@@ -584,18 +584,20 @@ def test_subprocess_exit_codes(tmp_path):
 
 
 def test_sigint_leaves_nothing(tmp_path):
-    f = _texture(96)
-    pf, pm = _png(tmp_path / "f.png", f), _png(tmp_path / "m.png", np.roll(f, 2, axis=1))
+    # a registration of several seconds (256^2 LNCC: ~150 steps of ~35 ms), so that the signal
+    # lands inside it and not in the last outputs or the interpreter's shutdown
+    f = _texture(256)
+    pf, pm = _png(tmp_path / "f.png", f), _png(tmp_path / "m.png", np.roll(f, 6, axis=1))
     o = tmp_path / "o"
     o.mkdir()
     (o / "w.png").write_bytes(b"keep")
     before = _state(tmp_path)
     p = _cli("register", pf, pm, "--out", str(o / "w.png"), "--report", str(o / "r.json"), "--grid", "19",
-             "--levels", "2", "--max-iter", "400")
+             "--levels", "2", "--max-iter", "400", "--metric", "lncc")
     # wait until the registration runs (tqdm draws on stderr), then interrupt it
     t0 = time.time()
     while time.time() - t0 < 60:
-        time.sleep(0.5)
+        time.sleep(0.2)
         if p.poll() is not None:
             break
         if "it/s" in _peek(p) or time.time() - t0 > 12:
