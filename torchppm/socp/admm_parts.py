@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 #: band Cholesky (CPU) when the bandwidth is below this fraction of the size
 _BAND_FRACTION = 0.25
 #: the polish keeps ``W^-1`` densely up to this size
-_DENSE_INVERSE = 2000
+_DENSE_INVERSE = 600
 #: the polish starts from the pieces whose point has a dual above this fraction of the largest
 _POLISH_DUAL = 1e-2
 
