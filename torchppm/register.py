@@ -132,14 +132,9 @@ class Registration:
             (:mod:`torchppm.registration.sampling`; ``None``: every pixel, every step; not for
             ``"lncc"``; ``"auto"``, the default: :data:`AUTO_SAMPLES` -- 2048 for ``"mi"``,
             16384 for ``"ncc"``, every pixel for ``"ssd"``); the step is halved at every observed
-            loss without progress (:class:`~torchppm.registration.optimizer.LevelOptimizer`).
-            Measured on the bundled 256 x 256 pairs (CPU time, 1 thread; the table in
-            :mod:`torchppm.registration.sampling`), the defaults against NCC on every pixel and
-            MI on 4096: ``smooth`` 0.94 s / 1.03 s at EPE 0.027 px either way, ``affine``
-            0.75 s / 0.71 s at EPE 0.032 / 0.085 px (every pixel: the finest level ends at its
-            start), ``misaligned`` (``init="affine"``) 1.08 s / 2.54 s at 0.046 / 0.095 px,
-            ``multimodal`` 1.35 s / 1.89 s at 0.091 / 0.106 px; ``swirl`` (projected) no
-            faster (its projections dominate). eval_every: the loss is
+            loss without progress (:class:`~torchppm.registration.optimizer.LevelOptimizer`);
+            the measured effect on the bundled pairs is tabulated in
+            :mod:`torchppm.registration.sampling`. eval_every: the loss is
             observed every ``eval_every`` iterations there, on a fixed random sub-lattice of
             :data:`~torchppm.registration.sampling.OBSERVED_PIXELS` pixels on the levels of
             twice as many, else on every pixel (best iterate, convergence;

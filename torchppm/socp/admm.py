@@ -265,13 +265,7 @@ class ProjectionADMM:
         return torch.as_tensor(a, device=self.device) if self.backend == "torch" else a
 
     def _sparse(self, A: sp.csr_matrix) -> Any:
-        if self.backend == "numpy":
-            return A
-        with warnings.catch_warnings():   # "sparse CSR support is in beta": mv / mm are all we use
-            warnings.simplefilter("ignore", UserWarning)
-            return torch.sparse_csr_tensor(torch.from_numpy(A.indptr.astype(np.int64)),
-                                           torch.from_numpy(A.indices.astype(np.int64)), torch.from_numpy(A.data),
-                                           size=A.shape, device=self.device, check_invariants=False)
+        return A if self.backend == "numpy" else _torch_csr(A, self.device)
 
     def _data(self, points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat: Sequence[Any]) -> dict:
         """Padded per-map data (:func:`~torchppm.socp.admm_parts.assemble`) in this solver's backend."""
@@ -457,3 +451,12 @@ class ProjectionADMM:
                                   int(res["it"][b]), secs, obj, viol, warm, nfact,
                                   bool(polished is not None and polished[b])))
         return out
+
+
+def _torch_csr(A: sp.csr_matrix, device: torch.device) -> torch.Tensor:
+    """A scipy CSR matrix as a torch sparse CSR tensor on ``device``."""
+    with warnings.catch_warnings():   # "sparse CSR support is in beta": mv / mm are all we use
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(torch.from_numpy(A.indptr.astype(np.int64)),
+                                       torch.from_numpy(A.indices.astype(np.int64)), torch.from_numpy(A.data),
+                                       size=A.shape, device=device, check_invariants=False)
