@@ -45,7 +45,7 @@ import torch
 from .._checks import check_points
 from ..bases.base import Basis
 from ..energies import feature_design, theta_to_numpy
-from .assembly import ConeData, assemble, constraint_violation, lifted_parts, similarity_rows
+from .assembly import ConeData, assemble, constraint_violation, similarity_at, similarity_rows
 from .admm import ADMMResult, ADMMSettings, ADMMWarm, ProjectionADMM
 from .clarabel_backend import ClarabelBackend
 from .cones import project_distortion_set
@@ -193,7 +193,7 @@ class DistortionSOCP:
         ([1.0, 0.0], 0.0)
         """
         pp = self.prepare(points)
-        JS, JA = _similarity_flat(theta_to_numpy(theta, self.p).T.reshape(-1), pp)
+        JS, JA = similarity_at(pp.Dx, pp.Dy, theta_to_numpy(theta, self.p))
         return torch.from_numpy(JS), torch.from_numpy(JA)
 
     def violation(self, theta: Any, points: Any, frames: Optional[Any] = None) -> float:
@@ -276,7 +276,7 @@ class DistortionSOCP:
             theta[:] = np.nan
         viol = float("nan")
         if np.isfinite(theta).all():
-            JS, JA = _similarity_flat(flat, step.points)
+            JS, JA = similarity_at(step.points.Dx, step.points.Dy, theta)
             viol = constraint_violation(self.kind, self.K, self.delta, JS, JA, step.frames)
             if self.positional == "hard" and s.shape[0]:
                 viol = max(viol, float(np.abs(step.handle_rows @ theta - step.dst).max()))
@@ -290,11 +290,3 @@ class DistortionSOCP:
             log.info("DistortionSOCP: %s status %s (violation %.3g)", backend, status, viol)
         return SolveResult(torch.from_numpy(theta), status, bool(good), raw.iterations, float(raw.seconds),
                            float(setup), obj, int(ncons), viol, {"backend": backend, **info})
-
-
-def _similarity_flat(flat: np.ndarray, pp: PreparedPoints) -> Tuple[np.ndarray, np.ndarray]:
-    """``J_S``, ``J_A`` (eq. 19), ``(m, 2)`` each, of the flat ``theta`` (``2p``) at ``pp``
-    (four sparse products for the lifted gradients, then :func:`~torchppm.socp.assembly.lifted_parts`)."""
-    p = pp.Dx.shape[1]
-    u, v = flat[:p], flat[p:]
-    return lifted_parts(np.stack([pp.Dx @ u, pp.Dy @ u, pp.Dx @ v, pp.Dy @ v], 1))

@@ -84,7 +84,7 @@ import scipy.sparse as sp
 import torch
 
 from .._checks import check_bool, check_choice, check_int, check_number
-from .assembly import constraint_violation, lifted_parts
+from .assembly import constraint_violation, similarity_at
 from .admm_parts import Anderson, Polish, XUpdate, assemble, host, warm_start
 from .cones import frame_violation, from_frame, ops, project_frame_set
 from .objective import Parametrisation
@@ -437,8 +437,7 @@ class ProjectionADMM:
             viol = 0.0
             db = D["d"][b, :mb]
             if mb:
-                gx, gy = sp.csr_matrix(pp.Dx) @ theta, sp.csr_matrix(pp.Dy) @ theta   # (m, 2): (u_x, v_x), (u_y, v_y)
-                JS, JA = lifted_parts(np.stack([gx[:, 0], gy[:, 0], gx[:, 1], gy[:, 1]], 1))   # eq. (19)
+                JS, JA = similarity_at(pp.Dx, pp.Dy, theta)   # eq. (19)
                 viol = constraint_violation(self.kind, self.K, self.delta, JS, JA, db)
             dlt = theta - D["th"][b]
             obj = float(np.einsum("ik,ik->", dlt, self.gram @ dlt))

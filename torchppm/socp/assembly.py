@@ -38,13 +38,15 @@ from typing import TYPE_CHECKING, Any, Dict, List, Sequence, Tuple
 import numpy as np
 import scipy.sparse as sp
 
+from .cones import bound_violation
 from .problem import StepData
 from .settings import SOCPSettings
 
 if TYPE_CHECKING:  # pragma: no cover
     from .objective import Objective, Parametrisation
 
-__all__ = ["ConeData", "assemble", "similarity_rows", "lifted_parts", "point_violations", "constraint_violation"]
+__all__ = ["ConeData", "assemble", "similarity_rows", "lifted_parts", "similarity_at", "point_violations",
+           "constraint_violation"]
 
 
 @dataclass(eq=False)
@@ -116,6 +118,18 @@ def lifted_parts(g: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     return JS, JA
 
 
+def similarity_at(Dx: sp.spmatrix, Dy: sp.spmatrix, theta: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """``J_S``, ``J_A`` (eq. 19), ``(m, 2)`` each, of ``theta: (p, 2)`` at the points of the
+    design rows ``Dx, Dy: (m, p)`` (the lifted gradients, then :func:`lifted_parts`).
+
+    >>> JS, JA = similarity_at(sp.csr_matrix([[1.0, 0.0]]), sp.csr_matrix([[0.0, 1.0]]), np.eye(2))  # u = x, v = y
+    >>> JS.tolist(), JA.tolist()
+    ([[1.0, 0.0]], [[0.0, 0.0]])
+    """
+    gx, gy = Dx @ theta, Dy @ theta   # (m, 2): (u_x, v_x), (u_y, v_y)
+    return lifted_parts(np.stack([gx[:, 0], gy[:, 0], gx[:, 1], gy[:, 1]], 1))
+
+
 def point_violations(kind: str, K: float, delta: float, JS: np.ndarray, JA: np.ndarray, d: np.ndarray) -> np.ndarray:
     """Per-point violation of (23)+(26) or (28) with the auxiliaries eliminated: ``(m,)``,
     ``<= 0`` where the point satisfies its constraints (negative: the margin).
@@ -126,11 +140,7 @@ def point_violations(kind: str, K: float, delta: float, JS: np.ndarray, JA: np.n
     >>> point_violations("iso", 2.0, 0.1, np.concatenate([I, 3 * I]), np.concatenate([Z, Z]), np.concatenate([I, I]))
     array([-0.5,  1. ])
     """
-    ns, na = np.linalg.norm(JS, axis=1), np.linalg.norm(JA, axis=1)
-    dS = (JS * d).sum(1)
-    if kind == "iso":
-        return np.maximum(ns + na - K, 1.0 / K - (dS - na))
-    return np.maximum(na - (K - 1.0) / (K + 1.0) * dS, na - dS + delta)
+    return bound_violation(kind, K, delta, np.linalg.norm(JS, axis=1), np.linalg.norm(JA, axis=1), (JS * d).sum(1))
 
 
 def constraint_violation(kind: str, K: float, delta: float, JS: np.ndarray, JA: np.ndarray,

@@ -38,7 +38,7 @@ from typing import Any, Union
 import numpy as np
 import torch
 
-__all__ = ["project_distortion_set", "project_frame_set", "frame_violation", "to_frame", "from_frame", "Ops", "ops"]
+__all__ = ["project_distortion_set", "project_frame_set", "frame_violation", "bound_violation", "to_frame", "from_frame", "Ops", "ops"]
 
 _TOL = 1e-12
 
@@ -277,6 +277,21 @@ def project_frame_set(y: Array, kind: str, K: float, delta: float) -> Array:
     return xp.stack([a_, b_, A1 * f, A2 * f], -1)
 
 
+def bound_violation(kind: str, K: float, delta: float, ns: Array, na: Array, dS: Array) -> Array:
+    """The bound (eqs. 23 + 26, or 28) with the auxiliaries eliminated, per point: from
+    ``|J_S|``, ``|J_A|`` and ``J_S . d`` (arrays of one shape) -> positive outside, ``<= 0``
+    inside. The one formula of :func:`frame_violation` and
+    :func:`~torchppm.socp.assembly.point_violations`.
+
+    >>> bound_violation("iso", 2.0, 0.1, np.array([1.0, 3.0]), np.zeros(2), np.array([1.0, 3.0])).tolist()
+    [-0.5, 1.0]
+    """
+    xp = ops(ns)
+    if kind == "iso":
+        return xp.maximum(ns + na - K, 1.0 / K - (dS - na))
+    return xp.maximum(na - (K - 1.0) / (K + 1.0) * dS, na - dS + delta)
+
+
 def frame_violation(y: Array, kind: str, K: float, delta: float) -> Array:
     """Violation per point ``(..., m)`` of the bound (eqs. 23 + 26, or 28) at frame coordinates
     ``y: (..., m, 4)`` = ``(alpha, beta, J_A)`` (:func:`to_frame`; ``alpha = J_S . d``,
@@ -287,10 +302,7 @@ def frame_violation(y: Array, kind: str, K: float, delta: float) -> Array:
     """
     xp = ops(y)
     a, b = y[..., 0], y[..., 1]
-    r = xp.hypot(y[..., 2], y[..., 3])
-    if kind == "iso":
-        return xp.maximum(xp.hypot(a, b) + r - K, 1.0 / K - (a - r))
-    return xp.maximum(r - (K - 1.0) / (K + 1.0) * a, r - a + delta)
+    return bound_violation(kind, K, delta, xp.hypot(a, b), xp.hypot(y[..., 2], y[..., 3]), a)
 
 
 def project_distortion_set(g: torch.Tensor, d: torch.Tensor, kind: str, K: float, delta: float) -> torch.Tensor:
