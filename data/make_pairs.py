@@ -230,6 +230,13 @@ class Swirl:
         }
 
 
+def similarity_matrix(theta, scale, t=1.0):
+    """``scale^t Rot(t theta)``: the linear part of a similarity, at fraction ``t`` of the way."""
+    a = t * theta
+    s = scale ** t
+    return s * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+
 class Affine:
     """Rotation by ``angle_deg`` and isotropic scaling by ``scale`` about the
     image centre, applied to the image CONTENT: the content at fixed pixel x
@@ -245,9 +252,7 @@ class Affine:
         self.scale = scale
 
     def _mat(self, t):
-        a = t * self.theta
-        s = self.scale ** t
-        return s * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        return similarity_matrix(self.theta, self.scale, t)
 
     def __call__(self, p, t=1.0):
         m_inv = np.linalg.inv(self._mat(t))
@@ -290,9 +295,7 @@ class Misaligned:
         self.bumps = GaussianBumps(seed=seed, target_px=bump_px)
 
     def _mat(self, t):
-        a = t * self.theta
-        s = self.scale ** t
-        return s * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        return similarity_matrix(self.theta, self.scale, t)
 
     def __call__(self, p, t=1.0):
         m_inv = np.linalg.inv(self._mat(t))
