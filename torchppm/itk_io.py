@@ -76,10 +76,7 @@ def read_itk_image(path: PathLike, slice_index: Optional[int] = None) -> Tuple[n
     """
     sitk = import_sitk()
     path = os.fspath(path)
-    try:
-        img = sitk.ReadImage(path)
-    except RuntimeError as exc:
-        raise ValueError(f"image: cannot read {path!r}: {' '.join(str(exc).split())[-300:]}") from exc
+    img = _read(sitk, path, "image")
     dim = img.GetDimension()
     if dim == 2:
         _pick(1, slice_index, "slice", path)
@@ -221,10 +218,7 @@ def read_itk_displacement(path: PathLike, moving: Optional[ImageMeta] = None) ->
     """
     sitk = import_sitk()
     path = os.fspath(path)
-    try:
-        img = sitk.ReadImage(path)
-    except RuntimeError as exc:
-        raise ValueError(f"path: cannot read {path!r}: {' '.join(str(exc).split())[-300:]}") from exc
+    img = _read(sitk, path, "path")
     dim, comps = img.GetDimension(), img.GetNumberOfComponentsPerPixel()
     if dim != 2 or comps != 2:
         size = " x ".join(str(s) for s in img.GetSize())
@@ -235,3 +229,11 @@ def read_itk_displacement(path: PathLike, moving: Optional[ImageMeta] = None) ->
         raise ValueError(f"path: field in {path!r} contains NaN or inf values")
     meta = ImageMeta(**_geometry(img))
     return torch.from_numpy(np.ascontiguousarray(physical_to_displacement(v, meta, moving))), meta
+
+
+def _read(sitk: Any, path: str, name: str) -> Any:
+    """``sitk.ReadImage(path)``; ITK's error becomes a ``ValueError`` naming the argument ``name``."""
+    try:
+        return sitk.ReadImage(path)
+    except RuntimeError as exc:
+        raise ValueError(f"{name}: cannot read {path!r}: {' '.join(str(exc).split())[-300:]}") from exc
