@@ -33,8 +33,9 @@ swirl      4.16 s    3.50 s   0.098 / 0.098 (the same steps: every pixel, see be
 
 0 folds and a certificate on every pair. On ``affine`` the finest level ended at its start with
 every pixel (its first full steps left it above its start loss) and refines now; on
-``identity`` the sub-sampled finest level takes 31 steps before its step has halved away (one
-before). NCC sub-lattices below 16384 pixels (8192, 4096) ended the finest level before it
+``identity`` a sub-sampled step whose gradient is below Adam's eps is not taken and the level
+ends at its next observation (6 steps; Adam had turned that noise into full steps, 31 of them,
+0.22 s in the table). NCC sub-lattices below 16384 pixels (8192, 4096) ended the finest level before it
 improved (EPE 0.066-0.30 px); ``eval_every=3`` ended ``affine``'s at its start, 8 took longer.
 A level after one projected on many of its steps keeps every pixel
 (:data:`torchppm.registration.levels.MAX_PROJECTED`: ``swirl``).
