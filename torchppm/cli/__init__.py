@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 import traceback
 from typing import Optional, Sequence
@@ -19,7 +20,7 @@ from typing import Optional, Sequence
 from .._threads import set_threads
 from .common import CLIError
 
-__all__ = ["main", "build_parser", "COMMAND_MODULES"]
+__all__ = ["main", "run", "build_parser", "COMMAND_MODULES"]
 
 #: sub-command modules of this package, in ``--help`` order
 COMMAND_MODULES = ("register_cmd", "deform_cmd", "certify_cmd", "qc_cmd", "transform_points_cmd", "batch_cmd")
@@ -91,3 +92,23 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     msg = " ".join(msg.split()) or "failed"
     print(f"torchppm {args.command}: error: {msg}", file=sys.stderr)
     return 2
+
+
+def run() -> None:
+    """The ``torchppm`` command (``python -m torchppm.cli`` and the console script): exit with
+    :func:`main`'s status. After an interrupt (130) the process exits at once, streams flushed
+    (``os._exit``): a ``KeyboardInterrupt`` that passed through an ``exec`` on its way to
+    :func:`main` (dataclass creation, a lazy import) makes the interpreter's own exit re-raise
+    ``SIGINT`` (status -2 instead of 130), although :func:`main` handled it.
+
+    >>> import subprocess, sys
+    >>> subprocess.run([sys.executable, "-m", "torchppm.cli", "--threads", "0", "qc", "x"],
+    ...                capture_output=True).returncode
+    2
+    """
+    code = main()
+    if code == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    sys.exit(code)

@@ -1,6 +1,4 @@
 """``python -m torchppm.cli``: the ``torchppm`` command."""
-import sys
+from . import run
 
-from . import main
-
-sys.exit(main())
+run()
