@@ -11,7 +11,9 @@ One JSON line per run, each with ``machine`` (CPU count and model, Python, torch
 ``loadavg_1min`` before and after (and the 5-minute figure before), and:
 
 * ``{"bench": "batch", "backend": "pool", "workers": 1}`` (in this process),
-  ``{"backend": "pool", "workers": 2}`` (a spawned process pool) and ``{"backend":
+  ``{"backend": "pool", "workers": 2, "start_method": ...}`` (a process pool per
+  ``--start-methods``: ``auto``, the default, forks this process; ``spawn`` starts fresh
+  interpreters that import torch) and ``{"backend":
   "dask_local", "workers": 2}`` (``connect("local", 2)``: a LocalCluster):
   ``wall_s`` and ``pairs_per_s`` **with start-up**: from the call to the end, so the pool's
   worker processes (spawn, imports) and the LocalCluster (scheduler, nannies, workers; its
@@ -198,10 +200,15 @@ def main(argv: Optional[List[str]] = None) -> None:
     ap.add_argument("--max-iter", type=int, default=60, dest="max_iter")
     ap.add_argument("--repeat", type=int, default=1, help="repetitions of the batch runs (ratios within each)")
     ap.add_argument("--no-dask", action="store_true", dest="no_dask")
+    ap.add_argument("--start-methods", default="auto,spawn", dest="start_methods",
+                    help="comma-separated start methods of the 2-worker pool runs (the first is the one "
+                         "the Dask run is compared with)")
     a = ap.parse_args(argv)
+    a.start_methods = [m.strip() for m in a.start_methods.split(",") if m.strip()]
     if a.quick:
         a.pairs, a.loop_pairs = 10, 2
     from torchppm.batch import register_many
+    from torchppm.batch.backends import pool_context
 
     env0 = dict(os.environ)
     opts = dict(grid=a.grid, levels=a.levels, max_iter=a.max_iter)
@@ -212,12 +219,13 @@ def main(argv: Optional[List[str]] = None) -> None:
         out.append(rec)
         print(dumps(rec), flush=True)
 
-    def run(name: str, workers: int, folder: str, client_factory=None) -> Dict[str, Any]:
+    def run(name: str, workers: int, folder: str, client_factory=None, start_method: str = "auto") -> Dict[str, Any]:
         load0, cpu0 = os.getloadavg(), cpu_now()
         with result_times() as stamps:
             t0 = time.perf_counter()
             if client_factory is None:
-                s = register_many(manifest, folder, workers=workers, progress=False, **opts)
+                s = register_many(manifest, folder, workers=workers, progress=False, start_method=start_method,
+                                  **opts)
             else:
                 client = client_factory()  # cluster start-up is part of the run
                 try:
@@ -236,12 +244,16 @@ def main(argv: Optional[List[str]] = None) -> None:
         best_rate, lowest_cpu = 0.0, float("inf")
         for rep in range(a.repeat):
             recs = {}
-            for w in (1, 2):
-                recs[w] = rec = run("pool", w, os.path.join(tmp, f"pool{w}_{rep}"))
-                if w == 2:
-                    rec["speedup_vs_1_worker"] = _ratio(rec["pairs_per_s"], recs[1]["pairs_per_s"])
-                    rec["steady_speedup_vs_1_worker"] = _ratio(rec["steady_pairs_per_s"], recs[1]["steady_pairs_per_s"])
-                rec["repeat"] = rep
+            recs[1] = rec = run("pool", 1, os.path.join(tmp, f"pool1_{rep}"))
+            rec.update(start_method=None, repeat=rep)
+            emit(rec)
+            for j, sm in enumerate(a.start_methods):
+                rec = run("pool", 2, os.path.join(tmp, f"pool2_{sm}_{rep}"), start_method=sm)
+                recs[2 if j == 0 else f"2-{sm}"] = rec
+                rec.update(start_method=sm, start_method_used=pool_context(sm, threads=1).get_start_method(),
+                           speedup_vs_1_worker=_ratio(rec["pairs_per_s"], recs[1]["pairs_per_s"]),
+                           steady_speedup_vs_1_worker=_ratio(rec["steady_pairs_per_s"], recs[1]["steady_pairs_per_s"]),
+                           repeat=rep)
                 emit(rec)
             if not a.no_dask:
                 from torchppm.batch.backends import connect

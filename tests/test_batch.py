@@ -19,8 +19,10 @@ from benchmarks.batch import make_pairs
 from torchppm import BSplineBasis, Domain, PlanarMap, certify
 from torchppm.batch import SUMMARY_FIELDS, certify_tiled, read_manifest, register_many
 from torchppm.batch import manifest as manifest_mod
-from torchppm.batch.backends import connect
+from torchppm.batch import backends
+from torchppm.batch.backends import connect, pool_context
 from torchppm.batch.runner import LOCK_NAME
+from torchppm._threads import torch_threads
 from torchppm.cli import main
 
 OPTS = dict(grid=6, levels=1, max_iter=15)
@@ -83,6 +85,8 @@ def test_outputs_and_summary(reference):
 
 
 def test_pool_and_dask_match_loop(pairs, reference, cluster, tmp_path):
+    with torch_threads(2):  # this process's OpenMP team exists before the pool forks
+        torch.randn(512, 512) @ torch.randn(512, 512)
     pool = register_many(pairs, str(tmp_path / "pool"), workers=2, progress=False, **OPTS)
     assert pool.backend == "pool(2)"
     _same(pool.records, reference.records)
@@ -93,6 +97,47 @@ def test_pool_and_dask_match_loop(pairs, reference, cluster, tmp_path):
         ref = np.load(os.path.join(reference.out_dir, r["id"], "displacement.npy"))
         for s in (pool, dask):
             assert np.array_equal(np.load(os.path.join(s.out_dir, r["id"], "displacement.npy")), ref)
+
+
+@pytest.mark.slow  # two spawned workers import torch (~10 s on a loaded machine)
+def test_spawned_pool_matches_loop(pairs, reference, tmp_path):
+    pool = register_many(pairs, str(tmp_path / "spawn"), workers=2, progress=False, start_method="spawn", **OPTS)
+    _same(pool.records, reference.records)
+
+
+def test_pool_context_rules():
+    fork = "fork" in __import__("multiprocessing").get_all_start_methods()
+    assert pool_context("auto").get_start_method() == ("fork" if fork else "spawn")
+    assert pool_context("auto", threads=2).get_start_method() == "spawn"
+    assert pool_context("auto", threads=1, device="cuda:0").get_start_method() == "spawn"
+    assert pool_context("spawn").get_start_method() == "spawn"
+    with pytest.raises(ValueError, match="start_method.*one CPU thread"):
+        pool_context("fork", threads=2)
+    with pytest.raises(ValueError, match="start_method"):
+        pool_context("threads")
+    with pytest.raises(TypeError, match="start_method"):
+        pool_context(1)
+
+
+def test_pair_runs_on_one_thread(pairs, tmp_path, monkeypatch):
+    """A pair's registration gets threads=1 unless the options say otherwise (the policy would
+    pick 2 threads for a large pair, which a forked worker must not start)."""
+    reg_mod = sys.modules["torchppm.register"]
+    from torchppm.batch.task import run_pair
+
+    seen = []
+    real = reg_mod.register
+
+    def spy(*a, **k):
+        seen.append(k.get("threads"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(reg_mod, "register", spy)
+    row = read_manifest(pairs)[0]
+    assert run_pair(row, str(tmp_path / "a"), dict(OPTS))["status"] == "ok"
+    assert run_pair(row, str(tmp_path / "b"), dict(OPTS, threads=None))["status"] == "ok"
+    assert run_pair(row, str(tmp_path / "c"), dict(OPTS, threads=2))["status"] == "ok"
+    assert seen == [1, 1, 2]
 
 
 def _worker_settings(dask_worker):

@@ -46,6 +46,33 @@ def test_torch_threads_restores_the_setting_and_registration_uses_the_policy():
     assert torch.get_num_threads() == before
 
 
+def _threads_in_child(n, queue):
+    with _threads.torch_threads(n):  # would hang in OpenMP with n > 1 threads after the parent's team
+        x = torch.randn(400, 400, generator=torch.Generator().manual_seed(0))
+        queue.put((_threads.in_forked_child(), torch.get_num_threads(), float((x @ x).sum())))
+
+
+@pytest.mark.skipif("fork" not in __import__("multiprocessing").get_all_start_methods(), reason="no fork here")
+def test_forked_child_runs_on_one_thread():
+    import multiprocessing
+
+    x = torch.randn(400, 400, generator=torch.Generator().manual_seed(0))
+    with _threads.torch_threads(2):
+        ref = float((x @ x).sum())  # this process's OpenMP team of 2 exists now
+    assert not _threads.in_forked_child() and _threads.fork_safe(2) == 2
+    ctx = multiprocessing.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_threads_in_child, args=(2, q))
+    p.start()
+    try:
+        forked, n, val = q.get(timeout=60)
+    finally:
+        if p.is_alive():
+            p.kill()
+        p.join()
+    assert forked and n == 1 and val == pytest.approx(ref, rel=1e-5)
+
+
 @pytest.mark.parametrize("argv", [["--threads", "2", "qc", "f.npy"], ["qc", "f.npy", "--threads", "2"]])
 def test_cli_threads_before_or_after_the_subcommand(argv):
     assert build_parser().parse_args(argv).threads == 2

@@ -12,10 +12,14 @@ torch's default 2 threads than with 1 on a 2-core machine at load average 4-5). 
   one), ``min(cores, 2)`` above.
 
 :func:`torch_threads` applies a count for the duration of a block and restores the previous
-one, so library calls do not change the caller's setting.
+one, so library calls do not change the caller's setting. In a process forked after torchppm
+was imported (a ``fork`` pool or Dask worker, a DataLoader worker) it applies one thread
+(:func:`fork_safe`): GNU OpenMP's thread team does not survive ``fork``, and a forked child
+that enters a parallel region with two or more threads after its parent used OpenMP hangs.
 """
 from __future__ import annotations
 
+import logging
 import os
 from contextlib import contextmanager
 from typing import Iterator, Optional
@@ -24,12 +28,47 @@ import torch
 
 from ._checks import check_int
 
-__all__ = ["SMALL_PIXELS", "usable_cores", "choose_threads", "set_threads", "get_threads", "torch_threads"]
+__all__ = ["SMALL_PIXELS", "usable_cores", "choose_threads", "set_threads", "get_threads", "torch_threads",
+           "in_forked_child", "fork_safe"]
 
 #: problems with fewer pixels than this run on one thread (a 512 x 512 image)
 SMALL_PIXELS = 512 * 512
 
+log = logging.getLogger(__name__)
+
 _explicit: Optional[int] = None
+_forked = False
+
+
+def _mark_forked() -> None:
+    global _forked
+    _forked = True
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_mark_forked)
+
+
+def in_forked_child() -> bool:
+    """Whether this process was forked from one that had imported torchppm.
+
+    >>> in_forked_child()
+    False
+    """
+    return _forked
+
+
+def fork_safe(threads: int) -> int:
+    """``threads``, or 1 in a forked child (:func:`in_forked_child`; see the module).
+
+    >>> fork_safe(2)
+    2
+    """
+    threads = check_int(threads, "threads", lo=1)
+    if _forked and threads > 1:
+        log.debug("forked process: %d torch threads requested, using 1", threads)
+        return 1
+    return threads
 
 
 def usable_cores() -> int:
@@ -99,7 +138,8 @@ def choose_threads(n_pixels: int, threads: Optional[int] = None, cores: Optional
 
 @contextmanager
 def torch_threads(threads: int) -> Iterator[int]:
-    """Run a block with ``threads`` torch intra-op threads, restoring the previous count after.
+    """Run a block with ``threads`` torch intra-op threads (one in a forked child), restoring the
+    previous count after.
 
     >>> before = torch.get_num_threads()
     >>> with torch_threads(1):
@@ -108,7 +148,7 @@ def torch_threads(threads: int) -> Iterator[int]:
     >>> torch.get_num_threads() == before
     True
     """
-    threads = check_int(threads, "threads", lo=1)
+    threads = fork_safe(threads)
     old = torch.get_num_threads()
     if threads != old:
         torch.set_num_threads(threads)

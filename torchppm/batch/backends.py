@@ -1,7 +1,15 @@
 """Where the tasks of a batch run: in-process (:func:`run_local`, ``workers=1``), a local
-process pool (:func:`run_pool`: spawn context, one torch thread per worker, imports paid once
-per worker) or a Dask cluster (:func:`run_dask`, the ``torchppm[distributed]`` extra). Each
-yields ``(index, result)`` as tasks finish; every backend runs the same task function.
+process pool (:func:`run_pool`: one torch thread per worker, workers started as
+:func:`pool_context` says) or a Dask cluster (:func:`run_dask`, the ``torchppm[distributed]``
+extra). Each yields ``(index, result)`` as tasks finish; every backend runs the same task function.
+
+Pool start-up. A spawned worker imports torch and torchppm (~2 s of CPU on the 2-core
+development machine, paid by every worker, which on 100 pairs of 128 x 128 was 15 % of the
+run); a forked worker inherits them from the caller at no cost. Forking is safe here only
+because a worker runs its tasks on one torch thread: GNU OpenMP's thread pool does not survive
+``fork``, and a forked child that enters a parallel region with two or more threads after the
+parent used OpenMP hangs (reproduced with torch 2.13). So ``"auto"`` forks where the platform
+has ``fork`` and the tasks run on one CPU thread, and spawns otherwise (CUDA, more threads).
 
 >>> list(run_local(pow, [(2, 3), (3, 2)]))
 [(0, 8), (1, 9)]
@@ -14,8 +22,8 @@ import multiprocessing
 import os
 from typing import Any, Callable, Iterator, List, Optional, Sequence, Tuple
 
-__all__ = ["run_local", "run_pool", "run_dask", "import_distributed", "connect", "DEFAULT_RETRIES",
-           "LOCAL_CLUSTER_CONFIG"]
+__all__ = ["START_METHODS", "pool_context", "run_local", "run_pool", "run_dask", "import_distributed", "connect",
+           "DEFAULT_RETRIES", "LOCAL_CLUSTER_CONFIG"]
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +52,42 @@ LOCAL_CLUSTER_CONFIG = {
 }
 
 
+#: accepted ``start_method`` values of :func:`pool_context`
+START_METHODS = ("auto", "fork", "forkserver", "spawn")
+
+
+def pool_context(start_method: str = "auto", threads: Optional[int] = 1,
+                 device: Any = None) -> multiprocessing.context.BaseContext:
+    """The multiprocessing context of a local pool whose tasks run on ``threads`` torch threads
+    on ``device``: ``"auto"`` is ``"fork"`` where available and the tasks are single-threaded
+    CPU work, else ``"spawn"``; ``"fork"`` for any other task raises ``ValueError`` (a forked
+    worker would hang in OpenMP, or fail to initialise CUDA); ``"forkserver"`` preloads the
+    registration modules in the server, so its workers start without importing them.
+
+    >>> pool_context("auto", threads=4).get_start_method()
+    'spawn'
+    """
+    from .._checks import check_choice
+
+    start_method = check_choice(start_method, "start_method", START_METHODS)
+    single = threads is not None and int(threads) == 1 and (device is None or _device_type(device) == "cpu")
+    have_fork = "fork" in multiprocessing.get_all_start_methods()
+    if start_method == "auto":
+        start_method = "fork" if single and have_fork else "spawn"
+    if start_method == "fork" and not single:
+        raise ValueError(f"start_method: 'fork' needs tasks on one CPU thread (got threads={threads}, "
+                         f"device={device}); use 'spawn' or 'forkserver'")
+    ctx = multiprocessing.get_context(start_method)
+    if start_method == "forkserver":
+        ctx.set_forkserver_preload(["torchppm.batch.task"])
+    return ctx
+
+
+def _device_type(device: Any) -> str:
+    """``"cpu"`` / ``"cuda"`` ... of a device given as a string or ``torch.device``."""
+    return str(device).split(":")[0]
+
+
 def run_local(fn: Callable[..., Any], args: Sequence[Tuple[Any, ...]]) -> Iterator[Tuple[int, Any]]:
     """Run ``fn(*a)`` for each ``a`` in order, in this process."""
     for i, a in enumerate(args):
@@ -51,7 +95,8 @@ def run_local(fn: Callable[..., Any], args: Sequence[Tuple[Any, ...]]) -> Iterat
 
 
 def _init_worker() -> None:
-    """Pool worker start-up: one torch thread, the registration modules imported once."""
+    """Pool worker start-up: one torch thread, the registration modules imported once (a
+    no-op import in a forked worker)."""
     import torch
 
     torch.set_num_threads(1)
@@ -59,11 +104,13 @@ def _init_worker() -> None:
 
 
 def run_pool(fn: Callable[..., Any], args: Sequence[Tuple[Any, ...]], workers: int,
-             retries: int = DEFAULT_RETRIES) -> Iterator[Tuple[int, Any]]:
-    """Run ``fn(*a)`` on a ``concurrent.futures.ProcessPoolExecutor`` of ``workers`` spawned
-    processes. A worker that dies breaks the pool: the unfinished tasks are run again on a
-    new pool, up to ``retries`` times (then their result is the exception)."""
-    ctx = multiprocessing.get_context("spawn")
+             retries: int = DEFAULT_RETRIES, context: Optional[multiprocessing.context.BaseContext] = None
+             ) -> Iterator[Tuple[int, Any]]:
+    """Run ``fn(*a)`` on a ``concurrent.futures.ProcessPoolExecutor`` of ``workers`` processes
+    started by ``context`` (default: spawned). A worker that dies breaks the pool: the
+    unfinished tasks are run again on a new pool, up to ``retries`` times (then their result
+    is the exception)."""
+    ctx = context if context is not None else multiprocessing.get_context("spawn")
     todo = list(range(len(args)))
     attempt = 0
     while todo:
@@ -97,18 +144,23 @@ def import_distributed():
     return distributed
 
 
-def connect(scheduler: str, workers: Optional[int], timeout: float = 10.0):
+def connect(scheduler: str, workers: Optional[int], timeout: float = 10.0, start_method: str = "auto"):
     """A ``distributed.Client``: ``"local"`` starts a ``LocalCluster`` of ``workers`` processes
-    with one thread each, no dashboard, under :data:`LOCAL_CLUSTER_CONFIG`; anything else is a
-    scheduler address (``tcp://host:8786``), and one that does not answer within ``timeout``
-    seconds raises ``ValueError``. The caller closes the client (and, for ``"local"``, its
-    cluster: ``client.cluster``)."""
+    with one thread each, no dashboard, under :data:`LOCAL_CLUSTER_CONFIG`, its worker processes
+    started by ``start_method`` (``"auto"``: forked from this process where the platform can,
+    as the local pool's, else spawned; a worker restarted later, e.g. after it died, is spawned;
+    forked workers run their pairs on one thread, see :func:`torchppm._threads.fork_safe`);
+    anything else is a scheduler address (``tcp://host:8786``), and one that does not answer
+    within ``timeout`` seconds raises ``ValueError``. The caller closes the client (and, for
+    ``"local"``, its cluster: ``client.cluster``)."""
     distributed = import_distributed()
     if scheduler == "local":
         import dask
 
         n = workers or os.cpu_count() or 1
-        with dask.config.set(LOCAL_CLUSTER_CONFIG):  # read by each nanny when it is created
+        method = pool_context(start_method).get_start_method()
+        config = dict(LOCAL_CLUSTER_CONFIG, **{"distributed.worker.multiprocessing-method": method})
+        with dask.config.set(config):  # read by each nanny when it is created and starts its worker
             cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                                dashboard_address=None)
         return distributed.Client(cluster)

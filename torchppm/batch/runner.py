@@ -183,7 +183,8 @@ def _clean_partial(out_dir: str) -> None:
 
 def register_many(pairs: Union[str, os.PathLike, Iterable[Mapping[str, Any]]], out_dir: Union[str, os.PathLike],
                   workers: Optional[int] = None, client: Any = None, resume: bool = True, progress: bool = True,
-                  retries: int = backends.DEFAULT_RETRIES, **register_options: Any) -> BatchSummary:
+                  retries: int = backends.DEFAULT_RETRIES, start_method: str = "auto",
+                  **register_options: Any) -> BatchSummary:
     """Register every pair of a manifest and write per-pair outputs and a summary.
 
     Args:
@@ -198,6 +199,10 @@ def register_many(pairs: Union[str, os.PathLike, Iterable[Mapping[str, Any]]], o
             their report.json); ``False`` registers every pair again.
         progress: a tqdm bar over the pairs on stderr with the running count of failures.
         retries: re-runs of a task whose worker died.
+        start_method: how the local pool starts its workers (:func:`~torchppm.batch.backends.pool_context`):
+            ``"auto"`` (default) forks this process where the platform can and the pairs run on
+            one CPU thread (no per-worker imports), else spawns; or ``"fork"``, ``"forkserver"``,
+            ``"spawn"``.
         **register_options: arguments of :func:`torchppm.register` (``metric``, ``K``, ``kind``,
             ``grid``, ``levels``, ``basis``, ``max_iter`` ...), the same for every pair.
     Returns:
@@ -225,6 +230,8 @@ def register_many(pairs: Union[str, os.PathLike, Iterable[Mapping[str, Any]]], o
     resume = check_bool(resume, "resume")
     check_bool(progress, "progress")
     retries = check_int(retries, "retries", lo=0)
+    context = backends.pool_context(start_method, threads=options.get("threads") or 1,
+                                    device=options.get("device")) if client is None else None
     if client is None:
         workers = (os.cpu_count() or 1) if workers is None else check_int(workers, "workers", lo=1)
     d = _check_out_dir(out_dir)
@@ -248,7 +255,7 @@ def register_many(pairs: Union[str, os.PathLike, Iterable[Mapping[str, Any]]], o
             it = backends.run_local(run_pair, args)
         else:
             backend = f"pool({workers})"
-            it = backends.run_pool(run_pair, args, workers, retries=retries)
+            it = backends.run_pool(run_pair, args, workers, retries=retries, context=context)
         bar = None
         if progress:
             from tqdm import tqdm

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from .._json import to_jsonable, write_json
+from .._threads import fork_safe
 from .manifest import _column_argument, read_landmarks, read_mask, register_arguments
 
 __all__ = ["SUMMARY_FIELDS", "OUTPUT_FILES", "run_pair", "read_record", "pair_complete", "error_record"]
@@ -143,8 +144,10 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
         row: a checked manifest row (:func:`~torchppm.batch.manifest.read_manifest`).
         out_dir: the batch output folder (created if missing).
         options: keyword arguments of :func:`torchppm.register` (``metric``, ``K``, ``grid`` ...).
-        threads: torch intra-op threads during the pair (restored after; ``None``: unchanged).
-            One thread by default, so every backend computes the same numbers.
+        threads: torch intra-op threads during the pair (restored after; ``None``: unchanged),
+            also register's ``threads`` unless ``options`` has one. One thread by default, so
+            every backend computes the same numbers and a forked pool worker never starts an
+            OpenMP team (see :mod:`torchppm.batch.backends`).
     Returns:
         the pair's record (keys :data:`SUMMARY_FIELDS`): ``status`` ``"ok"`` or ``"error"``
         (with the message; nothing is written then), ``seconds`` (read, register, write),
@@ -162,7 +165,10 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
     pid = str(row["id"])
     old_threads = torch.get_num_threads()
     if threads is not None:
-        torch.set_num_threads(int(threads))
+        threads = fork_safe(threads)
+        torch.set_num_threads(threads)
+        if opts.get("threads") is None:  # else register's policy would pick 2 for a large pair
+            opts["threads"] = threads
     tmp = None
     try:
         fixed, moving = _images(row)

@@ -13,6 +13,7 @@ import sys
 from typing import Any, Dict, List
 
 from .common import CLIError, add_reg_options
+from ..batch.backends import START_METHODS
 
 __all__ = ["add_parsers", "cmd_batch"]
 
@@ -39,9 +40,10 @@ def cmd_batch(args: argparse.Namespace) -> int:
     try:
         try:
             if args.scheduler is not None:
-                client = connect(args.scheduler, args.workers, timeout=args.timeout)
+                client = connect(args.scheduler, args.workers, timeout=args.timeout, start_method=args.start_method)
             summary = register_many(args.manifest, args.out, workers=args.workers, client=client,
-                                    resume=args.resume, progress=not args.quiet, **options)
+                                    resume=args.resume, progress=not args.quiet,
+                                    start_method=args.start_method, **options)
         except (ValueError, TypeError, RuntimeError, ImportError, OSError) as exc:
             raise CLIError(str(exc).splitlines()[0]) from exc
         except KeyboardInterrupt:
@@ -75,6 +77,9 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for a scheduler address")
     p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
                    help="skip pairs whose outputs are complete (default); --no-resume redoes every pair")
+    p.add_argument("--start-method", default="auto", choices=START_METHODS,
+                   help="how the local pool (and --scheduler local) starts its workers: auto (default) "
+                        "forks this process when the pairs run on one CPU thread, else spawns")
     before = {a.dest for a in p._actions}
     add_reg_options(p)
     _REG_DESTS[:] = [a.dest for a in p._actions if a.dest not in before and a.dest != "quiet"]
