@@ -99,7 +99,6 @@ def test_pool_and_dask_match_loop(pairs, reference, cluster, tmp_path):
             assert np.array_equal(np.load(os.path.join(s.out_dir, r["id"], "displacement.npy")), ref)
 
 
-@pytest.mark.slow  # two spawned workers import torch (~10 s on a loaded machine)
 def test_spawned_pool_matches_loop(pairs, reference, tmp_path):
     pool = register_many(pairs, str(tmp_path / "spawn"), workers=2, progress=False, start_method="spawn", **OPTS)
     _same(pool.records, reference.records)
@@ -396,7 +395,6 @@ def test_certify_tiled_on_cluster(cluster):
     assert (t.k_max, t.globally_injective) == (c.k_max, c.globally_injective)
 
 
-@pytest.mark.slow  # spawns a process pool (~20 s on a loaded machine)
 def test_certify_tiled_on_pool():
     m = _map((64, 64), 8, 0.01)
     assert certify_tiled(m, 2.0, tiles=(2, 1), workers=2).k_max == certify(m, K=2.0).k_max

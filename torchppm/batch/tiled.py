@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
-import multiprocessing
 from typing import Any, Callable, List, Optional, Sequence, Tuple, Union
 
 import torch
@@ -154,7 +153,7 @@ def certify_tiled(pmap: PlanarMap, K: float = 3.0, tiles: Union[int, Tuple[int, 
             return [r for _, r in sorted(backends.run_dask(fn, args, client, key_prefix="torchppm-tile"),
                                          key=lambda t: t[0])]
     elif workers > 1:
-        ex = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+        ex = cf.ProcessPoolExecutor(max_workers=workers, mp_context=backends.pool_context("auto"),
                                     initializer=backends._init_worker)
 
         def mapper(fn, args):
