@@ -105,7 +105,7 @@ def test_spawned_pool_matches_loop(pairs, reference, tmp_path):
 
 
 def test_pool_context_rules():
-    fork = "fork" in __import__("multiprocessing").get_all_start_methods()
+    fork = sys.platform.startswith("linux")
     assert pool_context("auto").get_start_method() == ("fork" if fork else "spawn")
     assert pool_context("auto", threads=2).get_start_method() == "spawn"
     assert pool_context("auto", threads=1, device="cuda:0").get_start_method() == "spawn"

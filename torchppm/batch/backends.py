@@ -8,8 +8,9 @@ development machine, paid by every worker, which on 100 pairs of 128 x 128 was 1
 run); a forked worker inherits them from the caller at no cost. Forking is safe here only
 because a worker runs its tasks on one torch thread: GNU OpenMP's thread pool does not survive
 ``fork``, and a forked child that enters a parallel region with two or more threads after the
-parent used OpenMP hangs (reproduced with torch 2.13). So ``"auto"`` forks where the platform
-has ``fork`` and the tasks run on one CPU thread, and spawns otherwise (CUDA, more threads).
+parent used OpenMP hangs (reproduced with torch 2.13). So ``"auto"`` forks on Linux when
+the tasks run on one CPU thread, and spawns otherwise (CUDA, more threads, macOS,
+Windows).
 
 >>> list(run_local(pow, [(2, 3), (3, 2)]))
 [(0, 8), (1, 9)]
@@ -20,6 +21,7 @@ import concurrent.futures as cf
 import logging
 import multiprocessing
 import os
+import sys
 from typing import Any, Callable, Iterator, List, Optional, Sequence, Tuple
 
 __all__ = ["START_METHODS", "pool_context", "run_local", "run_pool", "run_dask", "import_distributed", "connect",
@@ -59,8 +61,8 @@ START_METHODS = ("auto", "fork", "forkserver", "spawn")
 def pool_context(start_method: str = "auto", threads: Optional[int] = 1,
                  device: Any = None) -> multiprocessing.context.BaseContext:
     """The multiprocessing context of a local pool whose tasks run on ``threads`` torch threads
-    on ``device``: ``"auto"`` is ``"fork"`` where available and the tasks are single-threaded
-    CPU work, else ``"spawn"``; ``"fork"`` for any other task raises ``ValueError`` (a forked
+    on ``device``: ``"auto"`` is ``"fork"`` on Linux when the tasks are single-threaded CPU
+    work, else ``"spawn"``; ``"fork"`` for any other task raises ``ValueError`` (a forked
     worker would hang in OpenMP, or fail to initialise CUDA); ``"forkserver"`` preloads the
     registration modules in the server, so its workers start without importing them.
 
@@ -71,7 +73,8 @@ def pool_context(start_method: str = "auto", threads: Optional[int] = 1,
 
     start_method = check_choice(start_method, "start_method", START_METHODS)
     single = threads is not None and int(threads) == 1 and (device is None or _device_type(device) == "cpu")
-    have_fork = "fork" in multiprocessing.get_all_start_methods()
+    # Linux only: macOS has fork, but system frameworks are not fork-safe (Python spawns there by default)
+    have_fork = sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
     if start_method == "auto":
         start_method = "fork" if single and have_fork else "spawn"
     if start_method == "fork" and not single:
