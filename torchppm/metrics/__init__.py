@@ -38,6 +38,7 @@ An optional ``mask`` weights pixels: bool or non-negative float of shape
 """
 from __future__ import annotations
 
+import functools
 import logging
 from typing import Callable, Dict
 
@@ -46,7 +47,7 @@ from torch import Tensor
 from .lncc import lncc, lncc_similarity
 from .mi import mi_memberships, mi_similarity, mutual_information
 from .modules import LocalNCC, MutualInformation, NCC, SSD
-from .ssd_ncc import ncc, ncc_similarity, ssd
+from .ssd_ncc import _ncc_unchecked, _ssd_unchecked, ncc, ncc_similarity, ssd
 
 __all__ = [
     "ssd",
@@ -62,6 +63,7 @@ __all__ = [
     "LocalNCC",
     "MutualInformation",
     "get_metric",
+    "unchecked",
 ]
 
 logger = logging.getLogger(__name__)
@@ -89,3 +91,25 @@ def get_metric(name: str) -> Callable[..., Tensor]:
     if key not in _REGISTRY:
         raise ValueError(f"name: unknown metric {name!r}; expected one of {sorted(_REGISTRY)}")
     return _REGISTRY[key]
+
+
+#: the metrics with an unchecked twin (same arithmetic, no input checks)
+_UNCHECKED: Dict[Callable[..., Tensor], Callable[..., Tensor]] = {ncc: _ncc_unchecked, ssd: _ssd_unchecked}
+
+
+def unchecked(metric: Callable[..., Tensor]) -> Callable[..., Tensor]:
+    """The same loss as ``metric`` (one of :func:`get_metric`'s, or a ``functools.partial`` of
+    one) without its input checks, for a caller that evaluates it thousands of times on inputs
+    it has checked once: ``a, b (B, C, H, W)`` of one floating dtype and device, ``mask`` ``None``
+    or non-negative weights broadcastable to them with a positive sum per item and channel.
+    The checks (finite values, shapes, mask range) cost a dozen tensor operations and three
+    device synchronisations per call. Metrics without a twin are returned as they are.
+
+    >>> import torch
+    >>> a = torch.rand(1, 1, 8, 8, generator=torch.Generator().manual_seed(0))
+    >>> bool(unchecked(ncc)(a, 2 * a) == ncc(a, 2 * a)), unchecked(lncc) is lncc
+    (True, True)
+    """
+    if isinstance(metric, functools.partial) and metric.func in _UNCHECKED and not metric.args:
+        return functools.partial(_UNCHECKED[metric.func], **metric.keywords)
+    return _UNCHECKED.get(metric, metric)

@@ -30,7 +30,7 @@ def ssd(a: Tensor, b: Tensor, mask: Optional[Tensor] = None,
     tensor([1.])
     """
     a, b, w = _prepare(a, b, mask)
-    return _channel_mean(_wmean((a - b) ** 2, w), channel_weights)
+    return _ssd_unchecked(a, b, w, channel_weights)
 
 
 # --------------------------------------------------------------------------- NCC
@@ -51,6 +51,13 @@ def ncc_similarity(a: Tensor, b: Tensor, mask: Optional[Tensor] = None,
     """
     eps = check_positive(eps, "eps")
     a, b, w = _prepare(a, b, mask)
+    return _ncc_core(a, b, w, eps, channel_weights)
+
+
+def _ncc_core(a: Tensor, b: Tensor, w: Optional[Tensor], eps: float = 1e-8,
+              channel_weights: Optional[Sequence[float]] = None) -> Tensor:
+    """:func:`ncc_similarity` of checked inputs: ``a, b (B, C, H, W)`` of one dtype and device,
+    ``w`` ``None`` or non-negative weights broadcastable to them with a positive sum."""
     ws = None if w is None else w.expand_as(a).sum(dim=(-2, -1))  # one weight sum for the five means
     da = a - _wmean(a, w, ws)[..., None, None]
     db = b - _wmean(b, w, ws)[..., None, None]
@@ -59,6 +66,18 @@ def ncc_similarity(a: Tensor, b: Tensor, mask: Optional[Tensor] = None,
     cov = _wmean(da * db, w, ws)
     r = cov / torch.sqrt(va * vb)
     return _channel_mean(r, channel_weights)
+
+
+def _ncc_unchecked(a: Tensor, b: Tensor, mask: Optional[Tensor] = None, eps: float = 1e-8,
+                   channel_weights: Optional[Sequence[float]] = None) -> Tensor:
+    """:func:`ncc` without the input checks (see :func:`torchppm.metrics.unchecked`)."""
+    return 1.0 - _ncc_core(a, b, mask, eps, channel_weights)
+
+
+def _ssd_unchecked(a: Tensor, b: Tensor, mask: Optional[Tensor] = None,
+                   channel_weights: Optional[Sequence[float]] = None) -> Tensor:
+    """:func:`ssd` without the input checks (see :func:`torchppm.metrics.unchecked`)."""
+    return _channel_mean(_wmean((a - b) ** 2, mask), channel_weights)
 
 
 def ncc(a: Tensor, b: Tensor, mask: Optional[Tensor] = None, eps: float = 1e-8,

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 from ..energies import biharmonic_form
 from ..mapping import evaluate
-from ..metrics import mi_memberships, mutual_information
+from ..metrics import mi_memberships, mutual_information, unchecked
 from ..metrics._common import _masked_range
 from ..bases.bspline import BSplineBasis
 from ..warp import ALIGN_CORNERS, field_from_tables, field_tables, grid_field
@@ -77,7 +77,7 @@ class LevelObjective:
         self._inside_src = (self.moving_mask if self.moving_mask is not None
                             else torch.ones_like(self.fixed[:1, :1]))
         self.landmarks = landmarks
-        self.metric = metric
+        self.metric = unchecked(metric)   # the images are checked once, by the registration
         self.metric_dtype = torch.float32 if float32_metric else torch.float64
         self._fixed_metric = self.fixed.to(self.metric_dtype)  # cast once, not at every step
         self.alpha = float(alpha)
