@@ -351,3 +351,48 @@ def test_channel_weights_metrics():
         get_metric("ncc")(a, b, channel_weights=[0.0, 0.0, 0.0])
     with pytest.raises(TypeError, match="channel_weights"):
         get_metric("ncc")(a, b, channel_weights="rgb")
+
+
+# --------------------------------------------------------------------------- NCC's closed-form gradient
+def _ncc_by_autograd(a, b, w, eps):
+    """The statistics of ncc_similarity written out, differentiated by autograd (the reference)."""
+    from torchppm.metrics._common import _TINY, _range2, _wmean
+
+    ws = None if w is None else w.expand_as(a).sum(dim=(-2, -1))
+    da, db = a - _wmean(a, w, ws)[..., None, None], b - _wmean(b, w, ws)[..., None, None]
+    va = _wmean(da * da, w, ws) + eps * _range2(a, w) + _TINY
+    vb = _wmean(db * db, w, ws) + eps * _range2(b, w) + _TINY
+    return _wmean(da * db, w, ws) / torch.sqrt(va * vb)
+
+
+@pytest.mark.parametrize("weights", ["none", "positive", "with_zeros"])
+@pytest.mark.parametrize("eps", [1e-8, 0.3])
+def test_ncc_gradient_matches_autograd_and_finite_differences(weights, eps):
+    from torchppm.metrics.ssd_ncc import _NCC
+
+    g = torch.Generator().manual_seed(7)
+    a = torch.rand(2, 3, 7, 6, dtype=torch.float64, generator=g).requires_grad_(True)
+    b = torch.rand(2, 3, 7, 6, dtype=torch.float64, generator=g).requires_grad_(True)
+    w = None
+    if weights != "none":
+        w = torch.rand(2, 1, 7, 6, dtype=torch.float64, generator=g) + 0.1
+        if weights == "with_zeros":
+            w[:, :, :2] = 0.0
+        w.requires_grad_(True)
+    ins = [a, b] + ([w] if w is not None else [])
+    r, r0 = _NCC.apply(a, b, w, eps), _ncc_by_autograd(a, b, w, eps)
+    torch.testing.assert_close(r, r0, rtol=0, atol=1e-15)
+    up = torch.randn(r.shape, dtype=torch.float64, generator=g)
+    for x, y in zip(torch.autograd.grad(r, ins, up), torch.autograd.grad(r0, ins, up)):
+        torch.testing.assert_close(x, y, rtol=0, atol=1e-13)
+    if weights != "with_zeros":  # at w = 0 the pixel selection of the range is not differentiable
+        assert torch.autograd.gradcheck(lambda *t: _NCC.apply(t[0], t[1], t[2] if len(t) > 2 else None, eps),
+                                        tuple(ins), eps=1e-6, atol=1e-7)
+
+
+def test_ncc_second_derivative_raises_instead_of_being_wrong():
+    a = torch.rand(1, 1, 6, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(1)).requires_grad_(True)
+    b = torch.rand(1, 1, 6, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    (ga,) = torch.autograd.grad(ncc(a, b).sum(), a, create_graph=True)
+    with pytest.raises(RuntimeError):
+        torch.autograd.grad(ga.sum(), a)

@@ -1,13 +1,13 @@
 """Sum of squared differences and normalized cross-correlation (:mod:`torchppm.metrics`)."""
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import torch
 from torch import Tensor
 
 from .._checks import check_positive
-from ._common import _TINY, _channel_mean, _prepare, _range2, _wmean
+from ._common import _TINY, _channel_mean, _masked_range, _prepare, _wmean
 
 __all__ = ["ssd", "ncc_similarity", "ncc"]
 
@@ -58,14 +58,76 @@ def _ncc_core(a: Tensor, b: Tensor, w: Optional[Tensor], eps: float = 1e-8,
               channel_weights: Optional[Sequence[float]] = None) -> Tensor:
     """:func:`ncc_similarity` of checked inputs: ``a, b (B, C, H, W)`` of one dtype and device,
     ``w`` ``None`` or non-negative weights broadcastable to them with a positive sum."""
-    ws = None if w is None else w.expand_as(a).sum(dim=(-2, -1))  # one weight sum for the five means
-    da = a - _wmean(a, w, ws)[..., None, None]
-    db = b - _wmean(b, w, ws)[..., None, None]
-    va = _wmean(da * da, w, ws) + eps * _range2(a, w) + _TINY
-    vb = _wmean(db * db, w, ws) + eps * _range2(b, w) + _TINY
-    cov = _wmean(da * db, w, ws)
-    r = cov / torch.sqrt(va * vb)
-    return _channel_mean(r, channel_weights)
+    return _channel_mean(_NCC.apply(a, b, w, float(eps)), channel_weights)
+
+
+def _reduce_to(x: Tensor, shape: Sequence[int]) -> Tensor:
+    """Sum ``x`` over the dimensions that were broadcast from ``shape`` (same ndim)."""
+    dims = [d for d, (n, m) in enumerate(zip(shape, x.shape)) if n == 1 and m != 1]
+    return x.sum(dim=dims, keepdim=True) if dims else x
+
+
+def _extremes(x: Tensor, w: Optional[Tensor], lo: Tensor, hi: Tensor) -> Tensor:
+    """``d (max - min) / dx`` over the selected pixels, ``(B, C, H, W)``: ``+1/k`` at the ``k``
+    maxima, ``-1/k'`` at the ``k'`` minima (the even split of ``amax`` / ``amin``'s gradients)."""
+    sel = None if w is None else (w.detach() > 0).expand_as(x)
+    top, bot = x == hi[..., None, None], x == lo[..., None, None]
+    if sel is not None:
+        top, bot = top & sel, bot & sel
+    top, bot = top.to(x.dtype), bot.to(x.dtype)
+    return top / top.sum((-2, -1), keepdim=True) - bot / bot.sum((-2, -1), keepdim=True)
+
+
+class _NCC(torch.autograd.Function):
+    """``r = cov(a, b) / sqrt(va vb)`` per batch item and channel, ``(B, C)`` (the statistics of
+    :func:`ncc_similarity`), with its gradient in closed form: with ``p = w / sum w`` (or
+    ``1 / N``), ``da = a - mean(a)``, ``s = sqrt(va vb)``,
+
+        dr/da_i = p_i (db_i / s - r da_i / va) - r eps (max a - min a) / va * d(max a - min a)/da_i,
+        dr/dw_i = ((da_i db_i - cov) / s - r/2 ((da_i^2 - var a) / va + (db_i^2 - var b) / vb)) / sum w
+
+    (``b`` alike; the mean's own derivative drops out because the deviations have weighted mean
+    0). Its backward is a handful of element-wise products where autograd would replay the
+    ~20 operations of the forward (the registration evaluates it at every step). First-order
+    only: a second derivative raises."""
+
+    @staticmethod
+    def forward(ctx: Any, a: Tensor, b: Tensor, w: Optional[Tensor], eps: float) -> Tensor:
+        ws = None if w is None else w.expand_as(a).sum(dim=(-2, -1))   # one weight sum for the five means
+        da = a - _wmean(a, w, ws)[..., None, None]
+        db = b - _wmean(b, w, ws)[..., None, None]
+        (la, ha), (lb, hb) = _masked_range(a, w), _masked_range(b, w)
+        sa, sb = _wmean(da * da, w, ws), _wmean(db * db, w, ws)
+        va = sa + eps * (ha - la) ** 2 + _TINY
+        vb = sb + eps * (hb - lb) ** 2 + _TINY
+        cov = _wmean(da * db, w, ws)
+        sq = torch.sqrt(va * vb)
+        r = cov / sq
+        ctx.eps, ctx.w_none = eps, w is None
+        ctx.save_for_backward(a, b, w if w is not None else a.new_zeros(()), da, db, la, ha, lb, hb, sa, sb, va, vb,
+                              cov, sq, r)
+        return r
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, g: Tensor):
+        a, b, w, da, db, la, ha, lb, hb, sa, sb, va, vb, cov, sq, r = ctx.saved_tensors
+        w = None if ctx.w_none else w
+        e4 = lambda t: t[..., None, None]  # noqa: E731  (B, C) -> (B, C, 1, 1)
+        ws = None if w is None else w.expand_as(a).sum(dim=(-2, -1))
+        p = (1.0 / (a.shape[-2] * a.shape[-1])) if w is None else w / e4(ws)
+        ga = gb = gw = None
+        if ctx.needs_input_grad[0]:
+            ga = e4(g) * (p * (db / e4(sq) - e4(r / va) * da)
+                          - e4(r / va * ctx.eps * (ha - la)) * _extremes(a, w, la, ha))
+        if ctx.needs_input_grad[1]:
+            gb = e4(g) * (p * (da / e4(sq) - e4(r / vb) * db)
+                          - e4(r / vb * ctx.eps * (hb - lb)) * _extremes(b, w, lb, hb))
+        if w is not None and ctx.needs_input_grad[2]:
+            t = ((da * db - e4(cov)) / e4(sq)
+                 - 0.5 * e4(r) * ((da * da - e4(sa)) / e4(va) + (db * db - e4(sb)) / e4(vb)))
+            gw = _reduce_to(e4(g / ws) * t, w.shape)
+        return ga, gb, gw, None
 
 
 def _ncc_unchecked(a: Tensor, b: Tensor, mask: Optional[Tensor] = None, eps: float = 1e-8,
