@@ -43,7 +43,8 @@ def ncc_similarity(a: Tensor, b: Tensor, mask: Optional[Tensor] = None,
     (or weighted by ``channel_weights``); ``r`` is each image's intensity range over
     the selected pixels, so ``eps`` is relative and NCC is invariant to
     ``a -> s * a + t`` (``s > 0``).  NCC is undefined for a constant image; it
-    evaluates to 0 there (no NaN, finite gradients).
+    evaluates to 0 there (no NaN, finite gradients). Differentiable in ``a``, ``b`` and a float
+    ``mask`` with the gradient in closed form (first order: a second derivative raises).
 
     >>> a = torch.arange(16.0).reshape(4, 4)
     >>> round(float(ncc_similarity(a, -a)), 6)
