@@ -188,5 +188,10 @@ def test_metric_kwargs_are_checked_and_used():
     f, m = _swirl_pair(size=32, angle_deg=10)
     with pytest.raises(ValueError, match="metric_kwargs"):
         register(f, m, metric="ncc", metric_kwargs={"bins": 8})
+    # values too, up front (the loop calls the metric without its checks)
+    for metric, kw, name in (("mi", {"bins": 1}, "bins"), ("mi", {"kernel": "box"}, "kernel"),
+                             ("ncc", {"eps": -1.0}, "eps")):
+        with pytest.raises(ValueError, match=name):
+            register(f, m, metric=metric, metric_kwargs=kw, callback=lambda rec: pytest.fail("work started"))
     r = register(f, 1 - m, metric="mi", metric_kwargs={"bins": 16}, grid=7, levels=1, max_iter=10)
     assert r.settings["metric_kwargs"] == {"bins": 16}

@@ -45,7 +45,7 @@ from typing import Callable, Dict
 from torch import Tensor
 
 from .lncc import lncc, lncc_similarity
-from .mi import mi_memberships, mi_similarity, mutual_information
+from .mi import _mi_unchecked, mi_memberships, mi_similarity, mutual_information
 from .modules import LocalNCC, MutualInformation, NCC, SSD
 from .ssd_ncc import _ncc_unchecked, _ssd_unchecked, ncc, ncc_similarity, ssd
 
@@ -94,7 +94,8 @@ def get_metric(name: str) -> Callable[..., Tensor]:
 
 
 #: the metrics with an unchecked twin (same arithmetic, no input checks)
-_UNCHECKED: Dict[Callable[..., Tensor], Callable[..., Tensor]] = {ncc: _ncc_unchecked, ssd: _ssd_unchecked}
+_UNCHECKED: Dict[Callable[..., Tensor], Callable[..., Tensor]] = {ncc: _ncc_unchecked, ssd: _ssd_unchecked,
+                                                                   mutual_information: _mi_unchecked}
 
 
 def unchecked(metric: Callable[..., Tensor]) -> Callable[..., Tensor]:

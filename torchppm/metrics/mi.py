@@ -112,6 +112,14 @@ def mi_similarity(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] =
     sigma = _check_sigma(sigma)
     kernel = check_choice(kernel, "kernel", _KERNELS)
     a, b, w = _prepare(a, b, mask)
+    return _mi_core(a, b, w, bins, sigma, kernel, channel_weights, b_memberships)
+
+
+def _mi_core(a: Tensor, b: Tensor, w: Optional[Tensor], bins: int = 32, sigma: Optional[float] = None,
+             kernel: str = "gaussian", channel_weights: Optional[Sequence[float]] = None,
+             b_memberships: Optional[Tensor] = None) -> Tensor:
+    """:func:`mi_similarity` of checked inputs (``a, b (B, C, H, W)`` of one dtype and device,
+    ``w`` ``None`` or non-negative weights broadcastable to them with a positive sum)."""
     B, C, H, W = a.shape
     n = B * C
     pa = _parzen(_normalise01(a, w).reshape(n, H * W), bins, kernel, sigma)
@@ -140,3 +148,11 @@ def mutual_information(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tens
     """
     return -mi_similarity(a, b, bins=bins, mask=mask, sigma=sigma, kernel=kernel,
                           channel_weights=channel_weights, b_memberships=b_memberships)
+
+
+def _mi_unchecked(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] = None,
+                  sigma: Optional[float] = None, kernel: str = "gaussian",
+                  channel_weights: Optional[Sequence[float]] = None,
+                  b_memberships: Optional[Tensor] = None) -> Tensor:
+    """:func:`mutual_information` without the input checks (see :func:`torchppm.metrics.unchecked`)."""
+    return -_mi_core(a, b, mask, bins, sigma, kernel, channel_weights, b_memberships)

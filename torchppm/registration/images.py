@@ -49,7 +49,8 @@ def image_pair(fixed: Any, moving: Any) -> Tuple[torch.Tensor, torch.Tensor]:
 
 
 def metric_function(metric: str, metric_kwargs: Optional[Dict[str, Any]]) -> Callable[..., torch.Tensor]:
-    """The metric function, with ``metric_kwargs`` (checked against its signature) bound.
+    """The metric function, with ``metric_kwargs`` (checked against its signature, and their
+    values by one call on a small image pair) bound.
 
     >>> metric_function("mi", {"bins": 48}).keywords
     {'bins': 48}
@@ -66,6 +67,10 @@ def metric_function(metric: str, metric_kwargs: Optional[Dict[str, Any]]) -> Cal
             raise ValueError(f"metric_kwargs: {bad} are not arguments of the {metric!r} metric "
                              f"(known: {sorted(known)})")
         fn = functools.partial(fn, **dict(metric_kwargs))
+        # their values are checked here, once: the registration's loop calls the metric without
+        # its input checks (:func:`torchppm.metrics.unchecked`)
+        probe = torch.linspace(0.0, 1.0, 64, dtype=torch.float64).reshape(1, 1, 8, 8)
+        fn(probe, probe.flip(-1))
     return fn
 
 
