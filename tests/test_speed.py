@@ -169,3 +169,17 @@ def test_stochastic_steps_halve_on_observations_without_progress_and_end_small()
     assert not opt.finished(0, 0.4999, 10) and lr() == 0.005  # < tol: halved
     ends = [opt.finished(0, 0.6, 15 + 5 * k) for k in range(5)]  # no progress: below 1/32 of lr ends it
     assert ends == [False, False, False, False, True] and opt.reasons[0] == "converged"
+
+
+def test_overlap_weight_in_closed_form_equals_grid_sample_of_ones():
+    """The overlap weight of a pair without a moving mask is grid_sample of an all-ones image
+    (zero padding), computed without sampling."""
+    import torch.nn.functional as F
+
+    from torchppm.registration.objective import _inside_weight
+
+    g = torch.Generator().manual_seed(3)
+    for H, W in ((8, 11), (65, 65), (256, 200)):
+        grid = torch.rand(2, 30, 40, 2, generator=g) * 2.6 - 1.3
+        ref = F.grid_sample(torch.ones(2, 1, H, W), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        torch.testing.assert_close(_inside_weight(grid, (H, W)), ref[:, 0], rtol=0, atol=3e-7)

@@ -30,6 +30,27 @@ from .schedule import LevelSpec, pyramid_level
 __all__ = ["LevelObjective"]
 
 
+def _inside_weight(grid: torch.Tensor, shape: Tuple[int, int]) -> torch.Tensor:
+    """``(b, h, w)`` the bilinear sample of an all-ones ``shape = (H, W)`` image with zero padding
+    at the normalised ``grid (b, h, w, 2)`` (``align_corners=True``), in closed form: per axis
+    ``clamp(1 - d, 0, 1)`` with ``d`` the distance in pixels outside ``[0, W - 1]``, and their
+    product (what ``grid_sample`` of ones computes, without sampling an image).
+
+    >>> g = torch.tensor([[[[0.0, 0.0], [1.0, 0.0], [1.5, 0.0], [3.0, 0.0]]]])
+    >>> _inside_weight(g, (5, 5))[0, 0].tolist()
+    [1.0, 1.0, 0.0, 0.0]
+    >>> _inside_weight(torch.tensor([[[[1.25, -1.0]]]]), (5, 5)).item()   # half a pixel out in x
+    0.5
+    """
+    out = None
+    for k, n in ((0, shape[1]), (1, shape[0])):
+        u = (grid[..., k] + 1.0) * (0.5 * (n - 1))                 # pixel coordinate
+        d = torch.clamp(torch.maximum(-u, u - (n - 1)), min=0.0)   # pixels outside [0, n - 1]
+        wk = torch.clamp(1.0 - d, min=0.0)
+        out = wk if out is None else out * wk
+    return out
+
+
 class LevelObjective:
     """Per-pair loss ``(b,)`` at one level (differentiable in the coefficients).
 
@@ -161,10 +182,13 @@ class LevelObjective:
             m = crop(self.mask if self.mask.shape[0] == 1 else self.mask[items], sub)
         if not self.overlap:
             return m
-        if self.moving_mask is None and bool((grid.abs() <= 1.0).all()):
-            # every f(x) inside the moving image (corner pixel centres at +-1): the bilinear
-            # sample of ones is exactly 1 everywhere, so the weight is the fixed mask alone
-            return m
+        if self.moving_mask is None:
+            if bool((grid.abs() <= 1.0).all()):
+                # every f(x) inside the moving image (corner pixel centres at +-1): the bilinear
+                # sample of ones is exactly 1 everywhere, so the weight is the fixed mask alone
+                return m
+            inside = _inside_weight(grid, self.moving.shape[-2:])[:, None]
+            return inside if m is None else inside * m
         b = grid.shape[0]
         src = self._inside_src if self._inside_src.shape[0] == 1 else self._inside_src[items]
         inside = F.grid_sample(src.expand(b, -1, -1, -1).to(grid.dtype), grid, mode="bilinear",
