@@ -24,7 +24,7 @@ from ..metrics import mi_memberships, mutual_information, unchecked
 from ..metrics._common import _masked_range
 from ..bases.bspline import BSplineBasis
 from ..warp import ALIGN_CORNERS, field_from_tables, field_tables, grid_field
-from .sampling import crop
+from .sampling import crop, lattice_index
 from .schedule import LevelSpec, pyramid_level
 
 __all__ = ["LevelObjective"]
@@ -167,9 +167,8 @@ class LevelObjective:
             return None
         b, c, H, W = self.fixed[items].shape
         P = P.reshape(self.fixed.shape[0], c, H, W, -1)[items]
-        if sub is not None:
-            rows, cols = sub
-            P = P.index_select(2, rows.to(P.device)).index_select(3, cols.to(P.device))
+        if sub is not None:   # one gather of the sub-lattice's rows of the (b c, H W, bins) table
+            return P.reshape(b * c, H * W, -1).index_select(1, lattice_index(sub, W).to(P.device))
         return P.reshape(b * c, P.shape[2] * P.shape[3], -1)
 
     def weights(self, grid: torch.Tensor, items: slice,

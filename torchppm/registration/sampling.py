@@ -49,7 +49,7 @@ import torch
 
 from .._checks import check_int
 
-__all__ = ["SubLattice", "crop"]
+__all__ = ["SubLattice", "crop", "lattice_index"]
 
 #: use a sub-lattice only when it has at most this fraction of the level's pixels
 MAX_FRACTION = 0.5
@@ -70,7 +70,21 @@ def crop(img: torch.Tensor, sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) ->
     if sub is None:
         return img
     rows, cols = sub
-    return img.index_select(-2, rows.to(img.device)).index_select(-1, cols.to(img.device))
+    h, w = img.shape[-2:]
+    flat = lattice_index(sub, w).to(img.device)
+    # one gather of the r c pixels (two index_selects would copy r w pixels first)
+    return img.reshape(*img.shape[:-2], h * w).index_select(-1, flat).reshape(*img.shape[:-2], len(rows), len(cols))
+
+
+def lattice_index(sub: Tuple[torch.Tensor, torch.Tensor], width: int) -> torch.Tensor:
+    """Row-major flat indices ``(r c,)`` of the sub-lattice ``sub = (rows, cols)`` in a lattice
+    of ``width`` columns.
+
+    >>> lattice_index((torch.tensor([0, 2]), torch.tensor([1, 3])), 4).tolist()
+    [1, 3, 9, 11]
+    """
+    rows, cols = sub
+    return (rows[:, None] * width + cols[None, :]).reshape(-1)
 
 
 class SubLattice:
