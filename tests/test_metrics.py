@@ -396,3 +396,42 @@ def test_ncc_second_derivative_raises_instead_of_being_wrong():
     (ga,) = torch.autograd.grad(ncc(a, b).sum(), a, create_graph=True)
     with pytest.raises(RuntimeError):
         torch.autograd.grad(ga.sum(), a)
+
+
+# --------------------------------------------------------------------------- MI's closed-form gradient
+@pytest.mark.parametrize("kernel", ["gaussian", "bspline"])
+@pytest.mark.parametrize("weights", ["none", "with_zeros"])
+@pytest.mark.parametrize("constant_item", [False, True])
+def test_mi_gradient_matches_autograd_and_finite_differences(kernel, weights, constant_item):
+    """mi_similarity's closed-form gradient (a moving image against fixed memberships) equals
+    autograd's through the same forward, and finite differences."""
+    from torchppm.metrics import mi as M
+
+    g = torch.Generator().manual_seed(11)
+    B, C, H, W = 2, 1, 9, 8
+    a = torch.rand(B, C, H, W, dtype=torch.float64, generator=g)
+    if constant_item:
+        a[1] = 0.3
+    a.requires_grad_(True)
+    b = torch.rand(B, C, H, W, dtype=torch.float64, generator=g)
+    w = None
+    if weights == "with_zeros":
+        w = torch.rand(B, 1, H, W, dtype=torch.float64, generator=g) + 0.1
+        w[:, :, :2] = 0.0
+    n = B * C
+    pb = M._parzen(M._normalise01(b, w).reshape(n, H * W), 8, kernel, None)
+    pw = (torch.full((n, H * W), 1.0 / (H * W), dtype=torch.float64) if w is None
+          else (w.expand(B, C, H, W).reshape(n, H * W) / w.expand(B, C, H, W).reshape(n, H * W).sum(1, keepdim=True)))
+    sel = None if w is None else (w > 0).expand(B, C, H, W).reshape(n, H * W)
+    r = M._MI.apply(a.reshape(n, H * W), pb, pw, sel, 8, kernel, None)
+    r0 = M._mi_of(M._parzen(M._normalise01(a, w).reshape(n, H * W), 8, kernel, None), pb, pw)[0]
+    torch.testing.assert_close(r, r0, rtol=0, atol=1e-15)
+    up = torch.randn(n, dtype=torch.float64, generator=g)
+    torch.testing.assert_close(torch.autograd.grad(r, a, up)[0], torch.autograd.grad(r0, a, up)[0], rtol=0, atol=1e-14)
+    if not constant_item:   # a constant item's min = max: not differentiable there
+        assert torch.autograd.gradcheck(lambda t: M._MI.apply(t.reshape(n, H * W), pb, pw, sel, 8, kernel, None),
+                                        (a,), eps=1e-7, atol=1e-6)
+    # the public function takes this path, and the same numbers as the autograd one
+    (ga,) = torch.autograd.grad(mi_similarity(a, b, bins=8, mask=w, kernel=kernel).sum(), a)
+    (gb,) = torch.autograd.grad(mi_similarity(a, b.requires_grad_(True), bins=8, mask=w, kernel=kernel).sum(), a)
+    torch.testing.assert_close(ga, gb, rtol=0, atol=1e-14)   # (b requiring a gradient: autograd path)

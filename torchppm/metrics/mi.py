@@ -40,18 +40,31 @@ def _normalise01(x: Tensor, w: Optional[Tensor]) -> Tensor:
 
 def _parzen(x: Tensor, bins: int, kernel: str, sigma: Optional[float]) -> Tensor:
     """Soft bin memberships ``(N, P) -> (N, P, bins)``, each row summing to 1."""
+    k = _kernel(x, bins, kernel, sigma)[0]
+    return k / k.sum(dim=-1, keepdim=True)
+
+
+def _kernel(x: Tensor, bins: int, kernel: str, sigma: Optional[float],
+            slope: bool = False) -> Tuple[Tensor, Optional[Tensor]]:
+    """The unnormalised Parzen weights ``k (N, P, bins)`` of intensities ``x (N, P)`` in
+    ``[0, 1]`` at the bin centres and, with ``slope``, their derivatives ``dk/dx``."""
     spacing = 1.0 / (bins - 1)
     centres = torch.linspace(0.0, 1.0, bins, dtype=x.dtype, device=x.device)
+    u = x[..., None] - centres
     if kernel == "gaussian":
         s = 0.5 * spacing if sigma is None else sigma
-        k = _gauss(x[..., None] - centres, s)
-    else:  # cubic B-spline of width 4 bins (Mattes et al.)
-        u = x[..., None] - centres
-        t = (u / (spacing if sigma is None else sigma)).abs()
-        k = torch.where(t < 1.0, 2.0 / 3.0 - t ** 2 + 0.5 * t ** 3,
-                        torch.where(t < 2.0, (2.0 - t).clamp_min(0.0) ** 3 / 6.0,
-                                    torch.zeros_like(t)))
-    return k / k.sum(dim=-1, keepdim=True)
+        k = _gauss(u, s)
+        return k, (k * u * (-1.0 / s ** 2) if slope else None)
+    # cubic B-spline of width 4 bins (Mattes et al.)
+    h = spacing if sigma is None else sigma
+    t = (u / h).abs()
+    k = torch.where(t < 1.0, 2.0 / 3.0 - t ** 2 + 0.5 * t ** 3,
+                    torch.where(t < 2.0, (2.0 - t).clamp_min(0.0) ** 3 / 6.0, torch.zeros_like(t)))
+    if not slope:
+        return k, None
+    dt = torch.where(t < 1.0, -2.0 * t + 1.5 * t ** 2,
+                     torch.where(t < 2.0, -0.5 * (2.0 - t).clamp_min(0.0) ** 2, torch.zeros_like(t)))
+    return k, dt * torch.sign(u) / h
 
 
 def _gauss(u: Tensor, s: float) -> Tensor:
@@ -122,17 +135,95 @@ def _mi_core(a: Tensor, b: Tensor, w: Optional[Tensor], bins: int = 32, sigma: O
     ``w`` ``None`` or non-negative weights broadcastable to them with a positive sum)."""
     B, C, H, W = a.shape
     n = B * C
-    pa = _parzen(_normalise01(a, w).reshape(n, H * W), bins, kernel, sigma)
     pb = _parzen(_normalise01(b, w).reshape(n, H * W), bins, kernel, sigma) if b_memberships is None else b_memberships
     if w is None:
         pw = torch.full((n, H * W), 1.0 / (H * W), dtype=a.dtype, device=a.device)
     else:
         wf = w.expand(B, C, H, W).reshape(n, H * W)
         pw = wf / wf.sum(dim=1, keepdim=True)
-    joint = torch.bmm((pa * pw[..., None]).transpose(1, 2), pb)  # (n, bins, bins), sums to 1
-    mi = (_entropy(joint.sum(dim=2), (1,)) + _entropy(joint.sum(dim=1), (1,))
-          - _entropy(joint, (1, 2)))
+    if torch.is_grad_enabled() and a.requires_grad and not (pb.requires_grad or pw.requires_grad):
+        # the common case (a moving image against a fixed one): the closed-form gradient
+        sel = None if w is None else (w.detach() > 0).expand(B, C, H, W).reshape(n, H * W)
+        mi = _MI.apply(a.reshape(n, H * W), pb, pw, sel, bins, kernel, sigma)
+    else:
+        pa = _parzen(_normalise01(a, w).reshape(n, H * W), bins, kernel, sigma)
+        mi = _mi_of(pa, pb, pw)[0]
     return _channel_mean(mi.reshape(B, C), channel_weights)
+
+
+def _mi_of(pa: Tensor, pb: Tensor, pw: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """MI ``(n,)`` of memberships ``pa, pb (n, P, bins)`` with pixel weights ``pw (n, P)`` (rows
+    summing to 1), and the joint histogram ``(n, bins, bins)`` with its two marginals."""
+    joint = torch.bmm((pa * pw[..., None]).transpose(1, 2), pb)  # (n, bins, bins), sums to 1
+    ma, mb = joint.sum(dim=2), joint.sum(dim=1)
+    return _entropy(ma, (1,)) + _entropy(mb, (1,)) - _entropy(joint, (1, 2)), joint, ma, mb
+
+
+def _dentropy(p: Tensor) -> Tensor:
+    """``d/dp`` of the summands of :func:`_entropy`."""
+    return -(torch.log(p + _LOG_EPS) + p / (p + _LOG_EPS))
+
+
+def _extreme_split(x: Tensor, sel: Optional[Tensor], v: Tensor) -> Tensor:
+    """``1/k`` at the ``k`` entries of each row of ``x (n, P)`` equal to ``v (n,)`` (among ``sel``):
+    the gradient of ``amax`` / ``amin`` as torch splits it."""
+    e = x == v[:, None]
+    if sel is not None:
+        e = e & sel
+    e = e.to(x.dtype)
+    return e / e.sum(dim=1, keepdim=True)
+
+
+class _MI(torch.autograd.Function):
+    """MI ``(n,)`` of intensities ``a (n, P)`` against fixed memberships ``pb (n, P, bins)`` with
+    fixed pixel weights ``pw (n, P)`` (the forward of :func:`mi_similarity`: min-max
+    normalisation over the pixels ``sel``, Parzen memberships, joint histogram, entropies), with
+    the gradient for ``a`` in closed form: with ``G = dMI/dJ`` (``dH(m_a)_j + dH(m_b)_l -
+    dH(J)_jl``), ``dMI/dP_ij = pw_i (pb G^T)_ij``, through the row normalisation ``P = k / S``:
+    ``dMI/dx_i = (sum_j g_ij k'_ij - (sum_j g_ij P_ij)(sum_j k'_ij)) / S_i``, and through
+    ``x = (a - lo) / (hi - lo)`` including the extremes. First order only."""
+
+    @staticmethod
+    def forward(ctx: Any, a: Tensor, pb: Tensor, pw: Tensor, sel: Optional[Tensor], bins: int, kernel: str,
+                sigma: Optional[float]) -> Tensor:
+        if sel is None:
+            lo, hi = a.amin(dim=1), a.amax(dim=1)
+        else:
+            lo = a.masked_fill(~sel, float("inf")).amin(dim=1)
+            hi = a.masked_fill(~sel, float("-inf")).amax(dim=1)
+        span = hi - lo
+        rng = torch.where(span > 0, span, torch.ones_like(span))
+        x = (a - lo[:, None]) / rng[:, None]
+        if sel is not None:
+            x = torch.where(sel, x, torch.zeros_like(x))
+        k, dk = _kernel(x, bins, kernel, sigma, slope=True)
+        S = k.sum(dim=-1, keepdim=True)
+        P = k / S
+        mi, joint, ma, mb = _mi_of(P, pb, pw)
+        ctx.save_for_backward(a, x, dk, S, P, joint, ma, mb, pb, pw, sel if sel is not None else a.new_zeros(()),
+                              lo, hi, span, rng)
+        ctx.sel_none = sel is None
+        return mi
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, g: Tensor):
+        a, x, dk, S, P, joint, ma, mb, pb, pw, sel, lo, hi, span, rng = ctx.saved_tensors
+        sel = None if ctx.sel_none else sel
+        G = g[:, None, None] * (_dentropy(ma)[:, :, None] + _dentropy(mb)[:, None, :] - _dentropy(joint))
+        gP = pw[..., None] * torch.bmm(pb, G.transpose(1, 2))                  # (n, P, bins)
+        gx = ((gP * dk).sum(-1) - (gP * P).sum(-1) * dk.sum(-1)) / S[..., 0]    # (n, P)
+        if sel is not None:
+            gx = torch.where(sel, gx, torch.zeros_like(gx))
+        ga = gx / rng[:, None]
+        # through lo and hi (x = (a - lo) / (hi - lo); a constant row keeps the range 1: x = a - lo);
+        # the pixels off the selection have gx = 0
+        live = span > 0
+        ghi = torch.where(live, -(gx * x).sum(dim=1) / rng, torch.zeros_like(rng))
+        glo = torch.where(live, (gx * (x - 1.0)).sum(dim=1) / rng, -gx.sum(dim=1))
+        ga = ga + ghi[:, None] * _extreme_split(a, sel, hi) + glo[:, None] * _extreme_split(a, sel, lo)
+        return ga, None, None, None, None, None, None
+
 
 
 def mutual_information(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] = None,
