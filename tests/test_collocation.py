@@ -314,3 +314,29 @@ def test_bad_inputs_raise():
         col.jacobians(torch.zeros(5, 2))
     with pytest.raises(ValueError, match="JS"):
         col.update(col.initial(), torch.ones(col.num_points), 3.0, JS=torch.zeros(3, 2))
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_separable_jacobians_equal_the_sparse_product(masked):
+    """Large B-spline lattices take the separable Jacobians; they equal the design's sparse product."""
+    import torch
+
+    from torchppm import BSplineBasis, Domain
+    from torchppm.collocation import Collocation
+
+    g = torch.Generator().manual_seed(5)
+    if masked:
+        m = torch.zeros(120, 100, dtype=torch.bool)
+        m[10:90, 20:95] = True
+        dom = Domain.from_mask(m)
+    else:
+        dom = Domain.from_shape(120, 100)
+    b = BSplineBasis(dom, (9, 11))
+    col = Collocation(b, n=48, n_always=4)
+    assert col._planes is not None
+    th = torch.cat([0.05 * torch.randn(b.n, 2, generator=g, dtype=torch.float64),
+                    torch.tensor([[1.1, 0.2], [-0.1, 0.9], [0.3, -0.2]], dtype=torch.float64)])
+    th = torch.stack([th, 1.5 * th])
+    J = col.jacobians(th)
+    col._planes = None
+    torch.testing.assert_close(J, col.jacobians(th), rtol=0, atol=1e-13)

@@ -25,7 +25,7 @@ import scipy.sparse as sp
 import torch
 
 from ._checks import as_tensor, check_K, check_int
-from .bases import Basis
+from .bases import Basis, BSplineBasis
 from .distortion import measure as _distortion
 from .domain import CollocationGrid
 from .energies import feature_design
@@ -43,6 +43,9 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: lattices of at least this many points evaluate B-spline Jacobians separably (see ``__init__``)
+_SEPARABLE_POINTS = 1024
 
 #: norm of ``J_S`` below which eq. (27) keeps the fallback frame (the direction is round-off)
 FRAME_EPS = 1e-12
@@ -170,6 +173,12 @@ class Collocation:
         self.Dy = self.features[2][:, :n]
         # stacked [Fx; Fy] (2M, n + 3): one sparse matmul per evaluation
         self._D = sp.vstack([self.features[1], self.features[2]]).tocsr()
+        # B-splines on a large lattice: the Jacobians as separable products instead (small
+        # dense matmuls per derivative; measured: 64 x 64 points of a 22 x 22 grid 0.13 ms against
+        # the sparse product's 0.47 ms, but 10 x 10 points 0.09 against 0.03 ms)
+        self._planes = None
+        if isinstance(basis, BSplineBasis) and grid.shape[0] * grid.shape[1] >= _SEPARABLE_POINTS:
+            self._planes = basis.grid_tables(grid.xs, grid.ys, 1)
         self.always = farthest_point_sampling(self.points, int(n_always), self.seed).sort().values
 
     # ------------------------------------------------------------------ sizes
@@ -242,11 +251,19 @@ class Collocation:
         torch.Size([1, 100, 2, 2])
         """
         theta, squeeze = _as_theta(self.basis, x)
-        B, p = theta.shape[0], self.basis.n + 3
-        C = theta.permute(1, 0, 2).reshape(p, B * 2).numpy()  # (p, B*2): columns (b, u|v)
+        B, p, n = theta.shape[0], self.basis.n + 3, self.basis.n
         # J[b, m, i, j] = d f_i / d x_j = sum_k c_k^i d f_k / d x_j + A_ij      (eq. 3)
-        G = torch.from_numpy(np.asarray(self._D @ C)).reshape(2, self.num_points, B, 2)  # (j, m, b, i)
-        J = G.permute(2, 1, 3, 0)  # (B, M, i, j)
+        if self._planes is not None:
+            ny, nx = self.grid.shape
+            _, _, P = next(self.basis.iter_grid_planes(theta[:, :n], self.grid.xs, self.grid.ys, ny, 1, False,
+                                                       tables=self._planes))        # (B, i, j, ny, nx)
+            J = P.permute(0, 3, 4, 1, 2).reshape(B, ny * nx, 2, 2) + theta[:, None, n:n + 2].transpose(-1, -2)
+            if self.grid.index is not None:
+                J = J[:, self.grid.index]
+        else:
+            C = theta.permute(1, 0, 2).reshape(p, B * 2).numpy()  # (p, B*2): columns (b, u|v)
+            G = torch.from_numpy(np.asarray(self._D @ C)).reshape(2, self.num_points, B, 2)  # (j, m, b, i)
+            J = G.permute(2, 1, 3, 0)  # (B, M, i, j)
         return J[0] if squeeze else J
 
     def distortion(self, x: Any, kind: str = "iso") -> torch.Tensor:

@@ -179,13 +179,19 @@ class BSplineBasis(Basis):
         for _, v, J in self.iter_grid_planes(coeffs, xs, ys, ys.shape[0], order, values):
             return v, J
 
+    def grid_tables(self, xs: torch.Tensor, ys: torch.Tensor, order: int = 1):
+        """The 1D factor matrices of the lattice ``xs x ys`` for :meth:`iter_grid_planes`:
+        ``(Bx^T per derivative (g_x, nx), By per derivative (ny, g_y))``."""
+        Bx = [m.transpose(0, 1).contiguous() for m in self.axis_matrices(xs, 0, order)]
+        return Bx, self.axis_matrices(ys, 1, order)
+
     def iter_grid_planes(self, coeffs: torch.Tensor, xs: torch.Tensor, ys: torch.Tensor, rows: int,
-                         order: int = 1, values: bool = False):
+                         order: int = 1, values: bool = False, tables=None):
         """Tiles of :meth:`grid_planes` over ``rows`` grid rows at a time; the 1D factor
-        matrices are built once. Yields ``(row_slice, values | None, jacobian | None)``."""
+        matrices are built once (or passed as ``tables``, :meth:`grid_tables` of ``xs, ys`` in
+        ``coeffs``' dtype). Yields ``(row_slice, values | None, jacobian | None)``."""
         dt = coeffs.dtype
-        Bx = [m.transpose(0, 1).contiguous() for m in self.axis_matrices(xs.to(dt), 0, order)]
-        By = self.axis_matrices(ys.to(dt), 1, order)
+        Bx, By = self.grid_tables(xs.to(dt), ys.to(dt), order) if tables is None else tables
         B = coeffs.shape[0]
         C = coeffs.reshape(B, self.grid[1], self.grid[0], 2).permute(0, 3, 1, 2)  # (B, 2, gy, gx)
         CX = [torch.matmul(C, m) for m in Bx]  # (B, 2, gy, nx): contract x first, once
