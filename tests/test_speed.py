@@ -30,10 +30,30 @@ def test_thread_policy_by_size_load_and_explicit_choice():
         assert _threads.choose_threads(16, threads=1) == 1
     finally:
         _threads.set_threads(None)
+    # mutual information: more work per pixel, so 2 threads from a smaller image on
+    assert _threads.choose_threads(256 * 256, cores=2, load=0.0, per_pixel=_threads.MI_WORK) == 2
+    assert _threads.choose_threads(128 * 128, cores=2, load=0.0, per_pixel=_threads.MI_WORK) == 1
+    assert _threads.choose_threads(256 * 256, cores=2, load=1.2, per_pixel=_threads.MI_WORK) == 1  # busy
+    with pytest.raises(ValueError, match="per_pixel"):
+        _threads.choose_threads(16, per_pixel=-1.0)
     with pytest.raises(ValueError, match="threads"):
         _threads.choose_threads(16, threads=0)
     with pytest.raises(TypeError, match="threads"):
         _threads.choose_threads(16, threads=1.5)
+
+
+def test_own_load_follows_this_process_cpu_use(monkeypatch):
+    """The policy takes this process's share off the load average: a process that kept one core
+    busy for minutes adds ~1 to it."""
+    import time as _time
+
+    t0 = _time.perf_counter()
+    monkeypatch.setattr(_threads, "_T0", (t0 - 600.0, _time.process_time() - 600.0))  # busy 10 min
+    assert 0.95 <= _threads.own_load() <= 1.05
+    monkeypatch.setattr(_threads, "_T0", (t0 - 600.0, _time.process_time()))          # idle 10 min
+    assert _threads.own_load() < 0.01
+    monkeypatch.setattr(_threads, "_T0", (t0 - 30.0, _time.process_time() - 30.0))    # busy 30 s
+    assert 0.35 <= _threads.own_load() <= 0.45                                         # 1 - exp(-1/2)
 
 
 def test_torch_threads_restores_the_setting_and_registration_uses_the_policy():

@@ -7,9 +7,14 @@ torch's default 2 threads than with 1 on a 2-core machine at load average 4-5). 
 
 * an explicit choice wins: ``threads=`` of the call, else the process-wide one of
   :func:`set_threads` (the CLI's ``--threads``);
-* otherwise 1 thread below :data:`SMALL_PIXELS` pixels (all pairs of the batch together) or
-  when the machine is busy (1-minute load average at least the number of usable cores minus
-  one), ``min(cores, 2)`` above.
+* otherwise 1 thread below :data:`SMALL_PIXELS` pixels (all pairs of the batch together,
+  times the metric's work per pixel: :data:`MI_WORK` for mutual information, whose Parzen
+  memberships are ``bins`` numbers a pixel) or when the machine is busy (the 1-minute load
+  average of the *other* processes at least the number of usable cores minus one: this
+  process's own share, :func:`own_load`, is taken off), ``min(cores, 2)`` above. Measured on the
+  2-core development machine, idle: the bundled 256 x 256 multimodal pair (MI) 15-30 % less wall
+  time with 2 threads (0.77-0.82 s against 0.95-1.14 s), the NCC pairs no gain (0.74-0.89 s
+  against 0.75-0.82 s), MI at 128 x 128 8-20 %.
 
 :func:`torch_threads` applies a count for the duration of a block and restores the previous
 one, so library calls do not change the caller's setting. In a process forked after torchppm
@@ -20,15 +25,17 @@ that enters a parallel region with two or more threads after its parent used Ope
 from __future__ import annotations
 
 import logging
+import math
 import os
+import time
 from contextlib import contextmanager
 from typing import Iterator, Optional
 
 import torch
 
-from ._checks import check_int
+from ._checks import check_int, check_number
 
-__all__ = ["SMALL_PIXELS", "usable_cores", "choose_threads", "set_threads", "get_threads", "torch_threads",
+__all__ = ["SMALL_PIXELS", "MI_WORK", "own_load", "usable_cores", "choose_threads", "set_threads", "get_threads", "torch_threads",
            "in_forked_child", "fork_safe"]
 
 #: problems with fewer pixels than this run on one thread (a 512 x 512 image)
@@ -38,6 +45,25 @@ log = logging.getLogger(__name__)
 
 _explicit: Optional[int] = None
 _forked = False
+
+#: work per pixel of mutual information relative to NCC / SSD for the thread rule
+MI_WORK = 4.0
+
+_T0 = (time.perf_counter(), time.process_time())   # about the process start (torch is imported before)
+
+
+def own_load() -> float:
+    """This process's expected share of the 1-minute load average: its mean CPU use since
+    torchppm was imported, damped as the load average is (``1 - exp(-t / 60 s)``).
+
+    >>> 0.0 <= own_load() <= usable_cores()
+    True
+    """
+    dt = time.perf_counter() - _T0[0]
+    if dt <= 0.0:
+        return 0.0
+    u = min(float(usable_cores()), max(0.0, (time.process_time() - _T0[1]) / dt))
+    return u * (1.0 - math.exp(-dt / 60.0))
 
 
 def _mark_forked() -> None:
@@ -106,32 +132,37 @@ def get_threads() -> Optional[int]:
 
 
 def choose_threads(n_pixels: int, threads: Optional[int] = None, cores: Optional[int] = None,
-                   load: Optional[float] = None) -> int:
+                   load: Optional[float] = None, per_pixel: float = 1.0) -> int:
     """Torch threads for a problem of ``n_pixels`` pixels (see the module for the rule).
 
     Args:
         n_pixels: pixels of the problem (``B * H * W``).
         threads: explicit count (wins; then :func:`set_threads`'s).
-        cores: usable cores (default :func:`usable_cores`); load: 1-minute load average
-            (default ``os.getloadavg()[0]``, 0 where unavailable).
+        cores: usable cores (default :func:`usable_cores`); load: 1-minute load average of
+            the other processes (default ``os.getloadavg()[0]`` less :func:`own_load`, 0 where
+            unavailable).
+        per_pixel: work per pixel relative to NCC (:data:`MI_WORK` for mutual information).
 
     >>> choose_threads(256 * 256, cores=8, load=0.0), choose_threads(1024 * 1024, cores=8, load=0.0)
     (1, 2)
     >>> choose_threads(1024 * 1024, cores=2, load=3.5), choose_threads(64, threads=3)
     (1, 3)
+    >>> choose_threads(256 * 256, cores=2, load=0.0, per_pixel=MI_WORK)
+    2
     """
     if threads is not None:
         return check_int(threads, "threads", lo=1)
     if _explicit is not None:
         return _explicit
     n_pixels = check_int(n_pixels, "n_pixels", lo=0)
+    per_pixel = check_number(per_pixel, "per_pixel", lo=0.0)
     cores = usable_cores() if cores is None else check_int(cores, "cores", lo=1)
     if load is None:
         try:
-            load = os.getloadavg()[0]
+            load = max(0.0, os.getloadavg()[0] - own_load())
         except (AttributeError, OSError):
             load = 0.0
-    if n_pixels < SMALL_PIXELS or cores == 1 or load >= cores - 1:
+    if n_pixels * per_pixel < SMALL_PIXELS or cores == 1 or load >= cores - 1:
         return 1
     return min(cores, 2)
 

@@ -30,7 +30,7 @@ import torch
 
 from ._checks import (check_choice, check_int, check_K, check_kind, check_nonneg, check_number,
                       check_positive)
-from ._threads import choose_threads, torch_threads
+from ._threads import MI_WORK, choose_threads, torch_threads
 from .domain import Domain
 from .mapping import PlanarMap
 from .registration import LevelObjective, LevelSpec, level_schedule
@@ -125,8 +125,10 @@ class Registration:
         callback: called as ``callback(record)`` after every iteration (progress bars).
         device: where to run (default: the fixed image's device).
         threads: torch intra-op threads for the steps and the result (default: the policy of
-            :func:`torchppm._threads.choose_threads` -- 1 for small problems or a busy machine;
-            torch's own setting is restored after each call).
+            :func:`torchppm._threads.choose_threads` -- 1 for small problems or a busy machine,
+            2 for mutual information from 256 x 256 pixels on an idle one; torch's own setting
+            is restored after each call). The count can change the last bits of the result
+            (the order of parallel sums): pass it for bit-identical runs across loads.
         samples: pixels of the random sub-lattice on which each step evaluates the similarity
             and its gradient on the levels with more than twice as many pixels
             (:mod:`torchppm.registration.sampling`; ``None``: every pixel, every step; not for
@@ -216,7 +218,8 @@ class Registration:
         self.settings = settings_record(self, metric, kind, basis, grid, levels, optimizer, metric_kwargs, cw)
         self.levels: List[LevelSpec] = level_schedule(self.domain, basis, grid, levels)
         self.B = self.fixed.shape[0]
-        self.threads = choose_threads(int(self.B * H * W), threads)
+        self.threads = choose_threads(int(self.B * H * W), threads,
+                                      per_pixel=MI_WORK if self.metric_name == "mi" else 1.0)
         if isinstance(samples, str):
             check_choice(samples, "samples", ("auto",))
             samples = AUTO_SAMPLES.get(self.metric_name)
