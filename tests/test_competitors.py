@@ -60,10 +60,11 @@ def test_sitk_bspline_translation(pair, metric):
     res = C.sitk_bspline(fixed, moving, metric=metric, mesh=4, iterations=50,
                          shrink=(2, 1), smoothing=(1.0, 0.0))
     np.testing.assert_allclose(_interior_median(res.displacement), SHIFT_XY, atol=0.15)
-    # deterministic: all pixels are sampled
-    again = C.sitk_bspline(fixed, moving, metric=metric, mesh=4, iterations=50,
-                           shrink=(2, 1), smoothing=(1.0, 0.0))
-    np.testing.assert_allclose(again.displacement, res.displacement, atol=1e-9)
+    # deterministic on one thread: all pixels are sampled (with ITK's default thread pool the
+    # Mattes histogram's partial sums are merged in a varying order: ~1e-7 differences)
+    one = [C.sitk_bspline(fixed, moving, metric=metric, mesh=4, iterations=50, shrink=(2, 1),
+                          smoothing=(1.0, 0.0), threads=1) for _ in range(2)]
+    np.testing.assert_allclose(one[1].displacement, one[0].displacement, atol=1e-9)
 
 
 @pytest.mark.skipif(not C.elastix_available(), reason="itk-elastix is not installed (the bench extra)")
