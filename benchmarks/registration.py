@@ -178,7 +178,7 @@ def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False
     Returns the displacement ``(H, W, 2)`` (pixels, (x, y)), the wall time and the
     certificate fields in ``info``.
     """
-    from torchppm._threads import MI_WORK, choose_threads
+    from torchppm._threads import choose_threads, metric_work
     from torchppm.register import register
 
     settings = dict(metric="mi" if multimodal else "ncc", K=3.0, kind="iso", grid=19, levels=3)
@@ -199,7 +199,7 @@ def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False
         "certificate_reason": cd.get("reason"),
         "iterations": len(res.history),
         "threads": choose_threads(int(np.asarray(fixed).size), settings.get("threads"),
-                                  per_pixel=MI_WORK if settings.get("metric") == "mi" else 1.0),
+                                  per_pixel=metric_work(settings.get("metric"))),
         "register_seconds": float(res.seconds),
     }
     return C.CompetitorResult("torchppm", disp, seconds, info)

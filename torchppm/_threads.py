@@ -35,8 +35,8 @@ import torch
 
 from ._checks import check_int, check_number
 
-__all__ = ["SMALL_PIXELS", "MI_WORK", "own_load", "usable_cores", "choose_threads", "set_threads", "get_threads", "torch_threads",
-           "in_forked_child", "fork_safe"]
+__all__ = ["SMALL_PIXELS", "MI_WORK", "metric_work", "own_load", "usable_cores", "choose_threads", "set_threads",
+           "get_threads", "torch_threads", "in_forked_child", "fork_safe"]
 
 #: problems with fewer pixels than this run on one thread (a 512 x 512 image)
 SMALL_PIXELS = 512 * 512
@@ -48,6 +48,15 @@ _forked = False
 
 #: work per pixel of mutual information relative to NCC / SSD for the thread rule
 MI_WORK = 4.0
+
+
+def metric_work(metric: str) -> float:
+    """The ``per_pixel`` of :func:`choose_threads` for a registration metric name.
+
+    >>> metric_work("mi"), metric_work("ncc")
+    (4.0, 1.0)
+    """
+    return MI_WORK if metric == "mi" else 1.0
 
 _T0 = (time.perf_counter(), time.process_time())   # about the process start (torch is imported before)
 

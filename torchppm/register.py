@@ -30,7 +30,7 @@ import torch
 
 from ._checks import (check_choice, check_int, check_K, check_kind, check_nonneg, check_number,
                       check_positive)
-from ._threads import MI_WORK, choose_threads, torch_threads
+from ._threads import choose_threads, metric_work, torch_threads
 from .domain import Domain
 from .mapping import PlanarMap
 from .registration import LevelObjective, LevelSpec, level_schedule
@@ -218,8 +218,7 @@ class Registration:
         self.settings = settings_record(self, metric, kind, basis, grid, levels, optimizer, metric_kwargs, cw)
         self.levels: List[LevelSpec] = level_schedule(self.domain, basis, grid, levels)
         self.B = self.fixed.shape[0]
-        self.threads = choose_threads(int(self.B * H * W), threads,
-                                      per_pixel=MI_WORK if self.metric_name == "mi" else 1.0)
+        self.threads = choose_threads(int(self.B * H * W), threads, per_pixel=metric_work(self.metric_name))
         if isinstance(samples, str):
             check_choice(samples, "samples", ("auto",))
             samples = AUTO_SAMPLES.get(self.metric_name)
