@@ -108,6 +108,17 @@ def _masked_range(x: Tensor, w: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
     return x.amin(dim=(-2, -1)), x.amax(dim=(-2, -1))
 
 
+def _extreme_split(x: Tensor, sel: Optional[Tensor], v: Tensor) -> Tensor:
+    """``1/k`` at the ``k`` entries of ``x (..., P)`` equal to ``v (...)`` along the last dimension
+    (among the entries ``sel``, when given): the gradient of ``amax`` / ``amin`` as torch splits
+    it between ties, for the closed-form gradients of NCC and MI."""
+    e = x == v[..., None]
+    if sel is not None:
+        e = e & sel
+    e = e.to(x.dtype)
+    return e / e.sum(dim=-1, keepdim=True)
+
+
 def _range2(x: Tensor, w: Optional[Tensor]) -> Tensor:
     """Squared intensity range ``(max - min)^2`` of each (batch, channel) over the selected
     pixels, ``(B, C)``: the unit of the relative ``eps`` of NCC and LNCC."""

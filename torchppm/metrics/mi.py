@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_choice, check_int, check_positive
-from ._common import _channel_mean, _masked_range, _prepare
+from ._common import _channel_mean, _extreme_split, _masked_range, _prepare
 
 __all__ = ["mi_memberships", "mi_similarity", "mutual_information"]
 
@@ -164,16 +164,6 @@ def _dentropy(p: Tensor) -> Tensor:
     return -(torch.log(p + _LOG_EPS) + p / (p + _LOG_EPS))
 
 
-def _extreme_split(x: Tensor, sel: Optional[Tensor], v: Tensor) -> Tensor:
-    """``1/k`` at the ``k`` entries of each row of ``x (n, P)`` equal to ``v (n,)`` (among ``sel``):
-    the gradient of ``amax`` / ``amin`` as torch splits it."""
-    e = x == v[:, None]
-    if sel is not None:
-        e = e & sel
-    e = e.to(x.dtype)
-    return e / e.sum(dim=1, keepdim=True)
-
-
 class _MI(torch.autograd.Function):
     """MI ``(n,)`` of intensities ``a (n, P)`` against fixed memberships ``pb (n, P, bins)`` with
     fixed pixel weights ``pw (n, P)`` (the forward of :func:`mi_similarity`: min-max
@@ -186,11 +176,7 @@ class _MI(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, a: Tensor, pb: Tensor, pw: Tensor, sel: Optional[Tensor], bins: int, kernel: str,
                 sigma: Optional[float]) -> Tensor:
-        if sel is None:
-            lo, hi = a.amin(dim=1), a.amax(dim=1)
-        else:
-            lo = a.masked_fill(~sel, float("inf")).amin(dim=1)
-            hi = a.masked_fill(~sel, float("-inf")).amax(dim=1)
+        lo, hi = (t[:, 0] for t in _masked_range(a[:, None, None], None if sel is None else sel[:, None, None]))
         span = hi - lo
         rng = torch.where(span > 0, span, torch.ones_like(span))
         x = (a - lo[:, None]) / rng[:, None]

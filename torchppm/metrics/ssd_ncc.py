@@ -7,7 +7,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_positive
-from ._common import _TINY, _channel_mean, _masked_range, _prepare, _wmean
+from ._common import _TINY, _channel_mean, _extreme_split, _masked_range, _prepare, _wmean
 
 __all__ = ["ssd", "ncc_similarity", "ncc"]
 
@@ -69,14 +69,11 @@ def _reduce_to(x: Tensor, shape: Sequence[int]) -> Tensor:
 
 
 def _extremes(x: Tensor, w: Optional[Tensor], lo: Tensor, hi: Tensor) -> Tensor:
-    """``d (max - min) / dx`` over the selected pixels, ``(B, C, H, W)``: ``+1/k`` at the ``k``
-    maxima, ``-1/k'`` at the ``k'`` minima (the even split of ``amax`` / ``amin``'s gradients)."""
-    sel = None if w is None else (w.detach() > 0).expand_as(x)
-    top, bot = x == hi[..., None, None], x == lo[..., None, None]
-    if sel is not None:
-        top, bot = top & sel, bot & sel
-    top, bot = top.to(x.dtype), bot.to(x.dtype)
-    return top / top.sum((-2, -1), keepdim=True) - bot / bot.sum((-2, -1), keepdim=True)
+    """``d (max - min) / dx`` over the selected pixels of ``x (B, C, H, W)`` (:func:`_extreme_split`
+    of the flattened images)."""
+    sel = None if w is None else (w.detach() > 0).expand_as(x).flatten(-2)
+    xf = x.flatten(-2)
+    return (_extreme_split(xf, sel, hi) - _extreme_split(xf, sel, lo)).reshape(x.shape)
 
 
 class _NCC(torch.autograd.Function):
