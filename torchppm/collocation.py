@@ -178,7 +178,8 @@ class Collocation:
         # the sparse product's 0.47 ms, but 10 x 10 points 0.09 against 0.03 ms)
         self._planes = None
         if isinstance(basis, BSplineBasis) and grid.shape[0] * grid.shape[1] >= _SEPARABLE_POINTS:
-            self._planes = basis.grid_tables(grid.xs, grid.ys, 1)
+            self._axes = (grid.xs, grid.ys)
+            self._planes = basis.grid_tables(*self._axes, 1)
         self.always = farthest_point_sampling(self.points, int(n_always), self.seed).sort().values
 
     # ------------------------------------------------------------------ sizes
@@ -255,7 +256,7 @@ class Collocation:
         # J[b, m, i, j] = d f_i / d x_j = sum_k c_k^i d f_k / d x_j + A_ij      (eq. 3)
         if self._planes is not None:
             ny, nx = self.grid.shape
-            _, _, P = next(self.basis.iter_grid_planes(theta[:, :n], self.grid.xs, self.grid.ys, ny, 1, False,
+            _, _, P = next(self.basis.iter_grid_planes(theta[:, :n], *self._axes, ny, 1, False,
                                                        tables=self._planes))        # (B, i, j, ny, nx)
             J = P.permute(0, 3, 4, 1, 2).reshape(B, ny * nx, 2, 2) + theta[:, None, n:n + 2].transpose(-1, -2)
             if self.grid.index is not None:

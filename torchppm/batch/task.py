@@ -22,6 +22,7 @@ is complete or absent.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
@@ -36,7 +37,7 @@ import numpy as np
 import torch
 
 from .._json import to_jsonable, write_json
-from .._threads import fork_safe
+from .._threads import torch_threads
 from .manifest import _column_argument, read_landmarks, read_mask, register_arguments
 
 __all__ = ["SUMMARY_FIELDS", "OUTPUT_FILES", "run_pair", "read_record", "pair_complete", "error_record"]
@@ -163,12 +164,11 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
     t0, c0 = time.perf_counter(), time.process_time()
     opts = dict(options or {})
     pid = str(row["id"])
-    old_threads = torch.get_num_threads()
+    if threads is not None and opts.get("threads") is None:  # else register's policy would pick 2 for a large pair
+        opts["threads"] = threads
+    pinned = contextlib.ExitStack()
     if threads is not None:
-        threads = fork_safe(threads)
-        torch.set_num_threads(threads)
-        if opts.get("threads") is None:  # else register's policy would pick 2 for a large pair
-            opts["threads"] = threads
+        pinned.enter_context(torch_threads(threads))   # restored in the finally below
     tmp = None
     try:
         fixed, moving = _images(row)
@@ -216,5 +216,4 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
-        if threads is not None:
-            torch.set_num_threads(old_threads)
+        pinned.close()

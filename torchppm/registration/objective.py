@@ -94,9 +94,6 @@ class LevelObjective:
         self.mask = None if mask is None else pyramid_level(mask, spec.shape, 0.0)
         self.moving_mask = None if moving_mask is None else pyramid_level(moving_mask, spec.shape, 0.0)
         self.overlap = bool(overlap) or moving_mask is not None
-        # what the overlap weight samples at f(x): the moving mask, or ones (the image support)
-        self._inside_src = (self.moving_mask if self.moving_mask is not None
-                            else torch.ones_like(self.fixed[:1, :1]))
         self.landmarks = landmarks
         self.metric = unchecked(metric)   # the images are checked once, by the registration
         self.metric_dtype = torch.float32 if float32_metric else torch.float64
@@ -189,7 +186,7 @@ class LevelObjective:
             inside = _inside_weight(grid, self.moving.shape[-2:])[:, None]
             return inside if m is None else inside * m
         b = grid.shape[0]
-        src = self._inside_src if self._inside_src.shape[0] == 1 else self._inside_src[items]
+        src = self.moving_mask if self.moving_mask.shape[0] == 1 else self.moving_mask[items]
         inside = F.grid_sample(src.expand(b, -1, -1, -1).to(grid.dtype), grid, mode="bilinear",
                                padding_mode="zeros", align_corners=ALIGN_CORNERS)
         return inside if m is None else inside * m
