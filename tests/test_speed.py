@@ -24,12 +24,14 @@ def test_thread_policy_by_size_load_and_explicit_choice():
     assert _threads.choose_threads(1024 * 1024, cores=1, load=0.0) == 1
     assert _threads.choose_threads(1024 * 1024, cores=4, load=3.2) == 1  # busy machine
     assert _threads.choose_threads(16, threads=3, cores=2) == 3  # explicit wins
+    before = torch.get_num_threads()
     try:
         _threads.set_threads(2)
         assert _threads.choose_threads(16, cores=8, load=0.0) == 2
         assert _threads.choose_threads(16, threads=1) == 1
     finally:
         _threads.set_threads(None)
+        torch.set_num_threads(before)   # set_threads applied 2 to torch: later tests expect conftest's 1
     # mutual information: more work per pixel, so 2 threads from a smaller image on
     assert _threads.choose_threads(256 * 256, cores=2, load=0.0, per_pixel=_threads.MI_WORK) == 2
     assert _threads.choose_threads(128 * 128, cores=2, load=0.0, per_pixel=_threads.MI_WORK) == 1
