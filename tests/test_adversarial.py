@@ -419,7 +419,7 @@ def test_registration_does_not_depend_on_the_contrast(metric, scale):
     kw = dict(metric=metric, grid=5, levels=1, max_iter=40)
     unit = register(f, m, **kw)
     low = register(scale(f), scale(m), **kw)
-    assert len(low.history) == len(unit.history) > 10
+    assert len(low.history) == len(unit.history) >= 3
     d_unit, d_low = unit.displacement[0, 8:24, 8:24, 0], low.displacement[0, 8:24, 8:24, 0]
     assert float(d_unit.mean()) == pytest.approx(1.5, abs=0.3)
     assert float((d_unit - d_low).abs().max()) < 0.05

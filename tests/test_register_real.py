@@ -179,7 +179,7 @@ def test_channel_weights():
     fx, mv = warp_pair(n, M, seed=6)
     noise = torch.rand(1, 1, n, n, generator=torch.Generator().manual_seed(1))
     fx3, mv3 = torch.cat([fx, noise, fx], 1), torch.cat([mv, noise.flip(-1), mv], 1)
-    kw = dict(grid=5, levels=1, max_iter=15, collocation=16)
+    kw = dict(grid=5, levels=1, max_iter=15, collocation=16, optimizer="adam")   # as the 3-channel runs
     one = register(fx, mv, **kw).displacement
     w = register(fx3, mv3, channel_weights=[1.0, 0.0, 1.0], **kw).displacement
     assert float((w - one).abs().max()) < 1e-4

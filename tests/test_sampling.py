@@ -70,7 +70,7 @@ def test_projected_fraction_of_a_history():
 
 def test_level_after_a_projected_level_keeps_every_pixel():
     img = smooth_image(64)
-    reg = Registration(img, torch.roll(img, 1, 1), metric="ncc", grid=5, levels=2, samples=256)
+    reg = Registration(img, torch.roll(img, 1, 1), metric="ncc", grid=5, levels=2, samples=256, optimizer="adam")
     assert reg.sampler.enabled  # 33 x 33 level: sub-sampled
     quiet = [{"level": 0, "projected": [False]}] * 9 + [{"level": 0, "projected": [True]}]
     reg.history = list(quiet)  # 10 %: still sub-sampled
@@ -124,9 +124,10 @@ def bundled(pair: str):
 
 # the defaults on the bundled pairs (benchmarks/registration.py's settings and scoring); the
 # bounds: elastix's EPE on the pair (benchmark run of this version) and the measured EPE + ~25 %
+# (Gauss-Newton steps, the default for NCC; Adam on sub-lattices measured 0.027, 0.032, 0.046)
 @pytest.mark.parametrize("pair, kw, measured, elastix", [
-    ("smooth", {}, 0.027, 0.042),
-    ("affine", {}, 0.032, 0.056),  # elastix affine + B-spline
+    ("smooth", {}, 0.025, 0.042),
+    ("affine", {}, 0.026, 0.056),  # elastix affine + B-spline
     ("misaligned", {"init": "affine"}, 0.046, 0.218),  # elastix affine + B-spline
 ])
 def test_defaults_on_bundled_pairs(pair, kw, measured, elastix):
@@ -135,8 +136,8 @@ def test_defaults_on_bundled_pairs(pair, kw, measured, elastix):
     epe = float(np.linalg.norm(res.displacement[0].numpy() - gt, axis=-1)[ok].mean())
     assert epe < min(elastix, 1.25 * measured), epe
     assert res.qc.folds == 0 and res.certificate.locally_injective
-    levels = [h["level"] for h in res.history]
-    assert levels.count(2) > 20  # the finest level refines (it does not end at its start)
+    finest = [h["loss"][0] for h in res.history if h["level"] == 2]
+    assert len(finest) >= 2 and min(finest[1:]) < 0.9 * finest[0]  # the finest level refines (not ending at its start)
 
 
 def test_stationary_subsampled_level_ends_without_moving():
@@ -145,6 +146,7 @@ def test_stationary_subsampled_level_ends_without_moving():
     # observation, so the map stays the identity exactly
     g = torch.Generator().manual_seed(7)
     img = torch.nn.functional.avg_pool2d(torch.rand(1, 1, 160, 160, generator=g), 5, 1, 2)[0]
-    res = register(img, img, metric="ncc", grid=6, levels=1, samples=2048, eval_every=5, max_iter=60)
+    res = register(img, img, metric="ncc", grid=6, levels=1, samples=2048, eval_every=5, max_iter=60,
+                   optimizer="adam")
     assert len(res.history) <= 6
     assert float(res.displacement.abs().max()) == 0.0

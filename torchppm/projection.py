@@ -291,43 +291,70 @@ class Projector:
             self._accept(state, th, J)
             return th, ProjectionReport(True, "skipped", 0, len(state.active), before, before,
                                         time.perf_counter() - t0, solver=self.solver)
-        # insert the local maxima above K_high and every violated point (no removal yet)
-        state.active = coll.update(state.active, D, self.K, remove=False, add_violated=True)
-        prox = Prox(th, self.gram, 1.0)
-        status, rounds, theta, ok, after = "not run", 0, th, False, before
-        used, fallbacks = self.solver, 0
-        for rounds in range(1, self.max_rounds + 1):
-            idx = coll.constrained(state.active)
-            pts, frames = self._prepared.subset(idx), state.active.frames[idx]
-            res, used, fell_back = _solve_round(self, state, pts, frames, idx, th, hard, prox)
-            fallbacks += fell_back
-            status = res.status
-            if not res.ok:
-                break
-            theta = res.theta.detach().to(torch.float64).cpu()
-            J2 = self.jacobians(theta)
-            D2 = self.distortion(theta, J2)
-            after = float(D2.max())
-            if after <= self.K:
-                ok = True
-                break
-            state.active = coll.update(state.active, D2, self.K, remove=False, add_violated=True)
-        secs = time.perf_counter() - t0
-        if ok:
-            self._accept(state, theta, J2)
-            state.active = coll.update(state.active, D2, self.K, insert=False)  # drop D < K_low
-            return theta, ProjectionReport(True, status, rounds, int(idx.numel()), before, after, secs,
-                                           solver=used, fallbacks=fallbacks)
-        log.warning("projection failed (status %s, max distortion %.4g); keeping the last good map",
-                    status, after)
-        keep = state.theta_good if state.theta_good is not None else th
-        if hard is not None and not self.handle_residual(keep, hard) <= self.handle_tol:
-            raise InfeasibleError(f"projection with {len(hard[0])} hard positional constraints failed (status "
-                                  f"{status}, max distortion {after:.4g} > K={self.K:g} after {rounds} rounds) and "
-                                  "no earlier map meets them")
-        return keep.clone(), ProjectionReport(False, status, rounds, len(state.active), before,
-                                              float(self.distortion(keep).max()), secs, kept_previous=True,
-                                              solver=used, fallbacks=fallbacks)
+        return _solve_rounds(self, th, state, hard, D, before, t0)
+
+    def check(self, theta: torch.Tensor, state: ProjectionState) -> Tuple[bool, float]:
+        """Whether ``theta: (n + 3, 2)`` satisfies the bound on all of ``Z`` (no solve), and its max
+        distortion there; a map that does is accepted into ``state`` as :meth:`project` would
+        (frames by eq. 27, the last good map).
+
+        >>> from torchppm import BSplineBasis, Domain
+        >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), K=2.0, collocation=4)
+        >>> proj.check(proj.identity(), proj.new_state())
+        (True, 1.0)
+        """
+        th = self._theta(theta, "theta")
+        if not isinstance(state, ProjectionState):
+            raise TypeError(f"state: expected a ProjectionState (Projector.new_state), got {type(state).__name__}")
+        J = self.jacobians(th)
+        worst = float(self.distortion(th, J).max())
+        if worst <= self.K:
+            self._accept(state, th, J)
+        return worst <= self.K, worst
+
+def _solve_rounds(self: "Projector", th: torch.Tensor, state: ProjectionState,
+                  hard: Optional[Tuple[torch.Tensor, torch.Tensor]], D: torch.Tensor, before: float,
+                  t0: float) -> Tuple[torch.Tensor, ProjectionReport]:
+    """The cone-program rounds of :meth:`Projector.project` for a map ``th`` above the bound
+    (``D``: its distortion on ``Z``, max ``before``)."""
+    coll = self.colloc
+    # insert the local maxima above K_high and every violated point (no removal yet)
+    state.active = coll.update(state.active, D, self.K, remove=False, add_violated=True)
+    prox = Prox(th, self.gram, 1.0)
+    status, rounds, theta, ok, after = "not run", 0, th, False, before
+    used, fallbacks = self.solver, 0
+    for rounds in range(1, self.max_rounds + 1):
+        idx = coll.constrained(state.active)
+        pts, frames = self._prepared.subset(idx), state.active.frames[idx]
+        res, used, fell_back = _solve_round(self, state, pts, frames, idx, th, hard, prox)
+        fallbacks += fell_back
+        status = res.status
+        if not res.ok:
+            break
+        theta = res.theta.detach().to(torch.float64).cpu()
+        J2 = self.jacobians(theta)
+        D2 = self.distortion(theta, J2)
+        after = float(D2.max())
+        if after <= self.K:
+            ok = True
+            break
+        state.active = coll.update(state.active, D2, self.K, remove=False, add_violated=True)
+    secs = time.perf_counter() - t0
+    if ok:
+        self._accept(state, theta, J2)
+        state.active = coll.update(state.active, D2, self.K, insert=False)  # drop D < K_low
+        return theta, ProjectionReport(True, status, rounds, int(idx.numel()), before, after, secs,
+                                       solver=used, fallbacks=fallbacks)
+    log.warning("projection failed (status %s, max distortion %.4g); keeping the last good map",
+                status, after)
+    keep = state.theta_good if state.theta_good is not None else th
+    if hard is not None and not self.handle_residual(keep, hard) <= self.handle_tol:
+        raise InfeasibleError(f"projection with {len(hard[0])} hard positional constraints failed (status "
+                              f"{status}, max distortion {after:.4g} > K={self.K:g} after {rounds} rounds) and "
+                              "no earlier map meets them")
+    return keep.clone(), ProjectionReport(False, status, rounds, len(state.active), before,
+                                          float(self.distortion(keep).max()), secs, kept_previous=True,
+                                          solver=used, fallbacks=fallbacks)
 
 
 def _check_handles(handles: Tuple[torch.Tensor, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:

@@ -7,9 +7,12 @@ control grid, :mod:`torchppm.registration.schedule`):
 1. gradient of ``similarity(moving(f), fixed) + alpha * E_bh(f)`` with respect to the
    coefficients, by autograd (``E_bh``: eq. 31, in model units, so ``alpha`` does not need
    retuning per resolution; :mod:`torchppm.registration.objective`);
-2. an Adam step (per map; :mod:`torchppm.registration.optimizer`): it moves the current
-   positions ``f(p)`` of the pixel centres towards better similarity -- these are the
-   similarity-driven targets;
+2. a step (per map) that moves the current positions ``f(p)`` of the pixel centres towards
+   better similarity -- these are the similarity-driven targets: for NCC and SSD on B-splines a
+   Gauss-Newton (Levenberg-Marquardt) step on every pixel, kept when it satisfies the bound on
+   all of ``Z`` (:mod:`torchppm.registration.gauss_newton`; a few steps per level), else --
+   other metrics and bases, or once the bound binds -- an Adam step
+   (:mod:`torchppm.registration.optimizer`), on a random sub-lattice of the pixels on large levels;
 3. projection onto the certified-distortion set (:mod:`torchppm.registration.constraint`,
    :mod:`torchppm.projection`): the closest map in the L2 metric of the displacement subject to
    the iso/conf cone constraints on the active set with frames -- the same cone program as the
@@ -35,6 +38,7 @@ from .domain import Domain
 from .mapping import PlanarMap
 from .registration import LevelObjective, LevelSpec, level_schedule
 from .registration.finish import assemble_result
+from .registration.gauss_newton import choose_optimizer
 from .registration.images import as_mask, image_pair, metric_function
 from .registration.initial import initial_theta
 from .registration.inputs import (check_channel_weights, check_hard_landmarks, check_init, check_landmark_weight,
@@ -114,9 +118,14 @@ class Registration:
             distortion, ``K`` and the certificate are in physical units; displacements and
             landmarks stay in pixels.
         channel_weights: ``C`` weights of the channels in the metric (default equal).
-        optimizer: ``"adam"`` (default) or ``"lbfgs"``; adam_eps: Adam's ``eps`` in loss units
-            per model unit -- gradients below it (float32 resampling noise is ~1e-6 for
-            unit-range images) do not produce full-size steps, and end a level.
+        optimizer: ``"auto"`` (default: ``"gauss-newton"`` for ``"ncc"`` / ``"ssd"`` with the
+            B-spline basis, one channel and no landmarks, else ``"adam"``), ``"gauss-newton"``
+            (:mod:`torchppm.registration.gauss_newton`; a pair continues with Adam once the
+            distortion bound stops its steps), ``"adam"`` or ``"lbfgs"``. Measured on the bundled
+            pairs (README): ``smooth`` 287 Adam iterations -> 10 Gauss-Newton steps, EPE 0.027 ->
+            0.025 px. adam_eps: Adam's ``eps`` in loss units per model unit -- gradients below it
+            (float32 resampling noise is ~1e-6 for unit-range images) do not produce full-size
+            steps, and end a level (a Gauss-Newton level too).
         metric_kwargs: extra arguments of the metric, e.g. ``{"bins": 48}`` for ``"mi"``
             (measured on the bundled multimodal pair: 32 bins 0.106 px, 48 bins 0.092 px at
             1.5x the time) or ``{"window": 7}`` for ``"lncc"``.
@@ -158,7 +167,7 @@ class Registration:
                  fixed_mask: Any = None, moving_mask: Any = None, overlap: bool = True, init: Any = "none",
                  landmarks: Any = None, landmark_weight: Any = 100.0, spacing: Any = None,
                  channel_weights: Any = None,
-                 optimizer: str = "adam", adam_eps: float = 1e-4,
+                 optimizer: str = "auto", adam_eps: float = 1e-4,
                  metric_kwargs: Optional[Dict[str, Any]] = None,
                  certify_kwargs: Optional[Dict[str, Any]] = None,
                  callback: Optional[Callable[[Dict[str, Any]], None]] = None,
@@ -200,7 +209,8 @@ class Registration:
             as_mask(moving_mask), tuple(self.fixed.shape), "moving_mask").to(self.device)
         self.alpha = check_nonneg(alpha, "alpha")
         self.adam_eps = check_positive(adam_eps, "adam_eps")
-        self.optimizer = check_choice(optimizer, "optimizer", ("lbfgs", "adam"))
+        self.optimizer = choose_optimizer(optimizer, self.metric_name, basis, int(fx.shape[1]),
+                                          self.landmarks is not None)
         self.lr_px = check_positive(lr if lr is not None else (0.25 if metric == "mi" else 0.5), "lr")
         self.max_iter = check_int(max_iter, "max_iter", lo=1)
         self.tol = check_nonneg(tol, "tol")
@@ -215,7 +225,7 @@ class Registration:
         # SSD is in squared intensity units: both images in units of the fixed image's robust
         # range, so that its loss and stopping tests do not depend on the contrast
         self._iscale = intensity_scale(self.fixed) if self.metric_name == "ssd" else None
-        self.settings = settings_record(self, metric, kind, basis, grid, levels, optimizer, metric_kwargs, cw)
+        self.settings = settings_record(self, metric, kind, basis, grid, levels, self.optimizer, metric_kwargs, cw)
         self.levels: List[LevelSpec] = level_schedule(self.domain, basis, grid, levels)
         self.B = self.fixed.shape[0]
         self.threads = choose_threads(int(self.B * H * W), threads, per_pixel=metric_work(self.metric_name))

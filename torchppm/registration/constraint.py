@@ -88,6 +88,31 @@ class LevelProjection:
         self._checked[b] = (t.detach().to(torch.float64).clone(), float(r.max_distortion_after)) if ok else None
         return (None if r.status == "skipped" else t), r
 
+    def feasible(self, b: int, theta: torch.Tensor) -> bool:
+        """Whether pair ``b``'s map ``theta: (n + 3, 2)`` satisfies the bound on all of ``Z``,
+        without a solve (a map that does becomes the pair's last checked map, as a skipped
+        :meth:`project` makes it). Not with hard landmarks (they need :meth:`project`).
+
+        >>> from torchppm import BSplineBasis, Domain
+        >>> b = BSplineBasis(Domain.from_shape(16, 16), (4, 4))
+        >>> th = torch.zeros(1, b.n + 3, 2, dtype=torch.float64); th[0, b.n, 0] = th[0, b.n + 1, 1] = 1.0
+        >>> proj = LevelProjection(b, th, K=2.0, collocation=8)
+        >>> fold = th[0].clone(); fold[b.n, 0] = -1.0   # a mirror: infinite distortion
+        >>> proj.feasible(0, th[0]), proj.feasible(0, fold)
+        (True, False)
+        """
+        if self.handles is not None:
+            raise ValueError("feasible: the projection has hard landmarks; use project")
+        theta = theta.detach().cpu()
+        bound = self.distortion_bound(b, theta)
+        if bound is not None and bound <= self.K:
+            self.bound_skips += 1
+            return True
+        ok, worst = self.projector.check(theta, self.states[b])
+        if ok:
+            self._checked[b] = (theta.to(torch.float64).clone(), worst)
+        return ok
+
     def distortion_bound(self, b: int, theta: torch.Tensor) -> Optional[float]:
         """Upper bound on the max distortion on ``Z`` of pair ``b``'s map ``theta: (n + 3, 2)`` from
         its last checked map (see the module); ``None`` when there is none or no bound applies.

@@ -18,6 +18,7 @@ import torch
 
 from ..mapping import PlanarMap
 from .constraint import LevelProjection
+from .gauss_newton import GaussNewtonOptimizer
 from .objective import LevelObjective
 from .optimizer import LevelOptimizer
 from .sampling import SubLattice
@@ -112,12 +113,19 @@ def build_level(reg: Any, level: int) -> Level:
     # sit on the distortion bound, each noisy sub-sampled step is projected (a cone program,
     # far costlier than the similarity it saves) and more of them are taken (bundled ``swirl``:
     # 146 steps with 15 projections at its finest level, against 96 with 2 on every pixel)
+    # Gauss-Newton steps take every pixel (a few exact steps instead of many noisy ones)
+    lr = reg.lr_px * spec.factor / reg.domain.scale
+    gain = max(1.0, float(probe.max()))
+    if reg.optimizer == "gauss-newton":
+        optimizer = GaussNewtonOptimizer(pmap, objective, reg.metric_name, projection, lr=lr, gain=gain,
+                                         adam_eps=reg.adam_eps, tol=reg.tol, patience=reg.patience,
+                                         max_iter=reg.max_iter)
+        return Level(pmap, projection, objective, SubLattice(spec.shape, None), optimizer)
     sampled = reg.metric_name != "lncc" and projected_fraction(reg.history, level - 1) <= MAX_PROJECTED
     sampler = SubLattice(spec.shape, reg.samples if sampled else None, seed=reg.seed + level)
     sampled = sampler.enabled
     optimizer = LevelOptimizer(
-        pmap, lr=reg.lr_px * spec.factor / reg.domain.scale, gain=max(1.0, float(probe.max())),
-        optimizer=reg.optimizer, adam_eps=reg.adam_eps, optimise_affine=optimise_affine, tol=reg.tol,
+        pmap, lr=lr, gain=gain, optimizer=reg.optimizer, adam_eps=reg.adam_eps, optimise_affine=optimise_affine, tol=reg.tol,
         patience=max(2, -(-reg.patience // reg.eval_every)) if sampled else reg.patience,
         max_iter=reg.max_iter, stochastic=sampled)
     return Level(pmap, projection, objective, sampler, optimizer)

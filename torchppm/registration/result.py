@@ -127,7 +127,7 @@ def settings_record(reg: Any, metric: str, kind: str, basis: str, grid: int, lev
     >>> from torchppm.register import Registration
     >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
     >>> reg = Registration(img, img, metric="ssd", grid=5, levels=1)
-    >>> s = settings_record(reg, "ssd", "iso", "bspline", 5, 1, "adam", None, None)
+    >>> s = settings_record(reg, "ssd", "iso", "bspline", 5, 1, reg.optimizer, None, None)
     >>> s == reg.settings, s["grid"], s["landmarks"]
     (True, 5, 0)
     """

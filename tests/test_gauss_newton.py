@@ -1,0 +1,211 @@
+"""Gauss-Newton steps of registration: the matrix against autograd Jacobians, the band products
+against a dense reference, the optimiser on known deformations and at an active bound."""
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from torchppm import BSplineBasis, Domain, PlanarMap
+from torchppm.mapping import evaluate
+from torchppm.metrics import get_metric
+from torchppm.register import Registration, register
+from torchppm.registration.constraint import LevelProjection
+from torchppm.registration.gauss_newton import (GaussNewtonOptimizer, choose_optimizer, gauss_newton_matrix,
+                                                separable_gram)
+from torchppm.registration.objective import LevelObjective
+from torchppm.registration.schedule import LevelSpec
+from torchppm.warp import field_tables
+
+
+def blob_image(n=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    yy, xx = torch.meshgrid(torch.arange(float(n)), torch.arange(float(n)), indexing="ij")
+    img = torch.zeros(n, n)
+    for _ in range(6):
+        cx, cy, s = (torch.rand(3, generator=g) * torch.tensor([n, n, n / 6.0])).tolist()
+        img += torch.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * (2.0 + s) ** 2))
+    return img
+
+
+def level(metric, n=24, grid=6, alpha=1e-4, mask=None, seed=0):
+    spec = LevelSpec((n, n), BSplineBasis(Domain.from_shape(n, n), (grid, grid)), 0.0)
+    fixed = blob_image(n, seed)[None, None]
+    moving = torch.roll(fixed, (1, 2), (-2, -1))
+    return LevelObjective(spec, fixed, moving, mask, get_metric(metric), False, alpha=alpha, overlap=True)
+
+
+def random_coeffs(n, scale=0.01, seed=1):
+    return scale * torch.randn(n, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+
+
+EYE = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0]]], dtype=torch.float64)
+
+
+def warped_of(obj):
+    """``c (n, 2) -> a (h w,)``: the level's warped moving image (float64 field and sampling)."""
+    def f(c):
+        grid = obj._field(c[None], EYE, None)
+        return F.grid_sample(obj.moving.double(), grid, mode=obj.interp, padding_mode="border",
+                             align_corners=True).reshape(-1)
+    return f
+
+
+def pixel_weights(obj, c):
+    grid = obj._field(c[None], EYE, None).to(torch.float32)
+    w = obj.weights(grid, slice(0, 1), None)
+    a = torch.ones(obj.spec.shape, dtype=torch.float64) if w is None else w[0, 0].double()
+    return (a / a.sum()).reshape(-1)
+
+
+def test_separable_gram_matches_the_dense_sum_on_bspline_tables():
+    basis = BSplineBasis(Domain.from_shape(20, 27), (6, 8))
+    tab = field_tables(basis, (20, 27), dtype=torch.float64)
+    G = torch.rand(3, 20, 27, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    ref = torch.einsum("cyx,yi,yk,xj,xl->cijkl", G, tab["by"], tab["by"], tab["bxt"].T, tab["bxt"].T)
+    out = separable_gram(tab["by"], tab["bxt"].T, G)
+    assert out.shape == ref.shape
+    assert torch.allclose(out, ref, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_ssd_matrix_is_twice_the_weighted_jacobian_gram(masked):
+    mask = None
+    if masked:
+        mask = torch.ones(1, 1, 24, 24)
+        mask[..., :6, :] = 0.0
+    obj = level("ssd", mask=mask, alpha=0.0)
+    c = random_coeffs(obj.basis.n)
+    J = torch.autograd.functional.jacobian(warped_of(obj), c).reshape(-1, 2 * obj.basis.n)
+    p = pixel_weights(obj, c)
+    ref = 2.0 * J.T @ (p[:, None] * J)
+    H = gauss_newton_matrix(obj, "ssd", c, EYE, slice(0, 1))
+    assert torch.allclose(H, ref, rtol=1e-4, atol=1e-6 * float(ref.abs().max()))
+
+
+def test_ncc_matrix_is_the_gram_of_the_normalised_residual():
+    obj = level("ncc", alpha=0.0)
+    c = random_coeffs(obj.basis.n, seed=3)
+    p = pixel_weights(obj, c)
+
+    def normalised(cc):   # a~ = sqrt(p) (a - mean a) / sd(a): 1 - NCC = |a~ - b~|^2 / 2
+        a = warped_of(obj)(cc)
+        da = a - (p * a).sum()
+        return p.sqrt() * da / (p * da * da).sum().sqrt()
+
+    J = torch.autograd.functional.jacobian(normalised, c).reshape(-1, 2 * obj.basis.n)
+    ref = J.T @ J
+    H = gauss_newton_matrix(obj, "ncc", c, EYE, slice(0, 1))
+    assert torch.allclose(H, ref, rtol=1e-4, atol=1e-6 * float(ref.abs().max()))
+    # dropping the two projections (mean, normalisation) of the residual's Jacobian fails it
+    a = warped_of(obj)(c)
+    da = a - (p * a).sum()
+    Ja = torch.autograd.functional.jacobian(warped_of(obj), c).reshape(-1, 2 * obj.basis.n)
+    naive = Ja.T @ (p[:, None] * Ja) / (p * da * da).sum()
+    assert not torch.allclose(naive, ref, rtol=1e-2, atol=1e-3 * float(ref.abs().max()))
+
+
+def test_bending_adds_two_alpha_q():
+    c = random_coeffs(36)
+    H0 = gauss_newton_matrix(level("ncc", alpha=0.0), "ncc", c, EYE, slice(0, 1))
+    obj = level("ncc", alpha=1e-2)
+    H1 = gauss_newton_matrix(obj, "ncc", c, EYE, slice(0, 1))
+    Q = obj.Q[:36, :36]
+    expected = torch.kron(2e-2 * Q, torch.eye(2, dtype=torch.float64))
+    assert torch.allclose(H1 - H0, expected, atol=1e-12 * float(H1.abs().max()))
+    # the bending energy is quadratic: its gradient is the matrix times theta (eq. 31)
+    th = torch.cat([c, EYE[0].T], 0).requires_grad_(True)
+    e = torch.einsum("ki,kl,li->", th, obj.Q, th)
+    e.backward()
+    assert torch.allclose(th.grad[:36].reshape(-1), (torch.kron(2 * obj.Q, torch.eye(2, dtype=torch.float64))
+                                                    @ th.detach().reshape(-1))[:72])
+
+
+def test_optimizer_recovers_a_shift_and_never_raises_the_loss():
+    obj = level("ncc", n=32, grid=6)
+    pm = PlanarMap(obj.basis)
+    opt = GaussNewtonOptimizer(pm, obj, "ncc", None, lr=0.01, gain=1.0)
+    loss = lambda b, c, a: obj(c, a, slice(b, b + 1))  # noqa: E731
+    values = []
+    for it in range(30):
+        values.append(opt.step(0, loss))
+        if opt.finished(0, values[-1], it):
+            break
+    assert all(b <= a for a, b in zip(values, values[1:]))
+    assert opt.reasons[0] == "converged" and len(values) < 15
+    # the moving image is the fixed one rolled by (1, 2) pixels: f(x) = x + (2, 1) px inside
+    th = opt.theta(0)
+    dom = obj.basis.domain
+    xs = torch.linspace(10.0, 20.0, 5, dtype=torch.float64)
+    px = torch.stack(torch.meshgrid(xs, xs, indexing="xy"), -1).reshape(-1, 2)
+    pts = dom.pixel_to_model(px)
+    v, _ = evaluate(obj.basis, th[None, :-3], th[None, -3:].transpose(1, 2), pts, jacobian=False)
+    disp_px = dom.model_to_pixel(v[0]) - px
+    assert torch.allclose(disp_px.mean(0), torch.tensor([2.0, 1.0], dtype=torch.float64), atol=0.1)
+
+
+def test_optimizer_hands_over_to_adam_when_the_bound_binds():
+    n = 32
+    fixed = blob_image(n, 2)
+    # the moving image zoomed out by 1.6: the map must stretch by 1.6 > K
+    grid = F.affine_grid(torch.tensor([[[1 / 1.6, 0, 0], [0, 1 / 1.6, 0]]]), (1, 1, n, n), align_corners=True)
+    moving = F.grid_sample(fixed[None, None], grid, align_corners=True, padding_mode="border")[0, 0]
+    reg = Registration(fixed, moving, metric="ncc", grid=6, levels=1, K=1.2, max_iter=20, collocation=16,
+                       optimizer="gauss-newton")
+    opt = reg.level_optimizer
+    assert isinstance(opt, GaussNewtonOptimizer)
+    res = reg.run()
+    assert not opt.gauss_newton[0] and opt.bound_hits >= 3
+    assert res.certificate.locally_injective
+    assert any(any(h["projected"]) for h in reg.history)   # Adam's steps were projected
+    worst = [d for h in reg.history for d in h["max_distortion"] if d is not None]
+    assert max(worst) <= 1.2 + 1e-9 and max(worst) > 1.15   # on the bound, on all of Z
+
+
+def test_feasible_checks_without_a_solve():
+    b = BSplineBasis(Domain.from_shape(16, 16), (5, 5))
+    th = PlanarMap(b).theta().detach()[0].to(torch.float64)
+    proj = LevelProjection(b, th[None], K=1.5, collocation=8)
+    stretch = th.clone()
+    stretch[b.n:b.n + 2] *= 2.0   # a uniform scale of 2 > K
+    assert proj.feasible(0, th) and not proj.feasible(0, stretch)
+    assert proj.states[0].theta_good is not None
+    assert proj.projector.socp is not None and proj.bound_skips >= 0
+
+
+def test_choose_optimizer_rules_and_errors():
+    assert choose_optimizer("auto", "ssd", "bspline", 1, False) == "gauss-newton"
+    assert choose_optimizer("auto", "ncc", "gaussian", 1, False) == "adam"
+    assert choose_optimizer("auto", "ncc", "bspline", 3, False) == "adam"
+    assert choose_optimizer("auto", "ncc", "bspline", 1, True) == "adam"
+    assert choose_optimizer("lbfgs", "mi", "bspline", 1, False) == "lbfgs"
+    with pytest.raises(ValueError, match="optimizer.*metric is 'mi'"):
+        choose_optimizer("gauss-newton", "mi", "bspline", 1, False)
+    with pytest.raises(ValueError, match="optimizer"):
+        choose_optimizer("newton", "ncc", "bspline", 1, False)
+    with pytest.raises(TypeError, match="optimizer"):
+        choose_optimizer(1, "ncc", "bspline", 1, False)
+    img = blob_image(32)
+    with pytest.raises(ValueError, match="optimizer"):
+        Registration(img, img, metric="mi", optimizer="gauss-newton", grid=5, levels=1)
+    assert Registration(img, img, metric="mi", grid=5, levels=1).optimizer == "adam"
+    assert Registration(img, img, grid=5, levels=1).settings["optimizer"] == "gauss-newton"
+
+
+def test_gauss_newton_and_adam_agree_on_a_known_deformation():
+    n = 64
+    fixed = blob_image(n, 5)
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, n), torch.linspace(-1, 1, n), indexing="ij")
+    u = 0.04 * torch.sin(np.pi * yy) * torch.cos(np.pi * xx)   # normalised units, ~1.3 px
+    grid = torch.stack([xx + u, yy - u], -1)[None]
+    moving = F.grid_sample(fixed[None, None], grid, mode="bicubic", align_corners=True, padding_mode="border")[0, 0]
+    truth = torch.stack([-u, u], -1) * (n - 1) / 2   # f(x) = x - u: moving(f(x)) = fixed(x)
+    inner = (slice(8, -8), slice(8, -8))
+    out = {}
+    for name in ("gauss-newton", "adam"):
+        res = register(fixed, moving, grid=9, levels=2, optimizer=name)
+        err = (res.displacement[0] - truth).norm(dim=-1)[inner].mean()
+        out[name] = (float(err), len(res.history))
+        assert res.certificate.locally_injective and res.qc.folds == 0
+    assert out["gauss-newton"][0] < 0.35 and out["adam"][0] < 0.35   # of 0.72 px (flat areas between blobs)
+    assert out["gauss-newton"][0] <= out["adam"][0] * 1.25
+    assert out["gauss-newton"][1] < out["adam"][1] / 3   # far fewer iterations

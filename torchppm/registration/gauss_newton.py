@@ -1,0 +1,295 @@
+"""Gauss-Newton (Levenberg-Marquardt) steps of registration for NCC and SSD on B-spline levels.
+
+The similarity of a level is a function of the warped image ``a = moving(f_theta(x))``, whose
+derivative in the coefficients is ``dA/dc_{ij,k} = g_k(x) B_i(y) B_j(x)`` (``g``: the gradient of
+the sampled image in the field's component ``k``, what ``grid_sample``'s backward gives per
+pixel for an all-ones output gradient). Its Gauss-Newton matrix is
+
+* SSD ``mean_p w_p (a_p - b_p)^2`` (weights ``p = w / sum w``): ``2 A^T P A``;
+* NCC ``1 - r`` with ``r = <a~, b~>`` of the weighted, centred, normalised images (``1 - r =
+  |a~ - b~|^2 / 2``): ``(A^T P A - s s^T - t t^T) / var(a)`` with ``s = A^T p`` (the mean) and
+  ``t = A^T (p da) / sd(a)`` (the normalisation), the Jacobian of ``a~`` projected off both;
+
+plus ``2 alpha Q`` of the bending energy (eq. 31, exact: it is quadratic). ``A^T P A`` of a
+B-spline map is separable: ``sum_{y,x} G(y,x) By(y,i) By(y,k) Bx(x,j) Bx(x,l)`` for the
+pixel products ``G = p g_k g_l``, computed on the bands ``|i - k|, |j - l| <= 3`` of the cubic
+B-splines by two dense products per band (:func:`separable_gram`).
+
+Each step solves ``(H + lambda diag H) d = -grad`` (Levenberg-Marquardt) and keeps the
+candidate only when it satisfies the distortion bound on all of ``Z`` (no cone program: a
+:meth:`~torchppm.registration.constraint.LevelProjection.feasible` check) and lowers the loss;
+otherwise ``lambda`` grows and the step shrinks towards a scaled gradient step. A pair whose
+candidates keep hitting the bound (the bound is active: the optimum is on it) continues the
+level with Adam and the projection (:class:`~torchppm.registration.optimizer.LevelOptimizer`).
+"""
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, Callable, List, Optional, Tuple
+
+import torch
+
+from ..warp import ALIGN_CORNERS
+from .optimizer import LevelOptimizer
+
+__all__ = ["GaussNewtonOptimizer", "OPTIMIZERS", "choose_optimizer", "gauss_newton_matrix", "separable_gram"]
+
+#: the ``optimizer=`` choices of registration
+OPTIMIZERS = ("auto", "gauss-newton", "adam", "lbfgs")
+_MODES = {"bilinear": 0, "nearest": 1, "bicubic": 2}
+_BORDER = 1  # grid_sample's padding_mode="border"
+#: Levenberg-Marquardt: the damping a level starts with, its growth on a rejected candidate and
+#: its decay on an accepted one, and the candidates tried per step
+LAMBDA0, GROW, SHRINK, TRIALS = 1e-2, 4.0, 3.0, 8
+#: candidates stopped by the distortion bound after which a pair continues with Adam
+BOUND_HITS = 3
+
+
+def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, landmarks: bool) -> str:
+    """The optimiser of a registration: ``"auto"`` is ``"gauss-newton"`` where it applies (metric
+    ``"ncc"`` or ``"ssd"``, B-spline basis, one channel, no landmarks) and ``"adam"`` elsewhere;
+    an explicit ``"gauss-newton"`` where it does not apply raises ``ValueError``.
+
+    >>> choose_optimizer("auto", "ncc", "bspline", 1, False), choose_optimizer("auto", "mi", "bspline", 1, False)
+    ('gauss-newton', 'adam')
+    """
+    if not isinstance(optimizer, str):
+        raise TypeError(f"optimizer: expected a string, got {type(optimizer).__name__}")
+    if optimizer not in OPTIMIZERS:
+        raise ValueError(f"optimizer: expected one of {OPTIMIZERS}, got {optimizer!r}")
+    why = ("the metric is " + repr(metric) if metric not in ("ncc", "ssd") else
+           "the basis is " + repr(basis) if basis != "bspline" else
+           f"the images have {channels} channels" if channels != 1 else
+           "landmarks are given" if landmarks else None)
+    if optimizer == "gauss-newton" and why is not None:
+        raise ValueError(f"optimizer: 'gauss-newton' needs metric 'ncc' or 'ssd', the B-spline basis, one channel "
+                         f"and no landmarks; here {why} (use 'adam')")
+    if optimizer == "auto":
+        return "adam" if why is not None else "gauss-newton"
+    return optimizer
+
+
+def _band_products(B: torch.Tensor, width: int = 4) -> torch.Tensor:
+    """``(2 width - 1, m, g)`` products ``B[:, i] B[:, i + o]`` of a banded ``B (m, g)`` for the
+    offsets ``o = -(width - 1) .. width - 1`` (0 where ``i + o`` is outside)."""
+    m, g = B.shape
+    R = B.new_zeros(2 * width - 1, m, g)
+    for o in range(-(width - 1), width):
+        if abs(o) >= g:
+            continue
+        if o >= 0:
+            R[o + width - 1, :, :g - o] = B[:, :g - o] * B[:, o:]
+        else:
+            R[o + width - 1, :, -o:] = B[:, -o:] * B[:, :g + o]
+    return R
+
+
+@functools.lru_cache(maxsize=16)
+def _band_index(gy: int, gx: int, width: int, device: torch.device) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Where the band products of :func:`separable_gram` go: flat indices into
+    ``(2w-1, 2w-1, gy, gx)`` (source) and into ``(gy, gx, gy, gx)`` (target) of the valid entries."""
+    o = torch.arange(-(width - 1), width)
+    i, j = torch.arange(gy), torch.arange(gx)
+    oy, ox, ii, jj = torch.meshgrid(o, o, i, j, indexing="ij")
+    k, l = ii + oy, jj + ox
+    ok = (k >= 0) & (k < gy) & (l >= 0) & (l < gx)
+    src = torch.arange(ok.numel()).reshape(ok.shape)[ok]
+    dst = ((ii * gx + jj) * gy + k) * gx + l
+    return src.to(device), dst[ok].to(device)
+
+
+def separable_gram(by: torch.Tensor, bx: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
+    """``M[c, i, j, k, l] = sum_{y,x} G[c, y, x] by[y, i] by[y, k] bx[x, j] bx[x, l]``, ``(C, gy, gx, gy, gx)``,
+    for cubic B-spline factor matrices ``by (h, gy)``, ``bx (w, gx)`` (at most 4 consecutive
+    non-zeros per row) and pixel weights ``G (C, h, w)``.
+
+    >>> by, bx = torch.rand(6, 5, dtype=torch.float64), torch.rand(7, 5, dtype=torch.float64)
+    >>> by, bx = torch.tril(torch.triu(by, -3), 0), torch.tril(torch.triu(bx, -1), 2)  # 4-wide bands
+    >>> G = torch.rand(2, 6, 7, dtype=torch.float64)
+    >>> ref = torch.einsum("cyx,yi,yk,xj,xl->cijkl", G, by, by, bx, bx)
+    >>> bool(torch.allclose(separable_gram(by, bx, G), ref))
+    True
+    """
+    (h, gy), (w, gx), C = by.shape, bx.shape, G.shape[0]
+    width = 4
+    T = torch.matmul(G[:, None], _band_products(bx, width)[None])          # (C, 7, h, gx)
+    Ry = _band_products(by, width).transpose(1, 2)                          # (7, gy, h)
+    Hb = torch.matmul(Ry[None, :, None], T[:, None])                        # (C, 7, 7, gy, gx)
+    src, dst = _band_index(gy, gx, width, G.device)
+    out = G.new_zeros(C, gy * gx * gy * gx)
+    out[:, dst] = Hb.reshape(C, -1)[:, src]
+    return out.reshape(C, gy, gx, gy, gx)
+
+
+def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affine: torch.Tensor,
+                        items: slice) -> torch.Tensor:
+    """The Gauss-Newton matrix ``(2n, 2n)`` of a B-spline level loss at ``coeffs (n, 2)``,
+    ``affine (1, 2, 3)`` for one pair ``items`` (see the module), ordered as ``coeffs.reshape(-1)``.
+
+    Args:
+        objective: the level's :class:`~torchppm.registration.objective.LevelObjective` (a
+            B-spline basis, one channel).
+        metric: ``"ncc"`` or ``"ssd"``.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> from torchppm.metrics import get_metric
+    >>> from torchppm.registration.schedule import LevelSpec
+    >>> from torchppm.registration.objective import LevelObjective
+    >>> img = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> spec = LevelSpec((16, 16), BSplineBasis(Domain.from_shape(16, 16), (5, 5)), 0.0)
+    >>> obj = LevelObjective(spec, img, img, None, get_metric("ssd"), False, alpha=1e-4)
+    >>> eye = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0]]], dtype=torch.float64)
+    >>> H = gauss_newton_matrix(obj, "ssd", torch.zeros(25, 2, dtype=torch.float64), eye, slice(0, 1))
+    >>> H.shape, bool(torch.allclose(H, H.T)), bool(torch.linalg.eigvalsh(H).min() > 0)
+    (torch.Size([50, 50]), True, True)
+    """
+    tab = objective._tables
+    n = coeffs.shape[0]
+    grid = objective._field(coeffs[None], affine, None).to(torch.float32)
+    mov = objective.moving[items]
+    warped = torch.nn.functional.grid_sample(mov, grid, mode=objective.interp, padding_mode="border",
+                                             align_corners=ALIGN_CORNERS)
+    gg = torch.ops.aten.grid_sampler_2d_backward(torch.ones_like(warped), mov, grid, _MODES[objective.interp],
+                                                 _BORDER, ALIGN_CORNERS, [False, True])[1][0]
+    g = (gg.to(torch.float64) * tab["slope"]).permute(2, 0, 1)               # (2, h, w): da / dv_k
+    w = objective.weights(grid, items, None)
+    a = warped[0, 0].to(torch.float64)
+    p = (torch.full_like(a, 1.0 / a.numel()) if w is None else w[0, 0].to(torch.float64) / w.sum())
+    G = torch.stack([g[0] * g[0], g[0] * g[1], g[1] * g[1]]) * p
+    by, bx = tab["by"], tab["bxt"].T
+    M = separable_gram(by, bx, G)                                             # (3, gy, gx, gy, gx)
+    gy, gx = by.shape[1], bx.shape[1]
+    H = torch.stack([torch.stack([M[0], M[1]]), torch.stack([M[1], M[2]])])          # (2, 2, gy, gx, gy, gx)
+    H = H.permute(2, 3, 0, 4, 5, 1).reshape(2 * n, 2 * n)                            # (gy, gx, c) x (gy, gx, d)
+    if metric == "ssd":
+        H = 2.0 * H
+    else:
+        da = a - (p * a).sum()
+        var = (p * da * da).sum().clamp_min(1e-30)
+        proj = lambda q: torch.matmul(torch.matmul(by.T, q), bx).permute(1, 2, 0).reshape(-1)  # noqa: E731
+        s, t = proj(g * p), proj(g * (p * da)) / var.sqrt()
+        H = (H - torch.outer(s, s) - torch.outer(t, t)) / var
+    Q = objective.Q[:n, :n]
+    return H + torch.kron(2.0 * objective.alpha * Q, torch.eye(2, dtype=H.dtype, device=H.device))
+
+
+class GaussNewtonOptimizer(LevelOptimizer):
+    """Levenberg-Marquardt steps of the ``B`` pairs at one B-spline level (see the module), with
+    :class:`~torchppm.registration.optimizer.LevelOptimizer`'s Adam for a pair once the bound
+    stops its candidates.
+
+    Args:
+        pmap: the level's map (the coefficients start the variables; the affine part is fixed:
+            B-splines reproduce affine maps).
+        objective: the level's loss (:class:`~torchppm.registration.objective.LevelObjective`).
+        metric: ``"ncc"`` or ``"ssd"``.
+        projection: the level's :class:`~torchppm.registration.constraint.LevelProjection`
+            (``None``: no bound).
+        lr, gain, adam_eps, tol, patience, max_iter: as :class:`LevelOptimizer` (Adam's after
+            the switch); a Gauss-Newton pair has converged when a step lowers the loss by less
+            than ``tol`` (relative) or no candidate lowers it.
+
+    >>> from torchppm import BSplineBasis, Domain, PlanarMap
+    >>> from torchppm.metrics import get_metric
+    >>> from torchppm.registration.schedule import LevelSpec
+    >>> from torchppm.registration.objective import LevelObjective
+    >>> yy, xx = torch.meshgrid(torch.arange(24.0), torch.arange(24.0), indexing="ij")
+    >>> img = torch.exp(-((xx - 11) ** 2 + (yy - 12) ** 2) / 30)[None, None]
+    >>> spec = LevelSpec((24, 24), BSplineBasis(Domain.from_shape(24, 24), (5, 5)), 0.0)
+    >>> obj = LevelObjective(spec, img, torch.roll(img, 1, -1), None, get_metric("ssd"), False, alpha=1e-4)
+    >>> opt = GaussNewtonOptimizer(PlanarMap(spec.basis), obj, "ssd", None, lr=0.01, gain=1.0)
+    >>> loss = lambda b, c, a: obj(c, a, slice(b, b + 1))
+    >>> values = [opt.step(0, loss) for _ in range(3)]
+    >>> values[-1] < 0.1 * values[0]   # a shift of one pixel: recovered in a few steps
+    True
+    """
+
+    def __init__(self, pmap: Any, objective: Any, metric: str, projection: Any, lr: float, gain: float,
+                 adam_eps: float = 1e-4, tol: float = 1e-3, patience: int = 10, max_iter: int = 150) -> None:
+        super().__init__(pmap, lr=lr, gain=gain, adam_eps=adam_eps, tol=tol, patience=patience, max_iter=max_iter)
+        if metric not in ("ncc", "ssd"):
+            raise ValueError(f"metric: Gauss-Newton steps need 'ncc' or 'ssd', got {metric!r}")
+        self.objective, self.metric, self.projection = objective, metric, projection
+        #: per pair: still on Gauss-Newton steps (``False``: continues with Adam, the bound binds)
+        self.gauss_newton: List[bool] = [True] * self.B
+        self._lam = [LAMBDA0] * self.B
+        self._current: List[Optional[Tuple[float, torch.Tensor]]] = [None] * self.B
+        self._gain: List[float] = [math.inf] * self.B      # relative decrease of the last step
+        self._hits = [0] * self.B
+        #: Gauss-Newton candidates evaluated (each one loss and gradient) and stopped by the bound
+        self.candidates, self.bound_hits = 0, 0
+
+    def set_theta(self, b: int, theta: torch.Tensor) -> None:
+        super().set_theta(b, theta)
+        self._current[b] = None   # the loss and gradient were of the map before
+
+    def _value_grad(self, b: int, loss: Callable[..., torch.Tensor], coeffs: torch.Tensor) -> Tuple[float, torch.Tensor]:
+        leaf = coeffs.detach().clone().requires_grad_(True)
+        with torch.enable_grad():
+            value = loss(b, leaf[None], self.affine(b).detach()[None]).sum()
+            value.backward()
+        return float(value.detach()), leaf.grad
+
+    def _feasible(self, b: int, coeffs: torch.Tensor) -> bool:
+        if self.projection is None:
+            return True
+        theta = torch.cat([coeffs, self.affine(b).detach().T.to(coeffs)], dim=0)
+        return self.projection.feasible(b, theta)
+
+    def step(self, b: int, loss: Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]) -> float:
+        """One Levenberg-Marquardt step of pair ``b`` (an Adam step once it switched); returns the
+        loss at the map before the step."""
+        if not self.gauss_newton[b]:
+            return super().step(b, loss)
+        c = self.leaves[b][0].detach()
+        if self._current[b] is None:
+            self._current[b] = self._value_grad(b, loss, c)
+        value, grad = self._current[b]
+        if value < self._min[b]:
+            self._min[b], self._best[b] = value, self.theta(b)
+        if float(grad.abs().max()) < self.adam_eps:
+            self._gain[b] = 0.0   # a stationary point (gradients that small are resampling noise): no step
+            return value
+        H = gauss_newton_matrix(self.objective, self.metric, c, self.affine(b).detach()[None], slice(b, b + 1))
+        d = torch.diagonal(H).clamp_min(1e-12 * float(torch.diagonal(H).max()))
+        self._gain[b] = 0.0   # no candidate lowered the loss (yet)
+        for _ in range(TRIALS):
+            L, info = torch.linalg.cholesky_ex(H + torch.diag(self._lam[b] * d))
+            if int(info) != 0:
+                self._lam[b] *= GROW
+                continue
+            cand = c - torch.cholesky_solve(grad.reshape(-1, 1).to(L), L).reshape(c.shape).to(c)
+            if not self._feasible(b, cand):
+                self.bound_hits += 1
+                self._hits[b] += 1
+                self._lam[b] *= GROW
+                if self._hits[b] >= BOUND_HITS:
+                    self.gauss_newton[b] = False   # the bound binds: Adam with projections from here
+                    self._gain[b] = math.inf
+                    break
+                continue
+            self.candidates += 1
+            new, new_grad = self._value_grad(b, loss, cand)
+            if new < value:
+                with torch.no_grad():
+                    self.leaves[b][0].copy_(cand)
+                self._current[b] = (new, new_grad)
+                self._gain[b] = (value - new) / max(abs(value), 1e-12)
+                self._lam[b] = max(self._lam[b] / SHRINK, 1e-8)
+                if new < self._min[b]:
+                    self._min[b], self._best[b] = new, self.theta(b)
+                break
+            self._lam[b] *= GROW
+        return value
+
+    def finished(self, b: int, value: float, iteration: int) -> bool:
+        if not self.gauss_newton[b]:
+            return super().finished(b, value, iteration)
+        self.losses[b].append(value)
+        if self._gain[b] < self.tol or iteration + 1 >= self.max_iter:
+            self.reasons[b] = "max_iter" if self._gain[b] >= self.tol else "converged"
+            if self._best[b] is not None:
+                self.set_theta(b, self._best[b])
+            return True
+        return False
