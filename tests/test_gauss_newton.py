@@ -209,3 +209,56 @@ def test_gauss_newton_and_adam_agree_on_a_known_deformation():
     assert out["gauss-newton"][0] < 0.35 and out["adam"][0] < 0.35   # of 0.72 px (flat areas between blobs)
     assert out["gauss-newton"][0] <= out["adam"][0] * 1.25
     assert out["gauss-newton"][1] < out["adam"][1] / 3   # far fewer iterations
+
+
+@pytest.mark.parametrize("metric", ["ssd", "ncc"])
+def test_affine_matrix_matches_autograd_on_a_sub_lattice(metric):
+    from torchppm.affine import affine_matrix
+    from torchppm.registration.gauss_newton import affine_gauss_newton_matrix
+
+    obj = level(metric, n=24, alpha=0.0)
+    centre = torch.tensor(obj.basis.domain.extent, dtype=torch.float64) / 2
+    params = torch.tensor([[0.05, 0.02, -0.01, 0.03, 0.01, -0.02]], dtype=torch.float64)
+    sub = (torch.arange(0, 24, 2), torch.arange(1, 24, 3))
+    zeros = torch.zeros(1, obj.basis.n, 2, dtype=torch.float64)
+
+    def warped(q):
+        grid = obj._field(zeros, affine_matrix(q[None], "affine", centre), sub)
+        return F.grid_sample(obj.moving.double(), grid, mode=obj.interp, padding_mode="border",
+                             align_corners=True).reshape(-1)
+
+    grid = obj._field(zeros, affine_matrix(params, "affine", centre), sub).to(torch.float32)
+    w = obj.weights(grid, slice(0, 1), sub)
+    p = (torch.ones(12 * 8, dtype=torch.float64) if w is None else w.reshape(-1).double())
+    p = p / p.sum()
+    J = torch.autograd.functional.jacobian(warped, params[0])                    # (h w, 6)
+    if metric == "ssd":
+        ref = 2.0 * J.T @ (p[:, None] * J)
+    else:
+        def normalised(q):
+            a = warped(q)
+            da = a - (p * a).sum()
+            return p.sqrt() * da / (p * da * da).sum().sqrt()
+        Jn = torch.autograd.functional.jacobian(normalised, params[0])
+        ref = Jn.T @ Jn
+    dA = torch.autograd.functional.jacobian(lambda q: affine_matrix(q[None], "affine", centre).reshape(-1), params[0])
+    H = affine_gauss_newton_matrix(obj, metric, affine_matrix(params, "affine", centre), dA, slice(0, 1), sub)
+    assert torch.allclose(H, ref, rtol=1e-4, atol=1e-6 * float(ref.abs().max()))
+
+
+def test_affine_stage_with_gauss_newton_recovers_a_rotation():
+    from scipy import ndimage
+
+    n = 96
+    fixed = torch.nn.functional.avg_pool2d(
+        torch.rand(1, 1, n, n, generator=torch.Generator().manual_seed(3)), 9, 1, 4)[0, 0]
+    moving = torch.tensor(ndimage.rotate(fixed.numpy(), 12.0, reshape=False, order=3, mode="reflect"))
+    out = {}
+    for opt in ("gauss-newton", "adam"):
+        reg = Registration(fixed, moving, init="rigid", grid=7, levels=2, optimizer=opt, K=None)
+        A = reg.start_affine[0]
+        angle = float(torch.rad2deg(torch.atan2(A[1, 0], A[0, 0])))
+        out[opt] = (angle, sum(r["iterations"] for r in reg.affine_history))
+    for opt, (angle, _) in out.items():
+        assert abs(abs(angle) - 12.0) < 0.3, (opt, angle)
+    assert out["gauss-newton"][1] < out["adam"][1] / 3

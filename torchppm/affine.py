@@ -37,6 +37,7 @@ import torch
 from ._optim import Adam, ReduceOnPlateau
 from .bases import Basis
 from .domain import Domain
+from .registration.gauss_newton import LAMBDA0, affine_gauss_newton_matrix, lm_step
 
 __all__ = ["AFFINE_KINDS", "AFFINE_PIXELS", "REFINE_STEP", "START_ITERS", "affine_matrix", "centre_of_mass",
            "fold_affine", "affine_align", "n_params"]
@@ -153,7 +154,8 @@ def fold_affine(basis: Basis, theta: torch.Tensor) -> torch.Tensor:
 def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Sequence[Basis], domain: Domain,
                  kind: str, batch: int, start: Optional[torch.Tensor] = None, lr_px: float = 0.5,
                  max_iter: int = 100, tol: float = 1e-3, patience: int = 10,
-                 com_shift: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, List[dict]]:
+                 com_shift: Optional[torch.Tensor] = None, gauss_newton: Optional[str] = None
+                 ) -> Tuple[torch.Tensor, List[dict]]:
     """The affine stage: ``(B, 2, 3)`` model-unit affines ``[M | b]`` (fixed -> moving).
 
     Args:
@@ -174,6 +176,12 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
             smaller absolute ones -- the bundled ``misaligned`` pair's coarsest level ran all
             of its 100 steps, now 46).
         com_shift: optional ``(B, 2)`` centre-of-mass shift tried as a starting translation.
+        gauss_newton: ``"ncc"`` or ``"ssd"``: the metric of the objectives (one-channel
+            :class:`~torchppm.registration.LevelObjective` s), whose levels then take
+            Levenberg-Marquardt steps (:mod:`torchppm.registration.gauss_newton`) after the
+            start search, each pair on its own; a level ends when a step gains less than ``tol``
+            times its first loss (bundled ``misaligned``: 96 Adam steps -> 9 such steps, the same
+            EPE after registration); ``None``: Adam.
     Returns:
         the affines and one record per level (``level``, ``iterations``, ``loss``).
 
@@ -238,6 +246,38 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
                 break
         return best, best_v, it
 
+    def run_level_gn(level: int, params: torch.Tensor, iters: int) -> Tuple[torch.Tensor, torch.Tensor, int]:
+        """Levenberg-Marquardt on one level from ``params (B, P)``, pair by pair."""
+        out, losses, most = [], [], 0
+        for b in range(params.shape[0]):
+            items = slice(b, b + 1)
+
+            def value_grad(x: torch.Tensor) -> Tuple[float, torch.Tensor]:
+                leaf = x.detach().clone().requires_grad_(True)
+                with torch.enable_grad():
+                    v = loss_of(level, leaf, items).sum()
+                    v.backward()
+                return float(v.detach()), leaf.grad
+
+            x = params[items].to(dev)
+            value, grad = value_grad(x)
+            first, lam, it = value, LAMBDA0, 0
+            for it in range(1, iters + 1):
+                dA = torch.autograd.functional.jacobian(lambda q: affine_matrix(q[None], kind, centre).reshape(-1), x[0])
+                H = affine_gauss_newton_matrix(objectives[level], gauss_newton, affine_matrix(x, kind, centre), dA,
+                                               items, subs[level])
+                accepted, lam, _ = lm_step(x, value, grad, H, lam, value_grad)
+                if accepted is None:
+                    break
+                x, new, grad = accepted
+                gain, value = value - new, new
+                if gain < tol * max(abs(first), 1e-12):
+                    break
+            out.append(x.detach())
+            losses.append(value)
+            most = max(most, it)
+        return torch.cat(out, 0), torch.tensor(losses, dtype=torch.float64), most
+
     if start is None:  # a short run at the coarsest level from each start; the best one goes on
         starts = _starts(kind, batch, com_shift)
         S = len(starts)
@@ -255,7 +295,10 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
     params = start.detach().clone().to(torch.float64)
     history: List[dict] = []
     for level in range(L):
-        params, v, it = run_level(level, params, max_iter, lr=1.0 if level == 0 else REFINE_STEP)
+        if gauss_newton is not None:
+            params, v, it = run_level_gn(level, params, max_iter)
+        else:
+            params, v, it = run_level(level, params, max_iter, lr=1.0 if level == 0 else REFINE_STEP)
         history.append({"level": level, "iterations": it, "loss": v.tolist()})
     return affine_matrix(params.to(dev), kind, centre), history
 

@@ -246,7 +246,8 @@ class Registration:
             raise ValueError("moving_mask: does not overlap the fixed mask at the start (identity map); "
                              "give an init that aligns them")
         self._theta0, self.start_affine, self.affine_history = initial_theta(
-            self.init, self.levels, self.domain, self.B, self._objective, self.fixed, self.moving, masks, self.lr_px)
+            self.init, self.levels, self.domain, self.B, self._objective, self.fixed, self.moving, masks, self.lr_px,
+            gauss_newton=self.metric_name if self.optimizer == "gauss-newton" else None)
         self._next_level()
 
     # ------------------------------------------------------------------ level set-up

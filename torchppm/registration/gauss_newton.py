@@ -33,7 +33,8 @@ import torch
 from ..warp import ALIGN_CORNERS
 from .optimizer import LevelOptimizer
 
-__all__ = ["GaussNewtonOptimizer", "OPTIMIZERS", "choose_optimizer", "gauss_newton_matrix", "separable_gram"]
+__all__ = ["GaussNewtonOptimizer", "OPTIMIZERS", "affine_gauss_newton_matrix", "choose_optimizer", "gauss_newton_matrix",
+           "lm_step", "separable_gram"]
 
 #: the ``optimizer=`` choices of registration
 OPTIMIZERS = ("auto", "gauss-newton", "adam", "lbfgs")
@@ -122,6 +123,40 @@ def separable_gram(by: torch.Tensor, bx: torch.Tensor, G: torch.Tensor) -> torch
     return out.reshape(C, gy, gx, gy, gx)
 
 
+def _pixel_terms(objective: Any, coeffs: torch.Tensor, affine: torch.Tensor, items: slice,
+                 sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
+                 ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What every Gauss-Newton matrix of a level loss needs, per pixel of the level's lattice
+    (or its sub-lattice ``sub``): ``g (2, h, w)`` the derivative of the warped image in the
+    field's components (model units), the normalised weights ``p (h, w)`` (sum 1) and the warped
+    image ``a (h, w)`` (float64)."""
+    grid = objective._field(coeffs, affine, sub).to(torch.float32)
+    mov = objective.moving[items]
+    warped = torch.nn.functional.grid_sample(mov, grid, mode=objective.interp, padding_mode="border",
+                                             align_corners=ALIGN_CORNERS)
+    gg = torch.ops.aten.grid_sampler_2d_backward(torch.ones_like(warped), mov, grid, _MODES[objective.interp],
+                                                 _BORDER, ALIGN_CORNERS, [False, True])[1][0]
+    slope = 2.0 / torch.tensor(objective.basis.domain.extent, dtype=torch.float64, device=gg.device)
+    g = (gg.to(torch.float64) * slope).permute(2, 0, 1)                      # (2, h, w): da / dv_k
+    w = objective.weights(grid, items, sub)
+    a = warped[0, 0].to(torch.float64)
+    p = torch.full_like(a, 1.0 / a.numel()) if w is None else w[0, 0].to(torch.float64) / w.sum()
+    return g, p, a
+
+
+def _metric_matrix(metric: str, gram: torch.Tensor, project: Callable[[torch.Tensor], torch.Tensor],
+                   g: torch.Tensor, p: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    """The similarity's Gauss-Newton matrix from ``gram = A^T P A`` and ``project(q (2, h, w)) =
+    A^T q`` (the module's formulas: SSD ``2 A^T P A``; NCC with the mean and normalisation
+    projected off)."""
+    if metric == "ssd":
+        return 2.0 * gram
+    da = a - (p * a).sum()
+    var = (p * da * da).sum().clamp_min(1e-30)
+    s, t = project(g * p), project(g * (p * da)) / var.sqrt()
+    return (gram - torch.outer(s, s) - torch.outer(t, t)) / var
+
+
 def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affine: torch.Tensor,
                         items: slice) -> torch.Tensor:
     """The Gauss-Newton matrix ``(2n, 2n)`` of a B-spline level loss at ``coeffs (n, 2)``,
@@ -146,32 +181,86 @@ def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affin
     """
     tab = objective._tables
     n = coeffs.shape[0]
-    grid = objective._field(coeffs[None], affine, None).to(torch.float32)
-    mov = objective.moving[items]
-    warped = torch.nn.functional.grid_sample(mov, grid, mode=objective.interp, padding_mode="border",
-                                             align_corners=ALIGN_CORNERS)
-    gg = torch.ops.aten.grid_sampler_2d_backward(torch.ones_like(warped), mov, grid, _MODES[objective.interp],
-                                                 _BORDER, ALIGN_CORNERS, [False, True])[1][0]
-    g = (gg.to(torch.float64) * tab["slope"]).permute(2, 0, 1)               # (2, h, w): da / dv_k
-    w = objective.weights(grid, items, None)
-    a = warped[0, 0].to(torch.float64)
-    p = (torch.full_like(a, 1.0 / a.numel()) if w is None else w[0, 0].to(torch.float64) / w.sum())
-    G = torch.stack([g[0] * g[0], g[0] * g[1], g[1] * g[1]]) * p
+    g, p, a = _pixel_terms(objective, coeffs[None], affine, items)
     by, bx = tab["by"], tab["bxt"].T
-    M = separable_gram(by, bx, G)                                             # (3, gy, gx, gy, gx)
-    gy, gx = by.shape[1], bx.shape[1]
+    M = separable_gram(by, bx, torch.stack([g[0] * g[0], g[0] * g[1], g[1] * g[1]]) * p)  # (3, gy, gx, gy, gx)
     H = torch.stack([torch.stack([M[0], M[1]]), torch.stack([M[1], M[2]])])          # (2, 2, gy, gx, gy, gx)
     H = H.permute(2, 3, 0, 4, 5, 1).reshape(2 * n, 2 * n)                            # (gy, gx, c) x (gy, gx, d)
-    if metric == "ssd":
-        H = 2.0 * H
-    else:
-        da = a - (p * a).sum()
-        var = (p * da * da).sum().clamp_min(1e-30)
-        proj = lambda q: torch.matmul(torch.matmul(by.T, q), bx).permute(1, 2, 0).reshape(-1)  # noqa: E731
-        s, t = proj(g * p), proj(g * (p * da)) / var.sqrt()
-        H = (H - torch.outer(s, s) - torch.outer(t, t)) / var
+    project = lambda q: torch.matmul(torch.matmul(by.T, q), bx).permute(1, 2, 0).reshape(-1)  # noqa: E731
+    H = _metric_matrix(metric, H, project, g, p, a)
     Q = objective.Q[:n, :n]
     return H + torch.kron(2.0 * objective.alpha * Q, torch.eye(2, dtype=H.dtype, device=H.device))
+
+
+def affine_gauss_newton_matrix(objective: Any, metric: str, affine: torch.Tensor, d_affine: torch.Tensor,
+                               items: slice, sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
+    """The Gauss-Newton matrix ``(P, P)`` of a level's similarity in the ``P`` parameters of a
+    global map ``affine (1, 2, 3)`` (the non-rigid part zero; the affine stage,
+    :func:`torchppm.affine.affine_align`), with ``d_affine (6, P)`` the derivative of
+    ``affine.reshape(6)`` in the parameters; on the sub-lattice ``sub`` when given.
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> from torchppm.metrics import get_metric
+    >>> from torchppm.registration.schedule import LevelSpec
+    >>> from torchppm.registration.objective import LevelObjective
+    >>> img = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> spec = LevelSpec((16, 16), BSplineBasis(Domain.from_shape(16, 16), (5, 5)), 0.0)
+    >>> obj = LevelObjective(spec, img, img, None, get_metric("ncc"), False, alpha=1e-4)
+    >>> eye = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0]]], dtype=torch.float64)
+    >>> affine_gauss_newton_matrix(obj, "ncc", eye, torch.eye(6, dtype=torch.float64), slice(0, 1)).shape
+    torch.Size([6, 6])
+    """
+    n = objective.basis.n
+    g, p, a = _pixel_terms(objective, torch.zeros(1, n, 2, dtype=torch.float64, device=affine.device),
+                           affine, items, sub)
+    h, w = a.shape
+    xs, ys = objective.basis.domain.grid_axes(objective.spec.shape[1], objective.spec.shape[0],
+                                              dtype=torch.float64, device=a.device)
+    if sub is not None:
+        ys, xs = ys[sub[0].to(a.device)], xs[sub[1].to(a.device)]
+    feats = torch.stack([xs.expand(h, w), ys[:, None].expand(h, w), torch.ones_like(a)])     # (3, h, w)
+    J = (g[:, None] * feats[None]).reshape(6, h * w).T @ d_affine                 # (h w, P): da / dparams
+    project = lambda q: (q[:, None] * feats[None]).reshape(6, -1).sum(1) @ d_affine  # noqa: E731
+    return _metric_matrix(metric, J.T @ (p.reshape(-1, 1) * J), project, g, p, a)
+
+
+def lm_step(x: torch.Tensor, value: float, grad: torch.Tensor, H: torch.Tensor, lam: float,
+            evaluate: Callable[[torch.Tensor], Tuple[float, torch.Tensor]],
+            admissible: Optional[Callable[[torch.Tensor], bool]] = None, max_hits: int = TRIALS
+            ) -> Tuple[Optional[Tuple[torch.Tensor, float, torch.Tensor]], float, int]:
+    """One Levenberg-Marquardt step from ``x`` (loss ``value``, gradient ``grad``, both of
+    ``x``'s shape) with the matrix ``H (x.numel(), x.numel())``: candidates
+    ``x - (H + lam diag H)^{-1} grad`` with growing ``lam`` until one is ``admissible`` and
+    lowers the loss (``evaluate(x) -> (value, grad)``), at most :data:`TRIALS`, or until
+    ``max_hits`` candidates were not admissible. Returns ``((x, value, grad) of the accepted
+    candidate or None, the next lam, the candidates that were not admissible)``.
+
+    >>> H = torch.diag(torch.tensor([2.0, 8.0], dtype=torch.float64))
+    >>> f = lambda x: (float((x * x * torch.tensor([1.0, 4.0])).sum()), x * torch.tensor([2.0, 8.0]))
+    >>> x0 = torch.tensor([1.0, 1.0], dtype=torch.float64)
+    >>> (x1, v1, _), lam, hits = lm_step(x0, *f(x0), H, 1e-6, f)
+    >>> [round(v, 4) for v in x1.tolist()], hits   # a quadratic: one step to the minimum
+    ([0.0, 0.0], 0)
+    """
+    d = torch.diagonal(H).clamp_min(1e-12 * float(torch.diagonal(H).max().clamp_min(1e-300)))
+    hits = 0
+    for _ in range(TRIALS):
+        L, info = torch.linalg.cholesky_ex(H + torch.diag(lam * d))
+        if int(info) != 0:
+            lam *= GROW
+            continue
+        cand = x - torch.cholesky_solve(grad.reshape(-1, 1).to(L), L).reshape(x.shape).to(x)
+        if admissible is not None and not admissible(cand):
+            hits += 1
+            lam *= GROW
+            if hits >= max_hits:
+                break
+            continue
+        new, new_grad = evaluate(cand)
+        if new < value:
+            return (cand, new, new_grad), max(lam / SHRINK, 1e-8), hits
+        lam *= GROW
+    return None, lam, hits
 
 
 class GaussNewtonOptimizer(LevelOptimizer):
@@ -217,8 +306,8 @@ class GaussNewtonOptimizer(LevelOptimizer):
         self._current: List[Optional[Tuple[float, torch.Tensor]]] = [None] * self.B
         self._gain: List[float] = [math.inf] * self.B      # relative decrease of the last step
         self._hits = [0] * self.B
-        #: Gauss-Newton candidates evaluated (each one loss and gradient) and stopped by the bound
-        self.candidates, self.bound_hits = 0, 0
+        #: Gauss-Newton candidates stopped by the distortion bound (over the pairs)
+        self.bound_hits = 0
 
     def set_theta(self, b: int, theta: torch.Tensor) -> None:
         super().set_theta(b, theta)
@@ -252,35 +341,23 @@ class GaussNewtonOptimizer(LevelOptimizer):
             self._gain[b] = 0.0   # a stationary point (gradients that small are resampling noise): no step
             return value
         H = gauss_newton_matrix(self.objective, self.metric, c, self.affine(b).detach()[None], slice(b, b + 1))
-        d = torch.diagonal(H).clamp_min(1e-12 * float(torch.diagonal(H).max()))
-        self._gain[b] = 0.0   # no candidate lowered the loss (yet)
-        for _ in range(TRIALS):
-            L, info = torch.linalg.cholesky_ex(H + torch.diag(self._lam[b] * d))
-            if int(info) != 0:
-                self._lam[b] *= GROW
-                continue
-            cand = c - torch.cholesky_solve(grad.reshape(-1, 1).to(L), L).reshape(c.shape).to(c)
-            if not self._feasible(b, cand):
-                self.bound_hits += 1
-                self._hits[b] += 1
-                self._lam[b] *= GROW
-                if self._hits[b] >= BOUND_HITS:
-                    self.gauss_newton[b] = False   # the bound binds: Adam with projections from here
-                    self._gain[b] = math.inf
-                    break
-                continue
-            self.candidates += 1
-            new, new_grad = self._value_grad(b, loss, cand)
-            if new < value:
-                with torch.no_grad():
-                    self.leaves[b][0].copy_(cand)
-                self._current[b] = (new, new_grad)
-                self._gain[b] = (value - new) / max(abs(value), 1e-12)
-                self._lam[b] = max(self._lam[b] / SHRINK, 1e-8)
-                if new < self._min[b]:
-                    self._min[b], self._best[b] = new, self.theta(b)
-                break
-            self._lam[b] *= GROW
+        accepted, self._lam[b], hits = lm_step(
+            c, value, grad, H, self._lam[b], lambda x: self._value_grad(b, loss, x),
+            admissible=lambda x: self._feasible(b, x), max_hits=BOUND_HITS - self._hits[b])
+        self.bound_hits += hits
+        self._hits[b] += hits
+        self._gain[b] = 0.0   # no candidate lowered the loss
+        if accepted is not None:
+            cand, new, new_grad = accepted
+            with torch.no_grad():
+                self.leaves[b][0].copy_(cand)
+            self._current[b] = (new, new_grad)
+            self._gain[b] = (value - new) / max(abs(value), 1e-12)
+            if new < self._min[b]:
+                self._min[b], self._best[b] = new, self.theta(b)
+        elif self._hits[b] >= BOUND_HITS:
+            self.gauss_newton[b] = False   # the bound binds: Adam with projections from here
+            self._gain[b] = math.inf
         return value
 
     def finished(self, b: int, value: float, iteration: int) -> bool:

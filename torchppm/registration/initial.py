@@ -27,7 +27,8 @@ __all__ = ["initial_theta"]
 def initial_theta(init: Any, levels: Sequence[LevelSpec], domain: Domain, batch: int,
                   objective: Callable[[LevelSpec], Callable[..., torch.Tensor]],
                   fixed: torch.Tensor, moving: torch.Tensor, masks: Tuple[Optional[torch.Tensor], ...] = (None, None),
-                  lr_px: float = 0.5) -> Tuple[Optional[torch.Tensor], Optional[torch.Tensor], List[dict]]:
+                  lr_px: float = 0.5, gauss_newton: Optional[str] = None
+                  ) -> Tuple[Optional[torch.Tensor], Optional[torch.Tensor], List[dict]]:
     """``(theta (B, n + 3, 2) over levels[0].basis or None for the identity, the start affine
     (B, 2, 3) in pixels or None, the affine stage's records)``.
 
@@ -37,6 +38,8 @@ def initial_theta(init: Any, levels: Sequence[LevelSpec], domain: Domain, batch:
         objective: ``objective(spec)`` -> the loss of a level (the registration's composition).
         fixed, moving: ``(B, C, H, W)`` images (centres of mass of the affine stage's start);
         masks: their optional masks.
+        gauss_newton: the metric (``"ncc"`` / ``"ssd"``) when the affine stage takes Gauss-Newton
+            steps (:func:`torchppm.affine.affine_align`), else ``None``.
 
     >>> from torchppm.registration import level_schedule
     >>> dom = Domain.from_shape(16, 16)
@@ -59,7 +62,7 @@ def initial_theta(init: Any, levels: Sequence[LevelSpec], domain: Domain, batch:
             com = (centre_of_mass(moving, domain, masks[1]) - centre_of_mass(fixed, domain, masks[0])).cpu()
         objs = [objective(spec) for spec in levels]
         A, records = affine_align(objs, [s.basis for s in levels], domain, init, batch, lr_px=lr_px,
-                                  com_shift=com)
+                                  com_shift=com, gauss_newton=gauss_newton)
     else:
         A = domain.affine_to_model(init)
     th = PlanarMap(basis, batch_size=batch).theta().detach().to(torch.float64).cpu().clone()
