@@ -87,17 +87,38 @@ def _band_products(B: torch.Tensor, width: int = 4) -> torch.Tensor:
 
 
 @functools.lru_cache(maxsize=16)
-def _band_index(gy: int, gx: int, width: int, device: torch.device) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Where the band products of :func:`separable_gram` go: flat indices into
-    ``(2w-1, 2w-1, gy, gx)`` (source) and into ``(gy, gx, gy, gx)`` (target) of the valid entries."""
+def _band_index(gy: int, gx: int, width: int, device: torch.device, pairs: bool
+                ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Where the band products of :func:`_band_blocks` go: flat indices into their
+    ``(C, 2w-1, 2w-1, gy, gx)`` (source) and into the target of the valid entries: ``(C, gy, gx,
+    gy, gx)`` (``pairs=False``), or the ``(gy, gx, 2, gy, gx, 2)`` matrix of two components from
+    the ``C = 3`` products ``xx, xy, yy`` (``pairs=True``: ``xy`` fills both off-diagonal blocks)."""
     o = torch.arange(-(width - 1), width)
     i, j = torch.arange(gy), torch.arange(gx)
     oy, ox, ii, jj = torch.meshgrid(o, o, i, j, indexing="ij")
     k, l = ii + oy, jj + ox
     ok = (k >= 0) & (k < gy) & (l >= 0) & (l < gx)
     src = torch.arange(ok.numel()).reshape(ok.shape)[ok]
-    dst = ((ii * gx + jj) * gy + k) * gx + l
-    return src.to(device), dst[ok].to(device)
+    rows, cols = (ii * gx + jj)[ok], (k * gx + l)[ok]
+    if not pairs:
+        return src.to(device), (rows * (gy * gx) + cols).to(device)
+    S, m = ok.numel(), 2 * gy * gx
+    blocks = [(0, 0, 0), (1, 0, 1), (1, 1, 0), (2, 1, 1)]   # (product, row component, column component)
+    src = torch.cat([src + c * S for c, _, _ in blocks])
+    dst = torch.cat([(2 * rows + r) * m + 2 * cols + q for _, r, q in blocks])
+    return src.to(device), dst.to(device)
+
+
+def _band_blocks(by: torch.Tensor, bx: torch.Tensor, G: torch.Tensor, width: int = 4) -> torch.Tensor:
+    """``(C, 2w-1, 2w-1, gy, gx)``: ``sum_{y,x} G[c] by[y, i] by[y, i + oy] bx[x, j] bx[x, j + ox]`` on the
+    bands of the B-spline factor matrices (two dense products per band)."""
+    (h, gy), (w, gx), C, o = by.shape, bx.shape, G.shape[0], 2 * width - 1
+    # two plain matrix products (broadcast batched products would copy G and T o times)
+    Rx = _band_products(bx, width).permute(1, 0, 2).reshape(w, o * gx)      # (w, o gx)
+    T = torch.matmul(G.reshape(C * h, w), Rx).reshape(C, h, o * gx)         # sum_x G bx bx
+    Ry = _band_products(by, width).transpose(1, 2).reshape(o * gy, h)      # (o gy, h)
+    Hb = torch.matmul(Ry, T.permute(1, 0, 2).reshape(h, C * o * gx))       # (o gy, C o gx)
+    return Hb.reshape(o, gy, C, o, gx).permute(2, 0, 3, 1, 4)               # (C, oy, ox, gy, gx)
 
 
 def separable_gram(by: torch.Tensor, bx: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
@@ -113,14 +134,21 @@ def separable_gram(by: torch.Tensor, bx: torch.Tensor, G: torch.Tensor) -> torch
     True
     """
     (h, gy), (w, gx), C = by.shape, bx.shape, G.shape[0]
-    width = 4
-    T = torch.matmul(G[:, None], _band_products(bx, width)[None])          # (C, 7, h, gx)
-    Ry = _band_products(by, width).transpose(1, 2)                          # (7, gy, h)
-    Hb = torch.matmul(Ry[None, :, None], T[:, None])                        # (C, 7, 7, gy, gx)
-    src, dst = _band_index(gy, gx, width, G.device)
-    out = G.new_zeros(C, gy * gx * gy * gx)
-    out[:, dst] = Hb.reshape(C, -1)[:, src]
+    src, dst = _band_index(gy, gx, 4, G.device, False)
+    out = G.new_zeros(C * gy * gx * gy * gx)
+    offset = (torch.arange(C, device=G.device) * (gy * gx) ** 2)[:, None]
+    out[(dst[None] + offset).reshape(-1)] = _band_blocks(by, bx, G).reshape(C, -1)[:, src].reshape(-1)
     return out.reshape(C, gy, gx, gy, gx)
+
+
+def _pair_gram(by: torch.Tensor, bx: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
+    """The ``(2n, 2n)`` matrix ``A^T P A`` of the two field components from the pixel products
+    ``G (3, h, w)`` of ``xx, xy, yy`` (:func:`separable_gram` laid out as ``coeffs.reshape(-1)``)."""
+    gy, gx = by.shape[1], bx.shape[1]
+    src, dst = _band_index(gy, gx, 4, G.device, True)
+    out = G.new_zeros(4 * (gy * gx) ** 2)
+    out[dst] = _band_blocks(by, bx, G).reshape(-1)[src]
+    return out.reshape(2 * gy * gx, 2 * gy * gx)
 
 
 def _pixel_terms(objective: Any, coeffs: torch.Tensor, affine: torch.Tensor, items: slice,
@@ -144,21 +172,21 @@ def _pixel_terms(objective: Any, coeffs: torch.Tensor, affine: torch.Tensor, ite
     return g, p, a
 
 
-def _metric_matrix(metric: str, gram: torch.Tensor, project: Callable[[torch.Tensor], torch.Tensor],
-                   g: torch.Tensor, p: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-    """The similarity's Gauss-Newton matrix from ``gram = A^T P A`` and ``project(q (2, h, w)) =
-    A^T q`` (the module's formulas: SSD ``2 A^T P A``; NCC with the mean and normalisation
-    projected off)."""
+def _metric_parts(metric: str, project: Callable[[torch.Tensor], torch.Tensor], g: torch.Tensor, p: torch.Tensor,
+                  a: torch.Tensor) -> Tuple[float, Optional[torch.Tensor]]:
+    """The similarity's Gauss-Newton matrix as ``scale A^T P A - U U^T`` (the module's formulas:
+    SSD ``2 A^T P A``; NCC with the mean and the normalisation projected off): ``(scale, U (m, 2)
+    or None)`` from ``project(q (2, h, w)) = A^T q``."""
     if metric == "ssd":
-        return 2.0 * gram
+        return 2.0, None
     da = a - (p * a).sum()
-    var = (p * da * da).sum().clamp_min(1e-30)
-    s, t = project(g * p), project(g * (p * da)) / var.sqrt()
-    return (gram - torch.outer(s, s) - torch.outer(t, t)) / var
+    var = float((p * da * da).sum().clamp_min(1e-30))
+    sd = math.sqrt(var)
+    return 1.0 / var, torch.stack([project(g * p), project(g * (p * da)) / sd], 1) / sd
 
 
 def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affine: torch.Tensor,
-                        items: slice) -> torch.Tensor:
+                        items: slice, bending: Optional[torch.Tensor] = None) -> torch.Tensor:
     """The Gauss-Newton matrix ``(2n, 2n)`` of a B-spline level loss at ``coeffs (n, 2)``,
     ``affine (1, 2, 3)`` for one pair ``items`` (see the module), ordered as ``coeffs.reshape(-1)``.
 
@@ -166,6 +194,8 @@ def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affin
         objective: the level's :class:`~torchppm.registration.objective.LevelObjective` (a
             B-spline basis, one channel).
         metric: ``"ncc"`` or ``"ssd"``.
+        bending: the bending energy's ``(2n, 2n)`` matrix ``2 alpha Q`` (kron the identity),
+            when already built (the same for every step of a level).
 
     >>> from torchppm import BSplineBasis, Domain
     >>> from torchppm.metrics import get_metric
@@ -183,13 +213,14 @@ def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affin
     n = coeffs.shape[0]
     g, p, a = _pixel_terms(objective, coeffs[None], affine, items)
     by, bx = tab["by"], tab["bxt"].T
-    M = separable_gram(by, bx, torch.stack([g[0] * g[0], g[0] * g[1], g[1] * g[1]]) * p)  # (3, gy, gx, gy, gx)
-    H = torch.stack([torch.stack([M[0], M[1]]), torch.stack([M[1], M[2]])])          # (2, 2, gy, gx, gy, gx)
-    H = H.permute(2, 3, 0, 4, 5, 1).reshape(2 * n, 2 * n)                            # (gy, gx, c) x (gy, gx, d)
     project = lambda q: torch.matmul(torch.matmul(by.T, q), bx).permute(1, 2, 0).reshape(-1)  # noqa: E731
-    H = _metric_matrix(metric, H, project, g, p, a)
-    Q = objective.Q[:n, :n]
-    return H + torch.kron(2.0 * objective.alpha * Q, torch.eye(2, dtype=H.dtype, device=H.device))
+    scale, U = _metric_parts(metric, project, g, p, a)
+    H = _pair_gram(by, bx, torch.stack([g[0] * g[0], g[0] * g[1], g[1] * g[1]]) * (p * scale))
+    if U is not None:
+        H.addmm_(U, U.T, alpha=-1.0)
+    if bending is None:
+        bending = torch.kron(2.0 * objective.alpha * objective.Q[:n, :n], torch.eye(2, dtype=H.dtype, device=H.device))
+    return H.add_(bending)
 
 
 def affine_gauss_newton_matrix(objective: Any, metric: str, affine: torch.Tensor, d_affine: torch.Tensor,
@@ -221,7 +252,9 @@ def affine_gauss_newton_matrix(objective: Any, metric: str, affine: torch.Tensor
     feats = torch.stack([xs.expand(h, w), ys[:, None].expand(h, w), torch.ones_like(a)])     # (3, h, w)
     J = (g[:, None] * feats[None]).reshape(6, h * w).T @ d_affine                 # (h w, P): da / dparams
     project = lambda q: (q[:, None] * feats[None]).reshape(6, -1).sum(1) @ d_affine  # noqa: E731
-    return _metric_matrix(metric, J.T @ (p.reshape(-1, 1) * J), project, g, p, a)
+    scale, U = _metric_parts(metric, project, g, p, a)
+    H = scale * (J.T @ (p.reshape(-1, 1) * J))
+    return H if U is None else H - U @ U.T
 
 
 def lm_step(x: torch.Tensor, value: float, grad: torch.Tensor, H: torch.Tensor, lam: float,
@@ -308,6 +341,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
         self._hits = [0] * self.B
         #: Gauss-Newton candidates stopped by the distortion bound (over the pairs)
         self.bound_hits = 0
+        self._bending: Optional[torch.Tensor] = None   # 2 alpha Q kron I, built at the first step
 
     def set_theta(self, b: int, theta: torch.Tensor) -> None:
         super().set_theta(b, theta)
@@ -340,7 +374,12 @@ class GaussNewtonOptimizer(LevelOptimizer):
         if float(grad.abs().max()) < self.adam_eps:
             self._gain[b] = 0.0   # a stationary point (gradients that small are resampling noise): no step
             return value
-        H = gauss_newton_matrix(self.objective, self.metric, c, self.affine(b).detach()[None], slice(b, b + 1))
+        if self._bending is None:
+            n = self.objective.basis.n
+            self._bending = torch.kron(2.0 * self.objective.alpha * self.objective.Q[:n, :n],
+                                       torch.eye(2, dtype=torch.float64, device=c.device))
+        H = gauss_newton_matrix(self.objective, self.metric, c, self.affine(b).detach()[None], slice(b, b + 1),
+                                bending=self._bending)
         accepted, self._lam[b], hits = lm_step(
             c, value, grad, H, self._lam[b], lambda x: self._value_grad(b, loss, x),
             admissible=lambda x: self._feasible(b, x), max_hits=BOUND_HITS - self._hits[b])
