@@ -130,3 +130,22 @@ def test_deform_writes_outputs_and_strict_json(tmp_path, capsys):
                "--quiet"])
     assert rc == 2 and "shape-aware" in capsys.readouterr().err
     assert not (out / "e.png").exists()
+
+
+@pytest.mark.parametrize("choice, used", [("auto", "gauss-newton"), ("adam", "adam")])
+def test_register_optimizer_option(tmp_path, choice, used):
+    pf, pm = _write_pair(tmp_path)
+    out = tmp_path / "o"
+    rc = main(["register", str(pf), str(pm), "--out", str(out / "w.png"), "--report", str(out / "r.json"),
+               "--grid", "5", "--levels", "1", "--max-iter", "20", "--quiet", "--optimizer", choice])
+    assert rc == 0
+    rep = json.loads((out / "r.json").read_text())
+    assert rep["settings"]["optimizer"] == used
+
+
+def test_register_optimizer_option_rejects_what_does_not_apply(tmp_path, capsys):
+    pf, pm = _write_pair(tmp_path)
+    rc = main(["register", str(pf), str(pm), "--out", str(tmp_path / "w.png"), "--metric", "mi",
+               "--optimizer", "gauss-newton", "--grid", "5", "--levels", "1", "--quiet"])
+    assert rc == 2 and "optimizer" in capsys.readouterr().err
+    assert not (tmp_path / "w.png").exists()

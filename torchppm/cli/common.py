@@ -101,7 +101,8 @@ def run_registration(fixed, moving, args, desc: str, **kwargs: Any):
 
     try:
         reg = Registration(fixed, moving, metric=args.metric, K=args.K, kind=args.kind, basis=args.basis,
-                           grid=args.grid, levels=args.levels, max_iter=args.max_iter, callback=cb, **kwargs)
+                           grid=args.grid, levels=args.levels, max_iter=args.max_iter,
+                           optimizer=getattr(args, "optimizer", "auto"), callback=cb, **kwargs)
         res = reg.run()
     except (ValueError, TypeError) as exc:
         raise CLIError(str(exc)) from exc
@@ -170,6 +171,8 @@ def add_reg_options(p: argparse.ArgumentParser, grid: int = 19) -> None:
     p.add_argument("--kind", choices=["iso", "conf"], default="iso")
     p.add_argument("--levels", type=int, default=3)
     p.add_argument("--max-iter", type=int, default=150, dest="max_iter", help="iterations per level")
+    p.add_argument("--optimizer", choices=["auto", "gauss-newton", "adam", "lbfgs"], default="auto",
+                   help="auto: Gauss-Newton steps for ncc/ssd with B-splines on one channel, else Adam")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
