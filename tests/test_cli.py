@@ -145,7 +145,7 @@ def test_register_optimizer_option(tmp_path, choice, used):
 
 def test_register_optimizer_option_rejects_what_does_not_apply(tmp_path, capsys):
     pf, pm = _write_pair(tmp_path)
-    rc = main(["register", str(pf), str(pm), "--out", str(tmp_path / "w.png"), "--metric", "mi",
+    rc = main(["register", str(pf), str(pm), "--out", str(tmp_path / "w.png"), "--metric", "lncc",
                "--optimizer", "gauss-newton", "--grid", "5", "--levels", "1", "--quiet"])
     assert rc == 2 and "optimizer" in capsys.readouterr().err
     assert not (tmp_path / "w.png").exists()

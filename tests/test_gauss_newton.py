@@ -178,16 +178,17 @@ def test_choose_optimizer_rules_and_errors():
     assert choose_optimizer("auto", "ncc", "bspline", 3, False) == "adam"
     assert choose_optimizer("auto", "ncc", "bspline", 1, True) == "adam"
     assert choose_optimizer("lbfgs", "mi", "bspline", 1, False) == "lbfgs"
-    with pytest.raises(ValueError, match="optimizer.*metric is 'mi'"):
-        choose_optimizer("gauss-newton", "mi", "bspline", 1, False)
+    assert choose_optimizer("auto", "mi", "bspline", 1, False) == "gauss-newton"
+    with pytest.raises(ValueError, match="optimizer.*metric is 'lncc'"):
+        choose_optimizer("gauss-newton", "lncc", "bspline", 1, False)
     with pytest.raises(ValueError, match="optimizer"):
         choose_optimizer("newton", "ncc", "bspline", 1, False)
     with pytest.raises(TypeError, match="optimizer"):
         choose_optimizer(1, "ncc", "bspline", 1, False)
     img = blob_image(32)
     with pytest.raises(ValueError, match="optimizer"):
-        Registration(img, img, metric="mi", optimizer="gauss-newton", grid=5, levels=1)
-    assert Registration(img, img, metric="mi", grid=5, levels=1).optimizer == "adam"
+        Registration(img, img, metric="lncc", optimizer="gauss-newton", grid=5, levels=1)
+    assert Registration(img, img, metric="lncc", grid=5, levels=1).optimizer == "adam"
     assert Registration(img, img, grid=5, levels=1).settings["optimizer"] == "gauss-newton"
 
 
@@ -262,3 +263,59 @@ def test_affine_stage_with_gauss_newton_recovers_a_rotation():
     for opt, (angle, _) in out.items():
         assert abs(abs(angle) - 12.0) < 0.3, (opt, angle)
     assert out["gauss-newton"][1] < out["adam"][1] / 3
+
+
+def test_conditional_mean_matches_a_direct_sum():
+    from torchppm.registration.gauss_newton import conditional_mean
+
+    g = torch.Generator().manual_seed(11)
+    b = torch.rand(9, 13, dtype=torch.float64, generator=g)
+    a = torch.rand(9, 13, dtype=torch.float64, generator=g)
+    p = torch.rand(9, 13, dtype=torch.float64, generator=g)
+    p = p / p.sum()
+    bins = 6
+    u = (b - b.min()) / (b.max() - b.min()) * (bins - 1)
+    hat = torch.stack([(1 - (u - k).abs()).clamp_min(0) for k in range(bins)])   # linear weights per bin centre
+    m = (hat * p * a).sum((1, 2)) / (hat * p).sum((1, 2))
+    ref = (hat * m[:, None, None]).sum(0)
+    assert torch.allclose(conditional_mean(b, a, p, bins=bins), ref, atol=1e-12)
+
+
+def test_surrogate_gradient_is_the_gradient_of_the_correlation_ratio_surrogate():
+    from torchppm.registration.gauss_newton import conditional_mean, surrogate_gradient
+
+    obj = level("mi", n=24, alpha=1e-3)
+    c = random_coeffs(obj.basis.n, seed=5)
+    p = pixel_weights(obj, c)
+    a0 = warped_of(obj)(c)
+    b = obj.fixed[0, 0].double()
+    m = conditional_mean(b, a0.reshape(24, 24), p.reshape(24, 24)).reshape(-1)   # held at the iterate
+    var = (p * (a0 - (p * a0).sum()) ** 2).sum()
+
+    def surrogate(cc):
+        th = torch.cat([cc, EYE[0].T], 0)
+        return (p * (warped_of(obj)(cc) - m) ** 2).sum() / var + obj.alpha * torch.einsum("ki,kl,li->", th, obj.Q, th)
+
+    cc = c.clone().requires_grad_(True)
+    surrogate(cc).backward()
+    out = surrogate_gradient(obj, c, EYE, slice(0, 1))
+    assert torch.allclose(out, cc.grad, rtol=1e-4, atol=1e-6 * float(cc.grad.abs().max()))
+
+
+def test_mutual_information_steps_beat_adam_on_a_multimodal_pair():
+    n = 64
+    fixed = blob_image(n, 5)
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, n), torch.linspace(-1, 1, n), indexing="ij")
+    u = 0.04 * torch.sin(np.pi * yy) * torch.cos(np.pi * xx)
+    grid = torch.stack([xx + u, yy - u], -1)[None]
+    warped = F.grid_sample(fixed[None, None], grid, mode="bicubic", align_corners=True, padding_mode="border")[0, 0]
+    moving = 1.0 - (warped / warped.max()) ** 2          # another modality: a non-linear, decreasing mapping
+    truth = torch.stack([-u, u], -1) * (n - 1) / 2
+    out = {}
+    for name in ("gauss-newton", "adam"):
+        res = register(fixed, moving, metric="mi", grid=9, levels=2, optimizer=name, threads=1)
+        out[name] = (float((res.displacement[0] - truth).norm(dim=-1)[8:-8, 8:-8].mean()), len(res.history))
+        assert res.certificate.locally_injective and res.qc.folds == 0
+    assert out["gauss-newton"][0] < 0.5, out   # of 0.72 px (NCC on the same pair: 0.26)
+    assert out["gauss-newton"][0] <= out["adam"][0] * 1.1, out
+    assert out["gauss-newton"][1] < out["adam"][1] / 3, out

@@ -247,7 +247,7 @@ class Registration:
                              "give an init that aligns them")
         self._theta0, self.start_affine, self.affine_history = initial_theta(
             self.init, self.levels, self.domain, self.B, self._objective, self.fixed, self.moving, masks, self.lr_px,
-            gauss_newton=self.metric_name if self.optimizer == "gauss-newton" else None)
+            gauss_newton=self.metric_name if self.optimizer == "gauss-newton" and self.metric_name != "mi" else None)
         self._next_level()
 
     # ------------------------------------------------------------------ level set-up

@@ -10,6 +10,14 @@ pixel for an all-ones output gradient). Its Gauss-Newton matrix is
   |a~ - b~|^2 / 2``): ``(A^T P A - s s^T - t t^T) / var(a)`` with ``s = A^T p`` (the mean) and
   ``t = A^T (p da) / sd(a)`` (the normalisation), the Jacobian of ``a~`` projected off both;
 
+* mutual information: the candidates come from the Gauss-Newton step of the correlation-ratio
+  surrogate ``sum_p p_p (a_p - m(b_p))^2 / var(a)`` (``1 -`` the correlation ratio; ``m(b)`` the
+  weighted mean of the warped image given the fixed intensity, ``CR_BINS`` bins, linear between
+  their centres, recomputed at every iterate; a functional intensity relation is what MI and
+  the correlation ratio both reward; ``var(a)`` held at the iterate): matrix
+  ``2 A^T P A / var(a)``, gradient ``2 A^T P (a - m(b)) / var(a)``; a candidate is kept only
+  when it lowers the loss itself (MI + bending);
+
 plus ``2 alpha Q`` of the bending energy (eq. 31, exact: it is quadratic). ``A^T P A`` of a
 B-spline map is separable: ``sum_{y,x} G(y,x) By(y,i) By(y,k) Bx(x,j) Bx(x,l)`` for the
 pixel products ``G = p g_k g_l``, computed on the bands ``|i - k|, |j - l| <= 3`` of the cubic
@@ -33,38 +41,46 @@ import torch
 from ..warp import ALIGN_CORNERS
 from .optimizer import LevelOptimizer
 
-__all__ = ["GaussNewtonOptimizer", "OPTIMIZERS", "affine_gauss_newton_matrix", "choose_optimizer", "gauss_newton_matrix",
-           "lm_step", "separable_gram"]
+__all__ = ["CR_BINS", "GAUSS_NEWTON_METRICS", "GaussNewtonOptimizer", "OPTIMIZERS", "affine_gauss_newton_matrix",
+           "choose_optimizer", "conditional_mean", "gauss_newton_matrix", "lm_step", "separable_gram",
+           "surrogate_gradient"]
 
 #: the ``optimizer=`` choices of registration
 OPTIMIZERS = ("auto", "gauss-newton", "adam", "lbfgs")
+#: the metrics with Gauss-Newton steps
+GAUSS_NEWTON_METRICS = ("ncc", "ssd", "mi")
 _MODES = {"bilinear": 0, "nearest": 1, "bicubic": 2}
 _BORDER = 1  # grid_sample's padding_mode="border"
 #: Levenberg-Marquardt: the damping a level starts with, its growth on a rejected candidate and
 #: its decay on an accepted one, and the candidates tried per step
 LAMBDA0, GROW, SHRINK, TRIALS = 1e-2, 4.0, 3.0, 8
+#: fixed-intensity bins of the correlation-ratio surrogate of mutual information (bundled
+#: ``multimodal``, EPE px after registration: 16 bins 0.087, 32 0.050, 64 0.037, 128 0.031; fewer
+#: pixels per bin on the coarse levels with more; a piecewise-constant conditional mean instead
+#: of the linear one was worse at every count)
+CR_BINS = 64
 #: candidates stopped by the distortion bound after which a pair continues with Adam
 BOUND_HITS = 3
 
 
 def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, landmarks: bool) -> str:
     """The optimiser of a registration: ``"auto"`` is ``"gauss-newton"`` where it applies (metric
-    ``"ncc"`` or ``"ssd"``, B-spline basis, one channel, no landmarks) and ``"adam"`` elsewhere;
-    an explicit ``"gauss-newton"`` where it does not apply raises ``ValueError``.
+    ``"ncc"``, ``"ssd"`` or ``"mi"``, B-spline basis, one channel, no landmarks) and ``"adam"``
+    elsewhere; an explicit ``"gauss-newton"`` where it does not apply raises ``ValueError``.
 
-    >>> choose_optimizer("auto", "ncc", "bspline", 1, False), choose_optimizer("auto", "mi", "bspline", 1, False)
+    >>> choose_optimizer("auto", "ncc", "bspline", 1, False), choose_optimizer("auto", "lncc", "bspline", 1, False)
     ('gauss-newton', 'adam')
     """
     if not isinstance(optimizer, str):
         raise TypeError(f"optimizer: expected a string, got {type(optimizer).__name__}")
     if optimizer not in OPTIMIZERS:
         raise ValueError(f"optimizer: expected one of {OPTIMIZERS}, got {optimizer!r}")
-    why = ("the metric is " + repr(metric) if metric not in ("ncc", "ssd") else
+    why = ("the metric is " + repr(metric) if metric not in GAUSS_NEWTON_METRICS else
            "the basis is " + repr(basis) if basis != "bspline" else
            f"the images have {channels} channels" if channels != 1 else
            "landmarks are given" if landmarks else None)
     if optimizer == "gauss-newton" and why is not None:
-        raise ValueError(f"optimizer: 'gauss-newton' needs metric 'ncc' or 'ssd', the B-spline basis, one channel "
+        raise ValueError(f"optimizer: 'gauss-newton' needs metric 'ncc', 'ssd' or 'mi', the B-spline basis, one channel "
                          f"and no landmarks; here {why} (use 'adam')")
     if optimizer == "auto":
         return "adam" if why is not None else "gauss-newton"
@@ -181,6 +197,8 @@ def _metric_parts(metric: str, project: Callable[[torch.Tensor], torch.Tensor], 
         return 2.0, None
     da = a - (p * a).sum()
     var = float((p * da * da).sum().clamp_min(1e-30))
+    if metric == "mi":
+        return 2.0 / var, None
     sd = math.sqrt(var)
     return 1.0 / var, torch.stack([project(g * p), project(g * (p * da)) / sd], 1) / sd
 
@@ -193,7 +211,7 @@ def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affin
     Args:
         objective: the level's :class:`~torchppm.registration.objective.LevelObjective` (a
             B-spline basis, one channel).
-        metric: ``"ncc"`` or ``"ssd"``.
+        metric: ``"ncc"``, ``"ssd"`` or ``"mi"`` (the surrogate's matrix, see the module).
         bending: the bending energy's ``(2n, 2n)`` matrix ``2 alpha Q`` (kron the identity),
             when already built (the same for every step of a level).
 
@@ -257,6 +275,42 @@ def affine_gauss_newton_matrix(objective: Any, metric: str, affine: torch.Tensor
     return H if U is None else H - U @ U.T
 
 
+def conditional_mean(b: torch.Tensor, a: torch.Tensor, p: torch.Tensor, bins: int = CR_BINS) -> torch.Tensor:
+    """``m(b) (h, w)``: the ``p``-weighted mean of ``a`` given ``b`` (all ``(h, w)``), on ``bins``
+    bins of ``b``'s range with linear weights between their centres (the correlation ratio's
+    regression of ``a`` on ``b``).
+
+    >>> b = torch.linspace(0, 1, 50, dtype=torch.float64)[None]
+    >>> m = conditional_mean(b, 3 * b + 1, torch.full_like(b, 0.02), bins=8)
+    >>> bool(torch.allclose(m[:, 8:-8], 3 * b[:, 8:-8] + 1))   # a linear relation, away from the end bins
+    True
+    """
+    lo, hi = b.min(), b.max()
+    u = ((b - lo) / (hi - lo).clamp_min(1e-12) * (bins - 1)).reshape(-1)
+    k = u.floor().long().clamp(0, bins - 2)
+    t = u - k
+    pa, pp = (p * a).reshape(-1), p.reshape(-1)
+    zero = a.new_zeros(bins)
+    num = zero.index_add(0, k, (1 - t) * pa).index_add_(0, k + 1, t * pa)
+    den = zero.index_add(0, k, (1 - t) * pp).index_add_(0, k + 1, t * pp)
+    m = num / den.clamp_min(1e-300)
+    return ((1 - t) * m[k] + t * m[k + 1]).reshape(a.shape)
+
+
+def surrogate_gradient(objective: Any, coeffs: torch.Tensor, affine: torch.Tensor, items: slice) -> torch.Tensor:
+    """``(n, 2)`` gradient of the correlation-ratio surrogate of a B-spline level's mutual
+    information, ``2 A^T P (a - m(b)) / var(a)`` (:func:`conditional_mean`), plus the bending energy's
+    ``2 alpha Q theta``, at ``coeffs (n, 2)``, ``affine (1, 2, 3)`` (see the module)."""
+    g, p, a = _pixel_terms(objective, coeffs[None], affine, items)
+    r = a - conditional_mean(objective.fixed[items][0, 0].to(torch.float64), a, p)
+    var = ((a - (p * a).sum()) ** 2 * p).sum().clamp_min(1e-30)
+    tab = objective._tables
+    q = g * (p * r / var)
+    grad = 2.0 * torch.matmul(torch.matmul(tab["by"].T, q), tab["bxt"].T).permute(1, 2, 0).reshape(-1, 2)
+    th = torch.cat([coeffs, affine[0].T.to(coeffs)], 0)
+    return grad + 2.0 * objective.alpha * (objective.Q @ th)[:coeffs.shape[0]]
+
+
 def lm_step(x: torch.Tensor, value: float, grad: torch.Tensor, H: torch.Tensor, lam: float,
             evaluate: Callable[[torch.Tensor], Tuple[float, torch.Tensor]],
             admissible: Optional[Callable[[torch.Tensor], bool]] = None, max_hits: int = TRIALS
@@ -305,7 +359,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
         pmap: the level's map (the coefficients start the variables; the affine part is fixed:
             B-splines reproduce affine maps).
         objective: the level's loss (:class:`~torchppm.registration.objective.LevelObjective`).
-        metric: ``"ncc"`` or ``"ssd"``.
+        metric: ``"ncc"``, ``"ssd"`` or ``"mi"``.
         projection: the level's :class:`~torchppm.registration.constraint.LevelProjection`
             (``None``: no bound).
         lr, gain, adam_eps, tol, patience, max_iter: as :class:`LevelOptimizer` (Adam's after
@@ -330,8 +384,8 @@ class GaussNewtonOptimizer(LevelOptimizer):
     def __init__(self, pmap: Any, objective: Any, metric: str, projection: Any, lr: float, gain: float,
                  adam_eps: float = 1e-4, tol: float = 1e-3, patience: int = 10, max_iter: int = 150) -> None:
         super().__init__(pmap, lr=lr, gain=gain, adam_eps=adam_eps, tol=tol, patience=patience, max_iter=max_iter)
-        if metric not in ("ncc", "ssd"):
-            raise ValueError(f"metric: Gauss-Newton steps need 'ncc' or 'ssd', got {metric!r}")
+        if metric not in GAUSS_NEWTON_METRICS:
+            raise ValueError(f"metric: Gauss-Newton steps need one of {GAUSS_NEWTON_METRICS}, got {metric!r}")
         self.objective, self.metric, self.projection = objective, metric, projection
         #: per pair: still on Gauss-Newton steps (``False``: continues with Adam, the bound binds)
         self.gauss_newton: List[bool] = [True] * self.B
@@ -348,6 +402,13 @@ class GaussNewtonOptimizer(LevelOptimizer):
         self._current[b] = None   # the loss and gradient were of the map before
 
     def _value_grad(self, b: int, loss: Callable[..., torch.Tensor], coeffs: torch.Tensor) -> Tuple[float, torch.Tensor]:
+        """The loss of pair ``b`` at ``coeffs`` and the gradient the step uses (mutual
+        information: the surrogate's, :func:`surrogate_gradient`)."""
+        if self.metric == "mi":
+            affine = self.affine(b).detach()[None]
+            with torch.no_grad():
+                value = float(loss(b, coeffs[None], affine).sum())
+                return value, surrogate_gradient(self.objective, coeffs.detach(), affine, slice(b, b + 1))
         leaf = coeffs.detach().clone().requires_grad_(True)
         with torch.enable_grad():
             value = loss(b, leaf[None], self.affine(b).detach()[None]).sum()
