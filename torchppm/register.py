@@ -8,7 +8,7 @@ control grid, :mod:`torchppm.registration.schedule`):
    coefficients, by autograd (``E_bh``: eq. 31, in model units, so ``alpha`` does not need
    retuning per resolution; :mod:`torchppm.registration.objective`);
 2. a step (per map) that moves the current positions ``f(p)`` of the pixel centres towards
-   better similarity -- these are the similarity-driven targets: for NCC and SSD on B-splines a
+   better similarity -- these are the similarity-driven targets: for NCC, SSD and MI on B-splines a
    Gauss-Newton (Levenberg-Marquardt) step on every pixel, kept when it satisfies the bound on
    all of ``Z`` (:mod:`torchppm.registration.gauss_newton`; a few steps per level), else --
    other metrics and bases, or once the bound binds -- an Adam step
@@ -51,8 +51,8 @@ from .registration.validation import (check_certify_kwargs, check_mask_shape, ch
 
 __all__ = ["register", "Registration", "RegistrationResult", "LevelSpec", "AUTO_SAMPLES"]
 
-#: default ``samples=`` per metric (``samples="auto"``; :mod:`torchppm.registration.sampling`
-#: has the measurements): a 2048-pixel random sub-lattice per step for mutual information
+#: default ``samples=`` per metric of Adam steps (``samples="auto"``; Gauss-Newton steps take
+#: every pixel; :mod:`torchppm.registration.sampling` has the measurements): a 2048-pixel random sub-lattice per step for mutual information
 #: (bundled ``multimodal``: EPE 0.091 px; 4096: 0.106 px at 1.1x the CPU time; every pixel:
 #: 0.106 px at 2.9x), 16384 for NCC (on levels of at least 32768 pixels; bundled pairs:
 #: ``smooth`` 0.027 px either way at 0.9x the time of every pixel, ``affine`` 0.032 px instead
@@ -118,12 +118,13 @@ class Registration:
             distortion, ``K`` and the certificate are in physical units; displacements and
             landmarks stay in pixels.
         channel_weights: ``C`` weights of the channels in the metric (default equal).
-        optimizer: ``"auto"`` (default: ``"gauss-newton"`` for ``"ncc"`` / ``"ssd"`` with the
-            B-spline basis, one channel and no landmarks, else ``"adam"``), ``"gauss-newton"``
-            (:mod:`torchppm.registration.gauss_newton`; a pair continues with Adam once the
-            distortion bound stops its steps), ``"adam"`` or ``"lbfgs"``. Measured on the bundled
-            pairs (README): ``smooth`` 287 Adam iterations -> 10 Gauss-Newton steps, EPE 0.027 ->
-            0.025 px. adam_eps: Adam's ``eps`` in loss units per model unit -- gradients below it
+        optimizer: ``"auto"`` (default: ``"gauss-newton"`` for ``"ncc"``, ``"ssd"`` and ``"mi"``
+            with the B-spline basis, one channel and no landmarks, else ``"adam"``),
+            ``"gauss-newton"`` (:mod:`torchppm.registration.gauss_newton`: Levenberg-Marquardt
+            steps on every pixel, MI's from its correlation-ratio surrogate; a pair continues
+            with Adam once the distortion bound stops its steps), ``"adam"`` or ``"lbfgs"``.
+            Measured on the bundled pairs (README): ``smooth`` 287 Adam iterations -> 10
+            Gauss-Newton steps, EPE 0.027 -> 0.025 px; ``multimodal`` 198 -> 8, 0.091 -> 0.037 px. adam_eps: Adam's ``eps`` in loss units per model unit -- gradients below it
             (float32 resampling noise is ~1e-6 for unit-range images) do not produce full-size
             steps, and end a level (a Gauss-Newton level too).
         metric_kwargs: extra arguments of the metric, e.g. ``{"bins": 48}`` for ``"mi"``
@@ -141,7 +142,7 @@ class Registration:
         samples: pixels of the random sub-lattice on which each step evaluates the similarity
             and its gradient on the levels with more than twice as many pixels
             (:mod:`torchppm.registration.sampling`; ``None``: every pixel, every step; not for
-            ``"lncc"``; ``"auto"``, the default: :data:`AUTO_SAMPLES` -- 2048 for ``"mi"``,
+            ``"lncc"``; Adam steps only -- Gauss-Newton steps take every pixel; ``"auto"``, the default: :data:`AUTO_SAMPLES` -- 2048 for ``"mi"``,
             16384 for ``"ncc"``, every pixel for ``"ssd"``); the step is halved at every observed
             loss without progress (:class:`~torchppm.registration.optimizer.LevelOptimizer`);
             the measured effect on the bundled pairs is tabulated in
