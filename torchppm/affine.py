@@ -263,7 +263,8 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
             value, grad = value_grad(x)
             first, lam, it = value, LAMBDA0, 0
             for it in range(1, iters + 1):
-                dA = torch.autograd.functional.jacobian(lambda q: affine_matrix(q[None], kind, centre).reshape(-1), x[0])
+                dA = torch.autograd.functional.jacobian(
+                    lambda q: affine_matrix(q[None], kind, centre).reshape(-1), x[0])
                 H = affine_gauss_newton_matrix(objectives[level], gauss_newton, affine_matrix(x, kind, centre), dA,
                                                items, subs[level])
                 accepted, lam, _ = lm_step(x, value, grad, H, lam, value_grad)

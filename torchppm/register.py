@@ -36,7 +36,7 @@ from ._checks import (check_choice, check_int, check_K, check_kind, check_nonneg
 from ._threads import choose_threads, metric_work, torch_threads
 from .domain import Domain
 from .mapping import PlanarMap
-from .registration import LevelObjective, LevelSpec, level_schedule
+from .registration import LevelSpec, level_schedule
 from .registration.finish import assemble_result
 from .registration.gauss_newton import choose_optimizer
 from .registration.images import as_mask, image_pair, metric_function
@@ -52,11 +52,12 @@ from .registration.validation import (check_certify_kwargs, check_mask_shape, ch
 __all__ = ["register", "Registration", "RegistrationResult", "LevelSpec", "AUTO_SAMPLES"]
 
 #: default ``samples=`` per metric of Adam steps (``samples="auto"``; Gauss-Newton steps take
-#: every pixel; :mod:`torchppm.registration.sampling` has the measurements): a 2048-pixel random sub-lattice per step for mutual information
-#: (bundled ``multimodal``: EPE 0.091 px; 4096: 0.106 px at 1.1x the CPU time; every pixel:
-#: 0.106 px at 2.9x), 16384 for NCC (on levels of at least 32768 pixels; bundled pairs:
-#: ``smooth`` 0.027 px either way at 0.9x the time of every pixel, ``affine`` 0.032 px instead
-#: of 0.085, ``misaligned`` 0.046 px instead of 0.095); SSD and LNCC use every pixel
+#: every pixel; :mod:`torchppm.registration.sampling` has the measurements): a 2048-pixel random
+#: sub-lattice per step for mutual information (bundled ``multimodal``: EPE 0.091 px; 4096:
+#: 0.106 px at 1.1x the CPU time; every pixel: 0.106 px at 2.9x), 16384 for NCC (on levels of
+#: at least 32768 pixels; bundled pairs: ``smooth`` 0.027 px either way at 0.9x the time of every
+#: pixel, ``affine`` 0.032 px instead of 0.085, ``misaligned`` 0.046 px instead of 0.095); SSD and
+#: LNCC use every pixel
 AUTO_SAMPLES: Dict[str, int] = {"mi": 2048, "ncc": 16384}
 
 log = logging.getLogger(__name__)
@@ -118,15 +119,10 @@ class Registration:
             distortion, ``K`` and the certificate are in physical units; displacements and
             landmarks stay in pixels.
         channel_weights: ``C`` weights of the channels in the metric (default equal).
-        optimizer: ``"auto"`` (default: ``"gauss-newton"`` for ``"ncc"``, ``"ssd"`` and ``"mi"``
-            with the B-spline basis, one channel and no landmarks, else ``"adam"``),
-            ``"gauss-newton"`` (:mod:`torchppm.registration.gauss_newton`: Levenberg-Marquardt
-            steps on every pixel, MI's from its correlation-ratio surrogate; a pair continues
-            with Adam once the distortion bound stops its steps), ``"adam"`` or ``"lbfgs"``.
-            Measured on the bundled pairs (README): ``smooth`` 287 Adam iterations -> 10
-            Gauss-Newton steps, EPE 0.027 -> 0.025 px; ``multimodal`` 198 -> 8, 0.091 -> 0.037 px. adam_eps: Adam's ``eps`` in loss units per model unit -- gradients below it
-            (float32 resampling noise is ~1e-6 for unit-range images) do not produce full-size
-            steps, and end a level (a Gauss-Newton level too).
+        optimizer: ``"auto"`` (default): ``"gauss-newton"`` (:mod:`torchppm.registration.gauss_newton`)
+            for ``"ncc"`` / ``"ssd"`` / ``"mi"`` with B-splines, one channel, no landmarks, else
+            ``"adam"``; or ``"lbfgs"``. adam_eps: gradients below it (loss units per model unit;
+            float32 resampling noise is ~1e-6 for unit-range images) end a level.
         metric_kwargs: extra arguments of the metric, e.g. ``{"bins": 48}`` for ``"mi"``
             (measured on the bundled multimodal pair: 32 bins 0.106 px, 48 bins 0.092 px at
             1.5x the time) or ``{"window": 7}`` for ``"lncc"``.
@@ -142,8 +138,8 @@ class Registration:
         samples: pixels of the random sub-lattice on which each step evaluates the similarity
             and its gradient on the levels with more than twice as many pixels
             (:mod:`torchppm.registration.sampling`; ``None``: every pixel, every step; not for
-            ``"lncc"``; Adam steps only -- Gauss-Newton steps take every pixel; ``"auto"``, the default: :data:`AUTO_SAMPLES` -- 2048 for ``"mi"``,
-            16384 for ``"ncc"``, every pixel for ``"ssd"``); the step is halved at every observed
+            ``"lncc"``; Adam steps only; ``"auto"``, the default: :data:`AUTO_SAMPLES` -- 2048
+            for ``"mi"``, 16384 for ``"ncc"``, every pixel for ``"ssd"``); the step is halved at every observed
             loss without progress (:class:`~torchppm.registration.optimizer.LevelOptimizer`);
             the measured effect on the bundled pairs is tabulated in
             :mod:`torchppm.registration.sampling`. eval_every: the loss is
@@ -247,7 +243,8 @@ class Registration:
             raise ValueError("moving_mask: does not overlap the fixed mask at the start (identity map); "
                              "give an init that aligns them")
         self._theta0, self.start_affine, self.affine_history = initial_theta(
-            self.init, self.levels, self.domain, self.B, self._objective, self.fixed, self.moving, masks, self.lr_px,
+            self.init, self.levels, self.domain, self.B, functools.partial(level_objective, self), self.fixed,
+            self.moving, masks, self.lr_px,
             gauss_newton=self.metric_name if self.optimizer == "gauss-newton" and self.metric_name != "mi" else None)
         self._next_level()
 
@@ -263,10 +260,6 @@ class Registration:
         self.active = torch.ones(self.B, dtype=torch.bool)
         self._it = 0
         self.reasons: List[Optional[str]] = [None] * self.B  # of the level that ran last
-
-    def _objective(self, spec: LevelSpec) -> LevelObjective:
-        """The loss of a level: similarity (masks, overlap) + bending + soft landmarks."""
-        return level_objective(self, spec)
 
     # ------------------------------------------------------------------ the loop
     def loss(self) -> torch.Tensor:

@@ -80,8 +80,8 @@ def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, lan
            f"the images have {channels} channels" if channels != 1 else
            "landmarks are given" if landmarks else None)
     if optimizer == "gauss-newton" and why is not None:
-        raise ValueError(f"optimizer: 'gauss-newton' needs metric 'ncc', 'ssd' or 'mi', the B-spline basis, one channel "
-                         f"and no landmarks; here {why} (use 'adam')")
+        raise ValueError(f"optimizer: 'gauss-newton' needs metric 'ncc', 'ssd' or 'mi', the B-spline basis, "
+                         f"one channel and no landmarks; here {why} (use 'adam')")
     if optimizer == "auto":
         return "adam" if why is not None else "gauss-newton"
     return optimizer
@@ -248,16 +248,16 @@ def affine_gauss_newton_matrix(objective: Any, metric: str, affine: torch.Tensor
     :func:`torchppm.affine.affine_align`), with ``d_affine (6, P)`` the derivative of
     ``affine.reshape(6)`` in the parameters; on the sub-lattice ``sub`` when given.
 
-    >>> from torchppm import BSplineBasis, Domain
+    >>> from torchppm.domain import Domain
     >>> from torchppm.metrics import get_metric
-    >>> from torchppm.registration.schedule import LevelSpec
-    >>> from torchppm.registration.objective import LevelObjective
-    >>> img = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(0))
-    >>> spec = LevelSpec((16, 16), BSplineBasis(Domain.from_shape(16, 16), (5, 5)), 0.0)
-    >>> obj = LevelObjective(spec, img, img, None, get_metric("ncc"), False, alpha=1e-4)
-    >>> eye = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0]]], dtype=torch.float64)
-    >>> affine_gauss_newton_matrix(obj, "ncc", eye, torch.eye(6, dtype=torch.float64), slice(0, 1)).shape
-    torch.Size([6, 6])
+    >>> from torchppm.registration import LevelObjective, level_schedule
+    >>> spec = level_schedule(Domain.from_shape(16, 16), "bspline", 5, 1)[0]
+    >>> img = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(1))
+    >>> obj = LevelObjective(spec, img, img.flip(-1), None, get_metric("ncc"), False, 1e-4)
+    >>> A = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]], dtype=torch.float64)  # [M | b], identity
+    >>> P = affine_gauss_newton_matrix(obj, "ncc", A, torch.eye(6, dtype=torch.float64), slice(0, 1))
+    >>> P.shape, bool(torch.linalg.eigvalsh(P).min() > -1e-12)   # positive semi-definite
+    (torch.Size([6, 6]), True)
     """
     n = objective.basis.n
     g, p, a = _pixel_terms(objective, torch.zeros(1, n, 2, dtype=torch.float64, device=affine.device),
@@ -401,7 +401,8 @@ class GaussNewtonOptimizer(LevelOptimizer):
         super().set_theta(b, theta)
         self._current[b] = None   # the loss and gradient were of the map before
 
-    def _value_grad(self, b: int, loss: Callable[..., torch.Tensor], coeffs: torch.Tensor) -> Tuple[float, torch.Tensor]:
+    def _value_grad(self, b: int, loss: Callable[..., torch.Tensor],
+                    coeffs: torch.Tensor) -> Tuple[float, torch.Tensor]:
         """The loss of pair ``b`` at ``coeffs`` and the gradient the step uses (mutual
         information: the surrogate's, :func:`surrogate_gradient`)."""
         if self.metric == "mi":
