@@ -319,3 +319,16 @@ def test_mutual_information_steps_beat_adam_on_a_multimodal_pair():
     assert out["gauss-newton"][0] < 0.5, out   # of 0.72 px (NCC on the same pair: 0.26)
     assert out["gauss-newton"][0] <= out["adam"][0] * 1.1, out
     assert out["gauss-newton"][1] < out["adam"][1] / 3, out
+
+
+def test_optimizer_benchmark_prints_one_line_per_optimizer(capsys):
+    import json
+
+    from benchmarks import optimizers as B
+
+    assert B.main(["--pairs", "2", "--size", "96", "--optimizers", "auto", "adam"]) == 0
+    recs = [json.loads(ln) for ln in capsys.readouterr().out.splitlines() if ln.startswith("{")]
+    assert [r["optimizer"] for r in recs] == ["auto", "adam"]
+    auto, adam = recs
+    assert auto["pairs"] == 2 and auto["folds"] == 0 and adam["cpu_ratio_vs_adam"] == 1.0
+    assert auto["iterations"] < adam["iterations"] and auto["epe_mean_px"] < 0.3
