@@ -332,3 +332,41 @@ def test_optimizer_benchmark_prints_one_line_per_optimizer(capsys):
     auto, adam = recs
     assert auto["pairs"] == 2 and auto["folds"] == 0 and adam["cpu_ratio_vs_adam"] == 1.0
     assert auto["iterations"] < adam["iterations"] and auto["epe_mean_px"] < 0.3
+
+
+def test_large_grids_stay_on_adam_unless_asked():
+    from torchppm.registration.gauss_newton import MAX_COEFFS
+
+    assert choose_optimizer("auto", "ncc", "bspline", 1, False, 2 * 19 * 19) == "gauss-newton"
+    assert 2 * 35 * 35 > MAX_COEFFS
+    assert choose_optimizer("auto", "ncc", "bspline", 1, False, 2 * 35 * 35) == "adam"
+    assert choose_optimizer("gauss-newton", "ncc", "bspline", 1, False, 2 * 35 * 35) == "gauss-newton"
+
+
+def test_matrix_on_a_sub_lattice_matches_autograd(monkeypatch):
+    import torchppm.registration.gauss_newton as G
+
+    obj = level("ssd", n=24, alpha=0.0)
+    c = random_coeffs(obj.basis.n, seed=7)
+    sub = (torch.arange(0, 24, 2), torch.arange(1, 24, 2))
+
+    def warped_sub(cc):
+        grid = obj._field(cc[None], EYE, sub)
+        return F.grid_sample(obj.moving.double(), grid, mode=obj.interp, padding_mode="border",
+                             align_corners=True).reshape(-1)
+
+    J = torch.autograd.functional.jacobian(warped_sub, c).reshape(-1, 2 * obj.basis.n)
+    grid = obj._field(c[None], EYE, sub).to(torch.float32)
+    w = obj.weights(grid, slice(0, 1), sub)
+    p = torch.ones(J.shape[0], dtype=torch.float64) if w is None else w.reshape(-1).double()
+    p = p / p.sum()
+    H = gauss_newton_matrix(obj, "ssd", c, EYE, slice(0, 1), sub=sub)
+    ref = 2.0 * J.T @ (p[:, None] * J)
+    assert torch.allclose(H, ref, rtol=1e-4, atol=1e-6 * float(ref.abs().max()))
+    # a level above MAX_PIXELS steps on the stride lattice, and still recovers the shift
+    monkeypatch.setattr(G, "MAX_PIXELS", 200)
+    opt = GaussNewtonOptimizer(PlanarMap(obj.basis), obj, "ssd", None, lr=0.01, gain=1.0)
+    assert opt.sub is not None and len(opt.sub[0]) * len(opt.sub[1]) <= 200
+    loss = lambda b, cc, a, sub=None: obj(cc, a, slice(b, b + 1), sub)  # noqa: E731
+    values = [opt.step(0, loss) for _ in range(4)]
+    assert values[-1] < 0.2 * values[0]

@@ -38,6 +38,7 @@ from ._optim import Adam, ReduceOnPlateau
 from .bases import Basis
 from .domain import Domain
 from .registration.gauss_newton import LAMBDA0, affine_gauss_newton_matrix, lm_step
+from .registration.sampling import stride_lattice
 
 __all__ = ["AFFINE_KINDS", "AFFINE_PIXELS", "REFINE_STEP", "START_ITERS", "affine_matrix", "centre_of_mass",
            "fold_affine", "affine_align", "n_params"]
@@ -203,7 +204,7 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
     radius = max(domain.extent) / 2
     step = lr_px / domain.scale
     zeros = [torch.zeros(1, b.n, 2, dtype=torch.float64, device=dev) for b in bases]
-    subs = [_stride_lattice(getattr(o, "spec", None), AFFINE_PIXELS) for o in objectives]
+    subs = [stride_lattice(getattr(o, "spec", None), AFFINE_PIXELS) for o in objectives]
 
     def loss_of(level: int, params: torch.Tensor, items: Any) -> torch.Tensor:
         A = affine_matrix(params, kind, centre)
@@ -302,24 +303,6 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
             params, v, it = run_level(level, params, max_iter, lr=1.0 if level == 0 else REFINE_STEP)
         history.append({"level": level, "iterations": it, "loss": v.tolist()})
     return affine_matrix(params.to(dev), kind, centre), history
-
-
-def _stride_lattice(spec: Any, max_pixels: int) -> Optional[Tuple[torch.Tensor, torch.Tensor]]:
-    """Rows and columns of the regular sub-lattice of stride ``s`` (the smallest with at most
-    ``max_pixels`` pixels) of a level's ``(h, w)`` lattice, or ``None`` (the full lattice).
-
-    >>> from torchppm.registration import level_schedule
-    >>> spec = level_schedule(Domain.from_shape(256, 256), "bspline", 19, 3)[2]
-    >>> [len(t) for t in _stride_lattice(spec, 5000)], _stride_lattice(spec, 10 ** 5)
-    ([64, 64], None)
-    """
-    if spec is None:
-        return None
-    h, w = spec.shape
-    s = 1
-    while -(-h // s) * -(-w // s) > max_pixels:
-        s += 1
-    return None if s == 1 else (torch.arange(0, h, s), torch.arange(0, w, s))
 
 
 def _starts(kind: str, batch: int, com_shift: Optional[torch.Tensor]) -> List[torch.Tensor]:

@@ -207,7 +207,7 @@ class Registration:
         self.alpha = check_nonneg(alpha, "alpha")
         self.adam_eps = check_positive(adam_eps, "adam_eps")
         self.optimizer = choose_optimizer(optimizer, self.metric_name, basis, int(fx.shape[1]),
-                                          self.landmarks is not None)
+                                          self.landmarks is not None, 2 * grid * grid)
         self.lr_px = check_positive(lr if lr is not None else (0.25 if metric == "mi" else 0.5), "lr")
         self.max_iter = check_int(max_iter, "max_iter", lo=1)
         self.tol = check_nonneg(tol, "tol")

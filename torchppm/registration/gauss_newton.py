@@ -40,8 +40,10 @@ import torch
 
 from ..warp import ALIGN_CORNERS
 from .optimizer import LevelOptimizer
+from .sampling import crop, stride_lattice
 
-__all__ = ["CR_BINS", "GAUSS_NEWTON_METRICS", "GaussNewtonOptimizer", "OPTIMIZERS", "affine_gauss_newton_matrix",
+__all__ = ["CR_BINS", "GAUSS_NEWTON_METRICS", "GaussNewtonOptimizer", "MAX_COEFFS", "MAX_PIXELS", "OPTIMIZERS",
+           "affine_gauss_newton_matrix",
            "choose_optimizer", "conditional_mean", "gauss_newton_matrix", "lm_step", "separable_gram",
            "surrogate_gradient"]
 
@@ -59,14 +61,23 @@ LAMBDA0, GROW, SHRINK, TRIALS = 1e-2, 4.0, 3.0, 8
 #: pixels per bin on the coarse levels with more; a piecewise-constant conditional mean instead
 #: of the linear one was worse at every count)
 CR_BINS = 64
+#: ``optimizer="auto"`` takes Gauss-Newton steps up to this many coefficients on the finest level
+#: (a dense ``2n x 2n`` Cholesky per candidate; bundled ``smooth``, grid 27 (1458): 0.35 s against
+#: Adam's 0.74 s; grid 35 (2450): 1.14 s against 0.88 s)
+MAX_COEFFS = 1600
+#: a level of more pixels takes its Gauss-Newton steps on a fixed regular sub-lattice of at most
+#: this many (:func:`~torchppm.registration.sampling.stride_lattice`)
+MAX_PIXELS = 262144
 #: candidates stopped by the distortion bound after which a pair continues with Adam
 BOUND_HITS = 3
 
 
-def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, landmarks: bool) -> str:
+def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, landmarks: bool,
+                     coeffs: int = 0) -> str:
     """The optimiser of a registration: ``"auto"`` is ``"gauss-newton"`` where it applies (metric
-    ``"ncc"``, ``"ssd"`` or ``"mi"``, B-spline basis, one channel, no landmarks) and ``"adam"``
-    elsewhere; an explicit ``"gauss-newton"`` where it does not apply raises ``ValueError``.
+    ``"ncc"``, ``"ssd"`` or ``"mi"``, B-spline basis, one channel, no landmarks) and pays (at most
+    :data:`MAX_COEFFS` coefficients ``2 n`` on the finest level), and ``"adam"`` elsewhere; an
+    explicit ``"gauss-newton"`` where it does not apply raises ``ValueError``.
 
     >>> choose_optimizer("auto", "ncc", "bspline", 1, False), choose_optimizer("auto", "lncc", "bspline", 1, False)
     ('gauss-newton', 'adam')
@@ -83,7 +94,7 @@ def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, lan
         raise ValueError(f"optimizer: 'gauss-newton' needs metric 'ncc', 'ssd' or 'mi', the B-spline basis, "
                          f"one channel and no landmarks; here {why} (use 'adam')")
     if optimizer == "auto":
-        return "adam" if why is not None else "gauss-newton"
+        return "adam" if why is not None or coeffs > MAX_COEFFS else "gauss-newton"
     return optimizer
 
 
@@ -204,7 +215,8 @@ def _metric_parts(metric: str, project: Callable[[torch.Tensor], torch.Tensor], 
 
 
 def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affine: torch.Tensor,
-                        items: slice, bending: Optional[torch.Tensor] = None) -> torch.Tensor:
+                        items: slice, bending: Optional[torch.Tensor] = None,
+                        sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
     """The Gauss-Newton matrix ``(2n, 2n)`` of a B-spline level loss at ``coeffs (n, 2)``,
     ``affine (1, 2, 3)`` for one pair ``items`` (see the module), ordered as ``coeffs.reshape(-1)``.
 
@@ -214,6 +226,7 @@ def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affin
         metric: ``"ncc"``, ``"ssd"`` or ``"mi"`` (the surrogate's matrix, see the module).
         bending: the bending energy's ``(2n, 2n)`` matrix ``2 alpha Q`` (kron the identity),
             when already built (the same for every step of a level).
+        sub: ``(rows, cols)`` of a sub-lattice of the level's pixels (``None``: all of them).
 
     >>> from torchppm import BSplineBasis, Domain
     >>> from torchppm.metrics import get_metric
@@ -227,10 +240,9 @@ def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affin
     >>> H.shape, bool(torch.allclose(H, H.T)), bool(torch.linalg.eigvalsh(H).min() > 0)
     (torch.Size([50, 50]), True, True)
     """
-    tab = objective._tables
     n = coeffs.shape[0]
-    g, p, a = _pixel_terms(objective, coeffs[None], affine, items)
-    by, bx = tab["by"], tab["bxt"].T
+    g, p, a = _pixel_terms(objective, coeffs[None], affine, items, sub)
+    by, bx = _factors(objective, sub)
     project = lambda q: torch.matmul(torch.matmul(by.T, q), bx).permute(1, 2, 0).reshape(-1)  # noqa: E731
     scale, U = _metric_parts(metric, project, g, p, a)
     H = _pair_gram(by, bx, torch.stack([g[0] * g[0], g[0] * g[1], g[1] * g[1]]) * (p * scale))
@@ -239,6 +251,14 @@ def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affin
     if bending is None:
         bending = torch.kron(2.0 * objective.alpha * objective.Q[:n, :n], torch.eye(2, dtype=H.dtype, device=H.device))
     return H.add_(bending)
+
+
+def _factors(objective: Any, sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The level's B-spline factor matrices ``by (h, gy)``, ``bx (w, gx)`` (on the sub-lattice)."""
+    by, bx = objective._tables["by"], objective._tables["bxt"].T
+    if sub is None:
+        return by, bx
+    return by.index_select(0, sub[0].to(by.device)), bx.index_select(0, sub[1].to(bx.device))
 
 
 def affine_gauss_newton_matrix(objective: Any, metric: str, affine: torch.Tensor, d_affine: torch.Tensor,
@@ -297,16 +317,19 @@ def conditional_mean(b: torch.Tensor, a: torch.Tensor, p: torch.Tensor, bins: in
     return ((1 - t) * m[k] + t * m[k + 1]).reshape(a.shape)
 
 
-def surrogate_gradient(objective: Any, coeffs: torch.Tensor, affine: torch.Tensor, items: slice) -> torch.Tensor:
+def surrogate_gradient(objective: Any, coeffs: torch.Tensor, affine: torch.Tensor, items: slice,
+                       sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
     """``(n, 2)`` gradient of the correlation-ratio surrogate of a B-spline level's mutual
     information, ``2 A^T P (a - m(b)) / var(a)`` (:func:`conditional_mean`), plus the bending energy's
-    ``2 alpha Q theta``, at ``coeffs (n, 2)``, ``affine (1, 2, 3)`` (see the module)."""
-    g, p, a = _pixel_terms(objective, coeffs[None], affine, items)
-    r = a - conditional_mean(objective.fixed[items][0, 0].to(torch.float64), a, p)
+    ``2 alpha Q theta``, at ``coeffs (n, 2)``, ``affine (1, 2, 3)`` (see the module; on the
+    sub-lattice ``sub`` when given)."""
+    g, p, a = _pixel_terms(objective, coeffs[None], affine, items, sub)
+    b = crop(objective.fixed[items], sub)[0, 0].to(torch.float64)
+    r = a - conditional_mean(b, a, p)
     var = ((a - (p * a).sum()) ** 2 * p).sum().clamp_min(1e-30)
-    tab = objective._tables
+    by, bx = _factors(objective, sub)
     q = g * (p * r / var)
-    grad = 2.0 * torch.matmul(torch.matmul(tab["by"].T, q), tab["bxt"].T).permute(1, 2, 0).reshape(-1, 2)
+    grad = 2.0 * torch.matmul(torch.matmul(by.T, q), bx).permute(1, 2, 0).reshape(-1, 2)
     th = torch.cat([coeffs, affine[0].T.to(coeffs)], 0)
     return grad + 2.0 * objective.alpha * (objective.Q @ th)[:coeffs.shape[0]]
 
@@ -395,6 +418,8 @@ class GaussNewtonOptimizer(LevelOptimizer):
         self._hits = [0] * self.B
         #: Gauss-Newton candidates stopped by the distortion bound (over the pairs)
         self.bound_hits = 0
+        #: the fixed sub-lattice of the steps on a level of more than :data:`MAX_PIXELS` pixels
+        self.sub = stride_lattice(objective.spec, MAX_PIXELS)
         self._bending: Optional[torch.Tensor] = None   # 2 alpha Q kron I, built at the first step
 
     def set_theta(self, b: int, theta: torch.Tensor) -> None:
@@ -405,14 +430,15 @@ class GaussNewtonOptimizer(LevelOptimizer):
                     coeffs: torch.Tensor) -> Tuple[float, torch.Tensor]:
         """The loss of pair ``b`` at ``coeffs`` and the gradient the step uses (mutual
         information: the surrogate's, :func:`surrogate_gradient`)."""
+        kw = {} if self.sub is None else {"sub": self.sub}
         if self.metric == "mi":
             affine = self.affine(b).detach()[None]
             with torch.no_grad():
-                value = float(loss(b, coeffs[None], affine).sum())
-                return value, surrogate_gradient(self.objective, coeffs.detach(), affine, slice(b, b + 1))
+                value = float(loss(b, coeffs[None], affine, **kw).sum())
+                return value, surrogate_gradient(self.objective, coeffs.detach(), affine, slice(b, b + 1), self.sub)
         leaf = coeffs.detach().clone().requires_grad_(True)
         with torch.enable_grad():
-            value = loss(b, leaf[None], self.affine(b).detach()[None]).sum()
+            value = loss(b, leaf[None], self.affine(b).detach()[None], **kw).sum()
             value.backward()
         return float(value.detach()), leaf.grad
 
@@ -441,7 +467,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
             self._bending = torch.kron(2.0 * self.objective.alpha * self.objective.Q[:n, :n],
                                        torch.eye(2, dtype=torch.float64, device=c.device))
         H = gauss_newton_matrix(self.objective, self.metric, c, self.affine(b).detach()[None], slice(b, b + 1),
-                                bending=self._bending)
+                                bending=self._bending, sub=self.sub)
         accepted, self._lam[b], hits = lm_step(
             c, value, grad, H, self._lam[b], lambda x: self._value_grad(b, loss, x),
             admissible=lambda x: self._feasible(b, x), max_hits=BOUND_HITS - self._hits[b])

@@ -43,13 +43,13 @@ A level after one projected on many of its steps keeps every pixel
 from __future__ import annotations
 
 import math
-from typing import Optional, Tuple
+from typing import Any, Optional, Tuple
 
 import torch
 
 from .._checks import check_int
 
-__all__ = ["SubLattice", "crop", "lattice_index"]
+__all__ = ["SubLattice", "crop", "lattice_index", "stride_lattice"]
 
 #: use a sub-lattice only when it has at most this fraction of the level's pixels
 MAX_FRACTION = 0.5
@@ -85,6 +85,27 @@ def lattice_index(sub: Tuple[torch.Tensor, torch.Tensor], width: int) -> torch.T
     """
     rows, cols = sub
     return (rows[:, None] * width + cols[None, :]).reshape(-1)
+
+
+def stride_lattice(spec: Any, max_pixels: int) -> Optional[Tuple[torch.Tensor, torch.Tensor]]:
+    """Rows and columns of the regular sub-lattice of stride ``s`` (the smallest with at most
+    ``max_pixels`` pixels) of a level's ``(h, w)`` lattice (``spec.shape``), or ``None`` (the
+    full lattice; also for ``spec=None``): the fixed sub-lattices of the affine stage and of
+    the Gauss-Newton steps on large levels.
+
+    >>> from torchppm.domain import Domain
+    >>> from torchppm.registration.schedule import level_schedule
+    >>> spec = level_schedule(Domain.from_shape(256, 256), "bspline", 19, 3)[2]
+    >>> [len(t) for t in stride_lattice(spec, 5000)], stride_lattice(spec, 10 ** 5)
+    ([64, 64], None)
+    """
+    if spec is None:
+        return None
+    h, w = spec.shape
+    s = 1
+    while -(-h // s) * -(-w // s) > max_pixels:
+        s += 1
+    return None if s == 1 else (torch.arange(0, h, s), torch.arange(0, w, s))
 
 
 class SubLattice:
