@@ -370,3 +370,28 @@ def test_matrix_on_a_sub_lattice_matches_autograd(monkeypatch):
     loss = lambda b, cc, a, sub=None: obj(cc, a, slice(b, b + 1), sub)  # noqa: E731
     values = [opt.step(0, loss) for _ in range(4)]
     assert values[-1] < 0.2 * values[0]
+
+
+def test_handed_over_pair_takes_the_levels_sub_sampled_steps(monkeypatch):
+    n = 160
+    fixed = F.avg_pool2d(torch.rand(1, 1, n, n, generator=torch.Generator().manual_seed(4)), 7, 1, 3)[0, 0]
+    grid = F.affine_grid(torch.tensor([[[1 / 1.5, 0, 0], [0, 1 / 1.5, 0]]]), (1, 1, n, n), align_corners=True)
+    moving = F.grid_sample(fixed[None, None], grid, align_corners=True, padding_mode="border")[0, 0]
+    subs = []
+    original = LevelObjective.__call__
+
+    def spy(self, coeffs, affine, items, sub=None):
+        subs.append(None if sub is None else int(len(sub[0]) * len(sub[1])))
+        return original(self, coeffs, affine, items, sub)
+
+    monkeypatch.setattr(LevelObjective, "__call__", spy)
+    reg = Registration(fixed, moving, metric="ncc", grid=6, levels=1, K=1.2, max_iter=25, collocation=16,
+                       samples=2048, optimizer="gauss-newton")
+    opt = reg.level_optimizer
+    assert reg.sampler.enabled and opt.stochastic and opt.full_steps(0)   # Gauss-Newton: its own lattice
+    res = reg.run()
+    assert not opt.gauss_newton[0] and not opt.full_steps(0) and len(reg.history) > 5
+    assert subs[0] is None                                     # the Gauss-Newton steps: every pixel
+    assert any(s is not None and s <= 4096 for s in subs)      # Adam's random sub-lattices after the hand-over
+    worst = [d for h in reg.history for d in h["max_distortion"] if d is not None]
+    assert max(worst) <= 1.2 + 1e-9 and res.certificate.locally_injective

@@ -287,7 +287,7 @@ class Registration:
         lv, reps = step_items(self, sub, evaluate)
         # convergence per item (on the loss before this iteration's step)
         for b in range(self.B):
-            if sub is None and bool(self.active[b]) and opt.finished(b, lv[b], self._it):
+            if (sub is None or opt.full_steps(b)) and bool(self.active[b]) and opt.finished(b, lv[b], self._it):
                 self.active[b] = False
                 self.reasons[b] = opt.reasons[b]
         self.pmap.set_theta(torch.stack([opt.theta(b) for b in range(self.B)]).to(self.pmap.coeffs))

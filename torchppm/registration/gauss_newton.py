@@ -385,9 +385,10 @@ class GaussNewtonOptimizer(LevelOptimizer):
         metric: ``"ncc"``, ``"ssd"`` or ``"mi"``.
         projection: the level's :class:`~torchppm.registration.constraint.LevelProjection`
             (``None``: no bound).
-        lr, gain, adam_eps, tol, patience, max_iter: as :class:`LevelOptimizer` (Adam's after
-            the switch); a Gauss-Newton pair has converged when a step lowers the loss by less
-            than ``tol`` (relative) or no candidate lowers it.
+        lr, gain, adam_eps, tol, patience, max_iter, stochastic: as :class:`LevelOptimizer`
+            (Adam's after the switch: sub-sampled steps on a ``stochastic`` level); a
+            Gauss-Newton pair has converged when a step lowers the loss by less than ``tol``
+            (relative) or no candidate lowers it.
 
     >>> from torchppm import BSplineBasis, Domain, PlanarMap
     >>> from torchppm.metrics import get_metric
@@ -405,8 +406,10 @@ class GaussNewtonOptimizer(LevelOptimizer):
     """
 
     def __init__(self, pmap: Any, objective: Any, metric: str, projection: Any, lr: float, gain: float,
-                 adam_eps: float = 1e-4, tol: float = 1e-3, patience: int = 10, max_iter: int = 150) -> None:
-        super().__init__(pmap, lr=lr, gain=gain, adam_eps=adam_eps, tol=tol, patience=patience, max_iter=max_iter)
+                 adam_eps: float = 1e-4, tol: float = 1e-3, patience: int = 10, max_iter: int = 150,
+                 stochastic: bool = False) -> None:
+        super().__init__(pmap, lr=lr, gain=gain, adam_eps=adam_eps, tol=tol, patience=patience, max_iter=max_iter,
+                         stochastic=stochastic)
         if metric not in GAUSS_NEWTON_METRICS:
             raise ValueError(f"metric: Gauss-Newton steps need one of {GAUSS_NEWTON_METRICS}, got {metric!r}")
         self.objective, self.metric, self.projection = objective, metric, projection
@@ -421,6 +424,9 @@ class GaussNewtonOptimizer(LevelOptimizer):
         #: the fixed sub-lattice of the steps on a level of more than :data:`MAX_PIXELS` pixels
         self.sub = stride_lattice(objective.spec, MAX_PIXELS)
         self._bending: Optional[torch.Tensor] = None   # 2 alpha Q kron I, built at the first step
+
+    def full_steps(self, b: int) -> bool:
+        return self.gauss_newton[b] or not self.stochastic
 
     def set_theta(self, b: int, theta: torch.Tensor) -> None:
         super().set_theta(b, theta)
@@ -485,6 +491,8 @@ class GaussNewtonOptimizer(LevelOptimizer):
         elif self._hits[b] >= BOUND_HITS:
             self.gauss_newton[b] = False   # the bound binds: Adam with projections from here
             self._gain[b] = math.inf
+            if self.stochastic:   # the best iterate is chosen among the observed losses from here
+                self._min[b], self._best[b] = math.inf, self.theta(b)
         return value
 
     def finished(self, b: int, value: float, iteration: int) -> bool:

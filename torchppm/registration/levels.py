@@ -113,21 +113,22 @@ def build_level(reg: Any, level: int) -> Level:
     # sit on the distortion bound, each noisy sub-sampled step is projected (a cone program,
     # far costlier than the similarity it saves) and more of them are taken (bundled ``swirl``:
     # 146 steps with 15 projections at its finest level, against 96 with 2 on every pixel)
-    # Gauss-Newton steps take every pixel (a few exact steps instead of many noisy ones)
     lr = reg.lr_px * spec.factor / reg.domain.scale
     gain = max(1.0, float(probe.max()))
-    if reg.optimizer == "gauss-newton":
-        optimizer = GaussNewtonOptimizer(pmap, objective, reg.metric_name, projection, lr=lr, gain=gain,
-                                         adam_eps=reg.adam_eps, tol=reg.tol, patience=reg.patience,
-                                         max_iter=reg.max_iter)
-        return Level(pmap, projection, objective, SubLattice(spec.shape, None), optimizer)
     sampled = reg.metric_name != "lncc" and projected_fraction(reg.history, level - 1) <= MAX_PROJECTED
     sampler = SubLattice(spec.shape, reg.samples if sampled else None, seed=reg.seed + level)
     sampled = sampler.enabled
-    optimizer = LevelOptimizer(
-        pmap, lr=lr, gain=gain, optimizer=reg.optimizer, adam_eps=reg.adam_eps, optimise_affine=optimise_affine, tol=reg.tol,
-        patience=max(2, -(-reg.patience // reg.eval_every)) if sampled else reg.patience,
-        max_iter=reg.max_iter, stochastic=sampled)
+    patience = max(2, -(-reg.patience // reg.eval_every)) if sampled else reg.patience
+    if reg.optimizer == "gauss-newton":
+        # Gauss-Newton steps take every pixel (a few exact steps instead of many noisy ones); a
+        # pair handed over to Adam (the bound binds) takes the level's sub-sampled steps
+        optimizer = GaussNewtonOptimizer(pmap, objective, reg.metric_name, projection, lr=lr, gain=gain,
+                                         adam_eps=reg.adam_eps, tol=reg.tol, patience=patience,
+                                         max_iter=reg.max_iter, stochastic=sampled)
+    else:
+        optimizer = LevelOptimizer(pmap, lr=lr, gain=gain, optimizer=reg.optimizer, adam_eps=reg.adam_eps,
+                                   optimise_affine=optimise_affine, tol=reg.tol, patience=patience,
+                                   max_iter=reg.max_iter, stochastic=sampled)
     return Level(pmap, projection, objective, sampler, optimizer)
 
 
@@ -160,7 +161,8 @@ def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]
     for b in range(reg.B):
         if not bool(reg.active[b]):
             continue
-        if sub is not None and evaluate:
+        sub_b = None if opt.full_steps(b) else sub   # Gauss-Newton pairs: their own lattice
+        if sub_b is not None and evaluate:
             with torch.no_grad():  # on the level's fixed observed lattice
                 lv[b] = float(loss(b, opt.leaves[b][0][None], opt.affine(b)[None],
                                    sub=reg.sampler.observed).sum())
@@ -169,7 +171,7 @@ def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]
                 reg.active[b] = False
                 reg.reasons[b] = opt.reasons[b]
                 continue
-        value = opt.step(b, loss if sub is None else functools.partial(loss, sub=sub))
+        value = opt.step(b, loss if sub_b is None else functools.partial(loss, sub=sub_b))
         lv[b] = value if lv[b] is None else lv[b]
         if reg.projection is not None:
             t, reps[b] = reg.projection.project(b, opt.theta(b))

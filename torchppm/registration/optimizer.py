@@ -96,6 +96,10 @@ class LevelOptimizer:
             groups.append({"params": leaves[1:], "lr": self.lr})
         return Adam(groups, lr=self.lr, eps=self.adam_eps)  # torch.optim.Adam's update (torchppm._optim)
 
+    def full_steps(self, b: int) -> bool:
+        """Whether pair ``b``'s steps take the level's whole lattice (not a sub-sampled one)."""
+        return not self.stochastic
+
     def affine(self, b: int) -> torch.Tensor:
         """``(2, 3)`` affine part of pair ``b`` (a variable when optimised, else fixed)."""
         return self.leaves[b][1] if self.optimise_affine else self._affine[b]
