@@ -4,11 +4,14 @@
   (:class:`LevelSpec`, :func:`level_schedule`, :func:`pyramid_level`, :func:`transfer`);
 * :mod:`.objective`: the loss of one level, similarity plus bending (:class:`LevelObjective`);
 * :mod:`.optimizer`: the per-level optimiser with its convergence, best-iterate and plateau
-  logic (:class:`LevelOptimizer`);
+  logic (:class:`LevelOptimizer`, Adam / L-BFGS); :mod:`.gauss_newton`: Levenberg-Marquardt
+  steps for NCC, SSD and MI on B-spline levels and in the affine stage
+  (:class:`~torchppm.registration.gauss_newton.GaussNewtonOptimizer`, the default);
 * :mod:`.constraint`: the projection onto the certified-distortion set (:class:`LevelProjection`),
   hard landmarks included;
 * :mod:`.levels`: the set-up of one level (map, projection, loss, sub-lattice, optimiser) and the
   per-pair step; :mod:`.finish`: the certified result of a run;
+* :mod:`.sampling`: random and regular sub-lattices of a level's pixels;
 * :mod:`.images`, :mod:`.inputs`, :mod:`.validation`: the images, masks and metric; the checks of
   the inputs (landmarks, start, channels) and of the resources;
 * :mod:`.result`: :class:`~torchppm.registration.result.RegistrationResult`.
