@@ -175,7 +175,8 @@ def test_feasible_checks_without_a_solve():
 def test_choose_optimizer_rules_and_errors():
     assert choose_optimizer("auto", "ssd", "bspline", 1, False) == "gauss-newton"
     assert choose_optimizer("auto", "ncc", "gaussian", 1, False) == "adam"
-    assert choose_optimizer("auto", "ncc", "bspline", 3, False) == "adam"
+    assert choose_optimizer("auto", "ncc", "bspline", 3, False) == "gauss-newton"
+    assert choose_optimizer("auto", "mi", "bspline", 3, False) == "adam"
     assert choose_optimizer("auto", "ncc", "bspline", 1, True) == "adam"
     assert choose_optimizer("lbfgs", "mi", "bspline", 1, False) == "lbfgs"
     assert choose_optimizer("auto", "mi", "bspline", 1, False) == "gauss-newton"
@@ -395,3 +396,48 @@ def test_handed_over_pair_takes_the_levels_sub_sampled_steps(monkeypatch):
     assert any(s is not None and s <= 4096 for s in subs)      # Adam's random sub-lattices after the hand-over
     worst = [d for h in reg.history for d in h["max_distortion"] if d is not None]
     assert max(worst) <= 1.2 + 1e-9 and res.certificate.locally_injective
+
+
+def test_multi_channel_ncc_matrix_is_the_weighted_sum_of_the_channels():
+    spec = LevelSpec((20, 20), BSplineBasis(Domain.from_shape(20, 20), (5, 5)), 0.0)
+    fixed = torch.stack([blob_image(20, 1), blob_image(20, 2), blob_image(20, 3)])[None]
+    moving = torch.roll(fixed, 1, -1)
+    obj = LevelObjective(spec, fixed, moving, None, get_metric("ncc"), False, alpha=0.0, overlap=True)
+    c = random_coeffs(obj.basis.n, seed=9)
+    p = pixel_weights(obj, c)
+    weights = (1.0, 0.0, 3.0)
+
+    def normalised(cc, ch):
+        grid = obj._field(cc[None], EYE, None)
+        a = F.grid_sample(obj.moving[:, ch:ch + 1].double(), grid, mode=obj.interp, padding_mode="border",
+                          align_corners=True).reshape(-1)
+        da = a - (p * a).sum()
+        return p.sqrt() * da / (p * da * da).sum().sqrt()
+
+    ref = 0
+    for ch, wt in enumerate(weights):
+        J = torch.autograd.functional.jacobian(lambda cc: normalised(cc, ch), c).reshape(-1, 2 * obj.basis.n)
+        ref = ref + wt / sum(weights) * (J.T @ J)
+    H = gauss_newton_matrix(obj, "ncc", c, EYE, slice(0, 1), channel_weights=weights)
+    assert torch.allclose(H, ref, rtol=1e-4, atol=1e-6 * float(ref.abs().max()))
+    equal = gauss_newton_matrix(obj, "ncc", c, EYE, slice(0, 1))
+    assert not torch.allclose(equal, ref, rtol=1e-2, atol=1e-3 * float(ref.abs().max()))
+
+
+def test_colour_pair_takes_gauss_newton_steps():
+    n = 64
+    fixed = torch.stack([blob_image(n, 5), blob_image(n, 6), blob_image(n, 7)])
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, n), torch.linspace(-1, 1, n), indexing="ij")
+    u = 0.04 * torch.sin(np.pi * yy) * torch.cos(np.pi * xx)
+    grid = torch.stack([xx + u, yy - u], -1)[None]
+    moving = F.grid_sample(fixed[None], grid, mode="bicubic", align_corners=True, padding_mode="border")[0]
+    truth = torch.stack([-u, u], -1) * (n - 1) / 2
+    out = {}
+    for name in ("auto", "adam"):
+        res = register(fixed, moving, grid=9, levels=2, optimizer=name, threads=1, channel_weights=[1, 1, 2])
+        out[name] = (float((res.displacement[0] - truth).norm(dim=-1)[8:-8, 8:-8].mean()), len(res.history),
+                     res.settings["optimizer"])
+        assert res.certificate.locally_injective and res.qc.folds == 0
+    assert out["auto"][2] == "gauss-newton"
+    assert out["auto"][0] < 0.3 and out["auto"][0] <= 1.25 * out["adam"][0], out
+    assert out["auto"][1] < out["adam"][1] / 3, out

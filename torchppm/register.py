@@ -120,7 +120,7 @@ class Registration:
             landmarks stay in pixels.
         channel_weights: ``C`` weights of the channels in the metric (default equal).
         optimizer: ``"auto"`` (default): ``"gauss-newton"`` (:mod:`torchppm.registration.gauss_newton`)
-            for ``"ncc"`` / ``"ssd"`` / ``"mi"`` with B-splines, one channel, no landmarks, else
+            for ``"ncc"`` / ``"ssd"`` / one-channel ``"mi"`` with B-splines and no landmarks, else
             ``"adam"``; or ``"lbfgs"``. adam_eps: gradients below it (loss units per model unit;
             float32 resampling noise is ~1e-6 for unit-range images) end a level.
         metric_kwargs: extra arguments of the metric, e.g. ``{"bins": 48}`` for ``"mi"``
@@ -178,7 +178,7 @@ class Registration:
         self.kind = check_kind(kind)
         self.metric_name = check_choice(metric, "metric", _METRICS)
         self.metric = metric_function(metric, metric_kwargs)
-        cw = check_channel_weights(channel_weights, int(fx.shape[1]))
+        cw = self.channel_weights = check_channel_weights(channel_weights, int(fx.shape[1]))
         if cw is not None:
             self.metric = functools.partial(self.metric, channel_weights=cw)
         check_choice(basis, "basis", _BASES)
@@ -242,10 +242,10 @@ class Registration:
                 and not bool(((self.mask * self.moving_mask).flatten(1) > 0).any(1).all())):
             raise ValueError("moving_mask: does not overlap the fixed mask at the start (identity map); "
                              "give an init that aligns them")
+        gn = self.optimizer == "gauss-newton" and self.metric_name != "mi" and fx.shape[1] == 1  # affine stage
         self._theta0, self.start_affine, self.affine_history = initial_theta(
             self.init, self.levels, self.domain, self.B, functools.partial(level_objective, self), self.fixed,
-            self.moving, masks, self.lr_px,
-            gauss_newton=self.metric_name if self.optimizer == "gauss-newton" and self.metric_name != "mi" else None)
+            self.moving, masks, self.lr_px, gauss_newton=self.metric_name if gn else None)
         self._next_level()
 
     # ------------------------------------------------------------------ level set-up

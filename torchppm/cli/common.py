@@ -172,7 +172,7 @@ def add_reg_options(p: argparse.ArgumentParser, grid: int = 19) -> None:
     p.add_argument("--levels", type=int, default=3)
     p.add_argument("--max-iter", type=int, default=150, dest="max_iter", help="iterations per level")
     p.add_argument("--optimizer", choices=["auto", "gauss-newton", "adam", "lbfgs"], default="auto",
-                   help="auto: Gauss-Newton steps for ncc/ssd with B-splines on one channel, else Adam")
+                   help="auto: Gauss-Newton steps for ncc, ssd and one-channel mi with B-splines, else Adam")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

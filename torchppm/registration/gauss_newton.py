@@ -18,7 +18,8 @@ pixel for an all-ones output gradient). Its Gauss-Newton matrix is
   ``2 A^T P A / var(a)``, gradient ``2 A^T P (a - m(b)) / var(a)``; a candidate is kept only
   when it lowers the loss itself (MI + bending);
 
-plus ``2 alpha Q`` of the bending energy (eq. 31, exact: it is quadratic). ``A^T P A`` of a
+plus ``2 alpha Q`` of the bending energy (eq. 31, exact: it is quadratic). Several channels (NCC,
+SSD): the sum of the channels' matrices weighted as the metric averages the channels. ``A^T P A`` of a
 B-spline map is separable: ``sum_{y,x} G(y,x) By(y,i) By(y,k) Bx(x,j) Bx(x,l)`` for the
 pixel products ``G = p g_k g_l``, computed on the bands ``|i - k|, |j - l| <= 3`` of the cubic
 B-splines by two dense products per band (:func:`separable_gram`).
@@ -34,7 +35,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any, Callable, List, Optional, Tuple
+from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -75,7 +76,7 @@ BOUND_HITS = 3
 def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, landmarks: bool,
                      coeffs: int = 0) -> str:
     """The optimiser of a registration: ``"auto"`` is ``"gauss-newton"`` where it applies (metric
-    ``"ncc"``, ``"ssd"`` or ``"mi"``, B-spline basis, one channel, no landmarks) and pays (at most
+    ``"ncc"``, ``"ssd"`` or one-channel ``"mi"``, B-spline basis, no landmarks) and pays (at most
     :data:`MAX_COEFFS` coefficients ``2 n`` on the finest level), and ``"adam"`` elsewhere; an
     explicit ``"gauss-newton"`` where it does not apply raises ``ValueError``.
 
@@ -88,11 +89,11 @@ def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, lan
         raise ValueError(f"optimizer: expected one of {OPTIMIZERS}, got {optimizer!r}")
     why = ("the metric is " + repr(metric) if metric not in GAUSS_NEWTON_METRICS else
            "the basis is " + repr(basis) if basis != "bspline" else
-           f"the images have {channels} channels" if channels != 1 else
+           f"the images have {channels} channels (MI: one)" if channels != 1 and metric == "mi" else
            "landmarks are given" if landmarks else None)
     if optimizer == "gauss-newton" and why is not None:
-        raise ValueError(f"optimizer: 'gauss-newton' needs metric 'ncc', 'ssd' or 'mi', the B-spline basis, "
-                         f"one channel and no landmarks; here {why} (use 'adam')")
+        raise ValueError(f"optimizer: 'gauss-newton' needs metric 'ncc', 'ssd' or 'mi' (one channel), the "
+                         f"B-spline basis and no landmarks; here {why} (use 'adam')")
     if optimizer == "auto":
         return "adam" if why is not None or coeffs > MAX_COEFFS else "gauss-newton"
     return optimizer
@@ -182,20 +183,23 @@ def _pixel_terms(objective: Any, coeffs: torch.Tensor, affine: torch.Tensor, ite
                  sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
                  ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """What every Gauss-Newton matrix of a level loss needs, per pixel of the level's lattice
-    (or its sub-lattice ``sub``): ``g (2, h, w)`` the derivative of the warped image in the
-    field's components (model units), the normalised weights ``p (h, w)`` (sum 1) and the warped
-    image ``a (h, w)`` (float64)."""
+    (or its sub-lattice ``sub``): ``g (C, 2, h, w)`` the derivative of each channel of the warped
+    image in the field's components (model units), the normalised weights ``p (h, w)`` (sum 1)
+    and the warped image ``a (C, h, w)`` (float64)."""
     grid = objective._field(coeffs, affine, sub).to(torch.float32)
     mov = objective.moving[items]
-    warped = torch.nn.functional.grid_sample(mov, grid, mode=objective.interp, padding_mode="border",
+    C = mov.shape[1]
+    # the channels as a batch: grid_sample's backward then gives each channel's own derivative
+    movc, gridc = mov.transpose(0, 1), grid.expand(C, -1, -1, -1).contiguous()
+    warped = torch.nn.functional.grid_sample(movc, gridc, mode=objective.interp, padding_mode="border",
                                              align_corners=ALIGN_CORNERS)
-    gg = torch.ops.aten.grid_sampler_2d_backward(torch.ones_like(warped), mov, grid, _MODES[objective.interp],
-                                                 _BORDER, ALIGN_CORNERS, [False, True])[1][0]
+    gg = torch.ops.aten.grid_sampler_2d_backward(torch.ones_like(warped), movc, gridc, _MODES[objective.interp],
+                                                 _BORDER, ALIGN_CORNERS, [False, True])[1]
     slope = 2.0 / torch.tensor(objective.basis.domain.extent, dtype=torch.float64, device=gg.device)
-    g = (gg.to(torch.float64) * slope).permute(2, 0, 1)                      # (2, h, w): da / dv_k
+    g = (gg.to(torch.float64) * slope).permute(0, 3, 1, 2)                   # (C, 2, h, w): da_c / dv_k
     w = objective.weights(grid, items, sub)
-    a = warped[0, 0].to(torch.float64)
-    p = torch.full_like(a, 1.0 / a.numel()) if w is None else w[0, 0].to(torch.float64) / w.sum()
+    a = warped[:, 0].to(torch.float64)
+    p = torch.full_like(a[0], 1.0 / a[0].numel()) if w is None else w[0, 0].to(torch.float64) / w.sum()
     return g, p, a
 
 
@@ -216,17 +220,20 @@ def _metric_parts(metric: str, project: Callable[[torch.Tensor], torch.Tensor], 
 
 def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affine: torch.Tensor,
                         items: slice, bending: Optional[torch.Tensor] = None,
-                        sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
+                        sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
+                        channel_weights: Optional[Sequence[float]] = None) -> torch.Tensor:
     """The Gauss-Newton matrix ``(2n, 2n)`` of a B-spline level loss at ``coeffs (n, 2)``,
     ``affine (1, 2, 3)`` for one pair ``items`` (see the module), ordered as ``coeffs.reshape(-1)``.
 
     Args:
         objective: the level's :class:`~torchppm.registration.objective.LevelObjective` (a
-            B-spline basis, one channel).
+            B-spline basis; one channel for ``"mi"``).
         metric: ``"ncc"``, ``"ssd"`` or ``"mi"`` (the surrogate's matrix, see the module).
         bending: the bending energy's ``(2n, 2n)`` matrix ``2 alpha Q`` (kron the identity),
             when already built (the same for every step of a level).
         sub: ``(rows, cols)`` of a sub-lattice of the level's pixels (``None``: all of them).
+        channel_weights: the metric's weights of the ``C`` channels (``None``: equal); every
+            channel's matrix is weighted by its normalised weight, as the metric's mean is.
 
     >>> from torchppm import BSplineBasis, Domain
     >>> from torchppm.metrics import get_metric
@@ -242,15 +249,30 @@ def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affin
     """
     n = coeffs.shape[0]
     g, p, a = _pixel_terms(objective, coeffs[None], affine, items, sub)
+    wc = _channel_weights(channel_weights, a.shape[0])
     by, bx = _factors(objective, sub)
     project = lambda q: torch.matmul(torch.matmul(by.T, q), bx).permute(1, 2, 0).reshape(-1)  # noqa: E731
-    scale, U = _metric_parts(metric, project, g, p, a)
-    H = _pair_gram(by, bx, torch.stack([g[0] * g[0], g[0] * g[1], g[1] * g[1]]) * (p * scale))
-    if U is not None:
+    G, Us = 0.0, []
+    for c in range(a.shape[0]):   # the channels' matrices, weighted as the metric averages them
+        scale, U = _metric_parts(metric, project, g[c], p, a[c])
+        G = G + torch.stack([g[c, 0] * g[c, 0], g[c, 0] * g[c, 1], g[c, 1] * g[c, 1]]) * (p * (scale * wc[c]))
+        if U is not None:
+            Us.append(U * math.sqrt(wc[c]))
+    H = _pair_gram(by, bx, G)
+    if Us:
+        U = torch.cat(Us, 1)
         H.addmm_(U, U.T, alpha=-1.0)
     if bending is None:
         bending = torch.kron(2.0 * objective.alpha * objective.Q[:n, :n], torch.eye(2, dtype=H.dtype, device=H.device))
     return H.add_(bending)
+
+
+def _channel_weights(weights: Optional[Sequence[float]], channels: int) -> List[float]:
+    """``C`` channel weights summing to 1 (``None``: equal)."""
+    if weights is None:
+        return [1.0 / channels] * channels
+    total = float(sum(weights))
+    return [float(v) / total for v in weights]
 
 
 def _factors(objective: Any, sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -282,6 +304,7 @@ def affine_gauss_newton_matrix(objective: Any, metric: str, affine: torch.Tensor
     n = objective.basis.n
     g, p, a = _pixel_terms(objective, torch.zeros(1, n, 2, dtype=torch.float64, device=affine.device),
                            affine, items, sub)
+    g, a = g[0], a[0]   # one channel (the affine stage takes Gauss-Newton steps on one)
     h, w = a.shape
     xs, ys = objective.basis.domain.grid_axes(objective.spec.shape[1], objective.spec.shape[0],
                                               dtype=torch.float64, device=a.device)
@@ -324,6 +347,7 @@ def surrogate_gradient(objective: Any, coeffs: torch.Tensor, affine: torch.Tenso
     ``2 alpha Q theta``, at ``coeffs (n, 2)``, ``affine (1, 2, 3)`` (see the module; on the
     sub-lattice ``sub`` when given)."""
     g, p, a = _pixel_terms(objective, coeffs[None], affine, items, sub)
+    g, a = g[0], a[0]   # one channel (choose_optimizer)
     b = crop(objective.fixed[items], sub)[0, 0].to(torch.float64)
     r = a - conditional_mean(b, a, p)
     var = ((a - (p * a).sum()) ** 2 * p).sum().clamp_min(1e-30)
@@ -385,6 +409,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
         metric: ``"ncc"``, ``"ssd"`` or ``"mi"``.
         projection: the level's :class:`~torchppm.registration.constraint.LevelProjection`
             (``None``: no bound).
+        channel_weights: the metric's channel weights (``None``: equal).
         lr, gain, adam_eps, tol, patience, max_iter, stochastic: as :class:`LevelOptimizer`
             (Adam's after the switch: sub-sampled steps on a ``stochastic`` level); a
             Gauss-Newton pair has converged when a step lowers the loss by less than ``tol``
@@ -407,12 +432,13 @@ class GaussNewtonOptimizer(LevelOptimizer):
 
     def __init__(self, pmap: Any, objective: Any, metric: str, projection: Any, lr: float, gain: float,
                  adam_eps: float = 1e-4, tol: float = 1e-3, patience: int = 10, max_iter: int = 150,
-                 stochastic: bool = False) -> None:
+                 stochastic: bool = False, channel_weights: Optional[Sequence[float]] = None) -> None:
         super().__init__(pmap, lr=lr, gain=gain, adam_eps=adam_eps, tol=tol, patience=patience, max_iter=max_iter,
                          stochastic=stochastic)
         if metric not in GAUSS_NEWTON_METRICS:
             raise ValueError(f"metric: Gauss-Newton steps need one of {GAUSS_NEWTON_METRICS}, got {metric!r}")
         self.objective, self.metric, self.projection = objective, metric, projection
+        self.channel_weights = channel_weights
         #: per pair: still on Gauss-Newton steps (``False``: continues with Adam, the bound binds)
         self.gauss_newton: List[bool] = [True] * self.B
         self._lam = [LAMBDA0] * self.B
@@ -473,7 +499,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
             self._bending = torch.kron(2.0 * self.objective.alpha * self.objective.Q[:n, :n],
                                        torch.eye(2, dtype=torch.float64, device=c.device))
         H = gauss_newton_matrix(self.objective, self.metric, c, self.affine(b).detach()[None], slice(b, b + 1),
-                                bending=self._bending, sub=self.sub)
+                                bending=self._bending, sub=self.sub, channel_weights=self.channel_weights)
         accepted, self._lam[b], hits = lm_step(
             c, value, grad, H, self._lam[b], lambda x: self._value_grad(b, loss, x),
             admissible=lambda x: self._feasible(b, x), max_hits=BOUND_HITS - self._hits[b])

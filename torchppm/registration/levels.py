@@ -124,7 +124,8 @@ def build_level(reg: Any, level: int) -> Level:
         # pair handed over to Adam (the bound binds) takes the level's sub-sampled steps
         optimizer = GaussNewtonOptimizer(pmap, objective, reg.metric_name, projection, lr=lr, gain=gain,
                                          adam_eps=reg.adam_eps, tol=reg.tol, patience=patience,
-                                         max_iter=reg.max_iter, stochastic=sampled)
+                                         max_iter=reg.max_iter, stochastic=sampled,
+                                         channel_weights=reg.channel_weights)
     else:
         optimizer = LevelOptimizer(pmap, lr=lr, gain=gain, optimizer=reg.optimizer, adam_eps=reg.adam_eps,
                                    optimise_affine=optimise_affine, tol=reg.tol, patience=patience,
