@@ -10,8 +10,8 @@ from torchppm.mapping import evaluate
 from torchppm.metrics import get_metric
 from torchppm.register import Registration, register
 from torchppm.registration.constraint import LevelProjection
-from torchppm.registration.gauss_newton import (GaussNewtonOptimizer, choose_optimizer, gauss_newton_matrix,
-                                                separable_gram)
+from torchppm.registration.gauss_newton import gauss_newton_matrix, separable_gram
+from torchppm.registration.newton_optimizer import GaussNewtonOptimizer, choose_optimizer
 from torchppm.registration.objective import LevelObjective
 from torchppm.registration.schedule import LevelSpec
 from torchppm.warp import field_tables
@@ -336,7 +336,7 @@ def test_optimizer_benchmark_prints_one_line_per_optimizer(capsys):
 
 
 def test_large_grids_stay_on_adam_unless_asked():
-    from torchppm.registration.gauss_newton import MAX_COEFFS
+    from torchppm.registration.newton_optimizer import MAX_COEFFS
 
     assert choose_optimizer("auto", "ncc", "bspline", 1, False, 2 * 19 * 19) == "gauss-newton"
     assert 2 * 35 * 35 > MAX_COEFFS
@@ -345,7 +345,7 @@ def test_large_grids_stay_on_adam_unless_asked():
 
 
 def test_matrix_on_a_sub_lattice_matches_autograd(monkeypatch):
-    import torchppm.registration.gauss_newton as G
+    import torchppm.registration.newton_optimizer as G
 
     obj = level("ssd", n=24, alpha=0.0)
     c = random_coeffs(obj.basis.n, seed=7)

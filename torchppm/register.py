@@ -10,7 +10,7 @@ control grid, :mod:`torchppm.registration.schedule`):
 2. a step (per map) that moves the current positions ``f(p)`` of the pixel centres towards
    better similarity -- these are the similarity-driven targets: for NCC, SSD and MI on B-splines a
    Gauss-Newton (Levenberg-Marquardt) step on every pixel, kept when it satisfies the bound on
-   all of ``Z`` (:mod:`torchppm.registration.gauss_newton`; a few steps per level), else --
+   all of ``Z`` (:mod:`torchppm.registration.newton_optimizer`; a few steps per level), else --
    other metrics and bases, or once the bound binds -- an Adam step
    (:mod:`torchppm.registration.optimizer`), on a random sub-lattice of the pixels on large levels;
 3. projection onto the certified-distortion set (:mod:`torchppm.registration.constraint`,
@@ -38,7 +38,7 @@ from .domain import Domain
 from .mapping import PlanarMap
 from .registration import LevelSpec, level_schedule
 from .registration.finish import assemble_result
-from .registration.gauss_newton import choose_optimizer
+from .registration.newton_optimizer import choose_optimizer
 from .registration.images import as_mask, image_pair, metric_function
 from .registration.initial import initial_theta
 from .registration.inputs import (check_channel_weights, check_hard_landmarks, check_init, check_landmark_weight,
@@ -119,7 +119,7 @@ class Registration:
             distortion, ``K`` and the certificate are in physical units; displacements and
             landmarks stay in pixels.
         channel_weights: ``C`` weights of the channels in the metric (default equal).
-        optimizer: ``"auto"`` (default): ``"gauss-newton"`` (:mod:`torchppm.registration.gauss_newton`)
+        optimizer: ``"auto"`` (default): ``"gauss-newton"`` (:mod:`torchppm.registration.newton_optimizer`)
             for ``"ncc"`` / ``"ssd"`` / one-channel ``"mi"`` with B-splines and no landmarks, else
             ``"adam"``; or ``"lbfgs"``. adam_eps: gradients below it (loss units per model unit;
             float32 resampling noise is ~1e-6 for unit-range images) end a level.

@@ -4,9 +4,11 @@
   (:class:`LevelSpec`, :func:`level_schedule`, :func:`pyramid_level`, :func:`transfer`);
 * :mod:`.objective`: the loss of one level, similarity plus bending (:class:`LevelObjective`);
 * :mod:`.optimizer`: the per-level optimiser with its convergence, best-iterate and plateau
-  logic (:class:`LevelOptimizer`, Adam / L-BFGS); :mod:`.gauss_newton`: Levenberg-Marquardt
-  steps for NCC, SSD and MI on B-spline levels and in the affine stage
-  (:class:`~torchppm.registration.gauss_newton.GaussNewtonOptimizer`, the default);
+  logic (:class:`LevelOptimizer`, Adam / L-BFGS); :mod:`.gauss_newton`: the Gauss-Newton model
+  of a level loss for NCC, SSD and MI on B-spline levels and in the affine stage, and the
+  Levenberg-Marquardt step; :mod:`.newton_optimizer`: the per-level optimiser of those steps
+  (:class:`~torchppm.registration.newton_optimizer.GaussNewtonOptimizer`, the default) and the
+  choice of optimiser;
 * :mod:`.constraint`: the projection onto the certified-distortion set (:class:`LevelProjection`),
   hard landmarks included;
 * :mod:`.levels`: the set-up of one level (map, projection, loss, sub-lattice, optimiser) and the

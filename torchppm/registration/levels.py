@@ -18,7 +18,7 @@ import torch
 
 from ..mapping import PlanarMap
 from .constraint import LevelProjection
-from .gauss_newton import GaussNewtonOptimizer
+from .newton_optimizer import GaussNewtonOptimizer
 from .objective import LevelObjective
 from .optimizer import LevelOptimizer
 from .sampling import SubLattice
