@@ -199,7 +199,7 @@ def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False
         "certificate_reason": cd.get("reason"),
         "iterations": len(res.history),
         "threads": choose_threads(int(np.asarray(fixed).size), settings.get("threads"),
-                                  per_pixel=metric_work(settings.get("metric"))),
+                                  per_pixel=metric_work(settings.get("metric"), res.settings.get("optimizer"))),
         "register_seconds": float(res.seconds),
     }
     return C.CompetitorResult("torchppm", disp, seconds, info)

@@ -36,6 +36,12 @@ def test_thread_policy_by_size_load_and_explicit_choice():
     assert _threads.choose_threads(256 * 256, cores=2, load=0.0, per_pixel=_threads.MI_WORK) == 2
     assert _threads.choose_threads(128 * 128, cores=2, load=0.0, per_pixel=_threads.MI_WORK) == 1
     assert _threads.choose_threads(256 * 256, cores=2, load=1.2, per_pixel=_threads.MI_WORK) == 1  # busy
+    # Gauss-Newton steps (every pixel, the Gauss-Newton matrix): the same rule as MI for NCC / SSD
+    assert _threads.metric_work("ncc", "gauss-newton") == _threads.GAUSS_NEWTON_WORK > 1.0
+    assert _threads.metric_work("ncc", "adam") == 1.0 and _threads.metric_work("mi", "adam") == _threads.MI_WORK
+    work = _threads.metric_work("ncc", "gauss-newton")
+    assert _threads.choose_threads(256 * 256, cores=2, load=0.0, per_pixel=work) == 2
+    assert _threads.choose_threads(256 * 256, cores=2, load=0.0, per_pixel=1.0) == 1
     with pytest.raises(ValueError, match="per_pixel"):
         _threads.choose_threads(16, per_pixel=-1.0)
     with pytest.raises(ValueError, match="threads"):

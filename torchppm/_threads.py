@@ -14,7 +14,10 @@ torch's default 2 threads than with 1 on a 2-core machine at load average 4-5). 
   process's own share, :func:`own_load`, is taken off), ``min(cores, 2)`` above. Measured on the
   2-core development machine, idle: the bundled 256 x 256 multimodal pair (MI) 15-30 % less wall
   time with 2 threads (0.77-0.82 s against 0.95-1.14 s), the NCC pairs no gain (0.74-0.89 s
-  against 0.75-0.82 s), MI at 128 x 128 8-20 %.
+  against 0.75-0.82 s), MI at 128 x 128 8-20 %, all with Adam steps; with Gauss-Newton steps
+  (:data:`GAUSS_NEWTON_WORK`, their tensors are of every pixel) the 256 x 256 NCC pairs 12-21 %
+  (`smooth` 0.22-0.24 -> 0.19 s, `affine` 0.26-0.28 -> 0.23-0.24 s, `misaligned` 0.46-0.48 ->
+  0.41 s) and `multimodal` 25-28 % (0.34-0.35 -> 0.25-0.26 s), the same maps.
 
 :func:`torch_threads` applies a count for the duration of a block and restores the previous
 one, so library calls do not change the caller's setting. In a process forked after torchppm
@@ -35,8 +38,8 @@ import torch
 
 from ._checks import check_int, check_number
 
-__all__ = ["SMALL_PIXELS", "MI_WORK", "metric_work", "own_load", "usable_cores", "choose_threads", "set_threads",
-           "get_threads", "torch_threads", "in_forked_child", "fork_safe"]
+__all__ = ["SMALL_PIXELS", "MI_WORK", "GAUSS_NEWTON_WORK", "metric_work", "own_load", "usable_cores", "choose_threads",
+           "set_threads", "get_threads", "torch_threads", "in_forked_child", "fork_safe"]
 
 #: problems with fewer pixels than this run on one thread (a 512 x 512 image)
 SMALL_PIXELS = 512 * 512
@@ -48,15 +51,18 @@ _forked = False
 
 #: work per pixel of mutual information relative to NCC / SSD for the thread rule
 MI_WORK = 4.0
+#: work per pixel of Gauss-Newton steps (every pixel, the Gauss-Newton matrix) relative to Adam's
+GAUSS_NEWTON_WORK = 4.0
 
 
-def metric_work(metric: str) -> float:
-    """The ``per_pixel`` of :func:`choose_threads` for a registration metric name.
+def metric_work(metric: str, optimizer: str = "adam") -> float:
+    """The ``per_pixel`` of :func:`choose_threads` for a registration's metric name and (resolved)
+    optimiser.
 
-    >>> metric_work("mi"), metric_work("ncc")
-    (4.0, 1.0)
+    >>> metric_work("mi"), metric_work("ncc"), metric_work("ncc", "gauss-newton")
+    (4.0, 1.0, 4.0)
     """
-    return MI_WORK if metric == "mi" else 1.0
+    return max(MI_WORK if metric == "mi" else 1.0, GAUSS_NEWTON_WORK if optimizer == "gauss-newton" else 1.0)
 
 _T0 = (time.perf_counter(), time.process_time())   # about the process start (torch is imported before)
 

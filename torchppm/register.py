@@ -225,7 +225,7 @@ class Registration:
         self.settings = settings_record(self, metric, kind, basis, grid, levels, self.optimizer, metric_kwargs, cw)
         self.levels: List[LevelSpec] = level_schedule(self.domain, basis, grid, levels)
         self.B = self.fixed.shape[0]
-        self.threads = choose_threads(int(self.B * H * W), threads, per_pixel=metric_work(self.metric_name))
+        self.threads = choose_threads(self.B * H * W, threads, per_pixel=metric_work(self.metric_name, self.optimizer))
         if isinstance(samples, str):
             check_choice(samples, "samples", ("auto",))
             samples = AUTO_SAMPLES.get(self.metric_name)
