@@ -36,7 +36,6 @@ MAX_PIXELS = 262144
 BOUND_HITS = 3
 
 
-
 def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, landmarks: bool,
                      coeffs: int = 0) -> str:
     """The optimiser of a registration: ``"auto"`` is ``"gauss-newton"`` where it applies (metric
