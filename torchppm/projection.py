@@ -283,12 +283,8 @@ class Projector:
         if not isinstance(state, ProjectionState):
             raise TypeError(f"state: expected a ProjectionState (Projector.new_state), got {type(state).__name__}")
         hard = None if handles is None else _check_handles(handles)
-        coll = self.colloc
-        J = self.jacobians(th)
-        D = self.distortion(th, J)
-        before = float(D.max())
-        if before <= self.K and (hard is None or self.handle_residual(th, hard) <= self.handle_tol):
-            self._accept(state, th, J)
+        ok, before, D = self._check(th, state, hard)
+        if ok:
             return th, ProjectionReport(True, "skipped", 0, len(state.active), before, before,
                                         time.perf_counter() - t0, solver=self.solver)
         return _solve_rounds(self, th, state, hard, D, before, t0)
@@ -306,11 +302,21 @@ class Projector:
         th = self._theta(theta, "theta")
         if not isinstance(state, ProjectionState):
             raise TypeError(f"state: expected a ProjectionState (Projector.new_state), got {type(state).__name__}")
+        ok, worst, _ = self._check(th, state, None)
+        return ok, worst
+
+    def _check(self, th: torch.Tensor, state: ProjectionState,
+               hard: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Tuple[bool, float, torch.Tensor]:
+        """``(feasible, max distortion, distortion (M,))`` of a checked ``th`` on ``Z`` (and the
+        hard handles met); a feasible map is accepted into ``state``."""
         J = self.jacobians(th)
-        worst = float(self.distortion(th, J).max())
-        if worst <= self.K:
+        D = self.distortion(th, J)
+        worst = float(D.max())
+        ok = worst <= self.K and (hard is None or self.handle_residual(th, hard) <= self.handle_tol)
+        if ok:
             self._accept(state, th, J)
-        return worst <= self.K, worst
+        return ok, worst, D
+
 
 def _solve_rounds(self: "Projector", th: torch.Tensor, state: ProjectionState,
                   hard: Optional[Tuple[torch.Tensor, torch.Tensor]], D: torch.Tensor, before: float,

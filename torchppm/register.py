@@ -38,7 +38,7 @@ from .domain import Domain
 from .mapping import PlanarMap
 from .registration import LevelSpec, level_schedule
 from .registration.finish import assemble_result
-from .registration.newton_optimizer import choose_optimizer
+from .registration.newton_optimizer import affine_stage_metric, choose_optimizer
 from .registration.images import as_mask, image_pair, metric_function
 from .registration.initial import initial_theta
 from .registration.inputs import (check_channel_weights, check_hard_landmarks, check_init, check_landmark_weight,
@@ -132,7 +132,7 @@ class Registration:
         device: where to run (default: the fixed image's device).
         threads: torch intra-op threads for the steps and the result (default: the policy of
             :func:`torchppm._threads.choose_threads` -- 1 for small problems or a busy machine,
-            2 for mutual information from 256 x 256 pixels on an idle one; torch's own setting
+            2 for Gauss-Newton or MI registrations from 256 x 256 pixels on an idle one; torch's own setting
             is restored after each call). The count can change the last bits of the result
             (the order of parallel sums): pass it for bit-identical runs across loads.
         samples: pixels of the random sub-lattice on which each step evaluates the similarity
@@ -242,10 +242,10 @@ class Registration:
                 and not bool(((self.mask * self.moving_mask).flatten(1) > 0).any(1).all())):
             raise ValueError("moving_mask: does not overlap the fixed mask at the start (identity map); "
                              "give an init that aligns them")
-        gn = self.optimizer == "gauss-newton" and self.metric_name != "mi" and fx.shape[1] == 1  # affine stage
         self._theta0, self.start_affine, self.affine_history = initial_theta(
             self.init, self.levels, self.domain, self.B, functools.partial(level_objective, self), self.fixed,
-            self.moving, masks, self.lr_px, gauss_newton=self.metric_name if gn else None)
+            self.moving, masks, self.lr_px,
+            gauss_newton=affine_stage_metric(self.optimizer, self.metric_name, fx.shape[1]))
         self._next_level()
 
     # ------------------------------------------------------------------ level set-up

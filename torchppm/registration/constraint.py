@@ -68,9 +68,8 @@ class LevelProjection:
         (``None`` when the solve was skipped: the map is kept) and the
         :class:`~torchppm.projection.ProjectionReport`."""
         theta = theta.detach().cpu()
-        bound = None if self.handles is not None else self.distortion_bound(b, theta)
-        if bound is not None and bound <= self.K:
-            self.bound_skips += 1
+        bound = None if self.handles is not None else self._proved(b, theta)
+        if bound is not None:
             return None, ProjectionReport(True, "skipped", 0, len(self.states[b].active), bound, bound, 0.0)
         try:
             t, r = self.projector.project(theta, self.states[b], handles=self.handles)
@@ -104,14 +103,21 @@ class LevelProjection:
         if self.handles is not None:
             raise ValueError("feasible: the projection has hard landmarks; use project")
         theta = theta.detach().cpu()
-        bound = self.distortion_bound(b, theta)
-        if bound is not None and bound <= self.K:
-            self.bound_skips += 1
+        if self._proved(b, theta) is not None:
             return True
         ok, worst = self.projector.check(theta, self.states[b])
         if ok:
             self._checked[b] = (theta.to(torch.float64).clone(), worst)
         return ok
+
+    def _proved(self, b: int, theta: torch.Tensor) -> Optional[float]:
+        """:meth:`distortion_bound` when it proves ``theta`` within ``K`` (counted in
+        :attr:`bound_skips`), else ``None``."""
+        bound = self.distortion_bound(b, theta)
+        if bound is None or bound > self.K:
+            return None
+        self.bound_skips += 1
+        return bound
 
     def distortion_bound(self, b: int, theta: torch.Tensor) -> Optional[float]:
         """Upper bound on the max distortion on ``Z`` of pair ``b``'s map ``theta: (n + 3, 2)`` from

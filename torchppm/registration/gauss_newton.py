@@ -42,8 +42,8 @@ import torch
 from ..warp import ALIGN_CORNERS
 from .sampling import crop
 
-__all__ = ["CR_BINS", "LAMBDA0", "affine_gauss_newton_matrix", "conditional_mean", "gauss_newton_matrix", "lm_step",
-           "separable_gram", "surrogate_gradient"]
+__all__ = ["CR_BINS", "LAMBDA0", "affine_gauss_newton_matrix", "bending_matrix", "conditional_mean",
+           "gauss_newton_matrix", "lm_step", "separable_gram", "surrogate_gradient"]
 
 _MODES = {"bilinear": 0, "nearest": 1, "bicubic": 2}
 _BORDER = 1  # grid_sample's padding_mode="border"
@@ -151,8 +151,9 @@ def _pixel_terms(objective: Any, coeffs: torch.Tensor, affine: torch.Tensor, ite
                                              align_corners=ALIGN_CORNERS)
     gg = torch.ops.aten.grid_sampler_2d_backward(torch.ones_like(warped), movc, gridc, _MODES[objective.interp],
                                                  _BORDER, ALIGN_CORNERS, [False, True])[1]
-    slope = 2.0 / torch.tensor(objective.basis.domain.extent, dtype=torch.float64, device=gg.device)
-    g = (gg.to(torch.float64) * slope).permute(0, 3, 1, 2)                   # (C, 2, h, w): da_c / dv_k
+    ends = objective.basis.domain.model_to_normalized(
+        torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=torch.float64, device=gg.device))
+    g = (gg.to(torch.float64) * (ends[1] - ends[0])).permute(0, 3, 1, 2)    # (C, 2, h, w): da_c / dv_k
     w = objective.weights(grid, items, sub)
     a = warped[:, 0].to(torch.float64)
     p = torch.full_like(a[0], 1.0 / a[0].numel()) if w is None else w[0, 0].to(torch.float64) / w.sum()
@@ -167,11 +168,30 @@ def _metric_parts(metric: str, project: Callable[[torch.Tensor], torch.Tensor], 
     if metric == "ssd":
         return 2.0, None
     da = a - (p * a).sum()
-    var = float((p * da * da).sum().clamp_min(1e-30))
+    var = float(_weighted_var(a, p))
     if metric == "mi":
         return 2.0 / var, None
     sd = math.sqrt(var)
     return 1.0 / var, torch.stack([project(g * p), project(g * (p * da)) / sd], 1) / sd
+
+
+def _weighted_var(a: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """The ``p``-weighted variance of ``a`` (``p`` sums to 1), at least 1e-30."""
+    return (p * (a - (p * a).sum()) ** 2).sum().clamp_min(1e-30)
+
+
+def _to_coefficients(by: torch.Tensor, bx: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """``A^T q``: per-pixel field-component values ``q (2, h, w)`` summed onto the coefficients,
+    ``(gy gx 2,)`` in ``coeffs.reshape(-1)`` order (the transpose of the separable field)."""
+    return torch.matmul(torch.matmul(by.T, q), bx).permute(1, 2, 0).reshape(-1)
+
+
+def bending_matrix(objective: Any) -> torch.Tensor:
+    """``(2n, 2n)``: the bending energy's Hessian ``2 alpha Q`` (eq. 31) for the coefficients in
+    ``coeffs.reshape(-1)`` order (kron the identity: the two components do not couple)."""
+    n = objective.basis.n
+    return torch.kron(2.0 * objective.alpha * objective.Q[:n, :n],
+                      torch.eye(2, dtype=objective.Q.dtype, device=objective.Q.device))
 
 
 def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affine: torch.Tensor,
@@ -185,8 +205,8 @@ def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affin
         objective: the level's :class:`~torchppm.registration.objective.LevelObjective` (a
             B-spline basis; one channel for ``"mi"``).
         metric: ``"ncc"``, ``"ssd"`` or ``"mi"`` (the surrogate's matrix, see the module).
-        bending: the bending energy's ``(2n, 2n)`` matrix ``2 alpha Q`` (kron the identity),
-            when already built (the same for every step of a level).
+        bending: :func:`bending_matrix` of the objective, when already built (the same for every
+            step of a level).
         sub: ``(rows, cols)`` of a sub-lattice of the level's pixels (``None``: all of them).
         channel_weights: the metric's weights of the ``C`` channels (``None``: equal); every
             channel's matrix is weighted by its normalised weight, as the metric's mean is.
@@ -203,11 +223,10 @@ def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affin
     >>> H.shape, bool(torch.allclose(H, H.T)), bool(torch.linalg.eigvalsh(H).min() > 0)
     (torch.Size([50, 50]), True, True)
     """
-    n = coeffs.shape[0]
     g, p, a = _pixel_terms(objective, coeffs[None], affine, items, sub)
     wc = _channel_weights(channel_weights, a.shape[0])
     by, bx = _factors(objective, sub)
-    project = lambda q: torch.matmul(torch.matmul(by.T, q), bx).permute(1, 2, 0).reshape(-1)  # noqa: E731
+    project = functools.partial(_to_coefficients, by, bx)
     G, Us = 0.0, []
     for c in range(a.shape[0]):   # the channels' matrices, weighted as the metric averages them
         scale, U = _metric_parts(metric, project, g[c], p, a[c])
@@ -218,9 +237,7 @@ def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affin
     if Us:
         U = torch.cat(Us, 1)
         H.addmm_(U, U.T, alpha=-1.0)
-    if bending is None:
-        bending = torch.kron(2.0 * objective.alpha * objective.Q[:n, :n], torch.eye(2, dtype=H.dtype, device=H.device))
-    return H.add_(bending)
+    return H.add_(bending_matrix(objective) if bending is None else bending)
 
 
 def _channel_weights(weights: Optional[Sequence[float]], channels: int) -> List[float]:
@@ -306,10 +323,8 @@ def surrogate_gradient(objective: Any, coeffs: torch.Tensor, affine: torch.Tenso
     g, a = g[0], a[0]   # one channel (choose_optimizer)
     b = crop(objective.fixed[items], sub)[0, 0].to(torch.float64)
     r = a - conditional_mean(b, a, p)
-    var = ((a - (p * a).sum()) ** 2 * p).sum().clamp_min(1e-30)
     by, bx = _factors(objective, sub)
-    q = g * (p * r / var)
-    grad = 2.0 * torch.matmul(torch.matmul(by.T, q), bx).permute(1, 2, 0).reshape(-1, 2)
+    grad = 2.0 * _to_coefficients(by, bx, g * (p * r / _weighted_var(a, p))).reshape(-1, 2)
     th = torch.cat([coeffs, affine[0].T.to(coeffs)], 0)
     return grad + 2.0 * objective.alpha * (objective.Q @ th)[:coeffs.shape[0]]
 

@@ -14,12 +14,12 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 import torch
 
-from .gauss_newton import LAMBDA0, gauss_newton_matrix, lm_step, surrogate_gradient
+from .gauss_newton import LAMBDA0, bending_matrix, gauss_newton_matrix, lm_step, surrogate_gradient
 from .optimizer import LevelOptimizer
 from .sampling import stride_lattice
 
 __all__ = ["BOUND_HITS", "GAUSS_NEWTON_METRICS", "GaussNewtonOptimizer", "MAX_COEFFS", "MAX_PIXELS", "OPTIMIZERS",
-           "choose_optimizer"]
+           "affine_stage_metric", "choose_optimizer"]
 
 #: the ``optimizer=`` choices of registration
 OPTIMIZERS = ("auto", "gauss-newton", "adam", "lbfgs")
@@ -60,6 +60,17 @@ def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, lan
     if optimizer == "auto":
         return "adam" if why is not None or coeffs > MAX_COEFFS else "gauss-newton"
     return optimizer
+
+
+def affine_stage_metric(optimizer: str, metric: str, channels: int) -> Optional[str]:
+    """The ``gauss_newton=`` of :func:`torchppm.affine.affine_align` for a registration with the
+    (resolved) ``optimizer``: its metric when the affine stage takes Gauss-Newton steps (NCC and
+    SSD on one channel; MI's surrogate steps were slower there), else ``None`` (Adam).
+
+    >>> affine_stage_metric("gauss-newton", "ncc", 1), affine_stage_metric("gauss-newton", "mi", 1)
+    ('ncc', None)
+    """
+    return metric if optimizer == "gauss-newton" and metric in ("ncc", "ssd") and channels == 1 else None
 
 
 class GaussNewtonOptimizer(LevelOptimizer):
@@ -160,9 +171,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
             self._gain[b] = 0.0   # a stationary point (gradients that small are resampling noise): no step
             return value
         if self._bending is None:
-            n = self.objective.basis.n
-            self._bending = torch.kron(2.0 * self.objective.alpha * self.objective.Q[:n, :n],
-                                       torch.eye(2, dtype=torch.float64, device=c.device))
+            self._bending = bending_matrix(self.objective)
         H = gauss_newton_matrix(self.objective, self.metric, c, self.affine(b).detach()[None], slice(b, b + 1),
                                 bending=self._bending, sub=self.sub, channel_weights=self.channel_weights)
         accepted, self._lam[b], hits = lm_step(
