@@ -250,10 +250,8 @@ def _channel_weights(weights: Optional[Sequence[float]], channels: int) -> List[
 
 def _factors(objective: Any, sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Tuple[torch.Tensor, torch.Tensor]:
     """The level's B-spline factor matrices ``by (h, gy)``, ``bx (w, gx)`` (on the sub-lattice)."""
-    by, bx = objective._tables["by"], objective._tables["bxt"].T
-    if sub is None:
-        return by, bx
-    return by.index_select(0, sub[0].to(by.device)), bx.index_select(0, sub[1].to(bx.device))
+    tab = objective.tables(sub, points=False)
+    return tab["by"], tab["bxt"].T
 
 
 def affine_gauss_newton_matrix(objective: Any, metric: str, affine: torch.Tensor, d_affine: torch.Tensor,

@@ -12,7 +12,7 @@ coordinates.
 """
 from __future__ import annotations
 
-from typing import Callable, Optional, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 import numpy as np
 import torch
@@ -120,12 +120,22 @@ class LevelObjective:
         rows, cols = (None, None) if sub is None else sub
         if self._tables is None or coeffs.dtype != torch.float64:
             return grid_field(self.basis, coeffs, affine, self.spec.shape, rows, cols)
+        return field_from_tables(coeffs, affine, self.tables(sub), self.basis.grid)
+
+    def tables(self, sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
+               points: bool = True) -> Optional[Dict[str, torch.Tensor]]:
+        """The B-spline field tables of the level (:func:`~torchppm.warp.field_tables`, float64) on
+        its lattice or on the sub-lattice ``sub = (rows, cols)``: ``by (h, gy)``, ``bxt (gx, w)``,
+        and ``pts (h, w, 2)`` unless ``points=False``; ``None`` for other bases."""
         tab = self._tables
-        if sub is not None:
-            r, c = rows.to(tab["by"].device), cols.to(tab["by"].device)
-            tab = dict(tab, by=tab["by"].index_select(0, r), bxt=tab["bxt"].index_select(1, c),
-                       pts=tab["pts"].index_select(0, r).index_select(1, c))   # index_select: ~3x faster than [r][:, c]
-        return field_from_tables(coeffs, affine, tab, self.basis.grid)
+        if tab is None or sub is None:
+            return tab
+        r, c = sub[0].to(tab["by"].device), sub[1].to(tab["by"].device)
+        # index_select: ~3x faster than [r][:, c]
+        out = dict(tab, by=tab["by"].index_select(0, r), bxt=tab["bxt"].index_select(1, c))
+        if points:
+            out["pts"] = tab["pts"].index_select(0, r).index_select(1, c)
+        return out
 
     def __call__(self, coeffs: torch.Tensor, affine: torch.Tensor, items: slice,
                  sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
