@@ -9,6 +9,7 @@ import torch
 from torchppm import BSplineBasis, Domain, PlanarMap, Projector
 from torchppm.mapping import evaluate
 from torchppm.socp import ADMMSettings, ProjectionADMM, Prox, project_distortion_set
+from torchppm.socp.admm_parts import Polish
 
 F64 = torch.float64
 DOM = Domain.from_shape(33, 33)
@@ -189,9 +190,22 @@ def test_warm_polish_along_a_projected_descent():
         assert torch.equal(r.warm.theta_hat, thk)
 
 
-def test_polish_is_left_to_the_iterations_when_it_cannot_finish():
+def test_polish_is_left_to_the_iterations_when_it_cannot_finish(monkeypatch):
     # a strong correction: the linearised pieces do not settle early; the answer then comes from
     # the iterations, as without the polish
+    solves: list = []
+    kkt, run = Polish.kkt, Polish.run
+
+    def counted_run(self, *a, **k):
+        solves.append(0)
+        return run(self, *a, **k)
+
+    def counted_kkt(self, *a, **k):
+        solves[-1] += 1
+        return kkt(self, *a, **k)
+
+    monkeypatch.setattr(Polish, "run", counted_run)
+    monkeypatch.setattr(Polish, "kkt", counted_kkt)
     basis, proj, idx, frames, th = _problem("iso", 0)
     pts = proj._prepared.subset(idx)
     a = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta).solve([pts], [frames], [th])[0]
@@ -199,6 +213,9 @@ def test_polish_is_left_to_the_iterations_when_it_cannot_finish():
                        ADMMSettings(polish=False)).solve([pts], [frames], [th])[0]
     assert a.ok and not a.polished and a.iterations == b.iterations
     assert torch.equal(a.theta, b.theta)
+    # the attempt after the first iteration has most of its pieces wrong at its second solve and
+    # gives up there (it used all 10 solves before the rule), the later one stops on its own
+    assert solves[0] == 2 and 0 < solves[1] < 10
 
 
 def test_batch_equals_one_by_one():

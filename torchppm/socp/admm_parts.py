@@ -39,6 +39,11 @@ _BAND_FRACTION = 0.25
 _DENSE_INVERSE = 600
 #: the polish starts from the pieces whose point has a dual above this fraction of the largest
 _POLISH_DUAL = 1e-2
+#: the polish gives up when, from its second solve on, more than this fraction of its pieces are
+#: wrong (negative multipliers plus violated points): on 600 polishes of the bundled ``swirl``
+#: registration (K = 2 and 3) no successful one had that many, while cold random problems
+#: (``benchmarks/solver.py``) went on for all 10 solves without an answer
+_POLISH_UNSETTLED = 0.5
 
 
 def host(a: Any) -> np.ndarray:
@@ -223,7 +228,8 @@ def assemble(points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat:
     """The padded data of ``B`` maps for ``solver`` (a :class:`~torchppm.socp.ProjectionADMM`),
     numpy arrays and scipy CSR matrices (see the module doc); keys ``G, GT, y0 (B, m, 4), d
     (B, m, 2), H (B band or dense arrays), rhs (B, 2, nc), m, th (the B theta_hat), trH, e2
-    (B, m)`` (the Jacobi weights ``e_i^2``).
+    (B, m)`` (the Jacobi weights ``e_i^2``) and ``rows``: ``G`` point by point, ``(columns (B, m, k),
+    values (B, m, 4, 2k))`` (a point's four rows on its ``k`` columns of ``u``, then of ``v``).
     Padded points have zero rows, frame ``(1, 0)`` and ``y0`` the identity."""
     B = len(points)
     nc = len(solver.fc)
@@ -279,7 +285,8 @@ def assemble(points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat:
         H = H + np.triu(H, 1).swapaxes(1, 2)              # the pairs filled the upper triangle
         trH = np.trace(H, axis1=1, axis2=2)
         H = list(H)
-    return dict(G=G, GT=GT, y0=to_frame(g0, d), d=d, H=H, rhs=rhs, m=m, th=ths, trH=trH, e2=e2)
+    return dict(G=G, GT=GT, y0=to_frame(g0, d), d=d, H=H, rhs=rhs, m=m, th=ths, trH=trH, e2=e2,
+                rows=(idx, vals))
 
 
 
@@ -343,21 +350,26 @@ class Polish:
         """``W^-1 R`` for ``R: (nc, k)``."""
         return (lapack.dpbtrs if self.band else lapack.dpotrs)(self.F, R, lower=1)[0]
 
-    def kkt(self, Gu: sp.csr_matrix, Gv: sp.csr_matrix, y0: np.ndarray, xu: np.ndarray, z: np.ndarray,
+    def kkt(self, cols: np.ndarray, vals: np.ndarray, y0: np.ndarray, xu: np.ndarray, z: np.ndarray,
             act: np.ndarray, c: np.ndarray, n: np.ndarray):
-        """One KKT solve: ``Gu, Gv (4m, nc)`` the map's frame rows (``u`` and ``v`` columns),
-        ``y0 (m, 4)``, ``xu (2 nc,)`` the unconstrained minimiser ``W^-1 r``, pieces ``act
-        (m, 2)`` linearised at ``z (m, 4)`` with values ``c`` and gradients ``n`` (:func:`pieces`).
-        Returns ``(x (2 nc,), nu (na,))`` or ``None`` (a singular Schur complement)."""
+        """One KKT solve: the map's frame rows point by point, ``cols (m, k)`` and ``vals (m, 4,
+        2k)`` (:func:`assemble`'s ``rows``), ``y0 (m, 4)``, ``xu (2 nc,)`` the unconstrained
+        minimiser ``W^-1 r``, pieces ``act (m, 2)`` linearised at ``z (m, 4)`` with values ``c``
+        and gradients ``n`` (:func:`pieces`). Returns ``(x (2 nc,), nu (na,))`` or ``None`` (a
+        singular Schur complement)."""
         nc = self.nc
         pi, pj = np.nonzero(act)
         na = len(pi)
         if na == 0:
             return xu.copy(), np.zeros(0)
-        sel = sp.csr_matrix((n[pi, pj].ravel(), (np.repeat(np.arange(na), 4), (4 * pi[:, None] + np.arange(4)).ravel())),
-                            shape=(na, Gu.shape[0]))
-        Nu, Nv = (sel @ Gu).tocsr(), (sel @ Gv).tocsr()                 # (na, nc) each
-        h = np.einsum("ak,ak->a", n[pi, pj], z[pi] - y0[pi]) - c[pi, pj]
+        g = n[pi, pj]                                                   # (na, 4)
+        k = cols.shape[1]
+        V = np.einsum("ar,arc->ac", g, vals[pi])                       # a piece's row: sum_r g_r G[4 i + r]
+        ptr = np.arange(0, na * k + 1, k)
+        # (sparse products: single-threaded, where a threaded BLAS on these small blocks competes with torch)
+        Nu = sp.csr_matrix((V[:, :k].ravel(), cols[pi].ravel(), ptr), shape=(na, nc))
+        Nv = sp.csr_matrix((V[:, k:].ravel(), cols[pi].ravel(), ptr), shape=(na, nc))
+        h = np.einsum("ak,ak->a", g, z[pi] - y0[pi]) - c[pi, pj]
         if self.Winv is not None:                                       # W^-1 N^T (W symmetric)
             Yu, Yv = (Nu @ self.Winv).T, (Nv @ self.Winv).T
         else:
@@ -385,16 +397,13 @@ class Polish:
         to half the acceptance tolerance and the answer lies within ``eps_prim`` of the points
         it was linearised at (the linearisation error is of second order in that distance);
         ``None`` when that does not happen (the violation grows tenfold, the linearisation does
-        not contract, an active piece at ``J_A = 0``, or ``rounds``)."""
+        not contract, more than :data:`_POLISH_UNSETTLED` of the pieces are wrong from the second
+        solve on, an active piece at ``J_A = 0``, or ``rounds``)."""
         S, m, nc = solver.settings, len(z), self.nc
         if not self.ok or mb == 0:
             return None
         kind, K_in, d_in = solver.kind, solver.K_in, solver.delta_in
-        rows = D.setdefault("polish_rows", {})
-        if b not in rows:   # this map's frame rows, u and v columns (once per solve)
-            Gb = D["G_host"][4 * m * b:4 * m * (b + 1), 2 * nc * b:2 * nc * (b + 1)]
-            rows[b] = (Gb[:, :nc].tocsr(), Gb[:, nc:].tocsr())
-        Gu, Gv = rows[b]
+        cols, vals = D["rows"][0][b], D["rows"][1][b]
         y0 = D["y0_host"][b]
         tol = 1e-6 * max(1.0, solver.K)
         real = np.arange(m) < mb
@@ -402,16 +411,16 @@ class Polish:
         un = np.abs(u).max(1)
         act = (c >= -1e-9 * max(1.0, solver.K)) & ((un > _POLISH_DUAL * max(float(un.max()), 1e-300)) & real)[:, None]
         prev = prev_step = math.inf
-        for _ in range(rounds):
+        for r in range(rounds):
             if (act.any(1) & apex).any():      # J_A = 0 on an active piece: no gradient, leave it to the iterations
                 log.debug("polish: an active piece at J_A = 0")
                 return None
-            out = self.kkt(Gu, Gv, y0, xu, z, act, c, n)
+            out = self.kkt(cols, vals, y0, xu, z, act, c, n)
             if out is None:
                 log.debug("polish: singular Schur complement")
                 return None
             x, nu = out
-            y = (Gu @ x[:nc] + Gv @ x[nc:]).reshape(m, 4) + y0
+            y = np.einsum("irc,ic->ir", vals, np.concatenate([x[:nc][cols], x[nc:][cols]], 1)) + y0
             neg = nu < -1e-9 * max(float(np.abs(nu).max()) if nu.size else 0.0, 1e-300)
             viol = frame_violation(y, solver.kind, solver.K, solver.delta)
             bad = (viol > 0.5 * tol) & real
@@ -432,6 +441,10 @@ class Polish:
                 # the pieces are settled but the linearisation does not contract (the curvature of
                 # the boundaries times the multipliers is not small against W): leave it to the iterations
                 log.debug("polish: the linearisation does not contract")
+                return None
+            if r >= 1 and int(neg.sum()) + int(bad.sum()) > _POLISH_UNSETTLED * pi.size:
+                # a second linearisation that still has most pieces wrong: far from the answer's pieces
+                log.debug("polish: the pieces do not settle")
                 return None
             prev, prev_step = worst, step if settled else math.inf
             act[pi[neg], pj[neg]] = False
