@@ -340,6 +340,18 @@ def test_cli_scheduler_does_not_answer(pairs, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+def test_cli_scheduler_local_quiet_prints_only_the_summary(pairs, tmp_path):
+    # Dask's own loggers are at INFO; the CLI's handler keeps to WARNING (no -v), so a
+    # --scheduler local run prints the summary line and no cluster start-up/shut-down log
+    pytest.importorskip("distributed")
+    out = tmp_path / "o"
+    proc = subprocess.run([sys.executable, "-m", "torchppm.cli", "batch", pairs, "--out", str(out), "--scheduler", "local",
+                           "--workers", "1", *CLI_OPTS], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().startswith("3 pairs: 3 ok") and proc.stdout.strip().count("\n") == 0
+    assert "INFO" not in proc.stderr and "INFO" not in proc.stdout
+
+
 def test_missing_distributed(monkeypatch):
     import builtins
 

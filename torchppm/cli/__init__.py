@@ -64,7 +64,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2, message printed)
         return exc.code if isinstance(exc.code, int) else 2
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
+    level = logging.INFO if args.verbose else logging.WARNING
+    root = logging.getLogger()
+    before = set(root.handlers)
+    logging.basicConfig(level=level, format="%(levelname)s %(message)s")
+    for handler in set(root.handlers) - before:
+        # the level also for the records of libraries that set their own loggers' levels (Dask's
+        # INFO lines of a --scheduler local cluster reach the root handler by propagation)
+        handler.setLevel(level)
     if args.threads is not None:
         if args.threads < 1:
             print("torchppm: error: --threads must be >= 1", file=sys.stderr)
