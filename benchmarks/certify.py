@@ -21,7 +21,8 @@ Prints one JSON line per measurement:
   points a uniform local-bound grid needs for ``K_max = 1.02 K_points`` (bisection on the grid
   size) against :func:`certify_adaptive` (refines only the knot cells that miss the target).
 
-Usage: ``python benchmarks/certify.py [--quick] [--threads N] [--batch-only]``.
+Usage: ``python benchmarks/certify.py [--quick] [--threads N] [--batch-only] [--device cuda]`` (``--device``:
+the batch line on that device).
 """
 from __future__ import annotations
 
@@ -230,26 +231,31 @@ def machine_info() -> Dict[str, Any]:
             "machine": platform.machine(), "loadavg_1min": round(os.getloadavg()[0], 2)}
 
 
-def batch_line(repeats: int = 7, n_maps: int = 8, size: int = 128, grid: int = 10) -> Dict[str, Any]:
-    """The ``"batch"`` line: ``n_maps`` maps certified one call each vs one :func:`certify_batch`."""
+def batch_line(repeats: int = 7, n_maps: int = 8, size: int = 128, grid: int = 10,
+               device: Optional[str] = None) -> Dict[str, Any]:
+    """The ``"batch"`` line: ``n_maps`` maps certified one call each vs one :func:`certify_batch`
+    (on ``device`` when given; the certificates' numbers come back to the host, so the clocks
+    read after the device's work)."""
     b = BSplineBasis(Domain.from_shape(size, size), (grid, grid))
     g = torch.Generator().manual_seed(SEED)
     maps = [PlanarMap(b, 0.003 * torch.randn(b.n, 2, generator=g, dtype=torch.float64)) for _ in range(n_maps)]
-    certify_batch(maps, K=3.0)  # warm-up
+    dev = {} if device is None else {"device": device}
+    certify_batch(maps, K=3.0, **dev)  # warm-up
+    certify(maps[0], K=3.0, **dev)
     loop_ms, loop_cpu, loop1_ms, loop1_cpu, bat_ms, bat_cpu = [], [], [], [], [], []
     same = True
     for _ in range(repeats):
         t, tc = time.perf_counter(), time.process_time()
-        single = [certify(m, K=3.0) for m in maps]
+        single = [certify(m, K=3.0, **dev) for m in maps]
         loop_ms.append(1e3 * (time.perf_counter() - t))
         loop_cpu.append(1e3 * (time.process_time() - tc))
         with torch_threads(1):  # the loop on the thread count certify_batch picks here
             t, tc = time.perf_counter(), time.process_time()
-            [certify(m, K=3.0) for m in maps]
+            [certify(m, K=3.0, **dev) for m in maps]
             loop1_ms.append(1e3 * (time.perf_counter() - t))
             loop1_cpu.append(1e3 * (time.process_time() - tc))
         t, tc = time.perf_counter(), time.process_time()
-        batch = certify_batch(maps, K=3.0)
+        batch = certify_batch(maps, K=3.0, **dev)
         bat_ms.append(1e3 * (time.perf_counter() - t))
         bat_cpu.append(1e3 * (time.process_time() - tc))
         same = same and all(a.certified == c.certified and a.grid_shape == c.grid_shape
@@ -263,7 +269,8 @@ def batch_line(repeats: int = 7, n_maps: int = 8, size: int = 128, grid: int = 1
             "batch_ms_median": round(med(bat_ms), 2), "batch_cpu_ms_median": round(med(bat_cpu), 2),
             "speedup_cpu": round(med(loop_cpu) / med(bat_cpu), 2),
             "speedup_cpu_vs_1thread_loop": round(med(loop1_cpu) / med(bat_cpu), 2), "target_batch_ms": 100.0,
-            "all_certified": all(c.certified for c in batch), "same_as_loop": same, "machine": machine_info()}
+            "all_certified": all(c.certified for c in batch), "same_as_loop": same, "device": device or "cpu",
+            "machine": machine_info()}
 
 
 # ---------------------------------------------------------------------------- driver
@@ -273,15 +280,18 @@ def main(argv: Optional[List[str]] = None) -> None:
     ap.add_argument("--quick", action="store_true", help="short run (fewer grids, no paper bisection)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     ap.add_argument("--batch-only", action="store_true", help="only the batch line")
+    ap.add_argument("--device", default=None, help="the batch line's device, e.g. cuda (default: the CPU)")
     ap.add_argument("--one", nargs=4, metavar=("BASIS", "N", "METHOD", "REPEATS"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.device is not None and torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
+        ap.error(f"--device {args.device}: CUDA is not available on this machine")
     if args.one:
         b, n, meth, rep = args.one
         print(json.dumps(one_throughput(b, int(n), meth, int(rep))), flush=True)
         return
-    print(json.dumps(batch_line()), flush=True)
+    print(json.dumps(batch_line(device=args.device)), flush=True)
     if args.batch_only:
         return
     grids = (200, 1000, 6000)

@@ -44,6 +44,9 @@ Usage::
     .venv/bin/python benchmarks/registration.py --pairs smooth affine
     .venv/bin/python benchmarks/registration.py --quick           # identity + smooth, fewer iterations
     .venv/bin/python benchmarks/registration.py --table out/registration.md --jsonl out/registration.jsonl
+    .venv/bin/python benchmarks/registration.py --methods torchppm --device cuda   # torchppm on a GPU
+
+``benchmarks/gpu_check.sh`` runs the CUDA tests and these benchmarks on a GPU machine in one go.
 """
 from __future__ import annotations
 
@@ -201,6 +204,7 @@ def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False
         "threads": choose_threads(int(np.asarray(fixed).size), settings.get("threads"),
                                   per_pixel=metric_work(settings.get("metric"), res.settings.get("optimizer"))),
         "register_seconds": float(res.seconds),
+        "device": str(res.warped.device),
     }
     return C.CompetitorResult("torchppm", disp, seconds, info)
 
@@ -247,15 +251,18 @@ def _tiny_pair() -> Tuple[np.ndarray, np.ndarray]:
     return canvas[8:56, 8:56].copy(), moved[8:56, 8:56].copy()
 
 
-def warm_up(methods: Sequence[str]) -> Dict[str, float]:
-    """Run every method once on a tiny pair (imports, allocators, solver set-up); returns
-    the warm-up seconds per method (not part of any result)."""
+def warm_up(methods: Sequence[str], device: Optional[str] = None) -> Dict[str, float]:
+    """Run every method once on a tiny pair (imports, allocators, solver set-up; torchppm on
+    ``device`` when given); returns the warm-up seconds per method (not part of any result)."""
     fixed, moving = _tiny_pair()
+    opts = dict(WARMUP_OPTIONS)
+    if device is not None:
+        opts["torchppm"] = dict(opts["torchppm"], device=device)
     out = {}
     for m in methods:
         for mm in (False, True) if m in MULTIMODAL_AWARE else (False,):
             t0 = time.perf_counter()
-            run_method(m, fixed, moving, multimodal=mm, options=WARMUP_OPTIONS)
+            run_method(m, fixed, moving, multimodal=mm, options=opts)
             out[m + ("_mi" if mm else "")] = time.perf_counter() - t0
     return out
 
@@ -319,7 +326,7 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
         )
         if m == "torchppm":
             for k in ("certified", "locally_injective", "globally_injective", "k_max",
-                      "certificate_method", "certificate_reason", "iterations", "threads"):
+                      "certificate_method", "certificate_reason", "iterations", "threads", "device"):
                 rec[k] = r.info.get(k)
         else:
             if "stop" in r.info:
@@ -392,6 +399,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--jsonl", default=None, help="also write the JSON lines to this file")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads, torchppm's too (default: torch's; torchppm: its thread policy)")
+    p.add_argument("--device", default=None,
+                   help="torchppm's device, e.g. cuda (default: the CPU; the peers always run on the CPU)")
     p.add_argument("-v", "--verbose", action="store_true")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING,
@@ -400,15 +409,24 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         from torchppm._threads import set_threads
 
         set_threads(a.threads)
+    if a.device is not None:
+        try:
+            dev = torch.device(a.device)
+        except RuntimeError as exc:
+            p.error(f"--device: {exc}")
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            p.error(f"--device {a.device}: CUDA is not available on this machine")
     pairs = a.pairs or (list(QUICK_PAIRS) if a.quick else list(PAIRS))
     tpp = dict(K=a.K, grid=a.grid, levels=a.levels)
+    if a.device is not None:
+        tpp["device"] = a.device
     options: Dict[str, Dict[str, Any]] = {"torchppm": tpp}
     if a.max_iter is not None:
         tpp["max_iter"] = a.max_iter
     if a.quick:
         tpp.setdefault("max_iter", 40)
         options["sitk_bspline"] = dict(iterations=30)
-    warm = warm_up(a.methods)
+    warm = warm_up(a.methods, a.device)
     log.info("warm-up seconds (not timed): %s", warm)
     records: List[Dict[str, Any]] = []
     jl = open(a.jsonl, "w") if a.jsonl else None
@@ -424,7 +442,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if jl:
             jl.close()
     header = (f"Registration benchmark ({'quick' if a.quick else 'full'}; torch {torch.__version__}, "
-              f"{torch.get_num_threads()} threads, {os.cpu_count()} CPUs; torchppm {tpp})")
+              f"{torch.get_num_threads()} threads, {os.cpu_count()} CPUs"
+              + (f", torchppm on {torch.cuda.get_device_name(torch.device(a.device))}"
+                 if a.device is not None and torch.device(a.device).type == "cuda" else "")
+              + f"; torchppm {tpp})")
     table = markdown_table(records, header)
     if a.table:
         d = os.path.dirname(os.path.abspath(a.table))

@@ -29,7 +29,8 @@ map differences on a 40 x 40 grid, absolute and relative to the displacement). A
 batched ADMM call and with 8 single calls.
 
 ``--projection-only`` skips the interactive-step records; ``--threads`` (default 1) limits torch
-and the BLAS threads.
+and the BLAS threads; ``--device cuda`` runs the ADMM solver of the projection records there (the
+batch record's times are then wall times after synchronising, else process CPU times).
 
 The constrained points are a random subset (seeded) of a dense collocation grid; the problem
 is iso, ``K = 2``, ARAP + biharmonic regulariser, four soft handles (eq. 30) stretching the
@@ -162,8 +163,15 @@ def run_config(kind: str, n: int, m: int, steps: int, cvxpy_steps: int, dom: Dom
     return out
 
 
-def projection_config(n: int, m: int, amp: float, repeats: int, seed: int = 0) -> Dict[str, Any]:
-    """One ``"projection"`` record: reduced vs Clarabel (whole active set) vs cvxpy."""
+def _synchronize(device: str) -> None:
+    """Wait for the device's queued work (CUDA timings; a no-op on the CPU)."""
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def projection_config(n: int, m: int, amp: float, repeats: int, seed: int = 0, device: str = "cpu") -> Dict[str, Any]:
+    """One ``"projection"`` record: reduced vs Clarabel (whole active set) vs cvxpy; the ADMM
+    solver on ``device`` (the others on the CPU)."""
     from torchppm import Projector
     from torchppm.mapping import evaluate
 
@@ -191,18 +199,21 @@ def projection_config(n: int, m: int, amp: float, repeats: int, seed: int = 0) -
         for _ in range(repeats):
             t, tc = time.perf_counter(), time.process_time()
             res = fn()
+            _synchronize(device)
             ms.append(1e3 * (time.perf_counter() - t))
             cpu.append(1e3 * (time.process_time() - tc))
         return res, statistics.median(ms), statistics.median(cpu)
 
-    adm = ProjectionADMM(proj.socp.param, proj.gram, proj.kind, proj.socp.K, proj.delta)
+    adm = ProjectionADMM(proj.socp.param, proj.gram, proj.kind, proj.socp.K, proj.delta, device=device)
     r, r_ms, r_cpu = timed(lambda: rp.solve(pts, frames, th))
+    adm.solve([pts], [frames], [th])   # the device's kernels and allocations: not timed
     a, a_ms, a_cpu = timed(lambda: adm.solve([pts], [frames], [th])[0])
     c, c_ms, c_cpu = timed(lambda: proj.socp.solve(pts, frames, prox=prox))
     t, tc = time.perf_counter(), time.process_time()
     ref = proj.socp.reference(pts, frames, prox=prox)
     ref_ms, ref_cpu = 1e3 * (time.perf_counter() - t), 1e3 * (time.process_time() - tc)
     out: Dict[str, Any] = {"bench": "projection", "basis": "bspline", "n": n, "m": m, "amplitude": amp,
+                           "admm_device": str(device),
                            "repeats": repeats, "reduced_ms_median": round(r_ms, 2),
                            "reduced_cpu_ms_median": round(r_cpu, 2), "admm_ms_median": round(a_ms, 2),
                            "admm_cpu_ms_median": round(a_cpu, 2), "admm_iterations": a.iterations,
@@ -226,7 +237,7 @@ def projection_config(n: int, m: int, amp: float, repeats: int, seed: int = 0) -
             out.update(map_abs_diff_vs_cvxpy=float((fr - fv(ref.theta)).abs().max()),
                        clarabel_map_abs_diff_vs_cvxpy=float((fc - fv(ref.theta)).abs().max()))
     if a.ok and c.ok:
-        fa, fc = fv(a.theta), fv(c.theta)
+        fa, fc = fv(a.theta.cpu()), fv(c.theta)
         out.update(admm_objective=a.objective,
                    admm_objective_rel_diff_vs_clarabel=(a.objective - c.objective) / max(1e-300, abs(c.objective)),
                    admm_map_abs_diff_vs_clarabel=float((fa - fc).abs().max()))
@@ -236,8 +247,9 @@ def projection_config(n: int, m: int, amp: float, repeats: int, seed: int = 0) -
     return out
 
 
-def batch_config(n: int, m: int, amp: float, B: int, repeats: int, seed: int = 0) -> Dict[str, Any]:
-    """One ``"projection_batch"`` record: ``B`` maps by one batched ADMM call and by ``B`` single calls."""
+def batch_config(n: int, m: int, amp: float, B: int, repeats: int, seed: int = 0, device: str = "cpu") -> Dict[str, Any]:
+    """One ``"projection_batch"`` record: ``B`` maps by one batched ADMM call and by ``B`` single
+    calls, on ``device`` (the ratios are of process CPU time on the CPU, of wall time on a GPU)."""
     from torchppm import Projector
 
     dom = Domain.from_shape(257, 257)
@@ -254,14 +266,18 @@ def batch_config(n: int, m: int, amp: float, B: int, repeats: int, seed: int = 0
         P.append(pts)
         Fr.append(normalized_frames(proj.socp.similarity(th, pts)[0]))
         Th.append(th)
-    adm = ProjectionADMM(proj.socp.param, proj.gram, proj.kind, proj.socp.K, proj.delta)
+    adm = ProjectionADMM(proj.socp.param, proj.gram, proj.kind, proj.socp.K, proj.delta, device=device)
+    gpu = torch.device(device).type != "cpu"
+    clock = time.perf_counter if gpu else time.process_time
+    adm.solve(P[:1], Fr[:1], Th[:1])   # the device's kernels and allocations: not timed
 
     def cpu(fn):
         ts, res = [], None
         for _ in range(repeats):
-            t = time.process_time()
+            t = clock()
             res = fn()
-            ts.append(1e3 * (time.process_time() - t))
+            _synchronize(device)
+            ts.append(1e3 * (clock() - t))
         return res, statistics.median(ts)
 
     batch, b_cpu = cpu(lambda: adm.solve(P, Fr, Th))
@@ -272,7 +288,7 @@ def batch_config(n: int, m: int, amp: float, B: int, repeats: int, seed: int = 0
         one_cpu.append(c)
     diff = max(float((a.theta - s_.theta).abs().max()) for a, s_ in zip(batch, singles))
     return {"bench": "projection_batch", "basis": "bspline", "n": n, "m": m, "amplitude": amp, "B": B,
-            "repeats": repeats, "batch_cpu_ms_median": round(b_cpu, 2),
+            "repeats": repeats, "device": str(device), "clock": "wall" if gpu else "process CPU", "batch_cpu_ms_median": round(b_cpu, 2),
             "single_cpu_ms_median": round(statistics.median(one_cpu), 2), "singles_cpu_ms_sum": round(sum(one_cpu), 2),
             "batch_over_one": round(b_cpu / statistics.median(one_cpu), 2),
             "batch_over_sum": round(b_cpu / sum(one_cpu), 2),
@@ -290,7 +306,15 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--no-gaussian", action="store_true")
     ap.add_argument("--projection-only", action="store_true", help="only the projection records")
     ap.add_argument("--threads", type=int, default=1, help="torch and BLAS threads (default 1)")
+    ap.add_argument("--device", default="cpu",
+                    help="the ADMM projection's device, e.g. cuda (the projection records; default cpu)")
     args = ap.parse_args(argv)
+    try:
+        dev = torch.device(args.device)
+    except RuntimeError as exc:
+        ap.error(f"--device: {exc}")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        ap.error(f"--device {args.device}: CUDA is not available on this machine")
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(max(1, args.threads))
     try:  # scipy's LAPACK (band Cholesky of the ADMM x-update) threads as well
@@ -311,7 +335,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     Zall = dom.collocation_grid(n=40).points  # 1600 collocation points
     header = {"bench": "socp_step_env", "python": platform.python_version(), "torch": torch.__version__,
               "cpus": os.cpu_count(), "machine": platform.machine(), "quick": bool(args.quick),
-              "threads": args.threads}
+              "threads": args.threads, "device": args.device}
+    if dev.type == "cuda":
+        header["gpu"] = torch.cuda.get_device_name(dev)
     try:
         import clarabel
         import cvxpy
@@ -324,10 +350,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not args.quick:
         proj_configs += [(1024, 1600, a) for a in (0.01, 0.02)]
     for n, m, amp in proj_configs:
-        rec = projection_config(n, m, amp, 3 if args.quick else 5)
+        rec = projection_config(n, m, amp, 3 if args.quick else 5, device=args.device)
         lines.append(rec)
         print(json.dumps(rec), flush=True)
-    rec = batch_config(256, 400, 0.04, 8, 3 if args.quick else 5)
+    rec = batch_config(256, 400, 0.04, 8, 3 if args.quick else 5, device=args.device)
     lines.append(rec)
     print(json.dumps(rec), flush=True)
     if args.projection_only:

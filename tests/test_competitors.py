@@ -11,6 +11,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from scipy import ndimage
 
 from benchmarks import _competitors as C
@@ -135,3 +136,36 @@ def test_registration_records_carry_machine_info_and_seconds():
     assert rec["time_ratio_vs_elastix"] is None and rec["cpu_seconds"] >= 0
     assert rec["epe_mean_px"] < 0.05 and rec["folds"] == 0
     json.dumps(rec, allow_nan=False)  # strict JSON (non-finite -> null)
+
+
+@pytest.mark.parametrize("script", ["registration", "solver", "certify"])
+def test_benchmark_device_option_without_cuda_is_a_usage_error(script, capsys):
+    # --device cuda on a machine without CUDA: argparse's usage error (exit 2) naming the option,
+    # before any measurement
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    import importlib
+
+    mod = importlib.import_module(f"benchmarks.{script}")
+    argv = {"registration": ["--methods", "torchppm", "--pairs", "identity"], "solver": ["--projection-only"],
+            "certify": ["--batch-only"]}[script]
+    with pytest.raises(SystemExit) as exc:
+        mod.main(argv + ["--device", "cuda"])
+    assert exc.value.code == 2
+    err = capsys.readouterr()
+    assert "--device cuda: CUDA is not available" in err.err and err.out == ""
+
+
+def test_torchppm_record_names_its_device_and_certificate():
+    from benchmarks import registration as R
+
+    (rec,) = R.benchmark_pair("smooth", ["torchppm"], {"torchppm": {"device": "cpu", "max_iter": 20}})
+    assert rec["device"] == "cpu" and rec["settings"]["device"] == "cpu"
+    assert rec["epe_mean_px"] < 0.1 and rec["folds"] == 0 and rec["globally_injective"]
+
+
+def test_certify_batch_line_on_the_cpu_device_equals_the_loop():
+    from benchmarks import certify as B
+
+    rec = B.batch_line(repeats=1, n_maps=2, size=64, grid=6, device="cpu")
+    assert rec["device"] == "cpu" and rec["same_as_loop"] and rec["all_certified"]
