@@ -44,6 +44,11 @@ from torchppm import BSplineBasis, Domain, GaussianBasis, PlanarMap, TPSBasis
 from torchppm._threads import torch_threads
 from torchppm.certificate import certify, certify_adaptive, certify_batch, local_modulus, paper_modulus, strategy2
 
+if __package__:  # imported as benchmarks.certify
+    from ._device import check_device
+else:  # run as a script: benchmarks/ is the first entry of sys.path
+    from _device import check_device
+
 __all__ = ["SEED", "BASES", "one_throughput", "bent_bar", "bar_lines", "twist_map", "adaptive_line",
            "machine_info", "batch_line", "main"]
 
@@ -285,8 +290,7 @@ def main(argv: Optional[List[str]] = None) -> None:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.device is not None and torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
-        ap.error(f"--device {args.device}: CUDA is not available on this machine")
+    check_device(ap, args.device)
     if args.one:
         b, n, meth, rep = args.one
         print(json.dumps(one_throughput(b, int(n), meth, int(rep))), flush=True)

@@ -66,8 +66,10 @@ from torchppm._json import dumps, to_jsonable
 
 if __package__:  # imported as benchmarks.registration
     from . import _competitors as C
+    from ._device import check_device
 else:  # run as a script: benchmarks/ is the first entry of sys.path
     import _competitors as C
+    from _device import check_device
 
 __all__ = [
     "PAIRS",
@@ -409,13 +411,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         from torchppm._threads import set_threads
 
         set_threads(a.threads)
-    if a.device is not None:
-        try:
-            dev = torch.device(a.device)
-        except RuntimeError as exc:
-            p.error(f"--device: {exc}")
-        if dev.type == "cuda" and not torch.cuda.is_available():
-            p.error(f"--device {a.device}: CUDA is not available on this machine")
+    check_device(p, a.device)
     pairs = a.pairs or (list(QUICK_PAIRS) if a.quick else list(PAIRS))
     tpp = dict(K=a.K, grid=a.grid, levels=a.levels)
     if a.device is not None:

@@ -55,6 +55,11 @@ from torchppm import BSplineBasis, Domain
 from torchppm.collocation import normalized_frames
 from torchppm.socp import DistortionSOCP, InfeasibleError, ProjectionADMM, Prox, ReducedProjection
 
+if __package__:  # imported as benchmarks.solver
+    from ._device import check_device, synchronize
+else:  # run as a script: benchmarks/ is the first entry of sys.path
+    from _device import check_device, synchronize
+
 log = logging.getLogger("benchmarks.solver")
 
 BSPLINE_GRIDS = {36: 6, 64: 8, 144: 12, 256: 16, 1024: 32}
@@ -163,12 +168,6 @@ def run_config(kind: str, n: int, m: int, steps: int, cvxpy_steps: int, dom: Dom
     return out
 
 
-def _synchronize(device: str) -> None:
-    """Wait for the device's queued work (CUDA timings; a no-op on the CPU)."""
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def projection_config(n: int, m: int, amp: float, repeats: int, seed: int = 0, device: str = "cpu") -> Dict[str, Any]:
     """One ``"projection"`` record: reduced vs Clarabel (whole active set) vs cvxpy; the ADMM
     solver on ``device`` (the others on the CPU)."""
@@ -199,7 +198,7 @@ def projection_config(n: int, m: int, amp: float, repeats: int, seed: int = 0, d
         for _ in range(repeats):
             t, tc = time.perf_counter(), time.process_time()
             res = fn()
-            _synchronize(device)
+            synchronize(device)
             ms.append(1e3 * (time.perf_counter() - t))
             cpu.append(1e3 * (time.process_time() - tc))
         return res, statistics.median(ms), statistics.median(cpu)
@@ -276,7 +275,7 @@ def batch_config(n: int, m: int, amp: float, B: int, repeats: int, seed: int = 0
         for _ in range(repeats):
             t = clock()
             res = fn()
-            _synchronize(device)
+            synchronize(device)
             ts.append(1e3 * (clock() - t))
         return res, statistics.median(ts)
 
@@ -309,12 +308,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--device", default="cpu",
                     help="the ADMM projection's device, e.g. cuda (the projection records; default cpu)")
     args = ap.parse_args(argv)
-    try:
-        dev = torch.device(args.device)
-    except RuntimeError as exc:
-        ap.error(f"--device: {exc}")
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        ap.error(f"--device {args.device}: CUDA is not available on this machine")
+    dev = check_device(ap, args.device)
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(max(1, args.threads))
     try:  # scipy's LAPACK (band Cholesky of the ADMM x-update) threads as well
