@@ -37,7 +37,8 @@ socp.cones.to_frame`, so the rows of ``G`` already hold the frames and the z-upd
   equality-constrained problem is solved through its Schur complement (``W^-1`` dense, a few
   dozen pieces); pieces with negative multipliers leave, violated points enter, and the
   linearisation moves to the projection of the answer (a sequential QP, up to 10 solves,
-  abandoned when the violation grows tenfold). Tried on the warm start itself, after the
+  abandoned when the violation grows tenfold or when more than half of the pieces are still
+  wrong at the second solve). Tried on the warm start itself, after the
   first iteration and every ``polish_every`` iterations.
 
 Cost per iteration: two sparse products (``16`` columns per gradient row for cubic
@@ -270,7 +271,7 @@ class ProjectionADMM:
     def _data(self, points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat: Sequence[Any]) -> dict:
         """Padded per-map data (:func:`~torchppm.socp.admm_parts.assemble`) in this solver's backend."""
         D = assemble(points, frames, theta_hat, self)
-        D["G_host"], D["y0_host"], D["rhs_host"] = D["G"], D["y0"], D["rhs"]
+        D["y0_host"], D["rhs_host"] = D["y0"], D["rhs"]
         D["G"], D["GT"], D["y0"], D["rhs"] = self._sparse(D["G"]), self._sparse(D["GT"]), self._arr(D["y0"]), self._arr(D["rhs"])
         if self._lin.mode == "torch":
             D["H"] = self._arr(np.stack(D["H"]))
