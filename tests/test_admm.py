@@ -9,7 +9,7 @@ import torch
 from torchppm import BSplineBasis, Domain, PlanarMap, Projector
 from torchppm.mapping import evaluate
 from torchppm.socp import ADMMSettings, ProjectionADMM, Prox, project_distortion_set
-from torchppm.socp.admm_parts import Polish
+from torchppm.socp.polish import Polish
 
 F64 = torch.float64
 DOM = Domain.from_shape(33, 33)

@@ -31,7 +31,7 @@ socp.cones.to_frame`, so the rows of ``G`` already hold the frames and the z-upd
   ``(z, u) -> (z+, u+)``, restarted when the fixed-point residual grows or ``rho`` changes;
 * **rho** adapts to the ratio of the relative primal and dual residuals (OSQP rule, factor >= 5;
   at the first residual check and every fourth after it);
-* **polish** (OSQP style, :class:`~torchppm.socp.admm_parts.Polish`): the pieces of the point
+* **polish** (OSQP style, :class:`~torchppm.socp.polish.Polish`): the pieces of the point
   sets (cone (23a+c) and half-space (26), or (28a, b)) where the iterate's ``z`` lies on the
   boundary with a dual above 1e-2 of the largest are linearised at ``z`` and the
   equality-constrained problem is solved through its Schur complement (``W^-1`` dense, a few
@@ -86,7 +86,8 @@ import torch
 
 from .._checks import check_bool, check_choice, check_int, check_number
 from .assembly import constraint_violation, similarity_at
-from .admm_parts import Anderson, Polish, XUpdate, assemble, host, warm_start
+from .admm_parts import Anderson, XUpdate, assemble, host, warm_start
+from .polish import Polish
 from .cones import frame_violation, from_frame, ops, project_frame_set
 from .objective import Parametrisation
 from .problem import PreparedPoints
@@ -116,7 +117,7 @@ class ADMMSettings:
         margin: the bound inside the iterations is ``K (1 - margin)`` (``delta (1 + margin)``),
             in ``[0, 0.1]``.
         polish: try the KKT solve on the boundary pieces of the iterate (:class:`~torchppm.socp.
-            admm_parts.Polish`) after the first iteration and every ``polish_every`` after it.
+            polish.Polish`) after the first iteration and every ``polish_every`` after it.
 
     >>> ADMMSettings().alpha, ADMMSettings(max_iter=50).max_iter
     (1.6, 50)
@@ -411,7 +412,7 @@ class ProjectionADMM:
 
     def _try_polish(self, which: np.ndarray, D: dict, xu: list, z: Any, u: Any, rho: np.ndarray,
                     points: Sequence[PreparedPoints], res: dict, done: np.ndarray, polished: np.ndarray, it: int) -> None:
-        """:meth:`Polish.run <torchppm.socp.admm_parts.Polish.run>` the maps ``which`` from the iterate ``(z, u)``; an answer becomes the
+        """:meth:`Polish.run <torchppm.socp.polish.Polish.run>` the maps ``which`` from the iterate ``(z, u)``; an answer becomes the
         map's result (``res``, ``done``, ``polished`` updated in place) with the scaled duals
         ``u = lambda / (rho e^2)`` of its multipliers (the next solve's warm start)."""
         nc = len(self.fc)

@@ -9,8 +9,7 @@ acceleration.
 * :class:`XUpdate`: factorisations and solves of ``(W + rho H) X = R`` (LAPACK band or dense
   Cholesky on numpy arrays, batched dense Cholesky in torch);
 * :class:`Anderson`: type-II Anderson acceleration of the ADMM fixed-point map;
-* :class:`Polish`, :func:`pieces`: the KKT solve on the boundary pieces of an iterate (the
-  finish of a solve).
+(the KKT finish of a solve, :class:`~torchppm.socp.polish.Polish`, is in :mod:`torchppm.socp.polish`).
 
 >>> XUpdate(np.eye(3), "numpy", torch.device("cpu")).mode
 'band'
@@ -18,7 +17,6 @@ acceleration.
 from __future__ import annotations
 
 import logging
-import math
 from typing import Any, Optional, Sequence
 
 import numpy as np
@@ -26,24 +24,15 @@ import scipy.sparse as sp
 import torch
 from scipy.linalg import lapack
 
-from .cones import frame_violation, ops, project_frame_set, to_frame
+from .cones import ops, project_frame_set, to_frame
 from .problem import PreparedPoints
 
-__all__ = ["assemble", "warm_start", "XUpdate", "Anderson", "Polish", "pieces", "host"]
+__all__ = ["assemble", "warm_start", "XUpdate", "Anderson", "host"]
 
 log = logging.getLogger(__name__)
 
 #: band Cholesky (CPU) when the bandwidth is below this fraction of the size
 _BAND_FRACTION = 0.25
-#: the polish keeps ``W^-1`` densely up to this size
-_DENSE_INVERSE = 600
-#: the polish starts from the pieces whose point has a dual above this fraction of the largest
-_POLISH_DUAL = 1e-2
-#: the polish gives up when, from its second solve on, more than this fraction of its pieces are
-#: wrong (negative multipliers plus violated points): on 600 polishes of the bundled ``swirl``
-#: registration (K = 2 and 3) no successful one had that many, while cold random problems
-#: (``benchmarks/solver.py``) went on for all 10 solves without an answer
-_POLISH_UNSETTLED = 0.5
 
 
 def host(a: Any) -> np.ndarray:
@@ -288,171 +277,6 @@ def assemble(points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat:
     return dict(G=G, GT=GT, y0=to_frame(g0, d), d=d, H=H, rhs=rhs, m=m, th=ths, trH=trH, e2=e2,
                 rows=(idx, vals))
 
-
-
-def pieces(z: np.ndarray, kind: str, K: float, delta: float):
-    """The two constraint functions of each point's set at frame coordinates ``z: (m, 4)`` and
-    their gradients: ``c (m, 2)``, ``n (m, 2, 4)`` (iso: ``|(alpha, beta)| + |J_A| - K`` (23a+c),
-    ``1/K - alpha + |J_A|`` (26); conf: ``|J_A| - k alpha``, ``|J_A| - alpha + delta`` (28a, b)),
-    and ``apex (m,)``: ``J_A = 0``, where the gradients do not exist."""
-    a, b, A1, A2 = z[:, 0], z[:, 1], z[:, 2], z[:, 3]
-    r = np.hypot(A1, A2)
-    apex = r <= 1e-12
-    ir = 1.0 / np.where(apex, 1.0, r)
-    n = np.zeros((len(z), 2, 4))
-    n[:, :, 2], n[:, :, 3] = (A1 * ir)[:, None], (A2 * ir)[:, None]
-    if kind == "iso":
-        s = np.hypot(a, b)
-        i_s = 1.0 / np.where(s > 0, s, 1.0)
-        c = np.stack([s + r - K, 1.0 / K - a + r], 1)
-        n[:, 0, 0], n[:, 0, 1], n[:, 1, 0] = a * i_s, b * i_s, -1.0
-    else:
-        kk = (K - 1.0) / (K + 1.0)
-        c = np.stack([r - kk * a, r - a + delta], 1)
-        n[:, 0, 0], n[:, 1, 0] = -kk, -1.0
-    return c, n, apex
-
-
-class Polish:
-    """The equality-constrained finish of an ADMM solve (OSQP-style polishing): with the pieces
-    of the point sets an iterate has on its boundary (rows ``N`` of their linearisations at the
-    iterate's ``z``, ``N x <= h``), solve the KKT system
-
-        W x + N^T nu = r,   N x = h      (the objective ``1/2 x^T W x - r^T x``)
-
-    through its Schur complement ``(N W^-1 N^T) nu = N W^-1 r - h`` (``W^-1`` by the host band
-    or dense factor of ``W`` + a ``1e-12 trace / nc`` ridge, ``W`` block diagonal in ``u``,
-    ``v``). Host numpy throughout (the pieces are few).
-
-    >>> Polish(XUpdate(np.eye(3), "numpy", torch.device("cpu"))).band
-    True
-    """
-
-    def __init__(self, lin: XUpdate) -> None:
-        nc = self.nc = lin.nc
-        ridge = 1e-12 * float(np.trace(lin.W)) / max(nc, 1)
-        self.band = nc > 0 and lin.bw < max(8, _BAND_FRACTION * nc)
-        if self.band:
-            Wb = lin._Wband(lin.bw).copy()
-            Wb[0] += ridge
-            self.F, info = lapack.dpbtrf(Wb, lower=1)
-        else:
-            self.F, info = lapack.dpotrf(lin.W + ridge * np.eye(nc), lower=1, clean=0)
-        self.ok = info == 0
-        # W^-1 itself when it is small: the Schur complement is then sparse-times-dense products
-        self.Winv = self._solve(np.eye(nc)) if self.ok and nc <= _DENSE_INVERSE else None
-
-    def unconstrained(self, r: np.ndarray) -> np.ndarray:
-        """``W^-1 r`` for ``r: (2, nc)`` -> ``(2 nc,)`` (``u`` then ``v``)."""
-        return self._solve(r.T).T.reshape(-1)
-
-    def _solve(self, R: np.ndarray) -> np.ndarray:
-        """``W^-1 R`` for ``R: (nc, k)``."""
-        return (lapack.dpbtrs if self.band else lapack.dpotrs)(self.F, R, lower=1)[0]
-
-    def kkt(self, cols: np.ndarray, vals: np.ndarray, y0: np.ndarray, xu: np.ndarray, z: np.ndarray,
-            act: np.ndarray, c: np.ndarray, n: np.ndarray):
-        """One KKT solve: the map's frame rows point by point, ``cols (m, k)`` and ``vals (m, 4,
-        2k)`` (:func:`assemble`'s ``rows``), ``y0 (m, 4)``, ``xu (2 nc,)`` the unconstrained
-        minimiser ``W^-1 r``, pieces ``act (m, 2)`` linearised at ``z (m, 4)`` with values ``c``
-        and gradients ``n`` (:func:`pieces`). Returns ``(x (2 nc,), nu (na,))`` or ``None`` (a
-        singular Schur complement)."""
-        nc = self.nc
-        pi, pj = np.nonzero(act)
-        na = len(pi)
-        if na == 0:
-            return xu.copy(), np.zeros(0)
-        g = n[pi, pj]                                                   # (na, 4)
-        k = cols.shape[1]
-        V = np.einsum("ar,arc->ac", g, vals[pi])                       # a piece's row: sum_r g_r G[4 i + r]
-        ptr = np.arange(0, na * k + 1, k)
-        # (sparse products: single-threaded, where a threaded BLAS on these small blocks competes with torch)
-        Nu = sp.csr_matrix((V[:, :k].ravel(), cols[pi].ravel(), ptr), shape=(na, nc))
-        Nv = sp.csr_matrix((V[:, k:].ravel(), cols[pi].ravel(), ptr), shape=(na, nc))
-        h = np.einsum("ak,ak->a", g, z[pi] - y0[pi]) - c[pi, pj]
-        if self.Winv is not None:                                       # W^-1 N^T (W symmetric)
-            Yu, Yv = (Nu @ self.Winv).T, (Nv @ self.Winv).T
-        else:
-            Y = self._solve(np.concatenate([Nu.T.toarray(), Nv.T.toarray()], 1))
-            Yu, Yv = Y[:, :na], Y[:, na:]
-        Sc = Nu @ Yu + Nv @ Yv
-        Sc = 0.5 * (Sc + Sc.T)
-        Sc[np.diag_indices(na)] += 1e-12 * max(float(np.trace(Sc)) / na, 1e-300)
-        Lc, info = lapack.dpotrf(Sc, lower=1, clean=0)
-        if info != 0:
-            return None
-        nu = lapack.dpotrs(Lc, Nu @ xu[:nc] + Nv @ xu[nc:] - h, lower=1)[0]
-        return xu - np.concatenate([Yu @ nu, Yv @ nu]), nu
-
-    def run(self, solver: Any, D: dict, b: int, xu: np.ndarray, z: np.ndarray, u: np.ndarray, mb: int,
-            rounds: int = 10) -> Optional[tuple]:
-        """The polish of map ``b`` of ``solver`` (a :class:`~torchppm.socp.ProjectionADMM`, data
-        ``D`` of :func:`assemble` with host copies) from the pieces where its iterate ``(z, u)``
-        (frame coordinates, ``(m, 4)``, host) lies on the boundary with a dual above
-        ``_POLISH_DUAL`` of the largest: pieces with a negative multiplier leave and violated
-        points' pieces enter, all linearised again at the projection of the answer (a
-        sequential QP), for up to ``rounds`` solves. Returns ``(x (2 nc,), z (m, 4), lambda
-        (m, 4))`` (``z`` the projection of the answer, ``lambda`` the multipliers in frame
-        coordinates) once every multiplier is ``>= 0``, the true constraints hold at the points
-        to half the acceptance tolerance and the answer lies within ``eps_prim`` of the points
-        it was linearised at (the linearisation error is of second order in that distance);
-        ``None`` when that does not happen (the violation grows tenfold, the linearisation does
-        not contract, more than :data:`_POLISH_UNSETTLED` of the pieces are wrong from the second
-        solve on, an active piece at ``J_A = 0``, or ``rounds``)."""
-        S, m, nc = solver.settings, len(z), self.nc
-        if not self.ok or mb == 0:
-            return None
-        kind, K_in, d_in = solver.kind, solver.K_in, solver.delta_in
-        cols, vals = D["rows"][0][b], D["rows"][1][b]
-        y0 = D["y0_host"][b]
-        tol = 1e-6 * max(1.0, solver.K)
-        real = np.arange(m) < mb
-        c, n, apex = pieces(z, kind, K_in, d_in)
-        un = np.abs(u).max(1)
-        act = (c >= -1e-9 * max(1.0, solver.K)) & ((un > _POLISH_DUAL * max(float(un.max()), 1e-300)) & real)[:, None]
-        prev = prev_step = math.inf
-        for r in range(rounds):
-            if (act.any(1) & apex).any():      # J_A = 0 on an active piece: no gradient, leave it to the iterations
-                log.debug("polish: an active piece at J_A = 0")
-                return None
-            out = self.kkt(cols, vals, y0, xu, z, act, c, n)
-            if out is None:
-                log.debug("polish: singular Schur complement")
-                return None
-            x, nu = out
-            y = np.einsum("irc,ic->ir", vals, np.concatenate([x[:nc][cols], x[nc:][cols]], 1)) + y0
-            neg = nu < -1e-9 * max(float(np.abs(nu).max()) if nu.size else 0.0, 1e-300)
-            viol = frame_violation(y, solver.kind, solver.K, solver.delta)
-            bad = (viol > 0.5 * tol) & real
-            pi, pj = np.nonzero(act)
-            step = float(np.abs(y[pi] - z[pi]).max()) if pi.size else 0.0
-            settled = not neg.any() and not bad.any()
-            if settled and step <= S.eps_prim:
-                lam = np.zeros((m, 4))
-                np.add.at(lam, pi, nu[:, None] * n[pi, pj])
-                return x, project_frame_set(y, kind, K_in, d_in), lam
-            worst = float(viol[:mb].max())
-            log.debug("polish: %d pieces, %d negative, %d points violated (max %.3g), step %.3g",
-                      pi.size, int(neg.sum()), int(bad.sum()), worst, step)
-            if worst > max(tol, 10.0 * prev):   # diverging: the pieces are not those of the answer
-                log.debug("polish: diverging")
-                return None
-            if settled and step > 0.5 * prev_step:
-                # the pieces are settled but the linearisation does not contract (the curvature of
-                # the boundaries times the multipliers is not small against W): leave it to the iterations
-                log.debug("polish: the linearisation does not contract")
-                return None
-            if r >= 1 and int(neg.sum()) + int(bad.sum()) > _POLISH_UNSETTLED * pi.size:
-                # a second linearisation that still has most pieces wrong: far from the answer's pieces
-                log.debug("polish: the pieces do not settle")
-                return None
-            prev, prev_step = worst, step if settled else math.inf
-            act[pi[neg], pj[neg]] = False
-            act |= (pieces(y, kind, K_in, d_in)[0] > 0) & bad[:, None]   # violated points enter
-            z = project_frame_set(y, kind, K_in, d_in)
-            c, n, apex = pieces(z, kind, K_in, d_in)
-        log.debug("polish: no answer in %d rounds", rounds)
-        return None
 
 
 def warm_start(solver: Any, D: dict, x: Any, rho: np.ndarray, warm: Optional[Sequence[Any]],
