@@ -402,9 +402,11 @@ def test_ncc_second_derivative_raises_instead_of_being_wrong():
 @pytest.mark.parametrize("kernel", ["gaussian", "bspline"])
 @pytest.mark.parametrize("weights", ["none", "with_zeros"])
 @pytest.mark.parametrize("constant_item", [False, True])
-def test_mi_gradient_matches_autograd_and_finite_differences(kernel, weights, constant_item):
+@pytest.mark.parametrize("bins", [8, 32])
+def test_mi_gradient_matches_autograd_and_finite_differences(kernel, weights, constant_item, bins):
     """mi_similarity's closed-form gradient (a moving image against fixed memberships) equals
-    autograd's through the same forward, and finite differences."""
+    autograd's through the same forward, and finite differences (8 bins: the kernel on every
+    bin; 32: on the window of bins around each pixel's)."""
     from torchppm.metrics import mi as M
 
     g = torch.Generator().manual_seed(11)
@@ -419,19 +421,42 @@ def test_mi_gradient_matches_autograd_and_finite_differences(kernel, weights, co
         w = torch.rand(B, 1, H, W, dtype=torch.float64, generator=g) + 0.1
         w[:, :, :2] = 0.0
     n = B * C
-    pb = M._parzen(M._normalise01(b, w).reshape(n, H * W), 8, kernel, None)
+    pb = M._parzen(M._normalise01(b, w).reshape(n, H * W), bins, kernel, None)
     pw = (torch.full((n, H * W), 1.0 / (H * W), dtype=torch.float64) if w is None
           else (w.expand(B, C, H, W).reshape(n, H * W) / w.expand(B, C, H, W).reshape(n, H * W).sum(1, keepdim=True)))
     sel = None if w is None else (w > 0).expand(B, C, H, W).reshape(n, H * W)
-    r = M._MI.apply(a.reshape(n, H * W), pb, pw, sel, 8, kernel, None)
-    r0 = M._mi_of(M._parzen(M._normalise01(a, w).reshape(n, H * W), 8, kernel, None), pb, pw)[0]
+    r = M._MI.apply(a.reshape(n, H * W), pb, pw, sel, bins, kernel, None)
+    r0 = M._mi_of(M._parzen(M._normalise01(a, w).reshape(n, H * W), bins, kernel, None), pb, pw)[0]
     torch.testing.assert_close(r, r0, rtol=0, atol=1e-15)
     up = torch.randn(n, dtype=torch.float64, generator=g)
     torch.testing.assert_close(torch.autograd.grad(r, a, up)[0], torch.autograd.grad(r0, a, up)[0], rtol=0, atol=1e-14)
     if not constant_item:   # a constant item's min = max: not differentiable there
-        assert torch.autograd.gradcheck(lambda t: M._MI.apply(t.reshape(n, H * W), pb, pw, sel, 8, kernel, None),
+        assert torch.autograd.gradcheck(lambda t: M._MI.apply(t.reshape(n, H * W), pb, pw, sel, bins, kernel, None),
                                         (a,), eps=1e-7, atol=1e-6)
     # the public function takes this path, and the same numbers as the autograd one
-    (ga,) = torch.autograd.grad(mi_similarity(a, b, bins=8, mask=w, kernel=kernel).sum(), a)
-    (gb,) = torch.autograd.grad(mi_similarity(a, b.requires_grad_(True), bins=8, mask=w, kernel=kernel).sum(), a)
+    (ga,) = torch.autograd.grad(mi_similarity(a, b, bins=bins, mask=w, kernel=kernel).sum(), a)
+    (gb,) = torch.autograd.grad(mi_similarity(a, b.requires_grad_(True), bins=bins, mask=w, kernel=kernel).sum(), a)
     torch.testing.assert_close(ga, gb, rtol=0, atol=1e-14)   # (b requiring a gradient: autograd path)
+
+
+@pytest.mark.parametrize("kernel,sigma", [("gaussian", None), ("gaussian", 0.02), ("gaussian", 0.2),
+                                          ("bspline", None), ("bspline", 0.05)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_windowed_parzen_memberships_equal_every_bin(kernel, sigma, dtype):
+    # the weights on the window of bins around each pixel's nearest centre are the weights on
+    # every bin: the others are below the Gaussian's cut or outside the B-spline's support
+    from torchppm.metrics import mi as M
+
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(2, 500, generator=g, dtype=torch.float64).to(dtype)
+    x[0, :6] = torch.tensor([0.0, 1.0, 0.5, 1 / 62, 31 / 62, 0.999999], dtype=dtype)  # ends and centres
+    for bins in (16, 32, 64):
+        centres = torch.linspace(0.0, 1.0, bins, dtype=dtype)
+        k = M._kernel(x[..., None] - centres, bins, kernel, sigma)[0]
+        ref = k / k.sum(-1, keepdim=True)
+        got = M._parzen(x, bins, kernel, sigma)
+        assert got.shape == ref.shape
+        torch.testing.assert_close(got, ref, rtol=0, atol=1e-6 if dtype == torch.float32 else 1e-14)
+    # the window is narrower than every bin for the defaults
+    assert M._half_width(32, "gaussian", None) == 4 and M._half_width(32, "bspline", None) == 2
+    assert M._half_width(8, "gaussian", None) == 8   # 9 bins would not be narrower than 8

@@ -40,17 +40,58 @@ def _normalise01(x: Tensor, w: Optional[Tensor]) -> Tensor:
 
 def _parzen(x: Tensor, bins: int, kernel: str, sigma: Optional[float]) -> Tensor:
     """Soft bin memberships ``(N, P) -> (N, P, bins)``, each row summing to 1."""
-    k = _kernel(x, bins, kernel, sigma)[0]
-    return k / k.sum(dim=-1, keepdim=True)
+    k, _, idx = _window_kernel(x, bins, kernel, sigma)
+    return _dense(k / k.sum(dim=-1, keepdim=True), idx, bins)
 
 
-def _kernel(x: Tensor, bins: int, kernel: str, sigma: Optional[float],
-            slope: bool = False) -> Tuple[Tensor, Optional[Tensor]]:
-    """The unnormalised Parzen weights ``k (N, P, bins)`` of intensities ``x (N, P)`` in
-    ``[0, 1]`` at the bin centres and, with ``slope``, their derivatives ``dk/dx``."""
+def _half_width(bins: int, kernel: str, sigma: Optional[float]) -> int:
+    """Bins on each side of a pixel's nearest bin centre that can have a non-zero Parzen weight
+    (Gaussian: above :data:`_PARZEN_CUT`; cubic B-spline: inside its support), or ``bins``
+    (every bin: the window would not be narrower)."""
     spacing = 1.0 / (bins - 1)
+    if kernel == "gaussian":
+        s = 0.5 * spacing if sigma is None else sigma
+        reach = math.sqrt(-2.0 * _PARZEN_LOG_CUT) * s      # |u| beyond this: weight below the cut
+    else:
+        reach = 2.0 * (spacing if sigma is None else sigma)
+    # the nearest centre is within half a bin of x: every bin with |u| < reach is within h of it
+    h = int(math.floor(reach / spacing + 0.5 + 1e-6))
+    return h if 2 * h + 1 < bins else bins
+
+
+def _window_kernel(x: Tensor, bins: int, kernel: str, sigma: Optional[float], slope: bool = False
+                   ) -> Tuple[Tensor, Optional[Tensor], Optional[Tensor]]:
+    """The Parzen weights of intensities ``x (N, P)`` in ``[0, 1]`` on the window of bins that can
+    be non-zero: ``(k, dk/dx or None, idx)``, each ``(N, P, w)``, ``idx`` the bins (``None``:
+    the window is every bin, in order). Bins of the window outside ``[0, bins)`` have weight 0
+    (their ``idx`` is clamped into the range). The same weights as on every bin: the others are
+    0 (below :data:`_PARZEN_CUT`, or outside the B-spline's support)."""
+    h = _half_width(bins, kernel, sigma)
     centres = torch.linspace(0.0, 1.0, bins, dtype=x.dtype, device=x.device)
-    u = x[..., None] - centres
+    if h >= bins:
+        k, dk = _kernel(x[..., None] - centres, bins, kernel, sigma, slope)
+        return k, dk, None
+    j = torch.round(x.detach() * (bins - 1)).to(torch.long)[..., None] + torch.arange(-h, h + 1, device=x.device)
+    inside = (j >= 0) & (j < bins)
+    j = j.clamp(0, bins - 1)
+    k, dk = _kernel(x[..., None] - centres[j], bins, kernel, sigma, slope)
+    k = k.masked_fill(~inside, 0.0)
+    dk = None if dk is None else dk.masked_fill(~inside, 0.0)
+    return k, dk, j
+
+
+def _dense(v: Tensor, idx: Optional[Tensor], bins: int) -> Tensor:
+    """Window values ``v (N, P, w)`` at bins ``idx`` (:func:`_window_kernel`) as ``(N, P, bins)``."""
+    if idx is None:
+        return v
+    return v.new_zeros(v.shape[:-1] + (bins,)).scatter_add_(-1, idx, v)
+
+
+def _kernel(u: Tensor, bins: int, kernel: str, sigma: Optional[float],
+            slope: bool = False) -> Tuple[Tensor, Optional[Tensor]]:
+    """The unnormalised Parzen weights ``k`` at offsets ``u = x - c`` of intensities ``x`` in
+    ``[0, 1]`` from bin centres ``c`` (any shape) and, with ``slope``, their derivatives ``dk/dx``."""
+    spacing = 1.0 / (bins - 1)
     if kernel == "gaussian":
         s = 0.5 * spacing if sigma is None else sigma
         k = _gauss(u, s)
@@ -182,22 +223,23 @@ class _MI(torch.autograd.Function):
         x = (a - lo[:, None]) / rng[:, None]
         if sel is not None:
             x = torch.where(sel, x, torch.zeros_like(x))
-        k, dk = _kernel(x, bins, kernel, sigma, slope=True)
+        k, dk, idx = _window_kernel(x, bins, kernel, sigma, slope=True)   # (n, P, w): the bins that can be > 0
         S = k.sum(dim=-1, keepdim=True)
         P = k / S
-        mi, joint, ma, mb = _mi_of(P, pb, pw)
+        mi, joint, ma, mb = _mi_of(_dense(P, idx, bins), pb, pw)
         ctx.save_for_backward(a, x, dk, S, P, joint, ma, mb, pb, pw, sel if sel is not None else a.new_zeros(()),
-                              lo, hi, span, rng)
-        ctx.sel_none = sel is None
+                              lo, hi, span, rng, idx if idx is not None else a.new_zeros((), dtype=torch.long))
+        ctx.sel_none, ctx.idx_none = sel is None, idx is None
         return mi
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, g: Tensor):
-        a, x, dk, S, P, joint, ma, mb, pb, pw, sel, lo, hi, span, rng = ctx.saved_tensors
+        a, x, dk, S, P, joint, ma, mb, pb, pw, sel, lo, hi, span, rng, idx = ctx.saved_tensors
         sel = None if ctx.sel_none else sel
         G = g[:, None, None] * (_dentropy(ma)[:, :, None] + _dentropy(mb)[:, None, :] - _dentropy(joint))
-        gP = pw[..., None] * torch.bmm(pb, G.transpose(1, 2))                  # (n, P, bins)
+        gP = torch.bmm(pb, G.transpose(1, 2))                                   # (n, P, bins)
+        gP = pw[..., None] * (gP if ctx.idx_none else gP.gather(-1, idx))       # on the window
         gx = ((gP * dk).sum(-1) - (gP * P).sum(-1) * dk.sum(-1)) / S[..., 0]    # (n, P)
         if sel is not None:
             gx = torch.where(sel, gx, torch.zeros_like(gx))
