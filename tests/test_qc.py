@@ -341,3 +341,31 @@ def test_load_field_itk(tmp_path):
     sitk.WriteImage(sitk.GetImageFromArray(np.zeros((5, 6))), str(tmp_path / "s.mha"))  # scalars
     with pytest.raises(ValueError, match="component"):
         load_field(tmp_path / "s.mha")
+
+
+def test_percentiles_of_a_large_field_by_order_statistics():
+    # above 4096 pixels the percentiles come from topk / kthvalue instead of a sort: the same
+    # numbers as numpy's (finite field) and as the sorted path (a field with folds: inf in the tail)
+    from torchppm import qc as Q
+
+    g = torch.Generator().manual_seed(3)
+    d = 0.2 * torch.randn(2, 90, 70, 2, generator=g, dtype=torch.float64)
+    rep = qc_report(d)
+    iso, conf = distortion_from_jacobian(jacobian_from_displacement(d))
+    assert iso.numel() > 4096 and rep.folds == 0
+    for q, v in ((50, rep.isometric_p50), (95, rep.isometric_p95), (99, rep.isometric_p99)):
+        assert v == pytest.approx(np.percentile(iso.numpy(), q), abs=1e-12)
+    for q, v in ((50, rep.conformal_p50), (95, rep.conformal_p95), (99, rep.conformal_p99)):
+        assert v == pytest.approx(np.percentile(conf.numpy(), q), abs=1e-12)
+    assert rep.isometric_max == iso.max().item() and rep.conformal_max == conf.max().item()
+    v = iso.reshape(-1).clone()
+    v[torch.randperm(v.numel(), generator=g)[:300]] = float("inf")   # 300 folds: p99 inside the inf tail
+    fast, vmax = Q._percentiles(v, (50.0, 95.0, 99.0, 97.6))
+    s = torch.sort(v).values
+    ref = []
+    for q in (50.0, 95.0, 99.0, 97.6):
+        p = q / 100 * (v.numel() - 1)
+        lo, hi = int(p), min(int(p) + 1, v.numel() - 1)
+        a, b = float(s[lo]), float(s[hi])
+        ref.append(a if a == b or p == lo else (float("inf") if b == float("inf") else a + (p - lo) * (b - a)))
+    assert fast == pytest.approx(tuple(ref), abs=1e-12) and vmax == float("inf") and fast[2] == float("inf")

@@ -218,23 +218,40 @@ class QCReport:
         return to_jsonable({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
 
 
-def _percentiles(sorted_v: Tensor, qs: Tuple[float, ...]) -> Tuple[float, ...]:
-    """Linear-interpolation percentiles of an ascending 1-D tensor that may end in ``inf``."""
-    n = sorted_v.numel()
+def _percentiles(v: Tensor, qs: Tuple[float, ...]) -> Tuple[Tuple[float, ...], float]:
+    """Linear-interpolation percentiles (``np.percentile``'s default) of a 1-D tensor that may
+    hold ``inf``, and its maximum. Only the order statistics the percentiles read are found:
+    the values from the lowest of them up by one ``topk`` when that tail is short, the others by
+    ``kthvalue`` (a full sort of a large field was most of the QC report's time); a tensor with
+    NaN is sorted (NaN last, as before)."""
+    n = v.numel()
+    pos = [q / 100.0 * (n - 1) for q in qs]
+    need = sorted({int(math.floor(p)) for p in pos} | {min(int(math.floor(p)) + 1, n - 1) for p in pos} | {n - 1})
+    if bool(torch.isnan(v).any()) or n <= 4096:
+        s = torch.sort(v).values
+        at = {i: float(s[i]) for i in need}
+    else:
+        tail = [i for i in need if i >= n - max(n // 16, 1)]   # a short upper tail: one topk
+        at = {}
+        if tail:
+            top = torch.topk(v, n - tail[0]).values              # descending: top[j] is order stat n-1-j
+            at.update({i: float(top[n - 1 - i]) for i in tail})
+        for i in need:
+            if i not in at:
+                at[i] = float(torch.kthvalue(v, i + 1).values)
     out = []
-    for q in qs:
-        pos = q / 100.0 * (n - 1)
-        lo = int(math.floor(pos))
+    for p in pos:
+        lo = int(math.floor(p))
         hi = min(lo + 1, n - 1)
-        frac = pos - lo
-        vlo, vhi = float(sorted_v[lo]), float(sorted_v[hi])
+        frac = p - lo
+        vlo, vhi = at[lo], at[hi]
         if frac == 0.0 or vlo == vhi:
             out.append(vlo)
         elif math.isinf(vhi):
             out.append(math.inf)
         else:
             out.append(vlo + frac * (vhi - vlo))
-    return tuple(out)
+    return tuple(out), at[n - 1]
 
 
 def _det_value(v: Tensor, k: int) -> float:
@@ -273,9 +290,8 @@ def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCRe
         det, iso, conf = det.reshape(-1), iso.reshape(-1), conf.reshape(-1)
         n = det.numel()
         folds = int((det <= 0).sum())
-        iso_s, conf_s = torch.sort(iso).values, torch.sort(conf).values
-        ip = _percentiles(iso_s, _PERCENTILES)
-        cp = _percentiles(conf_s, _PERCENTILES)
+        ip, iso_max = _percentiles(iso, _PERCENTILES)
+        cp, conf_max = _percentiles(conf, _PERCENTILES)
         report = QCReport(
             num_pixels=n,
             min_det=_det_value(det.min(), k),
@@ -284,9 +300,9 @@ def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCRe
             folds=folds,
             fold_fraction=folds / n,
             isometric_p50=ip[0], isometric_p95=ip[1], isometric_p99=ip[2],
-            isometric_max=float(iso_s[-1]),
+            isometric_max=iso_max,
             conformal_p50=cp[0], conformal_p95=cp[1], conformal_p99=cp[2],
-            conformal_max=float(conf_s[-1]),
+            conformal_max=conf_max,
         )
     if folds:
         logger.info("qc_report: %d of %d pixels folded (det J <= 0), min det %.3g",
