@@ -33,14 +33,32 @@ def test_level_objective_cache_is_exact():
     eye = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0]]] * 2, dtype=torch.float64)
     sub = (torch.arange(0, 48, 3), torch.arange(1, 48, 4))
     for s in (None, sub):
+        if s is not None:   # a sub-lattice gets its own table when it is asked for twice in a row
+            assert obj._fixed_memberships(crop(obj.fixed, s), None, slice(None), s) is None
         assert obj._fixed_memberships(crop(obj.fixed, s), None, slice(None), s) is not None  # the cache is used
-        a = obj(coeffs, eye, slice(None), s)
-        ga, = torch.autograd.grad(a.sum(), coeffs)
-        cache, obj._fixed_mi = obj._fixed_mi, None
-        b = obj(coeffs, eye, slice(None), s)
-        gb, = torch.autograd.grad(b.sum(), coeffs)
-        obj._fixed_mi = cache
-        assert torch.equal(a, b) and torch.equal(ga, gb)
+        for items in (slice(None), slice(1, 2)):
+            a = obj(coeffs[items], eye[items], items, s)
+            ga, = torch.autograd.grad(a.sum(), coeffs)
+            cache, obj._fixed_mi = obj._fixed_mi, None
+            b = obj(coeffs[items], eye[items], items, s)
+            gb, = torch.autograd.grad(b.sum(), coeffs)
+            obj._fixed_mi = cache
+            assert torch.equal(a, b) and torch.equal(ga, gb)
+
+
+def test_sub_lattice_table_is_that_lattice_s_own_and_random_ones_are_fresh():
+    # the table of a repeated sub-lattice is normalised by that lattice's range; a different
+    # sub-lattice object (a random draw) is not served from it
+    fixed, moving, g = _pair(2)
+    spec = LevelSpec((48, 48), BSplineBasis(Domain.from_shape(48, 48), (6, 6)), 0.0)
+    obj = LevelObjective(spec, fixed, moving, None, get_metric("mi"), True, alpha=1e-4)
+    sub = (torch.arange(1, 48, 5), torch.arange(2, 48, 5))
+    f = crop(obj.fixed, sub)
+    obj._fixed_memberships(f, None, slice(None), sub)
+    P = obj._fixed_memberships(f, None, slice(None), sub)
+    assert torch.equal(P, mi_memberships(f))
+    other = (sub[0].clone(), sub[1].clone())   # equal values, another draw
+    assert obj._fixed_memberships(f, None, slice(None), other) is None
 
 
 def test_parzen_cut_changes_mi_below_float32_rounding():

@@ -12,7 +12,8 @@ coordinates.
 """
 from __future__ import annotations
 
-from typing import Callable, Dict, Optional, Tuple
+from collections import deque
+from typing import Callable, Deque, Dict, Optional, Tuple
 
 import numpy as np
 import torch
@@ -24,7 +25,7 @@ from ..metrics import mi_memberships, mutual_information, unchecked
 from ..metrics._common import _masked_range
 from ..bases.bspline import BSplineBasis
 from ..warp import ALIGN_CORNERS, field_from_tables, field_tables, grid_field
-from .sampling import crop, lattice_index
+from .sampling import crop
 from .schedule import LevelSpec, pyramid_level
 
 __all__ = ["LevelObjective"]
@@ -100,12 +101,8 @@ class LevelObjective:
         self._fixed_metric = self.fixed.to(self.metric_dtype)  # cast once, not at every step
         self.alpha = float(alpha)
         self.interp = interp
-        # mutual information: the fixed image's Parzen memberships and intensity range, computed
-        # once per level; reused at every step whose pixels span the same range (the common case)
-        self._fixed_mi = None
-        if metric is mutual_information:
-            f = self._fixed_metric
-            self._fixed_mi = (mi_memberships(f), f.amin(dim=(-2, -1)), f.amax(dim=(-2, -1)))
+        # mutual information: the fixed image's Parzen memberships, computed when first needed
+        self._fixed_mi = _FixedMemberships(self._fixed_metric) if metric is mutual_information else None
         # B-splines: the separable factor tables of the level's lattice are constant, built
         # once here (float64, the numbers of grid_field) instead of at every step
         self._tables = (field_tables(self.basis, spec.shape, dtype=torch.float64, device=fixed.device)
@@ -162,21 +159,9 @@ class LevelObjective:
     def _fixed_memberships(self, fixed: torch.Tensor, m: Optional[torch.Tensor], items: slice,
                            sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Optional[torch.Tensor]:
         """The cached Parzen memberships of ``fixed`` (the level's fixed image on ``sub``) for
-        :func:`~torchppm.metrics.mutual_information`, ``(b C, h w, bins)``, when the intensity
-        range of its pixels of positive weight ``m`` is that of the whole level: its min-max
-        normalisation is then the same there, and pixels of weight 0 add nothing to the joint
-        histogram, so the MI is exactly the one computed afresh; else ``None``."""
-        if self._fixed_mi is None:
-            return None
-        P, lo, hi = self._fixed_mi
-        flo, fhi = _masked_range(fixed, m)
-        if not (torch.equal(flo, lo[items]) and torch.equal(fhi, hi[items])):
-            return None
-        b, c, H, W = self.fixed[items].shape
-        P = P.reshape(self.fixed.shape[0], c, H, W, -1)[items]
-        if sub is not None:   # one gather of the sub-lattice's rows of the (b c, H W, bins) table
-            return P.reshape(b * c, H * W, -1).index_select(1, lattice_index(sub, W).to(P.device))
-        return P.reshape(b * c, P.shape[2] * P.shape[3], -1)
+        :func:`~torchppm.metrics.mutual_information`, ``(b C, h w, bins)``, or ``None`` (MI
+        computes them afresh); see :class:`_FixedMemberships`."""
+        return None if self._fixed_mi is None else self._fixed_mi.get(fixed, m, items, sub)
 
     def weights(self, grid: torch.Tensor, items: slice,
                 sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Optional[torch.Tensor]:
@@ -213,3 +198,61 @@ class LevelObjective:
         """``E_bh`` (eq. 31) of the maps, ``(b,)``: ``theta^T Q theta`` summed over both components."""
         th = torch.cat([coeffs, affine.transpose(1, 2)], dim=1).to(torch.float64)
         return torch.einsum("bki,kl,bli->b", th, self.Q, th)
+
+
+#: sub-lattices remembered by :class:`_FixedMemberships` (one asked for again among them gets a table)
+_ASKED = 4
+
+
+class _FixedMemberships:
+    """The Parzen memberships of a level's fixed image ``(B, C, H, W)`` for mutual information,
+    each table with the intensity range it was normalised by: the whole lattice's (computed at
+    its first use) and that of the last sub-lattice asked for again within :data:`_ASKED` calls
+    (the fixed sub-lattice of Gauss-Newton steps on a large level, or the observed lattice of
+    sub-sampled steps; random sub-lattices, asked once each, are computed afresh by the metric).
+
+    A table serves a call when the intensity range of the call's pixels of positive weight
+    ``m`` is the table's: the min-max normalisation is then the same, pixels of weight 0 add
+    nothing to the joint histogram, and the MI is exactly the one computed afresh.
+
+    >>> f = torch.rand(1, 1, 8, 8, generator=torch.Generator().manual_seed(0))
+    >>> cache = _FixedMemberships(f)
+    >>> cache.get(f, None, slice(None), None).shape
+    torch.Size([1, 64, 32])
+    >>> sub = (torch.arange(0, 8, 2), torch.arange(0, 8, 2))
+    >>> [cache.get(crop(f, sub), None, slice(None), sub) is None for _ in range(2)]   # afresh, then its table
+    [True, False]
+    """
+
+    def __init__(self, fixed: torch.Tensor) -> None:
+        self.fixed = fixed
+        self._full: Optional[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = None
+        self._sub: Optional[Tuple[Tuple[torch.Tensor, torch.Tensor], Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]] = None
+        self._asked: Deque[Tuple[torch.Tensor, torch.Tensor]] = deque(maxlen=_ASKED)
+
+    def _table(self, sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        f = crop(self.fixed, sub)
+        return mi_memberships(f), f.amin(dim=(-2, -1)), f.amax(dim=(-2, -1))
+
+    def get(self, fixed: torch.Tensor, m: Optional[torch.Tensor], items: slice,
+            sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Optional[torch.Tensor]:
+        """The memberships ``(b C, h w, bins)`` of ``fixed`` (the fixed image's pairs ``items`` on
+        ``sub``, weights ``m``) from a table, or ``None``."""
+        same = lambda a, b: a is not None and a[0] is b[0] and a[1] is b[1]   # the same tensors
+        if sub is None:
+            self._full = self._full or self._table(None)
+            table = self._full
+        elif self._sub is not None and same(self._sub[0], sub):
+            table = self._sub[1]
+        elif any(same(a, sub) for a in self._asked):
+            table = self._table(sub)
+            self._sub = (sub, table)
+        else:
+            self._asked.append(sub)
+            return None
+        P, lo, hi = table
+        flo, fhi = _masked_range(fixed, m)
+        if not (torch.equal(flo, lo[items]) and torch.equal(fhi, hi[items])):
+            return None
+        b, c, h, w = fixed.shape
+        return P.reshape(self.fixed.shape[0], c * h * w, -1)[items].reshape(b * c, h * w, -1)
