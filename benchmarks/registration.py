@@ -45,6 +45,7 @@ Usage::
     .venv/bin/python benchmarks/registration.py --quick           # identity + smooth, fewer iterations
     .venv/bin/python benchmarks/registration.py --table out/registration.md --jsonl out/registration.jsonl
     .venv/bin/python benchmarks/registration.py --methods torchppm --device cuda   # torchppm on a GPU
+    .venv/bin/python benchmarks/registration.py --size 512 --pairs smooth multimodal  # the pairs resampled
 
 ``benchmarks/gpu_check.sh`` runs the CUDA tests and these benchmarks on a GPU machine in one go.
 """
@@ -101,9 +102,11 @@ SIM_REGION = "whole image; moving warped by bilinear grid_sample (align_corners=
 
 
 # --------------------------------------------------------------------------- data
-def load_pair(name: str, data_dir: str = DATA) -> Tuple[np.ndarray, np.ndarray, np.ndarray, Dict[str, Any]]:
+def load_pair(name: str, data_dir: str = DATA, size: Optional[int] = None
+              ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, Dict[str, Any]]:
     """Read ``data/<name>/``: fixed, moving ``(H, W)`` float64 in [0, 1], ground-truth
-    displacement ``(H, W, 2)`` float64 (pixels, (x, y), fixed -> moving) and ``meta.json``."""
+    displacement ``(H, W, 2)`` float64 (pixels, (x, y), fixed -> moving) and ``meta.json``;
+    with ``size``, all three resampled to ``size`` pixels on the longer side (:func:`resample_pair`)."""
     from skimage import io
 
     d = os.path.join(data_dir, name)
@@ -116,7 +119,34 @@ def load_pair(name: str, data_dir: str = DATA) -> Tuple[np.ndarray, np.ndarray, 
         meta = json.load(fh)
     if fixed.shape != moving.shape or gt.shape != fixed.shape + (2,):
         raise ValueError(f"name: inconsistent shapes in {d}: {fixed.shape}, {moving.shape}, {gt.shape}")
+    if size is not None:
+        fixed, moving, gt = resample_pair(fixed, moving, gt, size)
     return fixed, moving, gt, meta
+
+
+def resample_pair(fixed: np.ndarray, moving: np.ndarray, gt: np.ndarray, size: int
+                  ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A pair at another resolution: ``size`` pixels on the longer side (the other in
+    proportion), images and displacement bicubic with the corner pixels kept (``align_corners``),
+    the displacement's components scaled by their axis' factor: with ``x = x' / s``,
+    ``fixed(x) = moving(x + d(x))`` becomes ``fixed'(x') = moving'(x' + s d(x' / s))``.
+
+    >>> f = np.random.default_rng(0).random((9, 9)); d = np.ones((9, 9, 2))
+    >>> f2, m2, d2 = resample_pair(f, f, d, 17)
+    >>> f2.shape, d2.shape, float(d2.mean())   # 16 / 8 = 2: one pixel becomes two
+    ((17, 17), (17, 17, 2), 2.0)
+    """
+    if not isinstance(size, int) or size < 8:
+        raise ValueError(f"size: expected an int >= 8, got {size!r}")
+    H, W = fixed.shape
+    h, w = (size, max(2, round((W - 1) * (size - 1) / (H - 1)) + 1)) if H >= W else \
+        (max(2, round((H - 1) * (size - 1) / (W - 1)) + 1), size)
+    up = lambda a: F.interpolate(torch.from_numpy(np.ascontiguousarray(a))[None].permute(0, 3, 1, 2) if a.ndim == 3
+                                 else torch.from_numpy(a)[None, None], size=(h, w), mode="bicubic",
+                                 align_corners=True)[0]
+    f2, m2 = (up(a)[0].clamp(0.0, 1.0).numpy() for a in (fixed, moving))
+    d2 = up(gt).permute(1, 2, 0).numpy() * np.array([(w - 1) / (W - 1), (h - 1) / (H - 1)])
+    return f2, m2, d2
 
 
 def _identity_xy(H: int, W: int) -> np.ndarray:
@@ -277,12 +307,13 @@ def machine_info() -> Dict[str, Any]:
 
 
 def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str, Dict[str, Any]]] = None,
-                   data_dir: str = DATA) -> List[Dict[str, Any]]:
-    """All ``methods`` on one pair; one JSON-safe record per method (ratios within this run;
-    non-finite floats -> ``None``), each with :func:`machine_info`."""
+                   data_dir: str = DATA, size: Optional[int] = None) -> List[Dict[str, Any]]:
+    """All ``methods`` on one pair (resampled to ``size`` pixels on its longer side when given);
+    one JSON-safe record per method (ratios within this run; non-finite floats -> ``None``),
+    each with :func:`machine_info` and the image shape."""
     from torchppm.qc import qc_report
 
-    fixed, moving, gt, _meta = load_pair(pair, data_dir)
+    fixed, moving, gt, _meta = load_pair(pair, data_dir, size)
     multimodal = pair in MULTIMODAL
     metric = "mi" if multimodal else "ncc"
     mask = inside_mask(gt)
@@ -294,7 +325,7 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
         log.info("pair %s: running %s", pair, m)
         if m in ONLY_ON and pair not in ONLY_ON[m]:
             continue
-        rec: Dict[str, Any] = {"pair": pair, "method": m, "similarity_metric": metric,
+        rec: Dict[str, Any] = {"pair": pair, "method": m, "image_shape": list(fixed.shape), "similarity_metric": metric,
                                "loadavg_1min_before": round(os.getloadavg()[0], 2)}
         try:
             c0 = time.process_time()
@@ -401,6 +432,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--jsonl", default=None, help="also write the JSON lines to this file")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads, torchppm's too (default: torch's; torchppm: its thread policy)")
+    p.add_argument("--size", type=int, default=None,
+                   help="resample every pair (images and ground truth) to this many pixels on its longer side")
     p.add_argument("--device", default=None,
                    help="torchppm's device, e.g. cuda (default: the CPU; the peers always run on the CPU)")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -428,7 +461,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     jl = open(a.jsonl, "w") if a.jsonl else None
     try:
         for pair in pairs:
-            for rec in benchmark_pair(pair, a.methods, options):
+            for rec in benchmark_pair(pair, a.methods, options, size=a.size):
                 line = dumps(rec)
                 print(line, flush=True)
                 if jl:
@@ -441,7 +474,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
               f"{torch.get_num_threads()} threads, {os.cpu_count()} CPUs"
               + (f", torchppm on {torch.cuda.get_device_name(torch.device(a.device))}"
                  if a.device is not None and torch.device(a.device).type == "cuda" else "")
-              + f"; torchppm {tpp})")
+              + (f", pairs resampled to {a.size} px" if a.size else "") + f"; torchppm {tpp})")
     table = markdown_table(records, header)
     if a.table:
         d = os.path.dirname(os.path.abspath(a.table))

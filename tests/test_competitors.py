@@ -169,3 +169,22 @@ def test_certify_batch_line_on_the_cpu_device_equals_the_loop():
 
     rec = B.batch_line(repeats=1, n_maps=2, size=64, grid=6, device="cpu")
     assert rec["device"] == "cpu" and rec["same_as_loop"] and rec["all_certified"]
+
+
+def test_resampled_pair_keeps_its_ground_truth():
+    # the bundled smooth pair at 2x: the resampled displacement still warps moving onto fixed
+    # (NCC of the truth as at 256^2) and is the 256^2 one scaled by (511 / 255) at the corners
+    from benchmarks import registration as R
+
+    f, m, gt, _ = R.load_pair("smooth")
+    f2, m2, gt2, _ = R.load_pair("smooth", size=511)
+    assert f2.shape == (511, 511) and gt2.shape == (511, 511, 2)
+    s = 510 / 255
+    np.testing.assert_allclose(gt2[0, 0], s * gt[0, 0], rtol=1e-6)
+    np.testing.assert_allclose(gt2[-1, -1], s * gt[-1, -1], rtol=1e-6)
+    before = R.similarity(f2, m2, "ncc")
+    truth = R.similarity(f2, R.warp_moving(m2, gt2), "ncc")
+    assert truth > 0.998 and truth > before + 0.03
+    assert abs(truth - R.similarity(f, R.warp_moving(m, gt), "ncc")) < 2e-3
+    with pytest.raises(ValueError, match="size"):
+        R.resample_pair(f, m, gt, 4)
