@@ -97,3 +97,25 @@ def test_affine_align_recovers_a_similarity(kind):
     err = np.linalg.norm(P @ got.T - P @ M.T, axis=-1)
     assert err.mean() < 0.3, (got, M)
     assert len(hist) == 2 and all(h["iterations"] >= 1 for h in hist)
+
+
+def test_start_search_keeps_each_pair_s_best_starts():
+    # two pairs of the batch rotated by +35 and -40 degrees: the start search prunes to each
+    # pair's START_KEEP best starts after START_PRUNE_AFTER steps (different ones per pair) and
+    # both alignments are recovered
+    from torchppm import affine as AF
+
+    n = 64
+    Ms = [similarity_px(n, 35.0, 1.0, (3.0, 2.0)), similarity_px(n, -40.0, 1.0, (-2.0, 4.0))]
+    pairs = [warp_pair(n, M, seed=3) for M in Ms]
+    fx = torch.cat([p[0] for p in pairs]); mv = torch.cat([p[1] for p in pairs])
+    dom = Domain.from_shape(n, n)
+    specs = level_schedule(dom, "bspline", 7, 2)
+    objs = [LevelObjective(s, fx, mv, None, get_metric("ncc"), False, 0.0, overlap=True) for s in specs]
+    assert AF.START_KEEP < 2 * len(AF._START_ANGLES_DEG) and AF.START_PRUNE_AFTER < AF.START_ITERS
+    A, _ = affine_align(objs, [s.basis for s in specs], dom, "rigid", 2)
+    ys, xs = np.mgrid[0:n, 0:n].astype(np.float64)
+    P = np.stack([xs, ys, np.ones_like(xs)], -1)
+    for b, M in enumerate(Ms):
+        got = dom.affine_to_pixel(A)[b].numpy()
+        assert np.linalg.norm(P @ got.T - P @ M.T, axis=-1).mean() < 0.3, (b, got, M)

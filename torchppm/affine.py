@@ -40,8 +40,8 @@ from .domain import Domain
 from .registration.gauss_newton import LAMBDA0, affine_gauss_newton_matrix, lm_step
 from .registration.sampling import stride_lattice
 
-__all__ = ["AFFINE_KINDS", "AFFINE_PIXELS", "REFINE_STEP", "START_ITERS", "affine_matrix", "centre_of_mass",
-           "fold_affine", "affine_align", "n_params"]
+__all__ = ["AFFINE_KINDS", "AFFINE_PIXELS", "REFINE_STEP", "START_ITERS", "START_KEEP", "START_PRUNE_AFTER",
+           "affine_matrix", "centre_of_mass", "fold_affine", "affine_align", "n_params"]
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +51,10 @@ AFFINE_KINDS = ("rigid", "similarity", "affine")
 _START_ANGLES_DEG = (0.0, 15.0, -15.0, 30.0, -30.0, 45.0, -45.0)
 #: Adam steps of each start of the start search (all starts in one batched loss per step)
 START_ITERS = 15
+#: the start search drops all but each pair's :data:`START_KEEP` best starts after this many of
+#: its steps (bundled ``misaligned``: the affine stage 0.19 -> 0.13 s, the same alignment)
+START_PRUNE_AFTER = 5
+START_KEEP = 3
 #: Adam's step (in units of the per-parameter step) on the levels after the first: they refine
 #: an alignment, and a full first step (Adam moves every parameter by its whole step) left the
 #: finer levels above their start loss, so they ended at it (bundled ``misaligned``: the
@@ -285,7 +289,18 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
         S = len(starts)
         # one batched loss of the S x B maps per step (start-major); the step schedule and the
         # stopping test follow their summed loss
-        p1, v1, _ = run_level(0, torch.cat(starts, 0), min(START_ITERS, max_iter),
+        pre = min(START_PRUNE_AFTER, max_iter)
+        if S > START_KEEP and pre < min(START_ITERS, max_iter):
+            # every start for a few steps; each pair goes on from its START_KEEP best (kept in
+            # their order of the start list, so ties still prefer the smaller rotation)
+            p0, v0, _ = run_level(0, torch.cat(starts, 0), pre, items=torch.arange(batch, device=dev).repeat(S))
+            order = torch.sort(v0.reshape(S, batch), dim=0, stable=True).indices[:START_KEEP].sort(0).values   # (keep, B)
+            p0 = p0.reshape(S, batch, P).to(dev)
+            starts = [p0[order[i].to(dev), torch.arange(batch, device=dev)] for i in range(START_KEEP)]
+            S = START_KEEP
+        else:
+            pre = 0
+        p1, v1, _ = run_level(0, torch.cat(starts, 0), min(START_ITERS, max_iter) - pre,
                               items=torch.arange(batch, device=dev).repeat(S))
         runs = list(zip(p1.reshape(S, batch, P), v1.reshape(S, batch)))
         best, best_v = runs[0]
