@@ -52,9 +52,12 @@ _START_ANGLES_DEG = (0.0, 15.0, -15.0, 30.0, -30.0, 45.0, -45.0)
 #: Adam steps of each start of the start search (all starts in one batched loss per step)
 START_ITERS = 15
 #: the start search drops all but each pair's :data:`START_KEEP` best starts after this many of
-#: its steps (bundled ``misaligned``: the affine stage 0.19 -> 0.13 s, the same alignment)
+#: its steps (bundled ``misaligned``: the affine stage 0.19 -> 0.165 CPU s, the same alignment)
 START_PRUNE_AFTER = 5
 START_KEEP = 3
+#: Adam's step (in units of the per-parameter step) of the kept starts' remaining steps: a new
+#: Adam with a full step jolted them away from where the first steps had brought them
+RESTART_STEP = 0.25
 #: Adam's step (in units of the per-parameter step) on the levels after the first: they refine
 #: an alignment, and a full first step (Adam moves every parameter by its whole step) left the
 #: finer levels above their start loss, so they ended at it (bundled ``misaligned``: the
@@ -301,7 +304,7 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
         else:
             pre = 0
         p1, v1, _ = run_level(0, torch.cat(starts, 0), min(START_ITERS, max_iter) - pre,
-                              items=torch.arange(batch, device=dev).repeat(S))
+                              lr=1.0 if pre == 0 else RESTART_STEP, items=torch.arange(batch, device=dev).repeat(S))
         runs = list(zip(p1.reshape(S, batch, P), v1.reshape(S, batch)))
         best, best_v = runs[0]
         for p1, v1 in runs[1:]:
