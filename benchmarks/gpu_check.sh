@@ -43,7 +43,8 @@ step() {  # step NAME COMMAND...: run, keep going, record the exit code; JSON li
 }
 { nvidia-smi || true; "$PY" -c "import torch; print(torch.__version__, torch.cuda.is_available(), torch.cuda.get_device_name(0) if torch.cuda.is_available() else '')"; } > "$O/machine.txt" 2>&1
 t0=$SECONDS
-"$PY" -m pytest -q -rs -p no:cacheprovider -o addopts="" -k "cuda or gpu" tests/ > "$O/tests.txt" 2>&1
+"$PY" -m pytest -q -rs -p no:cacheprovider -o addopts="" --continue-on-collection-errors -k "cuda or gpu" tests/ \
+    > "$O/tests.txt" 2>&1
 echo "tests rc=$? seconds=$((SECONDS - t0))" >> "$O/status.txt"
 step solver_cuda "$PY" benchmarks/solver.py --quick --projection-only --device cuda
 step solver_cpu "$PY" benchmarks/solver.py --quick --projection-only --device cpu
