@@ -40,8 +40,8 @@ from .domain import Domain
 from .registration.gauss_newton import LAMBDA0, affine_gauss_newton_matrix, lm_step
 from .registration.sampling import stride_lattice
 
-__all__ = ["AFFINE_KINDS", "AFFINE_PIXELS", "REFINE_STEP", "START_ITERS", "START_KEEP", "START_PRUNE_AFTER",
-           "affine_matrix", "centre_of_mass", "fold_affine", "affine_align", "n_params"]
+__all__ = ["AFFINE_KINDS", "AFFINE_PIXELS", "REFINE_STEP", "RESTART_STEP", "START_ITERS", "START_KEEP",
+           "START_PRUNE_AFTER", "affine_matrix", "centre_of_mass", "fold_affine", "affine_align", "n_params"]
 
 log = logging.getLogger(__name__)
 
@@ -292,19 +292,16 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
         S = len(starts)
         # one batched loss of the S x B maps per step (start-major); the step schedule and the
         # stopping test follow their summed loss
-        pre = min(START_PRUNE_AFTER, max_iter)
-        if S > START_KEEP and pre < min(START_ITERS, max_iter):
+        iters, lr, pairs = min(START_ITERS, max_iter), 1.0, torch.arange(batch, device=dev)
+        if S > START_KEEP and START_PRUNE_AFTER < iters:
             # every start for a few steps; each pair goes on from its START_KEEP best (kept in
             # their order of the start list, so ties still prefer the smaller rotation)
-            p0, v0, _ = run_level(0, torch.cat(starts, 0), pre, items=torch.arange(batch, device=dev).repeat(S))
+            p0, v0, _ = run_level(0, torch.cat(starts, 0), START_PRUNE_AFTER, items=pairs.repeat(S))
             order = torch.sort(v0.reshape(S, batch), dim=0, stable=True).indices[:START_KEEP].sort(0).values   # (keep, B)
             p0 = p0.reshape(S, batch, P).to(dev)
-            starts = [p0[order[i].to(dev), torch.arange(batch, device=dev)] for i in range(START_KEEP)]
-            S = START_KEEP
-        else:
-            pre = 0
-        p1, v1, _ = run_level(0, torch.cat(starts, 0), min(START_ITERS, max_iter) - pre,
-                              lr=1.0 if pre == 0 else RESTART_STEP, items=torch.arange(batch, device=dev).repeat(S))
+            starts = [p0[order[i].to(dev), pairs] for i in range(START_KEEP)]
+            S, iters, lr = START_KEEP, iters - START_PRUNE_AFTER, RESTART_STEP
+        p1, v1, _ = run_level(0, torch.cat(starts, 0), iters, lr=lr, items=pairs.repeat(S))
         runs = list(zip(p1.reshape(S, batch, P), v1.reshape(S, batch)))
         best, best_v = runs[0]
         for p1, v1 in runs[1:]:

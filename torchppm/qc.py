@@ -218,6 +218,10 @@ class QCReport:
         return to_jsonable({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
 
 
+#: :func:`_percentiles` sorts fields of at most this many values (a sort is then the cheaper)
+_SORT_BELOW = 4096
+
+
 def _percentiles(v: Tensor, qs: Tuple[float, ...]) -> Tuple[Tuple[float, ...], float]:
     """Linear-interpolation percentiles (``np.percentile``'s default) of a 1-D tensor that may
     hold ``inf``, and its maximum. Only the order statistics the percentiles read are found:
@@ -227,7 +231,7 @@ def _percentiles(v: Tensor, qs: Tuple[float, ...]) -> Tuple[Tuple[float, ...], f
     n = v.numel()
     pos = [q / 100.0 * (n - 1) for q in qs]
     need = sorted({int(math.floor(p)) for p in pos} | {min(int(math.floor(p)) + 1, n - 1) for p in pos} | {n - 1})
-    if bool(torch.isnan(v).any()) or n <= 4096:
+    if bool(torch.isnan(v).any()) or n <= _SORT_BELOW:
         s = torch.sort(v).values
         at = {i: float(s[i]) for i in need}
     else:

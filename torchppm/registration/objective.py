@@ -238,13 +238,12 @@ class _FixedMemberships:
             sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Optional[torch.Tensor]:
         """The memberships ``(b C, h w, bins)`` of ``fixed`` (the fixed image's pairs ``items`` on
         ``sub``, weights ``m``) from a table, or ``None``."""
-        same = lambda a, b: a is not None and a[0] is b[0] and a[1] is b[1]   # the same tensors
         if sub is None:
             self._full = self._full or self._table(None)
             table = self._full
-        elif self._sub is not None and same(self._sub[0], sub):
+        elif self._sub is not None and _same_lattice(self._sub[0], sub):
             table = self._sub[1]
-        elif any(same(a, sub) for a in self._asked):
+        elif any(_same_lattice(a, sub) for a in self._asked):
             table = self._table(sub)
             self._sub = (sub, table)
         else:
@@ -256,3 +255,9 @@ class _FixedMemberships:
             return None
         b, c, h, w = fixed.shape
         return P.reshape(self.fixed.shape[0], c * h * w, -1)[items].reshape(b * c, h * w, -1)
+
+
+def _same_lattice(a: Tuple[torch.Tensor, torch.Tensor], b: Tuple[torch.Tensor, torch.Tensor]) -> bool:
+    """Whether two ``(rows, cols)`` sub-lattices are the same tensors (not merely equal values:
+    a random draw is a new lattice even when it repeats an earlier one)."""
+    return a[0] is b[0] and a[1] is b[1]
