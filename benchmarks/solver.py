@@ -268,6 +268,7 @@ def batch_config(n: int, m: int, amp: float, B: int, repeats: int, seed: int = 0
     adm = ProjectionADMM(proj.socp.param, proj.gram, proj.kind, proj.socp.K, proj.delta, device=device)
     gpu = torch.device(device).type != "cpu"
     clock = time.perf_counter if gpu else time.process_time
+    ms = "_ms" if gpu else "_cpu_ms"   # the records' keys name their clock
     adm.solve(P[:1], Fr[:1], Th[:1])   # the device's kernels and allocations: not timed
 
     def cpu(fn):
@@ -287,8 +288,9 @@ def batch_config(n: int, m: int, amp: float, B: int, repeats: int, seed: int = 0
         one_cpu.append(c)
     diff = max(float((a.theta - s_.theta).abs().max()) for a, s_ in zip(batch, singles))
     return {"bench": "projection_batch", "basis": "bspline", "n": n, "m": m, "amplitude": amp, "B": B,
-            "repeats": repeats, "device": str(device), "clock": "wall" if gpu else "process CPU", "batch_cpu_ms_median": round(b_cpu, 2),
-            "single_cpu_ms_median": round(statistics.median(one_cpu), 2), "singles_cpu_ms_sum": round(sum(one_cpu), 2),
+            "repeats": repeats, "device": str(device), "clock": "wall" if gpu else "process CPU",
+            f"batch{ms}_median": round(b_cpu, 2), f"single{ms}_median": round(statistics.median(one_cpu), 2),
+            f"singles{ms}_sum": round(sum(one_cpu), 2),
             "batch_over_one": round(b_cpu / statistics.median(one_cpu), 2),
             "batch_over_sum": round(b_cpu / sum(one_cpu), 2),
             "iterations": [r.iterations for r in batch], "ok": [r.ok for r in batch],
