@@ -84,6 +84,42 @@ def test_swirl_unconstrained_folds_constrained_certified():
     assert con.certificate.k_max is not None
 
 
+def test_projection_every_few_iterations_and_every_level_ends_within_the_bound():
+    from torchppm.registration.levels import PROJECT_EVERY
+
+    assert PROJECT_EVERY > 1
+    f, m = _swirl_pair(size=64, angle_deg=120)
+    reg = Registration(f, m, metric="ncc", K=1.6, grid=11, levels=2, optimizer="adam", lr=2.0,
+                       max_iter=25, collocation=32, threads=1)
+    ends = []
+    while not reg.done:
+        level, proj, opt = reg.level, reg.projection, reg.level_optimizer
+        rec = reg.step()
+        if reg.done or reg.level != level:   # the level ended: its map is within K on all of Z
+            D = proj.projector.distortion(opt.theta(0).to(torch.float64))
+            ends.append((level, rec["iteration"], float(D.max())))
+    assert [e[0] for e in ends] == [0, 1]
+    for _, _, dmax in ends:
+        assert dmax <= 1.6 * (1 + 1e-6)
+    projected = 0
+    for h in reg.history:
+        checked = h["max_distortion"][0] is not None
+        last = any(h["level"] == lv and h["iteration"] == it for lv, it, _ in ends)
+        # checked on every PROJECT_EVERY-th iteration of a level and on its last one only
+        assert checked == (h["iteration"] % PROJECT_EVERY == 0 or last)
+        projected += h["projected"][0]
+    assert projected > 0   # the bound binds on this pair: the test exercises the free steps
+    # read before the end, on a free step: the result is projected first
+    early = Registration(f, m, metric="ncc", K=1.6, grid=11, levels=2, optimizer="adam", lr=2.0,
+                         max_iter=25, collocation=32, threads=1)
+    while early.level == 0 or early._it % PROJECT_EVERY == 0:
+        early.step()
+    off = float(early.projection.projector.distortion(early.level_optimizer.theta(0).to(torch.float64)).max())
+    early.result()
+    on = float(early.projection.projector.distortion(early.pmap.theta()[0].detach().to(torch.float64)).max())
+    assert off > 1.6 * (1 + 1e-6) >= on
+
+
 def test_gradients_reach_coefficients():
     f, m = _swirl_pair(size=48, angle_deg=30)
     reg = Registration(f, m, metric="ssd", grid=7, levels=1, max_iter=5, overlap=False)  # the plain mean

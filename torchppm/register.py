@@ -17,6 +17,9 @@ control grid, :mod:`torchppm.registration.schedule`):
    :mod:`torchppm.projection`): the closest map in the L2 metric of the displacement subject to
    the iso/conf cone constraints on the active set with frames -- the same cone program as the
    deformation solver; skipped when the step already satisfies the bound on all of ``Z``;
+   every :data:`~torchppm.registration.levels.PROJECT_EVERY` iterations (free optimiser steps
+   between, every iteration with hard landmarks) and at the end of each level, so every level
+   ends on a projected map;
 4. active-set and frame update (inside the projector).
 
 Every result is certified with :func:`torchppm.certificate.certify` on the returned
@@ -43,7 +46,7 @@ from .registration.images import as_mask, image_pair, metric_function
 from .registration.initial import initial_theta
 from .registration.inputs import (check_channel_weights, check_hard_landmarks, check_init, check_landmark_weight,
                                   check_landmarks)
-from .registration.levels import build_level, level_objective, step_items
+from .registration.levels import build_level, end_pair, level_objective, settle, step_items
 from .registration.result import RegistrationResult, settings_record
 from .registration.schedule import check_grid_fits
 from .registration.validation import (check_certify_kwargs, check_mask_shape, check_memory, clamp_levels,
@@ -288,8 +291,9 @@ class Registration:
         # convergence per item (on the loss before this iteration's step)
         for b in range(self.B):
             if (sub is None or opt.full_steps(b)) and bool(self.active[b]) and opt.finished(b, lv[b], self._it):
-                self.active[b] = False
-                self.reasons[b] = opt.reasons[b]
+                rep = end_pair(self, b)   # the record keeps the step's projection unless this one solved
+                if rep is not None and (reps[b] is None or rep.status != "skipped"):
+                    reps[b] = rep
         self.pmap.set_theta(torch.stack([opt.theta(b) for b in range(self.B)]).to(self.pmap.coeffs))
         self._it += 1
         rec = {
@@ -313,8 +317,10 @@ class Registration:
         return self.result()
 
     def result(self) -> RegistrationResult:
-        """Certify the final map(s) and assemble the :class:`RegistrationResult`."""
+        """Certify the final map(s) and assemble the :class:`RegistrationResult` (before the
+        end: the current maps, projected onto the bound first)."""
         with torch_threads(self.threads):
+            settle(self)
             return assemble_result(self)
 
 

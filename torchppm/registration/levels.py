@@ -24,11 +24,20 @@ from .optimizer import LevelOptimizer
 from .sampling import SubLattice
 from .schedule import LevelSpec, transfer
 
-__all__ = ["Level", "MAX_PROJECTED", "build_level", "level_objective", "projected_fraction", "step_items"]
+__all__ = ["Level", "MAX_PROJECTED", "PROJECT_EVERY", "build_level", "end_pair", "level_objective",
+           "projected_fraction", "settle", "step_items"]
 
 #: a level sub-samples its similarity (``samples=``) only when at most this fraction of the
-#: previous level's iterations ran a projection
+#: previous level's checked iterations ran a projection
 MAX_PROJECTED = 0.1
+#: the optimiser's map is checked against the bound (and projected when it violates it) every
+#: this many iterations of a level, and always when a pair's level ends (:func:`end_pair`); the
+#: steps between are free steps of the optimiser from a projected map. Every iteration with
+#: hard landmarks (they hold in every map). Measured on the bundled ``swirl`` pair (Adam with a
+#: projection on 144 of the middle level's 150 steps, one thread): 1 -> 3 cut the registration
+#: 1.96 -> 1.56 s at K=3 (EPE 0.0969 -> 0.0975 px); at K=2 the corrections grow with the gap
+#: (44 -> 67 ms a projection on the finest level at 2) and the basin improves (EPE 0.57 -> 0.41)
+PROJECT_EVERY = 3
 
 
 class Level(NamedTuple):
@@ -70,8 +79,14 @@ def projected_fraction(history: List[Dict[str, Any]], level: int) -> float:
     >>> projected_fraction([{"level": 0, "projected": [True]}, {"level": 0, "projected": [False]}], 0)
     0.5
     """
-    rec = [h for h in history if h["level"] == level]
+    rec = [h for h in history if h["level"] == level and _checked(h)]
     return sum(any(h["projected"]) for h in rec) / len(rec) if rec else 0.0
+
+
+def _checked(record: Dict[str, Any]) -> bool:
+    """Whether an iteration's record checked a pair against the bound (older records without
+    ``max_distortion`` count as checked)."""
+    return any(d is not None for d in record.get("max_distortion", [0.0]))
 
 
 def build_level(reg: Any, level: int) -> Level:
@@ -134,8 +149,9 @@ def build_level(reg: Any, level: int) -> Level:
 
 
 def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]], List[Any]]:
-    """One optimiser step and projection for every unconverged pair of ``reg`` (a
-    :class:`~torchppm.register.Registration`) at its current level.
+    """One optimiser step for every unconverged pair of ``reg`` (a
+    :class:`~torchppm.register.Registration`) at its current level, and its projection on
+    every :data:`PROJECT_EVERY`-th iteration (every one with hard landmarks).
 
     Args:
         reg: the registration; its level optimiser, projection, ``active`` and ``reasons``
@@ -147,18 +163,19 @@ def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]
             that has finished is not stepped.
     Returns:
         ``(loss, reports)``: per pair, the loss ``(B,)`` of this iteration (``None`` for
-        pairs not stepped) and the projection report (``None``: not projected).
+        pairs not stepped) and the projection report (``None``: not checked).
 
     >>> from torchppm.register import Registration
     >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
     >>> lv, reps = step_items(Registration(img, img, metric="ssd", grid=5, levels=1), None, True)
-    >>> len(lv), reps[0].status
-    (1, 'skipped')
+    >>> len(lv), reps[0] is None   # the level's first iteration is a free step (PROJECT_EVERY)
+    (1, True)
     """
     opt = reg.level_optimizer
     lv: List[Optional[float]] = [None] * reg.B
     reps: List[Any] = [None] * reg.B
     loss = functools.partial(_item_loss, reg.objective)
+    due = reg.projection is not None and (reg._handles is not None or reg._it % PROJECT_EVERY == PROJECT_EVERY - 1)
     for b in range(reg.B):
         if not bool(reg.active[b]):
             continue
@@ -169,16 +186,60 @@ def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]
                                    sub=reg.sampler.observed).sum())
             opt.observe(b, lv[b])
             if opt.finished(b, lv[b], reg._it):
-                reg.active[b] = False
-                reg.reasons[b] = opt.reasons[b]
+                reps[b] = end_pair(reg, b)
                 continue
         value = opt.step(b, loss if sub_b is None else functools.partial(loss, sub=sub_b))
         lv[b] = value if lv[b] is None else lv[b]
-        if reg.projection is not None:
-            t, reps[b] = reg.projection.project(b, opt.theta(b))
-            if t is not None:
-                opt.set_theta(b, t)
+        if due:
+            reps[b] = _project(reg, b)
     return lv, reps
+
+
+def end_pair(reg: Any, b: int) -> Any:
+    """End pair ``b``'s level in ``reg`` (a :class:`~torchppm.register.Registration` whose level
+    optimiser has just reset the pair to its best iterate): the pair leaves the level's active
+    items and its map is projected (the best iterate may be one of the free steps between
+    projections, :data:`PROJECT_EVERY`), so every level ends on a map within the bound on ``Z``.
+    Returns that projection's report (``None`` without a bound).
+
+    >>> from torchppm.register import Registration
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> reg = Registration(img, img, metric="ssd", grid=5, levels=1)
+    >>> end_pair(reg, 0).status, bool(reg.active[0])
+    ('skipped', False)
+    """
+    reg.active[b] = False
+    reg.reasons[b] = reg.level_optimizer.reasons[b]
+    return None if reg.projection is None else _project(reg, b)
+
+
+def settle(reg: Any) -> None:
+    """Project the map of every pair of ``reg`` (a :class:`~torchppm.register.Registration`)
+    still on its level: a registration read before it finished may stand on a free step
+    between projections (:data:`PROJECT_EVERY`); its result is then within the bound on ``Z``.
+
+    >>> from torchppm.register import Registration
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> reg = Registration(img, img, metric="ssd", grid=5, levels=1)
+    >>> settle(reg); bool(reg.active[0])   # projected (here: already within), still running
+    True
+    """
+    if reg.done or reg.projection is None:
+        return
+    opt = reg.level_optimizer
+    for b in range(reg.B):
+        if bool(reg.active[b]):
+            _project(reg, b)
+    reg.pmap.set_theta(torch.stack([opt.theta(b) for b in range(reg.B)]).to(reg.pmap.coeffs))
+
+
+def _project(reg: Any, b: int) -> Any:
+    """Project pair ``b``'s current map onto the bound (kept when it already holds); the report."""
+    opt = reg.level_optimizer
+    t, rep = reg.projection.project(b, opt.theta(b))
+    if t is not None:
+        opt.set_theta(b, t)
+    return rep
 
 
 def _item_loss(objective: LevelObjective, b: int, coeffs: torch.Tensor, affine: torch.Tensor,

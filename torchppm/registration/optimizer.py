@@ -9,7 +9,8 @@ reproduce affine maps), with
   with stochastic steps, halved at every observed full loss without progress (a decaying gain,
   as in stochastic approximation), and the level ends when the step is small;
 * the best iterate: each loss is measured at the map before the step, and the level ends at
-  the best map seen (every one of them was projected, so feasible);
+  the best map seen (projected when the level ends, :func:`~torchppm.registration.levels.end_pair`:
+  it may be one of the free steps between projections);
 * convergence per pair: the loss improved by less than ``tol`` (relative) over ``patience``
   iterations, the step became tiny, the gradient fell below Adam's ``eps`` (a stationary
   point: gradients that small are resampling noise), or ``max_iter``.
