@@ -303,20 +303,35 @@ def field_from_tables(coeffs: torch.Tensor, affine: Optional[torch.Tensor], tab:
     """``(B, h, w, 2)`` normalized field of ``coeffs: (B, n, 2)`` and ``affine: (B, 2, 3)`` (``None``:
     the identity) from the tables of :func:`field_tables` (differentiable, the tables' dtype).
 
+    One separable product per component: the affine part and the normalization are separable
+    too (``A x + b`` is ``A_0 X(x) + A_1 Y(y) + b``, ``X``, ``Y`` the pixel centres' axes), so
+    they enter as two extra columns of each factor, ``[By | Y | 1]`` and ``[Bx | X | 1]``, and
+    two extra rows / columns of the coefficient matrix: ``v_k = slope_k [By Y 1] C'_k [Bx X 1]^T
+    + offset_k`` with ``C'_k = [[C_k, 0, 0], [0, 0, A_k1], [0, A_k0, b_k]]`` (no pass over the
+    lattice besides the product).
+
     >>> from torchppm import Domain
     >>> b = BSplineBasis(Domain.from_shape(3, 3), (4, 4))
     >>> field_from_tables(torch.zeros(1, 16, 2), None, field_tables(b, (3, 3)), b.grid)[0, 1].tolist()
     [[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0]]
     """
     B = coeffs.shape[0]
-    C = coeffs.reshape(B, grid[1], grid[0], 2).permute(0, 3, 1, 2)  # (B, 2, gy, gx)
-    v = torch.matmul(torch.matmul(tab["by"], C), tab["bxt"]).permute(0, 2, 3, 1)  # (B, h, w, 2)
+    gx, gy = grid
+    C = coeffs.reshape(B, gy, gx, 2).permute(0, 3, 1, 2)  # (B, 2, gy, gx)
     pts = tab["pts"]
+    Y, X = pts[:, 0, 1], pts[0, :, 0]                      # the pixel centres' axes (model units)
+    by = torch.cat([tab["by"], Y[:, None], torch.ones_like(Y)[:, None]], 1)      # (h, gy + 2)
+    bxt = torch.cat([tab["bxt"], X[None], torch.ones_like(X)[None]], 0)          # (gx + 2, w)
     if affine is None:
-        v = v + pts
-    else:
-        v = v + torch.einsum("bij,yxj->byxi", affine[..., :2], pts) + affine[:, None, None, :, 2]
-    return v * tab["slope"] + tab["offset"]
+        affine = torch.eye(2, 3, dtype=C.dtype, device=C.device).expand(B, 2, 3)
+    z = C.new_zeros(B, 2, 1, gx)
+    row_y = torch.cat([z, C.new_zeros(B, 2, 1, 1), affine[:, :, 1, None, None]], -1)            # Y(y) A_k1
+    row_1 = torch.cat([z, affine[:, :, 0, None, None], affine[:, :, 2, None, None]], -1)        # X(x) A_k0 + b_k
+    core = torch.cat([torch.cat([C, C.new_zeros(B, 2, gy, 2)], -1), row_y, row_1], -2)  # (B, 2, gy + 2, gx + 2)
+    off = C.new_zeros(2, gy + 2, gx + 2)
+    off[:, gy + 1, gx + 1] = tab["offset"]
+    core = core * tab["slope"][:, None, None] + off
+    return torch.matmul(torch.matmul(by, core), bxt).permute(0, 2, 3, 1)
 
 
 def warp_with_coeffs(images: torch.Tensor, coeffs: torch.Tensor, affine: Optional[torch.Tensor] = None,
