@@ -212,3 +212,26 @@ def test_bad_images_raise(bad, word):
 def test_batch_mismatch_raises():
     with pytest.raises(ValueError, match="batch"):
         warp_image(torch.zeros(3, 1, 37, 53), _identity(37, 53, B=2))
+
+
+@pytest.mark.parametrize("shape", [(37, 53), (20, 20)])
+def test_field_from_tables_equals_the_basis_grid_path_with_gradients(shape):
+    from torchppm.warp import field_from_tables, field_tables, grid_field
+
+    H, W = shape
+    basis = BSplineBasis(Domain.from_shape(H, W, spacing=(1.0, 1.5)), (6, 8))
+    c = (0.02 * torch.randn(2, basis.n, 2, generator=_gen(3), dtype=DT)).requires_grad_(True)
+    A = torch.tensor([[[1.05, 0.1, 0.02], [-0.08, 0.97, -0.01]], [[0.9, 0.0, 0.0], [0.0, 1.1, 0.03]]],
+                     dtype=DT, requires_grad=True)
+    ref = grid_field(basis, c, A, (H, W))
+    got = field_from_tables(c, A, field_tables(basis, (H, W), dtype=DT), basis.grid)
+    assert got.shape == (2, H, W, 2)
+    assert torch.allclose(got, ref, atol=1e-13, rtol=0)
+    w = torch.randn(2, H, W, 2, generator=_gen(4), dtype=DT)
+    g_ref = torch.autograd.grad((ref * w).sum(), (c, A))
+    g_got = torch.autograd.grad((got * w).sum(), (c, A))
+    for a, b in zip(g_got, g_ref):
+        assert torch.allclose(a, b, atol=1e-11, rtol=0)
+    ident = field_from_tables(c[:1].detach(), None, field_tables(basis, (H, W), dtype=DT), basis.grid)
+    eye = torch.eye(2, 3, dtype=DT)[None]
+    assert torch.allclose(ident, grid_field(basis, c[:1].detach(), eye, (H, W)), atol=1e-13, rtol=0)
