@@ -441,3 +441,28 @@ def test_colour_pair_takes_gauss_newton_steps():
     assert out["auto"][2] == "gauss-newton"
     assert out["auto"][0] < 0.3 and out["auto"][0] <= 1.25 * out["adam"][0], out
     assert out["auto"][1] < out["adam"][1] / 3, out
+
+
+def test_coarse_level_damping_keeps_the_border_where_the_truth_leaves_the_image(tmp_path):
+    """A generated pair whose true f(x) leaves the moving image along the bottom border (by up
+    to 5.4 px): a nearly full first Gauss-Newton step on the coarsest level pulled those rows
+    inwards onto a spurious match (a crease: bottom-row EPE 0.90 px, certified k_max 4.7 > K,
+    195 steps); the coarsest level starts damped (COARSE_LAMBDA0) and keeps them."""
+    from benchmarks.batch import make_pairs
+    from torchppm.images import read_image
+    from torchppm.registration.gauss_newton import COARSE_LAMBDA0, LAMBDA0
+
+    make_pairs(str(tmp_path), 8, size=256, seed=1, K=5.0)
+    f = read_image(str(tmp_path / "p007_fixed.png"))[0]
+    m = read_image(str(tmp_path / "p007_moving.png"))[0]
+    gt = np.load(tmp_path / "p007_gt.npy")
+    assert gt[250:, :, 1].max() > 5.0   # the bottom rows map outside the moving image
+    reg = Registration(f, m, threads=1)
+    assert reg.level_optimizer._lam == [COARSE_LAMBDA0]
+    res = reg.run()
+    err = np.linalg.norm(res.displacement[0].numpy() - gt, axis=-1)
+    assert err[248:].mean() < 0.3 and err.mean() < 0.08
+    assert res.certificate.k_max <= 3.0 and res.qc.folds == 0
+    assert len(res.history) < 60
+    one = Registration(f, m, threads=1, levels=1, max_iter=1)   # a single level: the usual damping
+    assert one.level_optimizer._lam == [LAMBDA0]

@@ -42,7 +42,7 @@ import torch
 from ..warp import ALIGN_CORNERS
 from .sampling import crop
 
-__all__ = ["CR_BINS", "LAMBDA0", "affine_gauss_newton_matrix", "bending_matrix", "conditional_mean",
+__all__ = ["COARSE_LAMBDA0", "CR_BINS", "LAMBDA0", "affine_gauss_newton_matrix", "bending_matrix", "conditional_mean",
            "gauss_newton_matrix", "lm_step", "separable_gram", "surrogate_gradient"]
 
 _MODES = {"bilinear": 0, "nearest": 1, "bicubic": 2}
@@ -50,6 +50,15 @@ _BORDER = 1  # grid_sample's padding_mode="border"
 #: Levenberg-Marquardt: the damping a level starts with, its growth on a rejected candidate and
 #: its decay on an accepted one, and the candidates tried per step
 LAMBDA0, GROW, SHRINK, TRIALS = 1e-2, 4.0, 3.0, 8
+#: the damping the coarsest level of a multi-level registration starts with: its first steps from
+#: the identity set the map's large-scale shape, and a nearly full Gauss-Newton step there
+#: commits coefficients that the data determine poorly -- at a border where the true f(x) leaves
+#: the moving image the step pulled the map inwards onto a spurious match, a crease the finer
+#: levels kept (generated 256^2 pairs with warps of distortion 5, NCC, 8 pairs: 711 -> 125
+#: steps, 3.5 -> 1.9 CPU s, EPE 0.062 -> 0.056 px; on the other generated sets (K = 2, 3, 5;
+#: NCC and MI; 16 pairs each) the same EPE to 0.002 px and CPU time within 5 %; the coarse
+#: level's steps are the cheap ones)
+COARSE_LAMBDA0 = 1.0
 #: fixed-intensity bins of the correlation-ratio surrogate of mutual information (bundled
 #: ``multimodal``, EPE px after registration: 16 bins 0.087, 32 0.050, 64 0.037, 128 0.031; fewer
 #: pixels per bin on the coarse levels with more; a piecewise-constant conditional mean instead

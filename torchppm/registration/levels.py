@@ -18,6 +18,7 @@ import torch
 
 from ..mapping import PlanarMap
 from .constraint import LevelProjection
+from .gauss_newton import COARSE_LAMBDA0, LAMBDA0
 from .newton_optimizer import GaussNewtonOptimizer
 from .objective import LevelObjective
 from .optimizer import LevelOptimizer
@@ -140,7 +141,8 @@ def build_level(reg: Any, level: int) -> Level:
         optimizer = GaussNewtonOptimizer(pmap, objective, reg.metric_name, projection, lr=lr, gain=gain,
                                          adam_eps=reg.adam_eps, tol=reg.tol, patience=patience,
                                          max_iter=reg.max_iter, stochastic=sampled,
-                                         channel_weights=reg.channel_weights)
+                                         channel_weights=reg.channel_weights,
+                                         lam0=COARSE_LAMBDA0 if level == 0 and len(reg.levels) > 1 else LAMBDA0)
     else:
         optimizer = LevelOptimizer(pmap, lr=lr, gain=gain, optimizer=reg.optimizer, adam_eps=reg.adam_eps,
                                    optimise_affine=optimise_affine, tol=reg.tol, patience=patience,

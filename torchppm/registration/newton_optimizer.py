@@ -86,6 +86,9 @@ class GaussNewtonOptimizer(LevelOptimizer):
         projection: the level's :class:`~torchppm.registration.constraint.LevelProjection`
             (``None``: no bound).
         channel_weights: the metric's channel weights (``None``: equal).
+        lam0: the Levenberg-Marquardt damping of the first step (:data:`~torchppm.registration.
+            gauss_newton.LAMBDA0`; the coarsest level of a pyramid starts at :data:`~torchppm.
+            registration.gauss_newton.COARSE_LAMBDA0`).
         lr, gain, adam_eps, tol, patience, max_iter, stochastic: as :class:`LevelOptimizer`
             (Adam's after the switch: sub-sampled steps on a ``stochastic`` level); a
             Gauss-Newton pair has converged when a step lowers the loss by less than ``tol``
@@ -108,7 +111,8 @@ class GaussNewtonOptimizer(LevelOptimizer):
 
     def __init__(self, pmap: Any, objective: Any, metric: str, projection: Any, lr: float, gain: float,
                  adam_eps: float = 1e-4, tol: float = 1e-3, patience: int = 10, max_iter: int = 150,
-                 stochastic: bool = False, channel_weights: Optional[Sequence[float]] = None) -> None:
+                 stochastic: bool = False, channel_weights: Optional[Sequence[float]] = None,
+                 lam0: float = LAMBDA0) -> None:
         super().__init__(pmap, lr=lr, gain=gain, adam_eps=adam_eps, tol=tol, patience=patience, max_iter=max_iter,
                          stochastic=stochastic)
         if metric not in GAUSS_NEWTON_METRICS:
@@ -117,7 +121,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
         self.channel_weights = channel_weights
         #: per pair: still on Gauss-Newton steps (``False``: continues with Adam, the bound binds)
         self.gauss_newton: List[bool] = [True] * self.B
-        self._lam = [LAMBDA0] * self.B
+        self._lam = [float(lam0)] * self.B
         self._current: List[Optional[Tuple[float, torch.Tensor]]] = [None] * self.B
         self._gain: List[float] = [math.inf] * self.B      # relative decrease of the last step
         self._hits = [0] * self.B
