@@ -12,7 +12,7 @@ from torchppm.cli import build_parser
 from torchppm.domain import Domain
 from torchppm.mapping import PlanarMap
 from torchppm.metrics import get_metric
-from torchppm.register import register
+from torchppm.register import Registration, register
 from torchppm.registration import LevelObjective, LevelProjection, level_schedule
 from torchppm.registration.sampling import SubLattice, crop
 
@@ -72,6 +72,26 @@ def test_torch_threads_restores_the_setting_and_registration_uses_the_policy():
              callback=lambda rec: seen.append(torch.get_num_threads()))
     assert seen and set(seen) == {2}
     assert torch.get_num_threads() == before
+
+
+def test_registration_steps_take_the_thread_count_of_their_level(monkeypatch):
+    """Idle machine: the coarse levels' steps on one thread, the finest level of a 256^2 NCC
+    Gauss-Newton registration (257^2 pixels x GAUSS_NEWTON_WORK) on min(cores, 2); the result
+    on the whole image's count."""
+    monkeypatch.setattr(_threads.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    monkeypatch.setattr(_threads, "own_load", lambda: 0.0)
+    img = torch.rand(1, 256, 256, generator=torch.Generator().manual_seed(0))
+    seen = {}
+    reg = Registration(img, torch.roll(img, 1, -1), metric="ncc", max_iter=2,
+                       callback=lambda rec: seen.setdefault(rec["level"], torch.get_num_threads()))
+    two = min(_threads.usable_cores(), 2)
+    assert reg.threads == two and reg.optimizer == "gauss-newton"
+    reg.run()
+    assert seen == {0: 1, 1: 1, 2: two}
+    fixed = Registration(img, img, metric="ncc", max_iter=2, threads=2,
+                         callback=lambda rec: seen.update(explicit=torch.get_num_threads()))
+    fixed.step()
+    assert seen["explicit"] == 2   # an explicit count holds on every level (the coarsest too)
 
 
 def _threads_in_child(n, queue):

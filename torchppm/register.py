@@ -135,9 +135,12 @@ class Registration:
         device: where to run (default: the fixed image's device).
         threads: torch intra-op threads for the steps and the result (default: the policy of
             :func:`torchppm._threads.choose_threads` -- 1 for small problems or a busy machine,
-            2 for Gauss-Newton or MI registrations from 256 x 256 pixels on an idle one; torch's own setting
-            is restored after each call). The count can change the last bits of the result
-            (the order of parallel sums): pass it for bit-identical runs across loads.
+            2 for Gauss-Newton or MI registrations from 256 x 256 pixels on an idle one, chosen
+            for each level's pixels for its steps (bundled ``swirl``: its 129^2 level 0.57 s on
+            one thread, 0.66 s on two; its 257^2 level 0.53 s against 0.44 s) and for the whole
+            image for the result; torch's own setting is restored after each call). The count
+            can change the last bits of the result (the order of parallel sums): pass it for
+            bit-identical runs across loads.
         samples: pixels of the random sub-lattice on which each step evaluates the similarity
             and its gradient on the levels with more than twice as many pixels
             (:mod:`torchppm.registration.sampling`; ``None``: every pixel, every step; not for
@@ -228,7 +231,9 @@ class Registration:
         self.settings = settings_record(self, metric, kind, basis, grid, levels, self.optimizer, metric_kwargs, cw)
         self.levels: List[LevelSpec] = level_schedule(self.domain, basis, grid, levels)
         self.B = self.fixed.shape[0]
-        self.threads = choose_threads(self.B * H * W, threads, per_pixel=metric_work(self.metric_name, self.optimizer))
+        self._threads, self._work = threads, metric_work(self.metric_name, self.optimizer)
+        self.threads = choose_threads(self.B * H * W, threads, per_pixel=self._work)
+        self._step_threads = self.threads   # of the current level's steps (:meth:`_next_level`)
         if isinstance(samples, str):
             check_choice(samples, "samples", ("auto",))
             samples = AUTO_SAMPLES.get(self.metric_name)
@@ -260,6 +265,8 @@ class Registration:
             return
         lv = build_level(self, self.level)
         self.pmap, self.projection, self.objective, self.sampler, self.level_optimizer = lv
+        h, w = self.levels[self.level].shape
+        self._step_threads = choose_threads(self.B * h * w, self._threads, per_pixel=self._work)
         self.active = torch.ones(self.B, dtype=torch.bool)
         self._it = 0
         self.reasons: List[Optional[str]] = [None] * self.B  # of the level that ran last
@@ -275,7 +282,7 @@ class Registration:
         or L-BFGS with a strong-Wolfe line search), projection onto the certified-distortion
         set, active-set and frame update; moves to the next level when every pair has
         converged. Returns the iteration's record (see :attr:`RegistrationResult.history`)."""
-        with torch_threads(self.threads):
+        with torch_threads(self._step_threads):
             return self._step()
 
     def _step(self) -> Dict[str, Any]:
