@@ -17,7 +17,9 @@ torch's default 2 threads than with 1 on a 2-core machine at load average 4-5). 
   against 0.75-0.82 s), MI at 128 x 128 8-20 %, all with Adam steps; with Gauss-Newton steps
   (:data:`GAUSS_NEWTON_WORK`, their tensors are of every pixel) the 256 x 256 NCC pairs 12-21 %
   (`smooth` 0.22-0.24 -> 0.19 s, `affine` 0.26-0.28 -> 0.23-0.24 s, `misaligned` 0.46-0.48 ->
-  0.41 s) and `multimodal` 25-28 % (0.34-0.35 -> 0.25-0.26 s), the same maps.
+  0.41 s) and `multimodal` 25-28 % (0.34-0.35 -> 0.25-0.26 s), the same maps. A registration
+  applies the rule to each level's pixels for that level's steps (bundled ``swirl``: its 129^2
+  level 0.57 s on one thread, 0.66 s on two; its 257^2 level 0.53 s against 0.44 s).
 
 :func:`torch_threads` applies a count for the duration of a block and restores the previous
 one, so library calls do not change the caller's setting. In a process forked after torchppm

@@ -46,7 +46,7 @@ from .registration.images import as_mask, image_pair, metric_function
 from .registration.initial import initial_theta
 from .registration.inputs import (check_channel_weights, check_hard_landmarks, check_init, check_landmark_weight,
                                   check_landmarks)
-from .registration.levels import build_level, end_pair, level_objective, settle, step_items
+from .registration.levels import build_level, end_converged, level_objective, settle, step_items
 from .registration.result import RegistrationResult, settings_record
 from .registration.schedule import check_grid_fits
 from .registration.validation import (check_certify_kwargs, check_mask_shape, check_memory, clamp_levels,
@@ -133,14 +133,10 @@ class Registration:
             keys are checked up front).
         callback: called as ``callback(record)`` after every iteration (progress bars).
         device: where to run (default: the fixed image's device).
-        threads: torch intra-op threads for the steps and the result (default: the policy of
-            :func:`torchppm._threads.choose_threads` -- 1 for small problems or a busy machine,
-            2 for Gauss-Newton or MI registrations from 256 x 256 pixels on an idle one, chosen
-            for each level's pixels for its steps (bundled ``swirl``: its 129^2 level 0.57 s on
-            one thread, 0.66 s on two; its 257^2 level 0.53 s against 0.44 s) and for the whole
-            image for the result; torch's own setting is restored after each call). The count
-            can change the last bits of the result (the order of parallel sums): pass it for
-            bit-identical runs across loads.
+        threads: torch intra-op threads (default: :func:`torchppm._threads.choose_threads` for
+            each level's pixels for its steps, for the whole image for the result; torch's own
+            setting is restored after each call). The count can change the last bits of the
+            result (the order of parallel sums): pass it for bit-identical runs across loads.
         samples: pixels of the random sub-lattice on which each step evaluates the similarity
             and its gradient on the levels with more than twice as many pixels
             (:mod:`torchppm.registration.sampling`; ``None``: every pixel, every step; not for
@@ -295,12 +291,7 @@ class Registration:
         # decides the best iterate and convergence (before the step, as the full path does)
         evaluate = sub is None or self._it % self.eval_every == 0
         lv, reps = step_items(self, sub, evaluate)
-        # convergence per item (on the loss before this iteration's step)
-        for b in range(self.B):
-            if (sub is None or opt.full_steps(b)) and bool(self.active[b]) and opt.finished(b, lv[b], self._it):
-                rep = end_pair(self, b)   # the record keeps the step's projection unless this one solved
-                if rep is not None and (reps[b] is None or rep.status != "skipped"):
-                    reps[b] = rep
+        end_converged(self, lv, reps, sub)
         self.pmap.set_theta(torch.stack([opt.theta(b) for b in range(self.B)]).to(self.pmap.coeffs))
         self._it += 1
         rec = {

@@ -25,8 +25,8 @@ from .optimizer import LevelOptimizer
 from .sampling import SubLattice
 from .schedule import LevelSpec, transfer
 
-__all__ = ["Level", "MAX_PROJECTED", "PROJECT_EVERY", "build_level", "end_pair", "level_objective",
-           "projected_fraction", "settle", "step_items"]
+__all__ = ["Level", "MAX_PROJECTED", "PROJECT_EVERY", "build_level", "end_converged", "end_pair",
+           "level_objective", "projected_fraction", "settle", "step_items"]
 
 #: a level sub-samples its similarity (``samples=``) only when at most this fraction of the
 #: previous level's checked iterations ran a projection
@@ -213,6 +213,27 @@ def end_pair(reg: Any, b: int) -> Any:
     reg.active[b] = False
     reg.reasons[b] = reg.level_optimizer.reasons[b]
     return None if reg.projection is None else _project(reg, b)
+
+
+def end_converged(reg: Any, loss: List[Optional[float]], reports: List[Any], sub: Any) -> None:
+    """Test the convergence of every active pair of ``reg`` stepped on the level's full lattice
+    (``sub is None`` or a Gauss-Newton pair) on ``loss``, its loss before this iteration's step
+    (:func:`step_items`), and end the pairs that converged (:func:`end_pair`); a solved end
+    projection replaces the step's report in ``reports``.
+
+    >>> from torchppm.register import Registration
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> reg = Registration(img, img, metric="ssd", grid=5, levels=1, max_iter=1)
+    >>> lv, reps = step_items(reg, None, True)
+    >>> end_converged(reg, lv, reps, None); bool(reg.active[0]), reg.reasons[0] is not None   # max_iter=1
+    (False, True)
+    """
+    opt = reg.level_optimizer
+    for b in range(reg.B):
+        if (sub is None or opt.full_steps(b)) and bool(reg.active[b]) and opt.finished(b, loss[b], reg._it):
+            rep = end_pair(reg, b)
+            if rep is not None and (reports[b] is None or rep.status != "skipped"):
+                reports[b] = rep
 
 
 def settle(reg: Any) -> None:
