@@ -120,6 +120,31 @@ def test_projection_every_few_iterations_and_every_level_ends_within_the_bound()
     assert off > 1.6 * (1 + 1e-6) >= on
 
 
+def test_result_certificate_refines_its_grid_when_the_bound_exceeds_K():
+    from torchppm.certificate import certify
+    from torchppm.mapping import evaluate
+
+    f, m = _swirl_pair(size=64, angle_deg=120)
+    kw = dict(metric="ncc", K=2.0, grid=11, levels=2, optimizer="adam", lr=2.0, max_iter=25, collocation=32,
+              threads=1)
+    res = Registration(f, m, **kw).run()
+    plain = certify(res.map, K=2.0)   # the grid planned for 2 K
+    assert plain.max_distortion_on_points < 2.0 < plain.k_max
+    c = res.certificate
+    assert c.k_max <= 2.0 < plain.k_max and c.fill_distance < plain.fill_distance
+    assert "refined" in c.notes[-1] and c.globally_injective
+    # the refined bound holds: the distortion at 40000 random points of the domain (svdvals)
+    xm, ym = res.map.domain.extent
+    pts = torch.rand(40000, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64) * torch.tensor(
+        [xm, ym], dtype=torch.float64)
+    _, J = evaluate(res.map.basis, res.map.coeffs.detach().double(), res.map.affine.detach().double(), pts)
+    s = torch.linalg.svdvals(J[0])
+    assert float(torch.maximum(s[:, 0], 1.0 / s[:, 1]).max()) <= c.k_max
+    # a given fill distance is used as it is
+    given = Registration(f, m, certify_kwargs={"h": plain.fill_distance}, **kw).run().certificate
+    assert given.k_max == pytest.approx(plain.k_max, rel=1e-9) and not given.notes[-1:] == c.notes[-1:]
+
+
 def test_gradients_reach_coefficients():
     f, m = _swirl_pair(size=48, angle_deg=30)
     reg = Registration(f, m, metric="ssd", grid=7, levels=1, max_iter=5, overlap=False)  # the plain mean
