@@ -42,10 +42,10 @@ def certify_within(pmap: PlanarMap, domain: Any, K: float, **kwargs: Any) -> Any
     whose collocation distortion ``D_Z`` sits near ``K`` can certify well above ``K``; the local
     bound exceeds ``D_Z`` by about ``L h``, so the second pass takes ``h' = r h`` with
     ``r = 0.8 (K - D_Z) / (k_max - D_Z)`` in ``[1/16, 1/2]`` (at most :data:`REFINE_MAX_POINTS`
-    points, or ``max_points`` when given) and the tighter of the two certificates is returned (both are proofs; a note says
-    which grid). A given ``h`` in ``kwargs`` is used as it is. Measured on a generated MI pair
-    (``benchmarks/optimizers.py`` pair 11, ``K = 3``): ``k_max`` 4.30 with ``D_Z`` 2.50 on
-    150k points, 2.80 on 2.4M points in 0.03 s more.
+    points, or ``max_points`` when given) and the tighter of the two certificates is returned
+    (both are proofs; a note says which grid). A given ``h`` in ``kwargs`` is used as it is.
+    Measured on a generated MI pair (``benchmarks/optimizers.py`` pair 11, ``K = 3``): ``k_max``
+    4.30 with ``D_Z`` 2.50 on 150k points, 2.76 on 3.1M points, 0.11 s for both passes.
 
     >>> from torchppm import BSplineBasis, Domain
     >>> from torchppm.certificate import certify
