@@ -274,10 +274,11 @@ class Registration:
         return self.objective(self.pmap.coeffs, self.pmap.affine, slice(None))
 
     def step(self) -> Dict[str, Any]:
-        """One iteration for every unconverged pair: optimiser step on the loss (Adam by default,
-        or L-BFGS with a strong-Wolfe line search), projection onto the certified-distortion
-        set, active-set and frame update; moves to the next level when every pair has
-        converged. Returns the iteration's record (see :attr:`RegistrationResult.history`)."""
+        """One iteration for every unconverged pair: optimiser step on the loss, on every
+        ``PROJECT_EVERY``-th iteration and at a level's end the projection onto the
+        certified-distortion set with the active-set and frame update; moves to the next level
+        when every pair has converged. Returns the iteration's record
+        (:attr:`RegistrationResult.history`)."""
         with torch_threads(self._step_threads):
             return self._step()
 

@@ -26,7 +26,8 @@ class RegistrationResult:
         certificate: certificate of the first (or only) map; ``certificates`` has all.
         qc: quality report of the first (or only) map's displacement; ``qcs`` has all.
         history: per iteration: level, iteration, loss per item, seconds, active-set size,
-            projections.
+            ``projected`` and ``max_distortion`` on ``Z`` per item (``None`` on the free steps
+            between checks, :data:`~torchppm.registration.levels.PROJECT_EVERY`).
         seconds: wall time of the whole registration.
         settings: the arguments of the run.
         statuses: per map, how the run ended: ``"converged"`` (the finest level's loss
