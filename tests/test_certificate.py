@@ -701,3 +701,29 @@ def test_certify_cuda_matches_cpu(bs):
     assert gpu.k_max == pytest.approx(cpu.k_max, rel=1e-12)
     mc = PlanarMap(bs, c.cuda(), device="cuda")
     assert certify(mc, h=0.002).k_max == pytest.approx(cpu.k_max, rel=1e-12)
+
+
+def test_certify_tight_refines_only_when_the_bound_exceeds_K_and_stays_a_bound():
+    from torchppm.certificate import certify, certify_tight
+    from torchppm.mapping import evaluate
+
+    b = BSplineBasis(Domain.from_shape(32, 32), 6)
+    g = torch.Generator().manual_seed(2)
+    m = PlanarMap(b, 0.08 * torch.randn(1, b.n, 2, generator=g, dtype=torch.float64))
+    plain = certify(m, K=2.0)
+    assert plain.max_distortion_on_points < 2.0 < plain.k_max
+    c = certify_tight(m, K=2.0)
+    assert c.k_max < 2.0 and c.fill_distance < plain.fill_distance and "refined" in c.notes[-1]
+    pts = torch.rand(50000, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    pts = pts * torch.tensor(b.domain.extent, dtype=torch.float64)
+    _, J = evaluate(b, m.coeffs.detach(), m.affine.detach(), pts)
+    s = torch.linalg.svdvals(J[0])
+    assert float(torch.maximum(s[:, 0], 1.0 / s[:, 1]).max()) <= c.k_max
+    # within K already, a given h, or no finer grid allowed: the plain certificate
+    assert certify_tight(m, K=3.0).k_max == certify(m, K=3.0).k_max
+    assert certify_tight(m, K=2.0, h=plain.fill_distance).k_max == pytest.approx(plain.k_max, rel=1e-12)
+    assert certify_tight(m, K=2.0, max_points=plain.points_evaluated).k_max == pytest.approx(plain.k_max, rel=1e-12)
+    with pytest.raises(TypeError, match="pmap"):
+        certify_tight(m.coeffs, K=2.0)
+    with pytest.raises(ValueError, match="batch of 2"):
+        certify_tight(PlanarMap(b, batch_size=2), K=2.0)

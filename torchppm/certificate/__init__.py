@@ -64,6 +64,7 @@ from .certifier import DEFAULT_MAX_POINTS, MIN_POINTS_PER_SIDE, Certificate, cer
 from .injectivity import MAX_BOUNDARY_SAMPLES
 from .local_bound import CellLipschitz, bspline_cell_lipschitz, local_modulus
 from .moduli import Modulus, omega_paper, paper_modulus
+from .refine import REFINE_MAX_POINTS, certify_tight
 from .strategies import certify_deformation
 
 __all__ = [
@@ -84,8 +85,10 @@ __all__ = [
     "certify_adaptive",
     "certify_batch",
     "certify_deformation",
+    "certify_tight",
     "DEFAULT_MAX_POINTS",
     "MIN_POINTS_PER_SIDE",
     "ROUND_MARGIN",
     "MAX_BOUNDARY_SAMPLES",
+    "REFINE_MAX_POINTS",
 ]
