@@ -149,3 +149,23 @@ def test_register_optimizer_option_rejects_what_does_not_apply(tmp_path, capsys)
                "--optimizer", "gauss-newton", "--grid", "5", "--levels", "1", "--quiet"])
     assert rc == 2 and "optimizer" in capsys.readouterr().err
     assert not (tmp_path / "w.png").exists()
+
+
+def test_certify_k_max_takes_a_finer_grid_where_the_first_misses(tmp_path, capsys):
+    from torchppm import BSplineBasis, Domain, PlanarMap
+    from torchppm.certificate import certify
+
+    b = BSplineBasis(Domain.from_shape(32, 32), 6)
+    m = PlanarMap(b, 0.08 * torch.randn(1, b.n, 2, generator=torch.Generator().manual_seed(2), dtype=torch.float64))
+    m.save(str(tmp_path / "m.pt"))
+    plain = certify(m, K=2.0)
+    assert plain.max_distortion_on_points < 2.0 < plain.k_max
+    # the grid of the first pass misses K_max = 2; the second, finer one proves it
+    rc = main(["certify", str(tmp_path / "m.pt"), "--K", "2", "--K-max", "2", "--report", str(tmp_path / "c.json")])
+    assert rc == 0
+    rep = json.loads((tmp_path / "c.json").read_text())
+    assert rep["meets_K_max"] is True and rep["k_max"] <= 2.0 and "refined" in rep["notes"][-1]
+    # a given fill distance is the grid: not met (exit 1)
+    args = ["certify", str(tmp_path / "m.pt"), "--K", "2", "--K-max", "2", "--h", repr(plain.fill_distance)]
+    assert main(args) == 1
+    assert "NOT met" in capsys.readouterr().out

@@ -10,7 +10,7 @@ __all__ = ["add_parsers", "cmd_certify"]
 
 def cmd_certify(args) -> int:
     from .._checks import check_K, check_positive
-    from ..certificate import certify
+    from ..certificate import certify, certify_tight
     from ..mapping import PlanarMap
 
     out = Outputs(inputs={"MAP": args.map})
@@ -28,7 +28,11 @@ def cmd_certify(args) -> int:
     if args.h is not None:
         kw["h"] = args.h
     try:
-        cert = certify(pmap, pmap.domain, **kw)
+        if args.K_max is not None and args.h is None and pmap.batch_size == 1:
+            # a bound to meet: a second, finer grid where the first one's bound misses it
+            cert = certify_tight(pmap, pmap.domain, target=args.K_max, **kw)
+        else:
+            cert = certify(pmap, pmap.domain, **kw)
     except (ValueError, TypeError) as exc:
         raise CLIError(str(exc)) from exc
     d = cert.as_dict()
@@ -50,7 +54,8 @@ def add_parsers(sub: Any) -> None:
     p = sub.add_parser("certify", help="re-certify a saved map", epilog=EXIT_STATUS_HELP)
     p.add_argument("map")
     p.add_argument("--K", type=float, default=3.0, help="bound the collocation points were held to")
-    p.add_argument("--K-max", type=float, default=None, dest="K_max", help="required bound everywhere")
+    p.add_argument("--K-max", type=float, default=None, dest="K_max",
+                   help="required bound everywhere (a second, finer check grid where the first misses it)")
     p.add_argument("--kind", choices=["iso", "conf"], default="iso")
     p.add_argument("--method", choices=["local", "paper"], default="local")
     p.add_argument("--h", type=float, default=None, help="fill distance of the check grid (model units)")
