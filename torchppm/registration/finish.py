@@ -2,8 +2,8 @@
 
 :meth:`torchppm.register.Registration.result` calls :func:`assemble_result`: the warped moving
 image and the displacement (pixels) of the final map, one certificate per pair
-(:func:`torchppm.certificate.certify_tight`), one QC report per pair, the stopping status of each pair, the
-hard-landmark check and the landmark summary.
+(:func:`torchppm.certificate.certify_tight`), one QC report per pair, the stopping status of
+each pair, the hard-landmark check and the landmark summary.
 """
 from __future__ import annotations
 
@@ -29,6 +29,8 @@ log = logging.getLogger("torchppm.register")
 #: hard landmarks are met by the returned map to this many pixels (the projection's equality
 #: constraints hold to the solver's tolerance, ~1e-8 model units)
 HARD_TOL_PX = 0.1
+
+
 def assemble_result(reg: Any) -> RegistrationResult:
     """Certify the final map(s) of ``reg`` (a finished or stopped
     :class:`~torchppm.register.Registration`) and assemble the :class:`RegistrationResult`.

@@ -35,9 +35,10 @@ MAX_PROJECTED = 0.1
 #: this many iterations of a level, and always when a pair's level ends (:func:`end_pair`); the
 #: steps between are free steps of the optimiser from a projected map. Every iteration with
 #: hard landmarks (they hold in every map). Measured on the bundled ``swirl`` pair (Adam with a
-#: projection on 144 of the middle level's 150 steps, one thread): 1 -> 3 cut the registration
-#: 1.96 -> 1.56 s at K=3 (EPE 0.0969 -> 0.0975 px); at K=2 the corrections grow with the gap
-#: (44 -> 67 ms a projection on the finest level at 2) and the basin improves (EPE 0.57 -> 0.41)
+#: projection on 144 of the middle level's 150 steps, one thread, CPU s): 1 -> 3 cut the
+#: registration 2.29 -> 1.81 at K=3 (EPE 0.0969 -> 0.0975 px); at K=2 a projection after free
+#: steps is a larger correction (finest level 44 -> 75 ms each) and the free steps find a better
+#: basin in more steps (EPE 0.57 -> 0.37, 4.8 -> 8.5 s)
 PROJECT_EVERY = 3
 
 
