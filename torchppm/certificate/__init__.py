@@ -15,8 +15,10 @@ This module provides
   :func:`strategy3` (eq. 16 / 17), each returning a :class:`StrategyResult` whose ``value`` is
   ``None`` (with a ``reason``) whenever nothing can be certified;
 * :func:`certify`, a tiled dense evaluation of the Jacobian on a collocation grid that turns the
-  MEASURED extremes into a :class:`Certificate` (``k_max``, local and global injectivity), and
-  :func:`certify_adaptive`, which refines only the blocks whose bound misses a target.
+  MEASURED extremes into a :class:`Certificate` (``k_max``, local and global injectivity),
+  :func:`certify_tight`, a second, finer grid when its bound misses a target the points meet
+  (what a registration's result uses), and :func:`certify_adaptive`, which refines only the
+  blocks whose bound misses a target.
 
 What ``certify`` proves (see its docstring for the exact quantities):
 
@@ -46,6 +48,7 @@ Layout of the package (one responsibility per module; the main names are re-expo
 * :mod:`.injectivity`: boundary injectivity and the degree argument (global injectivity);
 * :mod:`.certifier`: :class:`Certificate` and :func:`certify`;
 * :mod:`.adaptive`: :func:`certify_adaptive`;
+* :mod:`.refine`: :func:`certify_tight`;
 * :mod:`.batched`: :func:`certify_batch` (per-map :func:`certify` of a batch, vectorised);
 * :mod:`.strategies`: strategies 1-3 driving a handle deformation (:func:`certify_deformation`).
 
