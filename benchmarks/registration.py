@@ -233,6 +233,10 @@ def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False
         "certificate_method": cd.get("method"),
         "certificate_reason": cd.get("reason"),
         "iterations": len(res.history),
+        # iterations that checked the bound (every PROJECT_EVERY-th and each level's last) and
+        # those of them that ran the cone program
+        "checks": sum(any(d is not None for d in h["max_distortion"]) for h in res.history),
+        "projections": sum(any(h["projected"]) for h in res.history),
         "threads": choose_threads(int(np.asarray(fixed).size), settings.get("threads"),
                                   per_pixel=metric_work(settings.get("metric"), res.settings.get("optimizer"))),
         "register_seconds": float(res.seconds),
@@ -359,7 +363,8 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
         )
         if m == "torchppm":
             for k in ("certified", "locally_injective", "globally_injective", "k_max",
-                      "certificate_method", "certificate_reason", "iterations", "threads", "device"):
+                      "certificate_method", "certificate_reason", "iterations", "checks", "projections",
+                      "threads", "device"):
                 rec[k] = r.info.get(k)
         else:
             if "stop" in r.info:

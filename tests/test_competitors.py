@@ -162,6 +162,9 @@ def test_torchppm_record_names_its_device_and_certificate():
     (rec,) = R.benchmark_pair("smooth", ["torchppm"], {"torchppm": {"device": "cpu", "max_iter": 20}})
     assert rec["device"] == "cpu" and rec["settings"]["device"] == "cpu"
     assert rec["epe_mean_px"] < 0.1 and rec["folds"] == 0 and rec["globally_injective"]
+    # Gauss-Newton steps within the bound: checked every third iteration and at each level's end,
+    # never projected
+    assert 0 < rec["checks"] < rec["iterations"] and rec["projections"] == 0
 
 
 def test_certify_batch_line_on_the_cpu_device_equals_the_loop():
