@@ -260,7 +260,9 @@ def field_tables(basis: Basis, shape: Tuple[int, int], dtype: torch.dtype = torc
 
     Returns:
         ``by: (h, g_y)``, ``bxt: (g_x, w)`` the 1D factor matrices, ``pts: (h, w, 2)`` the pixel
-        centres in model units, ``slope: (2,)`` and ``offset: (2,)`` of the normalization.
+        centres in model units, ``slope: (2,)`` and ``offset: (2,)`` of the normalization, and
+        the factors with the pixel centres' axes and ones appended for :func:`field_from_tables`,
+        ``bya: (h, g_y + 2)`` = ``[By | Y | 1]`` and ``bxa: (g_x + 2, w)`` = ``[Bx | X | 1]^T``.
 
     >>> from torchppm import Domain
     >>> t = field_tables(BSplineBasis(Domain.from_shape(5, 9), (4, 6)), (5, 9))
@@ -277,7 +279,9 @@ def field_tables(basis: Basis, shape: Tuple[int, int], dtype: torch.dtype = torc
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
     ends = dom.model_to_normalized(torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=torch.float64))
     out = {"by": by, "bxt": bxt, "pts": torch.stack([gx, gy], -1),
-           "slope": ends[1] - ends[0], "offset": ends[0]}
+           "slope": ends[1] - ends[0], "offset": ends[0],
+           "bya": torch.cat([by, ys[:, None], torch.ones_like(ys)[:, None]], 1),
+           "bxa": torch.cat([bxt, xs[None], torch.ones_like(xs)[None]], 0)}
     return {k: v.to(dtype=dtype, device=device) for k, v in out.items()}
 
 
@@ -318,10 +322,6 @@ def field_from_tables(coeffs: torch.Tensor, affine: Optional[torch.Tensor], tab:
     B = coeffs.shape[0]
     gx, gy = grid
     C = coeffs.reshape(B, gy, gx, 2).permute(0, 3, 1, 2)  # (B, 2, gy, gx)
-    pts = tab["pts"]
-    Y, X = pts[:, 0, 1], pts[0, :, 0]                      # the pixel centres' axes (model units)
-    by = torch.cat([tab["by"], Y[:, None], torch.ones_like(Y)[:, None]], 1)      # (h, gy + 2)
-    bxt = torch.cat([tab["bxt"], X[None], torch.ones_like(X)[None]], 0)          # (gx + 2, w)
     if affine is None:
         affine = torch.eye(2, 3, dtype=C.dtype, device=C.device).expand(B, 2, 3)
     z = C.new_zeros(B, 2, 1, gx)
@@ -331,7 +331,7 @@ def field_from_tables(coeffs: torch.Tensor, affine: Optional[torch.Tensor], tab:
     off = C.new_zeros(2, gy + 2, gx + 2)
     off[:, gy + 1, gx + 1] = tab["offset"]
     core = core * tab["slope"][:, None, None] + off
-    return torch.matmul(torch.matmul(by, core), bxt).permute(0, 2, 3, 1)
+    return torch.matmul(torch.matmul(tab["bya"], core), tab["bxa"]).permute(0, 2, 3, 1)
 
 
 def warp_with_coeffs(images: torch.Tensor, coeffs: torch.Tensor, affine: Optional[torch.Tensor] = None,
@@ -423,8 +423,11 @@ class WarpLayer(nn.Module):
         self.mode = check_choice(mode, "mode", _MODES)
         self.padding_mode = check_choice(padding_mode, "padding_mode", _PADDINGS)
         self._shape = tuple(basis.domain.shape)
+        self._table_keys: Tuple[str, ...] = ()
         if isinstance(basis, BSplineBasis):
-            for k, v in field_tables(basis, self._shape, torch.float64).items():
+            tab = field_tables(basis, self._shape, torch.float64)
+            self._table_keys = tuple(tab)
+            for k, v in tab.items():
                 self.register_buffer("_t_" + k, v, persistent=False)
 
     @property
@@ -441,5 +444,5 @@ class WarpLayer(nn.Module):
         if isinstance(images, torch.Tensor) and images.ndim == 4 and isinstance(self.basis, BSplineBasis) \
                 and tuple(images.shape[-2:]) == self._shape:
             tables = {k: getattr(self, "_t_" + k).to(dtype=images.dtype, device=images.device)
-                      for k in ("by", "bxt", "pts", "slope", "offset")}
+                      for k in self._table_keys}
         return warp_with_coeffs(images, coeffs, affine, self.basis, self.mode, self.padding_mode, tables)

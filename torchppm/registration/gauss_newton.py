@@ -259,7 +259,7 @@ def _channel_weights(weights: Optional[Sequence[float]], channels: int) -> List[
 
 def _factors(objective: Any, sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Tuple[torch.Tensor, torch.Tensor]:
     """The level's B-spline factor matrices ``by (h, gy)``, ``bx (w, gx)`` (on the sub-lattice)."""
-    tab = objective.tables(sub, points=False)
+    tab = objective.tables(sub)
     return tab["by"], tab["bxt"].T
 
 

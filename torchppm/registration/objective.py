@@ -119,19 +119,17 @@ class LevelObjective:
             return grid_field(self.basis, coeffs, affine, self.spec.shape, rows, cols)
         return field_from_tables(coeffs, affine, self.tables(sub), self.basis.grid)
 
-    def tables(self, sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
-               points: bool = True) -> Optional[Dict[str, torch.Tensor]]:
+    def tables(self, sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Optional[Dict[str, torch.Tensor]]:
         """The B-spline field tables of the level (:func:`~torchppm.warp.field_tables`, float64) on
-        its lattice or on the sub-lattice ``sub = (rows, cols)``: ``by (h, gy)``, ``bxt (gx, w)``,
-        and ``pts (h, w, 2)`` unless ``points=False``; ``None`` for other bases."""
+        its lattice or on the sub-lattice ``sub = (rows, cols)`` (the factors' rows / columns of
+        it, without ``pts``); ``None`` for other bases."""
         tab = self._tables
         if tab is None or sub is None:
             return tab
         r, c = sub[0].to(tab["by"].device), sub[1].to(tab["by"].device)
-        # index_select: ~3x faster than [r][:, c]
-        out = dict(tab, by=tab["by"].index_select(0, r), bxt=tab["bxt"].index_select(1, c))
-        if points:
-            out["pts"] = tab["pts"].index_select(0, r).index_select(1, c)
+        out = {k: v for k, v in tab.items() if k != "pts"}
+        out.update(by=tab["by"].index_select(0, r), bya=tab["bya"].index_select(0, r),
+                   bxt=tab["bxt"].index_select(1, c), bxa=tab["bxa"].index_select(1, c))
         return out
 
     def __call__(self, coeffs: torch.Tensor, affine: torch.Tensor, items: slice,
