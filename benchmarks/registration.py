@@ -214,6 +214,7 @@ def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False
     certificate fields in ``info``.
     """
     from torchppm._threads import choose_threads, metric_work
+    from torchppm.registration.levels import checked
     from torchppm.register import register
 
     settings = dict(metric="mi" if multimodal else "ncc", K=3.0, kind="iso", grid=19, levels=3)
@@ -235,7 +236,7 @@ def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False
         "iterations": len(res.history),
         # iterations that checked the bound (every PROJECT_EVERY-th and each level's last) and
         # those of them that ran the cone program
-        "checks": sum(any(d is not None for d in h["max_distortion"]) for h in res.history),
+        "checks": sum(checked(h) for h in res.history),
         "projections": sum(any(h["projected"]) for h in res.history),
         "threads": choose_threads(int(np.asarray(fixed).size), settings.get("threads"),
                                   per_pixel=metric_work(settings.get("metric"), res.settings.get("optimizer"))),

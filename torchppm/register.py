@@ -22,8 +22,8 @@ control grid, :mod:`torchppm.registration.schedule`):
    ends on a projected map;
 4. active-set and frame update (inside the projector).
 
-Every result is certified with :func:`torchppm.certificate.certify` on the returned
-coefficients.
+Every result is certified on the returned coefficients
+(:func:`torchppm.certificate.certify_tight`).
 """
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ from .registration.images import as_mask, image_pair, metric_function
 from .registration.initial import initial_theta
 from .registration.inputs import (check_channel_weights, check_hard_landmarks, check_init, check_landmark_weight,
                                   check_landmarks)
-from .registration.levels import build_level, end_converged, level_objective, settle, step_items
+from .registration.levels import build_level, end_converged, level_objective, settle, step_items, sync_map
 from .registration.result import RegistrationResult, settings_record
 from .registration.schedule import check_grid_fits
 from .registration.validation import (check_certify_kwargs, check_mask_shape, check_memory, clamp_levels,
@@ -229,7 +229,6 @@ class Registration:
         self.B = self.fixed.shape[0]
         self._threads, self._work = threads, metric_work(self.metric_name, self.optimizer)
         self.threads = choose_threads(self.B * H * W, threads, per_pixel=self._work)
-        self._step_threads = self.threads   # of the current level's steps (:meth:`_next_level`)
         if isinstance(samples, str):
             check_choice(samples, "samples", ("auto",))
             samples = AUTO_SAMPLES.get(self.metric_name)
@@ -260,9 +259,7 @@ class Registration:
             self.done = True
             return
         lv = build_level(self, self.level)
-        self.pmap, self.projection, self.objective, self.sampler, self.level_optimizer = lv
-        h, w = self.levels[self.level].shape
-        self._step_threads = choose_threads(self.B * h * w, self._threads, per_pixel=self._work)
+        self.pmap, self.projection, self.objective, self.sampler, self.level_optimizer, self._step_threads = lv
         self.active = torch.ones(self.B, dtype=torch.bool)
         self._it = 0
         self.reasons: List[Optional[str]] = [None] * self.B  # of the level that ran last
@@ -286,14 +283,13 @@ class Registration:
         if self.done:
             raise RuntimeError("registration has finished; read result()")
         t0 = time.perf_counter()
-        opt = self.level_optimizer
         sub = self.sampler.draw()  # None: the full lattice
         # sub-sampled: the full loss of the map before the step every ``eval_every`` iterations
         # decides the best iterate and convergence (before the step, as the full path does)
         evaluate = sub is None or self._it % self.eval_every == 0
         lv, reps = step_items(self, sub, evaluate)
         end_converged(self, lv, reps, sub)
-        self.pmap.set_theta(torch.stack([opt.theta(b) for b in range(self.B)]).to(self.pmap.coeffs))
+        sync_map(self)
         self._it += 1
         rec = {
             "level": self.level, "iteration": self._it, "loss": lv,
@@ -316,8 +312,7 @@ class Registration:
         return self.result()
 
     def result(self) -> RegistrationResult:
-        """Certify the final map(s) and assemble the :class:`RegistrationResult` (before the
-        end: the current maps, projected onto the bound first)."""
+        """Certify the final map(s) and assemble the :class:`RegistrationResult` (unfinished: projected first)."""
         with torch_threads(self.threads):
             settle(self)
             return assemble_result(self)

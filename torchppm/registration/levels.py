@@ -16,6 +16,7 @@ from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 
 import torch
 
+from .._threads import choose_threads
 from ..mapping import PlanarMap
 from .constraint import LevelProjection
 from .gauss_newton import COARSE_LAMBDA0, LAMBDA0
@@ -25,8 +26,8 @@ from .optimizer import LevelOptimizer
 from .sampling import SubLattice
 from .schedule import LevelSpec, transfer
 
-__all__ = ["Level", "MAX_PROJECTED", "PROJECT_EVERY", "build_level", "end_converged", "end_pair",
-           "level_objective", "projected_fraction", "settle", "step_items"]
+__all__ = ["Level", "MAX_PROJECTED", "PROJECT_EVERY", "build_level", "checked", "end_converged", "end_pair",
+           "level_objective", "projected_fraction", "settle", "step_items", "sync_map"]
 
 #: a level sub-samples its similarity (``samples=``) only when at most this fraction of the
 #: previous level's checked iterations ran a projection
@@ -50,6 +51,8 @@ class Level(NamedTuple):
     objective: LevelObjective
     sampler: SubLattice
     optimizer: LevelOptimizer
+    #: torch threads of the level's steps (:func:`~torchppm._threads.choose_threads` of its pixels)
+    threads: int
 
 
 def level_objective(reg: Any, spec: LevelSpec) -> LevelObjective:
@@ -81,13 +84,17 @@ def projected_fraction(history: List[Dict[str, Any]], level: int) -> float:
     >>> projected_fraction([{"level": 0, "projected": [True]}, {"level": 0, "projected": [False]}], 0)
     0.5
     """
-    rec = [h for h in history if h["level"] == level and _checked(h)]
+    rec = [h for h in history if h["level"] == level and checked(h)]
     return sum(any(h["projected"]) for h in rec) / len(rec) if rec else 0.0
 
 
-def _checked(record: Dict[str, Any]) -> bool:
-    """Whether an iteration's record checked a pair against the bound (older records without
-    ``max_distortion`` count as checked)."""
+def checked(record: Dict[str, Any]) -> bool:
+    """Whether an iteration's record (:attr:`~torchppm.registration.result.RegistrationResult.history`)
+    checked a pair against the bound (records without ``max_distortion`` count as checked).
+
+    >>> checked({"max_distortion": [None, 1.2]}), checked({"max_distortion": [None]})
+    (True, False)
+    """
     return any(d is not None for d in record.get("max_distortion", [0.0]))
 
 
@@ -148,7 +155,8 @@ def build_level(reg: Any, level: int) -> Level:
         optimizer = LevelOptimizer(pmap, lr=lr, gain=gain, optimizer=reg.optimizer, adam_eps=reg.adam_eps,
                                    optimise_affine=optimise_affine, tol=reg.tol, patience=patience,
                                    max_iter=reg.max_iter, stochastic=sampled)
-    return Level(pmap, projection, objective, sampler, optimizer)
+    threads = choose_threads(reg.B * spec.shape[0] * spec.shape[1], reg._threads, per_pixel=reg._work)
+    return Level(pmap, projection, objective, sampler, optimizer, threads)
 
 
 def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]], List[Any]]:
@@ -250,10 +258,16 @@ def settle(reg: Any) -> None:
     """
     if reg.done or reg.projection is None:
         return
-    opt = reg.level_optimizer
     for b in range(reg.B):
         if bool(reg.active[b]):
             _project(reg, b)
+    sync_map(reg)
+
+
+def sync_map(reg: Any) -> None:
+    """Set ``reg.pmap`` (a :class:`~torchppm.register.Registration`'s map of the level) to its
+    level optimiser's parameters of every pair."""
+    opt = reg.level_optimizer
     reg.pmap.set_theta(torch.stack([opt.theta(b) for b in range(reg.B)]).to(reg.pmap.coeffs))
 
 
