@@ -113,6 +113,41 @@ def test_inputs():
         certify_batch([m], method="nope")
 
 
+def test_tight_equals_per_map_certify_tight():
+    """tight=True: each certificate equals certify_tight of its map alone; the refined ones are
+    tighter than the plain batch's, and a finer grid is taken only where the bound exceeds K."""
+    from torchppm.certificate import certify_tight
+
+    b = BSplineBasis(Domain.from_shape(64, 64), 8)
+    g = torch.Generator().manual_seed(2)
+    maps = [PlanarMap(b, a * torch.randn(1, b.n, 2, generator=g, dtype=torch.float64))
+            for a in (0.0, 0.03, 0.06, 0.08, 0.12)]
+    plain = certify_batch(maps, K=2.0)
+    tight = certify_batch(maps, K=2.0, tight=True)
+    _assert_same(tight, [certify_tight(m, K=2.0) for m in maps])
+    refined = [i for i, c in enumerate(tight) if any(n.startswith("refined") for n in c.notes)]
+    assert refined == [2, 3]
+    # map 2: points 1.93 <= K, plain bound 3.63 > K -> within K
+    assert plain[2].k_max > 3.0 and tight[2].k_max < 2.0 < plain[2].k_max
+    # map 3: points 4.04 > K, plain bound 8.06 -> within ABOVE_POINTS of its points' maximum
+    D3 = tight[3].max_distortion_on_points
+    assert D3 > 4.0 and plain[3].k_max > 8.0 and D3 <= tight[3].k_max <= 1.05 * D3
+    for i in (2, 3):
+        assert tight[i].max_distortion_on_points <= tight[i].k_max     # still a bound above the points
+        assert tight[i].points_evaluated > plain[i].points_evaluated
+    for i in (0, 1, 4):   # within K already, or not certified (a fold): unchanged
+        assert tight[i].grid_shape == plain[i].grid_shape and _close(tight[i].k_max, plain[i].k_max)
+    # a looser target leaves map 2 alone; a given h is used as it is
+    assert certify_batch(maps, K=2.0, tight=True, target=4.0)[2].grid_shape == plain[2].grid_shape
+    assert certify_batch(maps[2:3], K=2.0, tight=True, h=0.01)[0].fill_distance <= 0.01
+    with pytest.raises(TypeError, match="tight"):
+        certify_batch(maps, tight="yes")
+    with pytest.raises(ValueError, match="target"):
+        certify_batch(maps, target=3.0)
+    with pytest.raises(ValueError, match="target"):
+        certify_batch(maps, tight=True, target=0.5)
+
+
 def test_eight_maps_128_faster_than_loop():
     """The training-pipeline case: 8 maps of 128 x 128, B-spline 10 x 10, local method."""
     b = BSplineBasis(Domain.from_shape(128, 128), (10, 10))

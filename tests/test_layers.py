@@ -191,6 +191,26 @@ def test_projection_layer_batch_certificates_and_errors():
     assert CertifiedProjection(b, K=1.5, collocation=6, solver="admm", mode="straight_through")(c).solved.all()
 
 
+def test_projection_layer_certificates_are_tight_by_default():
+    """A projected map sits on K at its collocation points (and a little above it between them);
+    the layer's certificate (tight pass) equals certify_tight's: within 10 % of the measured
+    maximum, where the plain certificate of the same map proves only 3.56."""
+    from torchppm.certificate import certify_batch, certify_tight
+
+    b = BSplineBasis(Domain.from_shape(33, 33), (6, 6))
+    kw = dict(K=2.0, collocation=24, certify=True, solver="clarabel", mode="straight_through")
+    c = (0.3 * torch.randn(1, b.n, 2, generator=_gen(), dtype=torch.float64)).float()
+    out = CertifiedProjection(b, **kw)(c)
+    pm = PlanarMap(b, out.coeffs.detach().to(torch.float64), out.affine.detach().to(torch.float64))
+    tight, plain = out.certificates[0], certify_batch(pm, K=2.0)[0]
+    D = tight.max_distortion_on_points
+    assert out.reports[0].status == "solved" and 2.0 < D < 2.05
+    assert tight.k_max == pytest.approx(certify_tight(pm, K=2.0).k_max, rel=1e-12)
+    assert D <= tight.k_max < 1.1 * D < 3.0 < plain.k_max   # aimed at 1.05 D; the grid is at most 16x finer
+    plain_layer = CertifiedProjection(b, certify_kwargs={"tight": False}, **kw)(c).certificates[0]
+    assert plain_layer.k_max == pytest.approx(plain.k_max, rel=1e-9)
+
+
 # --------------------------------------------------------------------------- loaders
 class _Pairs(torch.utils.data.Dataset):
     """Tiny dataset warping by a layer inside the worker."""

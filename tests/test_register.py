@@ -189,6 +189,13 @@ def test_batch_of_two_equals_two_single_runs():
     assert torch.allclose(rb.displacement[1], r2.displacement[0], atol=1e-5)
     assert len(rb.certificates) == 2
     assert rb.certificates[1].k_max == pytest.approx(r2.certificate.k_max, rel=1e-6)
+    # the pairs are certified in one certify_batch call, each as certify_tight certifies it alone
+    from torchppm.certificate import certify_tight
+    for b, r in enumerate((r1, r2)):
+        alone = certify_tight(r.map, K=2.0)
+        assert (rb.certificates[b].batch_index, rb.certificates[b].batch_size) == (b, 2)
+        assert r.certificate.k_max == pytest.approx(alone.k_max, rel=1e-12)
+        assert r.certificate.fill_distance == alone.fill_distance
 
 
 def test_intensity_inverted_pair_registers_with_mi():

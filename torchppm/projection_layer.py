@@ -414,8 +414,10 @@ class CertifiedProjection(nn.Module):
         K, kind, collocation, **projector_kw: as for :class:`~torchppm.projection.Projector`
             (``K > 1``).
         mode: ``"implicit"`` or ``"straight_through"``; polish: see :func:`projection_jacobian`.
-        certify: also prove the bound on the whole domain (:func:`torchppm.certificate.certify_batch`)
-            and return the certificates; certify_kwargs: passed to it.
+        certify: also prove the bound on the whole domain (:func:`torchppm.certificate.certify_batch`
+            with ``tight=True``: a finer grid for a map whose bound exceeds ``K`` while its points
+            are within it) and return the certificates; certify_kwargs: passed to it (e.g.
+            ``{"tight": False}`` for the plain, cheaper certificate).
 
     ``forward(coeffs (B, n, 2), affine=None) -> ProjectionOutput``. The layer pickles
     (the projector rebuilds its native solver lazily).
@@ -464,5 +466,5 @@ class CertifiedProjection(nn.Module):
 
             p = self.projector
             pm = PlanarMap(p.basis, c.detach().to(torch.float64).cpu(), a.detach().to(torch.float64).cpu())
-            certs = certify_batch(pm, **{"K": p.K, "kind": p.kind, **self.certify_kwargs})
+            certs = certify_batch(pm, **{"K": p.K, "kind": p.kind, "tight": True, **self.certify_kwargs})
         return ProjectionOutput(c, a, solved, reps, certs)

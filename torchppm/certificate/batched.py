@@ -30,9 +30,11 @@ from ..domain import Domain
 from ..mapping import PlanarMap
 from .bounds import BlockBounds, block_bounds
 from .._threads import choose_threads, torch_threads
+from .._checks import check_bool, check_K
 from .certifier import (Certificate, _Args, _certificate, _checked_args, _first_step, _injectivity, _plan_method,
-                        _refined_step, _scan_maps, certify, scan_chunk)
+                        _refined_step, _scan_maps, _step_for_h, certify, scan_chunk)
 from .local_bound import CellLipschitz
+from .refine import REFINE_MAX_POINTS, refine_note, tight_fill_distance
 
 __all__ = ["certify_batch"]
 
@@ -88,7 +90,8 @@ def certify_batch(maps: Union[PlanarMap, Sequence[PlanarMap]], domain: Optional[
                   K: float = 3.0, kind: str = "iso", delta: Optional[float] = None, h: Optional[float] = None,
                   method: str = "local", max_points: Optional[int] = None,
                   device: Optional[Union[str, torch.device]] = None, boundary: bool = True,
-                  threads: Optional[int] = None) -> List[Certificate]:
+                  threads: Optional[int] = None, tight: bool = False,
+                  target: Optional[float] = None) -> List[Certificate]:
     """:func:`~torchppm.certificate.certify` of each map, computed together.
 
     Args:
@@ -98,10 +101,15 @@ def certify_batch(maps: Union[PlanarMap, Sequence[PlanarMap]], domain: Optional[
         threads: torch intra-op threads for the call (default: the policy of
             :func:`torchppm._threads.choose_threads` for ``B`` images of the domain's size: one
             thread for small batches or on a busy machine; the caller's setting is restored).
+        tight: a further pass, as :func:`~torchppm.certificate.certify_tight` makes it, for
+            every map whose bound exceeds ``target`` (default ``K``) while its points are within
+            it (maps of the same finer grid scanned together; at most
+            :data:`~torchppm.certificate.refine.REFINE_MAX_POINTS` or ``max_points`` points).
     Returns:
-        ``B`` certificates; certificate ``b`` equals ``certify`` of map ``b`` alone (same grid,
-        verdicts and bounds up to float64 rounding of the batched products), except ``seconds``
-        (the time of the whole call) and ``batch_index`` / ``batch_size`` (position in the batch).
+        ``B`` certificates; certificate ``b`` equals ``certify`` of map ``b`` alone (``certify_tight``
+        with ``tight``; same grid, verdicts and bounds up to float64 rounding of the batched
+        products), except ``seconds`` (the time of the whole call) and ``batch_index`` /
+        ``batch_size`` (position in the batch).
 
     >>> import torch
     >>> from torchppm import BSplineBasis, Domain, PlanarMap
@@ -113,17 +121,23 @@ def certify_batch(maps: Union[PlanarMap, Sequence[PlanarMap]], domain: Optional[
     t0 = time.perf_counter()
     pmap = _stack_maps(maps)
     a = _checked_args(pmap, domain, K, kind, delta, h, method, max_points, device, boundary)
+    T = None
+    if check_bool(tight, "tight"):
+        T = a.K if target is None else check_K(target, "target")
+    elif target is not None:
+        raise ValueError("target: only with tight=True")
     B = a.coeffs.shape[0]
     H, W = a.dom.shape
     with torch_threads(choose_threads(B * H * W, threads)):
-        certs = _certify_each(a, B, method, boundary)
+        certs = _certify_each(a, B, method, boundary, T)
     secs = time.perf_counter() - t0
     log.debug("certify_batch: %d map(s), %d grid(s), %.3f s", B, len({c.grid_shape for c in certs}), secs)
     return [dataclasses.replace(c, seconds=secs) for c in certs]
 
 
-def _certify_each(a: _Args, B: int, method: str, boundary: bool) -> List[Certificate]:
-    """The certificates of :func:`certify_batch` (``seconds`` left at 0)."""
+def _certify_each(a: _Args, B: int, method: str, boundary: bool, target: Optional[float]) -> List[Certificate]:
+    """The certificates of :func:`certify_batch` (``seconds`` left at 0; ``target``: the bound of
+    the ``tight`` pass, ``None`` without it)."""
     plan = _plan_method(a.basis, a.coeffs, method)
     mods = plan.planning
     results: List[Optional[BlockBounds]] = [None] * B
@@ -131,20 +145,25 @@ def _certify_each(a: _Args, B: int, method: str, boundary: bool) -> List[Certifi
     notes: List[List[str]] = [[] for _ in range(B)]
     capped: List[bool] = [False] * B
 
-    def run(steps: Dict[int, Tuple[float, bool]]) -> None:
-        """Scan map ``b`` on the grid of spacing ``steps[b][0]``, maps of equal spacing together."""
+    def scanned(steps: Dict[int, float]) -> Dict[int, Tuple[BlockBounds, Any]]:
+        """Scan map ``b`` on the grid of spacing ``steps[b]``, maps of equal spacing together:
+        ``{b: (bounds, grid)}``."""
         groups: Dict[float, List[int]] = {}
-        for b, (st, cp) in steps.items():
+        for b, st in steps.items():
             groups.setdefault(st, []).append(b)
-            capped[b] = cp
+        out: Dict[int, Tuple[BlockBounds, Any]] = {}
         for st, members in groups.items():
             idx = torch.tensor(members, device=a.dev)
             grid, raw, lf = _scan_maps(a.basis, a.dom, a.coeffs.index_select(0, idx), a.aff.index_select(0, idx),
                                        st, a.kind, _cells_of(plan.cells, idx), a.dev, scan_chunk)
             pm = None if plan.paper is None else [plan.paper[b] for b in members]
             for k, b in enumerate(members):
-                results[b] = block_bounds(raw, k, grid, a.kind, a.delta, pm, lf)
-                grids[b] = grid
+                out[b] = (block_bounds(raw, k, grid, a.kind, a.delta, pm, lf), grid)
+        return out
+
+    def run(steps: Dict[int, Tuple[float, bool]]) -> None:
+        for b, (r, grid) in scanned({b: st for b, (st, _) in steps.items()}).items():
+            results[b], grids[b], capped[b] = r, grid, steps[b][1]
 
     first = {b: _first_step(a.dom, None if mods is None else [mods[b]], a.K, a.kind, a.delta, a.h, a.cap)
              for b in range(B)}
@@ -160,6 +179,8 @@ def _certify_each(a: _Args, B: int, method: str, boundary: bool) -> List[Certifi
                     second[b] = refined
         if second:
             run(second)
+    if target is not None and a.h is None:
+        _tighten(a, target, results, grids, notes, capped, scanned)
     inj = _injectivity(plan, a.dom, a.coeffs, a.aff, results, boundary)
     certs = []
     for b in range(B):
@@ -170,3 +191,20 @@ def _certify_each(a: _Args, B: int, method: str, boundary: bool) -> List[Certifi
                                   points_evaluated=grids[b].npoints, grid_shape=grids[b].shape, seconds=0.0,
                                   batch_index=b, batch_size=B, notes=tuple(nb)))
     return certs
+
+
+def _tighten(a: _Args, target: float, results: List[Any], grids: List[Any], notes: List[List[str]],
+             capped: List[bool], scanned: Any) -> None:
+    """The ``tight`` pass of :func:`certify_batch` (:func:`~torchppm.certificate.refine.tight_fill_distance`):
+    the bounds, grid, notes and capped flag of each map whose finer grid gives a smaller bound are
+    replaced in place (the notes then say what :func:`~torchppm.certificate.certify_tight`'s do)."""
+    cap = min(REFINE_MAX_POINTS, a.cap)
+    hs = {b: tight_fill_distance(r.D_max, r.k_max, g.h, g.npoints, target, cap)
+          for b, (r, g) in enumerate(zip(results, grids))}
+    finer = scanned({b: _step_for_h(a.dom, h) for b, h in hs.items() if h is not None})
+    for b, (r, grid) in finer.items():
+        old = results[b]
+        if r.k_max is None or (old.k_max is not None and r.k_max >= old.k_max):
+            continue
+        notes[b] = [refine_note(old.k_max, target, grids[b].h, grid.h)]
+        results[b], grids[b], capped[b] = r, grid, False

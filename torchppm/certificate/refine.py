@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Optional
 
 from .._checks import check_K
@@ -14,18 +15,23 @@ from ..domain import Domain
 from ..mapping import PlanarMap
 from .certifier import Certificate, certify
 
-__all__ = ["certify_tight", "REFINE_MAX_POINTS"]
+__all__ = ["ABOVE_POINTS", "certify_tight", "REFINE_MAX_POINTS", "refine_note", "tight_fill_distance"]
 
 #: the most grid points of the finer second certificate of :func:`certify_tight` (a 4000^2
 #: grid; ~0.1 s on the CPU for a 19 x 19 B-spline map)
 REFINE_MAX_POINTS = 16_000_000
+#: a map whose collocation points already exceed the target ``K`` (its points sit on the bound
+#: and the certificate's grid is finer than ``Z``) has its finer pass aim at this factor of their
+#: maximum instead
+ABOVE_POINTS = 1.05
 
 
 def certify_tight(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, target: Optional[float] = None,
                   **kwargs: Any) -> Certificate:
     """:func:`~torchppm.certificate.certify` of one map ``pmap`` on ``domain`` (default the
     basis' domain), with a second pass on a finer grid when the bound exceeds ``target``
-    (default ``K``) although the points are within it (what a registration's result uses).
+    (default ``K``; :data:`ABOVE_POINTS` times the collocation maximum for points above ``K``), as
+    a registration's result and :class:`~torchppm.projection_layer.CertifiedProjection` use it.
 
     The automatic grid is planned for a bound of ``2 K`` (strategy 2 of ``certify``), so a map
     whose collocation distortion ``D_Z`` sits near ``K`` can certify well above ``K``; the local
@@ -57,20 +63,50 @@ def certify_tight(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3
         raise ValueError(f"pmap: certify_tight takes one map, got a batch of {pmap.batch_size}")
     T = float(K) if target is None else check_K(target, "target")
     cert = certify(pmap, domain, K=K, **kwargs)
-    D = cert.max_distortion_on_points
-    if ("h" in kwargs and kwargs["h"] is not None) or not D < T:
-        return cert
-    if cert.k_max is not None and cert.k_max <= T:
+    if "h" in kwargs and kwargs["h"] is not None:
         return cert
     cap = min(REFINE_MAX_POINTS, kwargs.get("max_points") or REFINE_MAX_POINTS)
-    r = 0.25 if cert.k_max is None else 0.8 * (T - D) / max(cert.k_max - D, 1e-12)
-    r = max(min(0.5, max(1.0 / 16.0, r)), 1.05 * (cert.points_evaluated / cap) ** 0.5)
-    if r >= 0.95:   # the points allowed leave no finer grid
+    h = tight_fill_distance(cert.max_distortion_on_points, cert.k_max, cert.fill_distance, cert.points_evaluated,
+                            T, cap)
+    if h is None:
         return cert
-    fine = certify(pmap, domain, K=K, h=cert.fill_distance * r, **kwargs)
+    fine = certify(pmap, domain, K=K, h=h, **kwargs)
     if fine.k_max is None or (cert.k_max is not None and fine.k_max >= cert.k_max):
         return cert
-    note = (f"refined: the bound {'(none)' if cert.k_max is None else f'{cert.k_max:.4g}'} exceeded {T:g} "
-            f"at h = {cert.fill_distance:.3g}; this grid has h = {fine.fill_distance:.3g}")
-    return dataclasses.replace(fine, notes=tuple(fine.notes) + (note,),
+    return dataclasses.replace(fine, notes=tuple(fine.notes) + (refine_note(cert.k_max, T, cert.fill_distance,
+                                                                           fine.fill_distance),),
                                seconds=cert.seconds + fine.seconds)
+
+
+def tight_fill_distance(D: float, k_max: Optional[float], h: float, points: int, target: float,
+                        cap: int) -> Optional[float]:
+    """The fill distance of :func:`certify_tight`'s finer pass for a certificate of collocation
+    distortion ``D``, bound ``k_max`` (``None``: not certified) on ``points`` points of fill
+    distance ``h``, or ``None`` when no pass is due (the bound is within ``target``, or within
+    :data:`ABOVE_POINTS` ``D`` for points above it; a fold; ``cap`` points leave no finer grid).
+    The pass aims at ``T = target`` (``ABOVE_POINTS D`` when ``D >= target``: no grid proves
+    less than the points show): ``h' = r h`` with ``r = 0.8 (T - D) / (k_max - D)`` (0.25
+    without a bound) in ``[1/16, 1/2]`` and at least ``1.05 sqrt(points / cap)`` (the local
+    bound exceeds ``D`` by about ``L h``).
+
+    >>> round(tight_fill_distance(2.5, 4.3, 0.01, 150_000, 3.0, 16_000_000), 6)   # r = 0.8 * 0.5 / 1.8
+    0.002222
+    >>> tight_fill_distance(2.5, 2.9, 0.01, 150_000, 3.0, 16_000_000) is None    # already within
+    True
+    >>> round(tight_fill_distance(2.0, 2.5, 0.01, 150_000, 2.0, 16_000_000), 6)  # aims at 2.1: r = 0.16
+    0.0016
+    """
+    if not math.isfinite(D) or (k_max is not None and k_max <= target):
+        return None
+    aim = target if D < target else ABOVE_POINTS * D
+    if k_max is not None and k_max <= aim:
+        return None
+    r = 0.25 if k_max is None else 0.8 * (aim - D) / max(k_max - D, 1e-12)
+    r = max(min(0.5, max(1.0 / 16.0, r)), 1.05 * (points / cap) ** 0.5)
+    return None if r >= 0.95 else h * r
+
+
+def refine_note(k_max: Optional[float], target: float, h: float, h_fine: float) -> str:
+    """The note of a certificate that a finer pass (:func:`tight_fill_distance`) replaced."""
+    was = "(none)" if k_max is None else f"{k_max:.4g}"
+    return f"refined: the bound {was} exceeded {target:g} at h = {h:.3g}; this grid has h = {h_fine:.3g}"

@@ -1,9 +1,10 @@
 """The end of a registration: certify the final map(s) and assemble the result.
 
 :meth:`torchppm.register.Registration.result` calls :func:`assemble_result`: the warped moving
-image and the displacement (pixels) of the final map, one certificate per pair
-(:func:`torchppm.certificate.certify_tight`), one QC report per pair, the stopping status of
-each pair, the hard-landmark check and the landmark summary.
+image and the displacement (pixels) of the final map, one certificate per pair (all pairs in
+one :func:`torchppm.certificate.certify_batch` call, with the finer pass of
+:func:`~torchppm.certificate.certify_tight` where a bound exceeds ``K``), one QC report per
+pair, the stopping status of each pair, the hard-landmark check and the landmark summary.
 """
 from __future__ import annotations
 
@@ -14,8 +15,7 @@ from typing import Any, Dict
 import torch
 import torch.nn.functional as F
 
-from ..certificate import certify, certify_tight
-from ..mapping import PlanarMap
+from ..certificate import certify_batch
 from ..qc import qc_report
 from ..warp import ALIGN_CORNERS, sampling_grid
 from .inputs import LandmarkError, landmark_errors, landmark_summary
@@ -50,19 +50,16 @@ def assemble_result(reg: Any) -> RegistrationResult:
         warped = F.grid_sample(reg.moving, grid, mode="bilinear", padding_mode="border",
                                align_corners=ALIGN_CORNERS)
         disp = pmap.displacement()
-    certs = []
-    for b in range(reg.B):
-        one = PlanarMap(pmap.basis, pmap.coeffs[b:b + 1], pmap.affine[b:b + 1])
-        # unconstrained runs (K=None) are still certified; K only plans the check grid there
-        kw: Dict[str, Any] = dict(kind=reg.kind)
-        if reg.delta is not None:
-            kw["delta"] = reg.delta
-        kw.update(reg.certify_kwargs)
-        K = kw.pop("K", reg.K)
-        if reg.K is None:
-            certs.append(certify(one, reg.domain, K=10.0 if K is None else K, **kw))
-        else:
-            certs.append(certify_tight(one, reg.domain, K, **kw))
+    # unconstrained runs (K=None) are still certified; K only plans the check grid there
+    kw: Dict[str, Any] = dict(kind=reg.kind)
+    if reg.delta is not None:
+        kw["delta"] = reg.delta
+    kw.update(reg.certify_kwargs)
+    K = kw.pop("K", reg.K)
+    if reg.K is None:
+        certs = certify_batch(pmap, reg.domain, K=10.0 if K is None else K, **kw)
+    else:
+        certs = certify_batch(pmap, reg.domain, K=K, tight=True, **kw)
     qcs = [qc_report(disp[b].cpu()) for b in range(reg.B)]
     moved = disp.flatten(1).abs().amax(1)
     statuses = ["no_motion" if float(moved[b]) < 1e-3 else (reg.reasons[b] or "max_iter")
