@@ -263,3 +263,38 @@ def test_metric_kwargs_are_checked_and_used():
             register(f, m, metric=metric, metric_kwargs=kw, callback=lambda rec: pytest.fail("work started"))
     r = register(f, 1 - m, metric="mi", metric_kwargs={"bins": 16}, grid=7, levels=1, max_iter=10)
     assert r.settings["metric_kwargs"] == {"bins": 16}
+
+
+def test_level_schedule_ties_the_grids_to_the_image_content():
+    """A B-spline pyramid registers its grids at 16 pixels per knot span (the finest on the largest
+    power-of-two reduction keeping it), then the finest grid on the full image."""
+    from torchppm.registration.schedule import PIXELS_PER_SPAN, finest_grid_factor, level_schedule
+
+    assert PIXELS_PER_SPAN == 16
+    assert [finest_grid_factor(n, n, 19) for n in (256, 383, 512, 1024)] == [1, 1, 2, 4]
+    assert finest_grid_factor(1024, 300, 19) == 1          # the shorter side decides
+    assert finest_grid_factor(1024, 1024, 19, "gaussian") == 1
+    dom = ppm.Domain.from_shape(1024, 1024)
+    specs = level_schedule(dom, "bspline", 19, 3)
+    assert [(s.shape, s.basis.grid[0], s.factor, s.sigma) for s in specs] == [
+        ((65, 65), 7, 16, 8.0), ((129, 129), 11, 8, 4.0), ((257, 257), 19, 4, 2.0), ((1024, 1024), 19, 1, 0.0)]
+    assert specs[-1].basis is specs[-2].basis               # the same grid: the transfer is the identity
+    # one level asked: one level; at 256^2 the schedule halves the full image as before
+    assert [s.shape for s in level_schedule(dom, "bspline", 19, 1)] == [(1024, 1024)]
+    assert [s.shape for s in level_schedule(ppm.Domain.from_shape(256, 256), "bspline", 19, 3)] == [
+        (65, 65), (129, 129), (256, 256)]
+
+
+def test_bundled_swirl_at_512_registers_as_at_256():
+    """The bundled swirl resampled to 512^2: the same EPE (in 256^2 pixels) as at 256^2, 0.0988 px;
+    before the grids were tied to the image content its three levels started at 129^2 and it
+    reached 0.28 (0.56 px at 512^2) in 4.2 s."""
+    from benchmarks.registration import resample_pair
+
+    f, m, gt = _pair("swirl")
+    f2, m2, gt2 = resample_pair(f.mean(0).numpy(), m.mean(0).numpy(), gt, 512)
+    reg = Registration(torch.from_numpy(f2), torch.from_numpy(m2), metric="ncc", K=3.0)
+    assert [s.shape for s in reg.levels] == [(65, 65), (129, 129), (257, 257), (512, 512)]
+    res = reg.run()
+    assert _epe(res, gt2) / 2 < 0.13
+    assert res.qc.folds == 0 and res.certificate.certified

@@ -89,7 +89,7 @@ def test_affine_stage_evaluates_sub_lattices_and_batches_the_starts():
     mv = torch.tensor(ndimage.rotate(fx.numpy(), 10.0, reshape=False, order=3, mode="reflect"),
                       dtype=torch.float32)
     dom = Domain.from_shape(n, n)
-    specs = level_schedule(dom, "bspline", 7, 2)  # 81 x 81 and 160 x 160
+    specs = level_schedule(dom, "bspline", 7, 2)  # 41^2 (grid 5), 81^2 (grid 7), 160^2 (grid 7)
     seen = []
 
     class Spy(LevelObjective):
@@ -102,7 +102,7 @@ def test_affine_stage_evaluates_sub_lattices_and_batches_the_starts():
             for s in specs]
     A, hist = affine_align(objs, [s.basis for s in specs], dom, "rigid", 1)
     assert max(p for _, _, p in seen) <= AFFINE_PIXELS
-    assert {s for s, _, _ in seen} == {(81, 81), (160, 160)}
+    assert {s for s, _, _ in seen} == {(41, 41), (81, 81), (160, 160)}
     assert seen[0][1] == 7  # the first call: the 7 rotations (no centre-of-mass shift given) at once
     angle = float(torch.rad2deg(torch.atan2(A[0, 1, 0], A[0, 0, 0])))
     assert abs(abs(angle) - 10.0) < 0.5, angle

@@ -86,8 +86,11 @@ class Registration:
             spacing exactly when ``grid + 3`` is even, e.g. 19 -> 11 -> 7); at most half the
             pixels of the shorter image side, and refused when its quadratic forms would not
             fit in memory.
-        levels: pyramid levels (each halves the resolution); clamped, with a warning, to the
-            levels whose shorter side keeps at least 8 pixels.
+        levels: control-grid levels of the pyramid (each halves the resolution); clamped, with a
+            warning, to the levels whose shorter side keeps at least 8 pixels. On large images the
+            grids are registered at about 16 pixels per knot span and a last level takes the
+            finest grid to the full image (:func:`~torchppm.registration.schedule.level_schedule`):
+            a 512^2 pair runs four levels, 65^2 to 512^2.
         alpha: weight of the biharmonic bending energy (model units; resolution independent).
         lr: Adam step in pixels of the finest image (scaled by the level's downsampling);
             default 0.5 px, 0.25 px for ``metric="mi"`` (a Parzen histogram is a rougher

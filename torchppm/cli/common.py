@@ -169,7 +169,8 @@ def add_reg_options(p: argparse.ArgumentParser, grid: int = 19) -> None:
     p.add_argument("--grid", type=int, default=grid, help="control points per axis at the finest level")
     p.add_argument("--K", type=float, default=3.0, help="distortion bound on the collocation points")
     p.add_argument("--kind", choices=["iso", "conf"], default="iso")
-    p.add_argument("--levels", type=int, default=3)
+    p.add_argument("--levels", type=int, default=3,
+                   help="control-grid levels (large images add a last full-resolution level)")
     p.add_argument("--max-iter", type=int, default=150, dest="max_iter", help="iterations per level")
     p.add_argument("--optimizer", choices=["auto", "gauss-newton", "adam", "lbfgs"], default="auto",
                    help="auto: Gauss-Newton steps for ncc, ssd and one-channel mi with B-splines, else Adam")

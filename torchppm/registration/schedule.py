@@ -25,7 +25,20 @@ from .._checks import check_int, check_nonneg
 from ..bases import Basis, BSplineBasis, make_basis
 from ..domain import Domain
 
-__all__ = ["LevelSpec", "check_grid_fits", "control_grids", "level_schedule", "pyramid_level", "transfer"]
+__all__ = ["LevelSpec", "PIXELS_PER_SPAN", "check_grid_fits", "control_grids", "finest_grid_factor", "level_schedule",
+           "pyramid_level", "transfer"]
+
+#: a B-spline pyramid registers its finest control grid on the largest power-of-two reduction of
+#: the image that keeps at least this many pixels per knot span on the shorter side (at 256^2
+#: with grid 19: the full image, as the coarser grids' levels halve it), and then on the full
+#: image with the same grid: the grids' levels see the same image content at every input size.
+#: Before, the levels halved the full image whatever its size, so a 1024^2 image started on a
+#: 257^2 level with grid 7 (64 pixels per span) and Adam's steps (half a level pixel) covered a
+#: quarter of the model distance they cover at 256^2 (bundled ``swirl`` resampled, CPU wall,
+#: EPE in 256^2 pixels: 512^2 4.19 s / 0.28 px -> 1.56 s / 0.105; 1024^2 11.9 s / 2.48 px ->
+#: 2.27 s / 0.108; the other bundled pairs: the same EPE to 0.004 px (256^2 units), time within
+#: -17 % .. +18 %)
+PIXELS_PER_SPAN = 16
 
 
 @dataclass(frozen=True)
@@ -83,22 +96,46 @@ def control_grids(grid: int, levels: int, basis: str) -> List[int]:
     return gs
 
 
+def finest_grid_factor(height: int, width: int, grid: int, basis: str = "bspline") -> int:
+    """The reduction factor ``f`` (a power of two) of the level of the finest control grid: the
+    largest that keeps :data:`PIXELS_PER_SPAN` pixels per knot span (``grid - 3`` spans) on the
+    shorter side, to 1 %; 1 for other bases than ``"bspline"``.
+
+    >>> [finest_grid_factor(n, n, 19) for n in (256, 384, 512, 1024, 2048)]
+    [1, 1, 2, 4, 8]
+    """
+    if basis != "bspline":
+        return 1
+    side, spans, f = min(int(height), int(width)) - 1, int(grid) - 3, 1
+    while side / (2 * f) >= 0.99 * PIXELS_PER_SPAN * spans:
+        f *= 2
+    return f
+
+
 def level_schedule(domain: Domain, basis: str, grid: int, levels: int) -> List[LevelSpec]:
     """The levels of a registration of images of ``domain``, coarse to fine.
 
-    Level ``l`` of ``L`` has factor ``f = 2^(L - 1 - l)``, shape ``round((H - 1) / f) + 1``
-    (at least 8) per side and blur ``sigma = f / 2`` (none at full resolution); levels with the
-    same control grid share one basis (:func:`make_basis`), so their transfer is the identity.
+    Control grid ``l`` of the ``L`` of :func:`control_grids` is registered at factor
+    ``f = F 2^(L - 1 - l)``, shape ``round((H - 1) / f) + 1`` (at least 8) per side and blur
+    ``sigma = f / 2`` (none at full resolution), ``F`` the :func:`finest_grid_factor` of a
+    B-spline pyramid (``L > 1``; else 1); when ``F > 1`` a last level registers the finest grid
+    on the full image. Levels with the same control grid share one basis
+    (:func:`make_basis`), so their transfer is the identity.
 
     >>> from torchppm.domain import Domain
     >>> [l.shape for l in level_schedule(Domain.from_shape(256, 256), "bspline", grid=19, levels=3)]
     [(65, 65), (129, 129), (256, 256)]
+    >>> [(l.shape, l.basis.grid[0]) for l in level_schedule(Domain.from_shape(512, 512), "bspline", 19, 3)]
+    [((65, 65), 7), ((129, 129), 11), ((257, 257), 19), ((512, 512), 19)]
     """
     H, W = domain.shape
     gs = control_grids(grid, levels, basis)
+    top = finest_grid_factor(H, W, gs[-1], basis) if len(gs) > 1 else 1
+    factors = [top * 2 ** (len(gs) - 1 - li) for li in range(len(gs))]
+    if top > 1:
+        gs, factors = gs + [gs[-1]], factors + [1]
     out: List[LevelSpec] = []
-    for li, g in enumerate(gs):
-        f = 2 ** (len(gs) - 1 - li)
+    for li, (g, f) in enumerate(zip(gs, factors)):
         shape = (max(8, int(round((H - 1) / f)) + 1), max(8, int(round((W - 1) / f)) + 1))
         b = out[-1].basis if li and gs[li - 1] == g else make_basis(basis, domain, g)
         out.append(LevelSpec(shape, b, 0.5 * f if f > 1 else 0.0, f))
