@@ -272,7 +272,7 @@ def test_level_schedule_ties_the_grids_to_the_image_content():
 
     assert PIXELS_PER_SPAN == 16
     assert [finest_grid_factor(n, n, 19) for n in (256, 383, 512, 1024)] == [1, 1, 2, 4]
-    assert finest_grid_factor(1024, 300, 19) == 1          # the shorter side decides
+    assert finest_grid_factor(1024, 300, 19) == 4 == finest_grid_factor(300, 1024, 19)   # the longer side decides
     assert finest_grid_factor(1024, 1024, 19, "gaussian") == 1
     dom = ppm.Domain.from_shape(1024, 1024)
     specs = level_schedule(dom, "bspline", 19, 3)
@@ -297,4 +297,20 @@ def test_bundled_swirl_at_512_registers_as_at_256():
     assert [s.shape for s in reg.levels] == [(65, 65), (129, 129), (257, 257), (512, 512)]
     res = reg.run()
     assert _epe(res, gt2) / 2 < 0.13
+    assert res.qc.folds == 0 and res.certificate.certified
+
+
+def test_non_square_swirl_crop_at_512_registers_as_at_256():
+    """A 128-column crop of the bundled swirl (0.139 px at 256 x 128) resampled to 512 x 255: the
+    longer side sets the schedule (the grids at the 256 x 128 crop's levels, then the full image);
+    with the shorter side it kept the old schedule and failed (1.61 px in 256 units)."""
+    from benchmarks.registration import resample_pair
+
+    f, m, gt = _pair("swirl")
+    f2, m2, gt2 = resample_pair(f.mean(0).numpy()[:, 64:192].copy(), m.mean(0).numpy()[:, 64:192].copy(),
+                                gt[:, 64:192].copy(), 512)
+    reg = Registration(torch.from_numpy(f2), torch.from_numpy(m2), metric="ncc", K=3.0)
+    assert [s.shape for s in reg.levels] == [(65, 33), (129, 65), (257, 128), (512, 255)]
+    res = reg.run()
+    assert _epe(res, gt2) / 2 < 0.3
     assert res.qc.folds == 0 and res.certificate.certified

@@ -29,15 +29,18 @@ __all__ = ["LevelSpec", "PIXELS_PER_SPAN", "check_grid_fits", "control_grids", "
            "pyramid_level", "transfer"]
 
 #: a B-spline pyramid registers its finest control grid on the largest power-of-two reduction of
-#: the image that keeps at least this many pixels per knot span on the shorter side (at 256^2
+#: the image that keeps at least this many pixels per knot span on the longer side (at 256^2
 #: with grid 19: the full image, as the coarser grids' levels halve it), and then on the full
-#: image with the same grid: the grids' levels see the same image content at every input size.
-#: Before, the levels halved the full image whatever its size, so a 1024^2 image started on a
-#: 257^2 level with grid 7 (64 pixels per span) and Adam's steps (half a level pixel) covered a
-#: quarter of the model distance they cover at 256^2 (bundled ``swirl`` resampled, CPU wall,
-#: EPE in 256^2 pixels: 512^2 4.19 s / 0.28 px -> 1.56 s / 0.105; 1024^2 11.9 s / 2.48 px ->
-#: 2.27 s / 0.108; the other bundled pairs: the same EPE to 0.004 px (256^2 units), time within
-#: -17 % .. +18 %)
+#: image with the same grid: the grids' levels see the image content a pyramid of the same image
+#: at 256 pixels on its longer side sees, at every input size. Before, the levels halved the
+#: full image whatever its size, so a 1024^2 image started on a 257^2 level with grid 7 (64
+#: pixels per span) and Adam's steps (half a level pixel) covered a quarter of the model
+#: distance they cover at 256^2 (bundled ``swirl`` resampled, CPU wall, EPE in 256^2 pixels:
+#: 512^2 4.19 s / 0.28 px -> 1.56 s / 0.105; 1024^2 11.9 s / 2.48 px -> 2.27 s / 0.108; the other
+#: bundled pairs: the same EPE to 0.004 px (256^2 units), time within -17 % .. +18 %). The
+#: longer side decides: with the shorter, ``swirl``'s 128-column crop resampled to 512 x 255 /
+#: 1024 x 510 kept the old schedule's coarse levels and failed (1.61 / 1.47 px against 0.139 at
+#: 256 x 128; 0.156 / 0.163 px with the longer side)
 PIXELS_PER_SPAN = 16
 
 
@@ -99,14 +102,14 @@ def control_grids(grid: int, levels: int, basis: str) -> List[int]:
 def finest_grid_factor(height: int, width: int, grid: int, basis: str = "bspline") -> int:
     """The reduction factor ``f`` (a power of two) of the level of the finest control grid: the
     largest that keeps :data:`PIXELS_PER_SPAN` pixels per knot span (``grid - 3`` spans) on the
-    shorter side, to 1 %; 1 for other bases than ``"bspline"``.
+    longer side, to 1 %; 1 for other bases than ``"bspline"``.
 
     >>> [finest_grid_factor(n, n, 19) for n in (256, 384, 512, 1024, 2048)]
     [1, 1, 2, 4, 8]
     """
     if basis != "bspline":
         return 1
-    side, spans, f = min(int(height), int(width)) - 1, int(grid) - 3, 1
+    side, spans, f = max(int(height), int(width)) - 1, int(grid) - 3, 1
     while side / (2 * f) >= 0.99 * PIXELS_PER_SPAN * spans:
         f *= 2
     return f
