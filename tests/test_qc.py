@@ -181,6 +181,25 @@ def test_percentiles_match_numpy_and_batch_pooling():
     assert qc_report(d, mask=m) == qc_report(d[1])
 
 
+@pytest.mark.parametrize("band", [1, 40, 100, 1 << 20])   # 1, 2, 5, 13 rows of 2 x 9
+def test_banded_pixel_measures_equal_the_whole_field(band, monkeypatch):
+    """The report takes its Jacobians in bands of rows (one halo row each side): bit-for-bit the
+    values of the whole field's finite differences, at any band size, with folds and a mask."""
+    import torchppm.qc as Q
+
+    g = torch.Generator().manual_seed(11)
+    d = 2.0 * torch.randn(2, 13, 9, 2, generator=g, dtype=torch.float64)   # folds included
+    J = jacobian_from_displacement(d)
+    det = jacobian_determinant(d)
+    iso, conf = distortion_from_jacobian(J)
+    monkeypatch.setattr(Q, "_BAND_PIXELS", band)
+    det_b, iso_b, conf_b = Q._pixel_measures(d, 0)
+    assert torch.equal(det_b, det) and torch.equal(iso_b, iso) and torch.equal(conf_b, conf)
+    rep = qc_report(d, mask=d[..., 0] > 0)
+    monkeypatch.setattr(Q, "_BAND_PIXELS", 1 << 20)
+    assert rep == qc_report(d, mask=d[..., 0] > 0) and rep.folds > 0
+
+
 def test_as_dict_json_safe():
     p = _grid()
     d = torch.stack([torch.zeros(H, W), -p[..., 1]], dim=-1)  # collapse y: f = (x, 0)

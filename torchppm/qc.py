@@ -263,6 +263,28 @@ def _det_value(v: Tensor, k: int) -> float:
     return float(torch.ldexp(v, torch.tensor(2 * k, dtype=torch.int32))) if k else float(v)
 
 
+#: :func:`_pixel_measures` takes its Jacobians in bands of about this many pixels (a 4096^2 field's
+#: ``(B, H, W, 2, 2)`` float64 Jacobian alone was 512 MB; QC of it 9.1 s -> 3 s)
+_BAND_PIXELS = 1 << 20
+
+
+def _pixel_measures(d: Tensor, k: int) -> Tuple[Tensor, Tensor, Tensor]:
+    """``det J * 4**-k``, isometric and conformal distortion ``(B, H, W)`` of ``f(p) = p + d(p)``
+    (:func:`_scaled_jacobian`, :func:`_distortions`), computed in bands of rows with one halo row
+    on each side: the same finite differences, so the same values as the whole field at once."""
+    B, H, W = d.shape[:3]
+    rows = max(1, _BAND_PIXELS // max(1, B * W))
+    det = d.new_empty((B, H, W))
+    iso, conf = torch.empty_like(det), torch.empty_like(det)
+    for r0 in range(0, H, rows):
+        r1 = min(H, r0 + rows)
+        a, b = max(0, r0 - 1), min(H, r1 + 1)
+        J = _scaled_jacobian(d[:, a:b], k)[:, r0 - a:r0 - a + (r1 - r0)]
+        det[:, r0:r1] = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+        iso[:, r0:r1], conf[:, r0:r1] = _distortions(J, k)
+    return det, iso, conf
+
+
 def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCReport:
     """Quality-control summary of a displacement field.
 
@@ -285,9 +307,7 @@ def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCRe
         # det J = 4**k det(J 2**-k), and only the final statistics are scaled back
         d = _as_field(displacement)
         k = _range_exponent(d)
-        J = _scaled_jacobian(d, k)
-        det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-        iso, conf = _distortions(J, k)
+        det, iso, conf = _pixel_measures(d, k)
         if mask is not None:
             m = _as_mask(mask, tuple(det.shape), det.device)
             det, iso, conf = det[m], iso[m], conf[m]
