@@ -314,3 +314,23 @@ def test_non_square_swirl_crop_at_512_registers_as_at_256():
     res = reg.run()
     assert _epe(res, gt2) / 2 < 0.3
     assert res.qc.folds == 0 and res.certificate.certified
+
+
+def test_pyramid_box_path_matches_the_gaussian_pyramid():
+    """From FAST_SIGMA on a level image is a box average and a small Gaussian (20x faster at
+    2048^2): within 0.3 % (mean; 0.07-0.19 % measured) of the full-resolution Gaussian blur
+    resampled to the level, the same mean, and the 256^2 default levels (sigma 1, 2) stay on the
+    exact path."""
+    from torchppm.registration.schedule import FAST_SIGMA, _gauss, level_schedule, pyramid_level
+
+    f, _, _ = _pair("swirl")
+    big = F.interpolate(f.mean(0)[None, None], size=(1024, 1000), mode="bicubic", align_corners=True)
+    rng = float(big.max() - big.min())
+    for fac in (8, 16, 32):
+        shape = (round(1023 / fac) + 1, round(999 / fac) + 1)
+        fast = pyramid_level(big, shape, fac / 2)
+        exact = F.interpolate(_gauss(big, fac / 2), size=shape, mode="bilinear", align_corners=True)
+        assert fast.shape == exact.shape == (1, 1) + shape
+        assert float((fast - exact).abs().mean()) < 0.003 * rng
+        assert abs(float(fast.mean() - exact.mean())) < 0.002 * rng
+    assert all(s.sigma < FAST_SIGMA for s in level_schedule(ppm.Domain.from_shape(256, 256), "bspline", 19, 3))

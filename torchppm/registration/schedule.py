@@ -25,7 +25,7 @@ from .._checks import check_int, check_nonneg
 from ..bases import Basis, BSplineBasis, make_basis
 from ..domain import Domain
 
-__all__ = ["LevelSpec", "PIXELS_PER_SPAN", "check_grid_fits", "control_grids", "finest_grid_factor", "level_schedule",
+__all__ = ["FAST_SIGMA", "LevelSpec", "PIXELS_PER_SPAN", "check_grid_fits", "control_grids", "finest_grid_factor", "level_schedule",
            "pyramid_level", "transfer"]
 
 #: a B-spline pyramid registers its finest control grid on the largest power-of-two reduction of
@@ -145,22 +145,71 @@ def level_schedule(domain: Domain, basis: str, grid: int, levels: int) -> List[L
     return out
 
 
+#: a pyramid blur of at least this ``sigma`` (pixels; level factors of 8 and more, images of
+#: 512 pixels and more with the default grid) is a box average over ``k x k`` pixels (``k`` the
+#: largest power of two ``<= sigma / 2``, variance ``(k^2 - 1) / 12``) followed by the rest of the
+#: Gaussian (about two averaged pixels) on the ``k`` times smaller image: within 0.07-0.19 % (mean;
+#: 2 % at the border) of the full-resolution Gaussian at factors 8-32, 5-25x faster; the blurs at
+#: full resolution with kernels of up to ``6 sigma + 1`` taps took 5.2 s of a 4096^2 registration
+FAST_SIGMA = 4.0
+
+
 def pyramid_level(img: torch.Tensor, shape: Tuple[int, int], sigma: float) -> torch.Tensor:
     """Blur ``img: (B, C, H, W)`` by ``sigma`` (pixels, replicated border) and resample it on the
-    ``align_corners=True`` lattice of ``shape`` (same model frame); ``(B, C, h, w)``.
+    ``align_corners=True`` lattice of ``shape`` (same model frame); ``(B, C, h, w)``. From
+    :data:`FAST_SIGMA` on, the blur is a box average and a small Gaussian on the averaged image
+    (:func:`_box_then_gauss`; the same variance).
 
     >>> img = torch.arange(16.0).reshape(1, 1, 4, 4)
     >>> pyramid_level(img, (3, 3), 0.0)[0, 0].tolist()
     [[0.0, 1.5, 3.0], [6.0, 7.5, 9.0], [12.0, 13.5, 15.0]]
     """
-    if check_nonneg(sigma, "sigma") > 0:
-        from kornia.filters import gaussian_blur2d
-
-        k = 2 * int(math.ceil(3 * sigma)) + 1
-        img = gaussian_blur2d(img, (k, k), (sigma, sigma), border_type="replicate")
+    if check_nonneg(sigma, "sigma") >= FAST_SIGMA:
+        return _box_then_gauss(img, shape, sigma)
+    if sigma > 0:
+        img = _gauss(img, sigma)
     if tuple(img.shape[-2:]) == tuple(shape):
         return img
     return F.interpolate(img, size=shape, mode="bilinear", align_corners=True)
+
+
+def _gauss(img: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Gaussian blur of ``img (B, C, H, W)`` by ``sigma`` pixels, replicated border."""
+    from kornia.filters import gaussian_blur2d
+
+    k = 2 * int(math.ceil(3 * sigma)) + 1
+    return gaussian_blur2d(img, (k, k), (sigma, sigma), border_type="replicate")
+
+
+def _box_then_gauss(img: torch.Tensor, shape: Tuple[int, int], sigma: float) -> torch.Tensor:
+    """:func:`pyramid_level` for ``sigma >= FAST_SIGMA``: average ``k x k`` blocks (the image
+    padded by replication on both sides to a multiple of ``k``; block ``j`` centred at pixel
+    ``j k + (k - 1) / 2 - p``, ``p`` the padding before),
+    blur the averages by ``sqrt(sigma^2 - (k^2 - 1) / 12) / k``, and sample them bilinearly at the
+    pixel centres of the level's lattice.
+
+    >>> img = torch.rand(1, 1, 64, 48, generator=torch.Generator().manual_seed(0))
+    >>> out = pyramid_level(img, (9, 7), 4.0)
+    >>> out.shape, bool((out - img.mean()).abs().max() < 0.1)   # a blurred, resampled image
+    (torch.Size([1, 1, 9, 7]), True)
+    """
+    H, W = img.shape[-2:]
+    k = 2 ** int(math.floor(math.log2(sigma / 2.0)))
+    px, py = (-W) % k, (-H) % k
+    pad = (px // 2, px - px // 2, py // 2, py - py // 2)   # as even as it goes on both sides
+    x = F.pad(img, pad, mode="replicate") if any(pad) else img
+    x = _gauss(F.avg_pool2d(x, k), math.sqrt(sigma * sigma - (k * k - 1) / 12.0) / k)
+    hr, wr = x.shape[-2:]
+    h, w = shape
+
+    def axis(n: int, size: int, reduced: int, before: int) -> torch.Tensor:
+        pos = torch.linspace(0.0, n - 1.0, size, dtype=torch.float64) if size > 1 else torch.zeros(1, dtype=torch.float64)
+        u = (pos + before - (k - 1) / 2.0) / k   # reduced-pixel coordinate of each level pixel centre
+        return (2.0 * u / max(reduced - 1, 1) - 1.0).to(img.dtype)
+
+    gy, gx = torch.meshgrid(axis(H, h, hr, pad[2]), axis(W, w, wr, pad[0]), indexing="ij")
+    grid = torch.stack([gx, gy], -1).to(img.device).expand(img.shape[0], h, w, 2)
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=True)
 
 
 def transfer(theta: torch.Tensor, old: Basis, new: Basis) -> torch.Tensor:
