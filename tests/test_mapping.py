@@ -349,3 +349,25 @@ def test_points_rejected(basis, bad, method):
     m = PlanarMap(basis, batch_size=2)
     with pytest.raises(ValueError, match="points"):
         getattr(m, method)(bad)
+
+
+def test_displacement_and_grid_equal_the_two_calls():
+    """One evaluation for both (the registration result's warp and displacement): the grid is
+    bit-for-bit warp.sampling_grid, the displacement the map evaluated at the pixel centres as
+    points (the other evaluation path) minus those centres, in pixels; anisotropic spacing, a
+    batch, another shape; PlanarMap.displacement is its first part."""
+    from torchppm.warp import displacement_and_grid, sampling_grid
+
+    dom = Domain.from_shape(37, 29, spacing=(0.7, 1.3))
+    b = BSplineBasis(dom, (7, 6))
+    g = torch.Generator().manual_seed(0)
+    m = PlanarMap(b, 0.05 * torch.randn(2, b.n, 2, generator=g, dtype=torch.float64), batch_size=2)
+    for shape in (None, (20, 17)):
+        h, w = (37, 29) if shape is None else shape
+        d, grid = displacement_and_grid(m, shape)
+        assert torch.equal(grid, sampling_grid(m, shape)) and torch.equal(d, m.displacement(shape))
+        xs, ys = dom.grid_axes(w, h, dtype=torch.float64)
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        p = torch.stack([gx, gy], -1).reshape(-1, 2)
+        ref = dom.model_to_pixel(m(p) - p).reshape(2, h, w, 2)
+        assert d.shape == (2, h, w, 2) and torch.allclose(d, ref, atol=1e-12, rtol=0)

@@ -285,34 +285,24 @@ def test_level_schedule_ties_the_grids_to_the_image_content():
         (65, 65), (129, 129), (256, 256)]
 
 
-def test_bundled_swirl_at_512_registers_as_at_256():
-    """The bundled swirl resampled to 512^2: the same EPE (in 256^2 pixels) as at 256^2, 0.0988 px;
-    before the grids were tied to the image content its three levels started at 129^2 and it
-    reached 0.28 (0.56 px at 512^2) in 4.2 s."""
+@pytest.mark.parametrize("cols, levels, most", [
+    (slice(None), [(65, 65), (129, 129), (257, 257), (512, 512)], 0.13),
+    (slice(64, 192), [(65, 33), (129, 65), (257, 128), (512, 255)], 0.3)])
+def test_bundled_swirl_at_512_registers_as_at_256(cols, levels, most):
+    """The bundled swirl (0.0988 px at 256^2) and its 128-column crop (0.139 px at 256 x 128)
+    resampled to 512 on the longer side: the same EPE in 256-pixel units (0.105 / 0.16). Before
+    the grids were tied to the image content the square pair's three levels started at 129^2 and
+    reached 0.28 in 4.2 s; with the shorter side setting the schedule the crop kept the old
+    coarse levels and failed (1.61)."""
     from benchmarks.registration import resample_pair
 
     f, m, gt = _pair("swirl")
-    f2, m2, gt2 = resample_pair(f.mean(0).numpy(), m.mean(0).numpy(), gt, 512)
+    f2, m2, gt2 = resample_pair(f.mean(0).numpy()[:, cols].copy(), m.mean(0).numpy()[:, cols].copy(),
+                                gt[:, cols].copy(), 512)
     reg = Registration(torch.from_numpy(f2), torch.from_numpy(m2), metric="ncc", K=3.0)
-    assert [s.shape for s in reg.levels] == [(65, 65), (129, 129), (257, 257), (512, 512)]
+    assert [s.shape for s in reg.levels] == levels
     res = reg.run()
-    assert _epe(res, gt2) / 2 < 0.13
-    assert res.qc.folds == 0 and res.certificate.certified
-
-
-def test_non_square_swirl_crop_at_512_registers_as_at_256():
-    """A 128-column crop of the bundled swirl (0.139 px at 256 x 128) resampled to 512 x 255: the
-    longer side sets the schedule (the grids at the 256 x 128 crop's levels, then the full image);
-    with the shorter side it kept the old schedule and failed (1.61 px in 256 units)."""
-    from benchmarks.registration import resample_pair
-
-    f, m, gt = _pair("swirl")
-    f2, m2, gt2 = resample_pair(f.mean(0).numpy()[:, 64:192].copy(), m.mean(0).numpy()[:, 64:192].copy(),
-                                gt[:, 64:192].copy(), 512)
-    reg = Registration(torch.from_numpy(f2), torch.from_numpy(m2), metric="ncc", K=3.0)
-    assert [s.shape for s in reg.levels] == [(65, 33), (129, 65), (257, 128), (512, 255)]
-    res = reg.run()
-    assert _epe(res, gt2) / 2 < 0.3
+    assert _epe(res, gt2) / 2 < most
     assert res.qc.folds == 0 and res.certificate.certified
 
 

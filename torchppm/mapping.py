@@ -328,12 +328,11 @@ class PlanarMap(nn.Module):
         return sampling_grid(self, shape)
 
     def displacement(self, shape: Optional[Tuple[int, int]] = None) -> torch.Tensor:
-        """``f(x) - x`` in pixels of the domain's image at the pixel centres, ``(B, h, w, 2)``."""
-        h, w = self.domain.shape if shape is None else (int(shape[0]), int(shape[1]))
-        xs, ys = self.domain.grid_axes(w, h, dtype=self.coeffs.dtype, device=self.coeffs.device)
-        v, _ = self.evaluate_grid(xs, ys, jacobian=False)
-        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-        return self.domain.model_to_pixel(v - torch.stack([gx, gy], -1))
+        """``f(x) - x`` in pixels of the domain's image at the pixel centres, ``(B, h, w, 2)``
+        (:func:`torchppm.warp.displacement_and_grid`)."""
+        from .warp import displacement_and_grid
+
+        return displacement_and_grid(self, shape)[0]
 
     def inverse(self, points: Any, tol: float = 1e-10, max_iter: int = 50,
                 return_residual: bool = False):

@@ -33,7 +33,7 @@ from .bases import Basis, BSplineBasis
 from .images import as_image_batch
 from .mapping import PlanarMap, evaluate_grid
 
-__all__ = ["ALIGN_CORNERS", "grid_field", "sampling_grid", "warp_image", "deform_image", "remap_fields",
+__all__ = ["ALIGN_CORNERS", "displacement_and_grid", "grid_field", "sampling_grid", "warp_image", "deform_image", "remap_fields",
            "field_tables", "field_from_tables", "warp_with_coeffs", "WarpLayer"]
 
 #: the one ``align_corners`` convention of the library
@@ -94,6 +94,28 @@ def sampling_grid(pmap: PlanarMap, shape: Optional[Tuple[int, int]] = None) -> t
         raise TypeError(f"pmap: expected a PlanarMap, got {type(pmap).__name__}")
     shape = pmap.domain.shape if shape is None else shape
     return grid_field(pmap.basis, pmap.coeffs, pmap.affine, shape)
+
+
+def displacement_and_grid(pmap: PlanarMap, shape: Optional[Tuple[int, int]] = None
+                          ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``f(x) - x`` in pixels and the :func:`sampling_grid` of ``f`` at the pixel centres of an
+    ``(h, w)`` image of the map's domain (default its shape), from one evaluation of the map:
+    two ``(B, h, w, 2)`` tensors in the coefficients' dtype (``PlanarMap.displacement`` is the
+    first).
+
+    >>> from torchppm import BSplineBasis, Domain
+    >>> d, g = displacement_and_grid(PlanarMap(BSplineBasis(Domain.from_shape(3, 5), 4)))
+    >>> tuple(d.shape), float(d.abs().max()), g[0, 0, :, 0].tolist()
+    ((1, 3, 5, 2), 0.0, [-1.0, -0.5, 0.0, 0.5, 1.0])
+    """
+    if not isinstance(pmap, PlanarMap):
+        raise TypeError(f"pmap: expected a PlanarMap, got {type(pmap).__name__}")
+    dom = pmap.domain
+    h, w = dom.shape if shape is None else (int(shape[0]), int(shape[1]))
+    xs, ys = dom.grid_axes(w, h, dtype=pmap.coeffs.dtype, device=pmap.coeffs.device)
+    v, _ = evaluate_grid(pmap.basis, pmap.coeffs, pmap.affine, xs, ys, jacobian=False)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return dom.model_to_pixel(v - torch.stack([gx, gy], -1)), dom.model_to_normalized(v)
 
 
 def warp_image(image: torch.Tensor, pmap: PlanarMap, shape: Optional[Tuple[int, int]] = None,
