@@ -33,8 +33,8 @@ from .bases import Basis, BSplineBasis
 from .images import as_image_batch
 from .mapping import PlanarMap, evaluate_grid
 
-__all__ = ["ALIGN_CORNERS", "displacement_and_grid", "grid_field", "sampling_grid", "warp_image", "deform_image", "remap_fields",
-           "field_tables", "field_from_tables", "warp_with_coeffs", "WarpLayer"]
+__all__ = ["ALIGN_CORNERS", "displacement_and_grid", "grid_field", "sampling_grid", "warp_image", "deform_image",
+           "remap_fields", "field_tables", "field_from_tables", "warp_with_coeffs", "WarpLayer"]
 
 #: the one ``align_corners`` convention of the library
 ALIGN_CORNERS = True

@@ -25,8 +25,8 @@ from .._checks import check_int, check_nonneg
 from ..bases import Basis, BSplineBasis, make_basis
 from ..domain import Domain
 
-__all__ = ["FAST_SIGMA", "LevelSpec", "PIXELS_PER_SPAN", "check_grid_fits", "control_grids", "finest_grid_factor", "level_schedule",
-           "pyramid_level", "transfer"]
+__all__ = ["FAST_SIGMA", "LevelSpec", "PIXELS_PER_SPAN", "check_grid_fits", "control_grids", "finest_grid_factor",
+           "level_schedule", "pyramid_level", "transfer"]
 
 #: a B-spline pyramid registers its finest control grid on the largest power-of-two reduction of
 #: the image that keeps at least this many pixels per knot span on the longer side (at 256^2
@@ -35,7 +35,7 @@ __all__ = ["FAST_SIGMA", "LevelSpec", "PIXELS_PER_SPAN", "check_grid_fits", "con
 #: at 256 pixels on its longer side sees, at every input size. Before, the levels halved the
 #: full image whatever its size, so a 1024^2 image started on a 257^2 level with grid 7 (64
 #: pixels per span) and Adam's steps (half a level pixel) covered a quarter of the model
-#: distance they cover at 256^2 (bundled ``swirl`` resampled, CPU wall, EPE in 256^2 pixels:
+#: distance they cover at 256^2 (bundled ``swirl`` resampled, wall s, EPE in 256^2 pixels:
 #: 512^2 4.19 s / 0.28 px -> 1.56 s / 0.105; 1024^2 11.9 s / 2.48 px -> 2.27 s / 0.108; the other
 #: bundled pairs: the same EPE to 0.004 px (256^2 units), time within -17 % .. +18 %). The
 #: longer side decides: with the shorter, ``swirl``'s 128-column crop resampled to 512 x 255 /
@@ -203,7 +203,8 @@ def _box_then_gauss(img: torch.Tensor, shape: Tuple[int, int], sigma: float) -> 
     h, w = shape
 
     def axis(n: int, size: int, reduced: int, before: int) -> torch.Tensor:
-        pos = torch.linspace(0.0, n - 1.0, size, dtype=torch.float64) if size > 1 else torch.zeros(1, dtype=torch.float64)
+        pos = (torch.linspace(0.0, n - 1.0, size, dtype=torch.float64) if size > 1
+               else torch.zeros(1, dtype=torch.float64))
         u = (pos + before - (k - 1) / 2.0) / k   # reduced-pixel coordinate of each level pixel centre
         return (2.0 * u / max(reduced - 1, 1) - 1.0).to(img.dtype)
 
