@@ -22,8 +22,9 @@ control grid, :mod:`torchppm.registration.schedule`):
    ends on a projected map;
 4. active-set and frame update (inside the projector).
 
-Every result is certified on the returned coefficients
-(:func:`torchppm.certificate.certify_tight`).
+Every result is certified on the returned coefficients, all pairs in one
+:func:`torchppm.certificate.certify_batch` call with the finer pass of
+:func:`~torchppm.certificate.certify_tight`.
 """
 from __future__ import annotations
 

@@ -68,15 +68,24 @@ def grid_field(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, shape: 
     >>> g.shape, g[0, 0, 0].tolist(), g[0, -1, -1].tolist()
     (torch.Size([1, 4, 5, 2]), [-1.0, -1.0], [1.0, 1.0])
     """
-    dom = basis.domain
+    v, _, _ = _lattice_values(basis, coeffs, affine, shape, rows, cols)
+    return basis.domain.model_to_normalized(v)
+
+
+def _lattice_values(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, shape: Tuple[int, int],
+                    rows: Optional[torch.Tensor] = None, cols: Optional[torch.Tensor] = None
+                    ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``f`` in model units ``(B, h, w, 2)`` at the ``align_corners=True`` pixel centres of an
+    ``(h, w)`` image of ``basis.domain`` (the sub-lattice ``rows`` x ``cols`` when given), and
+    the centres' axes ``xs (w,)``, ``ys (h,)``, in the dtype of ``coeffs``."""
     h, w = int(shape[0]), int(shape[1])
-    xs, ys = dom.grid_axes(w, h, dtype=coeffs.dtype, device=coeffs.device)
+    xs, ys = basis.domain.grid_axes(w, h, dtype=coeffs.dtype, device=coeffs.device)
     if rows is not None:
         ys = ys[rows.to(ys.device)]
     if cols is not None:
         xs = xs[cols.to(xs.device)]
     v, _ = evaluate_grid(basis, coeffs, affine, xs, ys, jacobian=False)
-    return dom.model_to_normalized(v)
+    return v, xs, ys
 
 
 def sampling_grid(pmap: PlanarMap, shape: Optional[Tuple[int, int]] = None) -> torch.Tensor:
@@ -111,9 +120,7 @@ def displacement_and_grid(pmap: PlanarMap, shape: Optional[Tuple[int, int]] = No
     if not isinstance(pmap, PlanarMap):
         raise TypeError(f"pmap: expected a PlanarMap, got {type(pmap).__name__}")
     dom = pmap.domain
-    h, w = dom.shape if shape is None else (int(shape[0]), int(shape[1]))
-    xs, ys = dom.grid_axes(w, h, dtype=pmap.coeffs.dtype, device=pmap.coeffs.device)
-    v, _ = evaluate_grid(pmap.basis, pmap.coeffs, pmap.affine, xs, ys, jacobian=False)
+    v, xs, ys = _lattice_values(pmap.basis, pmap.coeffs, pmap.affine, dom.shape if shape is None else shape)
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
     return dom.model_to_pixel(v - torch.stack([gx, gy], -1)), dom.model_to_normalized(v)
 
@@ -278,18 +285,19 @@ def field_tables(basis: Basis, shape: Tuple[int, int], dtype: torch.dtype = torc
 
     Built in float64 (:meth:`BSplineBasis.axis_matrices`, :meth:`Domain.model_to_normalized`)
     and cast once to ``dtype``. With them the ``grid_sample`` field of coefficients ``C`` and
-    ``[A | b]`` is ``(By C Bx^T + A P + b) * slope + offset`` (the normalization is affine).
+    ``[A | b]`` is ``(By C Bx^T + A P + b) * slope + offset`` (the normalization is affine, ``P``
+    the pixel centres).
 
     Returns:
-        ``by: (h, g_y)``, ``bxt: (g_x, w)`` the 1D factor matrices, ``pts: (h, w, 2)`` the pixel
-        centres in model units, ``slope: (2,)`` and ``offset: (2,)`` of the normalization, and
-        the factors with the pixel centres' axes and ones appended for :func:`field_from_tables`,
-        ``bya: (h, g_y + 2)`` = ``[By | Y | 1]`` and ``bxa: (g_x + 2, w)`` = ``[Bx | X | 1]^T``.
+        ``by: (h, g_y)``, ``bxt: (g_x, w)`` the 1D factor matrices, ``slope: (2,)`` and
+        ``offset: (2,)`` of the normalization, and the factors with the pixel centres' axes and
+        ones appended for :func:`field_from_tables`, ``bya: (h, g_y + 2)`` = ``[By | Y | 1]`` and
+        ``bxa: (g_x + 2, w)`` = ``[Bx | X | 1]^T`` (every table is ``O(h + w)``: no per-pixel array).
 
     >>> from torchppm import Domain
     >>> t = field_tables(BSplineBasis(Domain.from_shape(5, 9), (4, 6)), (5, 9))
-    >>> t["by"].shape, t["bxt"].shape, t["pts"].shape, t["slope"].dtype
-    (torch.Size([5, 6]), torch.Size([4, 9]), torch.Size([5, 9, 2]), torch.float32)
+    >>> t["by"].shape, t["bxt"].shape, t["bya"].shape, t["slope"].dtype
+    (torch.Size([5, 6]), torch.Size([4, 9]), torch.Size([5, 8]), torch.float32)
     """
     if not isinstance(basis, BSplineBasis):
         raise TypeError(f"basis: expected a BSplineBasis, got {type(basis).__name__}")
@@ -298,10 +306,8 @@ def field_tables(basis: Basis, shape: Tuple[int, int], dtype: torch.dtype = torc
     xs, ys = dom.grid_axes(w, h, dtype=torch.float64)
     bxt = basis.axis_matrices(xs, 0, 0)[0].transpose(0, 1).contiguous()
     by = basis.axis_matrices(ys, 1, 0)[0]
-    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
     ends = dom.model_to_normalized(torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=torch.float64))
-    out = {"by": by, "bxt": bxt, "pts": torch.stack([gx, gy], -1),
-           "slope": ends[1] - ends[0], "offset": ends[0],
+    out = {"by": by, "bxt": bxt, "slope": ends[1] - ends[0], "offset": ends[0],
            "bya": torch.cat([by, ys[:, None], torch.ones_like(ys)[:, None]], 1),
            "bxa": torch.cat([bxt, xs[None], torch.ones_like(xs)[None]], 0)}
     return {k: v.to(dtype=dtype, device=device) for k, v in out.items()}

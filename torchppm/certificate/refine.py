@@ -6,14 +6,12 @@
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any, Optional
 
-from .._checks import check_K
 from ..domain import Domain
 from ..mapping import PlanarMap
-from .certifier import Certificate, certify
+from .certifier import Certificate
 
 __all__ = ["ABOVE_POINTS", "certify_tight", "REFINE_MAX_POINTS", "refine_note", "tight_fill_distance"]
 
@@ -39,6 +37,7 @@ def certify_tight(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3
     ``r = 0.8 (T - D_Z) / (k_max - D_Z)`` in ``[1/16, 1/2]`` (``T`` the target) (at most :data:`REFINE_MAX_POINTS`
     points, or ``max_points`` when given) and the tighter of the two certificates is returned
     (both are proofs; a note says which grid). A given ``h`` in ``kwargs`` is used as it is.
+    It is :func:`~torchppm.certificate.certify_batch` of the one map with ``tight=True``.
     Measured on a generated MI pair (``benchmarks/optimizers.py`` pair 11, ``K = 3``): ``k_max``
     4.30 with ``D_Z`` 2.50 on 150k points, 2.76 on 3.1M points, 0.11 s for both passes.
 
@@ -50,6 +49,7 @@ def certify_tight(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3
 
     >>> import torch
     >>> from torchppm import BSplineBasis, Domain, PlanarMap
+    >>> from torchppm.certificate import certify
     >>> b = BSplineBasis(Domain.from_shape(32, 32), 6)
     >>> g = torch.Generator().manual_seed(2)
     >>> m = PlanarMap(b, 0.08 * torch.randn(1, b.n, 2, generator=g, dtype=torch.float64))
@@ -61,21 +61,9 @@ def certify_tight(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3
         raise TypeError(f"pmap: expected a torchppm PlanarMap, got {type(pmap).__name__}")
     if pmap.batch_size != 1:
         raise ValueError(f"pmap: certify_tight takes one map, got a batch of {pmap.batch_size}")
-    T = float(K) if target is None else check_K(target, "target")
-    cert = certify(pmap, domain, K=K, **kwargs)
-    if "h" in kwargs and kwargs["h"] is not None:
-        return cert
-    cap = min(REFINE_MAX_POINTS, kwargs.get("max_points") or REFINE_MAX_POINTS)
-    h = tight_fill_distance(cert.max_distortion_on_points, cert.k_max, cert.fill_distance, cert.points_evaluated,
-                            T, cap)
-    if h is None:
-        return cert
-    fine = certify(pmap, domain, K=K, h=h, **kwargs)
-    if fine.k_max is None or (cert.k_max is not None and fine.k_max >= cert.k_max):
-        return cert
-    return dataclasses.replace(fine, notes=tuple(fine.notes) + (refine_note(cert.k_max, T, cert.fill_distance,
-                                                                           fine.fill_distance),),
-                               seconds=cert.seconds + fine.seconds)
+    from .batched import certify_batch   # the one implementation of the pass (it imports this module)
+
+    return certify_batch(pmap, domain, K=K, tight=True, target=target, **kwargs)[0]
 
 
 def tight_fill_distance(D: float, k_max: Optional[float], h: float, points: int, target: float,

@@ -122,15 +122,13 @@ class LevelObjective:
     def tables(self, sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Optional[Dict[str, torch.Tensor]]:
         """The B-spline field tables of the level (:func:`~torchppm.warp.field_tables`, float64) on
         its lattice or on the sub-lattice ``sub = (rows, cols)`` (the factors' rows / columns of
-        it, without ``pts``); ``None`` for other bases."""
+        it); ``None`` for other bases."""
         tab = self._tables
         if tab is None or sub is None:
             return tab
         r, c = sub[0].to(tab["by"].device), sub[1].to(tab["by"].device)
-        out = {k: v for k, v in tab.items() if k != "pts"}
-        out.update(by=tab["by"].index_select(0, r), bya=tab["bya"].index_select(0, r),
-                   bxt=tab["bxt"].index_select(1, c), bxa=tab["bxa"].index_select(1, c))
-        return out
+        return dict(tab, by=tab["by"].index_select(0, r), bya=tab["bya"].index_select(0, r),
+                    bxt=tab["bxt"].index_select(1, c), bxa=tab["bxa"].index_select(1, c))
 
     def __call__(self, coeffs: torch.Tensor, affine: torch.Tensor, items: slice,
                  sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
