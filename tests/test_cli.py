@@ -169,3 +169,25 @@ def test_certify_k_max_takes_a_finer_grid_where_the_first_misses(tmp_path, capsy
     args = ["certify", str(tmp_path / "m.pt"), "--K", "2", "--K-max", "2", "--h", repr(plain.fill_distance)]
     assert main(args) == 1
     assert "NOT met" in capsys.readouterr().out
+
+
+def test_certify_a_saved_batch_of_maps(tmp_path, capsys):
+    """A map saved with a batch of two is certified map by map (it raised AttributeError on the
+    list of certificates before): one report with both, the exit status of the worse."""
+    from torchppm import BSplineBasis, Domain, PlanarMap
+    from torchppm.certificate import certify_batch
+
+    b = BSplineBasis(Domain.from_shape(32, 32), 6)
+    g = torch.Generator().manual_seed(3)
+    c = torch.stack([0.005 * torch.randn(b.n, 2, generator=g, dtype=torch.float64),
+                     0.08 * torch.randn(b.n, 2, generator=g, dtype=torch.float64)])
+    m = PlanarMap(b, c, batch_size=2)
+    m.save(str(tmp_path / "m.pt"))
+    ref = certify_batch(m, K=2.0, tight=True, target=1.5)
+    assert ref[0].k_max <= 1.5 < ref[1].k_max
+    rc = main(["certify", str(tmp_path / "m.pt"), "--K", "2", "--K-max", "1.5", "--report", str(tmp_path / "c.json")])
+    rep = json.loads((tmp_path / "c.json").read_text())
+    assert rc == 1 and rep["meets_K_max"] is False and len(rep["certificates"]) == 2
+    assert [r["k_max"] for r in rep["certificates"]] == pytest.approx([r.k_max for r in ref], rel=1e-12)
+    assert "(map 1/2)" in capsys.readouterr().out
+    assert main(["certify", str(tmp_path / "m.pt"), "--K", "2"]) == 0

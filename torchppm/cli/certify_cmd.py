@@ -10,7 +10,7 @@ __all__ = ["add_parsers", "cmd_certify"]
 
 def cmd_certify(args) -> int:
     from .._checks import check_K, check_positive
-    from ..certificate import certify, certify_tight
+    from ..certificate import certify_batch
     from ..mapping import PlanarMap
 
     out = Outputs(inputs={"MAP": args.map})
@@ -28,25 +28,22 @@ def cmd_certify(args) -> int:
     if args.h is not None:
         kw["h"] = args.h
     try:
-        if args.K_max is not None and args.h is None and pmap.batch_size == 1:
-            # a bound to meet: a second, finer grid where the first one's bound misses it
-            cert = certify_tight(pmap, pmap.domain, target=args.K_max, **kw)
-        else:
-            cert = certify(pmap, pmap.domain, **kw)
+        # a bound to meet: a second, finer grid for a map whose first grid's bound misses it
+        certs = certify_batch(pmap, pmap.domain, tight=args.K_max is not None, target=args.K_max, **kw)
     except (ValueError, TypeError) as exc:
         raise CLIError(str(exc)) from exc
-    d = cert.as_dict()
-    status = exit_status(cert, args.K_max)
+    status = max(exit_status(c, args.K_max) for c in certs)
+    d = certs[0].as_dict() if len(certs) == 1 else {"certificates": [c.as_dict() for c in certs]}
     if args.K_max is not None:
         d["K_max_requested"] = args.K_max
         d["meets_K_max"] = status == 0
     out.add(args.report, json_writer(d), "json")
     out.commit()
-    print(cert.summary())
+    for c in certs:   # a batch's summaries say which map they are
+        print(c.summary())
     if args.K_max is not None:
         print(f"K_max {args.K_max:g}: {'met' if d['meets_K_max'] else 'NOT met'}")
     return status
-
 
 
 def add_parsers(sub: Any) -> None:
