@@ -382,10 +382,13 @@ def test_certify_tiled_equals_certify(kind, amp, tiles):
     m = _map((64, 80), 9, amp)
     c = certify(m, K=2.0, kind=kind)
     t = certify_tiled(m, 2.0, tiles=tiles, kind=kind)
-    assert t.k_max == c.k_max and t.certified == c.certified and t.reason == c.reason
+    # the same points and bounds; the numbers to the last bits of float64 (a tile's Jacobians are
+    # products of other shapes, whose BLAS blocking may round differently on another CPU)
+    same = lambda a, b: a == b if a is None or b is None else a == pytest.approx(b, rel=1e-12, abs=1e-300)  # noqa: E731
+    assert same(t.k_max, c.k_max) and t.certified == c.certified and t.reason == c.reason
     assert (t.locally_injective, t.globally_injective) == (c.locally_injective, c.globally_injective)
-    assert t.min_det_on_points == c.min_det_on_points and t.points_evaluated == c.points_evaluated
-    assert t.max_distortion_on_points == c.max_distortion_on_points and t.sigma_lower == c.sigma_lower
+    assert same(t.min_det_on_points, c.min_det_on_points) and t.points_evaluated == c.points_evaluated
+    assert same(t.max_distortion_on_points, c.max_distortion_on_points) and same(t.sigma_lower, c.sigma_lower)
     if amp == 0.3:  # a folded map: not certified, the fold found in the tiles
         assert not c.certified and c.globally_injective is False
 

@@ -157,7 +157,7 @@ def mi_similarity(a: Tensor, b: Tensor, bins: int = 32, mask: Optional[Tensor] =
     those pixels; rows of weight 0 add nothing to the joint histogram).
 
     >>> a = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(2))
-    >>> bool(mi_similarity(a, 1 - a, bins=8) == mi_similarity(a, a, bins=8))
+    >>> bool(torch.isclose(mi_similarity(a, 1 - a, bins=8), mi_similarity(a, a, bins=8), rtol=1e-6))  # float32
     True
     >>> abs(float(mi_similarity(a, torch.zeros(16, 16), bins=8))) < 1e-5  # float32 rounding
     True
