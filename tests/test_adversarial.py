@@ -553,7 +553,7 @@ def test_qc_on_huge_and_bad_fields(tmp_path, capsys):
     huge = np.stack([1e200 * xx, 1e200 * yy], -1)  # f = (1 + 1e200) x: det ~ 1e400
     r = qc_report(torch.from_numpy(huge))
     assert r.folds == 0 and r.min_det > 0 and r.conformal_max == pytest.approx(1.0)
-    assert not np.isnan([getattr(r, k) for k in r.as_dict() if k != "num_pixels"]).any()
+    assert not np.isnan([getattr(r, k) for k in r.as_dict() if k not in ("num_pixels", "spacing")]).any()
     flip = huge.copy()
     flip[..., 0] *= -1  # a huge reflection: every pixel folds
     assert qc_report(torch.from_numpy(flip)).folds == 256

@@ -251,7 +251,9 @@ def test_cli_qc_itk_field_and_layouts(tmp_path, capsys):
     assert ref["folds"] > 0
     np.save(tmp_path / "yx.npy", np.moveaxis(d[..., ::-1], -1, 0))
     capsys.readouterr()
-    assert main(["qc", str(tmp_path / "yx.npy"), "--layout", "2hw-yx", "--report", str(tmp_path / "r.json")]) == 0
+    assert ref["spacing"] == [0.5, 0.5]
+    assert main(["qc", str(tmp_path / "yx.npy"), "--layout", "2hw-yx", "--spacing", "0.5", "0.5",
+                 "--report", str(tmp_path / "r.json")]) == 0
     assert json.loads((tmp_path / "r.json").read_text()) == ref
     assert main(["qc", str(tmp_path / "yx.npy")]) == 0
     assert "note" in capsys.readouterr().err  # a guessed layout is said

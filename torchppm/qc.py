@@ -9,6 +9,14 @@ The Jacobian ``J[..., i, j] = d f_i / d x_j`` (``i, j`` over (x, y)) is
 estimated with ``np.gradient``-style finite differences: central in the
 interior, one-sided at the borders.  These are exact for affine fields.
 
+Pixels may be non-square: with ``spacing = (sx, sy)`` physical units per pixel (x = column,
+y = row; :class:`torchppm.domain.Domain`, :class:`torchppm.images.ImageMeta`) the map in
+physical coordinates ``X = S p``, ``S = diag(sx, sy)``, has the Jacobian ``S J S^-1``
+(``J[..., i, j] * s_i / s_j``), and the distortions are those of this physical Jacobian (a
+physical rotation has distortion 1 whatever the spacing). ``det J`` and the folds are the same
+in both frames (``det(S J S^-1) = det J``). The default spacing ``(1, 1)`` measures the pixel
+frame.
+
 Distortions use the closed form of the singular values of a 2x2 matrix, eq. (19)/(20)
 (:func:`torchppm.distortion.singular_values`): ``Sigma = |J_S| + |J_A|`` and
 ``sigma = ||J_S| - |J_A||``.  Isometric distortion is ``max(Sigma, 1/sigma)``,
@@ -27,7 +35,7 @@ import dataclasses
 import logging
 import math
 import os
-from typing import Any, Dict, Optional, Tuple, Union
+from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -36,6 +44,7 @@ from torch import Tensor
 from torchppm._checks import as_tensor, check_choice, check_finite
 from torchppm._json import to_jsonable
 from torchppm.distortion import singular_values
+from torchppm.domain import check_spacing
 
 __all__ = [
     "QCReport",
@@ -98,23 +107,45 @@ def _gradient(t: Tensor, dim: int) -> Tensor:
     return torch.cat([first, inner, last], dim=dim)
 
 
-def jacobian_from_displacement(displacement: ArrayLike) -> Tensor:
+def jacobian_from_displacement(displacement: ArrayLike, spacing: Optional[Sequence[float]] = None) -> Tensor:
     """Jacobian of ``f(p) = p + d(p)``.
 
     Args:
         displacement: ``(B, H, W, 2)`` or ``(H, W, 2)`` in pixels, (x, y) order.
+        spacing: ``(sx, sy)`` physical units per pixel along x (columns) and y (rows),
+            positive and finite; the Jacobian is then that of the map in physical
+            coordinates, ``S J S^-1`` (default ``(1, 1)``: the pixel frame).
 
     Returns:
         float64 tensor ``(B, H, W, 2, 2)`` with ``J[..., i, j] = d f_i / d x_j``
         (``x_0 = x`` along W, ``x_1 = y`` along H).  Differentiable for tensor
         input.
 
-    >>> d = torch.zeros(4, 5, 2); d[..., 0] = 0.5 * torch.arange(5.0)  # u = 1.5 x
+    >>> d = torch.zeros(4, 5, 2); d[..., 0] = 0.5 * torch.arange(4.0)[:, None]  # x += y / 2
     >>> jacobian_from_displacement(d)[0, 2, 2]
-    tensor([[1.5000, 0.0000],
+    tensor([[1.0000, 0.5000],
+            [0.0000, 1.0000]], dtype=torch.float64)
+    >>> jacobian_from_displacement(d, spacing=(1.0, 2.0))[0, 2, 2]  # rows are 2 units high
+    tensor([[1.0000, 0.2500],
             [0.0000, 1.0000]], dtype=torch.float64)
     """
-    return _scaled_jacobian(_as_field(displacement), 0)
+    sp = _as_spacing(spacing)
+    return _to_physical(_scaled_jacobian(_as_field(displacement), 0), sp)
+
+
+def _as_spacing(spacing: Any) -> Tuple[float, float]:
+    """``(sx, sy)`` validated (:func:`torchppm.domain.check_spacing`); ``None`` is ``(1, 1)``."""
+    return (1.0, 1.0) if spacing is None else check_spacing(spacing, "spacing")
+
+
+def _to_physical(J: Tensor, spacing: Tuple[float, float]) -> Tensor:
+    """``S J S^-1`` of a pixel-frame Jacobian ``J: (..., 2, 2)``, ``S = diag(sx, sy)``: the
+    off-diagonal entries scaled by ``sx / sy`` and ``sy / sx`` (``J`` itself for square pixels)."""
+    sx, sy = spacing
+    if sx == sy:
+        return J
+    r = torch.tensor([[1.0, sx / sy], [sy / sx, 1.0]], dtype=J.dtype, device=J.device)
+    return J * r
 
 
 #: fields whose largest value exceeds ``2**_RANGE_EXP`` pixels are scaled before the statistics
@@ -141,7 +172,8 @@ def _scaled_jacobian(d: Tensor, k: int) -> Tensor:
 
 def jacobian_determinant(displacement: ArrayLike) -> Tensor:
     """``det J`` of ``f(p) = p + d(p)``: float64 ``(B, H, W)`` (see
-    :func:`jacobian_from_displacement`).  Exactly 1 for a zero field.
+    :func:`jacobian_from_displacement`).  Exactly 1 for a zero field; the same for every pixel
+    spacing (``det(S J S^-1) = det J``).
 
     >>> float(jacobian_determinant(np.zeros((3, 3, 2))).min())
     1.0
@@ -191,10 +223,13 @@ class QCReport:
     """Summary statistics of a displacement field over the selected pixels
     (all batch items pooled).  ``folds`` counts pixels with ``det J <= 0``.
     Percentiles use linear interpolation (``np.percentile`` default); distortion
-    values may be ``inf`` (see module docstring).
+    values may be ``inf`` (see module docstring).  ``spacing`` is the ``(sx, sy)``
+    the distortions were measured with (``(1, 1)``: the pixel frame).
 
     >>> qc_report(torch.zeros(4, 4, 2)).as_dict()["fold_fraction"]
     0.0
+    >>> qc_report(torch.zeros(4, 4, 2), spacing=(0.5, 1.5)).as_dict()["spacing"]
+    [0.5, 1.5]
     """
 
     num_pixels: int
@@ -211,6 +246,7 @@ class QCReport:
     conformal_p95: float
     conformal_p99: float
     conformal_max: float
+    spacing: Tuple[float, float] = (1.0, 1.0)
 
     def as_dict(self) -> Dict[str, Union[int, float, str, None]]:
         """JSON-safe dict of the fields (:func:`torchppm._json.to_jsonable`: NaN and
@@ -268,10 +304,11 @@ def _det_value(v: Tensor, k: int) -> float:
 _BAND_PIXELS = 1 << 20
 
 
-def _pixel_measures(d: Tensor, k: int) -> Tuple[Tensor, Tensor, Tensor]:
+def _pixel_measures(d: Tensor, k: int, spacing: Tuple[float, float] = (1.0, 1.0)) -> Tuple[Tensor, Tensor, Tensor]:
     """``det J * 4**-k``, isometric and conformal distortion ``(B, H, W)`` of ``f(p) = p + d(p)``
-    (:func:`_scaled_jacobian`, :func:`_distortions`), computed in bands of rows with one halo row
-    on each side: the same finite differences, so the same values as the whole field at once."""
+    (:func:`_scaled_jacobian`, :func:`_distortions`; the distortions of the physical Jacobian
+    :func:`_to_physical` for ``spacing``), computed in bands of rows with one halo row on each
+    side: the same finite differences, so the same values as the whole field at once."""
     B, H, W = d.shape[:3]
     rows = max(1, _BAND_PIXELS // max(1, B * W))
     det = d.new_empty((B, H, W))
@@ -281,11 +318,12 @@ def _pixel_measures(d: Tensor, k: int) -> Tuple[Tensor, Tensor, Tensor]:
         a, b = max(0, r0 - 1), min(H, r1 + 1)
         J = _scaled_jacobian(d[:, a:b], k)[:, r0 - a:r0 - a + (r1 - r0)]
         det[:, r0:r1] = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-        iso[:, r0:r1], conf[:, r0:r1] = _distortions(J, k)
+        iso[:, r0:r1], conf[:, r0:r1] = _distortions(_to_physical(J, spacing), k)
     return det, iso, conf
 
 
-def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCReport:
+def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None,
+              spacing: Optional[Sequence[float]] = None) -> QCReport:
     """Quality-control summary of a displacement field.
 
     Args:
@@ -293,21 +331,32 @@ def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCRe
             (tensor or numpy array).
         mask: optional ``(H, W)`` or ``(B, H, W)`` bool / numeric (nonzero
             selects) restricting the statistics to a region.
+        spacing: ``(sx, sy)`` physical units per pixel along x (columns) and y (rows),
+            positive and finite (``ImageMeta.spacing``, ``Domain.spacing``): the distortions
+            are then physical (module docstring); ``det J`` and folds do not depend on it.
+            Default ``(1, 1)``: the pixel frame.
 
     Returns:
         :class:`QCReport` over the selected pixels of all batch items.
+
+    Raises:
+        TypeError / ValueError: a malformed field, mask or ``spacing`` (named in the message).
 
     >>> d = torch.zeros(6, 6, 2); d[:, 3:, 0] = -2.0  # columns 3.. jump back: a fold
     >>> r = qc_report(d)
     >>> r.folds, r.num_pixels
     (12, 36)
+    >>> d = torch.zeros(4, 4, 2); d[..., 0] = torch.arange(4.0)[:, None]  # a shear: x += y
+    >>> round(qc_report(d).isometric_max, 4), round(qc_report(d, spacing=(1.0, 2.0)).isometric_max, 4)
+    (1.618, 1.2808)
     """
+    sp = _as_spacing(spacing)
     with torch.no_grad():
         # range-safe: a field beyond 2**400 px is scaled by an exact power of two 2**-k first;
         # det J = 4**k det(J 2**-k), and only the final statistics are scaled back
         d = _as_field(displacement)
         k = _range_exponent(d)
-        det, iso, conf = _pixel_measures(d, k)
+        det, iso, conf = _pixel_measures(d, k, sp)
         if mask is not None:
             m = _as_mask(mask, tuple(det.shape), det.device)
             det, iso, conf = det[m], iso[m], conf[m]
@@ -327,6 +376,7 @@ def qc_report(displacement: ArrayLike, mask: Optional[ArrayLike] = None) -> QCRe
             isometric_max=iso_max,
             conformal_p50=cp[0], conformal_p95=cp[1], conformal_p99=cp[2],
             conformal_max=conf_max,
+            spacing=sp,
         )
     if folds:
         logger.info("qc_report: %d of %d pixels folded (det J <= 0), min det %.3g",
@@ -380,8 +430,8 @@ def load_field(path: Union[str, "os.PathLike[str]"], layout: Optional[str] = Non
         path: a ``.npy`` array, or an ITK displacement field (``.nii``, ``.nii.gz``, ``.mha``,
             ``.mhd``, ``.nrrd``, ``.nhdr``; SimpleITK, ``torchppm[itk]``) in physical units,
             converted to pixels of its grid (:func:`torchppm.itk_io.read_itk_displacement`;
-            ``det J`` and folds do not depend on the units, distortions are those of the pixel
-            grid).
+            ``info["meta"].spacing`` is its pixel spacing, for physical distortions in
+            :func:`qc_report`).
         layout: for ``.npy`` files, one of :data:`LAYOUTS` -- ``'hw2-xy'`` ``(H, W, 2)``
             (torchppm), ``'hw2-yx'``, ``'2hw-xy'`` ``(2, H, W)``, ``'2hw-yx'`` (MONAI /
             voxelmorph: channel 0 = rows), each also with a leading batch axis; ``'hw2'`` and

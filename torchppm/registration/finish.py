@@ -4,7 +4,8 @@
 image and the displacement (pixels) of the final map, one certificate per pair (all pairs in
 one :func:`torchppm.certificate.certify_batch` call, with the finer pass of
 :func:`~torchppm.certificate.certify_tight` where a bound exceeds ``K``), one QC report per
-pair, the stopping status of each pair, the hard-landmark check and the landmark summary.
+pair (distortions in the domain's physical units, like the certificates), the stopping status of
+each pair, the hard-landmark check and the landmark summary.
 """
 from __future__ import annotations
 
@@ -59,7 +60,8 @@ def assemble_result(reg: Any) -> RegistrationResult:
         certs = certify_batch(pmap, reg.domain, K=10.0 if K is None else K, **kw)
     else:
         certs = certify_batch(pmap, reg.domain, K=K, tight=True, **kw)
-    qcs = [qc_report(disp[b].cpu()) for b in range(reg.B)]
+    # distortions of the physical map, like the certificates (det J and folds do not depend on it)
+    qcs = [qc_report(disp[b].cpu(), spacing=reg.domain.spacing) for b in range(reg.B)]
     moved = disp.flatten(1).abs().amax(1)
     statuses = ["no_motion" if float(moved[b]) < 1e-3 else (reg.reasons[b] or "max_iter")
                 for b in range(reg.B)]

@@ -24,7 +24,8 @@ class RegistrationResult:
         warped: ``(B, C, H, W)`` moving image resampled by the map, ``moving(f(x))``.
         displacement: ``(B, H, W, 2)`` in pixels, ``(x, y)`` order, ``f(x) - x``.
         certificate: certificate of the first (or only) map; ``certificates`` has all.
-        qc: quality report of the first (or only) map's displacement; ``qcs`` has all.
+        qc: quality report of the first (or only) map's displacement (distortions in the domain's
+            physical units, like the certificates); ``qcs`` has all.
         history: per iteration: level, iteration, loss per item, seconds, active-set size,
             ``projected`` and ``max_distortion`` on ``Z`` per item (``None`` on the free steps
             between checks, :data:`~torchppm.registration.levels.PROJECT_EVERY`).
