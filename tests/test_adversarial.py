@@ -309,7 +309,7 @@ def test_existing_outputs_untouched_when_a_later_output_fails(tmp_path, pair, ca
     (tmp_path / "w.png").write_bytes(b"keep")
     before = _state(tmp_path)
 
-    def full(self, path):
+    def full(self, path, **geometry):
         raise OSError(28, "No space left on device", path)
 
     monkeypatch.setattr(PlanarMap, "save", full)
@@ -480,7 +480,7 @@ def test_deform_arguments(tmp_path, pair, capsys):
     ({"source": [[1, 2]]}, "1 source points but 0 targets"),
     ({"source": [[1, 2]], "target": [[1, 2]], "fixed": [[1, 2]]}, None),
     ([1, 2], "expected a JSON object"),
-    ({"source": [[1e9, 2]], "target": [[1, 2]]}, "outside the domain"),
+    ({"source": [[1e9, 2]], "target": [[1, 2]]}, "source[0] (1e+09, 2)"),
 ])
 def test_handles_files(tmp_path, pair, capsys, content, words):
     f, _ = pair

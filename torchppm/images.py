@@ -14,6 +14,11 @@ Intensities (``ImageMeta.intensity_scale`` keeps the divisor, ``raw = value * sc
   ``[0, 0.0625]``. The metrics of :mod:`torchppm.metrics` compare images up to such a scale;
 - floating-point images keep their values.
 
+Writing (:func:`write_image`, 8-bit PNG): values in ``[0, 1]`` are written as they are
+(``value * 255``); an image with values outside ``[0, 1]`` (a float NIfTI in its own units, a
+signed CT read as ``[-1, 1]``) is rescaled from its :func:`display_range` -- or the range given,
+e.g. that of the input it came from -- to black..white, and a log message says so.
+
 Geometry: ``ImageMeta.spacing`` ``(sx, sy)`` (physical units per pixel along x = columns and
 y = rows), ``origin`` (the physical position of the centre of pixel ``(0, 0)``) and
 ``direction`` (the 2x2 direction-cosine matrix, row-major), as ITK defines them; files without
@@ -24,13 +29,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
-from typing import Any, Optional, Tuple, Union
+from typing import Any, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 
-__all__ = ["ImageMeta", "ITK_EXTENSIONS", "WRITE_EXTENSIONS", "as_image_batch", "read_image", "write_image",
-           "image_suffix"]
+__all__ = ["ImageMeta", "ITK_EXTENSIONS", "READ_EXTENSIONS", "WRITE_EXTENSIONS", "as_image_batch", "read_image",
+           "write_image", "display_range", "image_suffix"]
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +44,8 @@ ITK_EXTENSIONS = (".nii", ".nii.gz", ".mha", ".mhd", ".nrrd", ".nhdr")
 #: file suffixes :func:`write_image` writes
 WRITE_EXTENSIONS = (".png",)
 _TIFF_EXTENSIONS = (".tif", ".tiff")
+#: file suffixes of the formats :func:`read_image` reads (others that scikit-image reads are tried too)
+READ_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".gif") + _TIFF_EXTENSIONS + ITK_EXTENSIONS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,15 +90,33 @@ class ImageMeta:
         """``D diag(spacing)``: ``(2, 2)`` float64, pixel steps to physical steps."""
         return np.asarray(self.direction, dtype=np.float64).reshape(2, 2) * np.asarray(self.spacing)
 
-    def pixel_to_physical(self, points: Any) -> np.ndarray:
-        """``points: (..., 2)`` pixel coordinates (x, y) -> physical points ``(..., 2)``."""
-        p = np.asarray(points, dtype=np.float64)
-        return p @ self.matrix.T + np.asarray(self.origin)
+    def geometry(self) -> dict:
+        """``spacing``, ``origin`` and ``direction`` as lists (``ImageMeta(**...)`` rebuilds them).
 
-    def physical_to_pixel(self, points: Any) -> np.ndarray:
+        >>> ImageMeta(origin=(1.0, 2.0)).geometry()["origin"]
+        [1.0, 2.0]
+        """
+        return {"spacing": list(self.spacing), "origin": list(self.origin), "direction": list(self.direction)}
+
+    def _frame(self, points: Any, inverse: bool) -> Tuple[Any, Any, Any]:
+        """``(points, M or M^-1, origin)`` as tensors of ``points``' dtype and device for a
+        floating-point tensor (autograd kept), else as float64 numpy arrays."""
+        M = np.linalg.inv(self.matrix) if inverse else self.matrix
+        if isinstance(points, torch.Tensor) and points.is_floating_point():
+            return points, *(torch.as_tensor(a, dtype=points.dtype, device=points.device)
+                             for a in (M, self.origin))
+        return np.asarray(points, dtype=np.float64), M, np.asarray(self.origin)
+
+    def pixel_to_physical(self, points: Any) -> Any:
+        """``points: (..., 2)`` pixel coordinates (x, y) -> physical points ``(..., 2)`` (a
+        floating-point tensor gives a tensor, anything else float64 numpy)."""
+        p, M, o = self._frame(points, inverse=False)
+        return p @ M.T + o
+
+    def physical_to_pixel(self, points: Any) -> Any:
         """Inverse of :meth:`pixel_to_physical`."""
-        p = np.asarray(points, dtype=np.float64) - np.asarray(self.origin)
-        return p @ np.linalg.inv(self.matrix).T
+        p, Minv, o = self._frame(points, inverse=True)
+        return (p - o) @ Minv.T
 
 
 def _is_seq(v: Any) -> bool:
@@ -171,8 +196,8 @@ def _pick(n: int, slice_index: Optional[int], what: str, path: str) -> int:
     if slice_index is None:
         if n > 1:
             raise ValueError(f"image: {path!r} holds {n} {what}s (a stack or volume, not one 2-D image); "
-                             f"pick one with read_image(path, slice_index=k), 0 <= k < {n}, or save "
-                             f"a single 2-D {what} first")
+                             f"save the 2-D {what} to use as a file of its own (in Python: "
+                             f"read_image(path, slice_index=k), 0 <= k < {n})")
         return 0
     k = check_int(slice_index, "slice_index")
     if not 0 <= k < n:
@@ -245,6 +270,10 @@ def read_image(path: Union[str, "os.PathLike[str]"], with_meta: bool = False,
     except (ValueError, ImportError):
         raise
     except Exception as exc:
+        if suffix not in READ_EXTENSIONS:
+            raise ValueError(f"image: cannot read {path!r}: {suffix or 'no extension'!r} is not an image format "
+                             f"torchppm reads; supported: {', '.join(READ_EXTENSIONS)} (NIfTI, MetaImage and "
+                             f"NRRD with SimpleITK, torchppm[itk])") from exc
         raise ValueError(f"image: cannot read {path!r}: {exc}") from exc
     arr, scale = _intensities(np.asarray(arr))
     if arr.ndim == 2:
@@ -259,19 +288,96 @@ def read_image(path: Union[str, "os.PathLike[str]"], with_meta: bool = False,
     return img, ImageMeta(intensity_scale=scale, **geometry)
 
 
-def write_image(path: str, image: torch.Tensor) -> None:
-    """Write ``(C, H, W)`` / ``(H, W)`` float in ``[0, 1]`` as an 8-bit image (PNG by extension).
+def _colour(t: torch.Tensor) -> torch.Tensor:
+    """The intensity channels of ``(H, W)``, ``(C, H, W)`` or ``(B, C, H, W)``: all but the last
+    (alpha) of grey + alpha (``C = 2``) and RGBA (``C = 4``) images."""
+    return t[..., :-1, :, :] if t.ndim >= 3 and t.shape[-3] in (2, 4) else t
+
+
+def _value_range(img: Any, name: str) -> Tuple[float, float]:
+    """``(min, max)`` of the intensity channels of the tensor or array ``img``."""
+    if not isinstance(img, (torch.Tensor, np.ndarray)):
+        raise TypeError(f"{name}: expected a tensor or array, got {type(img).__name__}")
+    t = _colour(torch.as_tensor(img).detach())
+    if t.numel() == 0 or t.is_complex() or not bool(torch.isfinite(t.double()).all()):
+        raise ValueError(f"{name}: expected a non-empty image of finite real values")
+    return float(t.min()), float(t.max())
+
+
+def display_range(*images: Any) -> Tuple[float, float]:
+    """The intensities shown as black and white when ``images`` are written to 8-bit files or drawn.
+
+    ``(0, 1)`` when every intensity of every image lies in ``[0, 1]`` (what :func:`read_image`
+    gives for 8-bit and unsigned integer files), else their joint ``(min, max)``, so images given
+    together share one scale. Images are ``(H, W)``, ``(C, H, W)`` or ``(B, C, H, W)``; the
+    alpha channel of 2- and 4-channel images is not an intensity and is left out.
+
+    >>> display_range(torch.rand(4, 4, generator=torch.Generator().manual_seed(0)))
+    (0.0, 1.0)
+    >>> display_range(torch.tensor([[-1000.0, 40.0]]), np.array([[0.0, 1040.0]]))
+    (-1000.0, 1040.0)
+    """
+    if not images:
+        raise ValueError("images: give at least one image")
+    return _shown([_value_range(img, f"images[{k}]") for k, img in enumerate(images)])
+
+
+def _shown(ranges: Sequence[Tuple[float, float]]) -> Tuple[float, float]:
+    """The rule of :func:`display_range` for images with the value ranges ``ranges``."""
+    lo, hi = min(r[0] for r in ranges), max(r[1] for r in ranges)
+    return (0.0, 1.0) if lo >= 0.0 and hi <= 1.0 else (lo, hi)
+
+
+def _to_unit(t: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    """``t``'s intensity channels mapped from ``[lo, hi]`` to ``[0, 1]`` (not clipped; alpha
+    kept; a constant range ``lo == hi`` maps values ``>= hi`` to 1, the others to 0)."""
+    c = _colour(t)
+    u = (c - lo) / (hi - lo) if hi > lo else (c >= hi).to(c.dtype)
+    return torch.cat([u, t[..., -1:, :, :]], dim=-3) if c.shape != t.shape else u
+
+
+def write_image(path: str, image: torch.Tensor, value_range: Optional[Tuple[float, float]] = None) -> None:
+    """Write ``(C, H, W)`` / ``(H, W)`` float as an 8-bit image (PNG by extension).
+
+    Args:
+        path: the file (its folders are created).
+        image: values in ``[0, 1]`` are written as ``value * 255``; the last channel of a
+            2- or 4-channel image is alpha, always written that way.
+        value_range: ``(lo, hi)``, ``lo <= hi``, the intensities written as black and white,
+            values outside clipped (default: :func:`display_range` of ``image``: ``(0, 1)``, or
+            its min and max when it has values outside ``[0, 1]``). Give the range of the input
+            an image came from (e.g. ``display_range(fixed, moving)`` for a warped image) so that
+            images of one input share one scale. A range other than ``(0, 1)`` logs a warning
+            that the intensities were rescaled; a constant range writes values ``>= hi`` white.
 
     >>> import tempfile
     >>> p = os.path.join(tempfile.mkdtemp(), "sub", "b.png")  # folders are created
     >>> write_image(p, torch.rand(3, 4, 4, generator=torch.Generator().manual_seed(0))); os.path.isfile(p)
     True
+    >>> write_image(p, torch.tensor([[0.0, 50.0], [100.0, 200.0]]))  # 0..200 -> 0..255
+    >>> (read_image(p)[0] * 255).round().tolist()
+    [[0.0, 64.0], [128.0, 255.0]]
     """
     from skimage import io
 
+    from ._checks import check_number
+
+    if not isinstance(image, torch.Tensor):
+        raise TypeError(f"image: expected a tensor, got {type(image).__name__}")
     t = image.detach().cpu().float()
     if t.ndim == 4:
         t = t[0]
+    if value_range is None:
+        lo, hi = _shown([_value_range(t, "image")])
+    elif not _is_seq(value_range) or len(value_range) != 2:
+        raise TypeError(f"value_range: expected a pair (lo, hi) of numbers, got {value_range!r}")
+    else:
+        lo, hi = check_number(value_range[0], "value_range[0]"), check_number(value_range[1], "value_range[1]")
+        if lo > hi:
+            raise ValueError(f"value_range: expected lo <= hi, got {tuple(value_range)!r}")
+    if (lo, hi) != (0.0, 1.0):
+        log.warning("image with values outside [0, 1]: intensities %.6g..%.6g written as 0..255 (8-bit)", lo, hi)
+        t = _to_unit(t, lo, hi)
     if t.ndim == 3:
         t = t[0] if t.shape[0] == 1 else t.permute(1, 2, 0)
     arr = (t.clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
@@ -280,3 +386,29 @@ def write_image(path: str, image: torch.Tensor) -> None:
     tmp = path + ".tmp" + os.path.splitext(path)[1]
     io.imsave(tmp, arr, check_contrast=False)
     os.replace(tmp, path)
+
+
+def _meta_pair(meta: Any, moving_meta: Any, stored: Optional[Tuple[Any, Any]] = None) -> Optional[Tuple[Any, Any]]:
+    """``(fixed, moving)`` :class:`ImageMeta` from ``meta`` and ``moving_meta`` (default
+    ``meta``), else ``stored`` (``None`` when neither is known); type-checked."""
+    for name, m in (("meta", meta), ("moving_meta", moving_meta)):
+        if m is not None and not isinstance(m, ImageMeta):
+            raise TypeError(f"{name}: expected an ImageMeta, got {type(m).__name__}")
+    if meta is None and moving_meta is not None:
+        raise ValueError("moving_meta: give meta (the fixed image's geometry) too")
+    return (meta, moving_meta or meta) if meta is not None else stored
+
+
+def _geometry_record(pair: Optional[Tuple[Any, Any]]) -> Optional[dict]:
+    """The ``"geometry"`` entry of a saved map: ``{"fixed": ..., "moving": ...}`` of
+    :meth:`ImageMeta.geometry` of a :func:`_meta_pair`, ``None`` without one."""
+    return None if pair is None else {"fixed": pair[0].geometry(), "moving": pair[1].geometry()}
+
+
+def _geometry_from_record(g: Any) -> Optional[Tuple[Any, Any]]:
+    """``(fixed, moving)`` :class:`ImageMeta` of a saved ``"geometry"`` entry."""
+    if g is None:
+        return None
+    if not isinstance(g, dict) or not all(isinstance(g.get(k), dict) for k in ("fixed", "moving")):
+        raise TypeError("'geometry' must be a dict with 'fixed' and 'moving' dicts")
+    return tuple(ImageMeta(**{k: tuple(v) for k, v in g[side].items()}) for side in ("fixed", "moving"))

@@ -377,9 +377,18 @@ class PlanarMap(nn.Module):
         return PlanarMap(self.basis, self.coeffs.detach().clone(), self.affine.detach().clone(),
                          dtype=self.coeffs.dtype, device=self.coeffs.device)
 
-    def save(self, path: str) -> None:
-        """Save basis description, domain and coefficients (``torch.save``)."""
-        dom = self.domain
+    #: ``(fixed, moving)`` :class:`~torchppm.images.ImageMeta` of the images the map registers
+    #: (their spacing, origin and direction), or ``None``: set by :meth:`load` of a map saved with them
+    image_meta: Optional[Tuple[Any, Any]] = None
+
+    def save(self, path: str, meta: Any = None, moving_meta: Any = None) -> None:
+        """Save basis description, domain and coefficients (``torch.save``), and the images'
+        geometry: ``meta`` / ``moving_meta``, the fixed / moving image's
+        :class:`~torchppm.images.ImageMeta` (``moving_meta`` defaults to ``meta``; both default
+        to :attr:`image_meta`), which :func:`~torchppm.transforms.transform_points` uses."""
+        from .images import _geometry_record, _meta_pair
+
+        dom, geometry = self.domain, _geometry_record(_meta_pair(meta, moving_meta, self.image_meta))
         torch.save({
             "format": "torchppm.PlanarMap/1",
             "domain": dom.describe(),
@@ -388,6 +397,7 @@ class PlanarMap(nn.Module):
             "basis_state": getattr(self.basis, "state", lambda: None)(),
             "coeffs": self.coeffs.detach().cpu(),
             "affine": self.affine.detach().cpu(),
+            **({} if geometry is None else {"geometry": geometry}),
         }, path)
 
     @classmethod
@@ -406,30 +416,47 @@ class PlanarMap(nn.Module):
         >>> PlanarMap.load(p).basis.grid
         (4, 4)
         """
-        import pickle
-        import warnings
+        from .images import _geometry_from_record
 
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # e.g. "pickle protocol 4" of a foreign file
-                d = torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as exc:
-            raise ValueError(f"path: {path!r} is not a saved torchppm PlanarMap: it holds objects other "
-                             "than tensors and plain containers, which are not loaded") from exc
-        except OSError as exc:
-            raise ValueError(f"path: cannot read {path!r}: {exc.strerror or exc}") from exc
-        except Exception as exc:  # not a torch file: truncated, text, another format ...
-            raise ValueError(f"path: {path!r} is not a saved torchppm PlanarMap (not a torch.save file: "
-                             f"{type(exc).__name__})") from exc
+        d = _read_map_file(path)
         if not isinstance(d, dict) or d.get("format") != "torchppm.PlanarMap/1":
             raise ValueError(f"path: {path!r} is not a saved torchppm PlanarMap")
         try:
             dom, desc, state, coeffs, affine = _checked_content(d)
             basis = from_description(desc, dom, state)
-            return cls(basis, coeffs, affine, dtype=coeffs.dtype, device=map_location)
+            pmap = cls(basis, coeffs, affine, dtype=coeffs.dtype, device=map_location)
+            pmap.image_meta = _geometry_from_record(d.get("geometry"))
+            return pmap
         except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as exc:
             detail = f"missing {exc}" if isinstance(exc, KeyError) else str(exc)
             raise ValueError(f"path: {path!r} holds a malformed PlanarMap: {detail}") from exc
+
+
+def _read_map_file(path: str) -> Any:
+    """``torch.load(path, weights_only=True)``; a ``ValueError`` naming ``path`` for a file that
+    cannot be read, is not a ``torch.save`` file, or holds objects that are not loaded."""
+    import pickle
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # e.g. "pickle protocol 4" of a foreign file
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        try:
+            with open(path, "rb") as fh:
+                head = fh.read(2)
+        except OSError:
+            head = b""
+        if head != b"PK" and head[:1] != b"\x80":  # neither a zip archive (torch.save) nor a pickle
+            raise ValueError(f"path: {path!r} is not a saved torchppm PlanarMap (not a torch.save file)") from exc
+        raise ValueError(f"path: {path!r} is not a saved torchppm PlanarMap: it holds objects other "
+                         "than tensors and plain containers, which are not loaded") from exc
+    except OSError as exc:
+        raise ValueError(f"path: cannot read {path!r}: {exc.strerror or exc}") from exc
+    except Exception as exc:  # not a torch file: truncated, text, another format ...
+        raise ValueError(f"path: {path!r} is not a saved torchppm PlanarMap (not a torch.save file: "
+                         f"{type(exc).__name__})") from exc
 
 
 def _checked_content(d: dict) -> Tuple[Domain, dict, Any, torch.Tensor, torch.Tensor]:

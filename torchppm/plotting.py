@@ -44,6 +44,19 @@ def _img(t: Any) -> np.ndarray:
     return a
 
 
+def _on_display_range(images, reference):
+    """``images`` with their intensities mapped to ``[0, 1]`` from
+    :func:`torchppm.images.display_range` of ``reference`` (unchanged when that is ``(0, 1)``),
+    so that they are drawn on one scale, the scale of the images written by the commands."""
+    from .images import _to_unit, display_range
+
+    def tensor(a):
+        return a.detach().cpu().float() if isinstance(a, torch.Tensor) else torch.as_tensor(np.asarray(a, np.float32))
+
+    lo, hi = display_range(*(tensor(r) for r in reference))
+    return tuple(images) if (lo, hi) == (0.0, 1.0) else tuple(_to_unit(tensor(a), lo, hi) for a in images)
+
+
 def _save(fig, path: str) -> None:
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
@@ -112,7 +125,7 @@ def registration_figure(path: str, fixed, moving, warped, pmap, batch: int = 0,
     True
     """
     plt = _plt()
-    f, m, w = _img(fixed), _img(moving), _img(warped)
+    f, m, w = (_img(a) for a in _on_display_range((fixed, moving, warped), (fixed, moving)))
     fig, axs = plt.subplots(2, 4, figsize=(16, 8))
     for ax, im, name in zip(axs[0], (f, m, w), ("fixed", "moving", "warped = moving(f(x))")):
         ax.imshow(im, cmap="gray", vmin=0, vmax=1)
@@ -154,6 +167,7 @@ def deformation_figure(path: str, image, result, pmap, src_px: np.ndarray, dst_p
     True
     """
     plt = _plt()
+    image, result = _on_display_range((image, result), (image,))
     fig, axs = plt.subplots(1, 3, figsize=(15, 5))
     axs[0].imshow(_img(image), cmap="gray", vmin=0, vmax=1)
     axs[0].scatter(src_px[:, 0], src_px[:, 1], c="yellow", s=30, edgecolors="k", label="source")

@@ -207,9 +207,9 @@ class Registration:
         self.overlap = overlap
         if fixed_mask is not None and mask is not None:
             raise ValueError("fixed_mask: give mask or fixed_mask (the same argument), not both")
-        mask = fixed_mask if fixed_mask is not None else mask
+        mask, mask_name = (fixed_mask, "fixed_mask") if fixed_mask is not None else (mask, "mask")
         self.moving_mask = None if moving_mask is None else check_mask_shape(
-            as_mask(moving_mask), tuple(self.fixed.shape), "moving_mask").to(self.device)
+            as_mask(moving_mask, "moving_mask"), tuple(self.fixed.shape), "moving_mask").to(self.device)
         self.alpha = check_nonneg(alpha, "alpha")
         self.adam_eps = check_positive(adam_eps, "adam_eps")
         self.optimizer = choose_optimizer(optimizer, self.metric_name, basis, int(fx.shape[1]),
@@ -224,7 +224,8 @@ class Registration:
         self.collocation = check_int(collocation, "collocation", lo=2)
         self.delta = check_number(delta, "delta", lo=0.0, lo_open=True, allow_none=True)
         self.certify_kwargs = check_certify_kwargs(certify_kwargs)
-        self.mask = None if mask is None else check_mask_shape(as_mask(mask), tuple(self.fixed.shape)).to(self.device)
+        self.mask = None if mask is None else check_mask_shape(
+            as_mask(mask, mask_name), tuple(self.fixed.shape), mask_name).to(self.device)
         # SSD is in squared intensity units: both images in units of the fixed image's robust
         # range, so that its loss and stopping tests do not depend on the contrast
         self._iscale = intensity_scale(self.fixed) if self.metric_name == "ssd" else None

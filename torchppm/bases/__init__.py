@@ -62,6 +62,6 @@ def make_basis(name: str, domain: Domain, grid: Any = 16, **kwargs: Any) -> Basi
     if name == "tps":
         return TPSBasis(domain, grid=g, **kwargs)
     if domain.mask is None:
-        raise ValueError("basis: 'shape-aware' needs a masked domain (Domain.from_mask, or an "
-                         "image with an alpha channel)")
+        raise ValueError("basis: 'shape-aware' needs a masked domain (Domain.from_mask of a shape that is "
+                         "not the whole image; for an image file, an alpha channel transparent outside the shape)")
     return ShapeAwareGaussianBasis.from_mask(domain, n_centers=g[0] * g[1], **kwargs)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import Any, Dict
 
-from .common import EXIT_STATUS_HELP, CLIError, Outputs, exit_status, json_writer
+from .common import EXIT_STATUS_HELP, CLIError, Outputs, exit_status, json_writer, load_map
 
 __all__ = ["add_parsers", "cmd_certify"]
 
@@ -11,7 +11,6 @@ __all__ = ["add_parsers", "cmd_certify"]
 def cmd_certify(args) -> int:
     from .._checks import check_K, check_positive
     from ..certificate import certify_batch
-    from ..mapping import PlanarMap
 
     out = Outputs(inputs={"MAP": args.map})
     out.declare("--report", args.report, "json")
@@ -21,9 +20,9 @@ def cmd_certify(args) -> int:
             check_K(args.K_max, "--K-max")
         if args.h is not None:
             check_positive(args.h, "--h")
-        pmap = PlanarMap.load(args.map)
     except ValueError as exc:
         raise CLIError(str(exc)) from exc
+    pmap = load_map(args.map)
     kw: Dict[str, Any] = dict(K=args.K, kind=args.kind, method=args.method)
     if args.h is not None:
         kw["h"] = args.h

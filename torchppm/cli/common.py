@@ -12,9 +12,9 @@ import numpy as np
 
 from .outputs import CLIError, Outputs, json_writer, save_npy
 
-__all__ = ["CLIError", "Outputs", "json_writer", "read", "split_alpha", "progress", "save_npy", "print_cert",
-           "exit_status", "EXIT_STATUS_HELP", "add_reg_options", "registration_inputs", "run_registration", "declare_register_outputs",
-           "register_outputs"]
+__all__ = ["CLIError", "Outputs", "json_writer", "read", "load_map", "split_alpha", "progress", "save_npy",
+           "print_cert", "exit_status", "EXIT_STATUS_HELP", "add_reg_options", "registration_inputs",
+           "run_registration", "declare_register_outputs", "register_outputs"]
 
 #: the exit-status rule of every sub-command (also in ``--help``)
 EXIT_STATUS_HELP = ("exit status: 0 certified (and within --K-max when given), 1 computed but NOT certified, "
@@ -32,6 +32,19 @@ def read(path: str, label: str = "image"):
     except (ValueError, OSError, ImportError) as exc:  # ImportError: a medical format without SimpleITK
         msg = str(exc)
         raise CLIError(msg if msg.startswith("image:") else f"{label}: {msg}") from exc
+
+
+def load_map(path: str, label: str = "MAP"):
+    """The :class:`~torchppm.mapping.PlanarMap` saved in ``path`` (argument ``label``); a user
+    error naming the argument when the file is not a saved map."""
+    from ..mapping import PlanarMap
+
+    try:
+        return PlanarMap.load(path)
+    except ValueError as exc:  # PlanarMap.load names its argument 'path'
+        msg = str(exc)
+        raise CLIError(f"{label}: {msg[len('path: '):] if msg.startswith('path: ') else msg}; expected a map "
+                       "saved by 'torchppm register --save-map' or 'torchppm deform --save-map'") from exc
 
 
 def split_alpha(img, label: str = "image"):
@@ -121,18 +134,21 @@ def declare_register_outputs(out: Outputs, warped_path, report_path, figure_path
 
 
 def register_outputs(out: Outputs, res, fixed, moving, warped_path, report_path, figure_path, field_path,
-                      map_path, extra: Optional[Dict[str, Any]] = None) -> None:
-    from ..images import write_image
+                      map_path, extra: Optional[Dict[str, Any]] = None, meta=None, moving_meta=None) -> None:
+    """Give ``out`` the writers of a registration's outputs: the warped image on the intensity
+    scale of the input pair (:func:`~torchppm.images.display_range`), the report, the field, the
+    map (with the images' geometry ``meta`` / ``moving_meta`` when known) and the figure."""
+    from ..images import display_range, write_image
 
-    w = res.warped[0]
-    out.add(warped_path, lambda p: write_image(p, w), "image")
+    w, shown = res.warped[0], display_range(fixed, moving)
+    out.add(warped_path, lambda p: write_image(p, w, value_range=shown), "image")
     rep = res.report()
     if extra:
         rep.update(extra)
     out.add(report_path, json_writer(rep), "json")
     disp = res.displacement[0].detach().cpu().numpy().astype(np.float32)
     out.add(field_path, lambda p: save_npy(p, disp), "npy")
-    out.add(map_path, lambda p: res.map.save(p), "map")
+    out.add(map_path, lambda p: res.map.save(p, meta=meta, moving_meta=moving_meta), "map")
     if figure_path:
         from ..plotting import registration_figure
 

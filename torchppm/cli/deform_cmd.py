@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import Any, List, Tuple
 
 import numpy as np
 import torch
@@ -14,29 +14,37 @@ __all__ = ["add_parsers", "cmd_deform", "load_handles"]
 
 
 # ---------------------------------------------------------------------- deform
-def _points(d: dict, keys, path: str) -> np.ndarray:
-    """The ``(N, 2)`` pixel points under the first of ``keys`` in ``d`` (absent or ``null``: none)."""
+def _points(d: dict, keys, path: str) -> Tuple[str, np.ndarray]:
+    """The first of ``keys`` in ``d`` and its ``(N, 2)`` pixel points (absent or ``null``: none)."""
     key = next((k for k in keys if d.get(k) is not None), keys[0])
     value = d.get(key)
     if value is None:
-        return np.zeros((0, 2))
+        return key, np.zeros((0, 2))
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise CLIError(f"handles: {key!r} in {path!r} must be a list of [x, y] pixel pairs ({exc})") from exc
     if arr.size == 0:
-        return np.zeros((0, 2))
+        return key, np.zeros((0, 2))
     if arr.ndim == 1 and arr.shape[0] == 2:
         arr = arr[None]
     if arr.ndim != 2 or arr.shape[1] != 2:
         raise CLIError(f"handles: {key!r} in {path!r} must be a list of [x, y] pixel pairs, "
                        f"got an array of shape {arr.shape}")
-    return arr
+    return key, arr
 
 
-def load_handles(path: str):
-    """``(source, target)`` pixel points ``(L, 2)`` of a handles file (``fixed`` points appended
-    to both); a user error for anything else."""
+def load_handles(path: str) -> Tuple[np.ndarray, np.ndarray, List[str]]:
+    """``(source, target, names)`` of a handles file: pixel points ``(L, 2)`` (``fixed`` points
+    appended to both) and each handle's name in the file (``"source[0]"``, ``"fixed[1]"`` ...);
+    a user error for anything else.
+
+    >>> import os, tempfile
+    >>> p = os.path.join(tempfile.mkdtemp(), "h.json")
+    >>> _ = open(p, "w").write('{"source": [[3, 4]], "target": [[5, 4]], "fixed": [[1, 1]]}')
+    >>> s, t, names = load_handles(p); s.tolist(), names
+    ([[3.0, 4.0], [1.0, 1.0]], ['source[0]', 'fixed[0]'])
+    """
     try:
         with open(path, encoding="utf-8") as fh:
             d = json.load(fh)
@@ -44,18 +52,30 @@ def load_handles(path: str):
         raise CLIError(f"handles: cannot read {path!r}: {getattr(exc, 'strerror', None) or exc}") from exc
     if not isinstance(d, dict):
         raise CLIError("handles: expected a JSON object with 'source' and 'target' lists of [x, y] pixels")
-    src = _points(d, ("source", "src"), path)
-    dst = _points(d, ("target", "dst"), path)
-    fixed = _points(d, ("fixed",), path)
+    skey, src = _points(d, ("source", "src"), path)
+    _, dst = _points(d, ("target", "dst"), path)
+    fkey, fixed = _points(d, ("fixed",), path)
     if src.shape != dst.shape:
         raise CLIError(f"handles: {len(src)} source points but {len(dst)} targets")
+    names = [f"{skey}[{i}]" for i in range(len(src))] + [f"{fkey}[{i}]" for i in range(len(fixed))]
     src = np.concatenate([src, fixed])
     dst = np.concatenate([dst, fixed])
     if len(src) == 0:
         raise CLIError("handles: no handles given")
     if not (np.isfinite(src).all() and np.isfinite(dst).all()):
         raise CLIError("handles: non-finite coordinates")
-    return src, dst
+    return src, dst, names
+
+
+def _check_inside(dom: Any, src_px: np.ndarray, names: List[str], path: str, masked: bool) -> None:
+    """A user error naming the handles (as the file does, in pixels) outside the domain ``dom``."""
+    inside = dom.contains(dom.pixel_to_model(torch.from_numpy(src_px))).tolist()
+    bad = [f"{n} ({x:g}, {y:g})" for n, (x, y), ok in zip(names, src_px.tolist(), inside) if not ok]
+    if bad:
+        W, H = dom.width, dom.height
+        where = "the opaque part of the image (alpha > 0.5)" if masked else f"the {W} x {H} pixel image"
+        verb = "lies" if len(bad) == 1 else "lie"
+        raise CLIError(f"handles: {', '.join(bad)} in {path!r} {verb} outside {where} (pixel coordinates x, y)")
 
 
 def cmd_deform(args) -> int:
@@ -63,7 +83,7 @@ def cmd_deform(args) -> int:
     from ..bases import make_basis
     from ..deform import Deformer
     from ..domain import Domain
-    from ..images import write_image
+    from ..images import display_range, write_image
     from ..registration.schedule import check_grid_fits
     from ..warp import deform_image
 
@@ -89,8 +109,10 @@ def cmd_deform(args) -> int:
         check_grid_fits(args.grid, H, W, "--grid")
     except ValueError as exc:
         raise CLIError(str(exc)) from exc
-    dom = Domain.from_mask(mask) if mask is not None and not bool(mask.all()) else Domain.from_shape(H, W)
-    src_px, dst_px = load_handles(args.handles)
+    masked = mask is not None and not bool(mask.all())
+    dom = Domain.from_mask(mask) if masked else Domain.from_shape(H, W)
+    src_px, dst_px, names = load_handles(args.handles)
+    _check_inside(dom, src_px, names, args.handles, masked)
     try:
         src = dom.pixel_to_model(torch.from_numpy(src_px))
         dst = dom.pixel_to_model(torch.from_numpy(dst_px))
@@ -114,7 +136,9 @@ def cmd_deform(args) -> int:
         "steps": [r.as_dict() for r in d.reports],
         "certificate": cert.as_dict(),
     }
-    out.add(args.out, lambda p: write_image(p, out_img[0] if out_img.ndim == 4 else out_img), "image")
+    shown = display_range(img)  # the deformed image on the input's intensity scale
+    out.add(args.out, lambda p: write_image(p, out_img[0] if out_img.ndim == 4 else out_img, value_range=shown),
+            "image")
     out.add(args.report, json_writer(report), "json")
     out.add(args.save_map, lambda p: pmap.save(p), "map")
     if args.figure:

@@ -75,7 +75,8 @@ def cmd_register(args) -> int:
                         "with the fixed spacing", moving_meta.spacing, fixed_meta.spacing)
     masks.update(_real_pair_options(args))
     res = run_registration(fixed, moving, args, "register", **masks)
-    register_outputs(out, res, fixed, moving, args.out, args.report, args.figure, args.field, args.save_map)
+    register_outputs(out, res, fixed, moving, args.out, args.report, args.figure, args.field, args.save_map,
+                     meta=fixed_meta, moving_meta=moving_meta)
     if args.itk_transform:
         from ..images import image_suffix
 

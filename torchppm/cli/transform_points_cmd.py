@@ -1,8 +1,11 @@
 """``torchppm transform-points MAP.pt POINTS.csv``: landmarks through a saved map (or its inverse).
 
 The CSV has a header with columns ``x`` and ``y`` (any case; other columns are kept as they
-are); coordinates are those of :func:`torchppm.transforms.transform_points` (the map's
-physical units, pixels for unit spacing; ``--units pixel`` for pixels).
+are); coordinates are those of :func:`torchppm.transforms.transform_points`: ``--units
+physical`` (the default) gives ITK physical points (``origin + direction (index * spacing)``,
+as ITK-SNAP and SimpleITK's ``TransformIndexToPhysicalPoint`` give them) for maps saved by
+``torchppm register --save-map``, which keep the images' geometry (pixels for PNG and TIFF
+images; the domain's spacing for maps saved without it); ``--units pixel`` for pixels.
 """
 from __future__ import annotations
 
@@ -12,7 +15,7 @@ import math
 import sys
 from typing import Any, List, Tuple
 
-from .common import CLIError, Outputs
+from .common import CLIError, Outputs, load_map
 
 __all__ = ["add_parsers", "cmd_transform_points", "read_points_csv"]
 
@@ -72,16 +75,12 @@ def _csv_text(header: List[str], rows: List[List[str]], ix: int, iy: int, out_pt
 
 
 def cmd_transform_points(args) -> int:
-    from ..mapping import PlanarMap
     from ..transforms import transform_points
 
     out = Outputs(inputs={"MAP": args.map, "POINTS": args.points})
     out.declare("--out", args.out, (".csv",))
     header, rows, ix, iy, pts = read_points_csv(args.points)
-    try:
-        pmap = PlanarMap.load(args.map)
-    except (ValueError, TypeError, KeyError, OSError, RuntimeError) as exc:
-        raise CLIError(f"MAP: {args.map!r} is not a saved torchppm map: {exc}") from exc
+    pmap = load_map(args.map)
     if pmap.batch_size != 1:
         raise CLIError(f"MAP: {args.map!r} holds {pmap.batch_size} maps; transform-points takes one")
     try:
@@ -114,6 +113,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--inverse", action="store_true",
                    help="moving -> fixed through the Newton inverse of the map")
     p.add_argument("--units", choices=["physical", "pixel"], default="physical",
-                   help="coordinates: physical (the map's spacing; pixels for unit spacing, the default) or pixel")
+                   help="coordinates: physical (the default: ITK physical points of the images the map was "
+                        "registered on, origin + direction (index * spacing); pixels for PNG/TIFF images) or pixel")
     p.add_argument("--out", help="output CSV (default: standard output)")
     p.set_defaults(func=cmd_transform_points)

@@ -74,15 +74,16 @@ def metric_function(metric: str, metric_kwargs: Optional[Dict[str, Any]]) -> Cal
     return fn
 
 
-def as_mask(mask: Any) -> torch.Tensor:
-    """``(H, W)`` / ``(C, H, W)`` / ``(B, 1, H, W)`` weights (bool or numbers) -> float32 4D.
+def as_mask(mask: Any, name: str = "mask") -> torch.Tensor:
+    """``(H, W)`` / ``(C, H, W)`` / ``(B, 1, H, W)`` weights (bool or numbers) -> float32 4D
+    (``name``: the argument, for the error messages).
 
     >>> as_mask(np.ones((4, 5), bool)).shape
     torch.Size([1, 1, 4, 5])
     """
     m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask).float()
     if not bool(torch.isfinite(m).all()):
-        raise ValueError("mask: contains NaN or inf")
+        raise ValueError(f"{name}: contains NaN or inf")
     while m.ndim < 4:
         m = m.unsqueeze(0)
     return m

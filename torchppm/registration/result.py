@@ -88,15 +88,17 @@ class RegistrationResult:
             "landmarks": self.landmarks,
         })
 
-    def transform_points(self, points: Any, inverse: bool = False, units: str = "physical") -> torch.Tensor:
+    def transform_points(self, points: Any, inverse: bool = False, units: str = "physical", meta: Any = None,
+                         moving_meta: Any = None) -> torch.Tensor:
         """``points (N, 2)`` ``(x, y)`` of the fixed image -> the moving image (``f``), or back
-        (``inverse=True``: the Newton inverse ``f^-1``; NaN where a point has none), in the
-        domain's physical units (pixels for unit spacing) or ``units="pixel"``:
+        (``inverse=True``: the Newton inverse ``f^-1``; NaN where a point has none), in
+        physical units (ITK physical points with the images' ``meta`` / ``moving_meta``, else
+        the domain's; pixels for unit spacing) or ``units="pixel"``:
         :func:`torchppm.transforms.transform_points`. ``(N, 2)``, or ``(B, N, 2)`` for ``B`` maps.
         """
         from ..transforms import transform_points
 
-        return transform_points(self.map, points, inverse=inverse, units=units)
+        return transform_points(self.map, points, inverse=inverse, units=units, meta=meta, moving_meta=moving_meta)
 
     def to_itk(self, path: str, meta: Any = None, moving_meta: Any = None, item: int = 0) -> None:
         """Write map ``item``'s displacement as an ITK displacement-field transform (``.nii.gz``,
