@@ -259,6 +259,25 @@ def test_projector_counts_fallbacks():
     assert float(proj.distortion(t).max()) <= 2.0
 
 
+def test_projector_caps_admm_then_falls_back_to_clarabel():
+    """A projector's ADMM stops at ``ADMM_MAX_ITER`` iterations (then Clarabel): an over-constrained
+    problem (a strong random map on a dense grid for few coefficients) that ADMM takes longer on
+    comes back within the bound from Clarabel, the fallback counted."""
+    from torchppm.projection import ADMM_MAX_ITER
+
+    basis = BSplineBasis(DOM, (4, 4))
+    proj = Projector(basis, K=1.3, collocation=16, solver="admm")
+    assert proj.admm.settings.max_iter == ADMM_MAX_ITER
+    th = _theta(basis, 0.6, 7)
+    free = proj.admm.solve
+    its = []
+    proj.admm.solve = lambda *a, **k: [its.append(r.iterations) or r for r in free(*a, **k)]
+    t, rep = proj.project(th, proj.new_state())
+    assert rep.solved and float(proj.distortion(t).max()) <= 1.3
+    assert its and max(its) == ADMM_MAX_ITER             # the cap was reached (uncapped: 2000)
+    assert rep.fallbacks == sum(i >= ADMM_MAX_ITER for i in its) >= 1 and rep.solver == "clarabel"
+
+
 def test_projector_solver_argument():
     basis = BSplineBasis(DOM, (4, 4))
     with pytest.raises(ValueError, match="solver"):

@@ -324,3 +324,55 @@ def test_pyramid_box_path_matches_the_gaussian_pyramid():
         assert float((fast - exact).abs().mean()) < 0.003 * rng
         assert abs(float(fast.mean() - exact.mean())) < 0.002 * rng
     assert all(s.sigma < FAST_SIGMA for s in level_schedule(ppm.Domain.from_shape(256, 256), "bspline", 19, 3))
+
+
+def test_coarse_levels_collocate_as_densely_per_knot_span_as_the_finest():
+    """Coarser B-spline levels check the bound on as many points per knot span as the finest
+    level (``level_collocation``): 16 / 32 / 64 points per side for grids 7 / 11 / 19."""
+    from torchppm.registration.levels import build_level
+    from torchppm.registration.schedule import level_collocation
+
+    img = torch.rand(1, 256, 256, generator=torch.Generator().manual_seed(0))
+    reg = Registration(img, img, grid=19, levels=3, collocation=64)
+    sides = []
+    for level in range(len(reg.levels)):
+        pts = build_level(reg, level).projection.projector.points
+        sides.append(int(round(math.sqrt(pts.shape[0]))))
+    assert sides == [16, 32, 64]
+    fine = reg.levels[-1].basis
+    assert level_collocation(20, reg.levels[0].basis, fine) == 16          # never below MIN_COLLOCATION
+    assert level_collocation(8, reg.levels[0].basis, fine) == 8            # nor above the given count
+    with pytest.raises(TypeError, match="collocation"):
+        level_collocation(6.5, fine, fine)
+
+
+def test_rigid_registration_at_K_1_moves_and_projects_without_failures(caplog):
+    """At K = 1 (only rigid motions are within the bound) the projections are accepted to the
+    solver's tolerance: a rotated pair is recovered (the rigid start finds the rotation; the
+    convex restriction at K = 1 pins each Jacobian to its frame, so the B-spline levels cannot
+    rotate further) and no projection fails (before: every one failed, "max distortion 1")."""
+    g = torch.Generator().manual_seed(3)
+    base = torch.rand(1, 1, 16, 16, generator=g, dtype=torch.float64)
+    size = 64
+    canvas = F.interpolate(base, size=(size, size), mode="bicubic", align_corners=True)
+    c, a = (size - 1) / 2.0, math.radians(4.0)
+    ys, xs = torch.meshgrid(torch.arange(size, dtype=torch.float64), torch.arange(size, dtype=torch.float64),
+                            indexing="ij")
+    fx = c + math.cos(a) * (xs - c) - math.sin(a) * (ys - c)       # f(x): fixed -> moving, a rotation
+    fy = c + math.sin(a) * (xs - c) + math.cos(a) * (ys - c)
+    gt = torch.stack([fx - xs, fy - ys], -1).numpy()
+    # moving(f(x)) = fixed(x): moving is the fixed texture rotated by -a
+    gx = c + math.cos(-a) * (xs - c) - math.sin(-a) * (ys - c)
+    gy = c + math.sin(-a) * (xs - c) + math.cos(-a) * (ys - c)
+    grid = torch.stack([2 * gx / (size - 1) - 1, 2 * gy / (size - 1) - 1], -1)[None]
+    moving = F.grid_sample(canvas, grid, mode="bicubic", padding_mode="border", align_corners=True)[0]
+    fixed = canvas[0]
+    with caplog.at_level("WARNING", logger="torchppm"):
+        res = register(fixed.float(), moving.float(), K=1.0, grid=7, levels=2, collocation=16, threads=1,
+                       init="rigid")
+    assert not [r for r in caplog.records if "projection failed" in r.getMessage()]
+    inner = (slice(12, -12), slice(12, -12))
+    epe = float(np.linalg.norm(res.displacement[0].numpy()[inner] - gt[inner], axis=-1).mean())
+    before = float(np.linalg.norm(gt[inner], axis=-1).mean())
+    assert epe < 0.2 * before, (epe, before)
+    assert res.certificate.max_distortion_on_points <= 1.0 + 1e-5

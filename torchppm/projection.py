@@ -38,9 +38,21 @@ from .mapping import PlanarMap
 from .socp import (PROJECTION_SOLVERS, ADMMSettings, ADMMWarm, DistortionSOCP, InfeasibleError, PreparedPoints,
                    ProjectionADMM, Prox, ReducedProjection)
 
-__all__ = ["Projector", "ProjectionReport", "ProjectionState", "project_"]
+__all__ = ["ADMM_MAX_ITER", "Projector", "ProjectionReport", "ProjectionState", "project_"]
 
 log = logging.getLogger(__name__)
+
+#: ADMM iterations of a :class:`Projector` solve before it falls back to Clarabel (a race: past
+#: this many, the interior-point solve is the cheaper way to the answer). Measured per solve,
+#: both solvers on the same problems: on the bundled ``swirl`` at K=2 the ADMM solves took
+#: 0-550 iterations (median ~100; 0.43 ms each on ~500 active points) against 80-115 ms for
+#: Clarabel, so the cap changes nothing there (7.9 s with it, 8.1 s without, one run each); on a
+#: pair whose map presses on the bound everywhere (unrelated 256^2 images: ~2000 of the finest
+#: level's 4096 points active) solves ran to the former 2000 iterations, seconds each: 130 s for
+#: the registration, 32-35 s with the cap (both with the per-span collocation of the coarser
+#: levels, :func:`~torchppm.registration.schedule.level_collocation`; more than ten minutes
+#: without either)
+ADMM_MAX_ITER = 250
 
 
 @dataclass
@@ -119,7 +131,8 @@ class Projector:
             ``ProjectionReport.fallbacks``). Measured on the bundled ``swirl`` registration
             (CPU time, 1 thread, same run): ``"admm"`` 3.4 s, ``"reduced"`` 4.0 s, same EPE
             (0.097 px) and certificate.
-        admm_settings: :class:`~torchppm.socp.ADMMSettings` for ``solver="admm"``.
+        admm_settings: :class:`~torchppm.socp.ADMMSettings` for ``solver="admm"`` (default:
+            ``ADMMSettings(max_iter=ADMM_MAX_ITER)``, then the Clarabel fallback).
 
     Attributes:
         colloc: the :class:`~torchppm.collocation.Collocation` of ``Z``; socp: the
@@ -160,6 +173,11 @@ class Projector:
             optimise_affine = not basis.reproduces_affine
         self.optimise_affine = check_bool(optimise_affine, "optimise_affine")
         K_in = self.K * (1.0 - self.margin) if self.K > 1.0 else 1.0
+        #: the bound a map is accepted within on ``Z``: ``K``; at ``K = 1`` the solver has no room
+        #: for the margin (every map's distortion is at least 1), so its answers are accepted to
+        #: the solver's own tolerance (``1 + 1e-6``: before, every projection at ``K = 1``
+        #: failed, with a distortion of 1 to the printed digits, and the map never moved)
+        self.K_accept = self.K if self.K > 1.0 else self.K + 1e-6
         self.socp = DistortionSOCP(basis, kind=kind, K=max(1.0, K_in), delta=delta, energy=None,
                                    optimise_affine=self.optimise_affine)
         self.delta = self.socp.delta
@@ -168,6 +186,8 @@ class Projector:
         quad = None if quad is None else check_int(quad, "quad", lo=1)
         self.gram = l2_form(basis, n_quad=quad)
         self.solver = check_choice(solver, "solver", PROJECTION_SOLVERS)
+        if admm_settings is None:
+            admm_settings = ADMMSettings(max_iter=ADMM_MAX_ITER)
         self.admm = ProjectionADMM(self.socp.param, self.gram, self.kind, self.socp.K, self.delta,
                                    admm_settings) if self.solver == "admm" else None
         self.reduced = ReducedProjection(self.socp, self.gram) if self.solver == "reduced" else None
@@ -220,7 +240,7 @@ class Projector:
         st = ProjectionState(self.colloc.initial())
         if theta is not None:
             th = self._theta(theta, "theta")
-            if bool((self.distortion(th) <= self.K).all()):
+            if bool((self.distortion(th) <= self.K_accept).all()):
                 self._accept(st, th)
         return st
 
@@ -312,7 +332,7 @@ class Projector:
         J = self.jacobians(th)
         D = self.distortion(th, J)
         worst = float(D.max())
-        ok = worst <= self.K and (hard is None or self.handle_residual(th, hard) <= self.handle_tol)
+        ok = worst <= self.K_accept and (hard is None or self.handle_residual(th, hard) <= self.handle_tol)
         if ok:
             self._accept(state, th, J)
         return ok, worst, D
@@ -341,7 +361,7 @@ def _solve_rounds(self: "Projector", th: torch.Tensor, state: ProjectionState,
         J2 = self.jacobians(theta)
         D2 = self.distortion(theta, J2)
         after = float(D2.max())
-        if after <= self.K:
+        if after <= self.K_accept:
             ok = True
             break
         state.active = coll.update(state.active, D2, self.K, remove=False, add_violated=True)

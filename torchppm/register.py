@@ -98,7 +98,9 @@ class Registration:
             landscape; measured on the bundled pairs).
         max_iter: iterations per level; ``tol``: stop a level when the loss improved by less
             than ``tol`` (relative) over ``patience`` iterations.
-        collocation: collocation points per side for the distortion check during the loop.
+        collocation: collocation points per side for the distortion check during the loop, on
+            the finest level (coarser B-spline levels take as many per knot span, at least 16:
+            :func:`~torchppm.registration.schedule.level_collocation`).
         delta: conformal lower bound on ``sigma`` (eq. 28b), for ``kind="conf"``.
         mask, fixed_mask: optional ``(H, W)`` / ``(B, 1, H, W)`` weights of the fixed image for
             the metric (two names of one argument); moving_mask: the same for the moving image,

@@ -24,7 +24,7 @@ from .newton_optimizer import GaussNewtonOptimizer
 from .objective import LevelObjective
 from .optimizer import LevelOptimizer
 from .sampling import SubLattice
-from .schedule import LevelSpec, transfer
+from .schedule import LevelSpec, level_collocation, transfer
 
 __all__ = ["Level", "MAX_PROJECTED", "PROJECT_EVERY", "build_level", "checked", "end_converged", "end_pair",
            "level_objective", "projected_fraction", "settle", "step_items", "sync_map"]
@@ -120,7 +120,9 @@ def build_level(reg: Any, level: int) -> Level:
     optimise_affine = not basis.reproduces_affine
     projection = None
     if reg.K is not None:
-        projection = LevelProjection(basis, theta, K=reg.K, kind=reg.kind, collocation=reg.collocation,
+        # coarser B-spline levels: as many collocation points per knot span as the finest
+        colloc = level_collocation(reg.collocation, basis, reg.levels[-1].basis)
+        projection = LevelProjection(basis, theta, K=reg.K, kind=reg.kind, collocation=colloc,
                                      delta=reg.delta, optimise_affine=optimise_affine, handles=reg._handles)
         if reg._handles is not None:  # the level starts from a map that meets the hard landmarks
             for b in range(reg.B):

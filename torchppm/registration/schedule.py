@@ -25,8 +25,8 @@ from .._checks import check_int, check_nonneg
 from ..bases import Basis, BSplineBasis, make_basis
 from ..domain import Domain
 
-__all__ = ["FAST_SIGMA", "LevelSpec", "PIXELS_PER_SPAN", "check_grid_fits", "control_grids", "finest_grid_factor",
-           "level_schedule", "pyramid_level", "transfer"]
+__all__ = ["FAST_SIGMA", "LevelSpec", "MIN_COLLOCATION", "PIXELS_PER_SPAN", "check_grid_fits", "control_grids",
+           "finest_grid_factor", "level_collocation", "level_schedule", "pyramid_level", "transfer"]
 
 #: a B-spline pyramid registers its finest control grid on the largest power-of-two reduction of
 #: the image that keeps at least this many pixels per knot span on the longer side (at 256^2
@@ -42,6 +42,8 @@ __all__ = ["FAST_SIGMA", "LevelSpec", "PIXELS_PER_SPAN", "check_grid_fits", "con
 #: 1024 x 510 kept the old schedule's coarse levels and failed (1.61 / 1.47 px against 0.139 at
 #: 256 x 128; 0.156 / 0.163 px with the longer side)
 PIXELS_PER_SPAN = 16
+#: the fewest collocation points per side of a coarser B-spline level (:func:`level_collocation`)
+MIN_COLLOCATION = 16
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,35 @@ def finest_grid_factor(height: int, width: int, grid: int, basis: str = "bspline
     while side / (2 * f) >= 0.99 * PIXELS_PER_SPAN * spans:
         f *= 2
     return f
+
+
+def level_collocation(collocation: int, basis: Basis, finest: Basis) -> int:
+    """Collocation points per side of a level with ``basis`` when the finest level (``finest``)
+    has ``collocation``: as many per knot span as there (B-splines; the spans of the longer
+    side), at least :data:`MIN_COLLOCATION`, at most ``collocation``; other bases keep it.
+
+    A coarse grid's map varies on the scale of its spans, so the bound is checked and enforced as
+    densely per span as on the finest level. The same points on every level over-constrained
+    the coarse ones: 64 x 64 points for a 7 x 7 grid (4 spans) is 16 per span, and on a pair
+    whose map presses on the bound everywhere (unrelated images, or a misaligned pair without
+    an affine start) up to 3000 of them became active against 49 coefficients per component,
+    a cone program ADMM crawled on (minutes per registration). Bundled pairs (one thread, wall s,
+    A/B in one machine state): ``swirl`` 2.12 -> 1.53 s (EPE 0.0988 -> 0.0973 px, the middle
+    level 150 -> 136 steps), ``affine`` 0.90 -> 0.53 s (its coarse level's five projections),
+    ``misaligned`` 0.45 -> 0.35 s, the others the same steps and EPE.
+
+    >>> from torchppm.domain import Domain
+    >>> s = level_schedule(Domain.from_shape(256, 256), "bspline", grid=19, levels=3)
+    >>> [level_collocation(64, l.basis, s[-1].basis) for l in s]
+    [16, 32, 64]
+    """
+    collocation = check_int(collocation, "collocation", lo=2)
+    if not (isinstance(basis, BSplineBasis) and isinstance(finest, BSplineBasis)):
+        return collocation
+    spans, fine = max(basis.grid) - 3, max(finest.grid) - 3
+    if spans >= fine:
+        return collocation
+    return min(collocation, max(MIN_COLLOCATION, int(round(collocation * spans / fine))))
 
 
 def level_schedule(domain: Domain, basis: str, grid: int, levels: int) -> List[LevelSpec]:
