@@ -127,10 +127,11 @@ def level_collocation(collocation: int, basis: Basis, finest: Basis) -> int:
     the coarse ones: 64 x 64 points for a 7 x 7 grid (4 spans) is 16 per span, and on a pair
     whose map presses on the bound everywhere (unrelated images, or a misaligned pair without
     an affine start) up to 3000 of them became active against 49 coefficients per component,
-    a cone program ADMM crawled on (minutes per registration). Bundled pairs (one thread, wall s,
-    A/B in one machine state): ``swirl`` 2.12 -> 1.53 s (EPE 0.0988 -> 0.0973 px, the middle
-    level 150 -> 136 steps), ``affine`` 0.90 -> 0.53 s (its coarse level's five projections),
-    ``misaligned`` 0.45 -> 0.35 s, the others the same steps and EPE.
+    a cone program ADMM crawled on (minutes per registration). Bundled pairs (two threads, idle
+    machine, medians of three in one process): ``swirl`` 1.17 -> 1.01 s (EPE 0.0988 -> 0.0973 px,
+    the middle level 150 -> 136 steps), at K=2 5.05 -> 4.79 s, at K=2.5 1.22 -> 0.94 s; the others
+    the same steps and EPE, time within noise (``affine`` on one thread on a loaded machine: 0.90
+    -> 0.53 s, its coarse level's five projections).
 
     >>> from torchppm.domain import Domain
     >>> s = level_schedule(Domain.from_shape(256, 256), "bspline", grid=19, levels=3)
