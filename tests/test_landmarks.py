@@ -113,3 +113,26 @@ def test_cli_landmark_weight_hard(tmp_path):
     ns.landmark_weight = "strong"
     with pytest.raises(CLIError, match="number or 'hard'"):
         _real_pair_options(ns)
+
+
+def test_exact_soft_landmarks_do_not_spoil_a_multilevel_registration():
+    """Six exact landmarks (ground-truth positions) on the bundled swirl at weight 100: the coarse
+    levels' weight is scaled by the square of their knot spans' ratio (level_landmark_weight), so
+    the grid-7 level is not pulled onto landmarks of a motion finer than its spans (one weight on
+    every level: the coarsest level ended at 8.8 px, worse than the identity, and the result at
+    1.09 px against 0.099 without landmarks)."""
+    from pathlib import Path
+
+    from torchppm.images import read_image
+
+    data = Path(__file__).resolve().parents[1] / "data" / "swirl"
+    f, m = read_image(str(data / "fixed.png")), read_image(str(data / "moving.png"))
+    gt = np.load(data / "displacement.npy").astype(np.float64)
+    p = np.array([(60, 60), (190, 60), (128, 128), (60, 190), (190, 190), (100, 150)], float)
+    q = p + gt[p[:, 1].astype(int), p[:, 0].astype(int)]
+    res = register(f, m, landmarks=(p, q), landmark_weight=100.0)
+    epe = float(np.linalg.norm(res.displacement[0].numpy() - gt, axis=-1).mean())
+    assert epe < 0.2, epe
+    tre = res.report()["landmarks"]
+    assert res.certificate.locally_injective and res.qc.folds == 0
+    assert max(tre["tre_px"][0]) < 0.5 and tre["tre_before_px"][0][-1] > 30   # the 35 px landmark is met

@@ -24,7 +24,7 @@ from .newton_optimizer import GaussNewtonOptimizer
 from .objective import LevelObjective
 from .optimizer import LevelOptimizer
 from .sampling import SubLattice
-from .schedule import LevelSpec, level_collocation, transfer
+from .schedule import LevelSpec, level_collocation, level_landmark_weight, transfer
 
 __all__ = ["Level", "MAX_PROJECTED", "PROJECT_EVERY", "build_level", "checked", "end_converged", "end_pair",
            "level_objective", "projected_fraction", "settle", "step_items", "sync_map"]
@@ -70,7 +70,7 @@ def level_objective(reg: Any, spec: LevelSpec) -> LevelObjective:
         fixed, moving = fixed / reg._iscale, moving / reg._iscale
     lm = None
     if reg.landmarks is not None and reg._handles is None:  # soft; hard ones are met by the projection
-        w = float(reg.landmark_weight)
+        w = level_landmark_weight(float(reg.landmark_weight), spec.basis, reg.levels[-1].basis)
         lm = (reg.landmarks[0].to(reg.device), reg.landmarks[1].to(reg.device), w) if w > 0 else None
     return LevelObjective(spec, fixed, moving, reg.mask, reg.metric, float32_metric=reg.metric_name == "mi",
                           alpha=reg.alpha, moving_mask=reg.moving_mask, overlap=reg.overlap, landmarks=lm)

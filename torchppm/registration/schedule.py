@@ -26,7 +26,8 @@ from ..bases import Basis, BSplineBasis, make_basis
 from ..domain import Domain
 
 __all__ = ["FAST_SIGMA", "LevelSpec", "MIN_COLLOCATION", "PIXELS_PER_SPAN", "check_grid_fits", "control_grids",
-           "finest_grid_factor", "level_collocation", "level_schedule", "pyramid_level", "transfer"]
+           "finest_grid_factor", "level_collocation", "level_landmark_weight", "level_schedule", "pyramid_level",
+           "transfer"]
 
 #: a B-spline pyramid registers its finest control grid on the largest power-of-two reduction of
 #: the image that keeps at least this many pixels per knot span on the longer side (at 256^2
@@ -145,6 +146,28 @@ def level_collocation(collocation: int, basis: Basis, finest: Basis) -> int:
     if spans >= fine:
         return collocation
     return min(collocation, max(MIN_COLLOCATION, int(round(collocation * spans / fine))))
+
+
+def level_landmark_weight(weight: float, basis: Basis, finest: Basis) -> float:
+    """The soft-landmark weight of a level with ``basis`` when the finest level (``finest``) has
+    ``weight``: scaled by the square of the ratio of their knot spans (B-splines; the longer
+    side), so a coarse grid, which can meet landmarks of a motion finer than its spans only by
+    distorting the map around them, is pulled less; other bases keep it.
+
+    Measured on the bundled ``swirl`` with six exact landmarks (ground-truth positions), EPE px
+    (no landmarks: 0.099): weight 10 / 100 / 1000 gave 0.097 / 1.09 / 1.09 with one weight on every
+    level (at 100 the coarsest level ended at 8.8 px, worse than the identity's 6.0), 0.096 /
+    0.096 / 0.33 with this scaling (the ratio itself instead of its square: 0.096 / 0.35 / 1.42).
+
+    >>> from torchppm.domain import Domain
+    >>> s = level_schedule(Domain.from_shape(256, 256), "bspline", grid=19, levels=3)
+    >>> [level_landmark_weight(100.0, l.basis, s[-1].basis) for l in s]
+    [6.25, 25.0, 100.0]
+    """
+    if not (isinstance(basis, BSplineBasis) and isinstance(finest, BSplineBasis)):
+        return float(weight)
+    spans, fine = max(basis.grid) - 3, max(finest.grid) - 3
+    return float(weight) * min(1.0, spans / fine) ** 2
 
 
 def level_schedule(domain: Domain, basis: str, grid: int, levels: int) -> List[LevelSpec]:
