@@ -242,11 +242,14 @@ def test_sigint_held_during_renames_finds_all_in_place(tmp_path):
         return real(src, dst)
 
     os.replace = replace_and_interrupt
+    # a suite started as a background job inherits SIGINT ignored: Python's own handler here
+    old_handler = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         with pytest.raises(KeyboardInterrupt):
             out.commit()
     finally:
         os.replace = real
+        signal.signal(signal.SIGINT, old_handler)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.json"]
     assert json.loads((tmp_path / "a.json").read_text()) == "new a"
     assert json.loads((tmp_path / "b.json").read_text()) == "new b"
@@ -568,10 +571,16 @@ def test_qc_on_huge_and_bad_fields(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------- real processes
+def _default_sigint() -> None:
+    """In the child: SIGINT to its default, so that Python installs its handler even when the
+    suite runs as a background job (which starts with SIGINT ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _cli(*argv, **kw):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.Popen([sys.executable, "-m", "torchppm.cli", *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, **kw)
+                            stderr=subprocess.PIPE, text=True, env=env, preexec_fn=_default_sigint, **kw)
 
 
 def test_subprocess_exit_codes(tmp_path):

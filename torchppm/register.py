@@ -43,14 +43,14 @@ from .mapping import PlanarMap
 from .registration import LevelSpec, level_schedule
 from .registration.finish import assemble_result
 from .registration.newton_optimizer import affine_stage_metric, choose_optimizer
-from .registration.images import as_mask, image_pair, metric_function
+from .registration.images import image_pair, metric_function, registration_masks
 from .registration.initial import initial_theta
 from .registration.inputs import (check_channel_weights, check_hard_landmarks, check_init, check_landmark_weight,
                                   check_landmarks)
 from .registration.levels import build_level, end_converged, level_objective, settle, step_items, sync_map
 from .registration.result import RegistrationResult, settings_record
 from .registration.schedule import check_grid_fits
-from .registration.validation import (check_certify_kwargs, check_mask_shape, check_memory, clamp_levels,
+from .registration.validation import (check_certify_kwargs, check_memory, clamp_levels,
                                       intensity_scale)
 
 __all__ = ["register", "Registration", "RegistrationResult", "LevelSpec", "AUTO_SAMPLES"]
@@ -207,11 +207,8 @@ class Registration:
         if not isinstance(overlap, bool):
             raise TypeError(f"overlap: expected a bool, got {type(overlap).__name__}")
         self.overlap = overlap
-        if fixed_mask is not None and mask is not None:
-            raise ValueError("fixed_mask: give mask or fixed_mask (the same argument), not both")
-        mask, mask_name = (fixed_mask, "fixed_mask") if fixed_mask is not None else (mask, "mask")
-        self.moving_mask = None if moving_mask is None else check_mask_shape(
-            as_mask(moving_mask, "moving_mask"), tuple(self.fixed.shape), "moving_mask").to(self.device)
+        self.mask, self.moving_mask = registration_masks(mask, fixed_mask, moving_mask, tuple(self.fixed.shape),
+                                                         self.device, self.init)
         self.alpha = check_nonneg(alpha, "alpha")
         self.adam_eps = check_positive(adam_eps, "adam_eps")
         self.optimizer = choose_optimizer(optimizer, self.metric_name, basis, int(fx.shape[1]),
@@ -226,8 +223,6 @@ class Registration:
         self.collocation = check_int(collocation, "collocation", lo=2)
         self.delta = check_number(delta, "delta", lo=0.0, lo_open=True, allow_none=True)
         self.certify_kwargs = check_certify_kwargs(certify_kwargs)
-        self.mask = None if mask is None else check_mask_shape(
-            as_mask(mask, mask_name), tuple(self.fixed.shape), mask_name).to(self.device)
         # SSD is in squared intensity units: both images in units of the fixed image's robust
         # range, so that its loss and stopping tests do not depend on the contrast
         self._iscale = intensity_scale(self.fixed) if self.metric_name == "ssd" else None
@@ -248,10 +243,6 @@ class Registration:
         self.done = False
         self._t0 = time.perf_counter()
         masks = (self.mask, self.moving_mask)
-        if (self.mask is not None and self.moving_mask is not None and self.init == "none"
-                and not bool(((self.mask * self.moving_mask).flatten(1) > 0).any(1).all())):
-            raise ValueError("moving_mask: does not overlap the fixed mask at the start (identity map); "
-                             "give an init that aligns them")
         self._theta0, self.start_affine, self.affine_history = initial_theta(
             self.init, self.levels, self.domain, self.B, functools.partial(level_objective, self), self.fixed,
             self.moving, masks, self.lr_px,

@@ -17,9 +17,9 @@ import torch
 
 from ..images import as_image_batch
 from ..metrics import get_metric
-from .validation import check_image
+from .validation import check_image, check_mask_shape
 
-__all__ = ["image_pair", "as_mask", "metric_function"]
+__all__ = ["registration_masks", "image_pair", "as_mask", "metric_function"]
 
 
 def image_pair(fixed: Any, moving: Any) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -87,3 +87,26 @@ def as_mask(mask: Any, name: str = "mask") -> torch.Tensor:
     while m.ndim < 4:
         m = m.unsqueeze(0)
     return m
+
+
+def registration_masks(mask: Any, fixed_mask: Any, moving_mask: Any, image_shape: Tuple[int, ...],
+                       device: torch.device, init: str) -> Tuple[Optional[torch.Tensor], Optional[torch.Tensor]]:
+    """The ``(fixed, moving)`` masks of a registration as checked ``(1 | B, 1, H, W)`` float
+    tensors on ``device`` (or ``None``): ``mask`` and ``fixed_mask`` are two names of one
+    argument (``ValueError`` for both); with ``init="none"`` the two must overlap at the
+    identity map.
+
+    >>> f, m = registration_masks(np.ones((4, 4), bool), None, None, (1, 1, 4, 4), torch.device("cpu"), "none")
+    >>> tuple(f.shape), m
+    ((1, 1, 4, 4), None)
+    """
+    if fixed_mask is not None and mask is not None:
+        raise ValueError("fixed_mask: give mask or fixed_mask (the same argument), not both")
+    mask, name = (fixed_mask, "fixed_mask") if fixed_mask is not None else (mask, "mask")
+    out = [None if m is None else check_mask_shape(as_mask(m, n), tuple(image_shape), n).to(device)
+           for m, n in ((mask, name), (moving_mask, "moving_mask"))]
+    if (out[0] is not None and out[1] is not None and init == "none"
+            and not bool(((out[0] * out[1]).flatten(1) > 0).any(1).all())):
+        raise ValueError("moving_mask: does not overlap the fixed mask at the start (identity map); "
+                         "give an init that aligns them")
+    return out[0], out[1]
