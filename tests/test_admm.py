@@ -218,6 +218,31 @@ def test_polish_is_left_to_the_iterations_when_it_cannot_finish(monkeypatch):
     assert solves[0] == 2 and 0 < solves[1] < 10
 
 
+def test_polish_declines_more_pieces_than_variables(monkeypatch):
+    """A shear pressed on K = 1.2 at every one of 1600 points of a 4 x 4 grid (16 coefficients per
+    component): the pieces on the boundary outnumber the variables, their Schur complement is
+    singular up to its ridge; the polish declines (its dense factor was the cost: 0.16 s a
+    solve on a 7 x 7 grid) and the iterations or Clarabel give the answer within the bound."""
+    basis = BSplineBasis(DOM, (4, 4))
+    proj = Projector(basis, K=1.2, collocation=40, n_always=0)
+    th = PlanarMap(basis).theta().detach()[0].to(F64)
+    th[basis.n + 1, 0] += 0.6   # the affine part: x += 0.6 y (a square domain), iso distortion 1.35
+    sizes: list = []
+    kkt = Polish.kkt
+    monkeypatch.setattr(Polish, "kkt", lambda self, cols, vals, y0, xu, z, act, *a: (
+        sizes.append((int(act.sum()), 2 * self.nc)) or kkt(self, cols, vals, y0, xu, z, act, *a)))
+    idx = torch.arange(proj.colloc.num_points)
+    from torchppm.collocation import normalized_frames
+    pts = proj._prepared.subset(idx)
+    frames = normalized_frames(proj.socp.similarity(th, pts)[0])
+    adm = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta, ADMMSettings(max_iter=300))
+    r = adm.solve([pts], [frames], [th])[0]
+    assert all(na <= nv for na, nv in sizes)
+    assert not r.polished
+    t, rep = proj.project(th, proj.new_state())
+    assert rep.solved and float(proj.distortion(t).max()) <= 1.2 * (1 + 1e-6)
+
+
 def test_batch_equals_one_by_one():
     basis, proj, idx, frames, th = _problem("iso", 3, m=20)
     _, _, idx2, frames2, th2 = _problem("iso", 4, m=12)  # another active set size: padded

@@ -346,6 +346,21 @@ def test_coarse_levels_collocate_as_densely_per_knot_span_as_the_finest():
         level_collocation(6.5, fine, fine)
 
 
+def test_default_collocation_is_per_knot_span_of_the_finest_grid():
+    """Without ``collocation`` the finest level takes 4 points per knot span, 16 to 64 per side
+    (the default grid 19 keeps 64); a given count is kept; a bad one is refused up front."""
+    from torchppm.registration.levels import build_level
+
+    img = torch.rand(1, 48, 48, generator=torch.Generator().manual_seed(0))
+    for grid, want in ((7, 16), (11, 32), (19, 64)):
+        reg = Registration(img, img, grid=grid, levels=1)
+        pts = build_level(reg, 0).projection.projector.points
+        assert reg.collocation == reg.settings["collocation"] == want == int(round(math.sqrt(pts.shape[0])))
+    assert Registration(img, img, grid=7, levels=1, collocation=40).collocation == 40
+    with pytest.raises(ValueError, match="collocation"):
+        Registration(img, img, grid=7, levels=1, collocation=1)
+
+
 def test_rigid_registration_at_K_1_moves_and_projects_without_failures(caplog):
     """At K = 1 (only rigid motions are within the bound) the projections are accepted to the
     solver's tolerance: a rotated pair is recovered (the rigid start finds the rotation; the

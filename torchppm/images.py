@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 __all__ = ["ImageMeta", "ITK_EXTENSIONS", "READ_EXTENSIONS", "WRITE_EXTENSIONS", "as_image_batch", "read_image",
-           "write_image", "display_range", "image_suffix"]
+           "write_image", "display_range", "image_suffix", "pair_spacing"]
 
 log = logging.getLogger(__name__)
 
@@ -302,6 +302,25 @@ def _value_range(img: Any, name: str) -> Tuple[float, float]:
     if t.numel() == 0 or t.is_complex() or not bool(torch.isfinite(t.double()).all()):
         raise ValueError(f"{name}: expected a non-empty image of finite real values")
     return float(t.min()), float(t.max())
+
+
+def pair_spacing(fixed_meta: ImageMeta, moving_meta: ImageMeta) -> Optional[Tuple[float, float]]:
+    """The ``spacing=`` of a registration of two images read with their geometry: the fixed
+    image's pixel size ``(sx, sy)`` when it is not the unit (medical images: the model frame in
+    physical units), else ``None``; a moving image of another spacing is registered on the
+    fixed image's (its pixel grid is resampled as it is), with a logged warning.
+
+    >>> pair_spacing(ImageMeta(spacing=(0.5, 0.5)), ImageMeta(spacing=(0.5, 0.5)))
+    (0.5, 0.5)
+    >>> pair_spacing(ImageMeta(), ImageMeta()) is None
+    True
+    """
+    if fixed_meta.spacing == (1.0, 1.0):
+        return None
+    if moving_meta.spacing != fixed_meta.spacing:
+        log.warning("moving: spacing %s differs from the fixed image's %s; the pixel grids are registered "
+                    "with the fixed spacing", moving_meta.spacing, fixed_meta.spacing)
+    return tuple(fixed_meta.spacing)
 
 
 def display_range(*images: Any) -> Tuple[float, float]:

@@ -49,7 +49,7 @@ from .registration.inputs import (check_channel_weights, check_hard_landmarks, c
                                   check_landmarks)
 from .registration.levels import build_level, end_converged, level_objective, settle, step_items, sync_map
 from .registration.result import RegistrationResult, settings_record
-from .registration.schedule import check_grid_fits
+from .registration.schedule import check_grid_fits, finest_collocation
 from .registration.validation import (check_certify_kwargs, check_memory, clamp_levels,
                                       intensity_scale)
 
@@ -99,8 +99,11 @@ class Registration:
         max_iter: iterations per level; ``tol``: stop a level when the loss improved by less
             than ``tol`` (relative) over ``patience`` iterations.
         collocation: collocation points per side for the distortion check during the loop, on
-            the finest level (coarser B-spline levels take as many per knot span, at least 16:
-            :func:`~torchppm.registration.schedule.level_collocation`).
+            the finest level; default: 4 per knot span of a B-spline grid's longer side, 16 to 64
+            (64 for the default grid 19 and for other bases:
+            :func:`~torchppm.registration.schedule.finest_collocation`). Coarser B-spline levels
+            take as many per knot span, at least 16
+            (:func:`~torchppm.registration.schedule.level_collocation`).
         delta: conformal lower bound on ``sigma`` (eq. 28b), for ``kind="conf"``.
         mask, fixed_mask: optional ``(H, W)`` / ``(B, 1, H, W)`` weights of the fixed image for
             the metric (two names of one argument); moving_mask: the same for the moving image,
@@ -168,7 +171,7 @@ class Registration:
     def __init__(self, fixed: Any, moving: Any, metric: str = "ncc", K: Optional[float] = 3.0, kind: str = "iso",
                  basis: str = "bspline", grid: int = 19, levels: int = 3, alpha: float = 1e-4,
                  lr: Optional[float] = None, max_iter: int = 150, tol: float = 1e-3, patience: int = 10,
-                 collocation: int = 64, delta: Optional[float] = None, mask: Any = None,
+                 collocation: Optional[int] = None, delta: Optional[float] = None, mask: Any = None,
                  fixed_mask: Any = None, moving_mask: Any = None, overlap: bool = True, init: Any = "none",
                  landmarks: Any = None, landmark_weight: Any = 100.0, spacing: Any = None,
                  channel_weights: Any = None,
@@ -220,14 +223,16 @@ class Registration:
         if callback is not None and not callable(callback):
             raise TypeError(f"callback: expected a callable, got {type(callback).__name__}")
         self.callback = callback
-        self.collocation = check_int(collocation, "collocation", lo=2)
+        if collocation is not None:
+            check_int(collocation, "collocation", lo=2)
         self.delta = check_number(delta, "delta", lo=0.0, lo_open=True, allow_none=True)
         self.certify_kwargs = check_certify_kwargs(certify_kwargs)
         # SSD is in squared intensity units: both images in units of the fixed image's robust
         # range, so that its loss and stopping tests do not depend on the contrast
         self._iscale = intensity_scale(self.fixed) if self.metric_name == "ssd" else None
-        self.settings = settings_record(self, metric, kind, basis, grid, levels, self.optimizer, metric_kwargs, cw)
         self.levels: List[LevelSpec] = level_schedule(self.domain, basis, grid, levels)
+        self.collocation = finest_collocation(collocation, self.levels[-1].basis)
+        self.settings = settings_record(self, metric, kind, basis, grid, levels, self.optimizer, metric_kwargs, cw)
         self.B = self.fixed.shape[0]
         self._threads, self._work = threads, metric_work(self.metric_name, self.optimizer)
         self.threads = choose_threads(self.B * H * W, threads, per_pixel=self._work)

@@ -91,12 +91,14 @@ def _metric_fn(options: Mapping[str, Any]):
 
 
 def _images(row: Mapping[str, Any]):
+    """The row's fixed and moving images ``(C, H, W)`` and their :class:`~torchppm.images.ImageMeta`."""
     from ..images import read_image
 
-    fixed, moving = read_image(row["fixed"]), read_image(row["moving"])
+    (fixed, fixed_meta), (moving, moving_meta) = (read_image(row["fixed"], with_meta=True),
+                                                  read_image(row["moving"], with_meta=True))
     if fixed.shape[0] != moving.shape[0]:  # mixed grey / colour inputs: register on grey (as the CLI)
         fixed, moving = fixed.mean(0, keepdim=True), moving.mean(0, keepdim=True)
-    return fixed, moving
+    return fixed, moving, fixed_meta, moving_meta
 
 
 def _inputs(row: Mapping[str, Any]) -> Dict[str, Any]:
@@ -159,6 +161,7 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
         ``k_max``, ``certified``, ``locally_injective`` and ``globally_injective``.
     (See the module example.)
     """
+    from ..images import pair_spacing
     from ..register import register
 
     t0, c0 = time.perf_counter(), time.process_time()
@@ -171,8 +174,11 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
         pinned.enter_context(torch_threads(threads))   # restored in the finally below
     tmp = None
     try:
-        fixed, moving = _images(row)
+        fixed, moving, fixed_meta, moving_meta = _images(row)
         extra = _inputs(row)
+        spacing = pair_spacing(fixed_meta, moving_meta)
+        if spacing is not None and opts.get("spacing") is None:   # as `torchppm register`
+            extra["spacing"] = spacing
         metric = _metric_fn(opts)
         res = register(fixed, moving, **opts, **extra)
         with torch.no_grad():
@@ -200,7 +206,7 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
         os.mkdir(tmp)
         with open(os.path.join(tmp, "displacement.npy"), "wb") as fh:
             np.save(fh, disp.astype(np.float32))
-        res.map.save(os.path.join(tmp, "map.pt"))
+        res.map.save(os.path.join(tmp, "map.pt"), meta=fixed_meta, moving_meta=moving_meta)
         rec["seconds"], rec["cpu_seconds"] = time.perf_counter() - t0, time.process_time() - c0
         rep = res.report()
         rep["batch"] = to_jsonable(rec)

@@ -1,7 +1,6 @@
 """``torchppm register FIXED MOVING`` and ``torchppm demo`` (a bundled pair with its ground truth)."""
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 from typing import Any, Dict, Optional
 
@@ -12,8 +11,6 @@ from .common import (EXIT_STATUS_HELP, CLIError, Outputs, add_reg_options, decla
                      print_cert, read, register_outputs, registration_inputs, run_registration)
 
 __all__ = ["add_parsers", "cmd_register", "cmd_demo"]
-
-log = logging.getLogger("torchppm")
 
 
 def _declare_itk(out: Outputs, path: Optional[str]) -> None:
@@ -68,11 +65,11 @@ def cmd_register(args) -> int:
     _declare_itk(out, args.itk_transform)
     fixed, moving, masks = registration_inputs(read(args.fixed, "fixed"), read(args.moving, "moving"))
     fixed_meta, moving_meta = _meta(args.fixed, "fixed"), _meta(args.moving, "moving")
-    if fixed_meta.spacing != (1.0, 1.0):  # medical images: the model frame in physical units
-        masks["spacing"] = fixed_meta.spacing
-        if moving_meta.spacing != fixed_meta.spacing:
-            log.warning("moving: spacing %s differs from the fixed image's %s; the pixel grids are registered "
-                        "with the fixed spacing", moving_meta.spacing, fixed_meta.spacing)
+    from ..images import pair_spacing
+
+    spacing = pair_spacing(fixed_meta, moving_meta)
+    if spacing is not None:
+        masks["spacing"] = spacing
     masks.update(_real_pair_options(args))
     res = run_registration(fixed, moving, args, "register", **masks)
     register_outputs(out, res, fixed, moving, args.out, args.report, args.figure, args.field, args.save_map,

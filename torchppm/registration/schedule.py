@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -25,8 +25,8 @@ from .._checks import check_int, check_nonneg
 from ..bases import Basis, BSplineBasis, make_basis
 from ..domain import Domain
 
-__all__ = ["FAST_SIGMA", "LevelSpec", "MIN_COLLOCATION", "PIXELS_PER_SPAN", "check_grid_fits", "control_grids",
-           "finest_grid_factor", "level_collocation", "level_landmark_weight", "level_schedule", "pyramid_level",
+__all__ = ["FAST_SIGMA", "LevelSpec", "MAX_COLLOCATION", "MIN_COLLOCATION", "POINTS_PER_SPAN", "PIXELS_PER_SPAN", "check_grid_fits", "control_grids",
+           "finest_collocation", "finest_grid_factor", "level_collocation", "level_landmark_weight", "level_schedule", "pyramid_level",
            "transfer"]
 
 #: a B-spline pyramid registers its finest control grid on the largest power-of-two reduction of
@@ -45,6 +45,37 @@ __all__ = ["FAST_SIGMA", "LevelSpec", "MIN_COLLOCATION", "PIXELS_PER_SPAN", "che
 PIXELS_PER_SPAN = 16
 #: the fewest collocation points per side of a coarser B-spline level (:func:`level_collocation`)
 MIN_COLLOCATION = 16
+
+
+#: the default collocation of a registration's finest level: this many points per knot span of
+#: the longer side, between :data:`MIN_COLLOCATION` and :data:`MAX_COLLOCATION` per side
+POINTS_PER_SPAN = 4
+MAX_COLLOCATION = 64
+
+
+def finest_collocation(collocation: Optional[int], basis: Basis) -> int:
+    """Collocation points per side of the finest level: ``collocation`` when given, else (the
+    default) :data:`POINTS_PER_SPAN` per knot span of a B-spline basis' longer side, clamped to
+    ``[MIN_COLLOCATION, MAX_COLLOCATION]``, and :data:`MAX_COLLOCATION` for other bases.
+
+    The default grid 19 (16 spans) keeps the 64 x 64 points it always had. A coarse single-level
+    grid took 64 x 64 too, 16 points per span: a 7 x 7 grid on a 36 x 44 pair pressed on K = 1.2
+    by a shear made thousands of them active against 49 coefficients per component, and each
+    cone program ran ADMM to its cap and then Clarabel (8.2 s; 16 x 16 points: 1.2 s, the same
+    certified bound 1.233).
+
+    >>> from torchppm.domain import Domain
+    >>> dom = Domain.from_shape(64, 64)
+    >>> [finest_collocation(None, BSplineBasis(dom, (g, g))) for g in (5, 7, 11, 19, 27)]
+    [16, 16, 32, 64, 64]
+    >>> finest_collocation(40, BSplineBasis(dom, (7, 7)))
+    40
+    """
+    if collocation is not None:
+        return check_int(collocation, "collocation", lo=2)
+    if not isinstance(basis, BSplineBasis):
+        return MAX_COLLOCATION
+    return min(MAX_COLLOCATION, max(MIN_COLLOCATION, POINTS_PER_SPAN * (max(basis.grid) - 3)))
 
 
 @dataclass(frozen=True)

@@ -144,7 +144,8 @@ class Polish:
         it was linearised at (the linearisation error is of second order in that distance);
         ``None`` when that does not happen (the violation grows tenfold, the linearisation does
         not contract, more than :data:`_POLISH_UNSETTLED` of the pieces are wrong from the second
-        solve on, an active piece at ``J_A = 0``, or ``rounds``)."""
+        solve on, an active piece at ``J_A = 0``, more active pieces than the ``2 nc`` variables,
+        or ``rounds``)."""
         S, m, nc = solver.settings, len(z), self.nc
         if not self.ok or mb == 0:
             return None
@@ -158,6 +159,12 @@ class Polish:
         act = (c >= -1e-9 * max(1.0, solver.K)) & ((un > _POLISH_DUAL * max(float(un.max()), 1e-300)) & real)[:, None]
         prev = prev_step = math.inf
         for r in range(rounds):
+            if int(act.sum()) > 2 * nc:
+                # more active pieces than variables: their rows are dependent, the Schur complement
+                # singular up to its ridge and its dense factor the cost (thousands of points on
+                # the bound: 0.16 s a solve on a 7 x 7 grid); left to the iterations
+                log.debug("polish: %d pieces for %d variables", int(act.sum()), 2 * nc)
+                return None
             if (act.any(1) & apex).any():      # J_A = 0 on an active piece: no gradient, leave it to the iterations
                 log.debug("polish: an active piece at J_A = 0")
                 return None
