@@ -391,3 +391,45 @@ def test_rigid_registration_at_K_1_moves_and_projects_without_failures(caplog):
     before = float(np.linalg.norm(gt[inner], axis=-1).mean())
     assert epe < 0.2 * before, (epe, before)
     assert res.certificate.max_distortion_on_points <= 1.0 + 1e-5
+
+
+def _sine_pair(S: int = 48):
+    """A smooth texture and its warp by a known smooth displacement (pixels, up to 2.5 px)."""
+    g = torch.Generator().manual_seed(0)
+    mov = F.avg_pool2d(F.avg_pool2d(torch.rand(1, 1, S + 8, S + 8, generator=g), 5, 1), 5, 1)[..., :S, :S]
+    mov = (mov - mov.min()) / (mov.max() - mov.min())
+    yy, xx = torch.meshgrid(torch.arange(S, dtype=torch.float64), torch.arange(S, dtype=torch.float64), indexing="ij")
+    d = torch.stack([2.5 * torch.sin(math.pi * yy / (S - 1)) * torch.sin(math.pi * xx / (S - 1)),
+                     1.5 * torch.sin(2 * math.pi * xx / (S - 1)) * torch.sin(math.pi * yy / (S - 1))], -1)
+    grid = torch.stack([(xx + d[..., 0]) / (S - 1) * 2 - 1, (yy + d[..., 1]) / (S - 1) * 2 - 1], -1)[None].float()
+    return F.grid_sample(mov, grid, align_corners=True, padding_mode="border")[0], mov[0], d
+
+
+def test_tps_registration_steps_the_displacements_at_the_centres(monkeypatch):
+    """TPS levels optimise the displacements at the centres (``nodal_matrix``): a known smooth
+    warp (mean 1.17 px) is recovered to < 0.15 px; on the TPS coefficients themselves (steps of
+    ``lr`` over the overlap gain) the same run stops at max_iter far from it."""
+    import torchppm.registration.levels as L
+
+    fixed, moving, d = _sine_pair()
+    res = register(fixed, moving, basis="tps", grid=5, levels=1, K=3.0, metric="ssd", threads=1)
+    epe = float((res.displacement[0].double() - d).norm(dim=-1).mean())
+    assert epe < 0.15 and res.certificate.certified and res.qc.folds == 0
+    monkeypatch.setattr(L, "nodal_matrix", lambda basis: None)
+    plain = register(fixed, moving, basis="tps", grid=5, levels=1, K=3.0, metric="ssd", threads=1)
+    assert float((plain.displacement[0].double() - d).norm(dim=-1).mean()) > 2 * epe + 0.1
+
+
+def test_nodal_matrix_is_the_kernel_at_the_centres():
+    from torchppm.bases import make_basis
+    from torchppm.mapping import evaluate
+    from torchppm.registration.levels import nodal_matrix
+
+    basis = make_basis("tps", ppm.Domain.from_shape(40, 40), 5)
+    phi = nodal_matrix(basis)
+    c = torch.randn(basis.n, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    eye = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]], dtype=torch.float64)
+    pts = basis.centers.to(torch.float64)
+    f, _ = evaluate(basis, c[None], eye, pts, jacobian=False)
+    torch.testing.assert_close(phi @ c, f[0] - pts)   # the displacement of the map at the centres
+    assert nodal_matrix(make_basis("gaussian", ppm.Domain.from_shape(40, 40), 5)) is None

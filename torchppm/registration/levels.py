@@ -12,11 +12,13 @@ projects every unconverged pair.
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 
 import torch
 
 from .._threads import choose_threads
+from ..bases.tps import TPSBasis
 from ..mapping import PlanarMap
 from .constraint import LevelProjection
 from .gauss_newton import COARSE_LAMBDA0, LAMBDA0
@@ -26,8 +28,8 @@ from .optimizer import LevelOptimizer
 from .sampling import SubLattice
 from .schedule import LevelSpec, level_collocation, level_landmark_weight, transfer
 
-__all__ = ["Level", "MAX_PROJECTED", "PROJECT_EVERY", "build_level", "checked", "end_converged", "end_pair",
-           "level_objective", "projected_fraction", "settle", "step_items", "sync_map"]
+__all__ = ["Level", "MAX_NODAL_CONDITION", "MAX_PROJECTED", "PROJECT_EVERY", "build_level", "checked", "end_converged",
+           "end_pair", "level_objective", "nodal_matrix", "projected_fraction", "settle", "step_items", "sync_map"]
 
 #: a level sub-samples its similarity (``samples=``) only when at most this fraction of the
 #: previous level's checked iterations ran a projection
@@ -98,6 +100,39 @@ def checked(record: Dict[str, Any]) -> bool:
     return any(d is not None for d in record.get("max_distortion", [0.0]))
 
 
+#: the largest condition number of a basis' values at its centres for nodal variables
+MAX_NODAL_CONDITION = 1e8
+
+
+def nodal_matrix(basis: Any) -> Optional[torch.Tensor]:
+    """``Phi (n, n)`` float64, a thin-plate spline basis' values at its centres, ``Phi[i, j] =
+    f_j(x_i)``, or ``None`` (other bases, or ``cond Phi >`` :data:`MAX_NODAL_CONDITION`).
+
+    With it, the level's variables are the displacements at the centres, ``u = Phi c``
+    (:class:`~torchppm.registration.optimizer.LevelOptimizer`'s ``nodal``), and an Adam step
+    moves each centre by about ``lr``. On the TPS coefficients themselves a step is ``lr``
+    divided by the overlap gain ``max sum_i |f_i|`` (49 for a 19 x 19 grid at 256^2; kernel
+    condition 4.9e4), which hardly moves the map: the bundled ``smooth`` pair ended at EPE 1.054
+    px, worse than the identity's 0.993 (346 steps, 15.3 s); with nodal variables 0.059 px (166
+    steps, 24 s: the dense kernel on every pixel is the cost); resampled to 128^2 (grid 11) 0.509
+    -> 0.200 px (identity 0.491). Gaussians keep their coefficients: their cardinal functions
+    oscillate (wide kernels, condition 3.8e3), and nodal steps of ``lr`` drove the same pair at
+    64^2 to distortion 5.9 and EPE 0.33 px (coefficients: 0.19; identity 0.24).
+
+    >>> from torchppm.bases import make_basis
+    >>> from torchppm.domain import Domain
+    >>> dom = Domain.from_shape(32, 32)
+    >>> tuple(nodal_matrix(make_basis("tps", dom, 4)).shape), nodal_matrix(make_basis("gaussian", dom, 4))
+    ((16, 16), None)
+    """
+    if not isinstance(basis, TPSBasis):
+        return None
+    with torch.no_grad():
+        phi = basis.values(basis.centers.to(torch.float64)).to(torch.float64).cpu()
+    cond = float(torch.linalg.cond(phi))
+    return phi if math.isfinite(cond) and cond <= MAX_NODAL_CONDITION else None
+
+
 def build_level(reg: Any, level: int) -> Level:
     """The parts of level ``level`` of ``reg`` (a :class:`~torchppm.register.Registration`),
     starting from ``reg.pmap`` (transferred to the level's basis) or, on the first level,
@@ -154,9 +189,11 @@ def build_level(reg: Any, level: int) -> Level:
                                          channel_weights=reg.channel_weights,
                                          lam0=COARSE_LAMBDA0 if level == 0 and len(reg.levels) > 1 else LAMBDA0)
     else:
+        nodal = nodal_matrix(basis)
+        gain = 1.0 if nodal is not None else gain   # nodal steps move the centres by about lr
         optimizer = LevelOptimizer(pmap, lr=lr, gain=gain, optimizer=reg.optimizer, adam_eps=reg.adam_eps,
                                    optimise_affine=optimise_affine, tol=reg.tol, patience=patience,
-                                   max_iter=reg.max_iter, stochastic=sampled)
+                                   max_iter=reg.max_iter, stochastic=sampled, nodal=nodal)
     threads = choose_threads(reg.B * spec.shape[0] * spec.shape[1], reg._threads, per_pixel=reg._work)
     return Level(pmap, projection, objective, sampler, optimizer, threads)
 
@@ -195,7 +232,7 @@ def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]
         sub_b = None if opt.full_steps(b) else sub   # Gauss-Newton pairs: their own lattice
         if sub_b is not None and evaluate:
             with torch.no_grad():  # on the level's fixed observed lattice
-                lv[b] = float(loss(b, opt.leaves[b][0][None], opt.affine(b)[None],
+                lv[b] = float(loss(b, opt.coeffs(b)[None], opt.affine(b)[None],
                                    sub=reg.sampler.observed).sum())
             opt.observe(b, lv[b])
             if opt.finished(b, lv[b], reg._it):

@@ -23,8 +23,7 @@ from ..energies import biharmonic_form
 from ..mapping import evaluate
 from ..metrics import mi_memberships, mutual_information, unchecked
 from ..metrics._common import _masked_range
-from ..bases.bspline import BSplineBasis
-from ..warp import ALIGN_CORNERS, field_from_tables, field_tables, grid_field
+from ..warp import ALIGN_CORNERS, field_from_tables, field_tables, grid_field, has_field_tables
 from .sampling import crop
 from .schedule import LevelSpec, pyramid_level
 
@@ -103,10 +102,10 @@ class LevelObjective:
         self.interp = interp
         # mutual information: the fixed image's Parzen memberships, computed when first needed
         self._fixed_mi = _FixedMemberships(self._fixed_metric) if metric is mutual_information else None
-        # B-splines: the separable factor tables of the level's lattice are constant, built
+        # B-splines and lattice Gaussians: the separable factor tables of the lattice are constant, built
         # once here (float64, the numbers of grid_field) instead of at every step
         self._tables = (field_tables(self.basis, spec.shape, dtype=torch.float64, device=fixed.device)
-                        if isinstance(self.basis, BSplineBasis) else None)
+                        if has_field_tables(self.basis) else None)
         Q = biharmonic_form(spec.basis)
         self.Q = torch.as_tensor(Q.toarray() if hasattr(Q, "toarray") else np.asarray(Q),
                                  dtype=torch.float64, device=fixed.device)

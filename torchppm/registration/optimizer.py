@@ -4,7 +4,9 @@ Adam (default) or L-BFGS on the coefficients (and on the affine part for bases t
 reproduce affine maps), with
 
 * a step of about ``lr`` in displacement for every basis (the coefficient step is divided by
-  the basis' overlap gain ``max sum_i |f_i|``; B-splines: 1);
+  the basis' overlap gain ``max sum_i |f_i|``; B-splines: 1); with ``nodal = Phi`` the
+  variables are the displacements at the basis' centres, ``u = Phi c``, and the step is ``lr``
+  (:func:`~torchppm.registration.levels.nodal_matrix`: thin-plate splines);
 * Adam's step halved when the loss stalls (``ReduceLROnPlateau``: a fixed step never settles);
   with stochastic steps, halved at every observed full loss without progress (a decaying gain,
   as in stochastic approximation), and the level ends when the step is small;
@@ -43,6 +45,8 @@ class LevelOptimizer:
         tol, patience, max_iter: the convergence test (see the module).
         stochastic: the step losses are estimates (a sub-sampled similarity); the best iterate
             then comes from the full losses passed to :meth:`observe`.
+        nodal: ``(n, n)`` the basis' values at its centres ``Phi`` (invertible): the variables
+            are then ``u = Phi c`` (:meth:`coeffs` gives ``c``; ``None``: the coefficients).
 
     >>> from torchppm import BSplineBasis, Domain, PlanarMap
     >>> pm = PlanarMap(BSplineBasis(Domain.from_shape(16, 16), (4, 4)))
@@ -56,9 +60,12 @@ class LevelOptimizer:
 
     def __init__(self, pmap: PlanarMap, lr: float, gain: float, optimizer: str = "adam", adam_eps: float = 1e-4,
                  optimise_affine: bool = False, tol: float = 1e-3, patience: int = 10, max_iter: int = 150,
-                 stochastic: bool = False) -> None:
+                 stochastic: bool = False, nodal: Optional[torch.Tensor] = None) -> None:
         self.B = pmap.batch_size
         self.n = pmap.basis.n
+        # nodal variables: the displacements at the basis' centres, ``u = Phi c``
+        self._phi = None if nodal is None else nodal.detach().to(pmap.coeffs)
+        self._phi_inv = None if nodal is None else torch.linalg.inv(nodal.detach().double()).to(pmap.coeffs)
         self.lr, self.gain, self.kind, self.adam_eps = lr, gain, optimizer, adam_eps
         self.optimise_affine = optimise_affine
         self.tol, self.patience, self.max_iter = tol, patience, max_iter
@@ -66,7 +73,8 @@ class LevelOptimizer:
         self._affine = [pmap.affine[b].detach().clone() for b in range(self.B)]
         self.leaves: List[List[torch.Tensor]] = []
         for b in range(self.B):
-            lv = [pmap.coeffs[b].detach().clone().requires_grad_(True)]
+            c0 = pmap.coeffs[b].detach()
+            lv = [(c0 if self._phi is None else self._phi @ c0).clone().requires_grad_(True)]
             if optimise_affine:
                 lv.append(pmap.affine[b].detach().clone().requires_grad_(True))
             self.leaves.append(lv)
@@ -101,19 +109,25 @@ class LevelOptimizer:
         """Whether pair ``b``'s steps take the level's whole lattice (not a sub-sampled one)."""
         return not self.stochastic
 
+    def coeffs(self, b: int) -> torch.Tensor:
+        """``(n, 2)`` coefficients of pair ``b`` (differentiable in the variables)."""
+        u = self.leaves[b][0]
+        return u if self._phi_inv is None else self._phi_inv @ u
+
     def affine(self, b: int) -> torch.Tensor:
         """``(2, 3)`` affine part of pair ``b`` (a variable when optimised, else fixed)."""
         return self.leaves[b][1] if self.optimise_affine else self._affine[b]
 
     def theta(self, b: int) -> torch.Tensor:
         """``(n + 3, 2)`` current parameters of pair ``b`` (detached)."""
-        return torch.cat([self.leaves[b][0].detach(), self.affine(b).detach().T], dim=0)
+        return torch.cat([self.coeffs(b).detach(), self.affine(b).detach().T], dim=0)
 
     def set_theta(self, b: int, theta: torch.Tensor) -> None:
         """Set pair ``b`` to ``theta: (n + 3, 2)`` (e.g. after a projection); L-BFGS restarts
         (its curvature pairs are stale)."""
         with torch.no_grad():
-            self.leaves[b][0].copy_(theta[:self.n].to(self.leaves[b][0]))
+            c = theta[:self.n].to(self.leaves[b][0])
+            self.leaves[b][0].copy_(c if self._phi is None else self._phi @ c)
             if self.optimise_affine:
                 self.leaves[b][1].copy_(theta[self.n:].T.to(self.leaves[b][1]))
         if self.kind == "lbfgs":
@@ -126,7 +140,7 @@ class LevelOptimizer:
 
         def closure():
             opt.zero_grad()
-            value = loss(b, leaves[0][None], self.affine(b)[None]).sum()
+            value = loss(b, self.coeffs(b)[None], self.affine(b)[None]).sum()
             value.backward()
             return value
 
