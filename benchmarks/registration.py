@@ -424,13 +424,19 @@ def markdown_table(records: Sequence[Dict[str, Any]], header: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
+def _bound(text: str) -> Optional[float]:
+    """``--K``: a number, or ``none`` for an unconstrained registration."""
+    return None if text.strip().lower() == "none" else float(text)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--pairs", nargs="+", choices=PAIRS, default=None, help="pairs to run (default: all)")
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     p.add_argument("--quick", action="store_true",
                    help=f"pairs {QUICK_PAIRS} (unless --pairs), torchppm max_iter 40, SITK 30 iterations/level")
-    p.add_argument("--K", type=float, default=3.0, help="torchppm distortion bound")
+    p.add_argument("--K", type=_bound, default=3.0,
+                   help="torchppm distortion bound ('none': unconstrained, no projection)")
     p.add_argument("--grid", type=int, default=19, help="torchppm control points per axis (finest level)")
     p.add_argument("--levels", type=int, default=3, help="torchppm pyramid levels")
     p.add_argument("--max-iter", type=int, default=None, help="torchppm iterations per level")

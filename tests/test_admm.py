@@ -243,6 +243,49 @@ def test_polish_declines_more_pieces_than_variables(monkeypatch):
     assert rep.solved and float(proj.distortion(t).max()) <= 1.2 * (1 + 1e-6)
 
 
+def test_solve_max_iter_caps_one_solve():
+    basis, proj, idx, frames, th = _problem("iso", 0)
+    pts = proj._prepared.subset(idx)
+    adm = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta, ADMMSettings(polish=False))
+    full = adm.solve([pts], [frames], [th])[0]
+    capped = adm.solve([pts], [frames], [th], max_iter=3)[0]
+    assert full.iterations > 3 and capped.iterations == 3 and capped.status == "max_iterations" and not capped.ok
+    with pytest.raises(ValueError, match="max_iter"):
+        adm.solve([pts], [frames], [th], max_iter=0)
+
+
+def test_intermediate_projections_are_within_the_slack_and_never_the_last_good_map():
+    """``slack > 0``: along a projected random walk (a registration's situation) some answers are
+    the capped ADMM's, above K but within K (1 + slack) on Z, and they never become the state's
+    last good map; the exact projections of the same walk are all within K."""
+    basis = BSplineBasis(DOM, (10, 10))
+    K, slack = 2.0, 0.02
+    for use_slack in (True, False):
+        proj = Projector(basis, K=K, collocation=32)
+        g = torch.Generator().manual_seed(1)
+        th = PlanarMap(basis).theta().detach()[0].to(F64)
+        th[: basis.n] += 0.06 * torch.randn(basis.n, 2, generator=g, dtype=F64)
+        st = proj.new_state()
+        t, _ = proj.project(th, st)
+        drift = 0.01 * torch.randn(basis.n, 2, generator=g, dtype=F64)
+        inexact = 0
+        for _ in range(10):
+            good = st.theta_good.clone()
+            nxt = t.clone()
+            nxt[: basis.n] += drift + 0.004 * torch.randn(basis.n, 2, generator=g, dtype=F64)
+            t, r = proj.project(nxt, st, slack=slack if use_slack else 0.0)
+            D = float(proj.distortion(t).max())
+            assert r.solved and abs(D - r.max_distortion_after) < 1e-9
+            if r.inexact:
+                inexact += 1
+                assert r.status == "inexact" and K < D <= K * (1 + slack) and torch.equal(st.theta_good, good)
+            else:
+                assert D <= K and torch.equal(st.theta_good, t)
+        assert (inexact >= 2) if use_slack else inexact == 0
+    with pytest.raises(ValueError, match="slack"):
+        proj.project(th, proj.new_state(), slack=-0.1)
+
+
 def test_batch_equals_one_by_one():
     basis, proj, idx, frames, th = _problem("iso", 3, m=20)
     _, _, idx2, frames2, th2 = _problem("iso", 4, m=12)  # another active set size: padded

@@ -144,6 +144,8 @@ def test_optimizer_recovers_a_shift_and_never_raises_the_loss():
 
 
 def test_optimizer_hands_over_to_adam_when_the_bound_binds():
+    from torchppm.registration.levels import STEP_SLACK
+
     n = 32
     fixed = blob_image(n, 2)
     # the moving image zoomed out by 1.6: the map must stretch by 1.6 > K
@@ -158,7 +160,9 @@ def test_optimizer_hands_over_to_adam_when_the_bound_binds():
     assert res.certificate.locally_injective
     assert any(any(h["projected"]) for h in reg.history)   # Adam's steps were projected
     worst = [d for h in reg.history for d in h["max_distortion"] if d is not None]
-    assert max(worst) <= 1.2 + 1e-9 and max(worst) > 1.15   # on the bound, on all of Z
+    # on the bound on all of Z: the steps' projections within K (1 + STEP_SLACK), the last exactly
+    assert max(worst) <= 1.2 * (1 + STEP_SLACK) + 1e-9 and max(worst) > 1.15
+    assert reg.history[-1]["max_distortion"][0] <= 1.2 + 1e-9
 
 
 def test_feasible_checks_without_a_solve():

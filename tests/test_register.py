@@ -433,3 +433,29 @@ def test_nodal_matrix_is_the_kernel_at_the_centres():
     f, _ = evaluate(basis, c[None], eye, pts, jacobian=False)
     torch.testing.assert_close(phi @ c, f[0] - pts)   # the displacement of the map at the centres
     assert nodal_matrix(make_basis("gaussian", ppm.Domain.from_shape(40, 40), 5)) is None
+
+
+def test_step_projections_are_intermediate_and_every_level_ends_exact(monkeypatch):
+    """The projections between a level's steps may stop within ``K (1 + STEP_SLACK)`` (capped
+    ADMM); the projection that ends a level is exact (within K on the collocation points), and the
+    result is certified."""
+    from torchppm.registration.constraint import LevelProjection
+    from torchppm.registration.levels import STEP_SLACK
+
+    calls = []
+    project = LevelProjection.project
+
+    def spy(self, b, theta, slack=0.0):
+        t, rep = project(self, b, theta, slack)
+        calls.append((slack, rep))
+        return t, rep
+
+    monkeypatch.setattr(LevelProjection, "project", spy)
+    fixed, moving, _ = _sine_pair()
+    res = register(fixed, moving, grid=11, levels=2, K=1.1, metric="ssd", threads=1, optimizer="adam")
+    inexact = [r for s, r in calls if r.inexact]
+    assert inexact and all(s == STEP_SLACK and 1.1 < r.max_distortion_after <= 1.1 * (1 + STEP_SLACK)
+                           for s, r in calls if r.inexact)
+    ends = [r for s, r in calls if s == 0.0]
+    assert len(ends) == 2 and all(not r.inexact and r.max_distortion_after <= 1.1 for r in ends)
+    assert res.certificate.certified and res.qc.folds == 0

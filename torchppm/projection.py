@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import Any, List, Optional, Tuple, Union
+from typing import List, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -35,10 +35,10 @@ from .distortion import measure as distortion, similarity_parts
 from .domain import CollocationGrid
 from .energies import l2_form
 from .mapping import PlanarMap
-from .socp import (PROJECTION_SOLVERS, ADMMSettings, ADMMWarm, DistortionSOCP, InfeasibleError, PreparedPoints,
-                   ProjectionADMM, Prox, ReducedProjection)
+from .socp import (PROJECTION_SOLVERS, ADMMSettings, ADMMWarm, DistortionSOCP, PreparedPoints, ProjectionADMM,
+                   ReducedProjection)
 
-__all__ = ["ADMM_MAX_ITER", "Projector", "ProjectionReport", "ProjectionState", "project_"]
+__all__ = ["ADMM_MAX_ITER", "INEXACT_ITER", "Projector", "ProjectionReport", "ProjectionState", "project_"]
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,9 @@ log = logging.getLogger(__name__)
 #: levels, :func:`~torchppm.registration.schedule.level_collocation`; more than ten minutes
 #: without either)
 ADMM_MAX_ITER = 250
+#: an intermediate projection (``slack > 0``): ADMM iterations from the warm start before its
+#: answer is taken if within ``K (1 + slack)`` on ``Z`` (else the exact projection goes on from there)
+INEXACT_ITER = 40
 
 
 @dataclass
@@ -68,6 +71,8 @@ class ProjectionReport:
         seconds: wall time; kept_previous: the last good map was returned (solver failure).
         solver: the solver of the last round (``'reduced'``, ``'clarabel'`` or ``'admm'``);
             fallbacks: rounds where its result was not accepted and Clarabel solved instead.
+        inexact: an intermediate projection's answer, within ``K (1 + slack)`` on ``Z`` only
+            (``solved`` then means that; status ``'inexact'``).
 
     >>> ProjectionReport(True, "skipped", 0, 0, 1.5, 1.5, 0.001).solved
     True
@@ -83,6 +88,7 @@ class ProjectionReport:
     kept_previous: bool = False
     solver: str = "clarabel"
     fallbacks: int = 0
+    inexact: bool = False
 
 
 @dataclass
@@ -285,7 +291,8 @@ class Projector:
 
     # ------------------------------------------------------------------ projection
     def project(self, theta_hat: torch.Tensor, state: ProjectionState,
-                handles: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Tuple[torch.Tensor, ProjectionReport]:
+                handles: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
+                slack: float = 0.0) -> Tuple[torch.Tensor, ProjectionReport]:
         """Project one map. ``theta_hat: (n + 3, 2)``; returns ``(theta (n + 3, 2), report)``.
 
         ``state`` (from :meth:`new_state`) is updated in place. On a solver failure the last
@@ -297,17 +304,26 @@ class Projector:
         :attr:`handle_tol`) and the bound, and runs on Clarabel (:attr:`hard_socp`). Raises
         :class:`~torchppm.socp.InfeasibleError` when they conflict with the bound, or when no
         map meeting them passed (never a silent violation).
+
+        ``slack > 0`` (ADMM, no handles): an intermediate projection of an iterative method whose
+        last map is projected exactly. The ADMM runs :data:`INEXACT_ITER` iterations from its warm
+        start and its answer is returned (``report.inexact``) when its distortion on ``Z`` is at
+        most ``K (1 + slack)``; it does not become the state's last good map. Otherwise, or when
+        the answer is within ``K``, the projection is the exact one (continued from there).
         """
         t0 = time.perf_counter()
         th = self._theta(theta_hat, "theta_hat")
         if not isinstance(state, ProjectionState):
             raise TypeError(f"state: expected a ProjectionState (Projector.new_state), got {type(state).__name__}")
         hard = None if handles is None else _check_handles(handles)
+        slack = check_number(slack, "slack", lo=0.0)
         ok, before, D = self._check(th, state, hard)
         if ok:
             return th, ProjectionReport(True, "skipped", 0, len(state.active), before, before,
                                         time.perf_counter() - t0, solver=self.solver)
-        return _solve_rounds(self, th, state, hard, D, before, t0)
+        from .projection_rounds import solve_rounds
+
+        return solve_rounds(self, th, state, hard, D, before, t0, slack)
 
     def check(self, theta: torch.Tensor, state: ProjectionState) -> Tuple[bool, float]:
         """Whether ``theta: (n + 3, 2)`` satisfies the bound on all of ``Z`` (no solve), and its max
@@ -338,51 +354,6 @@ class Projector:
         return ok, worst, D
 
 
-def _solve_rounds(self: "Projector", th: torch.Tensor, state: ProjectionState,
-                  hard: Optional[Tuple[torch.Tensor, torch.Tensor]], D: torch.Tensor, before: float,
-                  t0: float) -> Tuple[torch.Tensor, ProjectionReport]:
-    """The cone-program rounds of :meth:`Projector.project` for a map ``th`` above the bound
-    (``D``: its distortion on ``Z``, max ``before``)."""
-    coll = self.colloc
-    # insert the local maxima above K_high and every violated point (no removal yet)
-    state.active = coll.update(state.active, D, self.K, remove=False, add_violated=True)
-    prox = Prox(th, self.gram, 1.0)
-    status, rounds, theta, ok, after = "not run", 0, th, False, before
-    used, fallbacks = self.solver, 0
-    for rounds in range(1, self.max_rounds + 1):
-        idx = coll.constrained(state.active)
-        pts, frames = self._prepared.subset(idx), state.active.frames[idx]
-        res, used, fell_back = _solve_round(self, state, pts, frames, idx, th, hard, prox)
-        fallbacks += fell_back
-        status = res.status
-        if not res.ok:
-            break
-        theta = res.theta.detach().to(torch.float64).cpu()
-        J2 = self.jacobians(theta)
-        D2 = self.distortion(theta, J2)
-        after = float(D2.max())
-        if after <= self.K_accept:
-            ok = True
-            break
-        state.active = coll.update(state.active, D2, self.K, remove=False, add_violated=True)
-    secs = time.perf_counter() - t0
-    if ok:
-        self._accept(state, theta, J2)
-        state.active = coll.update(state.active, D2, self.K, insert=False)  # drop D < K_low
-        return theta, ProjectionReport(True, status, rounds, int(idx.numel()), before, after, secs,
-                                       solver=used, fallbacks=fallbacks)
-    log.warning("projection failed (status %s, max distortion %.4g); keeping the last good map",
-                status, after)
-    keep = state.theta_good if state.theta_good is not None else th
-    if hard is not None and not self.handle_residual(keep, hard) <= self.handle_tol:
-        raise InfeasibleError(f"projection with {len(hard[0])} hard positional constraints failed (status "
-                              f"{status}, max distortion {after:.4g} > K={self.K:g} after {rounds} rounds) and "
-                              "no earlier map meets them")
-    return keep.clone(), ProjectionReport(False, status, rounds, len(state.active), before,
-                                          float(self.distortion(keep).max()), secs, kept_previous=True,
-                                          solver=used, fallbacks=fallbacks)
-
-
 def _check_handles(handles: Tuple[torch.Tensor, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
     """``handles = (src, dst)``: two ``(L, 2)`` point sets of one shape -> float64 CPU tensors."""
     if not isinstance(handles, (tuple, list)) or len(handles) != 2:
@@ -392,43 +363,6 @@ def _check_handles(handles: Tuple[torch.Tensor, torch.Tensor]) -> Tuple[torch.Te
     if src.shape != dst.shape:
         raise ValueError(f"handles: src {tuple(src.shape)} and dst {tuple(dst.shape)} differ in shape")
     return src, dst
-
-
-def _solve_round(proj: Projector, state: ProjectionState, pts: PreparedPoints, frames: torch.Tensor,
-                 idx: torch.Tensor, th: torch.Tensor, hard: Optional[Tuple[torch.Tensor, torch.Tensor]],
-                 prox: Prox) -> Tuple[Any, str, int]:
-    """One active-set round of :meth:`Projector.project`: solve on the constrained points
-    ``idx`` with the projector's solver (Clarabel with equalities for hard handles);
-    a ``"reduced"`` or ``"admm"`` result that does not pass falls back to Clarabel.
-
-    Returns ``(result, solver used, 1 if it fell back else 0)`` (the result a
-    :class:`~torchppm.socp.SolveResult`, or the ADMM result); ``state.warm`` is updated
-    for ADMM.
-    """
-    res, used, fell_back = None, proj.solver, 0
-    if hard is not None:  # hard handles: Clarabel with equality constraints
-        res = proj.hard_socp.solve(pts, frames, *hard, prox=prox)
-        used = "clarabel"
-    elif proj.admm is not None:
-        res = proj.admm.solve([pts], [frames], [th], warm=[state.warm], index=[idx])[0]
-        state.warm = res.warm
-        used = "admm"
-        if not res.ok:
-            log.info("projection: ADMM %s (violation %.3g); falling back to Clarabel", res.status, res.violation)
-            fell_back = 1
-            res = None
-    elif proj.reduced is not None:
-        res = proj.reduced.solve(pts, frames, th)
-        used = "reduced"
-        if not res.ok:
-            log.info("projection: reduced solver %s (violation %.3g); solving the whole active set with "
-                     "Clarabel", res.status, res.violation)
-            fell_back = 1
-            res = None
-    if res is None:
-        res = proj.socp.solve(pts, frames, prox=prox)
-        used = "clarabel"
-    return res, used, fell_back
 
 
 def project_(pmap: PlanarMap, K: float = 3.0, kind: str = "iso", collocation: Union[int, CollocationGrid] = 64,

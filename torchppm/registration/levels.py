@@ -28,9 +28,17 @@ from .optimizer import LevelOptimizer
 from .sampling import SubLattice
 from .schedule import LevelSpec, level_collocation, level_landmark_weight, transfer
 
-__all__ = ["Level", "MAX_NODAL_CONDITION", "MAX_PROJECTED", "PROJECT_EVERY", "build_level", "checked", "end_converged",
+__all__ = ["Level", "MAX_NODAL_CONDITION", "MAX_PROJECTED", "PROJECT_EVERY", "STEP_SLACK", "build_level", "checked", "end_converged",
            "end_pair", "level_objective", "nodal_matrix", "projected_fraction", "settle", "step_items", "sync_map"]
 
+#: the projections between a level's steps are intermediate (:meth:`Projector.project
+#: <torchppm.projection.Projector.project>` with this ``slack``: at most
+#: :data:`~torchppm.projection.INEXACT_ITER` warm-started ADMM iterations, an answer within
+#: ``K (1 + slack)`` on ``Z`` taken as it is); the map a level ends on is projected exactly. The
+#: bundled ``swirl`` at K=2 (the bound active on most steps): 6.3 -> 3.1-3.6 s, EPE 0.353 ->
+#: 0.355 px, certified 2.085; slack 0.01 / 0.05 the same iterates; 20 / 80 iterations 3.6 / 5.1 s.
+#: At K=3 and on the other bundled pairs the same iterates as exact projections
+STEP_SLACK = 0.02
 #: a level sub-samples its similarity (``samples=``) only when at most this fraction of the
 #: previous level's checked iterations ran a projection
 MAX_PROJECTED = 0.1
@@ -241,7 +249,7 @@ def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]
         value = opt.step(b, loss if sub_b is None else functools.partial(loss, sub=sub_b))
         lv[b] = value if lv[b] is None else lv[b]
         if due:
-            reps[b] = _project(reg, b)
+            reps[b] = _project(reg, b, STEP_SLACK)
     return lv, reps
 
 
@@ -310,10 +318,11 @@ def sync_map(reg: Any) -> None:
     reg.pmap.set_theta(torch.stack([opt.theta(b) for b in range(reg.B)]).to(reg.pmap.coeffs))
 
 
-def _project(reg: Any, b: int) -> Any:
-    """Project pair ``b``'s current map onto the bound (kept when it already holds); the report."""
+def _project(reg: Any, b: int, slack: float = 0.0) -> Any:
+    """Project pair ``b``'s current map onto the bound (kept when it already holds; ``slack``:
+    an intermediate projection, :data:`STEP_SLACK`); the report."""
     opt = reg.level_optimizer
-    t, rep = reg.projection.project(b, opt.theta(b))
+    t, rep = reg.projection.project(b, opt.theta(b), slack)
     if t is not None:
         opt.set_theta(b, t)
     return rep

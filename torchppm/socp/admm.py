@@ -304,7 +304,7 @@ class ProjectionADMM:
     # ------------------------------------------------------------------ solve
     def solve(self, points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat: Sequence[Any],
               warm: Optional[Sequence[Optional[ADMMWarm]]] = None,
-              index: Optional[Sequence[Any]] = None) -> List[ADMMResult]:
+              index: Optional[Sequence[Any]] = None, max_iter: Optional[int] = None) -> List[ADMMResult]:
         """Project ``B`` maps at once.
 
         Args:
@@ -313,11 +313,13 @@ class ProjectionADMM:
             warm: per map an :class:`ADMMWarm` of a previous solve (or ``None``).
             index: per map ``(m_b,)`` identifiers of the points (collocation indices) to match
                 the warm rows; default ``0..m_b-1``.
+            max_iter: this solve's iteration cap (default the settings').
         Returns:
             one :class:`ADMMResult` per map.
         """
         t0 = time.perf_counter()
         S, xp = self.settings, self.xp
+        n_iter = S.max_iter if max_iter is None else check_int(max_iter, "max_iter", lo=1)
         B = len(points)
         D = self._data(points, frames, theta_hat)
         nc, m = len(self.fc), D["m"]
@@ -350,7 +352,7 @@ class ProjectionADMM:
         AA = Anderson(w, S.anderson) if S.anderson else None
         rho_a = self._arr(rho)
         it, zn, un, x_it = 0, z, u, x
-        for it in range(1, S.max_iter + 1):
+        for it in range(1, n_iter + 1):
             z, u = w[:, :4 * m].reshape(B, m, 4), w[:, 4 * m:].reshape(B, m, 4)
             r = rhs + rho_a[:, None, None] * self._mv(GT, z - u - y0).reshape(B, 2, nc)
             x_it = self._lin.solve(F, r)
@@ -364,11 +366,11 @@ class ProjectionADMM:
                 self._try_polish(~done, D, xu, zn, un, rho, points, res, done, polished, it)
                 if done.all():
                     break
-            if it % S.check_every == 0 or it == 1 or it == S.max_iter:
+            if it % S.check_every == 0 or it == 1 or it == n_iter:
                 # cheap tests first; the dual residual (two more products) only when it can decide
                 rp = xp.amax(xp.abs(y - zn), (1, 2))
                 cand = self._host((self._violation(y) <= 0.5 * tol) & (rp <= S.eps_prim)) & ~done
-                adapt = S.adapt_rho and it < S.max_iter and it % S.check_every == 0 and (it // S.check_every) % _ADAPT_EVERY == 1
+                adapt = S.adapt_rho and it < n_iter and it % S.check_every == 0 and (it // S.check_every) % _ADAPT_EVERY == 1
                 if cand.any() or adapt:
                     dual = self._mv(GT, xp.stack([(zn - z).reshape(-1), un.reshape(-1)], 1)).reshape(B, 2 * nc, 2)
                     rd = xp.amax(xp.abs(dual[..., 0]), 1)

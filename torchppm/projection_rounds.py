@@ -1,0 +1,138 @@
+"""The cone-program rounds of :meth:`torchppm.projection.Projector.project`: the active-set
+rounds of Algorithm 1 on a map above the bound (each a solve on the constrained points with the
+projector's solver, Clarabel when ADMM or the reduced solve does not pass), and the intermediate
+projection of an iterative method (``slack > 0``: a few warm-started ADMM iterations, an answer
+within ``K (1 + slack)`` on ``Z``).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any, Optional, Tuple
+
+import torch
+
+from .distortion import similarity_parts
+from .projection import INEXACT_ITER, ProjectionReport, ProjectionState, Projector
+from .socp import InfeasibleError, PreparedPoints, Prox
+
+__all__ = ["solve_rounds"]
+
+log = logging.getLogger("torchppm.projection")
+
+
+def solve_rounds(self: Projector, th: torch.Tensor, state: ProjectionState,
+                  hard: Optional[Tuple[torch.Tensor, torch.Tensor]], D: torch.Tensor, before: float,
+                  t0: float, slack: float = 0.0) -> Tuple[torch.Tensor, ProjectionReport]:
+    """The cone-program rounds of :meth:`~torchppm.projection.Projector.project` for a map ``th`` above the bound
+    (``D``: its distortion on ``Z``, max ``before``; ``slack``: see there)."""
+    coll = self.colloc
+    # insert the local maxima above K_high and every violated point (no removal yet)
+    state.active = coll.update(state.active, D, self.K, remove=False, add_violated=True)
+    prox = Prox(th, self.gram, 1.0)
+    status, rounds, theta, ok, after = "not run", 0, th, False, before
+    used, fallbacks = self.solver, 0
+    for rounds in range(1, self.max_rounds + 1):
+        idx = coll.constrained(state.active)
+        pts, frames = self._prepared.subset(idx), state.active.frames[idx]
+        res = None
+        if rounds == 1 and slack > 0 and hard is None and self.admm is not None:
+            res, quick = _inexact_round(self, state, pts, frames, idx, th, slack, before, t0)
+            if quick is not None:
+                return quick
+        if res is None:
+            res, used, fell_back = _solve_round(self, state, pts, frames, idx, th, hard, prox)
+            fallbacks += fell_back
+        else:
+            used = "admm"
+        status = res.status
+        if not res.ok:
+            break
+        theta = res.theta.detach().to(torch.float64).cpu()
+        J2 = self.jacobians(theta)
+        D2 = self.distortion(theta, J2)
+        after = float(D2.max())
+        if after <= self.K_accept:
+            ok = True
+            break
+        state.active = coll.update(state.active, D2, self.K, remove=False, add_violated=True)
+    secs = time.perf_counter() - t0
+    if ok:
+        self._accept(state, theta, J2)
+        state.active = coll.update(state.active, D2, self.K, insert=False)  # drop D < K_low
+        return theta, ProjectionReport(True, status, rounds, int(idx.numel()), before, after, secs,
+                                       solver=used, fallbacks=fallbacks)
+    log.warning("projection failed (status %s, max distortion %.4g); keeping the last good map",
+                status, after)
+    keep = state.theta_good if state.theta_good is not None else th
+    if hard is not None and not self.handle_residual(keep, hard) <= self.handle_tol:
+        raise InfeasibleError(f"projection with {len(hard[0])} hard positional constraints failed (status "
+                              f"{status}, max distortion {after:.4g} > K={self.K:g} after {rounds} rounds) and "
+                              "no earlier map meets them")
+    return keep.clone(), ProjectionReport(False, status, rounds, len(state.active), before,
+                                          float(self.distortion(keep).max()), secs, kept_previous=True,
+                                          solver=used, fallbacks=fallbacks)
+
+
+def _inexact_round(proj: Projector, state: ProjectionState, pts: PreparedPoints, frames: torch.Tensor,
+                   idx: torch.Tensor, th: torch.Tensor, slack: float, before: float,
+                   t0: float) -> Tuple[Any, Optional[Tuple[torch.Tensor, ProjectionReport]]]:
+    """:data:`INEXACT_ITER` warm-started ADMM iterations on the constrained points ``idx``:
+    ``(result, None)`` when they converged (the round's result, as an uncapped solve's), ``(None,
+    (theta, report))`` when their answer is above ``K`` but within ``K (1 + slack)`` on ``Z``, else
+    ``(None, None)`` (the exact round continues from the warm start)."""
+    res = proj.admm.solve([pts], [frames], [th], warm=[state.warm], index=[idx], max_iter=INEXACT_ITER)[0]
+    state.warm = res.warm
+    if res.ok:
+        return res, None
+    theta = res.theta.detach().to(torch.float64).cpu()
+    J = proj.jacobians(theta)
+    D = proj.distortion(theta, J)
+    after = float(D.max())
+    if not proj.K_accept < after <= proj.K * (1.0 + slack):
+        # beyond the slack, or within K: the exact round goes on (a feasible iterate that has
+        # not converged is continued to the optimum, which warm-starts the next projections better:
+        # bundled swirl at K=2 4.6-5.4 s when such iterates were taken as they are, 3.8-4.0 s)
+        return None, None
+    JS, _ = similarity_parts(J)
+    state.active = proj.colloc.with_frames(state.active, JS)   # frames, but not the last good map
+    state.active = proj.colloc.update(state.active, D, proj.K, add_violated=True)
+    return None, (theta, ProjectionReport(True, "inexact", 1, int(idx.numel()), before, after,
+                                          time.perf_counter() - t0, solver="admm", inexact=True))
+
+
+def _solve_round(proj: Projector, state: ProjectionState, pts: PreparedPoints, frames: torch.Tensor,
+                 idx: torch.Tensor, th: torch.Tensor, hard: Optional[Tuple[torch.Tensor, torch.Tensor]],
+                 prox: Prox) -> Tuple[Any, str, int]:
+    """One active-set round of :meth:`~torchppm.projection.Projector.project`: solve on the constrained points
+    ``idx`` with the projector's solver (Clarabel with equalities for hard handles);
+    a ``"reduced"`` or ``"admm"`` result that does not pass falls back to Clarabel.
+
+    Returns ``(result, solver used, 1 if it fell back else 0)`` (the result a
+    :class:`~torchppm.socp.SolveResult`, or the ADMM result); ``state.warm`` is updated
+    for ADMM.
+    """
+    res, used, fell_back = None, proj.solver, 0
+    if hard is not None:  # hard handles: Clarabel with equality constraints
+        res = proj.hard_socp.solve(pts, frames, *hard, prox=prox)
+        used = "clarabel"
+    elif proj.admm is not None:
+        res = proj.admm.solve([pts], [frames], [th], warm=[state.warm], index=[idx])[0]
+        state.warm = res.warm
+        used = "admm"
+        if not res.ok:
+            log.info("projection: ADMM %s (violation %.3g); falling back to Clarabel", res.status, res.violation)
+            fell_back = 1
+            res = None
+    elif proj.reduced is not None:
+        res = proj.reduced.solve(pts, frames, th)
+        used = "reduced"
+        if not res.ok:
+            log.info("projection: reduced solver %s (violation %.3g); solving the whole active set with "
+                     "Clarabel", res.status, res.violation)
+            fell_back = 1
+            res = None
+    if res is None:
+        res = proj.socp.solve(pts, frames, prox=prox)
+        used = "clarabel"
+    return res, used, fell_back
