@@ -600,12 +600,15 @@ def test_segment_distance():
     np.testing.assert_allclose(segment_distance(p0, p1, q0, q1), [1.0, math.hypot(1.0, 0.5), 0.0])
 
 
-def test_gaussian_falls_back_to_paper(dom):
-    gb = GaussianBasis(dom, grid=(4, 3))
+def test_gaussian_with_free_centres_falls_back_to_paper(dom):
+    lattice = GaussianBasis(dom, grid=(4, 3))
+    gb = GaussianBasis(dom, centers=lattice.centers + 0.01, width=lattice.width)   # off the lattice
     c = _smooth_coeffs(gb, 0.003, 21)
     m = PlanarMap(gb, c)
     cert = certify(m, h=0.003)
     assert cert.method.startswith("paper (fallback")
+    on = certify(PlanarMap(lattice, c), h=0.003)
+    assert on.method == "local" and on.k_max <= on.k_max_paper   # the lattice has the local bound
     w = float(omega_paper(gb, c, cert.fill_distance))
     assert cert.omega_h == pytest.approx(w, rel=1e-14)
     assert cert.k_max == pytest.approx(iso_bound(cert.max_Sigma_on_points, cert.min_sigma_on_points,

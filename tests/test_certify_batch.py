@@ -87,6 +87,11 @@ def test_non_bspline_basis():
     g = torch.Generator().manual_seed(1)
     maps = [PlanarMap(b, a * torch.randn(b.n, 2, generator=g, dtype=torch.float64)) for a in (0.001, 0.01)]
     single = [certify(m, K=2.0) for m in maps]
+    assert single[0].method == "local"   # lattice Gaussians: the decay bound
+    _assert_same(certify_batch(maps, K=2.0), single)
+    free = GaussianBasis(Domain.from_shape(32, 32), centers=b.centers + 0.02, width=b.width)
+    maps = [PlanarMap(free, m.coeffs.detach()[0]) for m in maps]
+    single = [certify(m, K=2.0) for m in maps]
     assert single[0].method.startswith("paper (fallback")
     _assert_same(certify_batch(maps, K=2.0), single)
 

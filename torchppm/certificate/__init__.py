@@ -7,8 +7,9 @@ them everywhere from their values on a collocation set ``Z`` of fill distance ``
 
 This module provides
 
-* the moduli: :func:`omega_paper` (eq. 9), :func:`paper_modulus`, the B-spline local bound
-  :func:`bspline_cell_lipschitz` / :func:`local_modulus` (beyond the paper), wrapped in
+* the moduli: :func:`omega_paper` (eq. 9), :func:`paper_modulus`, the local bounds
+  :func:`bspline_cell_lipschitz`, :func:`gaussian_cell_lipschitz` / :func:`local_modulus`
+  (beyond the paper), wrapped in
   :class:`Modulus` (callable, with a monotone inverse);
 * the bounds :func:`iso_bound` (eq. 11, Lemma-1 form) and :func:`conf_bound` (eq. 13);
 * the three strategies :func:`strategy1` (eq. 11 / 13), :func:`strategy2` (eq. 14 / 15) and
@@ -39,8 +40,9 @@ and strategy functions implement the equations exactly.
 Layout of the package (one responsibility per module; the main names are re-exported here):
 
 * :mod:`.moduli`: :class:`Modulus` and eq. (9) (:func:`omega_paper`, :func:`paper_modulus`);
-* :mod:`.local_bound`: the B-spline local bound (:class:`CellLipschitz`,
-  :func:`bspline_cell_lipschitz`, :func:`local_modulus`);
+* :mod:`.local_bound`: the local bounds of B-splines and lattice Gaussians
+  (:class:`CellLipschitz`, :func:`bspline_cell_lipschitz`, :func:`gaussian_cell_lipschitz`,
+  :func:`local_modulus`);
 * :mod:`.bounds`: eq. (11) / (13), strategies 1-3 (eq. 14-17), :class:`StrategyResult`, and the
   bounds proven from one scan (:class:`~.bounds.BlockBounds`, :func:`~.bounds.block_bounds`);
 * :mod:`.grid`: the collocation grid and the per-point local modulus field on it;
@@ -65,7 +67,7 @@ from .batched import certify_batch
 from .bounds import ROUND_MARGIN, StrategyResult, conf_bound, iso_bound, strategy1, strategy2, strategy3
 from .certifier import DEFAULT_MAX_POINTS, MIN_POINTS_PER_SIDE, Certificate, certify
 from .injectivity import MAX_BOUNDARY_SAMPLES
-from .local_bound import CellLipschitz, bspline_cell_lipschitz, local_modulus
+from .local_bound import CellLipschitz, bspline_cell_lipschitz, gaussian_cell_lipschitz, local_modulus
 from .moduli import Modulus, omega_paper, paper_modulus
 from .refine import REFINE_MAX_POINTS, certify_tight
 from .strategies import certify_deformation
@@ -78,6 +80,7 @@ __all__ = [
     "omega_paper",
     "paper_modulus",
     "bspline_cell_lipschitz",
+    "gaussian_cell_lipschitz",
     "local_modulus",
     "iso_bound",
     "conf_bound",

@@ -29,7 +29,7 @@ from ..mapping import PlanarMap
 from .bounds import BlockBounds, block_bounds, strategy2
 from .grid import LocalField, ScanGrid, build_grid, capped_step, cells_for_grid, grid_counts
 from .injectivity import global_injectivity_batch
-from .local_bound import CellLipschitz, bspline_cell_lipschitz
+from .local_bound import CellLipschitz, bspline_cell_lipschitz, cell_lipschitz, has_local_bound
 from .moduli import Modulus, jacobian_modulus, paper_modulus
 from .scan import ScanStats, scan
 
@@ -44,7 +44,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: the moduli certify can use: the B-spline local bound or the paper's eq. (9)
+#: the moduli certify can use: the local bound (B-splines, lattice Gaussians) or the paper's eq. (9)
 METHODS = ("local", "paper")
 #: default cap on the number of evaluated grid points (6000 x 6000)
 DEFAULT_MAX_POINTS = 36_000_000
@@ -67,7 +67,8 @@ class Certificate:
         K: the bound the points were expected to satisfy (used to plan the grid);
             ``points_within_K`` says whether they do.
         delta: the ``sigma`` lower bound given for ``kind="conf"`` (``None`` if not given).
-        method: ``"local"`` (B-spline second-difference bound), ``"paper"`` (eq. 9), or
+        method: ``"local"`` (B-spline second-difference bound, lattice-Gaussian decay bound),
+            ``"paper"`` (eq. 9), or
             ``"paper (fallback: ...)"`` when the local bound is unavailable for the basis.
         k_max: proven bound of the distortion on the whole domain; ``None`` if not certified.
         k_max_paper: the same measured values with the paper modulus (eq. 9), for comparison.
@@ -181,7 +182,7 @@ class _MethodPlan:
     use_local: bool
     label: str  # Certificate.method
     paper: Optional[List[Modulus]]  # eq. (9) per map, None without a basis modulus
-    cells: Optional[CellLipschitz]  # B-spline knot-cell bounds (local method)
+    cells: Optional[CellLipschitz]  # per-cell bounds (local method)
     local: Optional[List[Modulus]]  # local Lipschitz moduli per map (local method)
     basis: Basis
     coeffs: torch.Tensor
@@ -201,9 +202,10 @@ class _MethodPlan:
 
 
 def _plan_method(basis: Basis, coeffs: torch.Tensor, method: str) -> _MethodPlan:
-    """Method label and moduli: the local bound for B-splines with ``method="local"`` (the paper's
-    eq. 9 otherwise, said in the label), the paper moduli whenever the basis has one."""
-    use_local = method == "local" and isinstance(basis, BSplineBasis)
+    """Method label and moduli: the local bound for B-splines and lattice Gaussians with
+    ``method="local"`` (the paper's eq. 9 otherwise, said in the label), the paper moduli
+    whenever the basis has one."""
+    use_local = method == "local" and has_local_bound(basis)
     if use_local:
         label = "local"
     elif method == "local":
@@ -211,7 +213,7 @@ def _plan_method(basis: Basis, coeffs: torch.Tensor, method: str) -> _MethodPlan
     else:
         label = "paper"
     paper = paper_modulus(basis, coeffs) if basis.has_modulus else None
-    cells = bspline_cell_lipschitz(basis, coeffs) if use_local else None
+    cells = cell_lipschitz(basis, coeffs) if use_local else None
     local = cells.moduli() if cells is not None else None
     return _MethodPlan(use_local, label, paper, cells, local, basis, coeffs)
 
@@ -253,7 +255,7 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
       conf ``k_max = K_Z (delta + w)/(delta - w)`` (eq. 13, :func:`conf_bound`) with
       ``K_Z = max_Z Sigma/sigma`` and ``delta = min_Z sigma`` -- or the given ``delta`` if it is
       smaller (a given delta can only loosen the bound, never assume more than was measured).
-    * ``method="local"`` (B-spline bases): the same Lemma per collocation point with its own
+    * ``method="local"`` (B-splines, lattice Gaussians): the same Lemma per collocation point with its own
       ``w_z = L_z h`` (:class:`~torchppm.certificate.grid.LocalField`, :func:`bspline_cell_lipschitz`):
       iso ``k_max = max(max_z (Sigma_z + w_z), 1/min_z (sigma_z - w_z))``,
       conf ``k_max = max_z (Sigma_z + w_z)/(sigma_z - w_z)`` (<= eq. 13 at every point; a

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import List, Optional, Tuple
+from typing import Any, List, Optional, Tuple
 
 import torch
 
-from ..bases.bspline import BSplineBasis
 from ..domain import Domain
-from .local_bound import CellLipschitz, bspline_cell_lipschitz
+from .local_bound import CellLipschitz, bspline_cell_lipschitz, cell_lipschitz, cell_spacing
 
 __all__ = [
     "ScanGrid",
@@ -219,9 +218,10 @@ class LocalField:
         return out
 
 
-def cells_for_grid(basis: BSplineBasis, coeffs: torch.Tensor, grid: ScanGrid,
+def cells_for_grid(basis: Any, coeffs: torch.Tensor, grid: ScanGrid,
                    unpadded: Optional[CellLipschitz] = None) -> CellLipschitz:
-    """Knot-cell bounds padded far enough to cover the grid (masked grids overhang by 1/2 px);
+    """Cell bounds (:func:`~torchppm.certificate.local_bound.cell_lipschitz`) padded far enough
+    to cover the grid (masked grids overhang by 1/2 px);
     ``unpadded`` is returned as is when no padding is needed.
 
     >>> from torchppm import BSplineBasis, Domain
@@ -231,7 +231,7 @@ def cells_for_grid(basis: BSplineBasis, coeffs: torch.Tensor, grid: ScanGrid,
     0
     """
     xm, ym = basis.domain.extent
-    dx, dy = basis.spacing
+    dx, dy = cell_spacing(basis)
     over = max(0.0, -float(grid.xs[0]), float(grid.xs[-1]) - xm)
     overy = max(0.0, -float(grid.ys[0]), float(grid.ys[-1]) - ym)
     pad = 0
@@ -239,4 +239,4 @@ def cells_for_grid(basis: BSplineBasis, coeffs: torch.Tensor, grid: ScanGrid,
         pad = int(math.ceil(max(over / dx, overy / dy))) + 1
     if pad == 0 and unpadded is not None:
         return unpadded
-    return bspline_cell_lipschitz(basis, coeffs, pad)
+    return cell_lipschitz(basis, coeffs, pad)

@@ -1,6 +1,7 @@
-"""The B-spline local bound (beyond the paper): per knot cell Lipschitz constants of the
-gradients from second differences of the coefficients (:func:`bspline_cell_lipschitz`) and
-the Lipschitz modulus they give (:func:`local_modulus`).
+"""The local bound (beyond the paper): per cell Lipschitz constants of the gradients, for
+B-splines from second differences of the coefficients (:func:`bspline_cell_lipschitz`), for
+Gaussians on a lattice from the decay of their Hessians (:func:`gaussian_cell_lipschitz`), and
+the Lipschitz modulus they give (:func:`local_modulus`; :func:`cell_lipschitz` picks the rule).
 
 >>> from torchppm import BSplineBasis, Domain
 >>> b = BSplineBasis(Domain.from_shape(16, 16), 6)
@@ -18,11 +19,16 @@ import torch.nn.functional as F
 
 from .._checks import check_int
 from ..bases.bspline import BSplineBasis
+from ..bases.gaussian import GaussianBasis
 from .moduli import Modulus, _check_coeffs
 
 __all__ = [
     "CellLipschitz",
     "bspline_cell_lipschitz",
+    "cell_lipschitz",
+    "cell_spacing",
+    "gaussian_cell_lipschitz",
+    "has_local_bound",
     "local_modulus",
 ]
 
@@ -71,7 +77,7 @@ class CellLipschitz:
         """Per batch item, the Lipschitz modulus ``max_cells (Lu + Lv) t`` of ``Sigma`` and
         ``sigma`` over all cells (:func:`local_modulus`)."""
         tot = self.total.reshape(self.Lu.shape[0], -1).amax(dim=1).cpu()
-        return [Modulus.linear(float(v), math.inf, "local B-spline (Lu + Lv) t") for v in tot]
+        return [Modulus.linear(float(v), math.inf, "local (Lu + Lv) t") for v in tot]
 
     def jacobian_modulus(self, b: int = 0) -> Modulus:
         """Lipschitz modulus of ``J`` (Frobenius norm) of map ``b``: ``hypot(max Lu, max Lv) t``."""
@@ -142,9 +148,98 @@ def bspline_cell_lipschitz(basis: BSplineBasis, coeffs: Any, pad: int = 0) -> Ce
                          ox + (3 - P) * dx, oy + (3 - P) * dy, dx, dy, P)
 
 
-def local_modulus(basis: BSplineBasis, coeffs: Any) -> List[Modulus]:
+#: ``sup`` of ``g(r) = exp(-r^2 / 2) max(|r^2 - 1|, 1)`` over ``r^2 >= 2`` (at ``r^2 = 3``)
+_G_PEAK = 2.0 * math.exp(-1.5)
+
+
+def _gaussian_hessian_envelope(rho2: torch.Tensor) -> torch.Tensor:
+    """``G(rho) = sup_{r >= rho} g(r)`` for ``rho2 = rho^2``, ``g(r) = exp(-r^2/2) max(|r^2 - 1|, 1)``:
+    ``s^2 ||Hess f||_2`` of a Gaussian of width ``s`` at distance ``r s`` from its centre
+    (eigenvalues ``f (r^2 - 1) / s^2`` along ``x - x_i`` and ``-f / s^2`` across). ``g`` falls
+    from 1 to ``e^-1`` on ``r^2 <= 2``, rises to :data:`_G_PEAK` at ``r^2 = 3`` and falls after.
+
+    >>> [round(float(v), 4) for v in _gaussian_hessian_envelope(torch.tensor([0.0, 2.5, 3.0, 9.0]))]
+    [1.0, 0.4463, 0.4463, 0.0889]
+    """
+    e = torch.exp(-0.5 * rho2)
+    g = e * torch.clamp(torch.abs(rho2 - 1.0), min=1.0)
+    return torch.where(rho2 < 3.0, torch.clamp(g, min=_G_PEAK), g)
+
+
+def has_local_bound(basis: Any) -> bool:
+    """Whether ``basis`` has per-cell bounds: B-splines, and Gaussians on a lattice.
+
+    >>> from torchppm import Domain
+    >>> dom = Domain.from_shape(8, 8)
+    >>> has_local_bound(GaussianBasis(dom, grid=3)), has_local_bound(GaussianBasis(dom, centers=[[0.5, 0.5]]))
+    (True, False)
+    """
+    return isinstance(basis, BSplineBasis) or (isinstance(basis, GaussianBasis) and basis.grid is not None)
+
+
+def cell_spacing(basis: Any) -> Tuple[float, float]:
+    """``(dx, dy)`` of the cells of :func:`cell_lipschitz`: knot spans, or the lattice spacing."""
+    if isinstance(basis, BSplineBasis):
+        return tuple(basis.spacing)
+    xm, ym = basis.domain.extent
+    gx, gy = basis.grid
+    return xm / (gx - 1), ym / (gy - 1)
+
+
+def gaussian_cell_lipschitz(basis: GaussianBasis, coeffs: Any, pad: int = 0) -> CellLipschitz:
+    """Local Lipschitz constants of the gradients of a map on Gaussians centred on a lattice.
+
+    The cells are those of the lattice, ``[p dx, (p + 1) dx] x [q dy, (q + 1) dy]`` (the
+    domain's rectangle; ``pad`` more on each side). On a cell ``Q`` the Hessian of ``u = sum_i
+    c_i f_i`` (+ affine) is at most ``sum_i |c_i| max_Q ||Hess f_i||_2 <= sum_i |c_i|
+    G(d(x_i, Q) / s) / s^2`` (:func:`_gaussian_hessian_envelope`, ``d`` the distance from the
+    centre to the cell), the Lipschitz constant of ``grad u`` on the convex cell (Lemma 3). Far
+    centres contribute ``exp(-d^2 / 2 s^2)``: the bound follows the map's local coefficients
+    where eq. (8) sums all of them (``t / s^2 sum |c_i|``; never below this bound, as ``G <= 1``).
+
+    Args:
+        basis: a :class:`~torchppm.bases.GaussianBasis` with ``grid`` (centres on a lattice).
+        coeffs: ``(B, n, 2)`` or ``(n, 2)`` coefficients.
+        pad: extra cells on each side beyond the domain.
+    Returns:
+        :class:`CellLipschitz` with ``(B, gy - 1 + 2 pad, gx - 1 + 2 pad)`` arrays.
+
+    >>> from torchppm import Domain
+    >>> b = GaussianBasis(Domain.from_shape(16, 16), grid=4)
+    >>> c = torch.zeros(b.n, 2); c[5, 0] = 0.01
+    >>> L = gaussian_cell_lipschitz(b, c)
+    >>> tuple(L.Lu.shape), bool(L.Lu.max() <= 0.01 / b.width ** 2), float(L.Lv.max())
+    ((1, 3, 3), True, 0.0)
+    """
+    if not has_local_bound(basis) or not isinstance(basis, GaussianBasis):
+        raise TypeError(f"basis: expected a GaussianBasis with centres on a lattice, got {basis!r}")
+    P = check_int(pad, "pad", lo=0)
+    c = _check_coeffs(basis, coeffs).abs()                       # (B, n, 2)
+    gx, gy = basis.grid
+    dx, dy = cell_spacing(basis)
+    ctr = basis.centers.to(dtype=torch.float64, device=c.device)
+    x0 = -P * dx + dx * torch.arange(gx - 1 + 2 * P, dtype=torch.float64, device=c.device)   # cell left edges
+    y0 = -P * dy + dy * torch.arange(gy - 1 + 2 * P, dtype=torch.float64, device=c.device)
+    # per axis, the distance from each centre coordinate to each cell's interval
+    ddx = torch.clamp(torch.maximum(x0[None] - ctr[:, :1], ctr[:, :1] - (x0[None] + dx)), min=0.0)   # (n, Kx)
+    ddy = torch.clamp(torch.maximum(y0[None] - ctr[:, 1:], ctr[:, 1:] - (y0[None] + dy)), min=0.0)   # (n, Ky)
+    rho2 = (ddy[:, :, None] ** 2 + ddx[:, None, :] ** 2) / basis.width ** 2                            # (n, Ky, Kx)
+    G = _gaussian_hessian_envelope(rho2).reshape(basis.n, -1) / basis.width ** 2                       # (n, Ky Kx)
+    L = torch.einsum("bnl,nk->blk", c, G).reshape(c.shape[0], 2, len(y0), len(x0))
+    return CellLipschitz(L[:, 0].contiguous(), L[:, 1].contiguous(), -P * dx, -P * dy, dx, dy, P)
+
+
+def cell_lipschitz(basis: Any, coeffs: Any, pad: int = 0) -> CellLipschitz:
+    """The per-cell bounds of ``basis`` (:func:`bspline_cell_lipschitz` or
+    :func:`gaussian_cell_lipschitz`; :func:`has_local_bound`)."""
+    if isinstance(basis, BSplineBasis):
+        return bspline_cell_lipschitz(basis, coeffs, pad)
+    return gaussian_cell_lipschitz(basis, coeffs, pad)
+
+
+def local_modulus(basis: Any, coeffs: Any) -> List[Modulus]:
     """Per batch item, the Lipschitz modulus ``max_cells (Lu + Lv) t`` of ``Sigma`` and ``sigma``
-    over the basis' domain (from :func:`bspline_cell_lipschitz`).
+    over the basis' domain (from :func:`cell_lipschitz`: B-splines, lattice Gaussians).
 
     Lemma 2 (Appendix B) with separate moduli: ``|J_S(x) - J_S(y)| <= (w_u + w_v)/2`` and the
     same for ``J_A``, so ``Sigma = |J_S| + |J_A|`` and ``sigma = ||J_S| - |J_A||`` are
@@ -156,4 +251,4 @@ def local_modulus(basis: BSplineBasis, coeffs: Any) -> List[Modulus]:
     >>> local_modulus(b, c)[0].lipschitz > 0
     True
     """
-    return bspline_cell_lipschitz(basis, coeffs).moduli()
+    return cell_lipschitz(basis, coeffs).moduli()

@@ -28,8 +28,9 @@ from .optimizer import LevelOptimizer
 from .sampling import SubLattice
 from .schedule import LevelSpec, level_collocation, level_landmark_weight, transfer
 
-__all__ = ["Level", "MAX_NODAL_CONDITION", "MAX_PROJECTED", "PROJECT_EVERY", "STEP_SLACK", "build_level", "checked", "end_converged",
-           "end_pair", "level_objective", "nodal_matrix", "projected_fraction", "settle", "step_items", "sync_map"]
+__all__ = ["Level", "MAX_NODAL_CONDITION", "MAX_PROJECTED", "PROJECT_EVERY", "STEP_SLACK", "build_level", "checked",
+           "end_converged", "end_pair", "level_objective", "nodal_matrix", "projected_fraction", "settle", "step_items",
+           "sync_map"]
 
 #: the projections between a level's steps are intermediate (:meth:`Projector.project
 #: <torchppm.projection.Projector.project>` with this ``slack``: at most

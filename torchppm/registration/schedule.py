@@ -25,9 +25,9 @@ from .._checks import check_int, check_nonneg
 from ..bases import Basis, BSplineBasis, make_basis
 from ..domain import Domain
 
-__all__ = ["FAST_SIGMA", "LevelSpec", "MAX_COLLOCATION", "MIN_COLLOCATION", "POINTS_PER_SPAN", "PIXELS_PER_SPAN", "check_grid_fits", "control_grids",
-           "finest_collocation", "finest_grid_factor", "level_collocation", "level_landmark_weight", "level_schedule", "pyramid_level",
-           "transfer"]
+__all__ = ["FAST_SIGMA", "LevelSpec", "MAX_COLLOCATION", "MIN_COLLOCATION", "POINTS_PER_SPAN", "PIXELS_PER_SPAN",
+           "check_grid_fits", "control_grids", "finest_collocation", "finest_grid_factor", "level_collocation",
+           "level_landmark_weight", "level_schedule", "pyramid_level", "transfer"]
 
 #: a B-spline pyramid registers its finest control grid on the largest power-of-two reduction of
 #: the image that keeps at least this many pixels per knot span on the longer side (at 256^2
