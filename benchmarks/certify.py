@@ -304,7 +304,7 @@ def main(argv: Optional[List[str]] = None) -> None:
         for n in grids:
             if args.quick and n == 6000 and b != "bspline":
                 continue
-            methods = ("local", "paper") if b == "bspline" else ("paper",)
+            methods = ("local", "paper") if b in ("bspline", "gaussian") else ("paper",)
             for meth in methods:
                 runs.append((b, n, meth, 3 if n <= 1000 else (1 if args.quick else 2)))
     for b, n, meth, rep in runs:
