@@ -72,22 +72,8 @@ else:  # run as a script: benchmarks/ is the first entry of sys.path
     import _competitors as C
     from _device import check_device
 
-__all__ = [
-    "PAIRS",
-    "METHODS",
-    "load_pair",
-    "inside_mask",
-    "warp_moving",
-    "similarity",
-    "endpoint_error",
-    "run_torchppm",
-    "run_method",
-    "warm_up",
-    "benchmark_pair",
-    "markdown_table",
-    "machine_info",
-    "main",
-]
+__all__ = ["PAIRS", "METHODS", "load_pair", "inside_mask", "warp_moving", "similarity", "endpoint_error",
+           "run_torchppm", "run_method", "warm_up", "benchmark_pair", "markdown_table", "machine_info", "main"]
 
 log = logging.getLogger("benchmarks.registration")
 
