@@ -9,8 +9,9 @@ import torch
 
 from torchppm import BSplineBasis, Domain, GaussianBasis, PlanarMap
 from torchppm.certificate import certify
+from torchppm.bases import on_lattice
 from torchppm.certificate.local_bound import (_gaussian_hessian_envelope, cell_lipschitz, gaussian_cell_lipschitz,
-                                              has_local_bound, local_modulus)
+                                              local_modulus)
 from torchppm.certificate.moduli import paper_modulus
 from torchppm.distortion import measure
 
@@ -69,7 +70,7 @@ def test_local_is_tighter_than_the_paper_modulus_and_dispatches():
     loc = local_modulus(b, pm.coeffs.detach())[0]
     pap = paper_modulus(b, pm.coeffs.detach().to(F64))[0]
     assert 0 < loc.lipschitz < 0.5 * pap(1.0)   # wide kernels: most centres are far from any cell
-    assert has_local_bound(b) and not has_local_bound(GaussianBasis(DOM, centers=[[0.5, 0.3]]))
+    assert on_lattice(b) and not on_lattice(GaussianBasis(DOM, centers=[[0.5, 0.3]]))
     assert torch.equal(cell_lipschitz(b, pm.coeffs.detach()).Lu, gaussian_cell_lipschitz(b, pm.coeffs.detach()).Lu)
     bs = BSplineBasis(DOM, 6)
     assert cell_lipschitz(bs, torch.zeros(bs.n, 2)).Lu.shape[1:] == (3, 3)

@@ -29,12 +29,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from ._checks import check_bool, check_choice, check_number, check_positive
-from .bases import Basis, BSplineBasis, GaussianBasis
+from .bases import Basis, BSplineBasis, on_lattice
 from .images import as_image_batch
 from .mapping import PlanarMap, evaluate_grid
 
 __all__ = ["ALIGN_CORNERS", "displacement_and_grid", "grid_field", "sampling_grid", "warp_image", "deform_image",
-           "remap_fields", "has_field_tables", "field_tables", "field_from_tables", "warp_with_coeffs", "WarpLayer"]
+           "remap_fields", "field_tables", "field_from_tables", "warp_with_coeffs", "WarpLayer"]
 
 #: the one ``align_corners`` convention of the library
 ALIGN_CORNERS = True
@@ -279,22 +279,10 @@ def remap_fields(pmap: PlanarMap, shape: Optional[Tuple[int, int]] = None,
 _PADDINGS = ("zeros", "border", "reflection")
 
 
-def has_field_tables(basis: Basis) -> bool:
-    """Whether ``basis`` is a tensor product of 1D factors on a control lattice (B-splines,
-    Gaussians on a lattice), whose fields :func:`field_tables` computes separably.
-
-    >>> from torchppm import Domain, GaussianBasis
-    >>> dom = Domain.from_shape(8, 8)
-    >>> has_field_tables(GaussianBasis(dom, grid=3)), has_field_tables(GaussianBasis(dom, centers=[[0.5, 0.5]]))
-    (True, False)
-    """
-    return isinstance(basis, BSplineBasis) or (isinstance(basis, GaussianBasis) and basis.grid is not None)
-
-
 def field_tables(basis: Basis, shape: Tuple[int, int], dtype: torch.dtype = torch.float32,
                  device: Optional[Union[str, torch.device]] = None) -> Dict[str, torch.Tensor]:
     """Constant tables of the normalized field of a B-spline basis (or Gaussians on a lattice,
-    :func:`has_field_tables`) on an ``(h, w)`` pixel lattice.
+    :func:`~torchppm.bases.on_lattice`) on an ``(h, w)`` pixel lattice.
 
     Built in float64 (:meth:`BSplineBasis.axis_matrices` or the 1D Gaussians, :meth:`Domain.model_to_normalized`)
     and cast once to ``dtype``. With them the ``grid_sample`` field of coefficients ``C`` and
@@ -312,7 +300,7 @@ def field_tables(basis: Basis, shape: Tuple[int, int], dtype: torch.dtype = torc
     >>> t["by"].shape, t["bxt"].shape, t["bya"].shape, t["slope"].dtype
     (torch.Size([5, 6]), torch.Size([4, 9]), torch.Size([5, 8]), torch.float32)
     """
-    if not has_field_tables(basis):
+    if not on_lattice(basis):
         raise TypeError(f"basis: expected a BSplineBasis or a GaussianBasis on a lattice, got {basis!r}")
     dom = basis.domain
     h, w = int(shape[0]), int(shape[1])
@@ -321,9 +309,7 @@ def field_tables(basis: Basis, shape: Tuple[int, int], dtype: torch.dtype = torc
         bxt = basis.axis_matrices(xs, 0, 0)[0].transpose(0, 1).contiguous()
         by = basis.axis_matrices(ys, 1, 0)[0]
     else:   # Gaussians on a lattice: exp(-|x - x_ij|^2 / 2 s^2) = g(x - x_i) g(y - y_j)
-        gx = basis.grid[0]
-        c = basis.centers.to(torch.float64)
-        cx, cy = c[:gx, 0], c[::gx, 1]   # the lattice's axes (index k = j gx + i)
+        cx, cy = basis.lattice_axes()
         g = lambda u, v: torch.exp(-0.5 * ((u[:, None] - v[None]) / basis.width) ** 2)  # noqa: E731
         bxt, by = g(xs, cx).transpose(0, 1).contiguous(), g(ys, cy)
     ends = dom.model_to_normalized(torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=torch.float64))

@@ -10,7 +10,7 @@ from .gaussian import GaussianBasis
 from .shape_aware import ShapeAwareGaussianBasis
 from .tps import TPSBasis
 
-__all__ = ["Basis", "BSplineBasis", "from_description", "make_basis", "BASIS_NAMES", "REGISTRY"]
+__all__ = ["Basis", "BSplineBasis", "from_description", "make_basis", "on_lattice", "BASIS_NAMES", "REGISTRY"]
 __all__ += ["GaussianBasis", "ShapeAwareGaussianBasis", "TPSBasis"]
 
 #: names accepted by :func:`make_basis` (``"shape-aware"`` needs a masked domain)
@@ -35,6 +35,20 @@ def from_description(desc: Dict[str, Any], domain: Domain, state: Optional[Any] 
         raise ValueError(f"desc: unknown basis description {desc!r}; known: {sorted(REGISTRY)}")
     cls = REGISTRY[desc["type"]]
     return cls._from_description(desc, domain, state)
+
+
+
+def on_lattice(basis: Any) -> bool:
+    """Whether ``basis`` is a tensor product of 1D factors on a lattice (B-splines, Gaussians
+    with ``grid``): its fields are separable products on pixel lattices
+    (:func:`torchppm.warp.field_tables`) and it has per-cell bounds
+    (:func:`torchppm.certificate.local_bound.cell_lipschitz`); ``basis.spacing`` is the lattice's.
+
+    >>> dom = Domain.from_shape(8, 8)
+    >>> on_lattice(GaussianBasis(dom, grid=3)), on_lattice(GaussianBasis(dom, centers=[[0.5, 0.5]]))
+    (True, False)
+    """
+    return isinstance(basis, BSplineBasis) or (isinstance(basis, GaussianBasis) and basis.grid is not None)
 
 
 def make_basis(name: str, domain: Domain, grid: Any = 16, **kwargs: Any) -> Basis:

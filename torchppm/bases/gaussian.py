@@ -163,10 +163,24 @@ class GaussianBasis(Basis):
         self.width = check_positive(width, "width")
         self.centers = c
         self.grid = g
+        #: ``(dx, dy)`` of the centres' lattice (``grid`` given), else ``None``
+        self.spacing = spacing if g is not None else None
 
     @property
     def n(self) -> int:
         return int(self.centers.shape[0])
+
+    def lattice_axes(self) -> Optional[Tuple[torch.Tensor, torch.Tensor]]:
+        """``(xs (gx,), ys (gy,))`` float64, the lines of the centres' lattice (centre ``k = j gx +
+        i`` at ``(xs[i], ys[j])``), or ``None`` for free centres.
+
+        >>> GaussianBasis(Domain.from_shape(11, 11), grid=(3, 2)).lattice_axes()[1].tolist()
+        [0.0, 1.0]
+        """
+        if self.grid is None:
+            return None
+        gx = self.grid[0]
+        return self.centers[:gx, 0].clone(), self.centers[::gx, 1].clone()
 
     # ------------------------------------------------------------------ serialisation
     def describe(self) -> Dict[str, Any]:

@@ -29,7 +29,8 @@ from ..mapping import PlanarMap
 from .bounds import BlockBounds, block_bounds, strategy2
 from .grid import LocalField, ScanGrid, build_grid, capped_step, cells_for_grid, grid_counts
 from .injectivity import global_injectivity_batch
-from .local_bound import CellLipschitz, bspline_cell_lipschitz, cell_lipschitz, has_local_bound
+from ..bases import on_lattice
+from .local_bound import CellLipschitz, bspline_cell_lipschitz, cell_lipschitz
 from .moduli import Modulus, jacobian_modulus, paper_modulus
 from .scan import ScanStats, scan
 
@@ -205,7 +206,7 @@ def _plan_method(basis: Basis, coeffs: torch.Tensor, method: str) -> _MethodPlan
     """Method label and moduli: the local bound for B-splines and lattice Gaussians with
     ``method="local"`` (the paper's eq. 9 otherwise, said in the label), the paper moduli
     whenever the basis has one."""
-    use_local = method == "local" and has_local_bound(basis)
+    use_local = method == "local" and on_lattice(basis)
     if use_local:
         label = "local"
     elif method == "local":

@@ -15,7 +15,7 @@ from typing import Any, List, Optional, Tuple
 import torch
 
 from ..domain import Domain
-from .local_bound import CellLipschitz, bspline_cell_lipschitz, cell_lipschitz, cell_spacing
+from .local_bound import CellLipschitz, bspline_cell_lipschitz, cell_lipschitz
 
 __all__ = [
     "ScanGrid",
@@ -231,7 +231,7 @@ def cells_for_grid(basis: Any, coeffs: torch.Tensor, grid: ScanGrid,
     0
     """
     xm, ym = basis.domain.extent
-    dx, dy = cell_spacing(basis)
+    dx, dy = basis.spacing
     over = max(0.0, -float(grid.xs[0]), float(grid.xs[-1]) - xm)
     overy = max(0.0, -float(grid.ys[0]), float(grid.ys[-1]) - ym)
     pad = 0

@@ -18,17 +18,14 @@ import torch
 import torch.nn.functional as F
 
 from .._checks import check_int
-from ..bases.bspline import BSplineBasis
-from ..bases.gaussian import GaussianBasis
+from ..bases import BSplineBasis, GaussianBasis, on_lattice
 from .moduli import Modulus, _check_coeffs
 
 __all__ = [
     "CellLipschitz",
     "bspline_cell_lipschitz",
     "cell_lipschitz",
-    "cell_spacing",
     "gaussian_cell_lipschitz",
-    "has_local_bound",
     "local_modulus",
 ]
 
@@ -166,26 +163,6 @@ def _gaussian_hessian_envelope(rho2: torch.Tensor) -> torch.Tensor:
     return torch.where(rho2 < 3.0, torch.clamp(g, min=_G_PEAK), g)
 
 
-def has_local_bound(basis: Any) -> bool:
-    """Whether ``basis`` has per-cell bounds: B-splines, and Gaussians on a lattice.
-
-    >>> from torchppm import Domain
-    >>> dom = Domain.from_shape(8, 8)
-    >>> has_local_bound(GaussianBasis(dom, grid=3)), has_local_bound(GaussianBasis(dom, centers=[[0.5, 0.5]]))
-    (True, False)
-    """
-    return isinstance(basis, BSplineBasis) or (isinstance(basis, GaussianBasis) and basis.grid is not None)
-
-
-def cell_spacing(basis: Any) -> Tuple[float, float]:
-    """``(dx, dy)`` of the cells of :func:`cell_lipschitz`: knot spans, or the lattice spacing."""
-    if isinstance(basis, BSplineBasis):
-        return tuple(basis.spacing)
-    xm, ym = basis.domain.extent
-    gx, gy = basis.grid
-    return xm / (gx - 1), ym / (gy - 1)
-
-
 def gaussian_cell_lipschitz(basis: GaussianBasis, coeffs: Any, pad: int = 0) -> CellLipschitz:
     """Local Lipschitz constants of the gradients of a map on Gaussians centred on a lattice.
 
@@ -211,27 +188,28 @@ def gaussian_cell_lipschitz(basis: GaussianBasis, coeffs: Any, pad: int = 0) -> 
     >>> tuple(L.Lu.shape), bool(L.Lu.max() <= 0.01 / b.width ** 2), float(L.Lv.max())
     ((1, 3, 3), True, 0.0)
     """
-    if not has_local_bound(basis) or not isinstance(basis, GaussianBasis):
+    if not (isinstance(basis, GaussianBasis) and on_lattice(basis)):
         raise TypeError(f"basis: expected a GaussianBasis with centres on a lattice, got {basis!r}")
     P = check_int(pad, "pad", lo=0)
     c = _check_coeffs(basis, coeffs).abs()                       # (B, n, 2)
     gx, gy = basis.grid
-    dx, dy = cell_spacing(basis)
+    dx, dy = basis.spacing
+    xs, ys = (a.to(c.device) for a in basis.lattice_axes())
     ctr = basis.centers.to(dtype=torch.float64, device=c.device)
-    x0 = -P * dx + dx * torch.arange(gx - 1 + 2 * P, dtype=torch.float64, device=c.device)   # cell left edges
-    y0 = -P * dy + dy * torch.arange(gy - 1 + 2 * P, dtype=torch.float64, device=c.device)
+    ar = lambda k: torch.arange(-P, k - 1 + P, dtype=torch.float64, device=c.device)  # noqa: E731
+    x0, y0 = xs[0] + dx * ar(gx), ys[0] + dy * ar(gy)               # cell left / top edges
     # per axis, the distance from each centre coordinate to each cell's interval
     ddx = torch.clamp(torch.maximum(x0[None] - ctr[:, :1], ctr[:, :1] - (x0[None] + dx)), min=0.0)   # (n, Kx)
     ddy = torch.clamp(torch.maximum(y0[None] - ctr[:, 1:], ctr[:, 1:] - (y0[None] + dy)), min=0.0)   # (n, Ky)
     rho2 = (ddy[:, :, None] ** 2 + ddx[:, None, :] ** 2) / basis.width ** 2                            # (n, Ky, Kx)
     G = _gaussian_hessian_envelope(rho2).reshape(basis.n, -1) / basis.width ** 2                       # (n, Ky Kx)
     L = torch.einsum("bnl,nk->blk", c, G).reshape(c.shape[0], 2, len(y0), len(x0))
-    return CellLipschitz(L[:, 0].contiguous(), L[:, 1].contiguous(), -P * dx, -P * dy, dx, dy, P)
+    return CellLipschitz(L[:, 0].contiguous(), L[:, 1].contiguous(), float(x0[0]), float(y0[0]), dx, dy, P)
 
 
 def cell_lipschitz(basis: Any, coeffs: Any, pad: int = 0) -> CellLipschitz:
     """The per-cell bounds of ``basis`` (:func:`bspline_cell_lipschitz` or
-    :func:`gaussian_cell_lipschitz`; :func:`has_local_bound`)."""
+    :func:`gaussian_cell_lipschitz`; the bases of :func:`~torchppm.bases.on_lattice`)."""
     if isinstance(basis, BSplineBasis):
         return bspline_cell_lipschitz(basis, coeffs, pad)
     return gaussian_cell_lipschitz(basis, coeffs, pad)

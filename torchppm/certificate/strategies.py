@@ -24,9 +24,10 @@ from typing import Any, Dict, Optional
 import torch
 
 from .._checks import check_choice, check_int, check_K
+from ..bases import on_lattice
 from .bounds import strategy2, strategy3
 from .certifier import METHODS, Certificate, certify
-from .local_bound import has_local_bound, local_modulus
+from .local_bound import local_modulus
 from .moduli import Modulus, paper_modulus
 
 __all__ = ["certify_deformation"]
@@ -104,7 +105,7 @@ def _modulus(deformer: Any, method: str) -> Modulus:
     """The modulus of ``Sigma``, ``sigma`` of the deformer's current map (local or eq. 9)."""
     basis = deformer.basis
     c = deformer.pmap.coeffs.detach().to(torch.float64)
-    if method == "local" and has_local_bound(basis):
+    if method == "local" and on_lattice(basis):
         return local_modulus(basis, c)[0]
     if not basis.has_modulus:
         raise ValueError(f"basis: no gradient modulus is known for basis {basis.name!r}")

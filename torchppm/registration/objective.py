@@ -23,7 +23,8 @@ from ..energies import biharmonic_form
 from ..mapping import evaluate
 from ..metrics import mi_memberships, mutual_information, unchecked
 from ..metrics._common import _masked_range
-from ..warp import ALIGN_CORNERS, field_from_tables, field_tables, grid_field, has_field_tables
+from ..bases import on_lattice
+from ..warp import ALIGN_CORNERS, field_from_tables, field_tables, grid_field
 from .sampling import crop
 from .schedule import LevelSpec, pyramid_level
 
@@ -105,7 +106,7 @@ class LevelObjective:
         # B-splines and lattice Gaussians: the separable factor tables of the lattice are constant, built
         # once here (float64, the numbers of grid_field) instead of at every step
         self._tables = (field_tables(self.basis, spec.shape, dtype=torch.float64, device=fixed.device)
-                        if has_field_tables(self.basis) else None)
+                        if on_lattice(self.basis) else None)
         Q = biharmonic_form(spec.basis)
         self.Q = torch.as_tensor(Q.toarray() if hasattr(Q, "toarray") else np.asarray(Q),
                                  dtype=torch.float64, device=fixed.device)
