@@ -22,10 +22,10 @@ log = logging.getLogger("torchppm.projection")
 
 
 def solve_rounds(self: Projector, th: torch.Tensor, state: ProjectionState,
-                  hard: Optional[Tuple[torch.Tensor, torch.Tensor]], D: torch.Tensor, before: float,
-                  t0: float, slack: float = 0.0) -> Tuple[torch.Tensor, ProjectionReport]:
-    """The cone-program rounds of :meth:`~torchppm.projection.Projector.project` for a map ``th`` above the bound
-    (``D``: its distortion on ``Z``, max ``before``; ``slack``: see there)."""
+                 hard: Optional[Tuple[torch.Tensor, torch.Tensor]], D: torch.Tensor, before: float,
+                 t0: float, slack: float = 0.0) -> Tuple[torch.Tensor, ProjectionReport]:
+    """The cone-program rounds of :meth:`~torchppm.projection.Projector.project` for a map ``th``
+    above the bound (``D``: its distortion on ``Z``, max ``before``; ``slack``: see there)."""
     coll = self.colloc
     # insert the local maxima above K_high and every violated point (no removal yet)
     state.active = coll.update(state.active, D, self.K, remove=False, add_violated=True)
@@ -74,6 +74,15 @@ def solve_rounds(self: Projector, th: torch.Tensor, state: ProjectionState,
                                           solver=used, fallbacks=fallbacks)
 
 
+def _admm(proj: Projector, state: ProjectionState, pts: PreparedPoints, frames: torch.Tensor, idx: torch.Tensor,
+          th: torch.Tensor, max_iter: Optional[int] = None) -> Any:
+    """The projector's ADMM on the constrained points ``idx``, warm-started from ``state.warm``,
+    which it updates; at most ``max_iter`` iterations (default the projector's settings)."""
+    res = proj.admm.solve([pts], [frames], [th], warm=[state.warm], index=[idx], max_iter=max_iter)[0]
+    state.warm = res.warm
+    return res
+
+
 def _inexact_round(proj: Projector, state: ProjectionState, pts: PreparedPoints, frames: torch.Tensor,
                    idx: torch.Tensor, th: torch.Tensor, slack: float, before: float,
                    t0: float) -> Tuple[Any, Optional[Tuple[torch.Tensor, ProjectionReport]]]:
@@ -81,8 +90,7 @@ def _inexact_round(proj: Projector, state: ProjectionState, pts: PreparedPoints,
     ``(result, None)`` when they converged (the round's result, as an uncapped solve's), ``(None,
     (theta, report))`` when their answer is above ``K`` but within ``K (1 + slack)`` on ``Z``, else
     ``(None, None)`` (the exact round continues from the warm start)."""
-    res = proj.admm.solve([pts], [frames], [th], warm=[state.warm], index=[idx], max_iter=INEXACT_ITER)[0]
-    state.warm = res.warm
+    res = _admm(proj, state, pts, frames, idx, th, INEXACT_ITER)
     if res.ok:
         return res, None
     theta = res.theta.detach().to(torch.float64).cpu()
@@ -117,8 +125,7 @@ def _solve_round(proj: Projector, state: ProjectionState, pts: PreparedPoints, f
         res = proj.hard_socp.solve(pts, frames, *hard, prox=prox)
         used = "clarabel"
     elif proj.admm is not None:
-        res = proj.admm.solve([pts], [frames], [th], warm=[state.warm], index=[idx])[0]
-        state.warm = res.warm
+        res = _admm(proj, state, pts, frames, idx, th)
         used = "admm"
         if not res.ok:
             log.info("projection: ADMM %s (violation %.3g); falling back to Clarabel", res.status, res.violation)

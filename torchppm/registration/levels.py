@@ -174,8 +174,12 @@ def build_level(reg: Any, level: int) -> Level:
                 theta[b] = theta[b] if t is None else t.to(theta)
             pmap.set_theta(theta.to(reg.device))
     objective = level_objective(reg, spec)
-    with torch.no_grad():
-        probe = basis.values(reg.domain.grid(33, 33)).abs().sum(1)
+    nodal = nodal_matrix(basis)   # TPS: the displacements at the centres are the variables
+    if nodal is None:   # a coefficient step moves the map by up to its overlap gain times as much
+        with torch.no_grad():
+            gain = max(1.0, float(basis.values(reg.domain.grid(33, 33)).abs().sum(1).max()))
+    else:
+        gain = 1.0      # nodal steps move the centres by about lr
     # stochastic similarity on the large levels (not for neighbourhood metrics); the loss is
     # observed on a fixed lattice every ``eval_every`` iterations for the best iterate and
     # convergence (:attr:`SubLattice.observed`)
@@ -184,7 +188,6 @@ def build_level(reg: Any, level: int) -> Level:
     # far costlier than the similarity it saves) and more of them are taken (bundled ``swirl``:
     # 146 steps with 15 projections at its finest level, against 96 with 2 on every pixel)
     lr = reg.lr_px * spec.factor / reg.domain.scale
-    gain = max(1.0, float(probe.max()))
     sampled = reg.metric_name != "lncc" and projected_fraction(reg.history, level - 1) <= MAX_PROJECTED
     sampler = SubLattice(spec.shape, reg.samples if sampled else None, seed=reg.seed + level)
     sampled = sampler.enabled
@@ -198,8 +201,6 @@ def build_level(reg: Any, level: int) -> Level:
                                          channel_weights=reg.channel_weights,
                                          lam0=COARSE_LAMBDA0 if level == 0 and len(reg.levels) > 1 else LAMBDA0)
     else:
-        nodal = nodal_matrix(basis)
-        gain = 1.0 if nodal is not None else gain   # nodal steps move the centres by about lr
         optimizer = LevelOptimizer(pmap, lr=lr, gain=gain, optimizer=reg.optimizer, adam_eps=reg.adam_eps,
                                    optimise_affine=optimise_affine, tol=reg.tol, patience=patience,
                                    max_iter=reg.max_iter, stochastic=sampled, nodal=nodal)
