@@ -16,6 +16,7 @@ singular values move by at most ``eps`` (Weyl). From the last checked map, whose
 """
 from __future__ import annotations
 
+import copy
 from typing import Any, List, Optional, Tuple
 
 import numpy as np
@@ -144,6 +145,28 @@ class LevelProjection:
         if inv <= 0.0:
             return None
         return max(d0 + eps, 1.0 / inv)
+
+    def snapshot(self, b: int) -> Any:
+        """A copy of pair ``b``'s projection state (active set, frames, warm start, last checked
+        map), for :meth:`restore`."""
+        return copy.deepcopy((self.states[b], self._checked[b]))
+
+    def restore(self, b: int, snap: Any) -> None:
+        """Put back pair ``b``'s state of :meth:`snapshot` ``snap`` (as if the projections since
+        had not run).
+
+        >>> from torchppm import BSplineBasis, Domain
+        >>> b = BSplineBasis(Domain.from_shape(16, 16), (4, 4))
+        >>> th = torch.zeros(1, b.n + 3, 2, dtype=torch.float64); th[0, b.n, 0] = th[0, b.n + 1, 1] = 1.0
+        >>> proj = LevelProjection(b, th, K=1.5, collocation=8)
+        >>> snap, before = proj.snapshot(0), len(proj.states[0].active)
+        >>> stretch = th[0].clone(); stretch[b.n, 0] = 3.0
+        >>> _ = proj.project(0, stretch); len(proj.states[0].active) > before
+        True
+        >>> proj.restore(0, snap); len(proj.states[0].active) == before
+        True
+        """
+        self.states[b], self._checked[b] = snap
 
     def active_sizes(self) -> List[int]:
         """Size of each pair's active set."""

@@ -338,14 +338,17 @@ def surrogate_gradient(objective: Any, coeffs: torch.Tensor, affine: torch.Tenso
 
 def lm_step(x: torch.Tensor, value: float, grad: torch.Tensor, H: torch.Tensor, lam: float,
             evaluate: Callable[[torch.Tensor], Tuple[float, torch.Tensor]],
-            admissible: Optional[Callable[[torch.Tensor], bool]] = None, max_hits: int = TRIALS
+            admissible: Optional[Callable[[torch.Tensor], bool]] = None, max_hits: int = TRIALS,
+            repair: Optional[Callable[[torch.Tensor], Optional[torch.Tensor]]] = None
             ) -> Tuple[Optional[Tuple[torch.Tensor, float, torch.Tensor]], float, int]:
     """One Levenberg-Marquardt step from ``x`` (loss ``value``, gradient ``grad``, both of
     ``x``'s shape) with the matrix ``H (x.numel(), x.numel())``: candidates
     ``x - (H + lam diag H)^{-1} grad`` with growing ``lam`` until one is ``admissible`` and
     lowers the loss (``evaluate(x) -> (value, grad)``), at most :data:`TRIALS`, or until
-    ``max_hits`` candidates were not admissible. Returns ``((x, value, grad) of the accepted
-    candidate or None, the next lam, the candidates that were not admissible)``.
+    ``max_hits`` candidates were not admissible. ``repair``: a candidate that is not admissible
+    is replaced by ``repair(candidate)`` (an admissible point, e.g. its projection onto the
+    bound; ``None``: rejected); ``max_hits`` bounds these too. Returns ``((x, value, grad) of the accepted candidate or None,
+    the next lam, the candidates that were not admissible)``.
 
     >>> H = torch.diag(torch.tensor([2.0, 8.0], dtype=torch.float64))
     >>> f = lambda x: (float((x * x * torch.tensor([1.0, 4.0])).sum()), x * torch.tensor([2.0, 8.0]))
@@ -362,14 +365,19 @@ def lm_step(x: torch.Tensor, value: float, grad: torch.Tensor, H: torch.Tensor, 
             lam *= GROW
             continue
         cand = x - torch.cholesky_solve(grad.reshape(-1, 1).to(L), L).reshape(x.shape).to(x)
+        repaired = False
         if admissible is not None and not admissible(cand):
             hits += 1
-            lam *= GROW
-            if hits >= max_hits:
-                break
-            continue
+            cand, repaired = (None, False) if repair is None else (repair(cand), True)
+            if cand is None:
+                lam *= GROW
+                if hits >= max_hits:
+                    break
+                continue
         new, new_grad = evaluate(cand)
         if new < value:
             return (cand, new, new_grad), max(lam / SHRINK, 1e-8), hits
         lam *= GROW
+        if repaired and hits >= max_hits:
+            break
     return None, lam, hits

@@ -199,7 +199,8 @@ def build_level(reg: Any, level: int) -> Level:
                                          adam_eps=reg.adam_eps, tol=reg.tol, patience=patience,
                                          max_iter=reg.max_iter, stochastic=sampled,
                                          channel_weights=reg.channel_weights,
-                                         lam0=COARSE_LAMBDA0 if level == 0 and len(reg.levels) > 1 else LAMBDA0)
+                                         lam0=COARSE_LAMBDA0 if level == 0 and len(reg.levels) > 1 else LAMBDA0,
+                                         slack=STEP_SLACK)
     else:
         optimizer = LevelOptimizer(pmap, lr=lr, gain=gain, optimizer=reg.optimizer, adam_eps=reg.adam_eps,
                                    optimise_affine=optimise_affine, tol=reg.tol, patience=patience,
@@ -252,6 +253,9 @@ def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]
         lv[b] = value if lv[b] is None else lv[b]
         if due:
             reps[b] = _project(reg, b, STEP_SLACK)
+        own = opt.step_projection(b)   # a projected Gauss-Newton step projected its own candidate
+        if own is not None and (reps[b] is None or reps[b].status == "skipped"):
+            reps[b] = own
     return lv, reps
 
 

@@ -9,16 +9,20 @@ Adam and the projection, on the level's random sub-lattices where the level has 
 """
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 import torch
 
-from .gauss_newton import LAMBDA0, bending_matrix, gauss_newton_matrix, lm_step, surrogate_gradient
+from .gauss_newton import LAMBDA0, TRIALS, bending_matrix, gauss_newton_matrix, lm_step, surrogate_gradient
 from .optimizer import LevelOptimizer
 from .sampling import stride_lattice
 
+log = logging.getLogger(__name__)
+
 __all__ = ["BOUND_HITS", "GAUSS_NEWTON_METRICS", "GaussNewtonOptimizer", "MAX_COEFFS", "MAX_PIXELS", "OPTIMIZERS",
+           "PROBE_LEFT", "PROBE_RATIO", "PROBE_STEPS", "PROJECTED_TRIALS", "STALLED_GAIN",
            "affine_stage_metric", "choose_optimizer"]
 
 #: the ``optimizer=`` choices of registration
@@ -32,8 +36,32 @@ MAX_COEFFS = 1600
 #: a level of more pixels takes its Gauss-Newton steps on a fixed regular sub-lattice of at most
 #: this many (:func:`~torchppm.registration.sampling.stride_lattice`)
 MAX_PIXELS = 262144
-#: candidates stopped by the distortion bound after which a pair continues with Adam
+#: candidates stopped by the distortion bound after which a pair tries projected steps
+#: (:data:`PROBE_STEPS`) and, where they do not converge, continues with Adam
 BOUND_HITS = 3
+#: projected Levenberg-Marquardt steps tried when the bound binds (a candidate it stops is
+#: projected onto it, exactly): kept when they converge -- the gain (relative decrease of the
+#: loss) of the second at most ``PROBE_RATIO`` of the first's (near the optimum on the bound),
+#: or the loss down to ``PROBE_LEFT`` of its value in the two (a small-residual problem, Gauss-
+#: Newton's fast rate) -- else undone, and the pair continues with Adam (a large-residual problem
+#: where Gauss-Newton's rate is slow and Adam's steps find better basins). Measured (K=3 unless
+#: said): bundled ``misaligned`` at K=1.2 (init affine; gains 0.124, 0.0086): 3.3 -> 1.15 CPU s,
+#: EPE 0.051 -> 0.046 px (Adam from the converged map first raised the loss fivefold);
+#: ``smooth`` at K=1.1: 5.3 -> 2.8 s, 0.124 -> 0.060 px; ``multimodal`` (MI) at K=1.1: 5.1 ->
+#: 1.0 s, 0.120 -> 0.036 px; 48 x 48 sine warps at K=1.1 / 1.2 (gains 0.8-0.9, then 0.3-0.9):
+#: 4-7 iterations instead of 15-60, lower losses; ``swirl`` (gains 0.28, 0.13 and 0.16, 0.06:
+#: the loss to 0.63-0.79) keeps Adam, whose steps find the right basin (EPE 0.097 px; projected
+#: steps: 2.36 px)
+PROBE_STEPS, PROBE_RATIO, PROBE_LEFT = 2, 0.2, 0.3
+#: projected candidates per projected step after the probe (each a cone program; a step whose
+#: candidates all fail to lower the loss: :data:`STALLED_GAIN`). Bundled ``smooth``
+#: at K=1.1: its finest level's steps took 2-6 projections of 26-340 ms for gains of about 1 %
+PROJECTED_TRIALS = 2
+#: a projected step none of whose candidates lowers the loss ends the pair's level (converged on
+#: the bound) when the step before gained less than this, else the pair continues with Adam (a
+#: 32 x 32 zoom by 1.6 at K=1.2: projected steps stopped at gains of 2 % with the loss at 0.098;
+#: Adam from there 0.065, Adam alone 0.059)
+STALLED_GAIN = 1e-2
 
 
 def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, landmarks: bool,
@@ -89,6 +117,8 @@ class GaussNewtonOptimizer(LevelOptimizer):
         lam0: the Levenberg-Marquardt damping of the first step (:data:`~torchppm.registration.
             gauss_newton.LAMBDA0`; the coarsest level of a pyramid starts at :data:`~torchppm.
             registration.gauss_newton.COARSE_LAMBDA0`).
+        slack: of the projections of projected steps (:data:`PROBE_STEPS`; registration passes
+            :data:`~torchppm.registration.levels.STEP_SLACK`).
         lr, gain, adam_eps, tol, patience, max_iter, stochastic: as :class:`LevelOptimizer`
             (Adam's after the switch: sub-sampled steps on a ``stochastic`` level); a
             Gauss-Newton pair has converged when a step lowers the loss by less than ``tol``
@@ -112,13 +142,16 @@ class GaussNewtonOptimizer(LevelOptimizer):
     def __init__(self, pmap: Any, objective: Any, metric: str, projection: Any, lr: float, gain: float,
                  adam_eps: float = 1e-4, tol: float = 1e-3, patience: int = 10, max_iter: int = 150,
                  stochastic: bool = False, channel_weights: Optional[Sequence[float]] = None,
-                 lam0: float = LAMBDA0) -> None:
+                 lam0: float = LAMBDA0, slack: float = 0.0) -> None:
         super().__init__(pmap, lr=lr, gain=gain, adam_eps=adam_eps, tol=tol, patience=patience, max_iter=max_iter,
                          stochastic=stochastic)
         if metric not in GAUSS_NEWTON_METRICS:
             raise ValueError(f"metric: Gauss-Newton steps need one of {GAUSS_NEWTON_METRICS}, got {metric!r}")
         self.objective, self.metric, self.projection = objective, metric, projection
         self.channel_weights = channel_weights
+        #: the ``slack`` of the projections of projected steps (:meth:`~torchppm.registration.
+        #: constraint.LevelProjection.project`; the level's end projects exactly)
+        self.slack = float(slack)
         #: per pair: still on Gauss-Newton steps (``False``: continues with Adam, the bound binds)
         self.gauss_newton: List[bool] = [True] * self.B
         self._lam = [float(lam0)] * self.B
@@ -127,6 +160,14 @@ class GaussNewtonOptimizer(LevelOptimizer):
         self._hits = [0] * self.B
         #: Gauss-Newton candidates stopped by the distortion bound (over the pairs)
         self.bound_hits = 0
+        #: per pair: candidates the bound stops are projected onto it (:meth:`_probe` kept them)
+        self.projected: List[bool] = [False] * self.B
+        #: pairs whose projected steps were kept (over the levels' pairs)
+        self.probes_kept = 0
+        self._probing = False
+        # per pair: the last projected candidate and its report, the step's accepted candidate
+        self._projected: List[Optional[Tuple[torch.Tensor, Any]]] = [None] * self.B
+        self._taken: List[Optional[torch.Tensor]] = [None] * self.B
         #: the fixed sub-lattice of the steps on a level of more than :data:`MAX_PIXELS` pixels
         self.sub = stride_lattice(objective.spec, MAX_PIXELS)
         self._bending: Optional[torch.Tensor] = None   # 2 alpha Q kron I, built at the first step
@@ -163,8 +204,27 @@ class GaussNewtonOptimizer(LevelOptimizer):
     def step(self, b: int, loss: Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]) -> float:
         """One Levenberg-Marquardt step of pair ``b`` (an Adam step once it switched); returns the
         loss at the map before the step."""
+        self._projected[b] = self._taken[b] = None
         if not self.gauss_newton[b]:
             return super().step(b, loss)
+        lam, last = self._lam[b], self._gain[b]
+        value, accepted = self._lm(b, loss)
+        if accepted or not self.projected[b] and self._hits[b] < BOUND_HITS:
+            return value
+        if self.projected[b] and last < STALLED_GAIN:
+            return value   # projected steps that stop where they gained little: converged on the bound
+        # the bound stopped BOUND_HITS candidates: projected steps if they converge, else Adam;
+        # projected steps that stop while they still gained: Adam from here
+        if self.projected[b] or self.projection is None or not self._probe(b, loss, lam):
+            self.gauss_newton[b] = self.projected[b] = False   # Adam with projections from here
+            self._gain[b] = math.inf
+            if self.stochastic:   # the best iterate is chosen among the observed losses from here
+                self._min[b], self._best[b] = math.inf, self.theta(b)
+        return value
+
+    def _lm(self, b: int, loss: Callable[..., torch.Tensor]) -> Tuple[float, bool]:
+        """One Levenberg-Marquardt step of pair ``b`` (candidates the bound stops are projected
+        onto it once the pair takes :attr:`projected` steps); ``(the loss before, accepted)``."""
         c = self.leaves[b][0].detach()
         if self._current[b] is None:
             self._current[b] = self._value_grad(b, loss, c)
@@ -173,31 +233,82 @@ class GaussNewtonOptimizer(LevelOptimizer):
             self._min[b], self._best[b] = value, self.theta(b)
         if float(grad.abs().max()) < self.adam_eps:
             self._gain[b] = 0.0   # a stationary point (gradients that small are resampling noise): no step
-            return value
+            return value, True
         if self._bending is None:
             self._bending = bending_matrix(self.objective)
         H = gauss_newton_matrix(self.objective, self.metric, c, self.affine(b).detach()[None], slice(b, b + 1),
                                 bending=self._bending, sub=self.sub, channel_weights=self.channel_weights)
         accepted, self._lam[b], hits = lm_step(
             c, value, grad, H, self._lam[b], lambda x: self._value_grad(b, loss, x),
-            admissible=lambda x: self._feasible(b, x), max_hits=BOUND_HITS - self._hits[b])
+            admissible=lambda x: self._feasible(b, x),
+            max_hits=(TRIALS if self._probing else PROJECTED_TRIALS) if self.projected[b] else
+            BOUND_HITS - self._hits[b],
+            repair=(lambda x: self._project(b, x)) if self.projected[b] else None)
         self.bound_hits += hits
         self._hits[b] += hits
         self._gain[b] = 0.0   # no candidate lowered the loss
-        if accepted is not None:
-            cand, new, new_grad = accepted
-            with torch.no_grad():
-                self.leaves[b][0].copy_(cand)
-            self._current[b] = (new, new_grad)
-            self._gain[b] = (value - new) / max(abs(value), 1e-12)
-            if new < self._min[b]:
-                self._min[b], self._best[b] = new, self.theta(b)
-        elif self._hits[b] >= BOUND_HITS:
-            self.gauss_newton[b] = False   # the bound binds: Adam with projections from here
-            self._gain[b] = math.inf
-            if self.stochastic:   # the best iterate is chosen among the observed losses from here
-                self._min[b], self._best[b] = math.inf, self.theta(b)
-        return value
+        if accepted is None:
+            return value, False
+        cand, new, new_grad = accepted
+        self._taken[b] = cand
+        with torch.no_grad():
+            self.leaves[b][0].copy_(cand)
+        self._current[b] = (new, new_grad)
+        self._gain[b] = (value - new) / max(abs(value), 1e-12)
+        if new < self._min[b]:
+            self._min[b], self._best[b] = new, self.theta(b)
+        return value, True
+
+    def _project(self, b: int, coeffs: torch.Tensor) -> Optional[torch.Tensor]:
+        """The coefficients of pair ``b``'s candidate ``coeffs`` projected onto the bound (an
+        intermediate projection with :attr:`slack`), ``None`` where the projection failed."""
+        theta = torch.cat([coeffs, self.affine(b).detach().T.to(coeffs)], dim=0)
+        t, rep = self.projection.project(b, theta, self.slack)
+        if not rep.solved or rep.kept_previous:
+            return None
+        out = coeffs if t is None else t[:coeffs.shape[0]].to(coeffs)
+        self._projected[b] = (out, rep)
+        return out
+
+    def step_projection(self, b: int) -> Any:
+        """The report of the projection that made pair ``b``'s last accepted candidate (``None``:
+        the step projected nothing)."""
+        last = self._projected[b]
+        return None if last is None or last[0] is not self._taken[b] else last[1]
+
+    def _probe(self, b: int, loss: Callable[..., torch.Tensor], lam: float) -> bool:
+        """Try :data:`PROBE_STEPS` projected Levenberg-Marquardt steps of pair ``b`` from the
+        damping ``lam`` (that of the step the bound stopped): kept (the pair goes on with them,
+        :attr:`projected`) when they converge (:data:`PROBE_RATIO`, :data:`PROBE_LEFT`), else
+        undone (the pair and its loss as before)."""
+        saved = (self.theta(b), self._current[b], self._lam[b], self._min[b], self._best[b])
+        state = self.projection.snapshot(b)
+        self.projected[b], self._lam[b] = True, lam
+        gains = []
+        self._probing = True   # every candidate of the probe's steps (TRIALS)
+        try:
+            for _ in range(PROBE_STEPS):
+                if not self._lm(b, loss)[1] or self._gain[b] <= 0.0:
+                    break
+                gains.append(self._gain[b])
+                if gains[-1] < self.tol:
+                    break
+        finally:
+            self._probing = False
+        left = math.prod(1.0 - g for g in gains)   # the loss after the steps over the loss before
+        keep = (len(gains) >= 2 and (gains[-1] <= PROBE_RATIO * gains[0] or left <= PROBE_LEFT)
+                or bool(gains) and gains[-1] < self.tol)
+        log.debug("pair %d: projected steps with gains %s %s", b, [round(g, 5) for g in gains],
+                  "kept" if keep else "undone")
+        if keep:
+            self.probes_kept += 1
+            return True
+        self.projected[b] = False
+        self._projected[b] = self._taken[b] = None
+        self.projection.restore(b, state)
+        theta, self._current[b], self._lam[b], self._min[b], self._best[b] = saved
+        super().set_theta(b, theta)
+        return False
 
     def finished(self, b: int, value: float, iteration: int) -> bool:
         if not self.gauss_newton[b]:

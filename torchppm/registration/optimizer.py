@@ -109,6 +109,11 @@ class LevelOptimizer:
         """Whether pair ``b``'s steps take the level's whole lattice (not a sub-sampled one)."""
         return not self.stochastic
 
+    def step_projection(self, b: int) -> Any:
+        """The projection report of pair ``b``'s last step when the step itself projected its
+        map (projected Gauss-Newton steps); ``None`` here."""
+        return None
+
     def coeffs(self, b: int) -> torch.Tensor:
         """``(n, 2)`` coefficients of pair ``b`` (differentiable in the variables)."""
         u = self.leaves[b][0]

@@ -38,8 +38,10 @@ socp.cones.to_frame`, so the rows of ``G`` already hold the frames and the z-upd
   dozen pieces); pieces with negative multipliers leave, violated points enter, and the
   linearisation moves to the projection of the answer (a sequential QP, up to 10 solves,
   abandoned when the violation grows tenfold or when more than half of the pieces are still
-  wrong at the second solve). Tried on the warm start itself, after the
-  first iteration and every ``polish_every`` iterations.
+  wrong at the second solve). Tried on the warm start itself, after the first iteration (only
+  for maps without a warm start: on the bundled ``swirl`` at K=2 and the misaligned pair at
+  K=1.2 none of the 109 polishes one iteration after a failed warm-start polish succeeded) and
+  every ``polish_every`` iterations.
 
 Cost per iteration: two sparse products (``16`` columns per gradient row for cubic
 B-splines), one band solve, the projection (a few dozen array operations) and the Anderson
@@ -344,8 +346,10 @@ class ProjectionADMM:
             log.info("ProjectionADMM: the x-update matrix is not positive definite")
             return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D, polished)
         a, tol = S.alpha, 1e-6 * max(1.0, self.K)
+        tried = np.zeros(B, bool)   # maps whose warm start was polished: not again after one iteration
         if polishing and warmed.any():   # the warm start's own pieces first
             self._try_polish(warmed, D, xu, z, u, rho, points, res, done, polished, 0)
+            tried = warmed.copy()
             if done.all():
                 return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D, polished)
         w = xp.cat([z, u], 1).reshape(B, -1)
@@ -362,8 +366,9 @@ class ProjectionADMM:
             un = v - zn
             Tw = xp.cat([zn, un], 1).reshape(B, -1)
             w_next = Tw if AA is None else AA.step(w, Tw)
-            if polishing and (it == 1 or it % S.polish_every == 0):
-                self._try_polish(~done, D, xu, zn, un, rho, points, res, done, polished, it)
+            if polishing and ((it == 1 and (~done & ~tried).any()) or it % S.polish_every == 0):
+                self._try_polish(~done & ~tried if it == 1 else ~done, D, xu, zn, un, rho, points, res, done,
+                                 polished, it)
                 if done.all():
                     break
             if it % S.check_every == 0 or it == 1 or it == n_iter:

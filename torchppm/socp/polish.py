@@ -86,7 +86,9 @@ class Polish:
             self.F, info = lapack.dpotrf(lin.W + ridge * np.eye(nc), lower=1, clean=0)
         self.ok = info == 0
         # W^-1 itself when it is small: the Schur complement is then sparse-times-dense products
-        self.Winv = self._solve(np.eye(nc)) if self.ok and nc <= _DENSE_INVERSE else None
+        # (C order: scipy's sparse-times-dense product copies a Fortran-ordered operand, 1 MB per
+        # product at nc = 361)
+        self.Winv = np.ascontiguousarray(self._solve(np.eye(nc))) if self.ok and nc <= _DENSE_INVERSE else None
 
     def unconstrained(self, r: np.ndarray) -> np.ndarray:
         """``W^-1 r`` for ``r: (2, nc)`` -> ``(2 nc,)`` (``u`` then ``v``)."""
