@@ -113,3 +113,21 @@ def test_projected_steps_that_stall_while_gaining_hand_over_to_adam(monkeypatch)
     reg_s, _, loss_s = run(fixed, moving, K=1.2, max_iter=20)
     assert reg_s.level_optimizer.gauss_newton[0] and reg_s.level_optimizer.reasons[0] == "converged"
     assert loss < 0.8 * loss_s
+
+
+def test_bound_cost_benchmark_prints_one_line_per_case_with_its_ratio(capsys):
+    import json
+
+    from benchmarks import bound_cost as B
+
+    for bad in ("swirl", "nope:2", "swirl:x", "swirl:0.5"):
+        with pytest.raises(ValueError, match="case"):
+            B.parse_case(bad)
+    assert B.main(["--cases", "misaligned:1.2", "--repeats", "1"]) == 0
+    rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rec["bench"] == "bound_cost" and rec["pair"] == "misaligned" and rec["K"] == 1.2
+    assert rec["time_ratio_vs_unconstrained"] == pytest.approx(rec["bounded_seconds"] / rec["unconstrained_seconds"],
+                                                               rel=1e-2)
+    # the bound holds and is certified
+    assert rec["certified"] and 1.15 < rec["k_max"] <= 1.2 * 1.01 and rec["bounded_folds"] == 0
+    assert rec["projections"] >= 1 and rec["bounded_epe_mean_px"] < 0.06

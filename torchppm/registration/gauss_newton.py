@@ -26,9 +26,11 @@ B-splines by two dense products per band (:func:`separable_gram`).
 Each step solves ``(H + lambda diag H) d = -grad`` (Levenberg-Marquardt) and keeps the
 candidate only when it satisfies the distortion bound on all of ``Z`` (no cone program: a
 :meth:`~torchppm.registration.constraint.LevelProjection.feasible` check) and lowers the loss;
-otherwise ``lambda`` grows and the step shrinks towards a scaled gradient step. A pair whose
-candidates keep hitting the bound (the bound is active: the optimum is on it) continues the
-level with Adam and the projection (:class:`~torchppm.registration.newton_optimizer.GaussNewtonOptimizer`,
+otherwise ``lambda`` grows and the step shrinks towards a scaled gradient step. Where the
+candidates keep hitting the bound (the bound is active: the optimum is on it), a stopped
+candidate is projected onto the bound (:func:`lm_step`'s ``repair``) while such steps converge,
+else the pair continues the level with Adam and the projection
+(:class:`~torchppm.registration.newton_optimizer.GaussNewtonOptimizer`,
 :class:`~torchppm.registration.optimizer.LevelOptimizer`).
 """
 from __future__ import annotations

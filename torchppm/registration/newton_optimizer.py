@@ -3,9 +3,14 @@ the choice of a registration's optimiser.
 
 :class:`GaussNewtonOptimizer` takes one Levenberg-Marquardt step per pair and iteration (every
 pixel, or a fixed stride sub-lattice on very large levels); a candidate is kept only when it
-satisfies the distortion bound on all of ``Z`` and lowers the loss. A pair whose candidates
-keep hitting the bound continues the level with :class:`~torchppm.registration.optimizer.LevelOptimizer`'s
-Adam and the projection, on the level's random sub-lattices where the level has them.
+satisfies the distortion bound on all of ``Z`` and lowers the loss. Where the bound stops
+:data:`BOUND_HITS` candidates (the optimum is on it), the pair tries :data:`PROBE_STEPS`
+*projected* steps (a stopped candidate is replaced by its projection onto the bound, the cone
+program of :class:`~torchppm.registration.constraint.LevelProjection`): kept when they
+converge, otherwise undone (map, loss and projection state) and the pair continues the level
+with :class:`~torchppm.registration.optimizer.LevelOptimizer`'s Adam and the projection, on the
+level's random sub-lattices where the level has them; projected steps that stop while still
+gaining (:data:`STALLED_GAIN`) hand over to Adam too.
 """
 from __future__ import annotations
 
