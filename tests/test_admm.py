@@ -286,6 +286,37 @@ def test_intermediate_projections_are_within_the_slack_and_never_the_last_good_m
         proj.project(th, proj.new_state(), slack=-0.1)
 
 
+def test_capped_projections_return_a_map_within_the_slack_or_fail_without_an_exact_solve(monkeypatch):
+    """``exact=False``: only the capped ADMM iterations; an answer within K (1 + slack) on Z comes
+    back (checked against the map's own distortion), one beyond it is a failure that returns the
+    input and never reaches the exact rounds (no uncapped solve, no Clarabel)."""
+    import torchppm.projection_rounds as PR
+
+    basis = BSplineBasis(DOM, (10, 10))
+    K, slack = 2.0, 0.02
+    g = torch.Generator().manual_seed(2)
+    near = PlanarMap(basis).theta().detach()[0].to(F64)
+    near[: basis.n] += 0.06 * torch.randn(basis.n, 2, generator=g, dtype=F64)
+    far = PlanarMap(basis).theta().detach()[0].to(F64)
+    far[: basis.n] += 0.5 * torch.randn(basis.n, 2, generator=g, dtype=F64)
+    exact_rounds = []
+    monkeypatch.setattr(PR, "_solve_round", lambda *a, **k: exact_rounds.append(1) or (_ for _ in ()).throw(
+        AssertionError("an exact round ran")))
+    outcomes = []
+    for th in (near, far):
+        proj = Projector(basis, K=K, collocation=32)
+        t, r = proj.project(th, proj.new_state(), slack=slack, exact=False)
+        D = float(proj.distortion(t).max())
+        if r.solved:
+            assert D <= K * (1 + slack) and abs(D - r.max_distortion_after) < 1e-9 and not torch.equal(t, th)
+        else:
+            assert r.status == "capped" and torch.equal(t, th) and r.max_distortion_after > K * (1 + slack)
+        outcomes.append(r.solved)
+    assert outcomes == [True, False] and not exact_rounds
+    with pytest.raises(TypeError, match="exact"):
+        proj.project(near, proj.new_state(), slack=slack, exact="no")
+
+
 def test_batch_equals_one_by_one():
     basis, proj, idx, frames, th = _problem("iso", 3, m=20)
     _, _, idx2, frames2, th2 = _problem("iso", 4, m=12)  # another active set size: padded

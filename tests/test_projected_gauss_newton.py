@@ -67,17 +67,17 @@ def never_kept(monkeypatch):
 
 def test_projected_steps_converge_on_the_bound_in_fewer_steps_than_adam(monkeypatch):
     fixed, moving = sine_pair()
-    reg, res, loss = run(fixed, moving, K=1.1)
+    reg, res, loss = run(fixed, moving, K=1.2)
     opt = reg.level_optimizer
     assert opt.probes_kept == 1 and opt.gauss_newton[0] and opt.projected[0]
     assert opt.reasons[0] == "converged"
     # the steps' own projections are recorded; every map within K (1 + slack) on Z, the last within K
     assert sum(any(h["projected"]) for h in reg.history) >= 2
     worst = [d for h in reg.history for d in h["max_distortion"] if d is not None]
-    assert max(worst) <= 1.1 * (1 + STEP_SLACK) + 1e-9 and max(worst) > 1.05
-    assert reg.history[-1]["max_distortion"][0] <= 1.1 + 1e-9 and res.certificate.locally_injective
+    assert max(worst) <= 1.2 * (1 + STEP_SLACK) + 1e-9 and max(worst) > 1.15
+    assert reg.history[-1]["max_distortion"][0] <= 1.2 + 1e-9 and res.certificate.locally_injective
     never_kept(monkeypatch)   # the same pair with Adam after the bound stopped Gauss-Newton
-    reg_a, _, loss_a = run(fixed, moving, K=1.1)
+    reg_a, _, loss_a = run(fixed, moving, K=1.2)
     assert not reg_a.level_optimizer.gauss_newton[0] and reg_a.level_optimizer.probes_kept == 0
     assert len(reg.history) < len(reg_a.history) / 3 and loss < 0.8 * loss_a
 

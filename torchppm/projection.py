@@ -292,7 +292,7 @@ class Projector:
     # ------------------------------------------------------------------ projection
     def project(self, theta_hat: torch.Tensor, state: ProjectionState,
                 handles: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
-                slack: float = 0.0) -> Tuple[torch.Tensor, ProjectionReport]:
+                slack: float = 0.0, exact: bool = True) -> Tuple[torch.Tensor, ProjectionReport]:
         """Project one map. ``theta_hat: (n + 3, 2)``; returns ``(theta (n + 3, 2), report)``.
 
         ``state`` (from :meth:`new_state`) is updated in place. On a solver failure the last
@@ -310,6 +310,10 @@ class Projector:
         start and its answer is returned (``report.inexact``) when its distortion on ``Z`` is at
         most ``K (1 + slack)``; it does not become the state's last good map. Otherwise, or when
         the answer is within ``K``, the projection is the exact one (continued from there).
+        ``exact=False`` (with ``slack > 0``): only those capped iterations, for a caller that needs
+        a map within the bound rather than the closest one (projected Gauss-Newton candidates):
+        their answer is returned when within ``K (1 + slack)``, else the report says
+        ``solved=False`` (status ``"capped"``) and ``theta_hat`` comes back.
         """
         t0 = time.perf_counter()
         th = self._theta(theta_hat, "theta_hat")
@@ -317,13 +321,14 @@ class Projector:
             raise TypeError(f"state: expected a ProjectionState (Projector.new_state), got {type(state).__name__}")
         hard = None if handles is None else _check_handles(handles)
         slack = check_number(slack, "slack", lo=0.0)
+        exact = check_bool(exact, "exact")
         ok, before, D = self._check(th, state, hard)
         if ok:
             return th, ProjectionReport(True, "skipped", 0, len(state.active), before, before,
                                         time.perf_counter() - t0, solver=self.solver)
         from .projection_rounds import solve_rounds
 
-        return solve_rounds(self, th, state, hard, D, before, t0, slack)
+        return solve_rounds(self, th, state, hard, D, before, t0, slack, exact)
 
     def check(self, theta: torch.Tensor, state: ProjectionState) -> Tuple[bool, float]:
         """Whether ``theta: (n + 3, 2)`` satisfies the bound on all of ``Z`` (no solve), and its max

@@ -23,9 +23,9 @@ log = logging.getLogger("torchppm.projection")
 
 def solve_rounds(self: Projector, th: torch.Tensor, state: ProjectionState,
                  hard: Optional[Tuple[torch.Tensor, torch.Tensor]], D: torch.Tensor, before: float,
-                 t0: float, slack: float = 0.0) -> Tuple[torch.Tensor, ProjectionReport]:
+                 t0: float, slack: float = 0.0, exact: bool = True) -> Tuple[torch.Tensor, ProjectionReport]:
     """The cone-program rounds of :meth:`~torchppm.projection.Projector.project` for a map ``th``
-    above the bound (``D``: its distortion on ``Z``, max ``before``; ``slack``: see there)."""
+    above the bound (``D``: its distortion on ``Z``, max ``before``; ``slack``, ``exact``: see there)."""
     coll = self.colloc
     # insert the local maxima above K_high and every violated point (no removal yet)
     state.active = coll.update(state.active, D, self.K, remove=False, add_violated=True)
@@ -35,9 +35,12 @@ def solve_rounds(self: Projector, th: torch.Tensor, state: ProjectionState,
     for rounds in range(1, self.max_rounds + 1):
         idx = coll.constrained(state.active)
         pts, frames = self._prepared.subset(idx), state.active.frames[idx]
+        if rounds > 1 and not exact:   # capped: one round only
+            return th, ProjectionReport(False, "capped", rounds - 1, int(idx.numel()), before, after,
+                                        time.perf_counter() - t0, solver=used, inexact=True)
         res = None
         if rounds == 1 and slack > 0 and hard is None and self.admm is not None:
-            res, quick = _inexact_round(self, state, pts, frames, idx, th, slack, before, t0)
+            res, quick = _inexact_round(self, state, pts, frames, idx, th, slack, before, t0, exact)
             if quick is not None:
                 return quick
         if res is None:
@@ -85,11 +88,13 @@ def _admm(proj: Projector, state: ProjectionState, pts: PreparedPoints, frames: 
 
 def _inexact_round(proj: Projector, state: ProjectionState, pts: PreparedPoints, frames: torch.Tensor,
                    idx: torch.Tensor, th: torch.Tensor, slack: float, before: float,
-                   t0: float) -> Tuple[Any, Optional[Tuple[torch.Tensor, ProjectionReport]]]:
+                   t0: float, exact: bool = True) -> Tuple[Any, Optional[Tuple[torch.Tensor, ProjectionReport]]]:
     """:data:`INEXACT_ITER` warm-started ADMM iterations on the constrained points ``idx``:
     ``(result, None)`` when they converged (the round's result, as an uncapped solve's), ``(None,
     (theta, report))`` when their answer is above ``K`` but within ``K (1 + slack)`` on ``Z``, else
-    ``(None, None)`` (the exact round continues from the warm start)."""
+    ``(None, None)`` (the exact round continues from the warm start). Not ``exact``: an answer
+    within ``K`` is taken as it is too, and one beyond the slack is a failure (``(None, (th,
+    report))``, ``report.solved`` false, status ``"capped"``)."""
     res = _admm(proj, state, pts, frames, idx, th, INEXACT_ITER)
     if res.ok:
         return res, None
@@ -97,7 +102,10 @@ def _inexact_round(proj: Projector, state: ProjectionState, pts: PreparedPoints,
     J = proj.jacobians(theta)
     D = proj.distortion(theta, J)
     after = float(D.max())
-    if not proj.K_accept < after <= proj.K * (1.0 + slack):
+    if not exact and after > proj.K * (1.0 + slack):
+        return None, (th, ProjectionReport(False, "capped", 1, int(idx.numel()), before, after,
+                                           time.perf_counter() - t0, solver="admm", inexact=True))
+    if exact and not proj.K_accept < after <= proj.K * (1.0 + slack):
         # beyond the slack, or within K: the exact round goes on (a feasible iterate that has
         # not converged is continued to the optimum, which warm-starts the next projections better:
         # bundled swirl at K=2 4.6-5.4 s when such iterates were taken as they are, 3.8-4.0 s)

@@ -64,19 +64,21 @@ class LevelProjection:
         self._checked: List[Optional[Tuple[torch.Tensor, float]]] = [None] * theta.shape[0]
         self.bound_skips = 0
 
-    def project(self, b: int, theta: torch.Tensor, slack: float = 0.0) -> Tuple[Optional[torch.Tensor], Any]:
+    def project(self, b: int, theta: torch.Tensor, slack: float = 0.0,
+                exact: bool = True) -> Tuple[Optional[torch.Tensor], Any]:
         """Project pair ``b``'s map ``theta: (n + 3, 2)``; returns the projected ``(n + 3, 2)``
         (``None`` when the solve was skipped: the map is kept) and the
         :class:`~torchppm.projection.ProjectionReport`; ``slack > 0``: an intermediate
-        projection, within ``K (1 + slack)`` (:meth:`Projector.project <torchppm.projection.
-        Projector.project>`; not with hard landmarks)."""
+        projection, within ``K (1 + slack)``, ``exact=False``: capped (:meth:`Projector.project
+        <torchppm.projection.Projector.project>`; not with hard landmarks)."""
         theta = theta.detach().cpu()
         bound = None if self.handles is not None else self._proved(b, theta)
         if bound is not None:
             return None, ProjectionReport(True, "skipped", 0, len(self.states[b].active), bound, bound, 0.0)
         try:
             t, r = self.projector.project(theta, self.states[b], handles=self.handles,
-                                          slack=slack if self.handles is None else 0.0)
+                                          slack=slack if self.handles is None else 0.0,
+                                          exact=exact or self.handles is not None)
         except InfeasibleError as exc:
             if self.handles is None or isinstance(exc, LandmarkError):
                 raise

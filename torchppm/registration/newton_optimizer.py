@@ -266,9 +266,10 @@ class GaussNewtonOptimizer(LevelOptimizer):
 
     def _project(self, b: int, coeffs: torch.Tensor) -> Optional[torch.Tensor]:
         """The coefficients of pair ``b``'s candidate ``coeffs`` projected onto the bound (an
-        intermediate projection with :attr:`slack`), ``None`` where the projection failed."""
+        intermediate projection with :attr:`slack`, capped: a candidate far outside the bound is
+        rejected rather than projected at length), ``None`` where the projection failed."""
         theta = torch.cat([coeffs, self.affine(b).detach().T.to(coeffs)], dim=0)
-        t, rep = self.projection.project(b, theta, self.slack)
+        t, rep = self.projection.project(b, theta, self.slack, exact=self.slack <= 0)
         if not rep.solved or rep.kept_previous:
             return None
         out = coeffs if t is None else t[:coeffs.shape[0]].to(coeffs)
