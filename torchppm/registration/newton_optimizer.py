@@ -50,13 +50,13 @@ BOUND_HITS = 3
 #: or the loss down to ``PROBE_LEFT`` of its value in the two (a small-residual problem, Gauss-
 #: Newton's fast rate) -- else undone, and the pair continues with Adam (a large-residual problem
 #: where Gauss-Newton's rate is slow and Adam's steps find better basins). Measured (K=3 unless
-#: said): bundled ``misaligned`` at K=1.2 (init affine; gains 0.124, 0.0086): 3.3 -> 1.15 CPU s,
-#: EPE 0.051 -> 0.046 px (Adam from the converged map first raised the loss fivefold);
-#: ``smooth`` at K=1.1: 5.3 -> 2.8 s, 0.124 -> 0.060 px; ``multimodal`` (MI) at K=1.1: 5.1 ->
-#: 1.0 s, 0.120 -> 0.036 px; 48 x 48 sine warps at K=1.1 / 1.2 (gains 0.8-0.9, then 0.3-0.9):
-#: 4-7 iterations instead of 15-60, lower losses; ``swirl`` (gains 0.28, 0.13 and 0.16, 0.06:
-#: the loss to 0.63-0.79) keeps Adam, whose steps find the right basin (EPE 0.097 px; projected
-#: steps: 2.36 px)
+#: said; wall s, ``benchmarks/bound_cost.py``): bundled ``misaligned`` at K=1.2 (init affine;
+#: gains 0.124, 0.0086): 1.37 -> 0.57 s, EPE 0.051 -> 0.046 px (Adam from the converged map first
+#: raised the loss fivefold); ``smooth`` at K=1.1: 2.85 -> 0.93 s, 0.124 -> 0.059 px;
+#: ``multimodal`` (MI) at K=1.1: 3.47 -> 0.62 s, 0.120 -> 0.036 px; 48 x 48 sine warps at K=1.2
+#: (gains 0.8-0.9, then 0.3-0.9): 4 iterations instead of 12-60, lower losses; ``swirl`` (gains
+#: 0.28, 0.13 and 0.31, 0.16: the loss to 0.58-0.63) keeps Adam, whose steps find the right
+#: basin (EPE 0.097 px; projected steps: 2.36 px)
 PROBE_STEPS, PROBE_RATIO, PROBE_LEFT = 2, 0.2, 0.3
 #: projected candidates per projected step after the probe (each a cone program; a step whose
 #: candidates all fail to lower the loss: :data:`STALLED_GAIN`). Bundled ``smooth``
