@@ -45,7 +45,8 @@ MAX_PIXELS = 262144
 #: (:data:`PROBE_STEPS`) and, where they do not converge, continues with Adam
 BOUND_HITS = 3
 #: projected Levenberg-Marquardt steps tried when the bound binds (a candidate it stops is
-#: projected onto it, exactly): kept when they converge -- the gain (relative decrease of the
+#: replaced by its capped projection onto it, :meth:`GaussNewtonOptimizer._project`): kept when
+#: they converge -- the gain (relative decrease of the
 #: loss) of the second at most ``PROBE_RATIO`` of the first's (near the optimum on the bound),
 #: or the loss down to ``PROBE_LEFT`` of its value in the two (a small-residual problem, Gauss-
 #: Newton's fast rate) -- else undone, and the pair continues with Adam (a large-residual problem
@@ -59,8 +60,9 @@ BOUND_HITS = 3
 #: basin (EPE 0.097 px; projected steps: 2.36 px)
 PROBE_STEPS, PROBE_RATIO, PROBE_LEFT = 2, 0.2, 0.3
 #: projected candidates per projected step after the probe (each a cone program; a step whose
-#: candidates all fail to lower the loss: :data:`STALLED_GAIN`). Bundled ``smooth``
-#: at K=1.1: its finest level's steps took 2-6 projections of 26-340 ms for gains of about 1 %
+#: candidates all fail to lower the loss: :data:`STALLED_GAIN`). Bundled ``smooth`` at K=1.1
+#: (exact projections then): its finest level's steps took 2-6 projections of 26-340 ms for
+#: gains of about 1 %
 PROJECTED_TRIALS = 2
 #: a projected step none of whose candidates lowers the loss ends the pair's level (converged on
 #: the bound) when the step before gained less than this, else the pair continues with Adam (a
@@ -286,7 +288,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
         """Try :data:`PROBE_STEPS` projected Levenberg-Marquardt steps of pair ``b`` from the
         damping ``lam`` (that of the step the bound stopped): kept (the pair goes on with them,
         :attr:`projected`) when they converge (:data:`PROBE_RATIO`, :data:`PROBE_LEFT`), else
-        undone (the pair and its loss as before)."""
+        undone (the pair, its loss and its projection state as before)."""
         saved = (self.theta(b), self._current[b], self._lam[b], self._min[b], self._best[b])
         state = self.projection.snapshot(b)
         self.projected[b], self._lam[b] = True, lam
