@@ -23,12 +23,13 @@ EXIT_STATUS_HELP = ("exit status: 0 certified (and within --K-max when given), 1
 log = logging.getLogger("torchppm")
 
 
-def read(path: str, label: str = "image"):
-    """Read the image file ``path`` (argument ``label``) as ``(C, H, W)``; a user error if unreadable."""
+def read(path: str, label: str = "image", with_meta: bool = False):
+    """Read the image file ``path`` (argument ``label``) as ``(C, H, W)`` (``with_meta``: and its
+    :class:`~torchppm.images.ImageMeta`, from the same read); a user error if unreadable."""
     from ..images import read_image
 
     try:
-        return read_image(path)
+        return read_image(path, with_meta=with_meta)
     except (ValueError, OSError, ImportError) as exc:  # ImportError: a medical format without SimpleITK
         msg = str(exc)
         raise CLIError(msg if msg.startswith("image:") else f"{label}: {msg}") from exc

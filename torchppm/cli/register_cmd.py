@@ -49,22 +49,12 @@ def _itk_writer(res, suffix: str, fixed_meta, moving_meta):
     return w
 
 
-def _meta(path: str, label: str):
-    """The :class:`~torchppm.images.ImageMeta` of the image file ``path``."""
-    from ..images import read_image
-
-    try:
-        return read_image(path, with_meta=True)[1]
-    except (ValueError, OSError, ImportError) as exc:
-        raise CLIError(f"{label}: {exc}") from exc
-
-
 def cmd_register(args) -> int:
     out = Outputs(inputs={"FIXED": args.fixed, "MOVING": args.moving})
     declare_register_outputs(out, args.out, args.report, args.figure, args.field, args.save_map)
     _declare_itk(out, args.itk_transform)
-    fixed, moving, masks = registration_inputs(read(args.fixed, "fixed"), read(args.moving, "moving"))
-    fixed_meta, moving_meta = _meta(args.fixed, "fixed"), _meta(args.moving, "moving")
+    (fixed, fixed_meta), (moving, moving_meta) = read(args.fixed, "fixed", True), read(args.moving, "moving", True)
+    fixed, moving, masks = registration_inputs(fixed, moving)
     from ..images import pair_spacing
 
     spacing = pair_spacing(fixed_meta, moving_meta)
