@@ -347,7 +347,6 @@ class ProjectionADMM:
             return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D, polished)
         a, tol = S.alpha, 1e-6 * max(1.0, self.K)
         tried = np.zeros(B, bool)   # maps whose warm start was polished: not again after one iteration
-        periodic = max_iter is None   # a capped solve (an intermediate projection): no periodic polish
         if polishing and warmed.any():   # the warm start's own pieces first
             self._try_polish(warmed, D, xu, z, u, rho, points, res, done, polished, 0)
             tried = warmed.copy()
@@ -367,7 +366,7 @@ class ProjectionADMM:
             un = v - zn
             Tw = xp.cat([zn, un], 1).reshape(B, -1)
             w_next = Tw if AA is None else AA.step(w, Tw)
-            if polishing and ((it == 1 and (~done & ~tried).any()) or (periodic and it % S.polish_every == 0)):
+            if polishing and ((it == 1 and (~done & ~tried).any()) or it % S.polish_every == 0):
                 self._try_polish(~done & ~tried if it == 1 else ~done, D, xu, zn, un, rho, points, res, done,
                                  polished, it)
                 if done.all():
