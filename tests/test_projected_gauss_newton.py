@@ -131,3 +131,15 @@ def test_bound_cost_benchmark_prints_one_line_per_case_with_its_ratio(capsys):
     # the bound holds and is certified
     assert rec["certified"] and 1.15 < rec["k_max"] <= 1.2 * 1.01 and rec["bounded_folds"] == 0
     assert rec["projections"] >= 1 and rec["bounded_epe_mean_px"] < 0.06
+
+
+def test_a_batch_takes_the_same_projected_steps_as_its_pairs_one_by_one():
+    (f1, m1), (f2, m2) = sine_pair(), sine_pair(amp=0.03, seed=5)
+    reg = Registration(torch.stack([f1, f2])[:, None], torch.stack([m1, m2])[:, None], metric="ncc", grid=6,
+                       levels=1, K=1.2, max_iter=60, collocation=16, optimizer="gauss-newton")
+    res = reg.run()
+    assert reg.level_optimizer.projected == [True, False]   # the second pair never reaches the bound
+    for i, (f, m) in enumerate(((f1, m1), (f2, m2))):
+        one, res1, _ = run(f, m, K=1.2)
+        assert one.level_optimizer.projected[0] == reg.level_optimizer.projected[i]
+        assert torch.allclose(res1.displacement[0], res.displacement[i], atol=1e-5)
