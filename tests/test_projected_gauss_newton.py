@@ -86,7 +86,8 @@ def test_a_probe_that_does_not_converge_is_undone(monkeypatch):
     never_kept(monkeypatch)
     undone, projections = [], []
     probe, project = NO.GaussNewtonOptimizer._probe, NO.GaussNewtonOptimizer._project
-    monkeypatch.setattr(NO.GaussNewtonOptimizer, "_project", lambda self, b, c: projections.append(1) or project(self, b, c))
+    monkeypatch.setattr(NO.GaussNewtonOptimizer, "_project",
+                        lambda self, b, c: projections.append(1) or project(self, b, c))
 
     def spy(self, b, loss, lam):
         st = self.projection.states[b]

@@ -231,3 +231,30 @@ def test_overlap_weight_in_closed_form_equals_grid_sample_of_ones():
         grid = torch.rand(2, 30, 40, 2, generator=g) * 2.6 - 1.3
         ref = F.grid_sample(torch.ones(2, 1, H, W), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
         torch.testing.assert_close(_inside_weight(grid, (H, W)), ref[:, 0], rtol=0, atol=3e-7)
+
+
+@pytest.mark.parametrize("metric", ["ncc", "ssd"])
+def test_float32_metric_matches_float64_in_value_and_gradient(metric):
+    """Registration evaluates NCC / SSD / MI in float32 (``levels.FLOAT32_METRICS``): on a level
+    with a non-trivial map the loss and its gradient in the coefficients agree with float64's."""
+    from torchppm import BSplineBasis
+    from torchppm.registration.levels import FLOAT32_METRICS
+    from torchppm.registration.schedule import LevelSpec
+
+    g = torch.Generator().manual_seed(3)
+    n = 64
+    fixed = torch.nn.functional.avg_pool2d(torch.rand(1, 1, n, n, generator=g), 5, 1, 2)
+    moving = torch.roll(fixed, (2, 1), (-2, -1))
+    spec = LevelSpec((n, n), BSplineBasis(Domain.from_shape(n, n), (8, 8)), 0.0)
+    coeffs = 0.01 * torch.randn(1, spec.basis.n, 2, generator=g, dtype=torch.float64)
+    eye = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0]]], dtype=torch.float64)
+    out = {}
+    for f32 in (True, False):
+        obj = LevelObjective(spec, fixed, moving, None, get_metric(metric), f32, alpha=1e-4)
+        leaf = coeffs.clone().requires_grad_(True)
+        v = obj(leaf, eye, slice(0, 1)).sum()
+        v.backward()
+        out[f32] = (float(v), leaf.grad)
+    assert metric in FLOAT32_METRICS and "lncc" not in FLOAT32_METRICS
+    assert out[True][0] == pytest.approx(out[False][0], rel=1e-5) and out[True][0] != out[False][0]
+    assert torch.allclose(out[True][1], out[False][1], rtol=1e-4, atol=1e-6 * float(out[False][1].abs().max()))

@@ -28,9 +28,9 @@ from .optimizer import LevelOptimizer
 from .sampling import SubLattice
 from .schedule import LevelSpec, level_collocation, level_landmark_weight, transfer
 
-__all__ = ["Level", "MAX_NODAL_CONDITION", "MAX_PROJECTED", "PROJECT_EVERY", "STEP_SLACK", "build_level", "checked",
-           "end_converged", "end_pair", "level_objective", "nodal_matrix", "projected_fraction", "settle", "step_items",
-           "sync_map"]
+__all__ = ["FLOAT32_METRICS", "Level", "MAX_NODAL_CONDITION", "MAX_PROJECTED", "PROJECT_EVERY", "STEP_SLACK",
+           "build_level", "checked", "end_converged", "end_pair", "level_objective", "nodal_matrix", "projected_fraction",
+           "settle", "step_items", "sync_map"]
 
 #: the projections between a level's steps are intermediate (:meth:`Projector.project
 #: <torchppm.projection.Projector.project>` with this ``slack``: at most
@@ -52,6 +52,13 @@ MAX_PROJECTED = 0.1
 #: steps is a larger correction (finest level 44 -> 75 ms each) and the free steps find a better
 #: basin in more steps (EPE 0.57 -> 0.37, 4.8 -> 8.5 s)
 PROJECT_EVERY = 3
+#: metrics evaluated in float32 on a level (:class:`~torchppm.registration.objective.LevelObjective`'s
+#: ``float32_metric``; the field and the bending energy stay float64). NCC in float64 took 5.5 ms of
+#: a 256^2 level's loss and gradient, 3.6 ms in float32 (the values agree to 4e-9 relative); on the
+#: bundled pairs the same iterations and EPE to 1e-4 px (smooth 13 steps instead of 14), wall s
+#: swirl 1.35 -> 1.03, misaligned 0.50 -> 0.33, smooth 0.20 -> 0.14, swirl at K=2 4.7 -> 4.0.
+#: LNCC stays float64 (its box sums of squares over windows)
+FLOAT32_METRICS = ("ncc", "ssd", "mi")
 
 
 class Level(NamedTuple):
@@ -83,7 +90,7 @@ def level_objective(reg: Any, spec: LevelSpec) -> LevelObjective:
     if reg.landmarks is not None and reg._handles is None:  # soft; hard ones are met by the projection
         w = level_landmark_weight(float(reg.landmark_weight), spec.basis, reg.levels[-1].basis)
         lm = (reg.landmarks[0].to(reg.device), reg.landmarks[1].to(reg.device), w) if w > 0 else None
-    return LevelObjective(spec, fixed, moving, reg.mask, reg.metric, float32_metric=reg.metric_name == "mi",
+    return LevelObjective(spec, fixed, moving, reg.mask, reg.metric, float32_metric=reg.metric_name in FLOAT32_METRICS,
                           alpha=reg.alpha, moving_mask=reg.moving_mask, overlap=reg.overlap, landmarks=lm)
 
 

@@ -61,9 +61,9 @@ class LevelObjective:
             resampled to the level by :func:`~torchppm.registration.schedule.pyramid_level`.
         mask: optional ``(1 | B, 1, H, W)`` weights of the fixed image for the metric.
         metric: ``metric(a, b[, mask=])`` -> ``(b,)`` loss (:func:`torchppm.metrics.get_metric`).
-        float32_metric: evaluate the metric in float32 (mutual information: its Parzen histogram
-            is far coarser than float32 rounding); otherwise float64, since float32 rounding is
-            the noise floor of the metric at the identity.
+        float32_metric: evaluate the metric in float32 (registration does for NCC, SSD and MI:
+            :data:`~torchppm.registration.levels.FLOAT32_METRICS`; MI's Parzen histogram is far
+            coarser than float32 rounding, NCC's float32 value agrees to ~1e-8); otherwise float64.
         alpha: weight of the bending energy ``E_bh`` (eq. 31).
         interp: ``grid_sample`` mode of the moving image. Bicubic (C1) by default: bilinear
             sampling has kinks at the pixel centres, exactly where the identity sits, and Adam
