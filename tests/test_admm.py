@@ -317,6 +317,38 @@ def test_capped_projections_return_a_map_within_the_slack_or_fail_without_an_exa
         proj.project(near, proj.new_state(), slack=slack, exact="no")
 
 
+def test_after_a_failed_admm_round_on_many_points_the_next_goes_to_clarabel(monkeypatch):
+    """A state whose last exact ADMM round failed on more points than ``ADMM_MAX_POINTS * 2 nc``
+    sends its next such round to Clarabel directly (no ADMM solve, no fallback counted) and tries
+    ADMM again on the one after; the answers are within K on Z either way."""
+    basis = BSplineBasis(DOM, (4, 4))                     # 16 functions: 32 variables
+    g = torch.Generator().manual_seed(5)
+    th = PlanarMap(basis).theta().detach()[0].to(F64)
+    th[: basis.n] += 0.4 * torch.randn(basis.n, 2, generator=g, dtype=F64)
+    calls = []
+    solve = ProjectionADMM.solve
+    monkeypatch.setattr(ProjectionADMM, "solve", lambda self, *a, **k: calls.append(1) or solve(self, *a, **k))
+    # an ADMM that cannot finish (one iteration, no polish): its failure sets the flag
+    proj = Projector(basis, K=1.5, collocation=16, admm_settings=ADMMSettings(max_iter=1, polish=False))
+    st = proj.new_state()
+    reports = []
+    for _ in range(3):
+        calls.clear()
+        t, r = proj.project(th, st)
+        assert r.solved and float(proj.distortion(t).max()) <= 1.5 + 1e-6 and r.active > 32
+        reports.append((len(calls), r.solver, r.fallbacks, st.admm_failed))
+        st.theta_good = None
+    # 1: ADMM tried and failed -> Clarabel, flag set; 2: Clarabel directly, flag cleared; 3: ADMM again
+    assert reports == [(1, "clarabel", 1, True), (0, "clarabel", 0, False), (1, "clarabel", 1, True)]
+    # few points (at most 2 nc): the flag never sends a round past ADMM
+    small = Projector(basis, K=1.5, collocation=4, admm_settings=ADMMSettings(max_iter=1, polish=False))
+    st = small.new_state()
+    st.admm_failed = True
+    calls.clear()
+    _, r = small.project(th, st)
+    assert r.active <= 32 and calls and not st.admm_failed
+
+
 def test_batch_equals_one_by_one():
     basis, proj, idx, frames, th = _problem("iso", 3, m=20)
     _, _, idx2, frames2, th2 = _problem("iso", 4, m=12)  # another active set size: padded

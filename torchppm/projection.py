@@ -38,7 +38,7 @@ from .mapping import PlanarMap
 from .socp import (PROJECTION_SOLVERS, ADMMSettings, ADMMWarm, DistortionSOCP, PreparedPoints, ProjectionADMM,
                    ReducedProjection)
 
-__all__ = ["ADMM_MAX_ITER", "INEXACT_ITER", "Projector", "ProjectionReport", "ProjectionState", "project_"]
+__all__ = ["ADMM_MAX_ITER", "ADMM_MAX_POINTS", "INEXACT_ITER", "Projector", "ProjectionReport", "ProjectionState", "project_"]
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,16 @@ log = logging.getLogger(__name__)
 #: levels, :func:`~torchppm.registration.schedule.level_collocation`; more than ten minutes
 #: without either)
 ADMM_MAX_ITER = 250
+#: an exact round with more constrained points than this many times the ``2 nc`` variables, after
+#: such a round's ADMM failed (ran to :data:`ADMM_MAX_ITER`), goes to Clarabel without trying
+#: ADMM; the next one tries ADMM again. The polish declines those rounds (more pieces than
+#: variables, :mod:`torchppm.socp.polish`), so the iterations alone must converge, and on heavily
+#: constrained maps they often do not: a generated 256^2 pair at K=1.1 (973-1488 points on 361
+#: functions) failed every attempt, 210-560 ms each before the Clarabel solve (one projection
+#: 1.74 s with three of them). Sending every such round to Clarabel was slower where ADMM solves
+#: them (bundled ``misaligned`` at K=1.05: its middle level 0.25 s of ADMM became 0.88 s of
+#: Clarabel); ``swirl`` at K=2 (~500 points on 361 functions) is below the limit
+ADMM_MAX_POINTS = 1.0
 #: an intermediate projection (``slack > 0``): ADMM iterations from the warm start before its
 #: answer is taken if within ``K (1 + slack)`` on ``Z`` (else the exact projection goes on from there)
 INEXACT_ITER = 40
@@ -99,6 +109,9 @@ class ProjectionState:
         active: the :class:`~torchppm.collocation.ActiveSet` (``Z'`` and the frames on all of ``Z``).
         theta_good: ``(n + 3, 2)`` the last map that passed the check on ``Z`` (``None``: none yet).
         warm: the ADMM iterates of the last solve (``solver="admm"``), or ``None``.
+        admm_failed: the last exact ADMM round on a problem of more points than
+            :data:`ADMM_MAX_POINTS` times the variables failed (the next such round goes to
+            Clarabel directly, the one after tries ADMM again).
 
     >>> from torchppm import BSplineBasis, Domain
     >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), K=2.0, collocation=8)
@@ -110,6 +123,7 @@ class ProjectionState:
     active: ActiveSet
     theta_good: Optional[torch.Tensor] = None
     warm: Optional[ADMMWarm] = None
+    admm_failed: bool = False
 
 
 class Projector:

@@ -13,7 +13,7 @@ from typing import Any, Optional, Tuple
 import torch
 
 from .distortion import similarity_parts
-from .projection import INEXACT_ITER, ProjectionReport, ProjectionState, Projector
+from .projection import ADMM_MAX_POINTS, INEXACT_ITER, ProjectionReport, ProjectionState, Projector
 from .socp import InfeasibleError, PreparedPoints, Prox
 
 __all__ = ["solve_rounds"]
@@ -132,9 +132,12 @@ def _solve_round(proj: Projector, state: ProjectionState, pts: PreparedPoints, f
     if hard is not None:  # hard handles: Clarabel with equality constraints
         res = proj.hard_socp.solve(pts, frames, *hard, prox=prox)
         used = "clarabel"
+    elif proj.admm is not None and state.admm_failed and len(pts) > ADMM_MAX_POINTS * 2 * len(proj.admm.fc):
+        state.admm_failed = False   # Clarabel this time, ADMM again next time (ADMM_MAX_POINTS)
     elif proj.admm is not None:
         res = _admm(proj, state, pts, frames, idx, th)
         used = "admm"
+        state.admm_failed = not res.ok and len(pts) > ADMM_MAX_POINTS * 2 * len(proj.admm.fc)
         if not res.ok:
             log.info("projection: ADMM %s (violation %.3g); falling back to Clarabel", res.status, res.violation)
             fell_back = 1
