@@ -315,6 +315,8 @@ def test_capped_projections_return_a_map_within_the_slack_or_fail_without_an_exa
     assert outcomes == [True, False] and not exact_rounds
     with pytest.raises(TypeError, match="exact"):
         proj.project(near, proj.new_state(), slack=slack, exact="no")
+    with pytest.raises(ValueError, match="exact"):
+        proj.project(near, proj.new_state(), exact=False)
 
 
 def test_after_a_failed_admm_round_on_many_points_the_next_goes_to_clarabel(monkeypatch):

@@ -38,7 +38,8 @@ from .mapping import PlanarMap
 from .socp import (PROJECTION_SOLVERS, ADMMSettings, ADMMWarm, DistortionSOCP, PreparedPoints, ProjectionADMM,
                    ReducedProjection)
 
-__all__ = ["ADMM_MAX_ITER", "ADMM_MAX_POINTS", "INEXACT_ITER", "Projector", "ProjectionReport", "ProjectionState", "project_"]
+__all__ = ["ADMM_MAX_ITER", "ADMM_MAX_POINTS", "INEXACT_ITER", "Projector", "ProjectionReport", "ProjectionState",
+           "project_"]
 
 log = logging.getLogger(__name__)
 
@@ -336,6 +337,9 @@ class Projector:
         hard = None if handles is None else _check_handles(handles)
         slack = check_number(slack, "slack", lo=0.0)
         exact = check_bool(exact, "exact")
+        if not exact and not slack > 0:
+            raise ValueError(f"exact: False needs slack > 0 (the capped iterations of an intermediate "
+                             f"projection), got slack={slack!r}")
         ok, before, D = self._check(th, state, hard)
         if ok:
             return th, ProjectionReport(True, "skipped", 0, len(state.active), before, before,

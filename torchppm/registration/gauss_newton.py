@@ -349,8 +349,8 @@ def lm_step(x: torch.Tensor, value: float, grad: torch.Tensor, H: torch.Tensor, 
     lowers the loss (``evaluate(x) -> (value, grad)``), at most :data:`TRIALS`, or until
     ``max_hits`` candidates were not admissible. ``repair``: a candidate that is not admissible
     is replaced by ``repair(candidate)`` (an admissible point, e.g. its projection onto the
-    bound; ``None``: rejected); ``max_hits`` bounds these too. Returns ``((x, value, grad) of the accepted candidate or None,
-    the next lam, the candidates that were not admissible)``.
+    bound; ``None``: rejected); ``max_hits`` bounds these too. Returns ``((x, value, grad) of the
+    accepted candidate or None, the next lam, the candidates that were not admissible)``.
 
     >>> H = torch.diag(torch.tensor([2.0, 8.0], dtype=torch.float64))
     >>> f = lambda x: (float((x * x * torch.tensor([1.0, 4.0])).sum()), x * torch.tensor([2.0, 8.0]))

@@ -29,8 +29,8 @@ from .sampling import SubLattice
 from .schedule import LevelSpec, level_collocation, level_landmark_weight, transfer
 
 __all__ = ["FLOAT32_METRICS", "Level", "MAX_NODAL_CONDITION", "MAX_PROJECTED", "PROJECT_EVERY", "STEP_SLACK",
-           "build_level", "checked", "end_converged", "end_pair", "level_objective", "nodal_matrix", "projected_fraction",
-           "settle", "step_items", "sync_map"]
+           "build_level", "checked", "end_converged", "end_pair", "level_objective", "nodal_matrix",
+           "projected_fraction", "settle", "step_items", "sync_map"]
 
 #: the projections between a level's steps are intermediate (:meth:`Projector.project
 #: <torchppm.projection.Projector.project>` with this ``slack``: at most
