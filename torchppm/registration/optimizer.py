@@ -111,7 +111,13 @@ class LevelOptimizer:
 
     def step_projection(self, b: int) -> Any:
         """The projection report of pair ``b``'s last step when the step itself projected its
-        map (projected Gauss-Newton steps); ``None`` here."""
+        map (projected Gauss-Newton steps); ``None`` here.
+
+        >>> from torchppm import BSplineBasis, Domain
+        >>> opt = LevelOptimizer(PlanarMap(BSplineBasis(Domain.from_shape(8, 8), (4, 4))), lr=0.01, gain=1.0)
+        >>> opt.step_projection(0) is None
+        True
+        """
         return None
 
     def coeffs(self, b: int) -> torch.Tensor:
