@@ -35,9 +35,6 @@ def solve_rounds(self: Projector, th: torch.Tensor, state: ProjectionState,
     for rounds in range(1, self.max_rounds + 1):
         idx = coll.constrained(state.active)
         pts, frames = self._prepared.subset(idx), state.active.frames[idx]
-        if rounds > 1 and not exact:   # capped: one round only
-            return th, ProjectionReport(False, "capped", rounds - 1, int(idx.numel()), before, after,
-                                        time.perf_counter() - t0, solver=used, inexact=True)
         res = None
         if rounds == 1 and slack > 0 and hard is None and self.admm is not None:
             res, quick = _inexact_round(self, state, pts, frames, idx, th, slack, before, t0, exact)
@@ -59,6 +56,9 @@ def solve_rounds(self: Projector, th: torch.Tensor, state: ProjectionState,
             ok = True
             break
         state.active = coll.update(state.active, D2, self.K, remove=False, add_violated=True)
+        if not exact:   # capped: one round only
+            return th, ProjectionReport(False, "capped", rounds, int(idx.numel()), before, after,
+                                        time.perf_counter() - t0, solver=used, inexact=True)
     secs = time.perf_counter() - t0
     if ok:
         self._accept(state, theta, J2)
@@ -132,12 +132,12 @@ def _solve_round(proj: Projector, state: ProjectionState, pts: PreparedPoints, f
     if hard is not None:  # hard handles: Clarabel with equality constraints
         res = proj.hard_socp.solve(pts, frames, *hard, prox=prox)
         used = "clarabel"
-    elif proj.admm is not None and state.admm_failed and len(pts) > ADMM_MAX_POINTS * 2 * len(proj.admm.fc):
+    elif proj.admm is not None and state.admm_failed and _many_points(proj, pts):
         state.admm_failed = False   # Clarabel this time, ADMM again next time (ADMM_MAX_POINTS)
     elif proj.admm is not None:
         res = _admm(proj, state, pts, frames, idx, th)
         used = "admm"
-        state.admm_failed = not res.ok and len(pts) > ADMM_MAX_POINTS * 2 * len(proj.admm.fc)
+        state.admm_failed = not res.ok and _many_points(proj, pts)
         if not res.ok:
             log.info("projection: ADMM %s (violation %.3g); falling back to Clarabel", res.status, res.violation)
             fell_back = 1
@@ -154,3 +154,9 @@ def _solve_round(proj: Projector, state: ProjectionState, pts: PreparedPoints, f
         res = proj.socp.solve(pts, frames, prox=prox)
         used = "clarabel"
     return res, used, fell_back
+
+
+def _many_points(proj: Projector, pts: PreparedPoints) -> bool:
+    """More constrained points than :data:`~torchppm.projection.ADMM_MAX_POINTS` times the
+    ``2 nc`` variables of the projector's ADMM."""
+    return len(pts) > ADMM_MAX_POINTS * 2 * len(proj.admm.fc)

@@ -171,7 +171,6 @@ class GaussNewtonOptimizer(LevelOptimizer):
         self.projected: List[bool] = [False] * self.B
         #: pairs whose projected steps were kept (over the levels' pairs)
         self.probes_kept = 0
-        self._probing = False
         # per pair: the last projected candidate and its report, the step's accepted candidate
         self._projected: List[Optional[Tuple[torch.Tensor, Any]]] = [None] * self.B
         self._taken: List[Optional[torch.Tensor]] = [None] * self.B
@@ -202,11 +201,13 @@ class GaussNewtonOptimizer(LevelOptimizer):
             value.backward()
         return float(value.detach()), leaf.grad
 
+    def _candidate(self, b: int, coeffs: torch.Tensor) -> torch.Tensor:
+        """``(n + 3, 2)`` parameters of pair ``b`` with the candidate ``coeffs (n, 2)`` (its affine
+        part is fixed on a Gauss-Newton level)."""
+        return torch.cat([coeffs, self.affine(b).detach().T.to(coeffs)], dim=0)
+
     def _feasible(self, b: int, coeffs: torch.Tensor) -> bool:
-        if self.projection is None:
-            return True
-        theta = torch.cat([coeffs, self.affine(b).detach().T.to(coeffs)], dim=0)
-        return self.projection.feasible(b, theta)
+        return self.projection is None or self.projection.feasible(b, self._candidate(b, coeffs))
 
     def step(self, b: int, loss: Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]) -> float:
         """One Levenberg-Marquardt step of pair ``b`` (an Adam step once it switched); returns the
@@ -229,9 +230,11 @@ class GaussNewtonOptimizer(LevelOptimizer):
                 self._min[b], self._best[b] = math.inf, self.theta(b)
         return value
 
-    def _lm(self, b: int, loss: Callable[..., torch.Tensor]) -> Tuple[float, bool]:
+    def _lm(self, b: int, loss: Callable[..., torch.Tensor], projected_trials: int = PROJECTED_TRIALS
+            ) -> Tuple[float, bool]:
         """One Levenberg-Marquardt step of pair ``b`` (candidates the bound stops are projected
-        onto it once the pair takes :attr:`projected` steps); ``(the loss before, accepted)``."""
+        onto it, at most ``projected_trials``, once the pair takes :attr:`projected` steps);
+        ``(the loss before, accepted)``."""
         c = self.leaves[b][0].detach()
         if self._current[b] is None:
             self._current[b] = self._value_grad(b, loss, c)
@@ -248,8 +251,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
         accepted, self._lam[b], hits = lm_step(
             c, value, grad, H, self._lam[b], lambda x: self._value_grad(b, loss, x),
             admissible=lambda x: self._feasible(b, x),
-            max_hits=(TRIALS if self._probing else PROJECTED_TRIALS) if self.projected[b] else
-            BOUND_HITS - self._hits[b],
+            max_hits=projected_trials if self.projected[b] else BOUND_HITS - self._hits[b],
             repair=(lambda x: self._project(b, x)) if self.projected[b] else None)
         self.bound_hits += hits
         self._hits[b] += hits
@@ -270,8 +272,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
         """The coefficients of pair ``b``'s candidate ``coeffs`` projected onto the bound (an
         intermediate projection with :attr:`slack`, capped: a candidate far outside the bound is
         rejected rather than projected at length), ``None`` where the projection failed."""
-        theta = torch.cat([coeffs, self.affine(b).detach().T.to(coeffs)], dim=0)
-        t, rep = self.projection.project(b, theta, self.slack, exact=self.slack <= 0)
+        t, rep = self.projection.project(b, self._candidate(b, coeffs), self.slack, exact=self.slack <= 0)
         if not rep.solved or rep.kept_previous:
             return None
         out = coeffs if t is None else t[:coeffs.shape[0]].to(coeffs)
@@ -293,16 +294,12 @@ class GaussNewtonOptimizer(LevelOptimizer):
         state = self.projection.snapshot(b)
         self.projected[b], self._lam[b] = True, lam
         gains = []
-        self._probing = True   # every candidate of the probe's steps (TRIALS)
-        try:
-            for _ in range(PROBE_STEPS):
-                if not self._lm(b, loss)[1] or self._gain[b] <= 0.0:
-                    break
-                gains.append(self._gain[b])
-                if gains[-1] < self.tol:
-                    break
-        finally:
-            self._probing = False
+        for _ in range(PROBE_STEPS):   # every candidate of the probe's steps may be projected (TRIALS)
+            if not self._lm(b, loss, TRIALS)[1] or self._gain[b] <= 0.0:
+                break
+            gains.append(self._gain[b])
+            if gains[-1] < self.tol:
+                break
         left = math.prod(1.0 - g for g in gains)   # the loss after the steps over the loss before
         keep = (len(gains) >= 2 and (gains[-1] <= PROBE_RATIO * gains[0] or left <= PROBE_LEFT)
                 or bool(gains) and gains[-1] < self.tol)
