@@ -367,12 +367,20 @@ def _ncc_by_autograd(a, b, w, eps):
 
 @pytest.mark.parametrize("weights", ["none", "positive", "with_zeros"])
 @pytest.mark.parametrize("eps", [1e-8, 0.3])
-def test_ncc_gradient_matches_autograd_and_finite_differences(weights, eps):
+@pytest.mark.parametrize("ties", [False, True])
+def test_ncc_gradient_matches_autograd_and_finite_differences(weights, eps, ties):
+    """The closed-form gradient, range term included: with ``ties``, several pixels share each
+    image's max and min (saturated images; the range's gradient is split between them, as
+    autograd's amax / amin split it), one of them at a zero weight."""
     from torchppm.metrics.ssd_ncc import _NCC
 
     g = torch.Generator().manual_seed(7)
-    a = torch.rand(2, 3, 7, 6, dtype=torch.float64, generator=g).requires_grad_(True)
-    b = torch.rand(2, 3, 7, 6, dtype=torch.float64, generator=g).requires_grad_(True)
+    a = torch.rand(2, 3, 7, 6, dtype=torch.float64, generator=g)
+    b = torch.rand(2, 3, 7, 6, dtype=torch.float64, generator=g)
+    if ties:
+        for x in (a, b):
+            x[..., 1, 2:5], x[..., 0, 0], x[..., 4, 1:3] = 1.5, 1.5, -0.5
+    a.requires_grad_(True), b.requires_grad_(True)
     w = None
     if weights != "none":
         w = torch.rand(2, 1, 7, 6, dtype=torch.float64, generator=g) + 0.1
@@ -385,7 +393,7 @@ def test_ncc_gradient_matches_autograd_and_finite_differences(weights, eps):
     up = torch.randn(r.shape, dtype=torch.float64, generator=g)
     for x, y in zip(torch.autograd.grad(r, ins, up), torch.autograd.grad(r0, ins, up)):
         torch.testing.assert_close(x, y, rtol=0, atol=1e-13)
-    if weights != "with_zeros":  # at w = 0 the pixel selection of the range is not differentiable
+    if weights != "with_zeros" and not ties:  # at w = 0 or at ties the range is not differentiable
         assert torch.autograd.gradcheck(lambda *t: _NCC.apply(t[0], t[1], t[2] if len(t) > 2 else None, eps),
                                         tuple(ins), eps=1e-6, atol=1e-7)
 

@@ -170,7 +170,7 @@ class LevelObjective:
         if not self.overlap:
             return m
         if self.moving_mask is None:
-            if bool((grid.abs() <= 1.0).all()):
+            if float(grid.abs().amax()) <= 1.0:   # (a comparison of every entry costs ~5 products)
                 # every f(x) inside the moving image (corner pixel centres at +-1): the bilinear
                 # sample of ones is exactly 1 everywhere, so the weight is the fixed mask alone
                 return m
