@@ -107,23 +107,35 @@ class LevelObjective:
         # once here (float64, the numbers of grid_field) instead of at every step
         self._tables = (field_tables(self.basis, spec.shape, dtype=torch.float64, device=fixed.device)
                         if on_lattice(self.basis) else None)
+        # a float32 metric samples the moving image with a float32 field: computed in float32 too
+        # (the same tables, cast once)
+        self._tables32 = (None if self._tables is None or not float32_metric else
+                          {k: v.to(torch.float32) for k, v in self._tables.items()})
         Q = biharmonic_form(spec.basis)
         self.Q = torch.as_tensor(Q.toarray() if hasattr(Q, "toarray") else np.asarray(Q),
                                  dtype=torch.float64, device=fixed.device)
 
     def _field(self, coeffs: torch.Tensor, affine: torch.Tensor,
                sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
-        """The ``grid_sample`` field of the maps on the level's lattice (or its sub-lattice)."""
+        """The ``grid_sample`` field of the maps on the level's lattice (or its sub-lattice): in
+        float32 for a float32 metric on a lattice basis (the field ``grid_sample`` takes is float32
+        anyway; a float64 field and its gradient then cost 12 % of a 256 x 256 level's loss and
+        gradient: 4.39 -> 3.87 ms; the loss moves by ~1e-6 relative, the gradient by ~3e-5 of its
+        largest entry), else in the coefficients' dtype."""
         rows, cols = (None, None) if sub is None else sub
         if self._tables is None or coeffs.dtype != torch.float64:
             return grid_field(self.basis, coeffs, affine, self.spec.shape, rows, cols)
+        if self._tables32 is not None:
+            return field_from_tables(coeffs.to(torch.float32), affine.to(torch.float32),
+                                     self.tables(sub, torch.float32), self.basis.grid)
         return field_from_tables(coeffs, affine, self.tables(sub), self.basis.grid)
 
-    def tables(self, sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> Optional[Dict[str, torch.Tensor]]:
-        """The B-spline field tables of the level (:func:`~torchppm.warp.field_tables`, float64) on
-        its lattice or on the sub-lattice ``sub = (rows, cols)`` (the factors' rows / columns of
-        it); ``None`` for other bases."""
-        tab = self._tables
+    def tables(self, sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
+               dtype: torch.dtype = torch.float64) -> Optional[Dict[str, torch.Tensor]]:
+        """The B-spline field tables of the level (:func:`~torchppm.warp.field_tables`, float64, or
+        float32 for a float32 metric) on its lattice or on the sub-lattice ``sub = (rows, cols)``
+        (the factors' rows / columns of it); ``None`` for other bases."""
+        tab = self._tables32 if dtype == torch.float32 else self._tables
         if tab is None or sub is None:
             return tab
         r, c = sub[0].to(tab["by"].device), sub[1].to(tab["by"].device)
@@ -135,9 +147,7 @@ class LevelObjective:
         """Loss ``(b,)`` of the maps ``coeffs (b, n, 2)``, ``affine (b, 2, 3)`` for the pairs ``items``;
         with ``sub = (rows, cols)`` the similarity is evaluated on that sub-lattice of the level's
         pixels only (:class:`~torchppm.registration.sampling.SubLattice`)."""
-        # the field in the coefficients' dtype (float64), cast for grid_sample: a float32 field
-        # saves ~1% of the bundled demo's time (measured), so it is not worth its rounding
-        grid = self._field(coeffs, affine, sub).to(torch.float32)
+        grid = self._field(coeffs, affine, sub).to(torch.float32)   # (float32 for grid_sample)
         warped = F.grid_sample(self.moving[items], grid, mode=self.interp, padding_mode="border",
                                align_corners=ALIGN_CORNERS)
         warped, fixed = warped.to(self.metric_dtype), crop(self._fixed_metric[items], sub)
