@@ -258,3 +258,31 @@ def test_float32_metric_matches_float64_in_value_and_gradient(metric):
     assert metric in FLOAT32_METRICS and "lncc" not in FLOAT32_METRICS
     assert out[True][0] == pytest.approx(out[False][0], rel=1e-5) and out[True][0] != out[False][0]
     assert torch.allclose(out[True][1], out[False][1], rtol=1e-4, atol=1e-6 * float(out[False][1].abs().max()))
+
+
+def test_bending_energy_and_gradient_match_the_dense_quadratic_form():
+    """``LevelObjective.bending`` (a sparse product, the gradient from the forward's ``Q theta``)
+    equals ``theta^T Q theta`` with the dense form, in value and (autograd) gradient, for a
+    batch; a second derivative raises instead of being wrong."""
+    from torchppm import BSplineBasis
+    from torchppm.registration.schedule import LevelSpec
+
+    g = torch.Generator().manual_seed(5)
+    img = torch.rand(1, 1, 32, 32, generator=g)
+    spec = LevelSpec((32, 32), BSplineBasis(Domain.from_shape(64, 64), (9, 9)), 0.0)
+    obj = LevelObjective(spec, img, img, None, get_metric("ncc"), True, alpha=1e-4)
+    assert obj._Q_sparse.layout == torch.sparse_csr
+    c = (0.05 * torch.randn(3, spec.basis.n, 2, generator=g, dtype=torch.float64)).requires_grad_(True)
+    a = (torch.eye(2, 3, dtype=torch.float64) + 0.1 * torch.randn(3, 2, 3, generator=g, dtype=torch.float64)
+         ).requires_grad_(True)
+    th = torch.cat([c, a.transpose(1, 2)], 1)
+    ref = torch.einsum("bki,kl,bli->b", th, obj.Q, th)
+    e = obj.bending(c, a)
+    torch.testing.assert_close(e, ref, rtol=1e-12, atol=0)
+    up = torch.randn(3, generator=g, dtype=torch.float64)
+    for x, y in zip(torch.autograd.grad((e * up).sum(), (c, a), retain_graph=True),
+                    torch.autograd.grad((ref * up).sum(), (c, a))):
+        torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-14)
+    (gc,) = torch.autograd.grad(obj.bending(c, a).sum(), c, create_graph=True)
+    with pytest.raises(RuntimeError):
+        torch.autograd.grad(gc.sum(), c)

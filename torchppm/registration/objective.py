@@ -12,8 +12,9 @@ coordinates.
 """
 from __future__ import annotations
 
+import warnings
 from collections import deque
-from typing import Callable, Deque, Dict, Optional, Tuple
+from typing import Any, Callable, Deque, Dict, Optional, Tuple
 
 import numpy as np
 import torch
@@ -114,6 +115,9 @@ class LevelObjective:
         Q = biharmonic_form(spec.basis)
         self.Q = torch.as_tensor(Q.toarray() if hasattr(Q, "toarray") else np.asarray(Q),
                                  dtype=torch.float64, device=fixed.device)
+        # the energy's products with Q as a sparse CSR matrix where Q is sparse (B-splines: 14641
+        # of 364^2 entries at grid 19; 23 us a product against 118 us dense)
+        self._Q_sparse = _csr(Q, fixed.device) if hasattr(Q, "tocsr") else self.Q
 
     def _field(self, coeffs: torch.Tensor, affine: torch.Tensor,
                sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
@@ -203,7 +207,38 @@ class LevelObjective:
     def bending(self, coeffs: torch.Tensor, affine: torch.Tensor) -> torch.Tensor:
         """``E_bh`` (eq. 31) of the maps, ``(b,)``: ``theta^T Q theta`` summed over both components."""
         th = torch.cat([coeffs, affine.transpose(1, 2)], dim=1).to(torch.float64)
-        return torch.einsum("bki,kl,bli->b", th, self.Q, th)
+        return _Quadratic.apply(th, self._Q_sparse)
+
+
+def _csr(Q: Any, device: torch.device) -> torch.Tensor:
+    """A scipy sparse matrix as a float64 torch sparse CSR tensor on ``device``."""
+    Q = Q.tocsr()
+    with warnings.catch_warnings():   # "sparse CSR support is in beta": a product is all it is used for
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(torch.from_numpy(Q.indptr.astype(np.int64)),
+                                       torch.from_numpy(Q.indices.astype(np.int64)),
+                                       torch.from_numpy(Q.data.astype(np.float64)), size=Q.shape,
+                                       device=device, check_invariants=False)
+
+
+class _Quadratic(torch.autograd.Function):
+    """``(b,)``: ``sum_k theta[:, :, k]^T Q theta[:, :, k]`` of ``theta (b, m, 2)`` for a symmetric
+    constant ``Q (m, m)`` (dense or sparse CSR), with the gradient ``2 Q theta`` from the forward's
+    own product (autograd of the einsum formed a second one). First-order only: a second
+    derivative raises."""
+
+    @staticmethod
+    def forward(ctx: Any, th: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
+        b, m, k = th.shape
+        Qth = torch.matmul(Q, th.permute(1, 0, 2).reshape(m, b * k)).reshape(m, b, k).permute(1, 0, 2)
+        ctx.save_for_backward(Qth)
+        return (th * Qth).sum(dim=(1, 2))
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, g: torch.Tensor):
+        (Qth,) = ctx.saved_tensors
+        return 2.0 * g[:, None, None] * Qth, None
 
 
 #: sub-lattices remembered by :class:`_FixedMemberships` (one asked for again among them gets a table)
