@@ -37,6 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from ._cache import FORMS
 from ._checks import as_tensor, check_choice, check_finite, check_int, check_nonneg, check_points
 from .bases.base import Basis
 from .distortion import similarity_parts
@@ -263,6 +264,12 @@ def biharmonic_form(basis: Basis, n_quad: Optional[int] = None, order: int = _GA
     0.0
     """
     basis = _check_basis(basis)
+    key = basis.cache_key() if n_quad is None and order == _GAUSS else None   # (:mod:`torchppm._cache`)
+    return FORMS.get(None if key is None else ("biharmonic", key), lambda: _biharmonic(basis, n_quad, order)).copy()
+
+
+def _biharmonic(basis: Basis, n_quad: Optional[int], order: int) -> sp.csr_matrix:
+    """The construction of :func:`biharmonic_form`."""
     sep = _separable_grams(basis, order) if n_quad is None else None
     if sep is not None:  # exact tensor-product path: Q = G2x G0y + 2 G1x G1y + G0x G2y
         ix, iy, X0, X1, X2, Y0, Y1, Y2 = sep
@@ -305,6 +312,12 @@ def l2_form(basis: Basis, n_quad: Optional[int] = None, order: int = _GAUSS,
     """
     basis = _check_basis(basis)
     ridge = check_nonneg(ridge, "ridge")
+    key = basis.cache_key() if n_quad is None and order == _GAUSS else None   # (:mod:`torchppm._cache`)
+    return FORMS.get(None if key is None else ("l2", key, ridge), lambda: _l2(basis, n_quad, order, ridge)).copy()
+
+
+def _l2(basis: Basis, n_quad: Optional[int], order: int, ridge: float) -> sp.csr_matrix:
+    """The construction of :func:`l2_form`."""
     p = basis.n + 3
     sep = _separable_grams(basis, order) if n_quad is None else None
     if sep is not None:  # exact tensor-product path: M = G0x G0y over the product features

@@ -27,6 +27,7 @@ from typing import List, Optional, Tuple, Union
 import numpy as np
 import torch
 
+from ._cache import COLLOCATIONS
 from ._checks import (as_tensor, check_bool, check_choice, check_finite, check_int, check_K, check_kind, check_number,
                       check_points)
 from .bases import Basis
@@ -183,13 +184,20 @@ class Projector:
         if self.margin >= 1.0:
             raise ValueError(f"margin: must be < 1, got {margin!r}")
         self.max_rounds = check_int(max_rounds, "max_rounds", lo=1)
+        n_always = check_int(n_always, "n_always", lo=0)
+        key = None
         if isinstance(collocation, CollocationGrid):
             grid = collocation
         else:
-            grid = basis.domain.collocation_grid(n=check_int(collocation, "collocation", lo=2))
+            n_z = check_int(collocation, "collocation", lo=2)
+            grid = basis.domain.collocation_grid(n=n_z)
+            base = basis.cache_key()
+            key = None if base is None else ("collocation", base, n_z, n_always)
         self.grid = grid
-        # basis gradients at every collocation point, precomputed once (sparse), and Z''
-        self.colloc = Collocation(basis, grid=grid, n_always=check_int(n_always, "n_always", lo=0))
+        # basis gradients at every collocation point, precomputed once (sparse), and Z'' (one
+        # set per geometry in a process: :mod:`torchppm._cache`)
+        self.colloc = COLLOCATIONS.get(key, lambda: Collocation(basis, grid=grid, n_always=n_always))
+        self.grid = self.colloc.grid
         if optimise_affine is None:
             optimise_affine = not basis.reproduces_affine
         self.optimise_affine = check_bool(optimise_affine, "optimise_affine")

@@ -71,6 +71,12 @@ class Basis:
         """JSON-safe description from which :func:`torchppm.bases.from_description` rebuilds it."""
         raise NotImplementedError  # pragma: no cover
 
+    def cache_key(self) -> Optional[Tuple[Any, ...]]:
+        """A hashable key that determines every number the basis computes (two bases with equal
+        keys are interchangeable), for the caches of :mod:`torchppm._cache`; ``None`` (the default):
+        nothing built from this basis is cached."""
+        return None
+
     @classmethod
     def _from_description(cls, desc: Dict[str, Any], domain: Domain, state: Optional[Any] = None) -> "Basis":
         """Default rebuild: ``cls(domain, **desc)`` without the ``type`` key."""

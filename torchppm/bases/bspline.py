@@ -7,7 +7,7 @@ bounding rectangle of the domain: ``x0 = -3 dx``, ``dx = x_max / (gx - 3)``.
 """
 from __future__ import annotations
 
-from typing import Any, Dict, Sequence, Tuple, Union
+from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import scipy.sparse as sp
@@ -92,6 +92,15 @@ class BSplineBasis(Basis):
 
     def describe(self) -> Dict[str, Any]:
         return {"type": self.name, "grid": list(self.grid)}
+
+    def cache_key(self) -> Optional[Tuple[Any, ...]]:
+        """``("bspline", grid, height, width, spacing)`` on a rectangle (a masked domain: ``None``).
+
+        >>> BSplineBasis(Domain.from_shape(33, 65), (8, 6)).cache_key()
+        ('bspline', (8, 6), 33, 65, (1.0, 1.0))
+        """
+        d = self.domain
+        return None if d.mask is not None else ("bspline", self.grid, d.height, d.width, tuple(d.spacing))
 
     # ------------------------------------------------------------------ 1D factors
     def _axis(self, coord: torch.Tensor, axis: int, order: int
