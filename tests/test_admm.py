@@ -351,6 +351,52 @@ def test_after_a_failed_admm_round_on_many_points_the_next_goes_to_clarabel(monk
     assert r.active <= 32 and calls and not st.admm_failed
 
 
+def test_intermediate_projections_skip_the_polish_after_misses_and_retry(monkeypatch):
+    """A state whose intermediate projections' polishes failed ``POLISH_MISSES`` times in a row
+    skips the polish, except every ``POLISH_RETRY``-th, until one succeeds; exact projections
+    always polish; the answers are the solver's either way (within K (1 + slack) on Z)."""
+    import dataclasses
+
+    from torchppm.projection import INEXACT_ITER, POLISH_MISSES, POLISH_RETRY
+
+    basis = BSplineBasis(DOM, (5, 5))
+    g = torch.Generator().manual_seed(2)
+    th = PlanarMap(basis).theta().detach()[0].to(F64)
+    th[: basis.n] += 0.15 * torch.randn(basis.n, 2, generator=g, dtype=F64)
+    asked, polishes = [], {"succeed": False}
+    solve = ProjectionADMM.solve
+
+    def recording(self, *a, polish=None, max_iter=None, **k):
+        asked.append((polish, max_iter))
+        out = solve(self, *a, polish=polish, max_iter=max_iter, **k)
+        return [dataclasses.replace(r, polished=polish is None and polishes["succeed"]) for r in out]
+
+    monkeypatch.setattr(ProjectionADMM, "solve", recording)
+    proj = Projector(basis, K=1.5, collocation=16)
+    st = proj.new_state()
+
+    def intermediate():
+        asked.clear()
+        t, r = proj.project(th, st, slack=0.05)
+        assert r.solved and float(proj.distortion(t).max()) <= 1.5 * 1.05 + 1e-9
+        st.theta_good, st.warm = None, None   # the same intermediate problem each time
+        assert asked[0][1] == INEXACT_ITER
+        return asked[0][0] is None            # the polish was tried
+
+    n = POLISH_MISSES + 2 * POLISH_RETRY
+    tried = [intermediate() for _ in range(n)]
+    assert tried == [i < POLISH_MISSES or (i - POLISH_MISSES) % POLISH_RETRY == POLISH_RETRY - 1 for i in range(n)]
+    assert st.polish_misses == n
+    polishes["succeed"] = True                # the next try succeeds: the count restarts
+    while not intermediate():
+        pass
+    assert st.polish_misses == 0 and intermediate()
+    st.polish_misses = 10 * POLISH_MISSES
+    asked.clear()
+    proj.project(th, st)                      # exact: the settings' polish, whatever the count
+    assert asked and all(p is None and m is None for p, m in asked)
+
+
 def test_batch_equals_one_by_one():
     basis, proj, idx, frames, th = _problem("iso", 3, m=20)
     _, _, idx2, frames2, th2 = _problem("iso", 4, m=12)  # another active set size: padded

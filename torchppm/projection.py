@@ -39,8 +39,8 @@ from .mapping import PlanarMap
 from .socp import (PROJECTION_SOLVERS, ADMMSettings, ADMMWarm, DistortionSOCP, PreparedPoints, ProjectionADMM,
                    ReducedProjection)
 
-__all__ = ["ADMM_MAX_ITER", "ADMM_MAX_POINTS", "INEXACT_ITER", "Projector", "ProjectionReport", "ProjectionState",
-           "project_"]
+__all__ = ["ADMM_MAX_ITER", "ADMM_MAX_POINTS", "INEXACT_ITER", "POLISH_MISSES", "POLISH_RETRY", "Projector",
+           "ProjectionReport", "ProjectionState", "project_"]
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +68,12 @@ ADMM_MAX_POINTS = 1.0
 #: an intermediate projection (``slack > 0``): ADMM iterations from the warm start before its
 #: answer is taken if within ``K (1 + slack)`` on ``Z`` (else the exact projection goes on from there)
 INEXACT_ITER = 40
+#: intermediate projections of a state whose ADMM polishes failed this many times in a row skip
+#: the polish (about 3 ms a try at 500 points) except every :data:`POLISH_RETRY`-th; a success
+#: resets the count. Bundled ``swirl``: at K=3 the middle level's polishes succeed (41 of 46, 60 %
+#: of its solves end there), at K=2 the finest level's fail (1 of ~90 in its 40-iteration solves
+#: on ~500 points, 0.38 s in all)
+POLISH_MISSES, POLISH_RETRY = 3, 4
 
 
 @dataclass
@@ -114,6 +120,8 @@ class ProjectionState:
         admm_failed: the last exact ADMM round on a problem of more points than
             :data:`ADMM_MAX_POINTS` times the variables failed (the next such round goes to
             Clarabel directly, the one after tries ADMM again).
+        polish_misses: intermediate projections since the last one whose ADMM polish succeeded
+            (:data:`POLISH_MISSES`).
 
     >>> from torchppm import BSplineBasis, Domain
     >>> proj = Projector(BSplineBasis(Domain.from_shape(9, 9), (4, 4)), K=2.0, collocation=8)
@@ -126,6 +134,7 @@ class ProjectionState:
     theta_good: Optional[torch.Tensor] = None
     warm: Optional[ADMMWarm] = None
     admm_failed: bool = False
+    polish_misses: int = 0
 
 
 class Projector:

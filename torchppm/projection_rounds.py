@@ -13,7 +13,8 @@ from typing import Any, Optional, Tuple
 import torch
 
 from .distortion import similarity_parts
-from .projection import ADMM_MAX_POINTS, INEXACT_ITER, ProjectionReport, ProjectionState, Projector
+from .projection import (ADMM_MAX_POINTS, INEXACT_ITER, POLISH_MISSES, POLISH_RETRY, ProjectionReport,
+                         ProjectionState, Projector)
 from .socp import InfeasibleError, PreparedPoints, Prox
 
 __all__ = ["solve_rounds"]
@@ -78,10 +79,12 @@ def solve_rounds(self: Projector, th: torch.Tensor, state: ProjectionState,
 
 
 def _admm(proj: Projector, state: ProjectionState, pts: PreparedPoints, frames: torch.Tensor, idx: torch.Tensor,
-          th: torch.Tensor, max_iter: Optional[int] = None) -> Any:
+          th: torch.Tensor, max_iter: Optional[int] = None, polish: Optional[bool] = None) -> Any:
     """The projector's ADMM on the constrained points ``idx``, warm-started from ``state.warm``,
-    which it updates; at most ``max_iter`` iterations (default the projector's settings)."""
-    res = proj.admm.solve([pts], [frames], [th], warm=[state.warm], index=[idx], max_iter=max_iter)[0]
+    which it updates; at most ``max_iter`` iterations (default the projector's settings), its
+    polish as ``polish`` says (default the settings')."""
+    res = proj.admm.solve([pts], [frames], [th], warm=[state.warm], index=[idx], max_iter=max_iter,
+                          polish=polish)[0]
     state.warm = res.warm
     return res
 
@@ -95,7 +98,10 @@ def _inexact_round(proj: Projector, state: ProjectionState, pts: PreparedPoints,
     ``(None, None)`` (the exact round continues from the warm start). Not ``exact``: an answer
     within ``K`` is taken as it is too, and one beyond the slack is a failure (``(None, (th,
     report))``, ``report.solved`` false, status ``"capped"``)."""
-    res = _admm(proj, state, pts, frames, idx, th, INEXACT_ITER)
+    misses = state.polish_misses   # (POLISH_MISSES in a row: only every POLISH_RETRY-th tries)
+    polish = None if misses < POLISH_MISSES or (misses - POLISH_MISSES) % POLISH_RETRY == POLISH_RETRY - 1 else False
+    res = _admm(proj, state, pts, frames, idx, th, INEXACT_ITER, polish)
+    state.polish_misses = 0 if res.polished else misses + 1
     if res.ok:
         return res, None
     theta = res.theta.detach().to(torch.float64).cpu()

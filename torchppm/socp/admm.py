@@ -306,7 +306,8 @@ class ProjectionADMM:
     # ------------------------------------------------------------------ solve
     def solve(self, points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat: Sequence[Any],
               warm: Optional[Sequence[Optional[ADMMWarm]]] = None,
-              index: Optional[Sequence[Any]] = None, max_iter: Optional[int] = None) -> List[ADMMResult]:
+              index: Optional[Sequence[Any]] = None, max_iter: Optional[int] = None,
+              polish: Optional[bool] = None) -> List[ADMMResult]:
         """Project ``B`` maps at once.
 
         Args:
@@ -316,6 +317,7 @@ class ProjectionADMM:
             index: per map ``(m_b,)`` identifiers of the points (collocation indices) to match
                 the warm rows; default ``0..m_b-1``.
             max_iter: this solve's iteration cap (default the settings').
+            polish: this solve's polish (default the settings' ``polish``).
         Returns:
             one :class:`ADMMResult` per map.
         """
@@ -332,7 +334,7 @@ class ProjectionADMM:
         if S.rho is not None:
             rho[:] = S.rho
         x = self._cold_x(rhs) if nc else rhs * 0.0
-        polishing, xu = S.polish and nc > 0, []
+        polishing, xu = (S.polish if polish is None else bool(polish)) and nc > 0, []
         if polishing:
             self._pol = Polish(self._lin) if self._pol is None else self._pol
             xu = [self._pol.unconstrained(D["rhs_host"][b]) for b in range(B)]
