@@ -398,6 +398,27 @@ def test_ncc_gradient_matches_autograd_and_finite_differences(weights, eps, ties
                                         tuple(ins), eps=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_ncc_of_a_constant_image_with_zero_weights_has_a_finite_gradient(dtype):
+    """A constant image on the pixels of positive weight: NCC 0 and a finite gradient (its range's
+    extremes are attained at selected pixels, however the weighted mean rounds: a deviation of
+    -4e-16 at every selected pixel once put the max at the fill value of the unselected ones, the
+    tie count at 0 and NaN into the gradient)."""
+    from torchppm.metrics.ssd_ncc import _NCC
+
+    g = torch.Generator().manual_seed(3)
+    for k in range(24):
+        a = torch.full((1, 1, 9, 8), 0.5 + 0.37 * k, dtype=dtype)
+        a[..., :3] = torch.rand(9, 3, generator=g, dtype=dtype)        # varies where the weight is 0
+        b = torch.rand(1, 1, 9, 8, generator=g, dtype=dtype)
+        w = torch.rand(1, 1, 9, 8, generator=g, dtype=dtype) + 0.1
+        w[..., :3] = 0.0
+        a.requires_grad_(True)
+        r = _NCC.apply(a, b, w, 1e-8)
+        (ga,) = torch.autograd.grad(r.sum(), a)
+        assert bool(torch.isfinite(ga).all()) and float(r.abs().max()) < 1e-3, k
+
+
 def test_ncc_second_derivative_raises_instead_of_being_wrong():
     a = torch.rand(1, 1, 6, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(1)).requires_grad_(True)
     b = torch.rand(1, 1, 6, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(2))

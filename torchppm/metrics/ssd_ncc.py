@@ -77,11 +77,20 @@ def _selection(w: Optional[Tensor]) -> Optional[Tensor]:
 
 
 def _deviation_range(d: Tensor, s: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
-    """Min and max ``(B, C)`` of the deviations ``d (B, C, H, W)`` from their ``p``-weighted mean over
-    the selected pixels ``s`` (:func:`_selection`): the unselected are set to 0, the weighted mean
-    of the selected, which lies in their range (the range of ``x`` is that of ``x - mean``)."""
-    x = d if s is None else d * s
-    return x.amin(dim=(-2, -1)), x.amax(dim=(-2, -1))
+    """Min and max ``(B, C)`` of the deviations ``d (B, C, H, W)`` from their mean over the
+    selected pixels ``s`` (:func:`_selection`; the range of ``x`` is that of ``x - mean``): the
+    unselected set to 0, which lies inside the selected pixels' range (their weighted mean); where
+    an extreme is that 0 (an image constant on the selection up to the rounding of its mean: 0
+    may then be no selected pixel's value), the unselected are moved beyond every selected one
+    instead (by ``2 max |d| + 1``), so each extreme is a selected pixel's value, exactly."""
+    if s is None:
+        return d.amin(dim=(-2, -1)), d.amax(dim=(-2, -1))
+    x = d * s
+    lo, hi = x.amin(dim=(-2, -1)), x.amax(dim=(-2, -1))
+    if bool(((lo == 0) | (hi == 0)).any()):
+        away = (1.0 - s) * (2.0 * float(d.detach().abs().amax()) + 1.0)
+        lo, hi = (d + away).amin(dim=(-2, -1)), (d - away).amax(dim=(-2, -1))
+    return lo, hi
 
 
 def _extremes(d: Tensor, s: Optional[Tensor], lo: Tensor, hi: Tensor) -> Tensor:
