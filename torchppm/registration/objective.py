@@ -12,7 +12,6 @@ coordinates.
 """
 from __future__ import annotations
 
-import warnings
 from collections import deque
 from typing import Any, Callable, Deque, Dict, Optional, Tuple
 
@@ -24,6 +23,7 @@ from ..energies import biharmonic_form
 from ..mapping import evaluate
 from ..metrics import mi_memberships, mutual_information, unchecked
 from ..metrics._common import _masked_range
+from ..socp.admm import _torch_csr
 from ..bases import on_lattice
 from ..warp import ALIGN_CORNERS, field_from_tables, field_tables, grid_field
 from .sampling import crop
@@ -117,7 +117,7 @@ class LevelObjective:
                                  dtype=torch.float64, device=fixed.device)
         # the energy's products with Q as a sparse CSR matrix where Q is sparse (B-splines: 14641
         # of 364^2 entries at grid 19; 23 us a product against 118 us dense)
-        self._Q_sparse = _csr(Q, fixed.device) if hasattr(Q, "tocsr") else self.Q
+        self._Q_sparse = _torch_csr(Q.tocsr(), fixed.device) if hasattr(Q, "tocsr") else self.Q
 
     def _field(self, coeffs: torch.Tensor, affine: torch.Tensor,
                sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
@@ -208,17 +208,6 @@ class LevelObjective:
         """``E_bh`` (eq. 31) of the maps, ``(b,)``: ``theta^T Q theta`` summed over both components."""
         th = torch.cat([coeffs, affine.transpose(1, 2)], dim=1).to(torch.float64)
         return _Quadratic.apply(th, self._Q_sparse)
-
-
-def _csr(Q: Any, device: torch.device) -> torch.Tensor:
-    """A scipy sparse matrix as a float64 torch sparse CSR tensor on ``device``."""
-    Q = Q.tocsr()
-    with warnings.catch_warnings():   # "sparse CSR support is in beta": a product is all it is used for
-        warnings.simplefilter("ignore", UserWarning)
-        return torch.sparse_csr_tensor(torch.from_numpy(Q.indptr.astype(np.int64)),
-                                       torch.from_numpy(Q.indices.astype(np.int64)),
-                                       torch.from_numpy(Q.data.astype(np.float64)), size=Q.shape,
-                                       device=device, check_invariants=False)
 
 
 class _Quadratic(torch.autograd.Function):
