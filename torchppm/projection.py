@@ -137,6 +137,19 @@ class ProjectionState:
     polish_misses: int = 0
 
 
+def _collocation(basis: Basis, collocation: Union[int, CollocationGrid], n_always: int) -> Collocation:
+    """The :class:`~torchppm.collocation.Collocation` of a :class:`Projector`: on the given
+    :class:`~torchppm.domain.CollocationGrid`, or on ``collocation`` points per side, one set per
+    geometry in a process (:mod:`torchppm._cache`, :meth:`~torchppm.bases.base.Basis.cache_key`)."""
+    if isinstance(collocation, CollocationGrid):
+        return Collocation(basis, grid=collocation, n_always=check_int(n_always, "n_always", lo=0))
+    n = check_int(collocation, "collocation", lo=2)
+    n_always = check_int(n_always, "n_always", lo=0)
+    base = basis.cache_key()
+    return COLLOCATIONS.get(None if base is None else ("collocation", base, n, n_always),
+                            lambda: Collocation(basis, grid=basis.domain.collocation_grid(n=n), n_always=n_always))
+
+
 class Projector:
     """Reusable projection onto ``{theta : D(f_theta; z) <= K, z in Z}``.
 
@@ -193,19 +206,8 @@ class Projector:
         if self.margin >= 1.0:
             raise ValueError(f"margin: must be < 1, got {margin!r}")
         self.max_rounds = check_int(max_rounds, "max_rounds", lo=1)
-        n_always = check_int(n_always, "n_always", lo=0)
-        key = None
-        if isinstance(collocation, CollocationGrid):
-            grid = collocation
-        else:
-            n_z = check_int(collocation, "collocation", lo=2)
-            grid = basis.domain.collocation_grid(n=n_z)
-            base = basis.cache_key()
-            key = None if base is None else ("collocation", base, n_z, n_always)
-        self.grid = grid
-        # basis gradients at every collocation point, precomputed once (sparse), and Z'' (one
-        # set per geometry in a process: :mod:`torchppm._cache`)
-        self.colloc = COLLOCATIONS.get(key, lambda: Collocation(basis, grid=grid, n_always=n_always))
+        # basis gradients at every collocation point, precomputed once (sparse), and Z''
+        self.colloc = _collocation(basis, collocation, n_always)
         self.grid = self.colloc.grid
         if optimise_affine is None:
             optimise_affine = not basis.reproduces_affine

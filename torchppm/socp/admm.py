@@ -350,7 +350,7 @@ class ProjectionADMM:
         a, tol = S.alpha, 1e-6 * max(1.0, self.K)
         tried = np.zeros(B, bool)   # maps whose warm start was polished: not again after one iteration
         if polishing and warmed.any():   # the warm start's own pieces first
-            self._try_polish(warmed, D, xu, z, u, rho, points, res, done, polished, 0)
+            self._pol.apply(self, warmed, D, xu, z, u, rho, points, res, done, polished, 0)
             tried = warmed.copy()
             if done.all():
                 return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D, polished)
@@ -369,8 +369,8 @@ class ProjectionADMM:
             Tw = xp.cat([zn, un], 1).reshape(B, -1)
             w_next = Tw if AA is None else AA.step(w, Tw)
             if polishing and ((it == 1 and (~done & ~tried).any()) or it % S.polish_every == 0):
-                self._try_polish(~done & ~tried if it == 1 else ~done, D, xu, zn, un, rho, points, res, done,
-                                 polished, it)
+                self._pol.apply(self, ~done & ~tried if it == 1 else ~done, D, xu, zn, un, rho, points, res,
+                                done, polished, it)
                 if done.all():
                     break
             if it % S.check_every == 0 or it == 1 or it == n_iter:
@@ -418,20 +418,6 @@ class ProjectionADMM:
     def _violation(self, y: Any) -> Any:
         """Largest violation per map of the true constraints at frame coordinates ``y: (B, m, 4)``."""
         return self.xp.clip(self.xp.amax(frame_violation(y, self.kind, self.K, self.delta), 1), 0.0)
-
-    def _try_polish(self, which: np.ndarray, D: dict, xu: list, z: Any, u: Any, rho: np.ndarray,
-                    points: Sequence[PreparedPoints], res: dict, done: np.ndarray, polished: np.ndarray, it: int) -> None:
-        """:meth:`Polish.run <torchppm.socp.polish.Polish.run>` the maps ``which`` from the iterate ``(z, u)``; an answer becomes the
-        map's result (``res``, ``done``, ``polished`` updated in place) with the scaled duals
-        ``u = lambda / (rho e^2)`` of its multipliers (the next solve's warm start)."""
-        nc = len(self.fc)
-        for b in np.nonzero(which)[0]:
-            P = self._pol.run(self, D, b, xu[b], self._host(z[b]), self._host(u[b]), len(points[b]))
-            if P is not None:
-                lam = P[2] / (rho[b] * np.where(D["e2"][b] > 0, D["e2"][b], 1.0))[:, None]
-                res["x"][b], res["z"][b], res["u"][b] = self._arr(P[0].reshape(2, nc)), self._arr(P[1]), self._arr(lam)
-                res["it"][b] = it
-                done[b] = polished[b] = True
 
     def _results(self, res: dict, done: np.ndarray, rho: np.ndarray, secs: float, nfact: int,
                  points: Sequence[PreparedPoints], index: Sequence[torch.Tensor], D: dict,

@@ -132,6 +132,22 @@ class Polish:
         nu = lapack.dpotrs(Lc, Nu @ xu[:nc] + Nv @ xu[nc:] - h, lower=1)[0]
         return xu - np.concatenate([Yu @ nu, Yv @ nu]), nu
 
+    def apply(self, solver: Any, which: np.ndarray, D: dict, xu: list, z: Any, u: Any, rho: np.ndarray,
+              points: Any, res: dict, done: np.ndarray, polished: np.ndarray, it: int) -> None:
+        """:meth:`run` on the maps ``which`` of ``solver``'s batch from the iterate ``(z, u)``
+        (``(B, m, 4)``, the solver's backend); an answer becomes the map's result (``res``, ``done``,
+        ``polished`` updated in place, at iteration ``it``) with the scaled duals ``u = lambda / (rho
+        e^2)`` of its multipliers (the next solve's warm start)."""
+        nc = len(solver.fc)
+        for b in np.nonzero(which)[0]:
+            P = self.run(solver, D, b, xu[b], solver._host(z[b]), solver._host(u[b]), len(points[b]))
+            if P is not None:
+                lam = P[2] / (rho[b] * np.where(D["e2"][b] > 0, D["e2"][b], 1.0))[:, None]
+                res["x"][b], res["z"][b] = solver._arr(P[0].reshape(2, nc)), solver._arr(P[1])
+                res["u"][b] = solver._arr(lam)
+                res["it"][b] = it
+                done[b] = polished[b] = True
+
     def run(self, solver: Any, D: dict, b: int, xu: np.ndarray, z: np.ndarray, u: np.ndarray, mb: int,
             rounds: int = 10) -> Optional[tuple]:
         """The polish of map ``b`` of ``solver`` (a :class:`~torchppm.socp.ProjectionADMM`, data
