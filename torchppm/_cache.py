@@ -29,6 +29,8 @@ class BoundedCache:
     (1, 1, 3)
     >>> _ = c.get(("b",), lambda: 4); _ = c.get(("c",), lambda: 5); len(c), c.get(("a",), lambda: 6)
     (2, 6)
+    >>> import pickle; len(pickle.loads(pickle.dumps(c))), pickle.loads(pickle.dumps(c)).maxsize
+    (0, 2)
     """
 
     def __init__(self, maxsize: int) -> None:
@@ -54,6 +56,13 @@ class BoundedCache:
             while len(self._items) > self.maxsize:
                 self._items.popitem(last=False)
         return value
+
+    def __getstate__(self) -> dict:
+        """Pickles empty (a cache is rebuilt where it is used; the lock does not pickle)."""
+        return {"maxsize": self.maxsize}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["maxsize"])
 
     def clear(self) -> None:
         with self._lock:

@@ -35,13 +35,13 @@ from __future__ import annotations
 import hashlib
 import logging
 import time
-from collections import OrderedDict
 from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 import scipy.sparse as sp
 import torch
 
+from .._cache import BoundedCache
 from .._checks import check_points
 from ..bases.base import Basis
 from ..energies import feature_design, theta_to_numpy
@@ -125,7 +125,7 @@ class DistortionSOCP:
         self.affine_free = self.param.affine_free
         self.regularisers = Regularisers(self.settings, basis, self.param, arap_points, n_quad, Q)
         self.backend = ClarabelBackend(solver_settings) if backend is None else backend
-        self._cache: "OrderedDict[bytes, PreparedPoints]" = OrderedDict()
+        self._cache = BoundedCache(_CACHE_SIZE)   # prepared point sets by content
         self._handles: Optional[Tuple[bytes, sp.csr_matrix]] = None
 
     @property
@@ -154,16 +154,7 @@ class DistortionSOCP:
             return points
         pts = check_points(points, "points", allow_batch=False)
         key = hashlib.sha1(pts.cpu().numpy().tobytes()).digest() + bytes(str(tuple(pts.shape)), "ascii")
-        hit = self._cache.get(key)
-        if hit is not None:
-            self._cache.move_to_end(key)
-            return hit
-        _, Dx, Dy = feature_design(self.basis, pts)
-        out = PreparedPoints(pts.clone(), Dx, Dy)
-        self._cache[key] = out
-        if len(self._cache) > _CACHE_SIZE:
-            self._cache.popitem(last=False)
-        return out
+        return self._cache.get(key, lambda: PreparedPoints(pts.clone(), *feature_design(self.basis, pts)[1:]))
 
     def _handle_rows(self, src: np.ndarray) -> sp.csr_matrix:
         """Feature values ``Phi: (L, p)`` at the handle sources (cached: handles rarely move)."""
