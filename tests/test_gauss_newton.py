@@ -165,6 +165,52 @@ def test_optimizer_hands_over_to_adam_when_the_bound_binds():
     assert reg.history[-1]["max_distortion"][0] <= 1.2 + 1e-9
 
 
+def _zoom_and_identity_pairs(n=64):
+    fixed = blob_image(n, 2)
+    grid = F.affine_grid(torch.tensor([[[1 / 1.6, 0, 0], [0, 1 / 1.6, 0]]]), (1, 1, n, n), align_corners=True)
+    moving = F.grid_sample(fixed[None, None], grid, align_corners=True, padding_mode="border")[0, 0]
+    return torch.stack([fixed, fixed])[:, None], torch.stack([moving, fixed])[:, None]
+
+
+def _level_optimizers(reg):
+    opts = []
+    while not reg.done:
+        if not opts or opts[-1] is not reg.level_optimizer:
+            opts.append(reg.level_optimizer)
+        reg.step()
+    return opts
+
+
+@pytest.mark.parametrize("carry", [True, False])
+def test_pair_whose_level_ended_on_the_bound_starts_the_next_on_adam(monkeypatch, carry):
+    from torchppm.registration import levels
+
+    if not carry:   # the next level tries Gauss-Newton again: the bound stops it, a probe is tried
+        monkeypatch.setattr(levels, "ended_on_bound", lambda history, level, B: [False] * B)
+    fixed, moving = _zoom_and_identity_pairs()
+    reg = Registration(fixed, moving, metric="ncc", grid=6, levels=2, K=1.2, max_iter=20, collocation=16,
+                       optimizer="gauss-newton")
+    first, second = _level_optimizers(reg)
+    assert first.gauss_newton == [False, True]   # the zoom by 1.6 > K went on with Adam on level 0
+    assert levels.ended_on_bound(reg.history, 0, 2) == [True, False] or not carry
+    if carry:
+        assert second.gauss_newton == [False, True] and second.bound_hits == 0
+    else:
+        assert second.gauss_newton[1] and second.bound_hits >= 3
+    worst = [h["max_distortion"][0] for h in reg.history if h["max_distortion"][0] is not None]
+    assert reg.history[-1]["level"] == 1 and max(worst) <= 1.2 * (1 + levels.STEP_SLACK) + 1e-9
+    res = reg.result()
+    assert all(c.locally_injective for c in res.certificates)
+
+
+def test_adam_flags_are_one_per_pair():
+    obj = level("ssd")
+    with pytest.raises(ValueError, match="adam"):
+        GaussNewtonOptimizer(PlanarMap(obj.basis), obj, "ssd", None, lr=0.01, gain=1.0, adam=[True, False])
+    opt = GaussNewtonOptimizer(PlanarMap(obj.basis), obj, "ssd", None, lr=0.01, gain=1.0, adam=[True])
+    assert opt.gauss_newton == [False]
+
+
 def test_feasible_checks_without_a_solve():
     b = BSplineBasis(Domain.from_shape(16, 16), (5, 5))
     th = PlanarMap(b).theta().detach()[0].to(torch.float64)

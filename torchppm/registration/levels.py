@@ -29,7 +29,7 @@ from .sampling import SubLattice
 from .schedule import LevelSpec, level_collocation, level_landmark_weight, transfer
 
 __all__ = ["FLOAT32_METRICS", "Level", "MAX_NODAL_CONDITION", "MAX_PROJECTED", "PROJECT_EVERY", "STEP_SLACK",
-           "build_level", "checked", "end_converged", "end_pair", "level_objective", "nodal_matrix",
+           "build_level", "checked", "end_converged", "end_pair", "ended_on_bound", "level_objective", "nodal_matrix",
            "projected_fraction", "settle", "step_items", "sync_map"]
 
 #: the projections between a level's steps are intermediate (:meth:`Projector.project
@@ -104,6 +104,23 @@ def projected_fraction(history: List[Dict[str, Any]], level: int) -> float:
     """
     rec = [h for h in history if h["level"] == level and checked(h)]
     return sum(any(h["projected"]) for h in rec) / len(rec) if rec else 0.0
+
+
+def ended_on_bound(history: List[Dict[str, Any]], level: int, B: int) -> List[bool]:
+    """Per pair of ``B``: whether its last iteration on ``level`` in a registration's ``history``
+    (the one in which its level ended) projected its map onto the bound.
+
+    >>> h = [{"level": 1, "loss": [0.2, 0.3], "projected": [False, True]},
+    ...      {"level": 1, "loss": [0.1, None], "projected": [True, False]}]
+    >>> ended_on_bound(h, 1, 2), ended_on_bound(h, 0, 2)
+    ([True, True], [False, False])
+    """
+    out: List[Optional[bool]] = [None] * B
+    for h in reversed([h for h in history if h["level"] == level]):
+        for b in range(B):
+            if out[b] is None and h["loss"][b] is not None:
+                out[b] = bool(h["projected"][b])
+    return [bool(o) for o in out]
 
 
 def checked(record: Dict[str, Any]) -> bool:
@@ -201,13 +218,19 @@ def build_level(reg: Any, level: int) -> Level:
     patience = max(2, -(-reg.patience // reg.eval_every)) if sampled else reg.patience
     if reg.optimizer == "gauss-newton":
         # Gauss-Newton steps take every pixel (a few exact steps instead of many noisy ones); a
-        # pair handed over to Adam (the bound binds) takes the level's sub-sampled steps
+        # pair handed over to Adam (the bound binds) takes the level's sub-sampled steps, and
+        # starts the next level on Adam where its level ended on the bound (bundled ``affine``:
+        # the bound bound on the coarsest level's way, not at its end; Gauss-Newton from there)
+        before = reg.level_optimizer if level > 0 else None
+        adam = None
+        if isinstance(before, GaussNewtonOptimizer):
+            adam = [not g and e for g, e in zip(before.gauss_newton, ended_on_bound(reg.history, level - 1, reg.B))]
         optimizer = GaussNewtonOptimizer(pmap, objective, reg.metric_name, projection, lr=lr, gain=gain,
                                          adam_eps=reg.adam_eps, tol=reg.tol, patience=patience,
                                          max_iter=reg.max_iter, stochastic=sampled,
                                          channel_weights=reg.channel_weights,
                                          lam0=COARSE_LAMBDA0 if level == 0 and len(reg.levels) > 1 else LAMBDA0,
-                                         slack=STEP_SLACK)
+                                         slack=STEP_SLACK, adam=adam)
     else:
         optimizer = LevelOptimizer(pmap, lr=lr, gain=gain, optimizer=reg.optimizer, adam_eps=reg.adam_eps,
                                    optimise_affine=optimise_affine, tol=reg.tol, patience=patience,

@@ -10,7 +10,9 @@ program of :class:`~torchppm.registration.constraint.LevelProjection`): kept whe
 converge, otherwise undone (map, loss and projection state) and the pair continues the level
 with :class:`~torchppm.registration.optimizer.LevelOptimizer`'s Adam and the projection, on the
 level's random sub-lattices where the level has them; projected steps that stop while still
-gaining (:data:`STALLED_GAIN`) hand over to Adam too.
+gaining (:data:`STALLED_GAIN`) hand over to Adam too. A pair that continued with Adam and ended
+its level on the bound starts the next level on Adam (``adam=``; the probe there would be undone
+too).
 """
 from __future__ import annotations
 
@@ -126,6 +128,11 @@ class GaussNewtonOptimizer(LevelOptimizer):
             registration.gauss_newton.COARSE_LAMBDA0`).
         slack: of the projections of projected steps (:data:`PROBE_STEPS`; registration passes
             :data:`~torchppm.registration.levels.STEP_SLACK`).
+        adam: per pair, whether it takes Adam steps from the start (``None``: none does);
+            registration passes the pairs that continued with Adam on the level before (its
+            bound bound there: on the finer level the same probe would be tried and undone;
+            bundled ``swirl``: its finest level's first step 126 ms, a probe of 3 projected steps
+            on every pixel, undone).
         lr, gain, adam_eps, tol, patience, max_iter, stochastic: as :class:`LevelOptimizer`
             (Adam's after the switch: sub-sampled steps on a ``stochastic`` level); a
             Gauss-Newton pair has converged when a step lowers the loss by less than ``tol``
@@ -149,7 +156,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
     def __init__(self, pmap: Any, objective: Any, metric: str, projection: Any, lr: float, gain: float,
                  adam_eps: float = 1e-4, tol: float = 1e-3, patience: int = 10, max_iter: int = 150,
                  stochastic: bool = False, channel_weights: Optional[Sequence[float]] = None,
-                 lam0: float = LAMBDA0, slack: float = 0.0) -> None:
+                 lam0: float = LAMBDA0, slack: float = 0.0, adam: Optional[Sequence[bool]] = None) -> None:
         super().__init__(pmap, lr=lr, gain=gain, adam_eps=adam_eps, tol=tol, patience=patience, max_iter=max_iter,
                          stochastic=stochastic)
         if metric not in GAUSS_NEWTON_METRICS:
@@ -160,7 +167,9 @@ class GaussNewtonOptimizer(LevelOptimizer):
         #: constraint.LevelProjection.project`; the level's end projects exactly)
         self.slack = float(slack)
         #: per pair: still on Gauss-Newton steps (``False``: continues with Adam, the bound binds)
-        self.gauss_newton: List[bool] = [True] * self.B
+        if adam is not None and len(adam) != self.B:
+            raise ValueError(f"adam: expected {self.B} flags (one per pair), got {len(adam)}")
+        self.gauss_newton: List[bool] = [True] * self.B if adam is None else [not bool(a) for a in adam]
         self._lam = [float(lam0)] * self.B
         self._current: List[Optional[Tuple[float, torch.Tensor]]] = [None] * self.B
         self._gain: List[float] = [math.inf] * self.B      # relative decrease of the last step
