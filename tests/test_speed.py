@@ -219,6 +219,25 @@ def test_stochastic_steps_halve_on_observations_without_progress_and_end_small()
     assert ends == [False, False, False, False, True] and opt.reasons[0] == "converged"
 
 
+def test_full_steps_halve_when_the_best_loss_creeps_down_below_the_plateau_threshold():
+    """Adam on every pixel: losses that creep down by 2e-4 (relative) per step -- projected
+    steps on a binding bound -- are a plateau (``PLATEAU_THRESHOLD`` 1e-3): the step halves after
+    four of them; drops of 2e-3 keep it."""
+    from torchppm import BSplineBasis
+    from torchppm.registration import LevelOptimizer
+    from torchppm.registration.optimizer import PLATEAU_THRESHOLD
+
+    assert PLATEAU_THRESHOLD == pytest.approx(1e-3)
+    pm = PlanarMap(BSplineBasis(Domain.from_shape(16, 16), (4, 4)))
+    for rate, halved in ((2e-4, True), (2e-3, False)):
+        opt = LevelOptimizer(pm, lr=0.01, gain=1.0, tol=1e-4, patience=50, max_iter=100)
+        lrs = []
+        for it in range(6):
+            assert not opt.finished(0, (1.0 - rate) ** it, it)
+            lrs.append(opt._opts[0].param_groups[0]["lr"])
+        assert lrs[:4] == [0.01] * 4 and (lrs[-1] == 0.005) == halved
+
+
 def test_overlap_weight_in_closed_form_equals_grid_sample_of_ones():
     """The overlap weight of a pair without a moving mask is grid_sample of an all-ones image
     (zero padding), computed without sampling."""

@@ -27,9 +27,17 @@ import torch
 from .._optim import Adam, ReduceOnPlateau
 from ..mapping import PlanarMap
 
-__all__ = ["LevelOptimizer"]
+__all__ = ["LevelOptimizer", "PLATEAU_THRESHOLD"]
 
-
+#: Adam on every pixel halves its step after 3 steps none of which lowers the best loss by this
+#: much (relative). On a level where the bound binds, Adam's free steps leave the bound and the
+#: projections every few steps bring the map back: the best loss falls by a few 1e-4 per cycle
+#: for dozens of steps while the map hardly moves (bundled ``swirl``, 128^2 level: loss 0.02655
+#: -> 0.02573 and EPE 1.61 -> 1.58 px over its last 55 of 136 steps), and a threshold of 1e-4
+#: never halved the step there. 1e-3: ``swirl`` 261 -> 234 iterations, 41 -> 34 projections,
+#: EPE 0.0981 -> 0.0982 px (at K=2: 269 -> 255, 0.350 -> 0.358 px); ``smooth`` with LNCC 224
+#: -> 186, 0.043 -> 0.046 px; the other bundled pairs the same iterates
+PLATEAU_THRESHOLD = 1e-3
 
 class LevelOptimizer:
     """Optimisation variables and optimisers of the ``B`` pairs at one level.
@@ -81,7 +89,7 @@ class LevelOptimizer:
         self._opts = [self._make(b) for b in range(self.B)]
         # Adam: halve the step when the loss stalls (a fixed step never settles)
         # (stochastic steps: see :meth:`_decay`)
-        self._scheds = [ReduceOnPlateau(o, factor=0.5, patience=3, threshold=1e-4)
+        self._scheds = [ReduceOnPlateau(o, factor=0.5, patience=3, threshold=PLATEAU_THRESHOLD)
                         if optimizer == "adam" and not self.stochastic else None for o in self._opts]
         self._ref = [math.inf] * self.B  # stochastic steps: the full loss that counts as progress
         self.losses: List[List[float]] = [[] for _ in range(self.B)]
