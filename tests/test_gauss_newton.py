@@ -182,23 +182,27 @@ def _level_optimizers(reg):
 
 
 @pytest.mark.parametrize("carry", [True, False])
-def test_pair_whose_level_ended_on_the_bound_starts_the_next_on_adam(monkeypatch, carry):
+def test_pair_whose_probe_failed_on_the_bound_starts_the_next_level_on_adam(monkeypatch, carry):
     from torchppm.registration import levels
 
-    if not carry:   # the next level tries Gauss-Newton again: the bound stops it, a probe is tried
+    if not carry:   # every level tries Gauss-Newton again: the bound stops it, a probe is tried
         monkeypatch.setattr(levels, "ended_on_bound", lambda history, level, B: [False] * B)
-    fixed, moving = _zoom_and_identity_pairs()
-    reg = Registration(fixed, moving, metric="ncc", grid=6, levels=2, K=1.2, max_iter=20, collocation=16,
+    fixed, moving = _zoom_and_identity_pairs(96)
+    reg = Registration(fixed, moving, metric="ncc", grid=8, levels=3, K=1.2, max_iter=20, collocation=16,
                        optimizer="gauss-newton")
-    first, second = _level_optimizers(reg)
-    assert first.gauss_newton == [False, True]   # the zoom by 1.6 > K went on with Adam on level 0
-    assert levels.ended_on_bound(reg.history, 0, 2) == [True, False] or not carry
-    if carry:
-        assert second.gauss_newton == [False, True] and second.bound_hits == 0
+    opts = _level_optimizers(reg)
+    # the zoom by 1.6 > K: its probes undone, Adam on the bound; the identity pair: Gauss-Newton
+    assert [o.gauss_newton for o in opts] == [[False, True]] * 3
+    assert opts[0].probe_undone == [True, False]
+    # not carried from the coarsest level: the middle level tries Gauss-Newton and its probe
+    assert opts[1].bound_hits >= 3 and opts[1].probe_undone[0]
+    if carry:   # the middle level ended on the bound: the finest starts on Adam, no probe there
+        assert levels.ended_on_bound(reg.history, 1, 2) == [True, False]
+        assert opts[2].bound_hits == 0 and opts[2].probe_undone == [False, False]
     else:
-        assert second.gauss_newton[1] and second.bound_hits >= 3
+        assert opts[2].bound_hits >= 3 and opts[2].probe_undone[0]
     worst = [h["max_distortion"][0] for h in reg.history if h["max_distortion"][0] is not None]
-    assert reg.history[-1]["level"] == 1 and max(worst) <= 1.2 * (1 + levels.STEP_SLACK) + 1e-9
+    assert reg.history[-1]["level"] == 2 and max(worst) <= 1.2 * (1 + levels.STEP_SLACK) + 1e-9
     res = reg.result()
     assert all(c.locally_injective for c in res.certificates)
 

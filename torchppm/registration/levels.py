@@ -218,13 +218,17 @@ def build_level(reg: Any, level: int) -> Level:
     patience = max(2, -(-reg.patience // reg.eval_every)) if sampled else reg.patience
     if reg.optimizer == "gauss-newton":
         # Gauss-Newton steps take every pixel (a few exact steps instead of many noisy ones); a
-        # pair handed over to Adam (the bound binds) takes the level's sub-sampled steps, and
-        # starts the next level on Adam where its level ended on the bound (bundled ``affine``:
-        # the bound bound on the coarsest level's way, not at its end; Gauss-Newton from there)
-        before = reg.level_optimizer if level > 0 else None
+        # pair handed over to Adam (the bound binds) takes the level's sub-sampled steps; one
+        # whose probe was undone starts the next level on Adam where its level ended on the
+        # bound (bundled ``affine``: the bound bound on the coarsest level's way, not at its
+        # end; Gauss-Newton from there). Not after the coarsest level, whose blurred images
+        # predict the next probe poorly: on a generated pair (MI, K=1.1) its probe was undone,
+        # the next level's kept and converged in 1 step, where Adam took 31
+        before = reg.level_optimizer if level > 1 else None
         adam = None
         if isinstance(before, GaussNewtonOptimizer):
-            adam = [not g and e for g, e in zip(before.gauss_newton, ended_on_bound(reg.history, level - 1, reg.B))]
+            ended = ended_on_bound(reg.history, level - 1, reg.B)
+            adam = [u and not g and e for u, g, e in zip(before.probe_undone, before.gauss_newton, ended)]
         optimizer = GaussNewtonOptimizer(pmap, objective, reg.metric_name, projection, lr=lr, gain=gain,
                                          adam_eps=reg.adam_eps, tol=reg.tol, patience=patience,
                                          max_iter=reg.max_iter, stochastic=sampled,

@@ -10,8 +10,8 @@ program of :class:`~torchppm.registration.constraint.LevelProjection`): kept whe
 converge, otherwise undone (map, loss and projection state) and the pair continues the level
 with :class:`~torchppm.registration.optimizer.LevelOptimizer`'s Adam and the projection, on the
 level's random sub-lattices where the level has them; projected steps that stop while still
-gaining (:data:`STALLED_GAIN`) hand over to Adam too. A pair that continued with Adam and ended
-its level on the bound starts the next level on Adam (``adam=``; the probe there would be undone
+gaining (:data:`STALLED_GAIN`) hand over to Adam too. A pair whose probe was undone and which ended
+its level (not the coarsest) on the bound starts the next level on Adam (``adam=``; the probe there would be undone
 too).
 """
 from __future__ import annotations
@@ -129,10 +129,12 @@ class GaussNewtonOptimizer(LevelOptimizer):
         slack: of the projections of projected steps (:data:`PROBE_STEPS`; registration passes
             :data:`~torchppm.registration.levels.STEP_SLACK`).
         adam: per pair, whether it takes Adam steps from the start (``None``: none does);
-            registration passes the pairs that continued with Adam on the level before (its
-            bound bound there: on the finer level the same probe would be tried and undone;
-            bundled ``swirl``: its finest level's first step 126 ms, a probe of 3 projected steps
-            on every pixel, undone).
+            registration passes the pairs whose probe was undone on the level before (not the
+            coarsest) and which ended it on the bound (on the finer level the same probe would be tried and
+            undone; bundled ``swirl``: its finest level's first step 126 ms, a probe of 3
+            projected steps on every pixel, undone). Not a pair whose kept projected steps
+            stalled while gaining: on a generated pair at K=1.1 such a pair's next probe was
+            kept and converged in 2 steps, where Adam took 11 to a worse map.
         lr, gain, adam_eps, tol, patience, max_iter, stochastic: as :class:`LevelOptimizer`
             (Adam's after the switch: sub-sampled steps on a ``stochastic`` level); a
             Gauss-Newton pair has converged when a step lowers the loss by less than ``tol``
@@ -180,6 +182,8 @@ class GaussNewtonOptimizer(LevelOptimizer):
         self.projected: List[bool] = [False] * self.B
         #: pairs whose projected steps were kept (over the levels' pairs)
         self.probes_kept = 0
+        #: per pair: its probe was undone (it went on with Adam because projected steps did not converge)
+        self.probe_undone: List[bool] = [False] * self.B
         # per pair: the last projected candidate and its report, the step's accepted candidate
         self._projected: List[Optional[Tuple[torch.Tensor, Any]]] = [None] * self.B
         self._taken: List[Optional[torch.Tensor]] = [None] * self.B
@@ -318,6 +322,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
             self.probes_kept += 1
             return True
         self.projected[b] = False
+        self.probe_undone[b] = True
         self._projected[b] = self._taken[b] = None
         self.projection.restore(b, state)
         theta, self._current[b], self._lam[b], self._min[b], self._best[b] = saved
