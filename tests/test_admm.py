@@ -397,6 +397,42 @@ def test_intermediate_projections_skip_the_polish_after_misses_and_retry(monkeyp
     assert asked and all(p is None and m is None for p, m in asked)
 
 
+@pytest.mark.parametrize("mode", ["band", "dense"])
+@pytest.mark.parametrize("affine", [False, True])
+def test_assembled_x_update_matrix_is_the_weighted_gram_of_the_rows(mode, affine):
+    """``x_matrix`` (band or dense storage) is the u-u block of ``G^T E^2 G`` from the dense rows
+    of ``assemble``, equal to the v-v block with zero u-v blocks, its trace ``trH``; ``GT`` is
+    ``(E^2 G)^T``; a padded second map gets its own blocks."""
+    from torchppm.socp.admm_parts import assemble, x_matrix
+
+    basis = BSplineBasis(DOM, (6, 6))
+    proj = Projector(basis, K=2.0, collocation=12, optimise_affine=affine)
+    maps = [_problem("iso", seed, m=m)[2:] for seed, m in ((5, 30), (6, 17))]
+    adm = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta)
+    adm._lin.mode = mode
+    P = [proj._prepared.subset(idx) for idx, _, _ in maps]
+    D = assemble(P, [f for _, f, _ in maps], [t for _, _, t in maps], adm)
+    nc, m = len(adm.fc), D["m"]
+    Gd = D["G"].toarray()
+    for b in range(2):
+        rows = slice(4 * m * b, 4 * m * (b + 1))
+        Gb = Gd[rows, 2 * nc * b:2 * nc * (b + 1)]
+        E2 = np.repeat(D["e2"][b], 4)
+        ref = Gb.T @ (E2[:, None] * Gb)
+        np.testing.assert_allclose(ref[:nc, nc:], 0.0, atol=1e-12 * np.abs(ref).max())
+        np.testing.assert_allclose(ref[:nc, :nc], ref[nc:, nc:], rtol=0, atol=1e-12 * np.abs(ref).max())
+        Hb = x_matrix(D, adm._lin)[b]
+        if mode == "band":
+            full = np.zeros((nc, nc))
+            for k in range(Hb.shape[0]):
+                full[np.arange(k, nc), np.arange(nc - k)] = Hb[k, :nc - k]
+            Hb = full + np.tril(full, -1).T
+        np.testing.assert_allclose(Hb, ref[:nc, :nc], rtol=0, atol=1e-12 * np.abs(ref).max())
+        assert D["trH"][b] == pytest.approx(np.trace(ref[:nc, :nc]), rel=1e-12)
+        np.testing.assert_allclose(D["GT"].toarray()[2 * nc * b:2 * nc * (b + 1), rows], (E2[:, None] * Gb).T,
+                                   rtol=0, atol=1e-14)
+
+
 def test_batch_equals_one_by_one():
     basis, proj, idx, frames, th = _problem("iso", 3, m=20)
     _, _, idx2, frames2, th2 = _problem("iso", 4, m=12)  # another active set size: padded

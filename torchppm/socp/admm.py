@@ -88,7 +88,7 @@ import torch
 
 from .._checks import check_bool, check_choice, check_int, check_number
 from .assembly import constraint_violation, similarity_at
-from .admm_parts import Anderson, XUpdate, assemble, host, warm_start
+from .admm_parts import Anderson, XUpdate, assemble, host, warm_start, x_matrix
 from .polish import Polish
 from .cones import frame_violation, from_frame, ops, project_frame_set
 from .objective import Parametrisation
@@ -268,17 +268,22 @@ class ProjectionADMM:
     def _arr(self, a: np.ndarray) -> Any:
         return torch.as_tensor(a, device=self.device) if self.backend == "torch" else a
 
-    def _sparse(self, A: sp.csr_matrix) -> Any:
-        return A if self.backend == "numpy" else _torch_csr(A, self.device)
+    def _sparse(self, A: Any) -> Any:
+        return A if self.backend == "numpy" else _torch_csr(A.tocsr(), self.device)
 
     def _data(self, points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat: Sequence[Any]) -> dict:
         """Padded per-map data (:func:`~torchppm.socp.admm_parts.assemble`) in this solver's backend."""
         D = assemble(points, frames, theta_hat, self)
         D["y0_host"], D["rhs_host"] = D["y0"], D["rhs"]
         D["G"], D["GT"], D["y0"], D["rhs"] = self._sparse(D["G"]), self._sparse(D["GT"]), self._arr(D["y0"]), self._arr(D["rhs"])
-        if self._lin.mode == "torch":
-            D["H"] = self._arr(np.stack(D["H"]))
         return D
+
+    def _x_matrix(self, D: dict) -> None:
+        """``D["H"]``, the x-update's ``G^T E^2 G`` blocks (:func:`~torchppm.socp.admm_parts.x_matrix`),
+        in this solver's backend; built once, when the iterations need it."""
+        if "H" not in D:
+            H = x_matrix(D, self._lin)
+            D["H"] = self._arr(np.stack(H)) if self._lin.mode == "torch" else H
 
     def _cold_x(self, rhs: Any) -> Any:
         """The unconstrained minimiser ``W^-1 rhs`` (``W`` plus ``1e-12 trace / nc``), factorised once."""
@@ -340,20 +345,21 @@ class ProjectionADMM:
             xu = [self._pol.unconstrained(D["rhs_host"][b]) for b in range(B)]
         polished = np.zeros(B, bool)
         x, z, u, warmed = warm_start(self, D, x, rho, warm, index)
-        F = self._lin.factor(D["H"], rho, range(B))
-        nfact = 1
         res = dict(x=x * 1.0, z=z * 1.0, u=u * 1.0, it=np.zeros(B, np.int64))
         done = np.zeros(B, bool)
-        if F is None:
-            log.info("ProjectionADMM: the x-update matrix is not positive definite")
-            return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D, polished)
-        a, tol = S.alpha, 1e-6 * max(1.0, self.K)
         tried = np.zeros(B, bool)   # maps whose warm start was polished: not again after one iteration
         if polishing and warmed.any():   # the warm start's own pieces first
             self._pol.apply(self, warmed, D, xu, z, u, rho, points, res, done, polished, 0)
             tried = warmed.copy()
-            if done.all():
-                return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D, polished)
+            if done.all():   # no iteration: neither H nor a factor was needed
+                return self._results(res, done, rho, time.perf_counter() - t0, 0, points, index, D, polished)
+        self._x_matrix(D)
+        F = self._lin.factor(D["H"], rho, range(B))
+        nfact = 1
+        if F is None:
+            log.info("ProjectionADMM: the x-update matrix is not positive definite")
+            return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D, polished)
+        a, tol = S.alpha, 1e-6 * max(1.0, self.K)
         w = xp.cat([z, u], 1).reshape(B, -1)
         AA = Anderson(w, S.anderson) if S.anderson else None
         rho_a = self._arr(rho)

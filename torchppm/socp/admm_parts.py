@@ -27,7 +27,7 @@ from scipy.linalg import lapack
 from .cones import ops, project_frame_set, to_frame
 from .problem import PreparedPoints
 
-__all__ = ["assemble", "warm_start", "XUpdate", "Anderson", "host"]
+__all__ = ["assemble", "warm_start", "x_matrix", "XUpdate", "Anderson", "host"]
 
 log = logging.getLogger(__name__)
 
@@ -213,13 +213,42 @@ class Anderson:
         return Tw - (gam[:, None, :] @ self.dT)[:, 0]
 
 
+def x_matrix(D: dict, lin: XUpdate) -> list:
+    """The u-u block of ``H = G^T E^2 G`` per map of :func:`assemble`'s data ``D`` (= the v-v
+    block; the u-v blocks cancel), ``1/2 sum_i e_i^2 (dx_i dx_i^T + dy_i dy_i^T)`` from the point
+    rows ``D["rows"]`` and the Jacobi weights ``D["e2"]``: one sparse product ``A^T A`` of the
+    block-diagonal rows ``A = sqrt(e2 / 2) (dx | dy)`` (exactly symmetric). Returns ``B`` band
+    arrays ``(bw + 1, nc)`` (``lin`` in band mode; ``bw`` covers ``W``'s band and every row's
+    column span) or dense ``(nc, nc)`` arrays."""
+    idx, vals = D["rows"]
+    B, m, k = idx.shape
+    nc = lin.nc
+    vx, vy = 2.0 * vals[:, :, 2, :k], 2.0 * vals[:, :, 3, :k]   # the rows of J_A: (dx, -dy) / 2, (dy, dx) / 2
+    s = np.sqrt(0.5 * D["e2"])[..., None]
+    A = sp.csr_matrix((np.concatenate([s * vx, s * vy], 1).ravel(),
+                       (np.concatenate([idx, idx], 1) + (nc * np.arange(B))[:, None, None]).ravel(),
+                       np.arange(0, 2 * B * m * k + 1, k)), shape=(2 * B * m, B * nc))
+    P = (A.T.tocsr() @ A).tocoo()                            # block diagonal (B nc, B nc)
+    b, r, c = P.row // nc, P.row % nc, P.col % nc
+    if lin.mode == "band":
+        bw = max(lin.bw, int((idx[..., -1] - idx[..., 0]).max()) if idx.size else 0)
+        low = r >= c
+        H = np.zeros((B, bw + 1, nc))
+        H[b[low], (r - c)[low], c[low]] = P.data[low]
+        return list(H)
+    H = np.zeros((B, nc, nc))
+    H[b, r, c] = P.data
+    return list(H)
+
+
 def assemble(points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat: Sequence[Any], solver: Any) -> dict:
     """The padded data of ``B`` maps for ``solver`` (a :class:`~torchppm.socp.ProjectionADMM`),
-    numpy arrays and scipy CSR matrices (see the module doc); keys ``G, GT, y0 (B, m, 4), d
-    (B, m, 2), H (B band or dense arrays), rhs (B, 2, nc), m, th (the B theta_hat), trH, e2
-    (B, m)`` (the Jacobi weights ``e_i^2``) and ``rows``: ``G`` point by point, ``(columns (B, m, k),
-    values (B, m, 4, 2k))`` (a point's four rows on its ``k`` columns of ``u``, then of ``v``).
-    Padded points have zero rows, frame ``(1, 0)`` and ``y0`` the identity."""
+    numpy arrays and scipy sparse matrices (see the module doc); keys ``G`` (CSR), ``GT`` (``(E^2
+    G)^T``, a CSC view), ``y0 (B, m, 4), d (B, m, 2), rhs (B, 2, nc), m, th`` (the B theta_hat),
+    ``trH`` (the traces of :func:`x_matrix`'s blocks, which the solver builds only when it
+    iterates), ``e2 (B, m)`` (the Jacobi weights ``e_i^2``) and ``rows``: ``G`` point by point,
+    ``(columns (B, m, k), values (B, m, 4, 2k))`` (a point's four rows on its ``k`` columns of
+    ``u``, then of ``v``). Padded points have zero rows, frame ``(1, 0)`` and ``y0`` the identity."""
     B = len(points)
     nc = len(solver.fc)
     m = max([len(pp) for pp in points] + [1])
@@ -257,24 +286,11 @@ def assemble(points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat:
     nrow, nnz = B * m * 4, 2 * k
     crow = np.arange(0, nrow * nnz + 1, nnz, dtype=np.int32)
     G = sp.csr_matrix((vals.ravel(), cols, crow), shape=(nrow, 2 * nc * B))
-    GT = sp.csr_matrix(((vals * e2[..., None, None]).ravel(), cols, crow), shape=(nrow, 2 * nc * B)).T.tocsr()
-    # H = G^T E^2 G, u-u block (= v-v block; the u-v blocks cancel): 1/2 sum_i e_i^2 (dx dx^T + dy dy^T),
-    # summed over the pairs a <= b of a row's (increasing) columns
-    ia, ib = np.triu_indices(k)
-    wab = 0.5 * e2[..., None] * (vx[..., ia] * vx[..., ib] + vy[..., ia] * vy[..., ib])     # (B, m, k(k+1)/2)
-    lo, off = idx[..., ia], idx[..., ib] - idx[..., ia]
-    if solver._lin.mode == "band":
-        bw = max(solver._lin.bw, int(off.max()))
-        H = [np.bincount((off[b] * nc + lo[b]).ravel(), wab[b].ravel(), minlength=(bw + 1) * nc).reshape(bw + 1, nc)
-             for b in range(B)]
-        trH = np.array([h[0].sum() for h in H])
-    else:
-        H = np.stack([np.bincount((lo[b] * nc + lo[b] + off[b]).ravel(), wab[b].ravel(), minlength=nc * nc)
-                      .reshape(nc, nc) for b in range(B)])
-        H = H + np.triu(H, 1).swapaxes(1, 2)              # the pairs filled the upper triangle
-        trH = np.trace(H, axis1=1, axis2=2)
-        H = list(H)
-    return dict(G=G, GT=GT, y0=to_frame(g0, d), d=d, H=H, rhs=rhs, m=m, th=ths, trH=trH, e2=e2,
+    # G^T E^2 as the transposed (CSC) view of a CSR matrix: no conversion, and its products are
+    # as fast (a CSC matvec scatters into the 2 nc outputs)
+    GT = sp.csr_matrix(((vals * e2[..., None, None]).ravel(), cols, crow), shape=(nrow, 2 * nc * B)).T
+    trH = 0.5 * (e2[..., None] * (vx * vx + vy * vy)).sum((1, 2))   # the trace of x_matrix's blocks
+    return dict(G=G, GT=GT, y0=to_frame(g0, d), d=d, rhs=rhs, m=m, th=ths, trH=trH, e2=e2,
                 rows=(idx, vals))
 
 
