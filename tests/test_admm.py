@@ -218,6 +218,51 @@ def test_polish_is_left_to_the_iterations_when_it_cannot_finish(monkeypatch):
     assert solves[0] == 2 and 0 < solves[1] < 10
 
 
+def _polish_rounds(caplog):
+    """``(pieces, negative, violated, max violation)`` of each logged polish solve, and the log."""
+    import re
+
+    msgs = [r.getMessage() for r in caplog.records if r.name == "torchppm.socp.polish"]
+    pat = re.compile(r"polish: (\d+) pieces, (\d+) negative, (\d+) points violated \(max ([-+.\deE]+)\)")
+    rounds = [tuple(float(g) for g in mt.groups()) for mt in map(pat.match, msgs) if mt]
+    return rounds, msgs
+
+
+def test_polish_drops_one_piece_at_a_time_while_no_point_is_violated(caplog):
+    """A polish solve with two negative multipliers and every point within the bound drops only
+    the most negative piece (a primal active-set step), and the polish still ends at the optimum."""
+    import logging
+
+    caplog.set_level(logging.DEBUG, logger="torchppm.socp.polish")
+    basis, proj, idx, frames, th = _problem("iso", 11, m=80, scale=0.2)
+    pts = proj._prepared.subset(idx)
+    r = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta).solve([pts], [frames], [th])[0]
+    rounds, _ = _polish_rounds(caplog)
+    steps = [(a, b) for a, b in zip(rounds, rounds[1:]) if a[1] >= 2 and a[2] == 0]
+    assert steps and all(b[0] == a[0] - 1 for a, b in steps)   # one piece left, none entered
+    ref = _tight(proj, "iso").solve([pts], [frames], [th])[0]
+    assert r.ok and r.polished and r.violation <= 1e-6 * 2.0
+    assert float((_f(basis, r.theta) - _f(basis, ref.theta)).abs().max()) < 1e-4
+
+
+def test_polish_goes_on_when_a_point_is_violated_after_a_round_within_the_bound(caplog):
+    """After a polish solve with every point within the bound (a piece then leaves), a solve with
+    a small violation is not a divergence: the pieces settle two solves later, at the first
+    polish (iteration 1; the solve gave up there before and was polished at iteration 25)."""
+    import logging
+
+    caplog.set_level(logging.DEBUG, logger="torchppm.socp.polish")
+    basis, proj, idx, frames, th = _problem("iso", 14, m=60, scale=0.2)
+    pts = proj._prepared.subset(idx)
+    r = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta).solve([pts], [frames], [th])[0]
+    rounds, msgs = _polish_rounds(caplog)
+    within = [k for k, rd in enumerate(rounds[:-1]) if rd[3] <= 0 and rounds[k + 1][3] > 0]
+    assert within and "polish: diverging" not in msgs
+    ref = _tight(proj, "iso").solve([pts], [frames], [th])[0]
+    assert r.ok and r.polished and r.iterations == 1 and r.violation <= 1e-6 * 2.0
+    assert float((_f(basis, r.theta) - _f(basis, ref.theta)).abs().max()) < 1e-4
+
+
 def test_polish_declines_more_pieces_than_variables(monkeypatch):
     """A shear pressed on K = 1.2 at every one of 1600 points of a 4 x 4 grid (16 coefficients per
     component): the pieces on the boundary outnumber the variables, their Schur complement is

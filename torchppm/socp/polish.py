@@ -153,14 +153,16 @@ class Polish:
         """The polish of map ``b`` of ``solver`` (a :class:`~torchppm.socp.ProjectionADMM`, data
         ``D`` of :func:`assemble` with host copies) from the pieces where its iterate ``(z, u)``
         (frame coordinates, ``(m, 4)``, host) lies on the boundary with a dual above
-        ``_POLISH_DUAL`` of the largest: pieces with a negative multiplier leave and violated
-        points' pieces enter, all linearised again at the projection of the answer (a
+        ``_POLISH_DUAL`` of the largest: pieces with a negative multiplier leave (all of them
+        while a point is violated, else the most negative one) and violated points' pieces
+        enter, all linearised again at the projection of the answer (a
         sequential QP), for up to ``rounds`` solves. Returns ``(x (2 nc,), z (m, 4), lambda
         (m, 4))`` (``z`` the projection of the answer, ``lambda`` the multipliers in frame
         coordinates) once every multiplier is ``>= 0``, the true constraints hold at the points
         to half the acceptance tolerance and the answer lies within ``eps_prim`` of the points
         it was linearised at (the linearisation error is of second order in that distance);
-        ``None`` when that does not happen (the violation grows tenfold, the linearisation does
+        ``None`` when that does not happen (the violation grows tenfold over the last violated
+        round, the linearisation does
         not contract, more than :data:`_POLISH_UNSETTLED` of the pieces are wrong from the second
         solve on, an active piece at ``J_A = 0``, more active pieces than the ``2 nc`` variables,
         or ``rounds``)."""
@@ -217,8 +219,19 @@ class Polish:
                 # a second linearisation that still has most pieces wrong: far from the answer's pieces
                 log.debug("polish: the pieces do not settle")
                 return None
-            prev, prev_step = worst, step if settled else math.inf
-            act[pi[neg], pj[neg]] = False
+            # the growth test compares with the last violated round: the first violation after a
+            # round within the bound (a piece left) is not a divergence
+            prev = worst if worst > tol else prev
+            prev_step = step if settled else math.inf
+            if bad.any():
+                act[pi[neg], pj[neg]] = False
+            elif neg.any():
+                # every point within the bound: only the piece with the most negative multiplier
+                # leaves (a primal active-set step; dropping them all at once let their points
+                # overshoot the bound, and the polish gave up: bundled swirl at K=2, 38 -> 45
+                # polishes kept, 3843 -> 3093 ADMM iterations)
+                j = int(np.argmin(nu))
+                act[pi[j], pj[j]] = False
             act |= (pieces(y, kind, K_in, d_in)[0] > 0) & bad[:, None]   # violated points enter
             z = project_frame_set(y, kind, K_in, d_in)
             c, n, apex = pieces(z, kind, K_in, d_in)
