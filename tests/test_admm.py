@@ -510,12 +510,23 @@ def test_projector_admm_bound_holds_on_Z_and_matches_clarabel(kind):
     assert float((_f(basis, ta) - _f(basis, tc)).abs().max()) < 2e-4
 
 
-def test_projector_counts_fallbacks():
+def test_projector_counts_fallbacks(monkeypatch):
+    """An ADMM that runs out of iterations falls back to Clarabel (counted); the later rounds of
+    the same projection go to Clarabel without trying ADMM again."""
+    calls = []
+    solve = ProjectionADMM.solve
+
+    def counted(self, *a, **k):
+        calls.append(1)
+        return solve(self, *a, **k)
+
+    monkeypatch.setattr(ProjectionADMM, "solve", counted)
     basis = BSplineBasis(DOM, (6, 6))
-    th = _theta(basis, 0.3, 6)
+    th = _theta(basis, 0.5, 6)
     proj = Projector(basis, K=2.0, collocation=8, solver="admm", admm_settings=ADMMSettings(max_iter=2))
     t, rep = proj.project(th, proj.new_state())
-    assert rep.solved and rep.fallbacks == rep.rounds >= 1 and rep.solver == "clarabel"
+    assert rep.solved and rep.fallbacks == 1 and len(calls) == 1 and rep.solver == "clarabel"
+    assert rep.rounds >= 2   # rounds after the failed one: Clarabel at once
     assert float(proj.distortion(t).max()) <= 2.0
 
 

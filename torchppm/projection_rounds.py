@@ -42,7 +42,11 @@ def solve_rounds(self: Projector, th: torch.Tensor, state: ProjectionState,
             if quick is not None:
                 return quick
         if res is None:
-            res, used, fell_back = _solve_round(self, state, pts, frames, idx, th, hard, prox)
+            # a round whose ADMM ran out of iterations: the later rounds of this projection (a few
+            # more points each) go to Clarabel at once (bundled swirl at K=2: a correction from
+            # 2.75 took three rounds, each an ADMM failure of 115-137 ms before Clarabel's solve)
+            res, used, fell_back = _solve_round(self, state, pts, frames, idx, th, hard, prox,
+                                                admm=fallbacks == 0)
             fallbacks += fell_back
         else:
             used = "admm"
@@ -125,10 +129,11 @@ def _inexact_round(proj: Projector, state: ProjectionState, pts: PreparedPoints,
 
 def _solve_round(proj: Projector, state: ProjectionState, pts: PreparedPoints, frames: torch.Tensor,
                  idx: torch.Tensor, th: torch.Tensor, hard: Optional[Tuple[torch.Tensor, torch.Tensor]],
-                 prox: Prox) -> Tuple[Any, str, int]:
+                 prox: Prox, admm: bool = True) -> Tuple[Any, str, int]:
     """One active-set round of :meth:`~torchppm.projection.Projector.project`: solve on the constrained points
-    ``idx`` with the projector's solver (Clarabel with equalities for hard handles);
-    a ``"reduced"`` or ``"admm"`` result that does not pass falls back to Clarabel.
+    ``idx`` with the projector's solver (Clarabel with equalities for hard handles; ``admm=False``:
+    Clarabel instead of the projector's ADMM); a ``"reduced"`` or ``"admm"`` result that does not
+    pass falls back to Clarabel.
 
     Returns ``(result, solver used, 1 if it fell back else 0)`` (the result a
     :class:`~torchppm.socp.SolveResult`, or the ADMM result); ``state.warm`` is updated
@@ -140,6 +145,8 @@ def _solve_round(proj: Projector, state: ProjectionState, pts: PreparedPoints, f
         used = "clarabel"
     elif proj.admm is not None and state.admm_failed and _many_points(proj, pts):
         state.admm_failed = False   # Clarabel this time, ADMM again next time (ADMM_MAX_POINTS)
+    elif proj.admm is not None and not admm:
+        used = "clarabel"
     elif proj.admm is not None:
         res = _admm(proj, state, pts, frames, idx, th)
         used = "admm"
