@@ -10,9 +10,9 @@ program of :class:`~torchppm.registration.constraint.LevelProjection`): kept whe
 converge, otherwise undone (map, loss and projection state) and the pair continues the level
 with :class:`~torchppm.registration.optimizer.LevelOptimizer`'s Adam and the projection, on the
 level's random sub-lattices where the level has them; projected steps that stop while still
-gaining (:data:`STALLED_GAIN`) hand over to Adam too. A pair whose probe was undone and which ended
-its level (not the coarsest) on the bound starts the next level on Adam (``adam=``; the probe there would be undone
-too).
+gaining (:data:`STALLED_GAIN`) hand over to Adam too. A pair whose probe was undone and which
+ended its level (not the coarsest) on the bound starts the next level on Adam (``adam=``; the
+probe there would be undone too).
 """
 from __future__ import annotations
 
@@ -130,9 +130,9 @@ class GaussNewtonOptimizer(LevelOptimizer):
             :data:`~torchppm.registration.levels.STEP_SLACK`).
         adam: per pair, whether it takes Adam steps from the start (``None``: none does);
             registration passes the pairs whose probe was undone on the level before (not the
-            coarsest) and which ended it on the bound (on the finer level the same probe would be tried and
-            undone; bundled ``swirl``: its finest level's first step 126 ms, a probe of 3
-            projected steps on every pixel, undone). Not a pair whose kept projected steps
+            coarsest) and which ended it on the bound (on the finer level the same probe would
+            be tried and undone; bundled ``swirl``: its finest level's first step 126 ms, a probe
+            of 3 projected steps on every pixel, undone). Not a pair whose kept projected steps
             stalled while gaining: on a generated pair at K=1.1 such a pair's next probe was
             kept and converged in 2 steps, where Adam took 11 to a worse map.
         lr, gain, adam_eps, tol, patience, max_iter, stochastic: as :class:`LevelOptimizer`

@@ -39,6 +39,7 @@ __all__ = ["LevelOptimizer", "PLATEAU_THRESHOLD"]
 #: -> 186, 0.043 -> 0.046 px; the other bundled pairs the same iterates
 PLATEAU_THRESHOLD = 1e-3
 
+
 class LevelOptimizer:
     """Optimisation variables and optimisers of the ``B`` pairs at one level.
 

@@ -155,15 +155,14 @@ class Polish:
         (frame coordinates, ``(m, 4)``, host) lies on the boundary with a dual above
         ``_POLISH_DUAL`` of the largest: pieces with a negative multiplier leave (all of them
         while a point is violated, else the most negative one) and violated points' pieces
-        enter, all linearised again at the projection of the answer (a
-        sequential QP), for up to ``rounds`` solves. Returns ``(x (2 nc,), z (m, 4), lambda
+        enter, all linearised again at the projection of the answer (a sequential QP), for up
+        to ``rounds`` solves. Returns ``(x (2 nc,), z (m, 4), lambda
         (m, 4))`` (``z`` the projection of the answer, ``lambda`` the multipliers in frame
         coordinates) once every multiplier is ``>= 0``, the true constraints hold at the points
         to half the acceptance tolerance and the answer lies within ``eps_prim`` of the points
         it was linearised at (the linearisation error is of second order in that distance);
         ``None`` when that does not happen (the violation grows tenfold over the last violated
-        round, the linearisation does
-        not contract, more than :data:`_POLISH_UNSETTLED` of the pieces are wrong from the second
+        round, the linearisation does not contract, more than :data:`_POLISH_UNSETTLED` of the pieces are wrong from the second
         solve on, an active piece at ``J_A = 0``, more active pieces than the ``2 nc`` variables,
         or ``rounds``)."""
         S, m, nc = solver.settings, len(z), self.nc
