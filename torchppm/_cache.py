@@ -29,7 +29,7 @@ class BoundedCache:
     (1, 1, 3)
     >>> _ = c.get(("b",), lambda: 4); _ = c.get(("c",), lambda: 5); len(c), c.get(("a",), lambda: 6)
     (2, 6)
-    >>> import pickle; len(pickle.loads(pickle.dumps(c))), pickle.loads(pickle.dumps(c)).maxsize
+    >>> import copy; d = copy.deepcopy(c); len(d), d.maxsize   # copies (and pickles) empty
     (0, 2)
     """
 
@@ -58,7 +58,7 @@ class BoundedCache:
         return value
 
     def __getstate__(self) -> dict:
-        """Pickles empty (a cache is rebuilt where it is used; the lock does not pickle)."""
+        """Copies and pickles empty (a cache is rebuilt where it is used; the lock does not pickle)."""
         return {"maxsize": self.maxsize}
 
     def __setstate__(self, state: dict) -> None:

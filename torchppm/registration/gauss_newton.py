@@ -128,7 +128,7 @@ def separable_gram(by: torch.Tensor, bx: torch.Tensor, G: torch.Tensor) -> torch
     >>> bool(torch.allclose(separable_gram(by, bx, G), ref))
     True
     """
-    (h, gy), (w, gx), C = by.shape, bx.shape, G.shape[0]
+    (_, gy), (_, gx), C = by.shape, bx.shape, G.shape[0]
     src, dst = _band_index(gy, gx, 4, G.device, False)
     out = G.new_zeros(C * gy * gx * gy * gx)
     offset = (torch.arange(C, device=G.device) * (gy * gx) ** 2)[:, None]

@@ -280,10 +280,9 @@ class ProjectionADMM:
 
     def _x_matrix(self, D: dict) -> None:
         """``D["H"]``, the x-update's ``G^T E^2 G`` blocks (:func:`~torchppm.socp.admm_parts.x_matrix`),
-        in this solver's backend; built once, when the iterations need it."""
-        if "H" not in D:
-            H = x_matrix(D, self._lin)
-            D["H"] = self._arr(np.stack(H)) if self._lin.mode == "torch" else H
+        in this solver's backend (built by :meth:`solve` only when it iterates)."""
+        H = x_matrix(D, self._lin)
+        D["H"] = self._arr(np.stack(H)) if self._lin.mode == "torch" else H
 
     def _cold_x(self, rhs: Any) -> Any:
         """The unconstrained minimiser ``W^-1 rhs`` (``W`` plus ``1e-12 trace / nc``), factorised once."""
