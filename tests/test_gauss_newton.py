@@ -207,6 +207,58 @@ def test_pair_whose_probe_failed_on_the_bound_starts_the_next_level_on_adam(monk
     assert all(c.locally_injective for c in res.certificates)
 
 
+def _run_level(opt, obj, iters=150):
+    loss = lambda b, c, a: obj(c, a, slice(b, b + 1))  # noqa: E731
+    values = []
+    for it in range(iters):
+        values.append(opt.step(0, loss))
+        if opt.finished(0, values[-1], it):
+            break
+    return values
+
+
+@pytest.mark.parametrize("metric, lr", [("ssd", 0.08), ("ncc", 0.05)])
+def test_stalled_adam_pair_finishes_with_gauss_newton_steps(monkeypatch, metric, lr):
+    from torchppm.registration import newton_optimizer as no
+
+    obj = level(metric, n=32, grid=6, seed=3)
+    runs = {}
+    for gain in (0.0, no.FINISH_GAIN):   # gain 0: Adam never counts as stalled
+        monkeypatch.setattr(no, "FINISH_GAIN", gain)
+        opt = GaussNewtonOptimizer(PlanarMap(obj.basis), obj, metric, None, lr=lr, gain=1.0, adam=[True],
+                                   max_iter=400)
+        runs[gain] = (opt, _run_level(opt, obj, 400))
+    (adam, la), (fin, lf) = runs[0.0], runs[no.FINISH_GAIN]
+    assert not adam.finish_tried[0] and fin.finish_tried[0]
+    # Adam's steps up to the stall (its first FINISH_WINDOW + 1 at least), then fewer steps to a lower loss
+    k = no.FINISH_WINDOW + 1
+    assert lf[:k] == la[:k]
+    assert len(lf) < len(la) and min(lf) < 0.95 * min(la)
+    assert fin.reasons[0] == "converged"
+    if metric == "ssd":   # a small-residual problem: the level ends on the finish's Gauss-Newton steps
+        assert fin.gauss_newton[0] and fin.finishing[0]
+
+
+def test_finish_stopped_by_the_bound_keeps_adams_iterates(monkeypatch):
+    from torchppm.registration import newton_optimizer as no
+
+    n = 32
+    fixed = blob_image(n, 2)
+    grid = F.affine_grid(torch.tensor([[[1 / 1.6, 0, 0], [0, 1 / 1.6, 0]]]), (1, 1, n, n), align_corners=True)
+    moving = F.grid_sample(fixed[None, None], grid, align_corners=True, padding_mode="border")[0, 0]
+    hist = {}
+    for gain in (0.0, 0.5):   # 0.5: a stall at once, the bound stops the finish's candidates
+        monkeypatch.setattr(no, "FINISH_GAIN", gain)
+        reg = Registration(fixed, moving, metric="ncc", grid=6, levels=1, K=1.2, max_iter=40, collocation=16,
+                           optimizer="gauss-newton")
+        opt = reg.level_optimizer
+        reg.run()
+        hist[gain] = ([h["loss"][0] for h in reg.history], opt)
+    assert hist[0.5][1].finish_tried[0] and not hist[0.5][1].gauss_newton[0]
+    assert hist[0.5][1].bound_hits > hist[0.0][1].bound_hits
+    assert hist[0.5][0] == hist[0.0][0]   # the Adam step of the stopped finish's iteration was taken
+
+
 def test_adam_flags_are_one_per_pair():
     obj = level("ssd")
     with pytest.raises(ValueError, match="adam"):

@@ -273,7 +273,7 @@ def test_float32_metric_matches_float64_in_value_and_gradient(metric):
         leaf = coeffs.clone().requires_grad_(True)
         v = obj(leaf, eye, slice(0, 1)).sum()
         v.backward()
-        out[f32] = (float(v), leaf.grad)
+        out[f32] = (float(v.detach()), leaf.grad)
     assert metric in FLOAT32_METRICS and "lncc" not in FLOAT32_METRICS
     assert out[True][0] == pytest.approx(out[False][0], rel=1e-5) and out[True][0] != out[False][0]
     assert torch.allclose(out[True][1], out[False][1], rtol=1e-4, atol=1e-6 * float(out[False][1].abs().max()))

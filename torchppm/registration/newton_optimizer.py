@@ -28,8 +28,8 @@ from .sampling import stride_lattice
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BOUND_HITS", "GAUSS_NEWTON_METRICS", "GaussNewtonOptimizer", "MAX_COEFFS", "MAX_PIXELS", "OPTIMIZERS",
-           "PROBE_LEFT", "PROBE_RATIO", "PROBE_STEPS", "PROJECTED_TRIALS", "STALLED_GAIN",
+__all__ = ["BOUND_HITS", "FINISH_GAIN", "FINISH_WINDOW", "GAUSS_NEWTON_METRICS", "GaussNewtonOptimizer", "MAX_COEFFS",
+           "MAX_PIXELS", "OPTIMIZERS", "PROBE_LEFT", "PROBE_RATIO", "PROBE_STEPS", "PROJECTED_TRIALS", "STALLED_GAIN",
            "affine_stage_metric", "choose_optimizer"]
 
 #: the ``optimizer=`` choices of registration
@@ -71,6 +71,17 @@ PROJECTED_TRIALS = 2
 #: 32 x 32 zoom by 1.6 at K=1.2: projected steps stopped at gains of 2 % with the loss at 0.098;
 #: Adam from there 0.065, Adam alone 0.059)
 STALLED_GAIN = 1e-2
+#: a pair on Adam steps over every pixel whose best loss fell by less than ``FINISH_GAIN``
+#: (relative) over its last ``FINISH_WINDOW`` Adam steps tries Gauss-Newton steps from there once
+#: per level (the *finish*): Adam's fixed-size steps crawl along the valley near the optimum, where
+#: Gauss-Newton's model is good; the finish goes on while its candidates satisfy the bound and
+#: lower the loss, and the pair returns to Adam when the bound stops them or none lowers the loss
+#: (no probe: the bound binds there). Bundled ``swirl`` at K=3 (its finest level on Adam, 97
+#: steps): Gauss-Newton from Adam's step 50 / 60 / 70 ended the level at 58 / 63 / 72 iterations
+#: with EPE 0.100 / 0.0996 / 0.096 px (Adam alone 0.098), CPU s 1.16 -> 1.05 / 0.97 / 1.12 (one
+#: thread, min of 3); from step 20 or 40 the finish crawls too (13 and 20 Gauss-Newton steps of
+#: 0.5-1 % each)
+FINISH_WINDOW, FINISH_GAIN = 10, 0.02
 
 
 def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, landmarks: bool,
@@ -184,6 +195,11 @@ class GaussNewtonOptimizer(LevelOptimizer):
         self.probes_kept = 0
         #: per pair: its probe was undone (it went on with Adam because projected steps did not converge)
         self.probe_undone: List[bool] = [False] * self.B
+        #: per pair: its Adam steps stalled and it tried Gauss-Newton steps from there (:data:`FINISH_GAIN`)
+        self.finish_tried: List[bool] = [False] * self.B
+        #: per pair: on the Gauss-Newton steps of its finish
+        self.finishing: List[bool] = [False] * self.B
+        self._adam_from = [0] * self.B   # the pair's first Adam iteration of the level (in ``losses``)
         # per pair: the last projected candidate and its report, the step's accepted candidate
         self._projected: List[Optional[Tuple[torch.Tensor, Any]]] = [None] * self.B
         self._taken: List[Optional[torch.Tensor]] = [None] * self.B
@@ -226,10 +242,22 @@ class GaussNewtonOptimizer(LevelOptimizer):
         """One Levenberg-Marquardt step of pair ``b`` (an Adam step once it switched); returns the
         loss at the map before the step."""
         self._projected[b] = self._taken[b] = None
+        if not self.gauss_newton[b] and self._finish_due(b):
+            self._start_finish(b)
         if not self.gauss_newton[b]:
             return super().step(b, loss)
-        lam, last = self._lam[b], self._gain[b]
+        lam, last, first = self._lam[b], self._gain[b], self._gain[b] == math.inf
         value, accepted = self._lm(b, loss)
+        if self.finishing[b] and not accepted and (self._hits[b] >= BOUND_HITS or self._gain[b] <= 0.0):
+            # the finish ends where the bound stops its candidates or none lowers the loss: Adam
+            # again, and where that was its first step, Adam's step of this iteration is taken
+            # (the iterates are then Adam's alone: on the bound a skipped step moves the cycle of
+            # free steps and projections, and the bundled swirl at K=2 ended at 0.43 px, not 0.23)
+            log.debug("pair %d: finish ended (%s) after %d iterations on the level", b,
+                      "the bound stopped it" if self._hits[b] >= BOUND_HITS else "no lower loss", len(self.losses[b]))
+            self.gauss_newton[b] = self.finishing[b] = False
+            self._gain[b] = math.inf
+            return super().step(b, loss) if first else value
         if accepted or not self.projected[b] and self._hits[b] < BOUND_HITS:
             return value
         if self.projected[b] and last < STALLED_GAIN:
@@ -239,9 +267,26 @@ class GaussNewtonOptimizer(LevelOptimizer):
         if self.projected[b] or self.projection is None or not self._probe(b, loss, lam):
             self.gauss_newton[b] = self.projected[b] = False   # Adam with projections from here
             self._gain[b] = math.inf
+            self._adam_from[b] = len(self.losses[b]) + 1
             if self.stochastic:   # the best iterate is chosen among the observed losses from here
                 self._min[b], self._best[b] = math.inf, self.theta(b)
         return value
+
+    def _finish_due(self, b: int) -> bool:
+        """Whether pair ``b``, on Adam steps over every pixel, starts its finish now: not tried on
+        this level, and its best loss fell by less than :data:`FINISH_GAIN` over its last
+        :data:`FINISH_WINDOW` Adam steps."""
+        L = self.losses[b][self._adam_from[b]:]
+        if self.finish_tried[b] or self.stochastic or len(L) <= FINISH_WINDOW:
+            return False
+        ref = min(L[:-FINISH_WINDOW])
+        return ref - min(L[-FINISH_WINDOW:]) < FINISH_GAIN * max(abs(ref), 1e-12)
+
+    def _start_finish(self, b: int) -> None:
+        """Pair ``b`` leaves Adam for the Gauss-Newton steps of its finish (see :data:`FINISH_GAIN`)."""
+        log.debug("pair %d: Adam stalled, Gauss-Newton finish from iteration %d", b, len(self.losses[b]))
+        self.gauss_newton[b] = self.finishing[b] = self.finish_tried[b] = True
+        self._current[b], self._hits[b], self._lam[b], self._gain[b] = None, 0, LAMBDA0, math.inf
 
     def _lm(self, b: int, loss: Callable[..., torch.Tensor], projected_trials: int = PROJECTED_TRIALS
             ) -> Tuple[float, bool]:
