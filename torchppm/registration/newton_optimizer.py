@@ -76,11 +76,12 @@ STALLED_GAIN = 1e-2
 #: per level (the *finish*): Adam's fixed-size steps crawl along the valley near the optimum, where
 #: Gauss-Newton's model is good; the finish goes on while its candidates satisfy the bound and
 #: lower the loss, and the pair returns to Adam when the bound stops them or none lowers the loss
-#: (no probe: the bound binds there). Bundled ``swirl`` at K=3 (its finest level on Adam, 97
-#: steps): Gauss-Newton from Adam's step 50 / 60 / 70 ended the level at 58 / 63 / 72 iterations
-#: with EPE 0.100 / 0.0996 / 0.096 px (Adam alone 0.098), CPU s 1.16 -> 1.05 / 0.97 / 1.12 (one
-#: thread, min of 3); from step 20 or 40 the finish crawls too (13 and 20 Gauss-Newton steps of
-#: 0.5-1 % each)
+#: (no probe: the bound binds there). Bundled ``swirl`` at K=3 (its finest level on Adam, the bound
+#: active on one of its steps): that level 97 -> 71 iterations (the last 4 Gauss-Newton steps of
+#: 20-40 ms against Adam's 3-6 ms), its seconds 0.39-0.61 -> 0.43-0.59, EPE 0.0982 -> 0.0964 px;
+#: gain 0.03 / 0.05: 67 / 63 iterations, 0.0977 / 0.0989 px. Where the bound stops the finish
+#: (``swirl`` at K=2, the bound-heavy generated pairs of :mod:`benchmarks.batch` with NCC and MI at
+#: K=1.1, the bundled pairs at K=1.1-1.2) the iterates are Adam's alone, as before
 FINISH_WINDOW, FINISH_GAIN = 10, 0.02
 
 
