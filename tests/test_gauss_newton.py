@@ -207,6 +207,51 @@ def test_pair_whose_probe_failed_on_the_bound_starts_the_next_level_on_adam(monk
     assert all(c.locally_injective for c in res.certificates)
 
 
+@pytest.mark.parametrize("metric, grid", [("ssd", 7), ("ncc", 8), ("mi", 6)])
+def test_block_tridiagonal_system_equals_the_dense_matrix_and_its_damped_solves(metric, grid):
+    """The Gauss-Newton matrix in blocks (grids whose rows are and are not a multiple of the 3
+    rows of a block: padding) is the dense one, and its damped solves (block Cholesky + Woodbury
+    for NCC's rank-2 part) match ``torch.linalg.solve`` on the dense damped matrix."""
+    from torchppm.registration.band_system import BlockTridiagonal
+    from torchppm.registration.gauss_newton import _damped_solver, bending_matrix
+
+    obj = level(metric, n=32, grid=grid, alpha=1e-3)
+    c = random_coeffs(obj.basis.n, seed=5)
+    H = gauss_newton_matrix(obj, metric, c, EYE, slice(0, 1))
+    S = gauss_newton_matrix(obj, metric, c, EYE, slice(0, 1), blocks=True)
+    assert isinstance(S, BlockTridiagonal) and S.shape == tuple(H.shape)
+    assert (S.U is not None) == (metric == "ncc")
+    assert torch.allclose(S.dense(), H, rtol=0, atol=1e-12 * float(H.abs().max()))
+    assert torch.allclose(S.diagonal(), torch.diagonal(H), rtol=0, atol=1e-12 * float(H.abs().max()))
+    same = gauss_newton_matrix(obj, metric, c, EYE, slice(0, 1), bending=bending_matrix(obj, blocks=True),
+                               blocks=True)
+    assert torch.equal(same.D, S.D) and torch.equal(same.E, S.E)
+    g = torch.randn(H.shape[0], dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    d = torch.diagonal(H).clamp_min(1e-12 * float(torch.diagonal(H).max()))
+    for lam in (1e-6, 1e-2, 10.0):
+        ref = torch.linalg.solve(H + torch.diag(lam * d), g)
+        x = _damped_solver(S)(lam, g)
+        assert torch.allclose(x, ref, rtol=1e-8, atol=1e-10 * float(ref.abs().max()))
+        assert torch.allclose(_damped_solver(H)(lam, g).reshape(-1), ref, rtol=1e-8,
+                              atol=1e-10 * float(ref.abs().max()))
+
+
+def test_block_tridiagonal_reports_an_indefinite_system():
+    from torchppm.registration.band_system import BlockTridiagonal
+
+    T = torch.diag(torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0], dtype=torch.float64))
+    T[1, 0] = T[0, 1] = 0.5
+    S = BlockTridiagonal.from_dense(T, 2)
+    assert (S.k, S.s) == (3, 2) and torch.equal(S.dense(), T)
+    one = torch.ones(5, dtype=torch.float64)
+    assert torch.allclose(T @ S.solve(0.0, S.diagonal(), one), one)
+    assert BlockTridiagonal.from_dense(-T, 2).solve(0.0, one, one) is None           # a block fails
+    U = torch.zeros(5, 1, dtype=torch.float64)
+    U[2, 0] = 2.0                                                                   # T - U U^T: 3 - 4 < 0
+    assert BlockTridiagonal.from_dense(T, 2, U).solve(0.0, one, one) is None        # the capacitance fails
+    assert BlockTridiagonal.from_dense(T, 2, U).solve(2.0, one, one) is not None     # damped: definite
+
+
 def _run_level(opt, obj, iters=150):
     loss = lambda b, c, a: obj(c, a, slice(b, b + 1))  # noqa: E731
     values = []

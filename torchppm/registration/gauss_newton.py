@@ -37,11 +37,12 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any, Callable, List, Optional, Sequence, Tuple
+from typing import Any, Callable, List, Optional, Sequence, Tuple, Union
 
 import torch
 
 from ..warp import ALIGN_CORNERS
+from .band_system import BlockTridiagonal
 from .sampling import crop
 
 __all__ = ["COARSE_LAMBDA0", "CR_BINS", "LAMBDA0", "affine_gauss_newton_matrix", "bending_matrix", "conditional_mean",
@@ -82,12 +83,16 @@ def _band_products(B: torch.Tensor, width: int = 4) -> torch.Tensor:
 
 
 @functools.lru_cache(maxsize=16)
-def _band_index(gy: int, gx: int, width: int, device: torch.device, pairs: bool
+def _band_index(gy: int, gx: int, width: int, device: torch.device, pairs: bool, blocks: bool = False
                 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Where the band products of :func:`_band_blocks` go: flat indices into their
     ``(C, 2w-1, 2w-1, gy, gx)`` (source) and into the target of the valid entries: ``(C, gy, gx,
     gy, gx)`` (``pairs=False``), or the ``(gy, gx, 2, gy, gx, 2)`` matrix of two components from
-    the ``C = 3`` products ``xx, xy, yy`` (``pairs=True``: ``xy`` fills both off-diagonal blocks)."""
+    the ``C = 3`` products ``xx, xy, yy`` (``pairs=True``: ``xy`` fills both off-diagonal blocks);
+    ``blocks=True`` (with ``pairs``): the blocks of that matrix for :class:`~torchppm.registration.
+    band_system.BlockTridiagonal`, its ``k`` diagonal blocks then its ``k - 1`` blocks below them,
+    ``(2k - 1, s, s)`` with ``s`` = :func:`_block_size` (the entries above the block diagonal,
+    the transposes of those below, are left out)."""
     o = torch.arange(-(width - 1), width)
     i, j = torch.arange(gy), torch.arange(gx)
     oy, ox, ii, jj = torch.meshgrid(o, o, i, j, indexing="ij")
@@ -98,10 +103,31 @@ def _band_index(gy: int, gx: int, width: int, device: torch.device, pairs: bool
     if not pairs:
         return src.to(device), (rows * (gy * gx) + cols).to(device)
     S, m = ok.numel(), 2 * gy * gx
-    blocks = [(0, 0, 0), (1, 0, 1), (1, 1, 0), (2, 1, 1)]   # (product, row component, column component)
-    src = torch.cat([src + c * S for c, _, _ in blocks])
-    dst = torch.cat([(2 * rows + r) * m + 2 * cols + q for _, r, q in blocks])
-    return src.to(device), dst.to(device)
+    parts = [(0, 0, 0), (1, 0, 1), (1, 1, 0), (2, 1, 1)]   # (product, row component, column component)
+    src = torch.cat([src + c * S for c, _, _ in parts])
+    R = torch.cat([2 * rows + r for _, r, _ in parts])
+    Q = torch.cat([2 * cols + q for _, _, q in parts])
+    if not blocks:
+        return src.to(device), (R * m + Q).to(device)
+    bs = _block_size(gx, width)
+    k = -(-m // bs)
+    bi, bj = R // bs, Q // bs
+    ri, qj = R % bs, Q % bs
+    diag, below = bi == bj, bi == bj + 1
+    dst = torch.where(diag, bi * bs * bs + ri * bs + qj, (k + bj) * bs * bs + ri * bs + qj)
+    keep = diag | below
+    return src[keep].to(device), dst[keep].to(device)
+
+
+def _block_size(gx: int, width: int = 4) -> int:
+    """Unknowns per block of :class:`~torchppm.registration.band_system.BlockTridiagonal` for a
+    two-component B-spline Gauss-Newton matrix in the order of ``coeffs.reshape(-1)``: ``width - 1``
+    grid rows of ``gx`` coefficients (rows farther apart do not couple, so the blocks are tridiagonal).
+
+    >>> _block_size(19)
+    114
+    """
+    return 2 * (width - 1) * gx
 
 
 def _band_blocks(by: torch.Tensor, bx: torch.Tensor, G: torch.Tensor, width: int = 4) -> torch.Tensor:
@@ -144,6 +170,19 @@ def _pair_gram(by: torch.Tensor, bx: torch.Tensor, G: torch.Tensor) -> torch.Ten
     out = G.new_zeros(4 * (gy * gx) ** 2)
     out[dst] = _band_blocks(by, bx, G).reshape(-1)[src]
     return out.reshape(2 * gy * gx, 2 * gy * gx)
+
+
+def _pair_blocks(by: torch.Tensor, bx: torch.Tensor, G: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_pair_gram` as the ``(D (k, s, s), E (k - 1, s, s))`` blocks of a
+    :class:`~torchppm.registration.band_system.BlockTridiagonal` (padding rows zero)."""
+    gy, gx = by.shape[1], bx.shape[1]
+    bs, m = _block_size(gx), 2 * gy * gx
+    k = -(-m // bs)
+    src, dst = _band_index(gy, gx, 4, G.device, True, True)
+    out = G.new_zeros((2 * k - 1) * bs * bs)
+    out[dst] = _band_blocks(by, bx, G).reshape(-1)[src]
+    out = out.reshape(2 * k - 1, bs, bs)
+    return out[:k], out[k:]
 
 
 def _pixel_terms(objective: Any, coeffs: torch.Tensor, affine: torch.Tensor, items: slice,
@@ -197,27 +236,40 @@ def _to_coefficients(by: torch.Tensor, bx: torch.Tensor, q: torch.Tensor) -> tor
     return torch.matmul(torch.matmul(by.T, q), bx).permute(1, 2, 0).reshape(-1)
 
 
-def bending_matrix(objective: Any) -> torch.Tensor:
+def bending_matrix(objective: Any, blocks: bool = False) -> Union[torch.Tensor, BlockTridiagonal]:
     """``(2n, 2n)``: the bending energy's Hessian ``2 alpha Q`` (eq. 31) for the coefficients in
-    ``coeffs.reshape(-1)`` order (kron the identity: the two components do not couple)."""
+    ``coeffs.reshape(-1)`` order (kron the identity: the two components do not couple); ``blocks``:
+    as a :class:`~torchppm.registration.band_system.BlockTridiagonal` (:func:`gauss_newton_matrix`'s
+    ``blocks``; its padding rows the identity)."""
     n = objective.basis.n
-    return torch.kron(2.0 * objective.alpha * objective.Q[:n, :n],
-                      torch.eye(2, dtype=objective.Q.dtype, device=objective.Q.device))
+    H = torch.kron(2.0 * objective.alpha * objective.Q[:n, :n],
+                   torch.eye(2, dtype=objective.Q.dtype, device=objective.Q.device))
+    if not blocks:
+        return H
+    bs = _block_size(objective.basis.grid[0])
+    r, c = torch.nonzero(H, as_tuple=True)
+    if r.numel() and int((r // bs - c // bs).abs().max()) > 1:
+        raise ValueError("objective: its bending form couples coefficients more than 3 grid rows apart "
+                         "(not a cubic B-spline basis?)")
+    return BlockTridiagonal.from_dense(H, bs)
 
 
 def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affine: torch.Tensor,
                         items: slice, bending: Optional[torch.Tensor] = None,
                         sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
-                        channel_weights: Optional[Sequence[float]] = None) -> torch.Tensor:
+                        channel_weights: Optional[Sequence[float]] = None,
+                        blocks: bool = False) -> Union[torch.Tensor, BlockTridiagonal]:
     """The Gauss-Newton matrix ``(2n, 2n)`` of a B-spline level loss at ``coeffs (n, 2)``,
-    ``affine (1, 2, 3)`` for one pair ``items`` (see the module), ordered as ``coeffs.reshape(-1)``.
+    ``affine (1, 2, 3)`` for one pair ``items`` (see the module), ordered as ``coeffs.reshape(-1)``;
+    ``blocks``: as a :class:`~torchppm.registration.band_system.BlockTridiagonal` (its blocks and
+    the NCC directions ``U``), which :func:`lm_step` solves by block Cholesky.
 
     Args:
         objective: the level's :class:`~torchppm.registration.objective.LevelObjective` (a
             B-spline basis; one channel for ``"mi"``).
         metric: ``"ncc"``, ``"ssd"`` or ``"mi"`` (the surrogate's matrix, see the module).
-        bending: :func:`bending_matrix` of the objective, when already built (the same for every
-            step of a level).
+        bending: :func:`bending_matrix` of the objective (``blocks=blocks``), when already built
+            (the same for every step of a level).
         sub: ``(rows, cols)`` of a sub-lattice of the level's pixels (``None``: all of them).
         channel_weights: the metric's weights of the ``C`` channels (``None``: equal); every
             channel's matrix is weighted by its normalised weight, as the metric's mean is.
@@ -244,9 +296,13 @@ def gauss_newton_matrix(objective: Any, metric: str, coeffs: torch.Tensor, affin
         G = G + torch.stack([g[c, 0] * g[c, 0], g[c, 0] * g[c, 1], g[c, 1] * g[c, 1]]) * (p * (scale * wc[c]))
         if U is not None:
             Us.append(U * math.sqrt(wc[c]))
+    U = torch.cat(Us, 1) if Us else None
+    if blocks:
+        D, E = _pair_blocks(by, bx, G)
+        Q = bending_matrix(objective, blocks=True) if bending is None else bending
+        return BlockTridiagonal(D + Q.D, E + Q.E, 2 * objective.basis.n, U)
     H = _pair_gram(by, bx, G)
-    if Us:
-        U = torch.cat(Us, 1)
+    if U is not None:
         H.addmm_(U, U.T, alpha=-1.0)
     return H.add_(bending_matrix(objective) if bending is None else bending)
 
@@ -338,13 +394,29 @@ def surrogate_gradient(objective: Any, coeffs: torch.Tensor, affine: torch.Tenso
     return grad + 2.0 * objective.alpha * (objective.Q @ th)[:coeffs.shape[0]]
 
 
+def _damped_solver(H: Union[torch.Tensor, BlockTridiagonal]) -> Callable[[float, torch.Tensor], Optional[torch.Tensor]]:
+    """``solve(lam, grad)``: ``(H + lam diag H)^-1 grad`` (the diagonal floored at ``1e-12`` of its
+    largest entry), or ``None`` where that matrix is not positive definite; ``H`` dense (Cholesky)
+    or a :class:`~torchppm.registration.band_system.BlockTridiagonal` (block Cholesky, Woodbury)."""
+    dg = H.diagonal() if isinstance(H, BlockTridiagonal) else torch.diagonal(H)
+    dg = dg.clamp_min(1e-12 * float(dg.max().clamp_min(1e-300)))
+    if isinstance(H, BlockTridiagonal):
+        return lambda lam, grad: H.solve(lam, dg, grad.reshape(-1).to(dg))
+
+    def dense_solve(lam: float, grad: torch.Tensor) -> Optional[torch.Tensor]:
+        L, info = torch.linalg.cholesky_ex(H + torch.diag(lam * dg))
+        return None if int(info) != 0 else torch.cholesky_solve(grad.reshape(-1, 1).to(L), L)
+    return dense_solve
+
+
 def lm_step(x: torch.Tensor, value: float, grad: torch.Tensor, H: torch.Tensor, lam: float,
             evaluate: Callable[[torch.Tensor], Tuple[float, torch.Tensor]],
             admissible: Optional[Callable[[torch.Tensor], bool]] = None, max_hits: int = TRIALS,
             repair: Optional[Callable[[torch.Tensor], Optional[torch.Tensor]]] = None
             ) -> Tuple[Optional[Tuple[torch.Tensor, float, torch.Tensor]], float, int]:
     """One Levenberg-Marquardt step from ``x`` (loss ``value``, gradient ``grad``, both of
-    ``x``'s shape) with the matrix ``H (x.numel(), x.numel())``: candidates
+    ``x``'s shape) with the matrix ``H (x.numel(), x.numel())`` (a tensor, or a
+    :class:`~torchppm.registration.band_system.BlockTridiagonal`): candidates
     ``x - (H + lam diag H)^{-1} grad`` with growing ``lam`` until one is ``admissible`` and
     lowers the loss (``evaluate(x) -> (value, grad)``), at most :data:`TRIALS`, or until
     ``max_hits`` candidates were not admissible. ``repair``: a candidate that is not admissible
@@ -359,14 +431,14 @@ def lm_step(x: torch.Tensor, value: float, grad: torch.Tensor, H: torch.Tensor, 
     >>> [round(v, 4) for v in x1.tolist()], hits   # a quadratic: one step to the minimum
     ([0.0, 0.0], 0)
     """
-    d = torch.diagonal(H).clamp_min(1e-12 * float(torch.diagonal(H).max().clamp_min(1e-300)))
+    solve = _damped_solver(H)
     hits = 0
     for _ in range(TRIALS):
-        L, info = torch.linalg.cholesky_ex(H + torch.diag(lam * d))
-        if int(info) != 0:
+        s = solve(lam, grad)
+        if s is None:   # not positive definite
             lam *= GROW
             continue
-        cand = x - torch.cholesky_solve(grad.reshape(-1, 1).to(L), L).reshape(x.shape).to(x)
+        cand = x - s.reshape(x.shape).to(x)
         repaired = False
         if admissible is not None and not admissible(cand):
             hits += 1

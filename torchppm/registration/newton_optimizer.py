@@ -28,9 +28,9 @@ from .sampling import stride_lattice
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BOUND_HITS", "FINISH_GAIN", "FINISH_WINDOW", "GAUSS_NEWTON_METRICS", "GaussNewtonOptimizer", "MAX_COEFFS",
+__all__ = ["BLOCK_UNKNOWNS", "BOUND_HITS", "FINISH_GAIN", "FINISH_WINDOW", "GAUSS_NEWTON_METRICS", "GaussNewtonOptimizer", "MAX_COEFFS",
            "MAX_PIXELS", "OPTIMIZERS", "PROBE_LEFT", "PROBE_RATIO", "PROBE_STEPS", "PROJECTED_TRIALS", "STALLED_GAIN",
-           "affine_stage_metric", "choose_optimizer"]
+           "affine_stage_metric", "choose_optimizer", "stalled"]
 
 #: the ``optimizer=`` choices of registration
 OPTIMIZERS = ("auto", "gauss-newton", "adam", "lbfgs")
@@ -43,6 +43,12 @@ MAX_COEFFS = 1600
 #: a level of more pixels takes its Gauss-Newton steps on a fixed regular sub-lattice of at most
 #: this many (:func:`~torchppm.registration.sampling.stride_lattice`)
 MAX_PIXELS = 262144
+#: Levenberg-Marquardt systems of at least this many unknowns ``2n`` are solved block
+#: tridiagonally (:class:`~torchppm.registration.band_system.BlockTridiagonal`), smaller ones by
+#: a dense Cholesky factor (bundled 256^2 pairs, one thread: a damped solve at the finest level,
+#: grid 19, 722 unknowns, 4.6 -> 1.8 ms and its matrix 7.1 -> 6.0 ms; at the 129^2 level, grid 11,
+#: 242 unknowns, 0.28 ms dense against 0.38 ms in 4 blocks)
+BLOCK_UNKNOWNS = 512
 #: candidates stopped by the distortion bound after which a pair tries projected steps
 #: (:data:`PROBE_STEPS`) and, where they do not converge, continues with Adam
 BOUND_HITS = 3
@@ -83,6 +89,22 @@ STALLED_GAIN = 1e-2
 #: (``swirl`` at K=2, the bound-heavy generated pairs of :mod:`benchmarks.batch` with NCC and MI at
 #: K=1.1, the bundled pairs at K=1.1-1.2) the iterates are Adam's alone, as before
 FINISH_WINDOW, FINISH_GAIN = 10, 0.02
+
+
+def stalled(losses: Sequence[float], window: Optional[int] = None, gain: Optional[float] = None) -> bool:
+    """Whether the best of ``losses`` fell by less than ``gain`` (relative; default
+    :data:`FINISH_GAIN`) over the last ``window`` of them (default :data:`FINISH_WINDOW`; ``False``
+    with ``window`` losses or fewer).
+
+    >>> stalled([1.0] + [0.995] * 10), stalled([1.0] + [0.9] * 10), stalled([1.0, 0.5])
+    (True, False, False)
+    """
+    window = FINISH_WINDOW if window is None else window
+    gain = FINISH_GAIN if gain is None else gain
+    if len(losses) <= window:
+        return False
+    ref = min(losses[:-window])
+    return ref - min(losses[-window:]) < gain * max(abs(ref), 1e-12)
 
 
 def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, landmarks: bool,
@@ -275,13 +297,8 @@ class GaussNewtonOptimizer(LevelOptimizer):
 
     def _finish_due(self, b: int) -> bool:
         """Whether pair ``b``, on Adam steps over every pixel, starts its finish now: not tried on
-        this level, and its best loss fell by less than :data:`FINISH_GAIN` over its last
-        :data:`FINISH_WINDOW` Adam steps."""
-        L = self.losses[b][self._adam_from[b]:]
-        if self.finish_tried[b] or self.stochastic or len(L) <= FINISH_WINDOW:
-            return False
-        ref = min(L[:-FINISH_WINDOW])
-        return ref - min(L[-FINISH_WINDOW:]) < FINISH_GAIN * max(abs(ref), 1e-12)
+        this level, and its Adam steps :func:`stalled`."""
+        return not (self.finish_tried[b] or self.stochastic) and stalled(self.losses[b][self._adam_from[b]:])
 
     def _start_finish(self, b: int) -> None:
         """Pair ``b`` leaves Adam for the Gauss-Newton steps of its finish (see :data:`FINISH_GAIN`)."""
@@ -303,10 +320,12 @@ class GaussNewtonOptimizer(LevelOptimizer):
         if float(grad.abs().max()) < self.adam_eps:
             self._gain[b] = 0.0   # a stationary point (gradients that small are resampling noise): no step
             return value, True
+        blocks = c.numel() >= BLOCK_UNKNOWNS   # block tridiagonal systems (module band_system)
         if self._bending is None:
-            self._bending = bending_matrix(self.objective)
+            self._bending = bending_matrix(self.objective, blocks=blocks)
         H = gauss_newton_matrix(self.objective, self.metric, c, self.affine(b).detach()[None], slice(b, b + 1),
-                                bending=self._bending, sub=self.sub, channel_weights=self.channel_weights)
+                                bending=self._bending, sub=self.sub, channel_weights=self.channel_weights,
+                                blocks=blocks)
         accepted, self._lam[b], hits = lm_step(
             c, value, grad, H, self._lam[b], lambda x: self._value_grad(b, loss, x),
             admissible=lambda x: self._feasible(b, x),
