@@ -249,7 +249,11 @@ def test_overlap_weight_in_closed_form_equals_grid_sample_of_ones():
     for H, W in ((8, 11), (65, 65), (256, 200)):
         grid = torch.rand(2, 30, 40, 2, generator=g) * 2.6 - 1.3
         ref = F.grid_sample(torch.ones(2, 1, H, W), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-        torch.testing.assert_close(_inside_weight(grid, (H, W)), ref[:, 0], rtol=0, atol=3e-7)
+        # grid_sample rounds the pixel coordinate ((g + 1) / 2) (n - 1) to float32 (an ulp of n - 1
+        # at the far border); the closed form's distance (|g| - 1) (n - 1) / 2 is exact to an ulp of d
+        tol = 2.0 * torch.finfo(torch.float32).eps * max(H, W)
+        torch.testing.assert_close(_inside_weight(grid, (H, W)), ref[:, 0], rtol=0, atol=tol)
+    assert _inside_weight(torch.rand(1, 4, 4, 2, generator=g) * 2 - 1, (8, 8)) is None   # all inside
 
 
 @pytest.mark.parametrize("metric", ["ncc", "ssd"])

@@ -32,23 +32,30 @@ from .schedule import LevelSpec, pyramid_level
 __all__ = ["LevelObjective"]
 
 
-def _inside_weight(grid: torch.Tensor, shape: Tuple[int, int]) -> torch.Tensor:
+def _inside_weight(grid: torch.Tensor, shape: Tuple[int, int]) -> Optional[torch.Tensor]:
     """``(b, h, w)`` the bilinear sample of an all-ones ``shape = (H, W)`` image with zero padding
     at the normalised ``grid (b, h, w, 2)`` (``align_corners=True``), in closed form: per axis
-    ``clamp(1 - d, 0, 1)`` with ``d`` the distance in pixels outside ``[0, W - 1]``, and their
-    product (what ``grid_sample`` of ones computes, without sampling an image).
+    ``clamp(1 - d, 0, 1)`` with ``d = (|g| - 1) (n - 1) / 2`` the distance in pixels outside
+    ``[0, n - 1]``, and their product (what ``grid_sample`` of ones computes, without sampling an
+    image); an axis whose samples all lie inside (``|g| <= 1``: the corner pixel centres at
+    ``+-1``) contributes 1, and ``None`` stands for all ones (every sample inside).
 
     >>> g = torch.tensor([[[[0.0, 0.0], [1.0, 0.0], [1.5, 0.0], [3.0, 0.0]]]])
     >>> _inside_weight(g, (5, 5))[0, 0].tolist()
     [1.0, 1.0, 0.0, 0.0]
     >>> _inside_weight(torch.tensor([[[[1.25, -1.0]]]]), (5, 5)).item()   # half a pixel out in x
     0.5
+    >>> _inside_weight(torch.zeros(1, 2, 2, 2), (5, 5)) is None
+    True
     """
+    a = grid.abs()
+    top = a.amax(dim=(0, 1, 2)).tolist()   # one reduction for both axes
     out = None
     for k, n in ((0, shape[1]), (1, shape[0])):
-        u = (grid[..., k] + 1.0) * (0.5 * (n - 1))                 # pixel coordinate
-        d = torch.clamp(torch.maximum(-u, u - (n - 1)), min=0.0)   # pixels outside [0, n - 1]
-        wk = torch.clamp(1.0 - d, min=0.0)
+        if top[k] <= 1.0:
+            continue
+        h = 0.5 * (n - 1)
+        wk = (a[..., k] - 1.0).mul_(-h).add_(1.0).clamp_(0.0, 1.0)   # 1 - (|g| - 1) h
         out = wk if out is None else out * wk
     return out
 
@@ -184,12 +191,12 @@ class LevelObjective:
         if not self.overlap:
             return m
         if self.moving_mask is None:
-            if float(grid.abs().amax()) <= 1.0:   # (a comparison of every entry costs ~5 products)
-                # every f(x) inside the moving image (corner pixel centres at +-1): the bilinear
-                # sample of ones is exactly 1 everywhere, so the weight is the fixed mask alone
+            # every f(x) inside the moving image: the bilinear sample of ones is exactly 1
+            # everywhere (None), and the weight is the fixed mask alone
+            inside = _inside_weight(grid, self.moving.shape[-2:])
+            if inside is None:
                 return m
-            inside = _inside_weight(grid, self.moving.shape[-2:])[:, None]
-            return inside if m is None else inside * m
+            return inside[:, None] if m is None else inside[:, None] * m
         b = grid.shape[0]
         src = self.moving_mask if self.moving_mask.shape[0] == 1 else self.moving_mask[items]
         inside = F.grid_sample(src.expand(b, -1, -1, -1).to(grid.dtype), grid, mode="bilinear",
