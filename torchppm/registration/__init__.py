@@ -6,7 +6,8 @@
 * :mod:`.optimizer`: the per-level optimiser with its convergence, best-iterate and plateau
   logic (:class:`LevelOptimizer`, Adam / L-BFGS); :mod:`.gauss_newton`: the Gauss-Newton model
   of a level loss for NCC, SSD and MI on B-spline levels and in the affine stage, and the
-  Levenberg-Marquardt step; :mod:`.newton_optimizer`: the per-level optimiser of those steps
+  Levenberg-Marquardt step (its large systems block tridiagonal: :mod:`.band_system`);
+  :mod:`.newton_optimizer`: the per-level optimiser of those steps
   (:class:`~torchppm.registration.newton_optimizer.GaussNewtonOptimizer`, the default) and the
   choice of optimiser;
 * :mod:`.constraint`: the projection onto the certified-distortion set (:class:`LevelProjection`),

@@ -23,7 +23,8 @@ SSD): the sum of the channels' matrices weighted as the metric averages the chan
 pixel products ``G = p g_k g_l``, computed on the bands ``|i - k|, |j - l| <= 3`` of the cubic
 B-splines by two dense products per band (:func:`separable_gram`).
 
-Each step solves ``(H + lambda diag H) d = -grad`` (Levenberg-Marquardt) and keeps the
+Each step solves ``(H + lambda diag H) d = -grad`` (Levenberg-Marquardt; dense, or block
+tridiagonal for large grids: ``gauss_newton_matrix(blocks=True)``) and keeps the
 candidate only when it satisfies the distortion bound on all of ``Z`` (no cone program: a
 :meth:`~torchppm.registration.constraint.LevelProjection.feasible` check) and lowers the loss;
 otherwise ``lambda`` grows and the step shrinks towards a scaled gradient step. Where the

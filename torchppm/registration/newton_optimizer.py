@@ -12,7 +12,9 @@ with :class:`~torchppm.registration.optimizer.LevelOptimizer`'s Adam and the pro
 level's random sub-lattices where the level has them; projected steps that stop while still
 gaining (:data:`STALLED_GAIN`) hand over to Adam too. A pair whose probe was undone and which
 ended its level (not the coarsest) on the bound starts the next level on Adam (``adam=``; the
-probe there would be undone too).
+probe there would be undone too). A pair whose Adam steps over every pixel stall tries
+Gauss-Newton steps again (the *finish*, :data:`FINISH_GAIN`). Systems of :data:`BLOCK_UNKNOWNS`
+or more unknowns are solved block tridiagonally (:mod:`torchppm.registration.band_system`).
 """
 from __future__ import annotations
 
