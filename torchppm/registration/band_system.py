@@ -10,10 +10,11 @@ and solves the damped systems ``(H + lam diag(d)) x = r`` of :func:`~torchppm.re
 gauss_newton.lm_step` by a block Cholesky factor of ``T + lam diag(d)`` (``k`` sequential
 ``s x s`` factorisations for ``k = ceil(g_y / 3)`` blocks) and the Woodbury identity for
 ``- U U^T``, in torch on the matrix's device (the thread pool of the rest of the step; LAPACK's
-band Cholesky through scipy runs on OpenBLAS's own threads, whose spinning slowed the 2-thread
-levels of the bundled ``misaligned`` pair by 20 %). Bundled 256^2 level (grid 19, 722 unknowns,
-7 blocks of 114): a factorisation and solve in about 1 ms against 5.5 ms for torch's dense
-Cholesky; the matrix holds 13 blocks (169k numbers) instead of the dense 521k.
+band Cholesky through scipy runs on OpenBLAS's own threads, whose spinning made the bundled
+``misaligned`` pair 18 % slower on its 2-thread levels). Bundled 256^2 level (grid 19, 722
+unknowns, 7 blocks of 114): a damped solve (factorisation, Woodbury, substitutions) in 1.8 ms
+against 4.6 ms with torch's dense Cholesky; the matrix holds 13 blocks (169k numbers) instead of
+the dense 521k.
 
 >>> T = torch.tensor([[4.0, 1.0, 0.0], [1.0, 5.0, 2.0], [0.0, 2.0, 6.0]], dtype=torch.float64)
 >>> S = BlockTridiagonal.from_dense(T, 2, U=torch.tensor([[0.5], [0.0], [0.5]], dtype=torch.float64))

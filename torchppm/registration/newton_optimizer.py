@@ -30,9 +30,9 @@ from .sampling import stride_lattice
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BLOCK_UNKNOWNS", "BOUND_HITS", "FINISH_GAIN", "FINISH_WINDOW", "GAUSS_NEWTON_METRICS", "GaussNewtonOptimizer", "MAX_COEFFS",
-           "MAX_PIXELS", "OPTIMIZERS", "PROBE_LEFT", "PROBE_RATIO", "PROBE_STEPS", "PROJECTED_TRIALS", "STALLED_GAIN",
-           "affine_stage_metric", "choose_optimizer", "stalled"]
+__all__ = ["BLOCK_UNKNOWNS", "BOUND_HITS", "FINISH_GAIN", "FINISH_WINDOW", "GAUSS_NEWTON_METRICS",
+           "GaussNewtonOptimizer", "MAX_COEFFS", "MAX_PIXELS", "OPTIMIZERS", "PROBE_LEFT", "PROBE_RATIO",
+           "PROBE_STEPS", "PROJECTED_TRIALS", "STALLED_GAIN", "affine_stage_metric", "choose_optimizer", "stalled"]
 
 #: the ``optimizer=`` choices of registration
 OPTIMIZERS = ("auto", "gauss-newton", "adam", "lbfgs")
