@@ -490,9 +490,10 @@ def test_large_grids_stay_on_adam_unless_asked():
     from torchppm.registration.newton_optimizer import MAX_COEFFS
 
     assert choose_optimizer("auto", "ncc", "bspline", 1, False, 2 * 19 * 19) == "gauss-newton"
-    assert 2 * 35 * 35 > MAX_COEFFS
-    assert choose_optimizer("auto", "ncc", "bspline", 1, False, 2 * 35 * 35) == "adam"
-    assert choose_optimizer("gauss-newton", "ncc", "bspline", 1, False, 2 * 35 * 35) == "gauss-newton"
+    assert choose_optimizer("auto", "ncc", "bspline", 1, False, 2 * 35 * 35) == "gauss-newton"
+    assert 2 * 43 * 43 > MAX_COEFFS
+    assert choose_optimizer("auto", "ncc", "bspline", 1, False, 2 * 43 * 43) == "adam"
+    assert choose_optimizer("gauss-newton", "ncc", "bspline", 1, False, 2 * 43 * 43) == "gauss-newton"
 
 
 def test_matrix_on_a_sub_lattice_matches_autograd(monkeypatch):

@@ -38,10 +38,14 @@ __all__ = ["BLOCK_UNKNOWNS", "BOUND_HITS", "FINISH_GAIN", "FINISH_WINDOW", "GAUS
 OPTIMIZERS = ("auto", "gauss-newton", "adam", "lbfgs")
 #: the metrics with Gauss-Newton steps
 GAUSS_NEWTON_METRICS = ("ncc", "ssd", "mi")
-#: ``optimizer="auto"`` takes Gauss-Newton steps up to this many coefficients on the finest level
-#: (a dense ``2n x 2n`` Cholesky per candidate; bundled ``smooth``, grid 27 (1458): 0.35 s against
-#: Adam's 0.74 s; grid 35 (2450): 1.14 s against 0.88 s)
-MAX_COEFFS = 1600
+#: ``optimizer="auto"`` takes Gauss-Newton steps up to this many coefficients ``2n`` on the finest
+#: level. With dense Cholesky factors (bundled ``smooth``, grid 27 (1458): 0.35 s against Adam's
+#: 0.74 s; grid 35 (2450): 1.14 s against 0.88 s) it was 1600; with the block-tridiagonal solves
+#: (:data:`BLOCK_UNKNOWNS`), wall s min of 2 alternated runs, Gauss-Newton / Adam, EPE px: grid 35
+#: ``smooth`` 0.28 / 0.63 (0.027 / 0.029), ``multimodal`` 0.48 / 1.41 (0.037 / 0.204),
+#: ``misaligned`` 0.87 / 0.82 (0.131 / 0.161); grid 43 (3698) ``smooth`` 0.46 / 0.63,
+#: ``misaligned`` 1.33 / 1.07 (0.129 / 0.209)
+MAX_COEFFS = 2500
 #: a level of more pixels takes its Gauss-Newton steps on a fixed regular sub-lattice of at most
 #: this many (:func:`~torchppm.registration.sampling.stride_lattice`)
 MAX_PIXELS = 262144
