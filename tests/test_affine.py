@@ -9,7 +9,7 @@ import torch
 from scipy import ndimage
 
 from torchppm import BSplineBasis, PlanarMap
-from torchppm.affine import affine_align, affine_matrix, centre_of_mass, fold_affine, n_params
+from torchppm.affine import affine_align, affine_jacobian, affine_matrix, centre_of_mass, fold_affine, n_params
 from torchppm.domain import Domain
 from torchppm.metrics import get_metric
 from torchppm.registration import LevelObjective, level_schedule
@@ -58,6 +58,20 @@ def test_affine_matrix_kinds():
     assert [n_params(k) for k in ("rigid", "similarity", "affine")] == [3, 4, 6]
     with pytest.raises(ValueError, match="kind"):
         affine_matrix(p, "projective", c)
+
+
+@pytest.mark.parametrize("kind", ["rigid", "similarity", "affine"])
+def test_affine_jacobian_matches_autograd(kind):
+    g = torch.Generator().manual_seed(4)
+    c = torch.tensor([0.6, 0.45], dtype=torch.float64)
+    for _ in range(3):
+        p = 0.5 * torch.randn(n_params(kind), generator=g, dtype=torch.float64)
+        ref = torch.autograd.functional.jacobian(lambda q: affine_matrix(q[None], kind, c).reshape(-1), p)
+        J = affine_jacobian(p, kind, c)
+        assert J.shape == (6, n_params(kind))
+        torch.testing.assert_close(J, ref, rtol=1e-12, atol=1e-14)
+    with pytest.raises(ValueError, match="kind"):
+        affine_jacobian(p, "shear", c)
 
 
 def test_fold_affine_is_the_same_map():

@@ -41,7 +41,8 @@ from .registration.gauss_newton import LAMBDA0, affine_gauss_newton_matrix, lm_s
 from .registration.sampling import stride_lattice
 
 __all__ = ["AFFINE_KINDS", "AFFINE_PIXELS", "REFINE_STEP", "RESTART_STEP", "START_ITERS", "START_KEEP",
-           "START_PRUNE_AFTER", "affine_matrix", "centre_of_mass", "fold_affine", "affine_align", "n_params"]
+           "START_PRUNE_AFTER", "affine_jacobian", "affine_matrix", "centre_of_mass", "fold_affine", "affine_align",
+           "n_params"]
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +108,47 @@ def affine_matrix(params: torch.Tensor, kind: str, centre: torch.Tensor) -> torc
     cc = centre.to(params).reshape(1, 2)
     b = cc + t - torch.einsum("bij,j->bi", M, cc[0])
     return torch.cat([M, b.unsqueeze(-1)], -1)
+
+
+def affine_jacobian(params: torch.Tensor, kind: str, centre: torch.Tensor) -> torch.Tensor:
+    """``(6, P)``: the derivative of ``affine_matrix(params[None], kind, centre).reshape(6)`` in the
+    ``P`` parameters ``params: (P,)``, in closed form (``dR/dphi = R(phi + pi/2)``; ``b = c + t - M
+    c``, so ``db = -dM c`` and ``db/dt = I``): the Gauss-Newton steps of the affine stage take it at
+    every step, where autograd's Jacobian took one backward pass per entry (1.2-2.0 ms; the
+    bundled ``misaligned`` pair's set-up with its affine stage 154 -> 133 ms, median of 8
+    alternated runs; autograd's vectorised Jacobian spends 0.5 s on its first call).
+
+    >>> p = torch.tensor([0.3, 0.1, -0.2, 0.05, 0.01, 0.02], dtype=torch.float64)
+    >>> c = torch.tensor([0.5, 0.4], dtype=torch.float64)
+    >>> ref = torch.autograd.functional.jacobian(lambda q: affine_matrix(q[None], "affine", c).reshape(-1), p)
+    >>> bool(torch.allclose(affine_jacobian(p, "affine", c), ref))
+    True
+    """
+    if kind not in AFFINE_KINDS:
+        raise ValueError(f"kind: expected one of {AFFINE_KINDS}, got {kind!r}")
+    q = params.reshape(-1)
+    P = n_params(kind)
+    co, si = torch.cos(q[0]), torch.sin(q[0])
+    R = torch.stack([torch.stack([co, -si]), torch.stack([si, co])])
+    dR = torch.stack([torch.stack([-si, -co]), torch.stack([co, -si])])       # d R / d phi
+    zero, one = torch.zeros_like(q[0]), torch.ones_like(q[0])
+    if kind == "rigid":
+        dMs = [dR]
+    elif kind == "similarity":
+        e = torch.exp(q[1])
+        dMs = [e * dR, e * R]
+    else:
+        ex, ey, h = torch.exp(q[1]), torch.exp(q[2]), q[3]
+        U = torch.stack([torch.stack([ex, h]), torch.stack([zero, ey])])
+        E = lambda a, b_, c_, d: torch.stack([torch.stack([a, b_]), torch.stack([c_, d])])  # noqa: E731
+        dMs = [dR @ U, R @ E(ex, zero, zero, zero), R @ E(zero, zero, zero, ey), R @ E(zero, one, zero, zero)]
+    cc = centre.to(q).reshape(2)
+    J = q.new_zeros(2, 3, P)
+    for k, dM in enumerate(dMs):
+        J[:, :2, k] = dM
+        J[:, 2, k] = -(dM @ cc)
+    J[0, 2, P - 2] = J[1, 2, P - 1] = 1.0                                      # the translation
+    return J.reshape(6, P)
 
 
 def centre_of_mass(images: torch.Tensor, domain: Domain, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -271,8 +313,7 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
             value, grad = value_grad(x)
             first, lam, it = value, LAMBDA0, 0
             for it in range(1, iters + 1):
-                dA = torch.autograd.functional.jacobian(
-                    lambda q: affine_matrix(q[None], kind, centre).reshape(-1), x[0])
+                dA = affine_jacobian(x[0], kind, centre)
                 H = affine_gauss_newton_matrix(objectives[level], gauss_newton, affine_matrix(x, kind, centre), dA,
                                                items, subs[level])
                 accepted, lam, _ = lm_step(x, value, grad, H, lam, value_grad)
