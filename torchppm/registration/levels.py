@@ -197,7 +197,7 @@ def build_level(reg: Any, level: int) -> Level:
                 t, _ = projection.project(b, theta[b])
                 theta[b] = theta[b] if t is None else t.to(theta)
             pmap.set_theta(theta.to(reg.device))
-    objective = level_objective(reg, spec)
+    objective = reg.level_loss(spec, keep=False)   # the affine stage's, where it built one
     nodal = nodal_matrix(basis)   # TPS: the displacements at the centres are the variables
     if nodal is None:   # a coefficient step moves the map by up to its overlap gain times as much
         with torch.no_grad():
