@@ -270,7 +270,9 @@ class Registration:
         key = next((i for i, lv in enumerate(self.levels) if lv is spec), None)
         if key is None:   # not one of this registration's levels: built, not kept
             return level_objective(self, spec)
-        obj = self._objectives.pop(key, None) or level_objective(self, spec)
+        obj = self._objectives.pop(key, None)
+        if obj is None:
+            obj = level_objective(self, spec)
         if keep:
             self._objectives[key] = obj
         return obj
