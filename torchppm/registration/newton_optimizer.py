@@ -89,8 +89,8 @@ STALLED_GAIN = 1e-2
 #: Gauss-Newton's model is good; the finish goes on while its candidates satisfy the bound and
 #: lower the loss, and the pair returns to Adam when the bound stops them or none lowers the loss
 #: (no probe: the bound binds there). Bundled ``swirl`` at K=3 (its finest level on Adam, the bound
-#: active on one of its steps): that level 97 -> 71 iterations (the last 4 Gauss-Newton steps of
-#: 20-40 ms against Adam's 3-6 ms), its seconds 0.39-0.61 -> 0.43-0.59, EPE 0.0982 -> 0.0964 px;
+#: active on one of its steps): that level 97 -> 71 iterations (the last 2 Gauss-Newton steps of
+#: 15-40 ms against Adam's 3-6 ms), its seconds 0.39-0.61 -> 0.40-0.59, EPE 0.0982 -> 0.0964 px;
 #: gain 0.03 / 0.05: 67 / 63 iterations, 0.0977 / 0.0989 px. Where the bound stops the finish
 #: (``swirl`` at K=2, the bound-heavy generated pairs of :mod:`benchmarks.batch` with NCC and MI at
 #: K=1.1, the bundled pairs at K=1.1-1.2) the iterates are Adam's alone, as before
