@@ -47,7 +47,7 @@ from .registration.images import image_pair, metric_function, registration_masks
 from .registration.initial import initial_theta
 from .registration.inputs import (check_channel_weights, check_hard_landmarks, check_init, check_landmark_weight,
                                   check_landmarks)
-from .registration.levels import build_level, end_converged, level_objective, settle, step_items, sync_map
+from .registration.levels import build_level, end_converged, level_loss, settle, step_items, sync_map
 from .registration.result import RegistrationResult, settings_record
 from .registration.schedule import check_grid_fits, finest_collocation
 from .registration.validation import (check_certify_kwargs, check_memory, clamp_levels,
@@ -247,36 +247,14 @@ class Registration:
         self.pmap: Optional[PlanarMap] = None
         self.done = False
         self._t0 = time.perf_counter()
-        masks = (self.mask, self.moving_mask)
-        # the losses the affine stage builds for the levels (pyramid images, field tables, bending
-        # form) are those of the levels themselves: kept until their level takes them
-        self._objectives: Dict[int, Any] = {}
+        self._objectives: Dict[int, Any] = {}   # the levels' losses the affine stage built (level_loss)
         self._theta0, self.start_affine, self.affine_history = initial_theta(
-            self.init, self.levels, self.domain, self.B, self.level_loss, self.fixed,
-            self.moving, masks, self.lr_px,
+            self.init, self.levels, self.domain, self.B, functools.partial(level_loss, self), self.fixed,
+            self.moving, (self.mask, self.moving_mask), self.lr_px,
             gauss_newton=affine_stage_metric(self.optimizer, self.metric_name, fx.shape[1]))
         self._next_level()
 
     # ------------------------------------------------------------------ level set-up
-    def level_loss(self, spec: Any, keep: bool = True) -> Any:
-        """The loss of the level ``spec`` (one of :attr:`levels`;
-        :func:`~torchppm.registration.levels.level_objective`), built once: the affine stage's
-        and the level's are one object; ``keep=False`` hands it over (the level's set-up).
-
-        >>> reg = Registration(torch.rand(1, 16, 16), torch.rand(1, 16, 16), grid=5, levels=1, metric="ssd")
-        >>> reg.level_loss(reg.levels[0]) is reg.level_loss(reg.levels[0])
-        True
-        """
-        key = next((i for i, lv in enumerate(self.levels) if lv is spec), None)
-        if key is None:   # not one of this registration's levels: built, not kept
-            return level_objective(self, spec)
-        obj = self._objectives.pop(key, None)
-        if obj is None:
-            obj = level_objective(self, spec)
-        if keep:
-            self._objectives[key] = obj
-        return obj
-
     def _next_level(self) -> None:
         """Move to the next level: transfer the map, build its loss, optimiser and projection."""
         self.level += 1

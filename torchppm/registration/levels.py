@@ -29,8 +29,8 @@ from .sampling import SubLattice
 from .schedule import LevelSpec, level_collocation, level_landmark_weight, transfer
 
 __all__ = ["FLOAT32_METRICS", "Level", "MAX_NODAL_CONDITION", "MAX_PROJECTED", "PROJECT_EVERY", "STEP_SLACK",
-           "build_level", "checked", "end_converged", "end_pair", "ended_on_bound", "level_objective", "nodal_matrix",
-           "projected_fraction", "settle", "step_items", "sync_map"]
+           "build_level", "checked", "end_converged", "end_pair", "ended_on_bound", "level_loss", "level_objective",
+           "nodal_matrix", "projected_fraction", "settle", "step_items", "sync_map"]
 
 #: the projections between a level's steps are intermediate (:meth:`Projector.project
 #: <torchppm.projection.Projector.project>` with this ``slack``: at most
@@ -92,6 +92,28 @@ def level_objective(reg: Any, spec: LevelSpec) -> LevelObjective:
         lm = (reg.landmarks[0].to(reg.device), reg.landmarks[1].to(reg.device), w) if w > 0 else None
     return LevelObjective(spec, fixed, moving, reg.mask, reg.metric, float32_metric=reg.metric_name in FLOAT32_METRICS,
                           alpha=reg.alpha, moving_mask=reg.moving_mask, overlap=reg.overlap, landmarks=lm)
+
+
+def level_loss(reg: Any, spec: LevelSpec, keep: bool = True) -> LevelObjective:
+    """The loss of the level ``spec`` of ``reg`` (a :class:`~torchppm.register.Registration`;
+    :func:`level_objective`), built once: the affine stage's and the level's are one object
+    (pyramid images, field tables, bending form), kept in ``reg._objectives`` until the level's
+    set-up takes it (``keep=False``); a ``spec`` not among ``reg.levels`` is built, not kept.
+
+    >>> from torchppm.register import Registration
+    >>> reg = Registration(torch.rand(1, 16, 16), torch.rand(1, 16, 16), grid=5, levels=1, metric="ssd")
+    >>> level_loss(reg, reg.levels[0]) is level_loss(reg, reg.levels[0])
+    True
+    """
+    key = next((i for i, lv in enumerate(reg.levels) if lv is spec), None)
+    if key is None:
+        return level_objective(reg, spec)
+    obj = reg._objectives.pop(key, None)
+    if obj is None:
+        obj = level_objective(reg, spec)
+    if keep:
+        reg._objectives[key] = obj
+    return obj
 
 
 def projected_fraction(history: List[Dict[str, Any]], level: int) -> float:
@@ -197,7 +219,7 @@ def build_level(reg: Any, level: int) -> Level:
                 t, _ = projection.project(b, theta[b])
                 theta[b] = theta[b] if t is None else t.to(theta)
             pmap.set_theta(theta.to(reg.device))
-    objective = reg.level_loss(spec, keep=False)   # the affine stage's, where it built one
+    objective = level_loss(reg, spec, keep=False)   # the affine stage's, where it built one
     nodal = nodal_matrix(basis)   # TPS: the displacements at the centres are the variables
     if nodal is None:   # a coefficient step moves the map by up to its overlap gain times as much
         with torch.no_grad():
@@ -223,7 +245,11 @@ def build_level(reg: Any, level: int) -> Level:
         # bound (bundled ``affine``: the bound bound on the coarsest level's way, not at its
         # end; Gauss-Newton from there). Not after the coarsest level, whose blurred images
         # predict the next probe poorly: on a generated pair (MI, K=1.1) its probe was undone,
-        # the next level's kept and converged in 1 step, where Adam took 31
+        # the next level's kept and converged in 1 step, where Adam took 31. The carry saves the
+        # finer level's probe (bundled swirl: its finest level's first step took 126 ms, a probe of
+        # 3 projected steps on every pixel, undone); not for a pair whose kept projected steps
+        # stalled while gaining (a generated pair at K=1.1: its next probe was kept and converged
+        # in 2 steps, where Adam took 11 to a worse map)
         before = reg.level_optimizer if level > 1 else None
         adam = None
         if isinstance(before, GaussNewtonOptimizer):

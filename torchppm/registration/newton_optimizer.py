@@ -163,18 +163,12 @@ class GaussNewtonOptimizer(LevelOptimizer):
         projection: the level's :class:`~torchppm.registration.constraint.LevelProjection`
             (``None``: no bound).
         channel_weights: the metric's channel weights (``None``: equal).
-        lam0: the Levenberg-Marquardt damping of the first step (:data:`~torchppm.registration.
-            gauss_newton.LAMBDA0`; the coarsest level of a pyramid starts at :data:`~torchppm.
-            registration.gauss_newton.COARSE_LAMBDA0`).
+        lam0: the first step's damping (:data:`~torchppm.registration.gauss_newton.LAMBDA0`; a
+            pyramid's coarsest level: :data:`~torchppm.registration.gauss_newton.COARSE_LAMBDA0`).
         slack: of the projections of projected steps (:data:`PROBE_STEPS`; registration passes
             :data:`~torchppm.registration.levels.STEP_SLACK`).
-        adam: per pair, whether it takes Adam steps from the start (``None``: none does);
-            registration passes the pairs whose probe was undone on the level before (not the
-            coarsest) and which ended it on the bound (on the finer level the same probe would
-            be tried and undone; bundled ``swirl``: its finest level's first step 126 ms, a probe
-            of 3 projected steps on every pixel, undone). Not a pair whose kept projected steps
-            stalled while gaining: on a generated pair at K=1.1 such a pair's next probe was
-            kept and converged in 2 steps, where Adam took 11 to a worse map.
+        adam: per pair, whether it takes Adam steps from the start (``None``: none does; the
+            registration's rule and its measurements: :func:`~torchppm.registration.levels.build_level`).
         lr, gain, adam_eps, tol, patience, max_iter, stochastic: as :class:`LevelOptimizer`
             (Adam's after the switch: sub-sampled steps on a ``stochastic`` level); a
             Gauss-Newton pair has converged when a step lowers the loss by less than ``tol``
@@ -205,9 +199,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
             raise ValueError(f"metric: Gauss-Newton steps need one of {GAUSS_NEWTON_METRICS}, got {metric!r}")
         self.objective, self.metric, self.projection = objective, metric, projection
         self.channel_weights = channel_weights
-        #: the ``slack`` of the projections of projected steps (:meth:`~torchppm.registration.
-        #: constraint.LevelProjection.project`; the level's end projects exactly)
-        self.slack = float(slack)
+        self.slack = float(slack)   #: of the projected steps' projections (the level's end projects exactly)
         #: per pair: still on Gauss-Newton steps (``False``: continues with Adam, the bound binds)
         if adam is not None and len(adam) != self.B:
             raise ValueError(f"adam: expected {self.B} flags (one per pair), got {len(adam)}")
@@ -226,15 +218,13 @@ class GaussNewtonOptimizer(LevelOptimizer):
         self.probe_undone: List[bool] = [False] * self.B
         #: per pair: its Adam steps stalled and it tried Gauss-Newton steps from there (:data:`FINISH_GAIN`)
         self.finish_tried: List[bool] = [False] * self.B
-        #: per pair: on the Gauss-Newton steps of its finish
-        self.finishing: List[bool] = [False] * self.B
         self._adam_from = [0] * self.B   # the pair's first Adam iteration of the level (in ``losses``)
         # per pair: the last projected candidate and its report, the step's accepted candidate
         self._projected: List[Optional[Tuple[torch.Tensor, Any]]] = [None] * self.B
         self._taken: List[Optional[torch.Tensor]] = [None] * self.B
         #: the fixed sub-lattice of the steps on a level of more than :data:`MAX_PIXELS` pixels
         self.sub = stride_lattice(objective.spec, MAX_PIXELS)
-        self._bending: Optional[torch.Tensor] = None   # 2 alpha Q kron I, built at the first step
+        self._bending: Any = None   # bending_matrix in the form of the level's systems, at the first step
 
     def full_steps(self, b: int) -> bool:
         return self.gauss_newton[b] or not self.stochastic
@@ -271,21 +261,21 @@ class GaussNewtonOptimizer(LevelOptimizer):
         """One Levenberg-Marquardt step of pair ``b`` (an Adam step once it switched); returns the
         loss at the map before the step."""
         self._projected[b] = self._taken[b] = None
-        if not self.gauss_newton[b] and self._finish_due(b):
+        if not (self.gauss_newton[b] or self.finish_tried[b] or self.stochastic) and \
+                stalled(self.losses[b][self._adam_from[b]:]):
             self._start_finish(b)
         if not self.gauss_newton[b]:
             return super().step(b, loss)
         lam, last, first = self._lam[b], self._gain[b], self._gain[b] == math.inf
         value, accepted = self._lm(b, loss)
-        if self.finishing[b] and not accepted and (self._hits[b] >= BOUND_HITS or self._gain[b] <= 0.0):
+        if self.finishing[b] and not accepted:
             # the finish ends where the bound stops its candidates or none lowers the loss: Adam
             # again, and where that was its first step, Adam's step of this iteration is taken
             # (the iterates are then Adam's alone: on the bound a skipped step moves the cycle of
             # free steps and projections, and the bundled swirl at K=2 ended at 0.43 px, not 0.23)
             log.debug("pair %d: finish ended (%s) after %d iterations on the level", b,
                       "the bound stopped it" if self._hits[b] >= BOUND_HITS else "no lower loss", len(self.losses[b]))
-            self.gauss_newton[b] = self.finishing[b] = False
-            self._gain[b] = math.inf
+            self.gauss_newton[b], self._gain[b] = False, math.inf
             return super().step(b, loss) if first else value
         if accepted or not self.projected[b] and self._hits[b] < BOUND_HITS:
             return value
@@ -301,15 +291,15 @@ class GaussNewtonOptimizer(LevelOptimizer):
                 self._min[b], self._best[b] = math.inf, self.theta(b)
         return value
 
-    def _finish_due(self, b: int) -> bool:
-        """Whether pair ``b``, on Adam steps over every pixel, starts its finish now: not tried on
-        this level, and its Adam steps :func:`stalled`."""
-        return not (self.finish_tried[b] or self.stochastic) and stalled(self.losses[b][self._adam_from[b]:])
+    @property
+    def finishing(self) -> List[bool]:
+        """Per pair: on the Gauss-Newton steps of its finish (tried it and still on them)."""
+        return [t and g for t, g in zip(self.finish_tried, self.gauss_newton)]
 
     def _start_finish(self, b: int) -> None:
-        """Pair ``b`` leaves Adam for the Gauss-Newton steps of its finish (see :data:`FINISH_GAIN`)."""
+        """Pair ``b``, on Adam over every pixel, stalled: Gauss-Newton steps from here, once a level."""
         log.debug("pair %d: Adam stalled, Gauss-Newton finish from iteration %d", b, len(self.losses[b]))
-        self.gauss_newton[b] = self.finishing[b] = self.finish_tried[b] = True
+        self.gauss_newton[b] = self.finish_tried[b] = True
         self._current[b], self._hits[b], self._lam[b], self._gain[b] = None, 0, LAMBDA0, math.inf
 
     def _lm(self, b: int, loss: Callable[..., torch.Tensor], projected_trials: int = PROJECTED_TRIALS
