@@ -94,6 +94,38 @@ def test_registration_steps_take_the_thread_count_of_their_level(monkeypatch):
     assert seen["explicit"] == 2   # an explicit count holds on every level (the coarsest too)
 
 
+def _blas_threads():
+    from threadpoolctl import threadpool_info
+    return {i["filepath"]: i["num_threads"] for i in threadpool_info()   # numpy's and scipy's own
+            if i["user_api"] == "blas" and ("numpy" in i["filepath"] or "scipy" in i["filepath"])}
+
+
+def test_single_blas_pins_the_host_blas_in_nested_blocks_and_restores_it():
+    """numpy's and scipy's OpenBLAS run on one thread inside the blocks (a projection, a
+    registration step) and on their previous counts after the outermost one."""
+    pytest.importorskip("threadpoolctl")
+    from threadpoolctl import threadpool_limits
+
+    import numpy.linalg  # noqa: F401  (numpy's and scipy's BLAS loaded)
+    import scipy.linalg  # noqa: F401
+
+    with threadpool_limits(2, user_api="blas"):   # the 2-core default, set explicitly
+        before = _blas_threads()
+        assert before and 2 in before.values()
+        with _threads.single_blas():
+            assert set(_blas_threads().values()) == {1}
+            with _threads.torch_threads(1):
+                assert set(_blas_threads().values()) == {1}
+            assert set(_blas_threads().values()) == {1}   # the inner block did not restore early
+        assert _blas_threads() == before
+        seen = []
+        img = torch.rand(1, 24, 24, generator=torch.Generator().manual_seed(0))
+        register(img, torch.roll(img, 1, -1), metric="ssd", grid=5, levels=1, max_iter=2,
+                 callback=lambda rec: seen.append(set(_blas_threads().values())))
+        assert seen and all(s == {1} for s in seen)
+        assert _blas_threads() == before
+
+
 def _threads_in_child(n, queue):
     with _threads.torch_threads(n):  # would hang in OpenMP with n > 1 threads after the parent's team
         x = torch.randn(400, 400, generator=torch.Generator().manual_seed(0))

@@ -22,7 +22,8 @@ torch's default 2 threads than with 1 on a 2-core machine at load average 4-5). 
   level 0.57 s on one thread, 0.66 s on two; its 257^2 level 0.53 s against 0.44 s).
 
 :func:`torch_threads` applies a count for the duration of a block and restores the previous
-one, so library calls do not change the caller's setting. In a process forked after torchppm
+one, so library calls do not change the caller's setting; inside it (and in every projection)
+the host BLAS of numpy and scipy runs on one thread (:func:`single_blas`). In a process forked after torchppm
 was imported (a ``fork`` pool or Dask worker, a DataLoader worker) it applies one thread
 (:func:`fork_safe`): GNU OpenMP's thread team does not survive ``fork``, and a forked child
 that enters a parallel region with two or more threads after its parent used OpenMP hangs.
@@ -32,16 +33,17 @@ from __future__ import annotations
 import logging
 import math
 import os
+import threading
 import time
 from contextlib import contextmanager
-from typing import Iterator, Optional
+from typing import Any, Iterator, Optional
 
 import torch
 
 from ._checks import check_int, check_number
 
 __all__ = ["SMALL_PIXELS", "MI_WORK", "GAUSS_NEWTON_WORK", "metric_work", "own_load", "usable_cores", "choose_threads",
-           "set_threads", "get_threads", "torch_threads", "in_forked_child", "fork_safe"]
+           "set_threads", "get_threads", "torch_threads", "single_blas", "in_forked_child", "fork_safe"]
 
 #: problems with fewer pixels than this run on one thread (a 512 x 512 image)
 SMALL_PIXELS = 512 * 512
@@ -201,7 +203,50 @@ def torch_threads(threads: int) -> Iterator[int]:
     if threads != old:
         torch.set_num_threads(threads)
     try:
-        yield threads
+        with single_blas():
+            yield threads
     finally:
         if torch.get_num_threads() != old:
             torch.set_num_threads(old)
+
+
+_blas = threading.Lock()
+_blas_depth = 0
+_blas_limiter: Any = None
+_blas_controller: Any = None   # False: threadpoolctl is not installed
+
+
+@contextmanager
+def single_blas() -> Iterator[None]:
+    """Run a block with the host BLAS (numpy's and scipy's OpenBLAS, through ``threadpoolctl``) on
+    one thread, restoring the previous counts when the outermost such block ends (blocks nest, and
+    overlap across threads). The cone programs' host solves are small (band Cholesky solves of a
+    few hundred rows, Schur complements of tens, Anderson products) and a second OpenBLAS thread
+    only waits and spins against torch's threads: single LAPACK solves of 34 x 34 systems took
+    3-15 ms instead of 0.03 ms, and the bundled ``swirl`` at K=2 took 3.8-4.1 s wall (6.0-6.3 s
+    CPU) with two OpenBLAS threads against 2.9-3.6 s (3.8-4.7 s CPU) with one. A no-op where
+    ``threadpoolctl`` is not installed. :func:`torch_threads` blocks run inside one.
+
+    >>> with single_blas():
+    ...     pass
+    """
+    global _blas_depth, _blas_limiter, _blas_controller
+    with _blas:
+        if _blas_depth == 0:
+            if _blas_controller is None:
+                try:
+                    from threadpoolctl import ThreadpoolController
+                    _blas_controller = ThreadpoolController()
+                except ImportError:   # pragma: no cover - a core dependency
+                    _blas_controller = False
+            if _blas_controller:
+                _blas_limiter = _blas_controller.limit(limits=1, user_api="blas")
+        _blas_depth += 1
+    try:
+        yield
+    finally:
+        with _blas:
+            _blas_depth -= 1
+            if _blas_depth == 0 and _blas_limiter is not None:
+                _blas_limiter.restore_original_limits()
+                _blas_limiter = None

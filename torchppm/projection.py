@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from ._cache import COLLOCATIONS
+from ._threads import single_blas
 from ._checks import (as_tensor, check_bool, check_choice, check_finite, check_int, check_K, check_kind, check_number,
                       check_points)
 from .bases import Basis
@@ -324,6 +325,7 @@ class Projector:
         return float(np.linalg.norm(f - dst.numpy(), axis=1).max())
 
     # ------------------------------------------------------------------ projection
+    @single_blas()   # small host solves: a second OpenBLAS thread only spins
     def project(self, theta_hat: torch.Tensor, state: ProjectionState,
                 handles: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
                 slack: float = 0.0, exact: bool = True) -> Tuple[torch.Tensor, ProjectionReport]:
