@@ -20,11 +20,12 @@ one after the other, and one JSON line per (pair, method) goes to stdout:
   ``f = x + d`` by central differences (:func:`torchppm.qc.qc_report`);
   ``folds_in_epe_region``: the folds among the ``epe_region`` pixels (the others have no
   true correspondence).
-* ``seconds``: wall time of the registration call; ``time_ratio_vs_elastix``,
+* ``seconds``: wall time of the registration call (``--repeats N``: the median of ``N`` rounds
+  of the methods in turn, all in ``seconds_runs``); ``time_ratio_vs_elastix``,
   ``time_ratio_vs_sitk_bspline`` and ``time_ratio_vs_tvl1``: ``seconds / seconds of that
-  method on the same pair in this run`` (> 1 = slower); ``cpu_seconds``: the process CPU time
-  of the call (elastix and ANTs run their own threads inside it). ``loadavg_1min_before``: the machine's 1-minute load average when the
-  method started (other processes compete for the CPUs and inflate wall times).
+  method on the same pair in this run`` (> 1 = slower); ``cpu_seconds``: the process CPU time of
+  the call (elastix and ANTs run their own threads inside it); ``loadavg_1min_before``: the 1-minute
+  load average when the method first started (other processes inflate wall times).
 * torchppm only: ``certified``, ``locally_injective``, ``globally_injective``, ``k_max``
   from the certificate of the returned map.
 * ``machine``: ``cpu_count``, ``torch_threads`` and ``torch_version`` of the run (also
@@ -298,8 +299,10 @@ def machine_info() -> Dict[str, Any]:
 
 
 def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str, Dict[str, Any]]] = None,
-                   data_dir: str = DATA, size: Optional[int] = None) -> List[Dict[str, Any]]:
-    """All ``methods`` on one pair (resampled to ``size`` pixels on its longer side when given);
+                   data_dir: str = DATA, size: Optional[int] = None, repeats: int = 1) -> List[Dict[str, Any]]:
+    """All ``methods`` on one pair (resampled to ``size`` pixels on its longer side when given),
+    ``repeats`` rounds of every method in turn (a load swing hits them alike; ``seconds`` and
+    ``cpu_seconds`` are medians, ``seconds_runs`` every wall time, the scores of the last run);
     one JSON-safe record per method (ratios within this run; non-finite floats -> ``None``),
     each with :func:`machine_info` and the image shape."""
     from torchppm.qc import qc_report
@@ -311,24 +314,32 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
     sim_before = similarity(fixed, moving, metric)
     sim_gt = similarity(fixed, warp_moving(moving, gt), metric)
     zero = endpoint_error(np.zeros_like(gt), gt, mask)["epe_mean_px"]
-    records: List[Dict[str, Any]] = []
-    for m in methods:
-        log.info("pair %s: running %s", pair, m)
-        if m in ONLY_ON and pair not in ONLY_ON[m]:
+    todo = [m for m in methods if m not in ONLY_ON or pair in ONLY_ON[m]]
+    runs: Dict[str, List[Tuple[Any, float]]] = {m: [] for m in todo}
+    recs: Dict[str, Dict[str, Any]] = {m: {"pair": pair, "method": m, "image_shape": list(fixed.shape),
+                                           "similarity_metric": metric} for m in todo}
+    for _ in range(repeats):
+        for m in todo:
+            if "error" in recs[m]:
+                continue
+            log.info("pair %s: running %s", pair, m)
+            recs[m].setdefault("loadavg_1min_before", round(os.getloadavg()[0], 2))
+            try:
+                c0 = time.process_time()
+                opts = {k: dict(v) for k, v in (options or {}).items()}
+                opts.setdefault(m, {}).update(PAIR_OPTIONS.get(pair, {}).get(m, {}))
+                runs[m].append((run_method(m, fixed, moving, multimodal, opts), time.process_time() - c0))
+            except Exception as exc:  # report, do not hide, a failing method
+                log.exception("pair %s: %s failed", pair, m)
+                recs[m]["error"] = f"{type(exc).__name__}: {exc}"
+    for m in todo:
+        rec = recs[m]
+        if "error" in rec:
             continue
-        rec: Dict[str, Any] = {"pair": pair, "method": m, "image_shape": list(fixed.shape), "similarity_metric": metric,
-                               "loadavg_1min_before": round(os.getloadavg()[0], 2)}
-        try:
-            c0 = time.process_time()
-            opts = {k: dict(v) for k, v in (options or {}).items()}
-            opts.setdefault(m, {}).update(PAIR_OPTIONS.get(pair, {}).get(m, {}))
-            r = run_method(m, fixed, moving, multimodal, opts)
-            cpu = time.process_time() - c0
-        except Exception as exc:  # report, do not hide, a failing method
-            log.exception("pair %s: %s failed", pair, m)
-            rec.update(error=f"{type(exc).__name__}: {exc}")
-            records.append(rec)
-            continue
+        r = runs[m][-1][0]
+        secs = [x[0].seconds for x in runs[m]]
+        rec["seconds_runs"] = [round(t, 4) for t in secs]
+        cpu = float(np.median([x[1] for x in runs[m]]))
         q = qc_report(r.displacement).as_dict()
         q_in = qc_report(r.displacement, mask=mask).as_dict()
         rec.update(
@@ -345,7 +356,7 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
             folds_in_epe_region=int(q_in["folds"]),
             min_det=float(q["min_det"]),
             isometric_max=q.get("isometric_max"),
-            seconds=r.seconds,
+            seconds=float(np.median(secs)),
             cpu_seconds=cpu,
         )
         if m == "torchppm":
@@ -353,11 +364,10 @@ def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str
                       "certificate_method", "certificate_reason", "iterations", "checks", "projections",
                       "threads", "device"):
                 rec[k] = r.info.get(k)
-        else:
-            if "stop" in r.info:
-                rec["optimizer_stop"] = r.info["stop"]
+        elif "stop" in r.info:
+            rec["optimizer_stop"] = r.info["stop"]
         rec["settings"] = r.info.get("settings")
-        records.append(rec)
+    records = [recs[m] for m in todo]
     times = {rec["method"]: rec.get("seconds") for rec in records}
     for rec in records:
         for ref in TIME_REFERENCES:
@@ -434,8 +444,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                    help="resample every pair (images and ground truth) to this many pixels on its longer side")
     p.add_argument("--device", default=None,
                    help="torchppm's device, e.g. cuda (default: the CPU; the peers always run on the CPU)")
+    p.add_argument("--repeats", type=int, default=1,
+                   help="rounds of every method per pair (median times; the methods in turn)")
     p.add_argument("-v", "--verbose", action="store_true")
     a = p.parse_args(argv)
+    if a.repeats < 1:
+        p.error(f"--repeats: must be >= 1, got {a.repeats}")
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(message)s")
     if a.threads:  # explicit: torchppm uses it too (else its own policy, torchppm._threads)
@@ -445,11 +459,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     check_device(p, a.device)
     pairs = a.pairs or (list(QUICK_PAIRS) if a.quick else list(PAIRS))
     tpp = dict(K=a.K, grid=a.grid, levels=a.levels)
-    if a.device is not None:
-        tpp["device"] = a.device
+    tpp.update({k: v for k, v in (("device", a.device), ("max_iter", a.max_iter)) if v is not None})
     options: Dict[str, Dict[str, Any]] = {"torchppm": tpp}
-    if a.max_iter is not None:
-        tpp["max_iter"] = a.max_iter
     if a.quick:
         tpp.setdefault("max_iter", 40)
         options["sitk_bspline"] = dict(iterations=30)
@@ -459,7 +470,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     jl = open(a.jsonl, "w") if a.jsonl else None
     try:
         for pair in pairs:
-            for rec in benchmark_pair(pair, a.methods, options, size=a.size):
+            for rec in benchmark_pair(pair, a.methods, options, size=a.size, repeats=a.repeats):
                 line = dumps(rec)
                 print(line, flush=True)
                 if jl:

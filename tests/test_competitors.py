@@ -124,6 +124,25 @@ def test_registry_entries_share_one_signature(pair):
     np.testing.assert_array_equal(via.displacement, direct.displacement)
 
 
+def test_registration_repeats_take_the_median_of_rounds_of_the_methods_in_turn(monkeypatch):
+    from benchmarks import registration as R
+
+    order, walls = [], iter([0.3, 0.5, 0.1, 0.9, 0.2, 0.4])   # tvl1, ilk, tvl1, ilk, tvl1, ilk
+    real = R.run_method
+
+    def timed(m, *a, **k):
+        r = real(m, *a, **k)
+        order.append(m)
+        return C.CompetitorResult(r.name, r.displacement, next(walls), r.info)
+
+    monkeypatch.setattr(R, "run_method", timed)
+    a, b = R.benchmark_pair("identity", ["tvl1", "ilk"], repeats=3)
+    assert order == ["tvl1", "ilk"] * 3
+    assert a["seconds_runs"] == [0.3, 0.1, 0.2] and a["seconds"] == pytest.approx(0.2)
+    assert b["seconds"] == pytest.approx(0.5) and b["time_ratio_vs_tvl1"] == pytest.approx(2.5)
+    assert a["epe_mean_px"] < 0.05
+
+
 def test_registration_records_carry_machine_info_and_seconds():
     from benchmarks import registration as R
 
