@@ -165,6 +165,47 @@ def test_optimizer_hands_over_to_adam_when_the_bound_binds():
     assert reg.history[-1]["max_distortion"][0] <= 1.2 + 1e-9
 
 
+def test_gauss_newton_matrix_is_built_once_per_map(monkeypatch):
+    """A step the bound stopped and the probe after it (and a step none of whose candidates lowered
+    the loss and the next) reuse the matrix at their map: every matrix is of a new map, and the
+    iterates are those of a matrix rebuilt each time."""
+    from torchppm.registration import newton_optimizer as NO
+
+    n = 32
+    fixed = blob_image(n, 2)
+    grid = F.affine_grid(torch.tensor([[[1 / 1.6, 0, 0], [0, 1 / 1.6, 0]]]), (1, 1, n, n), align_corners=True)
+    moving = F.grid_sample(fixed[None, None], grid, align_corners=True, padding_mode="border")[0, 0]
+    built, real = [], NO.gauss_newton_matrix
+
+    def recording(objective, metric, coeffs, *a, **k):
+        built.append(coeffs.clone())
+        return real(objective, metric, coeffs, *a, **k)
+
+    def run():
+        reg = Registration(fixed, moving, metric="ncc", grid=6, levels=1, K=1.2, max_iter=20, collocation=16,
+                           optimizer="gauss-newton")
+        return reg, reg.run()
+
+    monkeypatch.setattr(NO, "gauss_newton_matrix", recording)
+    reg, res = run()
+    assert reg.level_optimizer.bound_hits >= 3 and len(built) >= 2   # the bound stopped steps: a probe ran
+    assert all(not torch.equal(a, b) for i, a in enumerate(built) for b in built[:i])
+    # rebuilt at every step (the cache emptied before each use): the same iterates
+    monkeypatch.setattr(NO.GaussNewtonOptimizer, "_lm", _uncached(NO.GaussNewtonOptimizer._lm))
+    again = len(built)
+    _, res2 = run()
+    assert len(built) - again > again
+    assert torch.equal(res.map.coeffs, res2.map.coeffs)
+
+
+def _uncached(lm):
+    def uncached(self, b, *a, **k):
+        if self._current[b] is not None:
+            self._current[b] = self._current[b][:2] + (None,)
+        return lm(self, b, *a, **k)
+    return uncached
+
+
 def _zoom_and_identity_pairs(n=64):
     fixed = blob_image(n, 2)
     grid = F.affine_grid(torch.tensor([[[1 / 1.6, 0, 0], [0, 1 / 1.6, 0]]]), (1, 1, n, n), align_corners=True)

@@ -198,14 +198,15 @@ class GaussNewtonOptimizer(LevelOptimizer):
         if metric not in GAUSS_NEWTON_METRICS:
             raise ValueError(f"metric: Gauss-Newton steps need one of {GAUSS_NEWTON_METRICS}, got {metric!r}")
         self.objective, self.metric, self.projection = objective, metric, projection
-        self.channel_weights = channel_weights
-        self.slack = float(slack)   #: of the projected steps' projections (the level's end projects exactly)
+        # slack: of the projected steps' projections (the level's end projects exactly)
+        self.channel_weights, self.slack = channel_weights, float(slack)
         #: per pair: still on Gauss-Newton steps (``False``: continues with Adam, the bound binds)
         if adam is not None and len(adam) != self.B:
             raise ValueError(f"adam: expected {self.B} flags (one per pair), got {len(adam)}")
         self.gauss_newton: List[bool] = [True] * self.B if adam is None else [not bool(a) for a in adam]
         self._lam = [float(lam0)] * self.B
-        self._current: List[Optional[Tuple[float, torch.Tensor]]] = [None] * self.B
+        # per pair: loss, gradient and Gauss-Newton matrix (once built: a stopped step's probe reuses it) at its map
+        self._current: List[Optional[Tuple[float, torch.Tensor, Any]]] = [None] * self.B
         self._gain: List[float] = [math.inf] * self.B      # relative decrease of the last step
         self._hits = [0] * self.B
         #: Gauss-Newton candidates stopped by the distortion bound (over the pairs)
@@ -309,26 +310,26 @@ class GaussNewtonOptimizer(LevelOptimizer):
         ``(the loss before, accepted)``."""
         c = self.leaves[b][0].detach()
         if self._current[b] is None:
-            self._current[b] = self._value_grad(b, loss, c)
-        value, grad = self._current[b]
+            self._current[b] = (*self._value_grad(b, loss, c), None)
+        value, grad, H = self._current[b]
         if value < self._min[b]:
             self._min[b], self._best[b] = value, self.theta(b)
         if float(grad.abs().max()) < self.adam_eps:
             self._gain[b] = 0.0   # a stationary point (gradients that small are resampling noise): no step
             return value, True
         blocks = c.numel() >= BLOCK_UNKNOWNS   # block tridiagonal systems (module band_system)
-        if self._bending is None:
-            self._bending = bending_matrix(self.objective, blocks=blocks)
-        H = gauss_newton_matrix(self.objective, self.metric, c, self.affine(b).detach()[None], slice(b, b + 1),
-                                bending=self._bending, sub=self.sub, channel_weights=self.channel_weights,
-                                blocks=blocks)
+        if H is None:
+            self._bending = bending_matrix(self.objective, blocks=blocks) if self._bending is None else self._bending
+            H = gauss_newton_matrix(self.objective, self.metric, c, self.affine(b).detach()[None], slice(b, b + 1),
+                                    bending=self._bending, sub=self.sub, channel_weights=self.channel_weights,
+                                    blocks=blocks)
+            self._current[b] = (value, grad, H)
         accepted, self._lam[b], hits = lm_step(
             c, value, grad, H, self._lam[b], lambda x: self._value_grad(b, loss, x),
             admissible=lambda x: self._feasible(b, x),
             max_hits=projected_trials if self.projected[b] else BOUND_HITS - self._hits[b],
             repair=(lambda x: self._project(b, x)) if self.projected[b] else None)
-        self.bound_hits += hits
-        self._hits[b] += hits
+        self.bound_hits, self._hits[b] = self.bound_hits + hits, self._hits[b] + hits
         self._gain[b] = 0.0   # no candidate lowered the loss
         if accepted is None:
             return value, False
@@ -336,7 +337,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
         self._taken[b] = cand
         with torch.no_grad():
             self.leaves[b][0].copy_(cand)
-        self._current[b] = (new, new_grad)
+        self._current[b] = (new, new_grad, None)
         self._gain[b] = (value - new) / max(abs(value), 1e-12)
         if new < self._min[b]:
             self._min[b], self._best[b] = new, self.theta(b)
