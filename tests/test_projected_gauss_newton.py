@@ -82,6 +82,32 @@ def test_projected_steps_converge_on_the_bound_in_fewer_steps_than_adam(monkeypa
     assert len(reg.history) < len(reg_a.history) / 3 and loss < 0.8 * loss_a
 
 
+def test_projected_steps_converge_at_the_projected_tolerance(monkeypatch):
+    """Projected steps end the level at the first that gains less than PROJECTED_TOL (the level's
+    tol when that is larger); free Gauss-Newton steps at tol."""
+    fixed, moving = sine_pair()
+    gains = []
+    real = NO.GaussNewtonOptimizer.finished
+
+    def spy(self, b, value, iteration):
+        done = real(self, b, value, iteration)
+        gains.append((self.projected[b], self._gain[b], done))
+        return done
+
+    monkeypatch.setattr(NO.GaussNewtonOptimizer, "finished", spy)
+    runs = {}
+    for tol in (0.0, 1e-2):   # this pair's projected steps gain 0.90, 0.31, 6.3e-3, 2.8e-4
+        monkeypatch.setattr(NO, "PROJECTED_TOL", tol)
+        gains.clear()
+        reg, res, loss = run(fixed, moving, K=1.2)
+        proj = [(g, d) for p, g, d in gains if p]
+        limit = max(tol, reg.level_optimizer.tol)
+        assert proj and reg.level_optimizer.reasons[0] == "converged" and res.certificate.locally_injective
+        assert proj[-1][1] and proj[-1][0] < limit and all(g >= limit and not d for g, d in proj[:-1])
+        runs[tol] = (len(proj), loss)
+    assert runs[1e-2][0] == runs[0.0][0] - 1 and runs[1e-2][1] >= runs[0.0][1]
+
+
 def test_a_probe_that_does_not_converge_is_undone(monkeypatch):
     never_kept(monkeypatch)
     undone, projections = [], []

@@ -32,7 +32,8 @@ log = logging.getLogger(__name__)
 
 __all__ = ["BLOCK_UNKNOWNS", "BOUND_HITS", "FINISH_GAIN", "FINISH_WINDOW", "GAUSS_NEWTON_METRICS",
            "GaussNewtonOptimizer", "MAX_COEFFS", "MAX_PIXELS", "OPTIMIZERS", "PROBE_LEFT", "PROBE_RATIO",
-           "PROBE_STEPS", "PROJECTED_TRIALS", "STALLED_GAIN", "affine_stage_metric", "choose_optimizer", "stalled"]
+           "PROBE_STEPS", "PROJECTED_TOL", "PROJECTED_TRIALS", "STALLED_GAIN", "affine_stage_metric",
+           "choose_optimizer", "stalled"]
 
 #: the ``optimizer=`` choices of registration
 OPTIMIZERS = ("auto", "gauss-newton", "adam", "lbfgs")
@@ -78,6 +79,13 @@ PROBE_STEPS, PROBE_RATIO, PROBE_LEFT = 2, 0.2, 0.3
 #: (exact projections then): its finest level's steps took 2-6 projections of 26-340 ms for
 #: gains of about 1 %
 PROJECTED_TRIALS = 2
+#: a pair on projected steps has converged when a step lowers the loss by less than this (relative;
+#: at least the level's ``tol``): each step costs a cone program for gains that small. Bundled pairs
+#: (``benchmarks/bound_cost.py``, EPE px, iterations) at 1e-3 (the ``tol``) / 2e-3: ``misaligned`` at
+#: K=1.2 0.0460 / 0.0472, 22 / 21; ``smooth`` at K=1.1 0.0650 / 0.0602, 14 / 9; ``multimodal`` at
+#: K=1.1 the same map (84); 6 generated 256^2 NCC pairs at K=1.1 (:mod:`benchmarks.batch`, K=5):
+#: 163 / 156 iterations, mean EPE 0.0734 both (3e-3: ``multimodal`` 0.0388 px)
+PROJECTED_TOL = 2e-3
 #: a projected step none of whose candidates lowers the loss ends the pair's level (converged on
 #: the bound) when the step before gained less than this, else the pair continues with Adam (a
 #: 32 x 32 zoom by 1.6 at K=1.2: projected steps stopped at gains of 2 % with the loss at 0.098;
@@ -172,7 +180,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
         lr, gain, adam_eps, tol, patience, max_iter, stochastic: as :class:`LevelOptimizer`
             (Adam's after the switch: sub-sampled steps on a ``stochastic`` level); a
             Gauss-Newton pair has converged when a step lowers the loss by less than ``tol``
-            (relative) or no candidate lowers it.
+            (relative; :data:`PROJECTED_TOL` on projected steps) or no candidate lowers it.
 
     >>> from torchppm import BSplineBasis, Domain, PlanarMap
     >>> from torchppm.metrics import get_metric
@@ -251,8 +259,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
         return float(value.detach()), leaf.grad
 
     def _candidate(self, b: int, coeffs: torch.Tensor) -> torch.Tensor:
-        """``(n + 3, 2)`` parameters of pair ``b`` with the candidate ``coeffs (n, 2)`` (its affine
-        part is fixed on a Gauss-Newton level)."""
+        """``(n + 3, 2)`` parameters of pair ``b`` with ``coeffs (n, 2)`` (and its fixed affine part)."""
         return torch.cat([coeffs, self.affine(b).detach().T.to(coeffs)], dim=0)
 
     def _feasible(self, b: int, coeffs: torch.Tensor) -> bool:
@@ -395,8 +402,9 @@ class GaussNewtonOptimizer(LevelOptimizer):
         if not self.gauss_newton[b]:
             return super().finished(b, value, iteration)
         self.losses[b].append(value)
-        if self._gain[b] < self.tol or iteration + 1 >= self.max_iter:
-            self.reasons[b] = "max_iter" if self._gain[b] >= self.tol else "converged"
+        tol = max(self.tol, PROJECTED_TOL) if self.projected[b] else self.tol   # a projected step: a cone program
+        if self._gain[b] < tol or iteration + 1 >= self.max_iter:
+            self.reasons[b] = "max_iter" if self._gain[b] >= tol else "converged"
             if self._best[b] is not None:
                 self.set_theta(b, self._best[b])
             return True
