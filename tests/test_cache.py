@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from torchppm import BSplineBasis, Domain, Projector
-from torchppm._cache import COLLOCATIONS, FORMS, BoundedCache, clear_caches
+from torchppm._cache import COLLOCATIONS, FORMS, PROJECTORS, BoundedCache, clear_caches
 from torchppm.energies import _biharmonic, _l2, biharmonic_form, l2_form
 
 
@@ -60,9 +60,12 @@ def test_registration_is_the_same_with_and_without_the_caches(K):
     kw = dict(metric="ncc", K=K, grid=9, levels=2, threads=1)
     clear_caches()
     first = register(fixed, moving, **kw)
-    assert COLLOCATIONS.misses == 2 and COLLOCATIONS.hits == 0
+    assert COLLOCATIONS.misses == 2 and COLLOCATIONS.hits == 0 and PROJECTORS.misses == 2
     second = register(fixed, moving, **kw)
-    assert COLLOCATIONS.hits == 2 and FORMS.hits > 0
+    # the levels' projectors (with their collocation sets and solver factors) are reused whole
+    assert PROJECTORS.hits == 2 and COLLOCATIONS.hits == 0 and FORMS.hits > 0
+    register(fixed, moving, **dict(kw, K=K + 0.5))   # another bound: other projectors, the same Z
+    assert PROJECTORS.misses == 4 and COLLOCATIONS.hits == 2
     assert torch.equal(first.displacement, second.displacement)
     assert first.certificate.k_max == second.certificate.k_max and len(first.history) == len(second.history)
     assert np.isfinite(first.certificate.k_max) and first.qc.folds == 0

@@ -18,7 +18,7 @@ import threading
 from collections import OrderedDict
 from typing import Any, Callable, Hashable, Optional
 
-__all__ = ["BoundedCache", "clear_caches", "COLLOCATIONS", "FORMS"]
+__all__ = ["BoundedCache", "clear_caches", "COLLOCATIONS", "FORMS", "PROJECTORS"]
 
 
 class BoundedCache:
@@ -77,9 +77,14 @@ class BoundedCache:
 COLLOCATIONS = BoundedCache(6)
 #: L2 Gram matrices and bending forms (sparse, ~0.2 MB each at grid 19)
 FORMS = BoundedCache(32)
+#: the projectors of registration levels with their Jacobian gains
+#: (:class:`~torchppm.registration.constraint.LevelProjection`; ~2 MB each at grid 19, most of it
+#: the polish's dense ``W^-1``: 7 ms to build there)
+PROJECTORS = BoundedCache(6)
 
 
 def clear_caches() -> None:
     """Empty every cache of this module (the next registration builds its tables afresh)."""
     COLLOCATIONS.clear()
     FORMS.clear()
+    PROJECTORS.clear()

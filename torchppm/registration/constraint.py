@@ -22,6 +22,7 @@ from typing import Any, List, Optional, Tuple
 import numpy as np
 import torch
 
+from .._cache import PROJECTORS
 from ..bases import Basis
 from ..projection import ProjectionReport, Projector
 from ..socp import InfeasibleError
@@ -53,13 +54,19 @@ class LevelProjection:
     def __init__(self, basis: Basis, theta: torch.Tensor, K: float, kind: str = "iso", collocation: Any = 64,
                  delta: Optional[float] = None, optimise_affine: bool = False,
                  handles: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> None:
-        self.projector = Projector(basis, K=K, kind=kind, collocation=collocation, delta=delta,
-                                   optimise_affine=optimise_affine)
+        def build() -> Tuple[Projector, Optional[float]]:
+            p = Projector(basis, K=K, kind=kind, collocation=collocation, delta=delta, optimise_affine=optimise_affine)
+            return p, (_jacobian_gain(p) if p.kind == "iso" else None)
+
+        # one projector per geometry and bound in a process (its solver's factors and the polish's
+        # W^-1 built once: 10-13 ms a registration with a bound at grid 19, :mod:`torchppm._cache`)
+        base = basis.cache_key() if isinstance(collocation, int) and not isinstance(collocation, bool) else None
+        key = None if base is None else ("projector", base, K, kind, collocation, delta, optimise_affine)
+        self.projector, self.gain = PROJECTORS.get(key, build)
         #: hard landmarks ``(p, q)`` (model units): ``f(p_l) = q_l`` in every projection
         self.handles = handles
         self.states = [self.projector.new_state(theta[b].cpu()) for b in range(theta.shape[0])]
         self.K = float(K)
-        self.gain = _jacobian_gain(self.projector) if kind == "iso" else None
         #: per pair: the last checked map and its max distortion on ``Z`` (the skip test's origin)
         self._checked: List[Optional[Tuple[torch.Tensor, float]]] = [None] * theta.shape[0]
         self.bound_skips = 0
