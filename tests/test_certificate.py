@@ -706,6 +706,37 @@ def test_certify_cuda_matches_cpu(bs):
     assert certify(mc, h=0.002).k_max == pytest.approx(cpu.k_max, rel=1e-12)
 
 
+def test_tight_bands_refine_part_of_the_domain_as_tightly_as_all_of_it(monkeypatch):
+    """The finer pass on the strips above the aim gives the bound the finer pass on every row gives
+    (to the placement of the grids), with fewer points, and stays a bound (svdvals of the map at
+    random points); a conformal bound or a masked domain still refines the whole grid."""
+    from torchppm.certificate import batched, bands, certify, certify_tight
+    from torchppm.mapping import evaluate
+
+    b = BSplineBasis(Domain.from_shape(64, 64), 8)
+    yy, xx = torch.meshgrid(torch.linspace(0, 1, 8, dtype=torch.float64), torch.linspace(0, 1, 8, dtype=torch.float64),
+                            indexing="ij")
+    bump = torch.exp(-((xx - 0.3) ** 2 + (yy - 0.25) ** 2) / 0.02)   # a twist near the top: a few rows at the bound
+    c = torch.stack([2.0 * bump * (yy - 0.25), -2.0 * bump * (xx - 0.3)], -1).reshape(1, b.n, 2)
+    m = PlanarMap(b, c)
+    plain = certify(m, K=1.3)
+    assert plain.max_distortion_on_points < 1.3 < plain.k_max
+    part = certify_tight(m, K=1.3)
+    real = bands.tight_bands
+    monkeypatch.setattr(batched, "tight_bands", lambda *a, **k: real(*a[:-1], -math.inf, **k))   # every strip refined
+    whole = certify_tight(m, K=1.3)
+    assert "(100 % of the domain)" in whole.notes[-1] and "% of the domain" in part.notes[-1]
+    assert part.points_evaluated < 0.7 * whole.points_evaluated
+    assert part.k_max < plain.k_max and part.k_max <= whole.k_max * (1 + 1e-3)
+    pts = torch.rand(100000, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    pts = pts * torch.tensor(b.domain.extent, dtype=torch.float64)
+    _, J = evaluate(b, m.coeffs.detach(), m.affine.detach(), pts)
+    s = torch.linalg.svdvals(J[0])
+    assert float(torch.maximum(s[:, 0], 1.0 / s[:, 1]).max()) <= part.k_max
+    conf = certify_tight(m, K=1.3, kind="conf")
+    assert "% of the domain" not in "".join(conf.notes)
+
+
 def test_certify_tight_refines_only_when_the_bound_exceeds_K_and_stays_a_bound():
     from torchppm.certificate import certify, certify_tight
     from torchppm.mapping import evaluate
@@ -716,7 +747,9 @@ def test_certify_tight_refines_only_when_the_bound_exceeds_K_and_stays_a_bound()
     plain = certify(m, K=2.0)
     assert plain.max_distortion_on_points < 2.0 < plain.k_max
     c = certify_tight(m, K=2.0)
-    assert c.k_max < 2.0 and c.fill_distance < plain.fill_distance and "refined" in c.notes[-1]
+    # the rows whose bound exceeds K scanned again on a finer grid (tight_bands), the others kept
+    assert c.k_max < 2.0 and "refined" in c.notes[-1] and "% of the domain" in c.notes[-1]
+    assert c.fill_distance == plain.fill_distance and c.points_evaluated > plain.points_evaluated
     pts = torch.rand(50000, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     pts = pts * torch.tensor(b.domain.extent, dtype=torch.float64)
     _, J = evaluate(b, m.coeffs.detach(), m.affine.detach(), pts)

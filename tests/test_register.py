@@ -131,8 +131,9 @@ def test_result_certificate_refines_its_grid_when_the_bound_exceeds_K():
     plain = certify(res.map, K=2.0)   # the grid planned for 2 K
     assert plain.max_distortion_on_points < 2.0 < plain.k_max
     c = res.certificate
-    assert c.k_max <= 2.0 < plain.k_max and c.fill_distance < plain.fill_distance
-    assert "refined" in c.notes[-1] and c.globally_injective
+    # the rows above K scanned again on a finer grid (certificate.bands), the first grid's h kept
+    assert c.k_max <= 2.0 < plain.k_max and c.points_evaluated > plain.points_evaluated
+    assert "refined" in c.notes[-1] and "% of the domain" in c.notes[-1] and c.globally_injective
     # the refined bound holds: the distortion at 40000 random points of the domain (svdvals)
     xm, ym = res.map.domain.extent
     pts = torch.rand(40000, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64) * torch.tensor(

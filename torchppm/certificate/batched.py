@@ -34,7 +34,9 @@ from .._checks import check_bool, check_K
 from .certifier import (Certificate, _Args, _certificate, _checked_args, _first_step, _injectivity, _plan_method,
                         _refined_step, _scan_maps, _step_for_h, certify, scan_chunk)
 from .local_bound import CellLipschitz
-from .refine import REFINE_MAX_POINTS, refine_note, tight_fill_distance
+from .scan import ScanStats
+from .bands import tight_bands
+from .refine import ABOVE_POINTS, REFINE_MAX_POINTS, refine_note, tight_fill_distance
 
 __all__ = ["certify_batch"]
 
@@ -144,25 +146,33 @@ def _certify_each(a: _Args, B: int, method: str, boundary: bool, target: Optiona
     grids: List[Any] = [None] * B
     notes: List[List[str]] = [[] for _ in range(B)]
     capped: List[bool] = [False] * B
+    # the tight pass of the isometric local bound on a rectangle refines strips of rows
+    # (:func:`~torchppm.certificate.bands.tight_bands`): per map its grid's statistics and rows
+    banded = target is not None and a.h is None and plan.cells is not None and a.kind == "iso" and a.dom.mask is None
+    firsts: Dict[int, Tuple[ScanStats, torch.Tensor, torch.Tensor, torch.Tensor]] = {}
 
-    def scanned(steps: Dict[int, float]) -> Dict[int, Tuple[BlockBounds, Any]]:
+    def scanned(steps: Dict[int, float], rows: bool = False) -> Dict[int, Tuple[BlockBounds, Any]]:
         """Scan map ``b`` on the grid of spacing ``steps[b]``, maps of equal spacing together:
-        ``{b: (bounds, grid)}``."""
+        ``{b: (bounds, grid)}`` (``rows``: the statistics and per-row extremes into ``firsts``)."""
         groups: Dict[float, List[int]] = {}
         for b, st in steps.items():
             groups.setdefault(st, []).append(b)
         out: Dict[int, Tuple[BlockBounds, Any]] = {}
         for st, members in groups.items():
             idx = torch.tensor(members, device=a.dev)
-            grid, raw, lf = _scan_maps(a.basis, a.dom, a.coeffs.index_select(0, idx), a.aff.index_select(0, idx),
-                                       st, a.kind, _cells_of(plan.cells, idx), a.dev, scan_chunk)
+            grid, raw, lf, per_row = _scan_maps(a.basis, a.dom, a.coeffs.index_select(0, idx),
+                                                a.aff.index_select(0, idx), st, a.kind, _cells_of(plan.cells, idx),
+                                                a.dev, scan_chunk, rows=rows)
             pm = None if plan.paper is None else [plan.paper[b] for b in members]
             for k, b in enumerate(members):
                 out[b] = (block_bounds(raw, k, grid, a.kind, a.delta, pm, lf), grid)
+                if per_row is not None and lf is not None:
+                    one = ScanStats(**{f.name: getattr(raw, f.name)[k:k + 1] for f in dataclasses.fields(raw)})
+                    firsts[b] = (one, per_row[0][k].cpu(), per_row[1][k].cpu(), lf[k:k + 1])
         return out
 
     def run(steps: Dict[int, Tuple[float, bool]]) -> None:
-        for b, (r, grid) in scanned({b: st for b, (st, _) in steps.items()}).items():
+        for b, (r, grid) in scanned({b: st for b, (st, _) in steps.items()}, rows=banded).items():
             results[b], grids[b], capped[b] = r, grid, steps[b][1]
 
     first = {b: _first_step(a.dom, None if mods is None else [mods[b]], a.K, a.kind, a.delta, a.h, a.cap)
@@ -180,7 +190,7 @@ def _certify_each(a: _Args, B: int, method: str, boundary: bool, target: Optiona
         if second:
             run(second)
     if target is not None and a.h is None:
-        _tighten(a, target, results, grids, notes, capped, scanned)
+        _tighten(a, target, results, grids, notes, capped, scanned, plan, firsts)
     inj = _injectivity(plan, a.dom, a.coeffs, a.aff, results, boundary)
     certs = []
     for b in range(B):
@@ -194,17 +204,34 @@ def _certify_each(a: _Args, B: int, method: str, boundary: bool, target: Optiona
 
 
 def _tighten(a: _Args, target: float, results: List[Any], grids: List[Any], notes: List[List[str]],
-             capped: List[bool], scanned: Any) -> None:
+             capped: List[bool], scanned: Any, plan: Any, firsts: Dict[int, Any]) -> None:
     """The ``tight`` pass of :func:`certify_batch` (:func:`~torchppm.certificate.refine.tight_fill_distance`):
     the bounds, grid, notes and capped flag of each map whose finer grid gives a smaller bound are
-    replaced in place (the notes then say what :func:`~torchppm.certificate.certify_tight`'s do)."""
+    replaced in place (the notes then say what :func:`~torchppm.certificate.certify_tight`'s do).
+    Maps with their grid's per-row statistics (``firsts``: the isometric local bound on a
+    rectangle) refine only the strips of rows above the aim
+    (:func:`~torchppm.certificate.bands.tight_bands`); the others scan the whole finer grid."""
     cap = min(REFINE_MAX_POINTS, a.cap)
     hs = {b: tight_fill_distance(r.D_max, r.k_max, g.h, g.npoints, target, cap)
           for b, (r, g) in enumerate(zip(results, grids))}
-    finer = scanned({b: _step_for_h(a.dom, h) for b, h in hs.items() if h is not None})
+    finer = scanned({b: _step_for_h(a.dom, h) for b, h in hs.items() if h is not None and b not in firsts})
+    fractions: Dict[int, Tuple[float, float]] = {}
+    for b, h in hs.items():
+        if h is None or b not in firsts:
+            continue
+        idx = torch.tensor([b], device=a.dev)
+        aim = target if results[b].D_max < target else ABOVE_POINTS * results[b].D_max
+        st, points, frac, lmax, h_fine = tight_bands(a.basis, a.coeffs[b:b + 1], a.aff[b:b + 1], grids[b],
+                                                     _step_for_h(a.dom, h), _cells_of(plan.cells, idx), aim,
+                                                     first=firsts[b])
+        grid = dataclasses.replace(grids[b], npoints=points)
+        fractions[b] = (frac, h_fine)
+        pm = None if plan.paper is None else [plan.paper[b]]
+        finer[b] = (block_bounds(st, 0, grid, a.kind, a.delta, pm, lmax), grid)
     for b, (r, grid) in finer.items():
         old = results[b]
         if r.k_max is None or (old.k_max is not None and r.k_max >= old.k_max):
             continue
-        notes[b] = [refine_note(old.k_max, target, grids[b].h, grid.h)]
+        frac, h_fine = fractions.get(b, (None, grid.h))
+        notes[b] = [refine_note(old.k_max, target, grids[b].h, h_fine, frac)]
         results[b], grids[b], capped[b] = r, grid, False

@@ -302,9 +302,11 @@ def certify(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3.0, ki
 
 
 def scan_chunk(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: ScanGrid, kind: str,
-               cells: Optional[CellLipschitz]) -> Tuple[ScanStats, Optional[torch.Tensor]]:
+               cells: Optional[CellLipschitz], row_stats: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
+               ) -> Tuple[ScanStats, Optional[torch.Tensor]]:
     """One scan of ``grid`` for a chunk of maps: the :class:`ScanStats` and, with the knot-cell
-    bounds ``cells`` (local method), the ``(B,)`` largest local constants (else ``None``).
+    bounds ``cells`` (local method), the ``(B,)`` largest local constants (else ``None``); with
+    ``cells``, ``row_stats`` are filled per grid row (:func:`~torchppm.certificate.scan.scan`).
     (A module-level function, so a scan can run in another process: tiled certification.)
 
     >>> from torchppm import BSplineBasis, Domain
@@ -317,7 +319,8 @@ def scan_chunk(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Scan
     field_ = None
     if cells is not None:
         field_ = LocalField(cells_for_grid(basis, coeffs, grid, cells), grid)
-    return scan(basis, coeffs, aff, grid, kind, field_), (field_.L_max.cpu() if field_ is not None else None)
+    return (scan(basis, coeffs, aff, grid, kind, field_, row_stats=row_stats if field_ is not None else None),
+            (field_.L_max.cpu() if field_ is not None else None))
 
 
 @dataclass(frozen=True)
@@ -373,14 +376,14 @@ def _certify(pmap: PlanarMap, domain: Optional[Domain], K: float, kind: str, del
     paper_mods, plan_mods = plan.paper, plan.planning
 
     step, capped = _first_step(dom, plan_mods, Kv, kind, dv, hv, cap)
-    grid, raw, lfield = _scan_maps(basis, dom, coeffs, aff, step, kind, plan.cells, dev, scan_grid)
+    grid, raw, lfield, _ = _scan_maps(basis, dom, coeffs, aff, step, kind, plan.cells, dev, scan_grid)
     results = [block_bounds(raw, b, grid, kind, dv, paper_mods, lfield) for b in range(B)]
     if hv is None and plan_mods is not None and not all(r.k_max is not None for r in results):
         refined = _refined_step(dom, plan_mods, results, step, capped, cap)
         if refined is not None:
             notes.append(f"second pass: grid refined from h={grid.h:.3g} using the measured sigma_min")
             step, capped = refined
-            grid, raw, lfield = _scan_maps(basis, dom, coeffs, aff, step, kind, plan.cells, dev, scan_grid)
+            grid, raw, lfield, _ = _scan_maps(basis, dom, coeffs, aff, step, kind, plan.cells, dev, scan_grid)
             results = [block_bounds(raw, b, grid, kind, dv, paper_mods, lfield) for b in range(B)]
     if capped:
         notes.append(f"grid capped at max_points = {cap}")
@@ -432,24 +435,34 @@ def _refined_step(dom: Domain, mods: List[Modulus], results: List[BlockBounds], 
 
 
 def _scan_maps(basis: Basis, dom: Domain, coeffs: torch.Tensor, aff: torch.Tensor, step: float, kind: str,
-               cells: Optional[CellLipschitz], dev: torch.device, scan_grid: Any
-               ) -> Tuple[ScanGrid, ScanStats, Optional[torch.Tensor]]:
+               cells: Optional[CellLipschitz], dev: torch.device, scan_grid: Any, rows: bool = False
+               ) -> Tuple[ScanGrid, ScanStats, Optional[torch.Tensor], Optional[Tuple[torch.Tensor, torch.Tensor]]]:
     """Scan the grid of spacing ``step`` for the maps ``coeffs (B, n, 2)``, ``aff (B, 2, 3)``, a chunk
     of maps at a time (bounded memory); ``cells``: the knot-cell bounds of the same maps (local
-    method) or ``None``. Returns the grid, the statistics and the ``(B,)`` local constants."""
+    method) or ``None``. Returns the grid, the statistics, the ``(B,)`` local constants and, with
+    ``rows`` and ``cells`` (``scan_grid`` :func:`scan_chunk`), the per-row ``(B, ny)`` extremes of
+    the local bound (:func:`~torchppm.certificate.scan.scan`'s ``row_stats``; else ``None``)."""
     B = coeffs.shape[0]
     grid = build_grid(dom, step, dev)
     nx = grid.shape[1]
     width = 8 * basis.grid[1] if isinstance(basis, BSplineBasis) else 64
     bchunk = max(1, BATCH_ELEMS // max(1, width * nx))
+    per_row = None
+    if rows and cells is not None:
+        per_row = (torch.full((B, grid.shape[0]), -math.inf, dtype=torch.float64, device=dev),
+                   torch.full((B, grid.shape[0]), math.inf, dtype=torch.float64, device=dev))
     stats, lmax = [], []
     for b0 in range(0, B, bchunk):
         bs_ = slice(b0, min(B, b0 + bchunk))
         sub = None if cells is None else dataclasses.replace(cells, Lu=cells.Lu[bs_], Lv=cells.Lv[bs_])
-        st, lm = scan_grid(basis, coeffs[bs_], aff[bs_], grid, kind, sub)
+        if per_row is None:
+            st, lm = scan_grid(basis, coeffs[bs_], aff[bs_], grid, kind, sub)
+        else:
+            st, lm = scan_grid(basis, coeffs[bs_], aff[bs_], grid, kind, sub,
+                               row_stats=(per_row[0][bs_], per_row[1][bs_]))
         stats.append(st)
         lmax.append(lm)
-    return grid, ScanStats.cat(stats), (torch.cat(lmax) if cells is not None else None)
+    return grid, ScanStats.cat(stats), (torch.cat(lmax) if cells is not None else None), per_row
 
 
 def _injectivity(plan: _MethodPlan, dom: Domain, coeffs: torch.Tensor, aff: torch.Tensor,

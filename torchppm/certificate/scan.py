@@ -188,7 +188,8 @@ def _bspline_part_tiles(basis: BSplineBasis, coeffs: torch.Tensor, A: torch.Tens
 
 
 def scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: ScanGrid, kind: str,
-         local: Optional[LocalField] = None, fast: bool = True) -> ScanStats:
+         local: Optional[LocalField] = None, fast: bool = True,
+         row_stats: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> ScanStats:
     """One tiled pass of the Jacobian over ``grid``, reduced per map to a :class:`ScanStats`.
 
     Args:
@@ -196,6 +197,9 @@ def scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: ScanGrid, ki
         grid: the collocation grid; kind: ``"iso"`` or ``"conf"`` (conf also reduces ratios).
         local: the per-point local modulus field (B-splines) or ``None``.
         fast: use the single-product B-spline path (:func:`_bspline_part_tiles`).
+        row_stats: with ``local``, two ``(B, ny)`` float64 tensors filled in place with each grid
+            row's ``max (S2 + 2 h L_z)`` and ``min (s2 - 2 h L_z)`` (the ``up2max`` and ``lo2min``
+            of the row alone; :mod:`~torchppm.certificate.bands`).
     (See the module example.)
     """
     B = coeffs.shape[0]
@@ -242,6 +246,10 @@ def scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: ScanGrid, ki
             if w2 is not None:
                 up2max = torch.maximum(up2max, (cmax + w2[:, 0]).amax(dim=1))
                 lo2min = torch.minimum(lo2min, (cmin - w2[:, 0]).amin(dim=1))
+                if row_stats is not None:
+                    r0 = sl.start + rs.start
+                    row_stats[0][:, r0:r0 + St.shape[1]] = (St + w2).amax(dim=2)
+                    row_stats[1][:, r0:r0 + St.shape[1]] = (st - w2).amin(dim=2)
         s2min = torch.minimum(s2min, smin)
         det4min = torch.minimum(det4min, red(S2 * s2, km, "min"))
         folded = bool((smin <= 0).any())
