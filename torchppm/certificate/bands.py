@@ -35,7 +35,7 @@ from typing import List, Optional, Tuple
 import torch
 
 from ..bases.base import Basis
-from .bounds import ROUND_MARGIN
+from .bounds import ROUND_MARGIN, local_iso_bound
 from .grid import LocalField, ScanGrid, block_grid, cells_for_grid
 from .local_bound import CellLipschitz
 from .scan import ScanStats, scan
@@ -48,18 +48,15 @@ STRIPS = 32
 
 def strip_bounds(up2: torch.Tensor, lo2: torch.Tensor, edges: List[int], margin: float) -> List[float]:
     """The isometric local bound of each strip ``[edges[j], edges[j + 1]]`` (grid rows, both
-    included) from the rows' ``max (S2 + 2 h L)`` and ``min (s2 - 2 h L)`` ``up2, lo2 (ny,)``:
-    ``max(up / 2 + margin, 1 / (lo / 2 - margin))``, ``inf`` where ``lo / 2 <= margin``.
+    included) from the rows' ``max (S2 + 2 h L)`` and ``min (s2 - 2 h L)`` ``up2, lo2 (ny,)``
+    (:func:`~torchppm.certificate.bounds.local_iso_bound` of each strip's extremes).
 
     >>> t = lambda *v: torch.tensor(v, dtype=torch.float64)
     >>> strip_bounds(t(2.0, 2.4, 3.0), t(2.0, 1.6, 0.0), [0, 1, 2], 0.0)
     [1.25, inf]
     """
-    out = []
-    for a, b in zip(edges[:-1], edges[1:]):
-        up, lo = 0.5 * float(up2[a:b + 1].max()), 0.5 * float(lo2[a:b + 1].min()) - margin
-        out.append(max(up + margin, 1.0 / lo) if lo > 0 else math.inf)
-    return out
+    return [local_iso_bound(float(up2[a:b + 1].max()), float(lo2[a:b + 1].min()), margin)
+            for a, b in zip(edges[:-1], edges[1:])]
 
 
 def _bands(rows: List[int]) -> List[Tuple[int, int]]:
@@ -120,9 +117,7 @@ def tight_bands(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Sca
     refine([j for j, k in enumerate(ks) if k > aim])
     if done:   # strips kept whose bound exceeds the refined bands': refined too
         fine = [v[0] for v in {v[2]: v for v in done.values()}.values()]
-        kf = max(max(0.5 * float(st.up2max[0]) + margin,
-                      1.0 / (0.5 * float(st.lo2min[0]) - margin) if 0.5 * float(st.lo2min[0]) > margin else math.inf)
-                 for st in fine)
+        kf = max(local_iso_bound(float(st.up2max[0]), float(st.lo2min[0]), margin) for st in fine)
         refine([j for j, k in enumerate(ks) if j not in done and k > kf])
     bands = list({v[2]: v for v in done.values()}.values())
     kept = [j for j in range(len(ks)) if j not in done]

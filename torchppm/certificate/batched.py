@@ -34,9 +34,9 @@ from .._checks import check_bool, check_K
 from .certifier import (Certificate, _Args, _certificate, _checked_args, _first_step, _injectivity, _plan_method,
                         _refined_step, _scan_maps, _step_for_h, certify, scan_chunk)
 from .local_bound import CellLipschitz
-from .scan import ScanStats
 from .bands import tight_bands
-from .refine import ABOVE_POINTS, REFINE_MAX_POINTS, refine_note, tight_fill_distance
+from .scan import ScanStats
+from .refine import REFINE_MAX_POINTS, refine_note, tight_aim, tight_fill_distance
 
 __all__ = ["certify_batch"]
 
@@ -220,10 +220,9 @@ def _tighten(a: _Args, target: float, results: List[Any], grids: List[Any], note
         if h is None or b not in firsts:
             continue
         idx = torch.tensor([b], device=a.dev)
-        aim = target if results[b].D_max < target else ABOVE_POINTS * results[b].D_max
         st, points, frac, lmax, h_fine = tight_bands(a.basis, a.coeffs[b:b + 1], a.aff[b:b + 1], grids[b],
-                                                     _step_for_h(a.dom, h), _cells_of(plan.cells, idx), aim,
-                                                     first=firsts[b])
+                                                     _step_for_h(a.dom, h), _cells_of(plan.cells, idx),
+                                                     tight_aim(results[b].D_max, target), first=firsts[b])
         grid = dataclasses.replace(grids[b], npoints=points)
         fractions[b] = (frac, h_fine)
         pm = None if plan.paper is None else [plan.paper[b]]

@@ -29,6 +29,7 @@ __all__ = [
     "strategy3",
     "BlockBounds",
     "block_bounds",
+    "local_iso_bound",
 ]
 
 #: relative floating-point margin added to omega(h) by :func:`block_bounds`
@@ -227,6 +228,19 @@ def strategy3(K_max: float, h: float, omega: Any, kind: str = "iso", delta: Opti
     return StrategyResult(3, kind, Kv, None, w)
 
 
+def local_iso_bound(up2: float, lo2: float, margin: float) -> float:
+    """The isometric local bound ``max(Sigma_upper, 1 / sigma_lower)`` from a scan's ``up2max =
+    max_z (S2 + 2 h L_z)`` and ``lo2min = min_z (s2 - 2 h L_z)`` (:class:`~torchppm.certificate.scan.ScanStats`)
+    with the rounding ``margin``: ``Sigma_upper = up2 / 2 + margin``, ``sigma_lower = lo2 / 2 - margin``;
+    ``inf`` where ``sigma_lower <= 0`` (nothing proven).
+
+    >>> local_iso_bound(2.4, 1.6, 0.0), local_iso_bound(2.4, 0.0, 0.0)
+    (1.25, inf)
+    """
+    lo = 0.5 * lo2 - margin
+    return max(0.5 * up2 + margin, 1.0 / lo) if lo > 0 else math.inf
+
+
 # ============================================================================ bounds of one scan
 @dataclass(frozen=True)
 class BlockBounds:
@@ -325,7 +339,7 @@ def block_bounds(stats: ScanStats, b: int, grid: ScanGrid, kind: str, delta: Opt
         sigma_lower = 0.5 * v["lo2min"] - margin
         if oriented and sigma_lower > 0:
             if kind == "iso":
-                k = max(Sigma_upper, 1.0 / sigma_lower)
+                k = local_iso_bound(v["up2max"], v["lo2min"], margin)
             else:
                 # max_z (S + w + m)/(s - w - m) <= r (1 + m/lo)/(1 - m/lo), lo = min_z (s - w) <= S + w
                 lo = 0.5 * v["lo2min"]

@@ -13,7 +13,7 @@ from ..domain import Domain
 from ..mapping import PlanarMap
 from .certifier import Certificate
 
-__all__ = ["ABOVE_POINTS", "certify_tight", "REFINE_MAX_POINTS", "refine_note", "tight_fill_distance"]
+__all__ = ["ABOVE_POINTS", "certify_tight", "REFINE_MAX_POINTS", "refine_note", "tight_aim", "tight_fill_distance"]
 
 #: the most grid points of the finer second certificate of :func:`certify_tight` (a 4000^2
 #: grid; ~0.1 s on the CPU for a 19 x 19 B-spline map)
@@ -69,6 +69,16 @@ def certify_tight(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3
     return certify_batch(pmap, domain, K=K, tight=True, target=target, **kwargs)[0]
 
 
+def tight_aim(D: float, target: float) -> float:
+    """The bound the finer pass aims at for a map of largest distortion ``D`` on the first
+    grid's points: ``target``, or :data:`ABOVE_POINTS` ``D`` where the points reach it.
+
+    >>> tight_aim(1.9, 2.0), tight_aim(2.0, 2.0)
+    (2.0, 2.1)
+    """
+    return target if D < target else ABOVE_POINTS * D
+
+
 def tight_fill_distance(D: float, k_max: Optional[float], h: float, points: int, target: float,
                         cap: int) -> Optional[float]:
     """The fill distance of :func:`certify_tight`'s finer pass for a certificate of collocation
@@ -89,7 +99,7 @@ def tight_fill_distance(D: float, k_max: Optional[float], h: float, points: int,
     """
     if not math.isfinite(D) or (k_max is not None and k_max <= target):
         return None
-    aim = target if D < target else ABOVE_POINTS * D
+    aim = tight_aim(D, target)
     if k_max is not None and k_max <= aim:
         return None
     r = 0.25 if k_max is None else 0.8 * (aim - D) / max(k_max - D, 1e-12)
