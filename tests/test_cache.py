@@ -66,6 +66,12 @@ def test_registration_is_the_same_with_and_without_the_caches(K):
     assert PROJECTORS.hits == 2 and COLLOCATIONS.hits == 0 and FORMS.hits > 0
     register(fixed, moving, **dict(kw, K=K + 0.5))   # another bound: other projectors, the same Z
     assert PROJECTORS.misses == 4 and COLLOCATIONS.hits == 2
+    # another thread builds its own projectors (their solvers fill lazy tables in place)
+    import threading
+    worker = threading.Thread(target=register, args=(fixed, moving), kwargs=kw)
+    worker.start()
+    worker.join()
+    assert PROJECTORS.misses == 6 and PROJECTORS.hits == 2
     assert torch.equal(first.displacement, second.displacement)
     assert first.certificate.k_max == second.certificate.k_max and len(first.history) == len(second.history)
     assert np.isfinite(first.certificate.k_max) and first.qc.folds == 0

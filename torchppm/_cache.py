@@ -77,7 +77,7 @@ class BoundedCache:
 COLLOCATIONS = BoundedCache(6)
 #: L2 Gram matrices and bending forms (sparse, ~0.2 MB each at grid 19)
 FORMS = BoundedCache(32)
-#: the projectors of registration levels with their Jacobian gains
+#: the projectors of registration levels with their Jacobian gains, per thread
 #: (:class:`~torchppm.registration.constraint.LevelProjection`; ~2 MB each at grid 19, most of it
 #: the polish's dense ``W^-1``: 7 ms to build there)
 PROJECTORS = BoundedCache(6)

@@ -17,6 +17,7 @@ singular values move by at most ``eps`` (Weyl). From the last checked map, whose
 from __future__ import annotations
 
 import copy
+import threading
 from typing import Any, List, Optional, Tuple
 
 import numpy as np
@@ -58,10 +59,12 @@ class LevelProjection:
             p = Projector(basis, K=K, kind=kind, collocation=collocation, delta=delta, optimise_affine=optimise_affine)
             return p, (_jacobian_gain(p) if p.kind == "iso" else None)
 
-        # one projector per geometry and bound in a process (its solver's factors and the polish's
-        # W^-1 built once: 10-13 ms a registration with a bound at grid 19, :mod:`torchppm._cache`)
+        # one projector per geometry and bound in a thread (its solver's factors and the polish's
+        # W^-1 built once: 10-13 ms a registration with a bound at grid 19, :mod:`torchppm._cache`);
+        # not shared across threads: its solvers fill lazy tables in place
         base = basis.cache_key() if isinstance(collocation, int) and not isinstance(collocation, bool) else None
-        key = None if base is None else ("projector", base, K, kind, collocation, delta, optimise_affine)
+        key = None if base is None else ("projector", threading.get_ident(), base, K, kind, collocation, delta,
+                                         optimise_affine)
         self.projector, self.gain = PROJECTORS.get(key, build)
         #: hard landmarks ``(p, q)`` (model units): ``f(p_l) = q_l`` in every projection
         self.handles = handles
