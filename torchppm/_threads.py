@@ -227,8 +227,11 @@ def single_blas() -> Iterator[None]:
     CPU) with two OpenBLAS threads against 2.9-3.6 s (3.8-4.7 s CPU) with one. A no-op where
     ``threadpoolctl`` is not installed. :func:`torch_threads` blocks run inside one.
 
+    >>> from threadpoolctl import threadpool_info
+    >>> scipys = lambda: {i["num_threads"] for i in threadpool_info() if "scipy" in i["filepath"]}
     >>> with single_blas():
-    ...     pass
+    ...     scipys()
+    {1}
     """
     global _blas_depth, _blas_limiter, _blas_controller
     with _blas:
