@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
 
 import torch
 
@@ -41,7 +41,11 @@ def certify_adaptive(pmap: PlanarMap, K_max: float, kind: str = "iso", method: s
     Every domain point lies in a block and within the block's fill distance of a point of its grid
     (the segment to it stays in the block), so the maximum of the per-block bounds (same bounds as
     :func:`~torchppm.certificate.certify`, with the block's own ``h``) bounds the distortion on the
-    whole domain.
+    whole domain. The blocks of a level that lie side by side in a row are scanned in one pass
+    over their union's grid and reduced block by block (:func:`_scan_blocks`; a point on a block
+    edge takes the local constants of the cells on both sides): registered 256^2 maps (grid 19,
+    16 x 16 blocks) 14.2 s -> 0.14 s (``swirl`` at K=3), 0.36 -> 0.10 s (``misaligned`` at K=1.2),
+    1.5-2.0 -> 0.75-0.84 s (``swirl`` at K=2, 12.5 M points), the same points and bounds to 1e-6.
 
     Returns a :class:`Certificate` (a list for ``B > 1``) whose ``k_max`` is the proven maximum of
     the block bounds (it may exceed ``K_max`` when ``max_level`` is reached; ``notes`` says so),
@@ -99,17 +103,12 @@ def certify_adaptive(pmap: PlanarMap, K_max: float, kind: str = "iso", method: s
     final: Dict[Tuple[int, int], Tuple[BlockBounds, ScanGrid, int]] = {}
     for level in range(levels_max + 1):
         nxt = []
-        for (i, j) in pending:
-            x0, x1, y0, y1 = xe[j], xe[j + 1], ye[i], ye[i + 1]
-            step = max(x1 - x0, y1 - y0) / ((ppb - 1) * 2 ** level)
-            grid = block_grid(x0, x1, y0, y1, step, dev)
-            field = LocalField(plan.cells, grid) if plan.use_local else None
-            stats = scan(basis, coeffs, aff, grid, kind, field)
-            L_blk = field.grid_lipschitz() if field is not None else None
-            r = block_bounds(stats, 0, grid, kind, dv, plan.paper, L_blk)
-            final[(i, j)] = (r, grid, level)
-            if (r.k_max is None or r.k_max > Km) and r.oriented and level < levels_max:
-                nxt.append((i, j))
+        for i, j0, j1 in _row_runs(pending):
+            for j, (r, grid) in _scan_blocks(basis, coeffs, aff, xe, ye, i, j0, j1, ppb, level, kind, dv,
+                                             plan, dev).items():
+                final[(i, j)] = (r, grid, level)
+                if (r.k_max is None or r.k_max > Km) and r.oriented and level < levels_max:
+                    nxt.append((i, j))
         pending = nxt
         if not pending:
             break
@@ -145,3 +144,47 @@ def certify_adaptive(pmap: PlanarMap, K_max: float, kind: str = "iso", method: s
                         injectivity_reason=why, points_evaluated=whole.npoints,
                         grid_shape=(len(ye) - 1, len(xe) - 1), seconds=time.perf_counter() - t0,
                         batch_index=0, batch_size=1, notes=tuple(notes))
+
+
+def _row_runs(blocks: List[Tuple[int, int]]) -> List[Tuple[int, int, int]]:
+    """The blocks ``(i, j)`` as runs of consecutive columns in a row: ``(i, j0, j1)``.
+
+    >>> _row_runs([(0, 0), (0, 1), (0, 3), (1, 2)])
+    [(0, 0, 1), (0, 3, 3), (1, 2, 2)]
+    """
+    out: List[Tuple[int, int, int]] = []
+    for i, j in sorted(blocks):
+        if out and out[-1][0] == i and out[-1][2] == j - 1:
+            out[-1] = (i, out[-1][1], j)
+        else:
+            out.append((i, j, j))
+    return out
+
+
+def _scan_blocks(basis, coeffs: torch.Tensor, aff: torch.Tensor, xe: List[float], ye: List[float], i: int,
+                 j0: int, j1: int, ppb: int, level: int, kind: str, dv: Optional[float], plan: Any,
+                 dev: torch.device) -> Dict[int, Tuple[BlockBounds, ScanGrid]]:
+    """The bounds of the blocks ``(i, j0..j1)`` (equal-size, side by side) at ``level``: one scan of
+    their union's grid (each block's own grid, its corners included: the union's columns at
+    ``(ppb - 1) 2^level`` per block), reduced per block over its columns (:func:`scan`'s
+    ``per_column``; a block's edge columns are its neighbours' too). ``{j: (bounds, grid)}``."""
+    x0, x1, y0, y1 = xe[j0], xe[j1 + 1], ye[i], ye[i + 1]
+    nb = j1 - j0 + 1
+    step = max((x1 - x0) / nb, y1 - y0) / ((ppb - 1) * 2 ** level)
+    grid = block_grid(x0, x1, y0, y1, step, dev)
+    per = (grid.shape[1] - 1) // nb
+    if per * nb != grid.shape[1] - 1 or nb == 1:   # not the blocks' own columns (or one block): one at a time
+        if nb > 1:
+            out: Dict[int, Tuple[BlockBounds, ScanGrid]] = {}
+            for j in range(j0, j1 + 1):
+                out.update(_scan_blocks(basis, coeffs, aff, xe, ye, i, j, j, ppb, level, kind, dv, plan, dev))
+            return out
+    field = LocalField(plan.cells, grid) if plan.use_local else None
+    cols = scan(basis, coeffs, aff, grid, kind, field, per_column=True)
+    L = field.grid_lipschitz() if field is not None else None
+    out = {}
+    for k, j in enumerate(range(j0, j1 + 1)):
+        sl = slice(k * per, (k + 1) * per + 1)
+        g = dataclasses.replace(grid, xs=grid.xs[sl], npoints=int(grid.shape[0] * (sl.stop - sl.start)))
+        out[j] = (block_bounds(cols.reduce_columns(sl), 0, g, kind, dv, plan.paper, L), g)
+    return out

@@ -91,6 +91,24 @@ class ScanStats:
         """The same statistics on the CPU."""
         return ScanStats(**{f.name: getattr(self, f.name).cpu() for f in dataclasses.fields(self)})
 
+    def reduce_columns(self, cols: Optional[slice] = None) -> "ScanStats":
+        """Per-column statistics (fields ``(B, nx)``, :func:`scan`'s ``per_column``) reduced over
+        the columns ``cols`` (default all) to ``(B,)``.
+
+        >>> z = ScanStats.empty(1, torch.device("cpu"))
+        >>> c = ScanStats(**{f.name: torch.stack([getattr(z, f.name)] * 3, 1) for f in dataclasses.fields(z)})
+        >>> c.reduce_columns(slice(0, 2)).s2min.shape
+        torch.Size([1])
+        """
+        sl = slice(None) if cols is None else cols
+        ops = {"S2max": "max", "s2min": "min", "sig2min": "min", "det4min": "min", "nonpos": "sum",
+               "confmax": "max", "up2max": "max", "lo2min": "min", "confloc": "max"}
+        out = {}
+        for name, op in ops.items():
+            t = getattr(self, name)[:, sl]
+            out[name] = t.amax(dim=1) if op == "max" else t.amin(dim=1) if op == "min" else t.sum(dim=1)
+        return ScanStats(**out)
+
 
 # ---------------------------------------------------------------------------- dense scan
 def _tile_rows(B: int, nx: int) -> int:
@@ -189,7 +207,7 @@ def _bspline_part_tiles(basis: BSplineBasis, coeffs: torch.Tensor, A: torch.Tens
 
 def scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: ScanGrid, kind: str,
          local: Optional[LocalField] = None, fast: bool = True,
-         row_stats: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> ScanStats:
+         row_stats: Optional[Tuple[torch.Tensor, torch.Tensor]] = None, per_column: bool = False) -> ScanStats:
     """One tiled pass of the Jacobian over ``grid``, reduced per map to a :class:`ScanStats`.
 
     Args:
@@ -200,26 +218,31 @@ def scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: ScanGrid, ki
         row_stats: with ``local``, two ``(B, ny)`` float64 tensors filled in place with each grid
             row's ``max (S2 + 2 h L_z)`` and ``min (s2 - 2 h L_z)`` (the ``up2max`` and ``lo2min``
             of the row alone; :mod:`~torchppm.certificate.bands`).
+        per_column: the statistics of each grid column, every field ``(B, nx)`` (the reductions
+            run over the rows, then, without it, over the columns; blocks of columns:
+            :func:`~torchppm.certificate.adaptive.certify_adaptive`).
     (See the module example.)
     """
     B = coeffs.shape[0]
     dev = coeffs.device
     inf = math.inf
-    e = ScanStats.empty(B, dev)
-    S2max, s2min, sig2min, det4min, nonpos = e.S2max, e.s2min, e.sig2min, e.det4min, e.nonpos
-    confmax, up2max, lo2min, confloc = e.confmax, e.up2max, e.lo2min, e.confloc
+    nx = grid.shape[1]
 
-    def full(v: float) -> torch.Tensor:
-        return torch.full((B,), v, dtype=torch.float64, device=dev)
+    def col(v: float) -> torch.Tensor:
+        return torch.full((B, nx), v, dtype=torch.float64, device=dev)
+
+    # column-wise accumulators (B, nx), reduced over the columns at the end
+    S2max, s2min, sig2min, det4min = col(-inf), col(inf), col(inf), col(inf)
+    nonpos = torch.zeros((B, nx), dtype=torch.int64, device=dev)
+    confmax, up2max, lo2min, confloc = col(-inf), col(-inf), col(inf), col(-inf)
 
     def red(t: torch.Tensor, m: Optional[torch.Tensor], op: str) -> torch.Tensor:
-        """Max / min over the collocation points of a ``(B, r, nx)`` tile (mask ``m`` (r, nx))."""
+        """Max / min over the rows of a ``(B, r, nx)`` tile's collocation points (mask ``m`` (r, nx))."""
         if m is not None:
             t = t.masked_fill(~m, -inf if op == "max" else inf)
-        t = t.reshape(B, -1)
         return t.amax(dim=1) if op == "max" else t.amin(dim=1)
 
-    rows = _tile_rows(B, grid.shape[1])
+    rows = _tile_rows(B, nx)
     tiles = _bspline_part_tiles if (fast and isinstance(basis, BSplineBasis)) else _generic_part_tiles
     for sl, parts in tiles(basis, coeffs, A, grid, rows):
         km = None
@@ -234,18 +257,18 @@ def scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: ScanGrid, ki
         # column extremes per run of rows: the local profile w_z is constant along a run's
         # columns, so max_z (Sigma_z + w_z) = max_columns (max_rows Sigma + w) exactly
         runs = local.runs(sl) if local is not None else [(slice(0, S2.shape[1]), None)]
-        smin = full(inf)
+        smin = col(inf)
         for rs, w2 in runs:
             kr = km[rs] if km is not None else None
             St, st = S2[:, rs], s2[:, rs]
             if kr is not None:
                 St, st = St.masked_fill(~kr, -inf), st.masked_fill(~kr, inf)
             cmax, cmin = St.amax(dim=1), st.amin(dim=1)  # (B, nx)
-            S2max = torch.maximum(S2max, cmax.amax(dim=1))
-            smin = torch.minimum(smin, cmin.amin(dim=1))
+            S2max = torch.maximum(S2max, cmax)
+            smin = torch.minimum(smin, cmin)
             if w2 is not None:
-                up2max = torch.maximum(up2max, (cmax + w2[:, 0]).amax(dim=1))
-                lo2min = torch.minimum(lo2min, (cmin - w2[:, 0]).amin(dim=1))
+                up2max = torch.maximum(up2max, cmax + w2[:, 0])
+                lo2min = torch.minimum(lo2min, cmin - w2[:, 0])
                 if row_stats is not None:
                     r0 = sl.start + rs.start
                     row_stats[0][:, r0:r0 + St.shape[1]] = (St + w2).amax(dim=2)
@@ -255,7 +278,7 @@ def scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: ScanGrid, ki
         folded = bool((smin <= 0).any())
         if folded:
             bad = s2 <= 0 if km is None else (s2 <= 0) & km
-            nonpos = nonpos + bad.reshape(B, -1).sum(dim=1)
+            nonpos = nonpos + bad.sum(dim=1)
             sig2min = torch.minimum(sig2min, red(s2.abs(), km, "min"))
         else:
             sig2min = torch.minimum(sig2min, smin)
@@ -268,16 +291,13 @@ def scan(basis: Basis, coeffs: torch.Tensor, A: torch.Tensor, grid: ScanGrid, ki
         confmax = torch.maximum(confmax, red(ratio, km, "max"))
         if local is None:
             continue
-        for rs, w2 in runs:  # per point (Sigma_z + w_z) / (sigma_z - w_z)
+        for rs, w2 in runs:  # per point (Sigma_z + w_z) / (sigma_z - w_z); inf where a column's lo <= 0
             kr = km[rs] if km is not None else None
             up_t = torch.add(S2[:, rs], w2)
             lo_t = torch.sub(s2[:, rs], w2)
             lo = red(lo_t, kr, "min")
-            if bool((lo > 0).all()):
-                r = red(up_t.div_(lo_t), kr, "max")
-            else:
-                r = torch.where(lo > 0, red(up_t.div_(lo_t.clamp_min(1e-300)), kr, "max"),
-                                torch.full_like(lo, inf))
-            confloc = torch.maximum(confloc, r)
-    return ScanStats(S2max=S2max, s2min=s2min, sig2min=sig2min, det4min=det4min, nonpos=nonpos,
-                     confmax=confmax, up2max=up2max, lo2min=lo2min, confloc=confloc).cpu()
+            r = red(up_t.div_(lo_t.clamp_min(1e-300)), kr, "max")
+            confloc = torch.maximum(confloc, torch.where(lo > 0, r, torch.full_like(lo, inf)))
+    out = ScanStats(S2max=S2max, s2min=s2min, sig2min=sig2min, det4min=det4min, nonpos=nonpos,
+                    confmax=confmax, up2max=up2max, lo2min=lo2min, confloc=confloc)
+    return (out if per_column else out.reduce_columns()).cpu()
