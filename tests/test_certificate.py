@@ -683,6 +683,25 @@ def test_adaptive_refines_only_where_needed():
     assert p.method == "paper (adaptive)" and (p.k_max is None or p.k_max > a.k_max)
 
 
+def test_adaptive_blocks_of_a_row_scanned_together_bound_as_one_at_a_time(monkeypatch):
+    """The blocks of a level side by side in a row, scanned in one pass and reduced block by block,
+    give the points and (to the local constants of the cells beside a block's edge, which only
+    loosen it) the bounds of one scan per block; non-square blocks too."""
+    from torchppm.certificate import adaptive
+
+    for m, K_max in ((_local_twist_map(), 1.23),
+                     (PlanarMap(BSplineBasis(Domain.from_shape(64, 128), (8, 6)),
+                                0.01 * torch.randn(1, 48, 2, generator=torch.Generator().manual_seed(3),
+                                                   dtype=torch.float64)), 1.2)):
+        together = certify_adaptive(m, K_max)
+        with monkeypatch.context() as mp:
+            mp.setattr(adaptive, "_row_runs", lambda blocks: [(i, j, j) for i, j in sorted(blocks)])
+            alone = certify_adaptive(m, K_max)
+        assert together.points_evaluated == alone.points_evaluated and together.notes == alone.notes
+        assert alone.k_max <= together.k_max <= alone.k_max * (1 + 1e-5)
+        assert together.max_distortion_on_points == pytest.approx(alone.max_distortion_on_points, rel=1e-12)
+
+
 def test_adaptive_folded_and_bad_inputs(bs):
     f = certify_adaptive(_folded_map(bs), 2.0, max_level=3)
     assert f.k_max is None and not f.locally_injective and f.globally_injective is False

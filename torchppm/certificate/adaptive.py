@@ -161,7 +161,7 @@ def _row_runs(blocks: List[Tuple[int, int]]) -> List[Tuple[int, int, int]]:
     return out
 
 
-def _scan_blocks(basis, coeffs: torch.Tensor, aff: torch.Tensor, xe: List[float], ye: List[float], i: int,
+def _scan_blocks(basis: Any, coeffs: torch.Tensor, aff: torch.Tensor, xe: List[float], ye: List[float], i: int,
                  j0: int, j1: int, ppb: int, level: int, kind: str, dv: Optional[float], plan: Any,
                  dev: torch.device) -> Dict[int, Tuple[BlockBounds, ScanGrid]]:
     """The bounds of the blocks ``(i, j0..j1)`` (equal-size, side by side) at ``level``: one scan of
@@ -173,16 +173,14 @@ def _scan_blocks(basis, coeffs: torch.Tensor, aff: torch.Tensor, xe: List[float]
     step = max((x1 - x0) / nb, y1 - y0) / ((ppb - 1) * 2 ** level)
     grid = block_grid(x0, x1, y0, y1, step, dev)
     per = (grid.shape[1] - 1) // nb
-    if per * nb != grid.shape[1] - 1 or nb == 1:   # not the blocks' own columns (or one block): one at a time
-        if nb > 1:
-            out: Dict[int, Tuple[BlockBounds, ScanGrid]] = {}
-            for j in range(j0, j1 + 1):
-                out.update(_scan_blocks(basis, coeffs, aff, xe, ye, i, j, j, ppb, level, kind, dv, plan, dev))
-            return out
+    out: Dict[int, Tuple[BlockBounds, ScanGrid]] = {}
+    if nb > 1 and per * nb != grid.shape[1] - 1:   # not the blocks' own columns (tall blocks): one at a time
+        for j in range(j0, j1 + 1):
+            out.update(_scan_blocks(basis, coeffs, aff, xe, ye, i, j, j, ppb, level, kind, dv, plan, dev))
+        return out
     field = LocalField(plan.cells, grid) if plan.use_local else None
     cols = scan(basis, coeffs, aff, grid, kind, field, per_column=True)
     L = field.grid_lipschitz() if field is not None else None
-    out = {}
     for k, j in enumerate(range(j0, j1 + 1)):
         sl = slice(k * per, (k + 1) * per + 1)
         g = dataclasses.replace(grid, xs=grid.xs[sl], npoints=int(grid.shape[0] * (sl.stop - sl.start)))
