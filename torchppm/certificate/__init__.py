@@ -51,6 +51,7 @@ Layout of the package (one responsibility per module; the main names are re-expo
 * :mod:`.certifier`: :class:`Certificate` and :func:`certify`;
 * :mod:`.adaptive`: :func:`certify_adaptive`;
 * :mod:`.refine`: :func:`certify_tight`;
+* :mod:`.bands`: the finer pass of a tight certificate on the strips of rows above its aim;
 * :mod:`.batched`: :func:`certify_batch` (per-map :func:`certify` of a batch, vectorised);
 * :mod:`.strategies`: strategies 1-3 driving a handle deformation (:func:`certify_deformation`).
 
