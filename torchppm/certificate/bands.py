@@ -2,20 +2,24 @@
 (:func:`tight_bands`).
 
 The local bound holds point by point (:class:`~torchppm.certificate.grid.LocalField`): every
-point ``x`` of a strip of consecutive grid rows lies in a grid cell of the strip, within the
-fill distance of one of the cell's corners, so the largest per-point bound over the strip's rows
-bounds the distortion on the strip, and the certificate's bound is the largest over any strips
-that cover the domain, each from its own grid. The first grid's rows are cut into
-:data:`STRIPS` strips; the strips whose bound exceeds the aim are scanned again, consecutive
-ones as one band, on a finer block grid of the band (corners included); then the strips not
-refined whose bound exceeds the bands' largest are refined too, so the certificate is as tight
-as refining every row would make it. :func:`~torchppm.certificate.certify_batch` with
-``tight=True`` takes it for the isometric local bound on a rectangle (a masked domain or the
-conformal bound: the whole grid again). Registered bundled pairs, the finer pass on the strips
-against every row refined (the same ``k_max`` in each case): ``swirl`` at K=2 8.4 M points (53 %
-of the rows) in 0.24-0.32 s against 14.8 M in 0.37-0.46 s, ``misaligned`` at K=1.2 0.30 M (28 %)
-in 13-16 ms against 1.05 M in 22-24 ms, ``smooth`` and ``multimodal`` at K=1.1 (59-85 %) and
-``swirl`` at K=3 within noise.
+point ``x`` of a rectangle of consecutive grid rows and columns lies in a grid cell of the
+rectangle, within the fill distance of one of the cell's corners, so the largest per-point bound
+over the rectangle's grid points bounds the distortion on it, and the certificate's bound is the
+largest over any rectangles that cover the domain, each from its own grid. The first grid's rows
+are cut into :data:`STRIPS` strips; the strips whose bound exceeds the aim are scanned again, a
+band of consecutive ones at a time, at the first grid's spacing column by column
+(:func:`~torchppm.certificate.scan.scan`'s ``per_column``), their columns cut into :data:`STRIPS`
+blocks, and the blocks above the aim (consecutive ones as one rectangle) are scanned on a finer
+block grid of the rectangle (corners included); then the pieces kept whose bound exceeds the
+refined rectangles' largest are refined too, so the certificate is as tight as refining every
+point would make it. :func:`~torchppm.certificate.certify_batch` with ``tight=True`` takes it
+for the isometric local bound on a rectangle (a masked domain or the conformal bound: the whole
+grid again). Registered bundled pairs, the same ``k_max`` as refining every row (times: medians
+of 3 in one process): ``swirl`` at K=2 4.5 M points (25 % of the domain) in 108-125 ms, against
+8.4 M in 189-231 ms with whole strips (53 %) and 14.8 M in 350-366 ms for every row;
+``misaligned`` at K=1.2 0.09 M (8 %) in 10-11 ms against 0.30 M and 1.05 M in 19-21 ms;
+``smooth`` / ``multimodal`` at K=1.1 within noise, ``swirl`` at K=3 20-23 ms against 14-15 ms with
+whole strips (the band rescans of many short bands).
 
 >>> from torchppm import BSplineBasis, Domain
 >>> from torchppm.certificate.grid import build_grid
@@ -29,6 +33,7 @@ in 13-16 ms against 1.05 M in 22-24 ms, ``smooth`` and ``multimodal`` at K=1.1 (
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import List, Optional, Tuple
 
@@ -42,7 +47,7 @@ from .scan import ScanStats, scan
 
 __all__ = ["STRIPS", "strip_bounds", "tight_bands"]
 
-#: strips of grid rows the first grid is cut into (each refined or kept as a whole)
+#: strips of grid rows the first grid is cut into, and column blocks a strip above the aim is cut into
 STRIPS = 32
 
 
@@ -74,7 +79,7 @@ def tight_bands(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Sca
                 cells: CellLipschitz, aim: float,
                 first: Optional[Tuple[ScanStats, torch.Tensor, torch.Tensor, torch.Tensor]] = None
                 ) -> Tuple[ScanStats, int, float, torch.Tensor, float]:
-    """The statistics of one map's certificate with the strips of ``grid`` (a rectangle's) whose
+    """The statistics of one map's certificate with the parts of ``grid`` (a rectangle's) whose
     isometric local bound exceeds ``aim`` scanned again on block grids of spacing at most
     ``step`` (see the module).
 
@@ -87,9 +92,9 @@ def tight_bands(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Sca
     Returns:
         ``(stats, points, fraction, L, h)``: :class:`ScanStats` whose point extremes are over
         every point scanned and whose ``up2max`` / ``lo2min`` are the largest / smallest over the
-        strips kept and the bands refined (``block_bounds`` of them is the certificate's bound),
-        the points scanned (both grids), the fraction of the domain's height refined, the first
-        grid's largest local constant ``(1,)`` and the bands' largest fill distance (0: none).
+        pieces kept and the rectangles refined (``block_bounds`` of them is the certificate's
+        bound), the points of both grids, the fraction of the domain's area refined, the first
+        grid's largest local constant ``(1,)`` and the rectangles' largest fill distance (0: none).
     """
     dev = coeffs.device
     ny = grid.shape[0]
@@ -101,29 +106,47 @@ def tight_bands(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Sca
                  field.L_max.cpu())
     coarse, up2, lo2, L = first
     margin = ROUND_MARGIN * max(1.0, 0.5 * float(coarse.S2max[0]))
-    s = max(1, min(STRIPS, ny - 1))
-    edges = sorted({round(j * (ny - 1) / s) for j in range(s + 1)})
+    ny, nx = grid.shape
+    edges = _edges(ny, STRIPS)
+    cedges = _edges(nx, STRIPS)
+    # pieces kept at the first grid's spacing: (rows r0..r1, columns c0..c1, up2, lo2), inclusive
+    kept: List[Tuple[int, int, int, int, float, float]] = []
+    fine: List[Tuple[ScanStats, int, float, float]] = []   # (stats, points, area, h) of the refined rectangles
+
+    def refine(r0: int, r1: int, c0: int, c1: int) -> None:
+        x0, x1, y0, y1 = float(grid.xs[c0]), float(grid.xs[c1]), float(grid.ys[r0]), float(grid.ys[r1])
+        bg = block_grid(x0, x1, y0, y1, step, dev)
+        st = scan(basis, coeffs, aff, bg, "iso", LocalField(cells_for_grid(basis, coeffs, bg, cells), bg))
+        fine.append((st, bg.npoints, (x1 - x0) * (y1 - y0), bg.h))
+
     ks = strip_bounds(up2, lo2, edges, margin)
-    done: dict = {}   # strip index -> the statistics of the band that refined it
-
-    def refine(strips: List[int]) -> None:
-        for a, b in _bands(strips):
-            y0, y1 = float(grid.ys[edges[a]]), float(grid.ys[edges[b + 1]])
-            bg = block_grid(float(grid.xs[0]), float(grid.xs[-1]), y0, y1, step, dev)
-            st = scan(basis, coeffs, aff, bg, "iso", LocalField(cells_for_grid(basis, coeffs, bg, cells), bg))
-            for j in range(a, b + 1):
-                done[j] = (st, bg.npoints, (a, b), bg.h)
-
-    refine([j for j, k in enumerate(ks) if k > aim])
-    if done:   # strips kept whose bound exceeds the refined bands': refined too
-        fine = [v[0] for v in {v[2]: v for v in done.values()}.values()]
-        kf = max(local_iso_bound(float(st.up2max[0]), float(st.lo2min[0]), margin) for st in fine)
-        refine([j for j, k in enumerate(ks) if j not in done and k > kf])
-    bands = list({v[2]: v for v in done.values()}.values())
-    kept = [j for j in range(len(ks)) if j not in done]
-    up = [float(up2[edges[j]:edges[j + 1] + 1].max()) for j in kept] + [float(v[0].up2max[0]) for v in bands]
-    lo = [float(lo2[edges[j]:edges[j + 1] + 1].min()) for j in kept] + [float(v[0].lo2min[0]) for v in bands]
-    parts = [coarse] + [v[0] for v in bands]
+    for j, k in enumerate(ks):
+        if k <= aim:
+            r0, r1 = edges[j], edges[j + 1]
+            kept.append((r0, r1, 0, nx - 1, float(up2[r0:r1 + 1].max()), float(lo2[r0:r1 + 1].min())))
+    for a, b in _bands([j for j, k in enumerate(ks) if k > aim]):
+        # the band's columns at the first grid's spacing: column blocks above the aim refined
+        r0, r1 = edges[a], edges[b + 1]
+        sub = dataclasses.replace(grid, ys=grid.ys[r0:r1 + 1], npoints=nx * (r1 - r0 + 1))
+        cols = scan(basis, coeffs, aff, sub, "iso", LocalField(cells_for_grid(basis, coeffs, sub, cells), sub),
+                    per_column=True)
+        cu, cl = cols.up2max[0], cols.lo2min[0]
+        cks = strip_bounds(cu, cl, cedges, margin)
+        for i, k in enumerate(cks):
+            if k <= aim:
+                c0, c1 = cedges[i], cedges[i + 1]
+                kept.append((r0, r1, c0, c1, float(cu[c0:c1 + 1].max()), float(cl[c0:c1 + 1].min())))
+        for c, d in _bands([i for i, k in enumerate(cks) if k > aim]):
+            refine(r0, r1, cedges[c], cedges[d + 1])
+    if fine:   # pieces kept whose bound exceeds the refined rectangles': refined too
+        kf = max(local_iso_bound(float(st.up2max[0]), float(st.lo2min[0]), margin) for st, _, _, _ in fine)
+        above = [q for q in kept if local_iso_bound(q[4], q[5], margin) > kf]
+        kept = [q for q in kept if q not in above]
+        for r0, r1, c0, c1, _, _ in above:
+            refine(r0, r1, c0, c1)
+    up = [q[4] for q in kept] + [float(f[0].up2max[0]) for f in fine]
+    lo = [q[5] for q in kept] + [float(f[0].lo2min[0]) for f in fine]
+    parts = [coarse] + [f[0] for f in fine]
 
     def red(name: str, op: str) -> torch.Tensor:
         t = torch.stack([getattr(p, name) for p in parts])
@@ -133,8 +156,17 @@ def tight_bands(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Sca
     stats = ScanStats(S2max=red("S2max", "max"), s2min=red("s2min", "min"), sig2min=red("sig2min", "min"),
                       det4min=red("det4min", "min"), nonpos=red("nonpos", "sum"), confmax=red("confmax", "max"),
                       up2max=one(max(up)), lo2min=one(min(lo)), confloc=red("confloc", "max"))
-    height = float(grid.ys[-1] - grid.ys[0])
-    refined = sum(float(grid.ys[edges[v[2][1] + 1]] - grid.ys[edges[v[2][0]]]) for v in bands)
-    h_fine = max([bh for _, _, _, bh in done.values()], default=0.0)
-    return (stats, grid.npoints + sum(n for _, n, _, _ in bands), (refined / height if height > 0 else 0.0),
-            L, h_fine)
+    area = float(grid.xs[-1] - grid.xs[0]) * float(grid.ys[-1] - grid.ys[0])
+    refined = sum(f[2] for f in fine)
+    return (stats, grid.npoints + sum(f[1] for f in fine), (refined / area if area > 0 else 0.0), L,
+            max([f[3] for f in fine], default=0.0))
+
+
+def _edges(n: int, parts: int) -> List[int]:
+    """Indices ``0 .. n - 1`` cut into at most ``parts`` runs sharing their end points.
+
+    >>> _edges(9, 4), _edges(3, 32)
+    ([0, 2, 4, 6, 8], [0, 1, 2])
+    """
+    s = max(1, min(parts, n - 1))
+    return sorted({round(j * (n - 1) / s) for j in range(s + 1)})

@@ -37,7 +37,7 @@ def certify_tight(pmap: PlanarMap, domain: Optional[Domain] = None, K: float = 3
     ``r = 0.8 (T - D_Z) / (k_max - D_Z)`` in ``[1/16, 1/2]`` (``T`` the target) (at most :data:`REFINE_MAX_POINTS`
     points, or ``max_points`` when given) and the tighter of the two certificates is returned
     (both are proofs; a note says which grid). With the isometric local bound on a rectangle the
-    finer grid covers only the strips of rows whose bound exceeds the aim
+    finer grid covers only the parts (strips of rows, blocks of their columns) whose bound exceeds the aim
     (:func:`~torchppm.certificate.bands.tight_bands`; ``fill_distance`` stays the first grid's,
     ``points_evaluated`` counts both). A given ``h`` in ``kwargs`` is used as it is.
     It is :func:`~torchppm.certificate.certify_batch` of the one map with ``tight=True``.
@@ -110,14 +110,14 @@ def tight_fill_distance(D: float, k_max: Optional[float], h: float, points: int,
 def refine_note(k_max: Optional[float], target: float, h: float, h_fine: float,
                 fraction: Optional[float] = None) -> str:
     """The note of a certificate that a finer pass (:func:`tight_fill_distance`) replaced; with
-    ``fraction``, the pass refined only strips of rows covering that fraction of the domain
+    ``fraction``, the pass refined only the parts of the domain above its aim, that fraction of it
     (:func:`~torchppm.certificate.bands.tight_bands`).
 
     >>> refine_note(2.3, 2.0, 0.01, 0.0025, 0.375)
-    'refined: the bound 2.3 exceeded 2 at h = 0.01; the rows above it (38 % of the domain) at h = 0.0025'
+    'refined: the bound 2.3 exceeded 2 at h = 0.01; the parts above it (38 % of the domain) at h = 0.0025'
     """
     was = "(none)" if k_max is None else f"{k_max:.4g}"
     if fraction is not None:
-        return (f"refined: the bound {was} exceeded {target:g} at h = {h:.3g}; the rows above it "
+        return (f"refined: the bound {was} exceeded {target:g} at h = {h:.3g}; the parts above it "
                 f"({100 * fraction:.0f} % of the domain) at h = {h_fine:.3g}")
     return f"refined: the bound {was} exceeded {target:g} at h = {h:.3g}; this grid has h = {h_fine:.3g}"
