@@ -728,7 +728,8 @@ def test_certify_cuda_matches_cpu(bs):
 def test_tight_bands_refine_part_of_the_domain_as_tightly_as_all_of_it(monkeypatch):
     """The finer pass on the strips above the aim gives the bound the finer pass on every row gives
     (to the placement of the grids), with fewer points, and stays a bound (svdvals of the map at
-    random points); a conformal bound or a masked domain still refines the whole grid."""
+    random points); a conformal bound, a masked domain or a finer grid of fewer than BAND_POINTS
+    points is refined whole."""
     from torchppm.certificate import batched, bands, certify, certify_tight
     from torchppm.mapping import evaluate
 
@@ -754,6 +755,9 @@ def test_tight_bands_refine_part_of_the_domain_as_tightly_as_all_of_it(monkeypat
     assert float(torch.maximum(s[:, 0], 1.0 / s[:, 1]).max()) <= part.k_max
     conf = certify_tight(m, K=1.3, kind="conf")
     assert "% of the domain" not in "".join(conf.notes)
+    monkeypatch.setattr(batched, "BAND_POINTS", 10 ** 9)   # a finer grid below it: scanned whole, in one scan
+    small = certify_tight(m, K=1.3)
+    assert "this grid has h" in small.notes[-1] and small.k_max == pytest.approx(whole.k_max, rel=1e-3)
 
 
 def test_certify_tight_refines_only_when_the_bound_exceeds_K_and_stays_a_bound():
@@ -766,9 +770,8 @@ def test_certify_tight_refines_only_when_the_bound_exceeds_K_and_stays_a_bound()
     plain = certify(m, K=2.0)
     assert plain.max_distortion_on_points < 2.0 < plain.k_max
     c = certify_tight(m, K=2.0)
-    # the rows whose bound exceeds K scanned again on a finer grid (tight_bands), the others kept
-    assert c.k_max < 2.0 and "refined" in c.notes[-1] and "% of the domain" in c.notes[-1]
-    assert c.fill_distance == plain.fill_distance and c.points_evaluated > plain.points_evaluated
+    # a finer grid of fewer than BAND_POINTS points: scanned whole (larger ones part by part, below)
+    assert c.k_max < 2.0 and c.fill_distance < plain.fill_distance and "refined" in c.notes[-1]
     pts = torch.rand(50000, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     pts = pts * torch.tensor(b.domain.extent, dtype=torch.float64)
     _, J = evaluate(b, m.coeffs.detach(), m.affine.detach(), pts)

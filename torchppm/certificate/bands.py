@@ -18,8 +18,8 @@ grid again). Registered bundled pairs, the same ``k_max`` as refining every row 
 of 3 in one process): ``swirl`` at K=2 4.5 M points (25 % of the domain) in 108-125 ms, against
 8.4 M in 189-231 ms with whole strips (53 %) and 14.8 M in 350-366 ms for every row;
 ``misaligned`` at K=1.2 0.09 M (8 %) in 10-11 ms against 0.30 M and 1.05 M in 19-21 ms;
-``smooth`` / ``multimodal`` at K=1.1 within noise, ``swirl`` at K=3 20-23 ms against 14-15 ms with
-whole strips (the band rescans of many short bands).
+``smooth`` / ``multimodal`` at K=1.1 within noise. Finer grids below :data:`BAND_POINTS` are
+scanned whole (``swirl`` at K=3, 0.31 M points: 20-23 ms part by part, 14-15 ms whole).
 
 >>> from torchppm import BSplineBasis, Domain
 >>> from torchppm.certificate.grid import build_grid
@@ -45,10 +45,14 @@ from .grid import LocalField, ScanGrid, block_grid, cells_for_grid
 from .local_bound import CellLipschitz
 from .scan import ScanStats, scan
 
-__all__ = ["STRIPS", "strip_bounds", "tight_bands"]
+__all__ = ["BAND_POINTS", "STRIPS", "strip_bounds", "tight_bands"]
 
 #: strips of grid rows the first grid is cut into, and column blocks a strip above the aim is cut into
 STRIPS = 32
+#: the finer grids of at least this many points are refined part by part; smaller ones whole, the
+#: maps of one spacing in one scan (each part is a scan of its own, 1-2 ms of set-up: 8 maps of
+#: 128^2, grid 10, at K=1.6, 31 k points each, took 285 ms in 177 parts against 30 ms whole)
+BAND_POINTS = 500_000
 
 
 def strip_bounds(up2: torch.Tensor, lo2: torch.Tensor, edges: List[int], margin: float) -> List[float]:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
@@ -34,7 +35,8 @@ from .._checks import check_bool, check_K
 from .certifier import (Certificate, _Args, _certificate, _checked_args, _first_step, _injectivity, _plan_method,
                         _refined_step, _scan_maps, _step_for_h, certify, scan_chunk)
 from .local_bound import CellLipschitz
-from .bands import tight_bands
+from .bands import BAND_POINTS, tight_bands
+from .grid import grid_counts
 from .scan import ScanStats
 from .refine import REFINE_MAX_POINTS, refine_note, tight_aim, tight_fill_distance
 
@@ -209,15 +211,19 @@ def _tighten(a: _Args, target: float, results: List[Any], grids: List[Any], note
     the bounds, grid, notes and capped flag of each map whose finer grid gives a smaller bound are
     replaced in place (the notes then say what :func:`~torchppm.certificate.certify_tight`'s do).
     Maps with their grid's per-row statistics (``firsts``: the isometric local bound on a
-    rectangle) refine only the strips of rows above the aim
-    (:func:`~torchppm.certificate.bands.tight_bands`); the others scan the whole finer grid."""
+    rectangle) whose finer grid has at least :data:`~torchppm.certificate.bands.BAND_POINTS`
+    points refine only the parts above the aim (:func:`~torchppm.certificate.bands.tight_bands`);
+    the others scan the whole finer grid."""
     cap = min(REFINE_MAX_POINTS, a.cap)
     hs = {b: tight_fill_distance(r.D_max, r.k_max, g.h, g.npoints, target, cap)
           for b, (r, g) in enumerate(zip(results, grids))}
-    finer = scanned({b: _step_for_h(a.dom, h) for b, h in hs.items() if h is not None and b not in firsts})
+    # the strips pay on large finer grids; small ones are scanned whole, maps of one spacing together
+    banded = {b for b, h in hs.items()
+              if h is not None and b in firsts and math.prod(grid_counts(a.dom, _step_for_h(a.dom, h))) >= BAND_POINTS}
+    finer = scanned({b: _step_for_h(a.dom, h) for b, h in hs.items() if h is not None and b not in banded})
     fractions: Dict[int, Tuple[float, float]] = {}
     for b, h in hs.items():
-        if h is None or b not in firsts:
+        if b not in banded:
             continue
         idx = torch.tensor([b], device=a.dev)
         st, points, frac, lmax, h_fine = tight_bands(a.basis, a.coeffs[b:b + 1], a.aff[b:b + 1], grids[b],
