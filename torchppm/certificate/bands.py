@@ -150,16 +150,13 @@ def tight_bands(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Sca
             refine(r0, r1, c0, c1)
     up = [q[4] for q in kept] + [float(f[0].up2max[0]) for f in fine]
     lo = [q[5] for q in kept] + [float(f[0].lo2min[0]) for f in fine]
+    # point extremes over every point scanned (the parts as columns of one reduction); the bound's
+    # terms over the pieces kept and the rectangles refined
     parts = [coarse] + [f[0] for f in fine]
-
-    def red(name: str, op: str) -> torch.Tensor:
-        t = torch.stack([getattr(p, name) for p in parts])
-        return t.amax(0) if op == "max" else t.amin(0) if op == "min" else t.sum(0)
-
-    one = lambda v: torch.tensor([v], dtype=torch.float64)   # noqa: E731
-    stats = ScanStats(S2max=red("S2max", "max"), s2min=red("s2min", "min"), sig2min=red("sig2min", "min"),
-                      det4min=red("det4min", "min"), nonpos=red("nonpos", "sum"), confmax=red("confmax", "max"),
-                      up2max=one(max(up)), lo2min=one(min(lo)), confloc=red("confloc", "max"))
+    stacked = ScanStats(**{f.name: torch.cat([getattr(p, f.name) for p in parts])[None]
+                           for f in dataclasses.fields(ScanStats)})
+    stats = dataclasses.replace(stacked.reduce_columns(), up2max=torch.tensor([max(up)], dtype=torch.float64),
+                                lo2min=torch.tensor([min(lo)], dtype=torch.float64))
     area = float(grid.xs[-1] - grid.xs[0]) * float(grid.ys[-1] - grid.ys[0])
     refined = sum(f[2] for f in fine)
     return (stats, grid.npoints + sum(f[1] for f in fine), (refined / area if area > 0 else 0.0), L,

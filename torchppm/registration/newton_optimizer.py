@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 __all__ = ["BLOCK_UNKNOWNS", "BOUND_HITS", "FINISH_GAIN", "FINISH_WINDOW", "GAUSS_NEWTON_METRICS",
            "GaussNewtonOptimizer", "MAX_COEFFS", "MAX_PIXELS", "OPTIMIZERS", "PROBE_LEFT", "PROBE_RATIO",
            "PROBE_STEPS", "PROJECTED_TOL", "PROJECTED_TRIALS", "STALLED_GAIN", "affine_stage_metric",
-           "choose_optimizer", "stalled"]
+           "choose_optimizer", "stalled", "step_value_grad"]
 
 #: the ``optimizer=`` choices of registration
 OPTIMIZERS = ("auto", "gauss-newton", "adam", "lbfgs")
@@ -119,6 +119,30 @@ def stalled(losses: Sequence[float], window: Optional[int] = None, gain: Optiona
         return False
     ref = min(losses[:-window])
     return ref - min(losses[-window:]) < gain * max(abs(ref), 1e-12)
+
+
+def step_value_grad(objective: Any, metric: str, loss: Callable[..., torch.Tensor], b: int, coeffs: torch.Tensor,
+                    affine: torch.Tensor, sub: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
+                    ) -> Tuple[float, torch.Tensor]:
+    """The loss ``loss(b, coeffs[None], affine)`` of pair ``b`` at ``coeffs (n, 2)`` (``affine (1, 2,
+    3)``, on the sub-lattice ``sub`` when given) and the ``(n, 2)`` gradient a Gauss-Newton step
+    uses: autograd's, or for mutual information the surrogate's (:func:`surrogate_gradient`).
+
+    >>> f = lambda b, c, a: (c ** 2).sum()
+    >>> v, g = step_value_grad(None, "ssd", f, 0, torch.ones(2, 2), torch.eye(2, 3)[None])
+    >>> v, g.tolist()
+    (4.0, [[2.0, 2.0], [2.0, 2.0]])
+    """
+    kw = {} if sub is None else {"sub": sub}
+    if metric == "mi":
+        with torch.no_grad():
+            value = float(loss(b, coeffs[None], affine, **kw).sum())
+            return value, surrogate_gradient(objective, coeffs.detach(), affine, slice(b, b + 1), sub)
+    leaf = coeffs.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        value = loss(b, leaf[None], affine, **kw).sum()
+        value.backward()
+    return float(value.detach()), leaf.grad
 
 
 def choose_optimizer(optimizer: str, metric: str, basis: str, channels: int, landmarks: bool,
@@ -244,19 +268,7 @@ class GaussNewtonOptimizer(LevelOptimizer):
 
     def _value_grad(self, b: int, loss: Callable[..., torch.Tensor],
                     coeffs: torch.Tensor) -> Tuple[float, torch.Tensor]:
-        """The loss of pair ``b`` at ``coeffs`` and the gradient the step uses (mutual
-        information: the surrogate's, :func:`surrogate_gradient`)."""
-        kw = {} if self.sub is None else {"sub": self.sub}
-        if self.metric == "mi":
-            affine = self.affine(b).detach()[None]
-            with torch.no_grad():
-                value = float(loss(b, coeffs[None], affine, **kw).sum())
-                return value, surrogate_gradient(self.objective, coeffs.detach(), affine, slice(b, b + 1), self.sub)
-        leaf = coeffs.detach().clone().requires_grad_(True)
-        with torch.enable_grad():
-            value = loss(b, leaf[None], self.affine(b).detach()[None], **kw).sum()
-            value.backward()
-        return float(value.detach()), leaf.grad
+        return step_value_grad(self.objective, self.metric, loss, b, coeffs, self.affine(b).detach()[None], self.sub)
 
     def _candidate(self, b: int, coeffs: torch.Tensor) -> torch.Tensor:
         """``(n + 3, 2)`` parameters of pair ``b`` with ``coeffs (n, 2)`` (and its fixed affine part)."""
