@@ -301,8 +301,8 @@ def test_solve_max_iter_caps_one_solve():
 
 def test_intermediate_projections_are_within_the_slack_and_never_the_last_good_map():
     """``slack > 0``: along a projected random walk (a registration's situation) some answers are
-    the capped ADMM's, above K but within K (1 + slack) on Z, and they never become the state's
-    last good map; the exact projections of the same walk are all within K."""
+    the capped ADMM's, within K (1 + slack) on Z, and those above K never become the state's
+    last good map (those within K do); the exact projections of the same walk are all within K."""
     basis = BSplineBasis(DOM, (10, 10))
     K, slack = 2.0, 0.02
     for use_slack in (True, False):
@@ -313,7 +313,7 @@ def test_intermediate_projections_are_within_the_slack_and_never_the_last_good_m
         st = proj.new_state()
         t, _ = proj.project(th, st)
         drift = 0.01 * torch.randn(basis.n, 2, generator=g, dtype=F64)
-        inexact = 0
+        inexact = above = 0
         for _ in range(10):
             good = st.theta_good.clone()
             nxt = t.clone()
@@ -323,10 +323,12 @@ def test_intermediate_projections_are_within_the_slack_and_never_the_last_good_m
             assert r.solved and abs(D - r.max_distortion_after) < 1e-9
             if r.inexact:
                 inexact += 1
-                assert r.status == "inexact" and K < D <= K * (1 + slack) and torch.equal(st.theta_good, good)
+                assert r.status == "inexact" and D <= K * (1 + slack)
+                above += D > K
+                assert torch.equal(st.theta_good, good if D > K else t)
             else:
                 assert D <= K and torch.equal(st.theta_good, t)
-        assert (inexact >= 2) if use_slack else inexact == 0
+        assert (inexact >= 2 and above >= 1) if use_slack else inexact == 0
     with pytest.raises(ValueError, match="slack"):
         proj.project(th, proj.new_state(), slack=-0.1)
 

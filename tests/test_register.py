@@ -455,8 +455,9 @@ def test_step_projections_are_intermediate_and_every_level_ends_exact(monkeypatc
     fixed, moving, _ = _sine_pair()
     res = register(fixed, moving, grid=11, levels=2, K=1.1, metric="ssd", threads=1, optimizer="adam")
     inexact = [r for s, r in calls if r.inexact]
-    assert inexact and all(s == STEP_SLACK and 1.1 < r.max_distortion_after <= 1.1 * (1 + STEP_SLACK)
+    assert inexact and all(s == STEP_SLACK and r.max_distortion_after <= 1.1 * (1 + STEP_SLACK)
                            for s, r in calls if r.inexact)
+    assert any(r.max_distortion_after > 1.1 for r in inexact)
     ends = [r for s, r in calls if s == 0.0]
     assert len(ends) == 2 and all(not r.inexact and r.max_distortion_after <= 1.1 for r in ends)
     assert res.certificate.certified and res.qc.folds == 0

@@ -344,8 +344,8 @@ class Projector:
         ``slack > 0`` (ADMM, no handles): an intermediate projection of an iterative method whose
         last map is projected exactly. The ADMM runs :data:`INEXACT_ITER` iterations from its warm
         start and its answer is returned (``report.inexact``) when its distortion on ``Z`` is at
-        most ``K (1 + slack)``; it does not become the state's last good map. Otherwise, or when
-        the answer is within ``K``, the projection is the exact one (continued from there).
+        most ``K (1 + slack)``; it becomes the state's last good map only when within ``K``.
+        Otherwise the projection is the exact one (continued from there).
         ``exact=False`` (with ``slack > 0``): only those capped iterations, for a caller that needs
         a map within the bound rather than the closest one (projected Gauss-Newton candidates):
         their answer is returned when within ``K (1 + slack)``, else the report says

@@ -98,10 +98,10 @@ def _inexact_round(proj: Projector, state: ProjectionState, pts: PreparedPoints,
                    t0: float, exact: bool = True) -> Tuple[Any, Optional[Tuple[torch.Tensor, ProjectionReport]]]:
     """:data:`INEXACT_ITER` warm-started ADMM iterations on the constrained points ``idx``:
     ``(result, None)`` when they converged (the round's result, as an uncapped solve's), ``(None,
-    (theta, report))`` when their answer is above ``K`` but within ``K (1 + slack)`` on ``Z``, else
-    ``(None, None)`` (the exact round continues from the warm start). Not ``exact``: an answer
-    within ``K`` is taken as it is too, and one beyond the slack is a failure (``(None, (th,
-    report))``, ``report.solved`` false, status ``"capped"``)."""
+    (theta, report))`` when their answer is within ``K (1 + slack)`` on ``Z`` (one within ``K``
+    becomes the state's last good map), else ``(None, None)`` (the exact round continues from
+    the warm start; not ``exact``: a failure, ``(None, (th, report))``, ``report.solved`` false,
+    status ``"capped"``)."""
     misses = state.polish_misses   # (POLISH_MISSES in a row: only every POLISH_RETRY-th tries)
     polish = None if misses < POLISH_MISSES or (misses - POLISH_MISSES) % POLISH_RETRY == POLISH_RETRY - 1 else False
     res = _admm(proj, state, pts, frames, idx, th, INEXACT_ITER, polish)
@@ -112,16 +112,19 @@ def _inexact_round(proj: Projector, state: ProjectionState, pts: PreparedPoints,
     J = proj.jacobians(theta)
     D = proj.distortion(theta, J)
     after = float(D.max())
-    if not exact and after > proj.K * (1.0 + slack):
-        return None, (th, ProjectionReport(False, "capped", 1, int(idx.numel()), before, after,
-                                           time.perf_counter() - t0, solver="admm", inexact=True))
-    if exact and not proj.K_accept < after <= proj.K * (1.0 + slack):
-        # beyond the slack, or within K: the exact round goes on (a feasible iterate that has
-        # not converged is continued to the optimum, which warm-starts the next projections better:
-        # bundled swirl at K=2 4.6-5.4 s when such iterates were taken as they are, 3.8-4.0 s)
+    if after > proj.K * (1.0 + slack):
+        if not exact:
+            return None, (th, ProjectionReport(False, "capped", 1, int(idx.numel()), before, after,
+                                               time.perf_counter() - t0, solver="admm", inexact=True))
         return None, None
+    # an iterate within K is taken as it is too (it was continued to the optimum before: the same
+    # iterates on the bundled pairs at K = 1.1-3, swirl at K = 2 included, and on the bound-heavy
+    # generated pairs of benchmarks/batch.py at K = 1.1 one pair 2.39 -> 1.37 s, EPE 0.0872 ->
+    # 0.0863 px, its finest level's exact rounds (ADMM runs of 250 iterations and Clarabel) gone)
     JS, _ = similarity_parts(J)
-    state.active = proj.colloc.with_frames(state.active, JS)   # frames, but not the last good map
+    state.active = proj.colloc.with_frames(state.active, JS)
+    if after <= proj.K_accept:
+        state.theta_good = theta.clone()
     state.active = proj.colloc.update(state.active, D, proj.K, add_violated=True)
     return None, (theta, ProjectionReport(True, "inexact", 1, int(idx.numel()), before, after,
                                           time.perf_counter() - t0, solver="admm", inexact=True))
