@@ -117,10 +117,11 @@ def _inexact_round(proj: Projector, state: ProjectionState, pts: PreparedPoints,
             return None, (th, ProjectionReport(False, "capped", 1, int(idx.numel()), before, after,
                                                time.perf_counter() - t0, solver="admm", inexact=True))
         return None, None
-    # an iterate within K is taken as it is too (it was continued to the optimum before: the same
-    # iterates on the bundled pairs at K = 1.1-3, swirl at K = 2 included, and on the bound-heavy
-    # generated pairs of benchmarks/batch.py at K = 1.1 one pair 2.39 -> 1.37 s, EPE 0.0872 ->
-    # 0.0863 px, its finest level's exact rounds (ADMM runs of 250 iterations and Clarabel) gone)
+    # an iterate within K is taken as it is too (it was continued to the optimum before, often by
+    # 250 ADMM iterations and Clarabel: the same iterates on the bundled pairs at K = 1.1-3, swirl
+    # at K = 2 included; 12 bound-heavy generated 256^2 pairs (benchmarks/batch.py's make_pairs,
+    # K = 5) registered at K = 1.1: 27.6 -> 15.0 s in all, one pair 11.2 -> 3.8 s, mean EPE
+    # 0.0966 -> 0.0909 px)
     JS, _ = similarity_parts(J)
     state.active = proj.colloc.with_frames(state.active, JS)
     if after <= proj.K_accept:
