@@ -36,10 +36,14 @@ __all__ = ["FLOAT32_METRICS", "Level", "MAX_NODAL_CONDITION", "MAX_PROJECTED", "
 #: <torchppm.projection.Projector.project>` with this ``slack``: at most
 #: :data:`~torchppm.projection.INEXACT_ITER` warm-started ADMM iterations, an answer within
 #: ``K (1 + slack)`` on ``Z`` taken as it is); the map a level ends on is projected exactly. The
-#: bundled ``swirl`` at K=2 (the bound active on most steps): 6.3 -> 3.1-3.6 s, EPE 0.353 ->
-#: 0.355 px, certified 2.085; slack 0.01 / 0.05 the same iterates; 20 / 80 iterations 3.6 / 5.1 s.
-#: At K=3 and on the other bundled pairs the same iterates as exact projections
-STEP_SLACK = 0.02
+#: bundled ``swirl`` at K=2 (the bound active on most steps): 6.3 -> 3.1-3.6 s with slack 0.02,
+#: EPE 0.353 -> 0.355 px, certified 2.085; 20 / 80 iterations 3.6 / 5.1 s. Later, 0.02 -> 0.05
+#: (alternated runs in one process): ``swirl`` at K=2 3.3-3.5 -> 2.4-3.0 s, EPE 0.2345 -> 0.2315
+#: px, certified 2.0598 -> 2.0588 (0.1: the same iterates, 0.2: 0.359 px); 12 bound-heavy
+#: generated 256^2 pairs (benchmarks/batch.py's make_pairs, K = 5) registered at K = 1.1: 14.7 ->
+#: 11.6 s in all, mean EPE 0.0909 -> 0.0912 px (at K = 1.2 and 1.05 the same times and EPE). At
+#: K=3 and on the other bundled pairs the same iterates
+STEP_SLACK = 0.05
 #: a level sub-samples its similarity (``samples=``) only when at most this fraction of the
 #: previous level's checked iterations ran a projection
 MAX_PROJECTED = 0.1
