@@ -12,7 +12,7 @@ from torchppm import BSplineBasis, Domain, PlanarMap, Projector, project_
 from torchppm.distortion import determinant
 from torchppm.mapping import evaluate
 from torchppm.projection import ProjectionReport, ProjectionState
-from torchppm.socp import Prox
+from torchppm.socp import ADMMSettings, Prox
 
 F64 = torch.float64
 DOM = Domain.from_shape(33, 33)
@@ -49,8 +49,11 @@ def test_projection_matches_cvxpy_reference(kind, solver, tol):
     basis = _basis()
     # every point of Z always active (Z'' = Z): one round solves the full problem on Z with
     # frames (1, 0), which the cvxpy reference solves independently. Clarabel is the exact path;
-    # the ADMM (the default) stops inside the bound by its margin (1e-4 of K): ~5e-5 here
-    proj = Projector(basis, K=2.0, kind=kind, collocation=9, n_always=81, solver=solver)
+    # the ADMM (the default) stops inside the bound by its margin (1e-4 of K): ~5e-5 here. This
+    # cold start from a folded map takes the ADMM 150-190 iterations: above the projector's cap
+    # (ADMM_MAX_ITER, then Clarabel), so the cap is raised to compare the ADMM's own answer
+    settings = ADMMSettings(max_iter=400) if solver == "admm" else None
+    proj = Projector(basis, K=2.0, kind=kind, collocation=9, n_always=81, solver=solver, admm_settings=settings)
     th_hat = _folding(basis)
     t, rep = proj.project(th_hat, proj.new_state())
     assert rep.solved and rep.rounds == 1 and rep.active == 81 and rep.status == "solved"

@@ -54,8 +54,11 @@ log = logging.getLogger(__name__)
 #: level's 4096 points active) solves ran to the former 2000 iterations, seconds each: 130 s for
 #: the registration, 32-35 s with the cap (both with the per-span collocation of the coarser
 #: levels, :func:`~torchppm.registration.schedule.level_collocation`; more than ten minutes
-#: without either)
-ADMM_MAX_ITER = 250
+#: without either). 250 -> 100 later (alternated runs in one process): 12 bound-heavy generated
+#: 256^2 pairs at K=1.1 (benchmarks/batch.py's make_pairs, K = 5) 12.7 -> 10.8-11.5 s in all, the
+#: same mean EPE (0.0912 px); the bundled pairs at K=1.1-3 the same iterates (swirl at K=2: EPE
+#: 0.2315 -> 0.2317 px) in the same times; 60: ``smooth`` at K=1.1 0.0602 -> 0.0627 px
+ADMM_MAX_ITER = 100
 #: an exact round with more constrained points than this many times the ``2 nc`` variables, after
 #: such a round's ADMM failed (ran to :data:`ADMM_MAX_ITER`), goes to Clarabel without trying
 #: ADMM; the next one tries ADMM again. The polish declines those rounds (more pieces than
