@@ -11,14 +11,25 @@ and ``cpu_ratio_vs_unconstrained``, EPE against the known displacement, folds, t
     .venv/bin/python benchmarks/bound_cost.py --cases misaligned:1.2 swirl:2 --repeats 3
 
 Cases are ``pair:K`` (``misaligned`` takes its affine stage, ``init="affine"``, and
-``multimodal`` mutual information, as in :mod:`benchmarks.registration`).
+``multimodal`` mutual information, as in :mod:`benchmarks.registration`). The pseudo-pair
+``generated`` (``--generated N``, default 12, ``--size``, default 256) stands for ``N`` pairs
+written to a temporary folder by :func:`benchmarks.batch.make_pairs` (crops of the bundled images
+warped by random certified B-spline fields with distortion up to ``K = 5``, seed 0): registered
+at a ``K`` of 1.1, the bound presses on most of the finest level of several of them, where one
+bundled pair says little (``swirl`` at K=2 lands in one of two basins, EPE 0.23 or 0.36 px, on
+small changes); its record sums the pairs' median seconds and gives the mean EPE, the folds and
+the per-pair figures::
+
+    .venv/bin/python benchmarks/bound_cost.py --cases generated:1.1 --repeats 1
 """
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import sys
+import tempfile
 import time
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -31,24 +42,26 @@ if __package__:  # imported as benchmarks.bound_cost
 else:  # run as a script: benchmarks/ is the first entry of sys.path
     import registration as R
 
-__all__ = ["CASES", "parse_case", "run_case", "main"]
+__all__ = ["CASES", "GENERATED", "parse_case", "run_case", "run_generated", "main"]
 
 #: the default cases: the bound active on most of the finest level (at the default K=3 it never
 #: binds on ``misaligned``, ``smooth`` or ``multimodal``)
 CASES: Tuple[str, ...] = ("swirl:2", "misaligned:1.2", "smooth:1.1", "multimodal:1.1")
+#: the pseudo-pair of generated bound-heavy pairs (:func:`run_generated`)
+GENERATED = "generated"
 
 
 def parse_case(text: str) -> Tuple[str, float]:
     """``"pair:K"`` -> ``(pair, K)``.
 
-    >>> parse_case("swirl:2")
-    ('swirl', 2.0)
+    >>> parse_case("swirl:2"), parse_case("generated:1.1")
+    (('swirl', 2.0), ('generated', 1.1))
     """
     if not isinstance(text, str) or text.count(":") != 1:
         raise ValueError(f"case: expected 'pair:K', got {text!r}")
     pair, k = text.split(":")
-    if pair not in R.PAIRS:
-        raise ValueError(f"case: unknown pair {pair!r}; expected one of {R.PAIRS}")
+    if pair not in R.PAIRS + (GENERATED,):
+        raise ValueError(f"case: unknown pair {pair!r}; expected one of {R.PAIRS + (GENERATED,)}")
     try:
         K = float(k)
     except ValueError:
@@ -92,11 +105,58 @@ def run_case(pair: str, K: float, repeats: int = 2) -> Dict[str, Any]:
     return rec
 
 
+def run_generated(K: float, repeats: int = 2, n: int = 12, size: int = 256) -> Dict[str, Any]:
+    """One record for ``n`` generated pairs (see the module doc) registered with the bound ``K``
+    and without it (NCC, the defaults of :func:`benchmarks.registration.run_torchppm`), each
+    pair ``repeats`` times alternating: sums of the per-pair median seconds, mean EPE, folds."""
+    from torchppm.images import read_image
+    from torchppm.qc import qc_report
+
+    if __package__:
+        from .batch import make_pairs
+    else:
+        from batch import make_pairs
+    per: Dict[str, List[Any]] = {"bounded": [], "unconstrained": []}
+    with tempfile.TemporaryDirectory(prefix="torchppm_bound_cost_") as folder:
+        make_pairs(folder, n, size=size, seed=0, K=5.0)
+        for i in range(n):
+            fixed, moving = (read_image(os.path.join(folder, f"p{i:03d}_{s}.png"))[0].numpy().astype(np.float64)
+                             for s in ("fixed", "moving"))
+            gt = np.load(os.path.join(folder, f"p{i:03d}_gt.npy")).astype(np.float64)
+            mask = R.inside_mask(gt)
+            runs: Dict[str, List[Tuple[Any, float, float]]] = {"bounded": [], "unconstrained": []}
+            for _ in range(repeats):
+                runs["bounded"].append(_timed(fixed, moving, False, K=K))
+                runs["unconstrained"].append(_timed(fixed, moving, False, K=None))
+            for name, rs in runs.items():
+                r = rs[-1][0]
+                per[name].append((statistics.median(x[1] for x in rs), statistics.median(x[2] for x in rs),
+                                  R.endpoint_error(r.displacement, gt, mask)["epe_mean_px"],
+                                  int(qc_report(r.displacement).as_dict()["folds"]),
+                                  r.info.get("k_max"), bool(r.info.get("certified"))))
+    rec: Dict[str, Any] = {"bench": "bound_cost", "pair": GENERATED, "pairs": n, "size": size, "warp_K": 5.0,
+                           "K": K, "repeats": repeats}
+    for name, rows in per.items():
+        rec.update({f"{name}_seconds": round(sum(x[0] for x in rows), 4),
+                    f"{name}_cpu_seconds": round(sum(x[1] for x in rows), 4),
+                    f"{name}_epe_mean_px": round(statistics.mean(x[2] for x in rows), 4),
+                    f"{name}_folds": sum(x[3] for x in rows),
+                    f"{name}_seconds_per_pair": [round(x[0], 3) for x in rows],
+                    f"{name}_epe_per_pair": [round(x[2], 4) for x in rows]})
+    rec.update(k_max=max(x[4] for x in per["bounded"]), certified=all(x[5] for x in per["bounded"]),
+               time_ratio_vs_unconstrained=round(rec["bounded_seconds"] / rec["unconstrained_seconds"], 3),
+               cpu_ratio_vs_unconstrained=round(rec["bounded_cpu_seconds"] / rec["unconstrained_cpu_seconds"], 3),
+               machine=platform.processor() or platform.machine(), **R.machine_info())
+    return rec
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--cases", nargs="+", default=list(CASES), help="pair:K (default: %(default)s)")
     p.add_argument("--repeats", type=int, default=2, help="runs of each setting (median; default 2)")
     p.add_argument("--jsonl", default=None, help="also append the JSON lines to this file")
+    p.add_argument("--generated", type=int, default=12, help="pairs of the 'generated' case (default 12)")
+    p.add_argument("--size", type=int, default=256, help="side of the generated pairs (default 256)")
     a = p.parse_args(argv)
     try:
         cases = [parse_case(c) for c in a.cases]
@@ -104,11 +164,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         p.error(str(exc))
     if a.repeats < 1:
         p.error("--repeats: must be >= 1")
+    if a.generated < 1 or a.size < 32:
+        p.error("--generated: must be >= 1, --size >= 32")
     R.warm_up(["torchppm"])
     out = None if a.jsonl is None else open(a.jsonl, "a", encoding="utf-8")
     try:
         for pair, K in cases:
-            line = dumps(run_case(pair, K, a.repeats))
+            rec = run_generated(K, a.repeats, a.generated, a.size) if pair == GENERATED else run_case(pair, K, a.repeats)
+            line = dumps(rec)
             print(line, flush=True)
             if out is not None:
                 out.write(line + "\n")

@@ -158,6 +158,16 @@ def test_bound_cost_benchmark_prints_one_line_per_case_with_its_ratio(capsys):
     # the bound holds and is certified
     assert rec["certified"] and 1.15 < rec["k_max"] <= 1.2 * 1.01 and rec["bounded_folds"] == 0
     assert rec["projections"] >= 1 and rec["bounded_epe_mean_px"] < 0.06
+    # the generated pseudo-pair: sums and means over its pairs
+    assert B.main(["--cases", "generated:1.2", "--generated", "2", "--size", "64", "--repeats", "1"]) == 0
+    rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rec["pair"] == "generated" and rec["pairs"] == 2 and rec["K"] == 1.2 and rec["certified"]
+    assert len(rec["bounded_seconds_per_pair"]) == 2 and rec["bounded_folds"] == 0
+    assert rec["bounded_seconds"] == pytest.approx(sum(rec["bounded_seconds_per_pair"]), abs=2e-3)
+    assert rec["bounded_epe_mean_px"] == pytest.approx(sum(rec["bounded_epe_per_pair"]) / 2, abs=1e-3)
+    assert 0 < rec["bounded_epe_mean_px"] < 1.0
+    with pytest.raises(SystemExit):
+        B.main(["--cases", "generated:1.2", "--generated", "0"])
 
 
 def test_a_batch_takes_the_same_projected_steps_as_its_pairs_one_by_one():
