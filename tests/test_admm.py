@@ -299,7 +299,7 @@ def test_solve_max_iter_caps_one_solve():
         adm.solve([pts], [frames], [th], max_iter=0)
 
 
-def test_intermediate_projections_are_within_the_slack_and_never_the_last_good_map():
+def test_intermediate_projections_are_within_the_slack_and_the_last_good_map_only_within_K():
     """``slack > 0``: along a projected random walk (a registration's situation) some answers are
     the capped ADMM's, within K (1 + slack) on Z, and those above K never become the state's
     last good map (those within K do); the exact projections of the same walk are all within K."""
