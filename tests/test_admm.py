@@ -213,9 +213,10 @@ def test_polish_is_left_to_the_iterations_when_it_cannot_finish(monkeypatch):
                        ADMMSettings(polish=False)).solve([pts], [frames], [th])[0]
     assert a.ok and not a.polished and a.iterations == b.iterations
     assert torch.equal(a.theta, b.theta)
-    # the attempt after the first iteration has most of its pieces wrong at its second solve and
-    # gives up there (it used all 10 solves before the rule), the later one stops on its own
-    assert solves[0] == 2 and 0 < solves[1] < 10
+    # the attempt after the first iteration has more wrong pieces than pieces at its first solve
+    # and gives up there (at its second before that rule, after all 10 before the one on the
+    # second solve), the later one stops on its own
+    assert solves[0] == 1 and 0 < solves[1] < 10
 
 
 def _polish_rounds(caplog):

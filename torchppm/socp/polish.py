@@ -33,6 +33,12 @@ _POLISH_DUAL = 1e-2
 #: registration (K = 2 and 3) no successful one had that many, while cold random problems
 #: (``benchmarks/solver.py``) went on for all 10 solves without an answer
 _POLISH_UNSETTLED = 0.5
+#: ... and at its first solve when it has at least ``_FIRST_PIECES`` pieces and more wrong ones
+#: than pieces: of 667 polishes (replayed ADMM solves of the bundled ``swirl`` at K=2 and
+#: ``misaligned`` at K=1.2, of six generated bound-heavy pairs at K=1.1 and twelve at K=1.5) the
+#: 70 that succeeded had at most 1.29 wrong per piece at their first solve where they had 7
+#: pieces or fewer, at most 1.0 with more; 223 failures stop there instead of a solve or more later
+_FIRST_UNSETTLED, _FIRST_PIECES = 1.0, 16
 
 
 def pieces(z: np.ndarray, kind: str, K: float, delta: float):
@@ -163,8 +169,8 @@ class Polish:
         it was linearised at (the linearisation error is of second order in that distance);
         ``None`` when that does not happen (the violation grows tenfold over the last violated
         round, the linearisation does not contract, more than :data:`_POLISH_UNSETTLED` of the pieces are wrong from the second
-        solve on, an active piece at ``J_A = 0``, more active pieces than the ``2 nc`` variables,
-        or ``rounds``)."""
+        solve on or more than all of them at the first (:data:`_FIRST_UNSETTLED`), an active piece
+        at ``J_A = 0``, more active pieces than the ``2 nc`` variables, or ``rounds``)."""
         S, m, nc = solver.settings, len(z), self.nc
         if not self.ok or mb == 0:
             return None
@@ -214,8 +220,11 @@ class Polish:
                 # the boundaries times the multipliers is not small against W): leave it to the iterations
                 log.debug("polish: the linearisation does not contract")
                 return None
-            if r >= 1 and int(neg.sum()) + int(bad.sum()) > _POLISH_UNSETTLED * pi.size:
-                # a second linearisation that still has most pieces wrong: far from the answer's pieces
+            wrong = int(neg.sum()) + int(bad.sum())
+            if (r >= 1 and wrong > _POLISH_UNSETTLED * pi.size) or \
+                    (r == 0 and pi.size >= _FIRST_PIECES and wrong > _FIRST_UNSETTLED * pi.size):
+                # a second linearisation that still has most pieces wrong, or a first with more wrong
+                # pieces than pieces: far from the answer's pieces
                 log.debug("polish: the pieces do not settle")
                 return None
             # the growth test compares with the last violated round: the first violation after a
