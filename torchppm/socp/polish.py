@@ -34,10 +34,10 @@ _POLISH_DUAL = 1e-2
 #: (``benchmarks/solver.py``) went on for all 10 solves without an answer
 _POLISH_UNSETTLED = 0.5
 #: ... and at its first solve when it has at least ``_FIRST_PIECES`` pieces and more wrong ones
-#: than pieces: of 667 polishes (replayed ADMM solves of the bundled ``swirl`` at K=2 and
+#: than pieces: of 405 polishes (replayed ADMM solves of the bundled ``swirl`` at K=2 and
 #: ``misaligned`` at K=1.2, of six generated bound-heavy pairs at K=1.1 and twelve at K=1.5) the
-#: 70 that succeeded had at most 1.29 wrong per piece at their first solve where they had 7
-#: pieces or fewer, at most 1.0 with more; 223 failures stop there instead of a solve or more later
+#: 79 that succeeded had at most 2 wrong per piece at their first solve where they had 7 pieces
+#: or fewer, at most 1 with more; 223 failures stop there instead of a solve or more later
 _FIRST_UNSETTLED, _FIRST_PIECES = 1.0, 16
 
 
