@@ -180,3 +180,22 @@ def test_a_batch_takes_the_same_projected_steps_as_its_pairs_one_by_one():
         one, res1, _ = run(f, m, K=1.2)
         assert one.level_optimizer.projected[0] == reg.level_optimizer.projected[i]
         assert torch.allclose(res1.displacement[0], res.displacement[i], atol=1e-5)
+
+
+def test_projection_replay_benchmark_times_a_registrations_solves_with_both_solvers(capsys):
+    import json
+
+    from benchmarks import projection_replay as P
+
+    assert P.main(["--cases", "misaligned:1.2"]) == 0
+    recs = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
+    assert recs and all(r["bench"] == "projection_replay" and r["pair"] == "misaligned" for r in recs)
+    for r in recs:
+        assert r["group"] in ("capped", "exact") and r["solves"] >= 1
+        assert r["clarabel_solved"] == r["solves"] and 0 < r["admm_converged"] <= r["solves"]
+        assert r["admm_over_clarabel_total"] == pytest.approx(r["admm_ms_total"] / r["clarabel_ms_total"], rel=2e-2)
+        # the two solvers' maps agree to the ADMM's margin inside the bound
+        assert r["map_max_diff_median"] is not None and r["map_max_diff_median"] < 5e-3
+    assert sum(r["solves"] for r in recs) == len(P.record("misaligned", 1.2))
+    with pytest.raises(SystemExit):
+        P.main(["--cases", "generated:1.2"])
