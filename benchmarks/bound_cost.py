@@ -42,7 +42,7 @@ if __package__:  # imported as benchmarks.bound_cost
 else:  # run as a script: benchmarks/ is the first entry of sys.path
     import registration as R
 
-__all__ = ["CASES", "GENERATED", "parse_case", "run_case", "run_generated", "main"]
+__all__ = ["CASES", "GENERATED", "parse_case", "parse_cases", "run_case", "run_generated", "main"]
 
 #: the default cases: the bound active on most of the finest level (at the default K=3 it never
 #: binds on ``misaligned``, ``smooth`` or ``multimodal``)
@@ -75,6 +75,19 @@ def _timed(fixed: np.ndarray, moving: np.ndarray, multimodal: bool, **kw: Any) -
     c0 = time.process_time()
     r = R.run_torchppm(fixed, moving, multimodal=multimodal, **kw)
     return r, r.seconds, time.process_time() - c0
+
+
+def parse_cases(parser: argparse.ArgumentParser, texts: Sequence[str]) -> List[Tuple[str, float]]:
+    """:func:`parse_case` of every ``texts`` entry; a bad one exits through ``parser.error``.
+
+    >>> parse_cases(argparse.ArgumentParser(), ["swirl:2", "misaligned:1.2"])
+    [('swirl', 2.0), ('misaligned', 1.2)]
+    """
+    try:
+        return [parse_case(c) for c in texts]
+    except ValueError as exc:
+        parser.error(str(exc))
+        raise   # (parser.error exits)
 
 
 def run_case(pair: str, K: float, repeats: int = 2) -> Dict[str, Any]:
@@ -158,10 +171,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--generated", type=int, default=12, help="pairs of the 'generated' case (default 12)")
     p.add_argument("--size", type=int, default=256, help="side of the generated pairs (default 256)")
     a = p.parse_args(argv)
-    try:
-        cases = [parse_case(c) for c in a.cases]
-    except ValueError as exc:
-        p.error(str(exc))
+    cases = parse_cases(p, a.cases)
     if a.repeats < 1:
         p.error("--repeats: must be >= 1")
     if a.generated < 1 or a.size < 32:

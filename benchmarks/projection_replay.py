@@ -36,10 +36,10 @@ from torchppm._json import dumps
 
 if __package__:  # imported as benchmarks.projection_replay
     from . import registration as R
-    from .bound_cost import parse_case
+    from .bound_cost import parse_cases
 else:  # run as a script: benchmarks/ is the first entry of sys.path
     import registration as R
-    from bound_cost import parse_case
+    from bound_cost import parse_cases
 
 __all__ = ["record", "replay", "main"]
 
@@ -135,10 +135,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--cases", nargs="+", default=["swirl:2", "misaligned:1.2"], help="pair:K (default: %(default)s)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     a = p.parse_args(argv)
-    try:
-        cases = [parse_case(c) for c in a.cases]
-    except ValueError as exc:
-        p.error(str(exc))
+    cases = parse_cases(p, a.cases)
     if any(pair not in R.PAIRS for pair, _ in cases):
         p.error(f"--cases: bundled pairs only ({R.PAIRS})")
     if a.threads < 1:
