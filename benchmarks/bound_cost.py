@@ -25,7 +25,6 @@ the per-pair figures::
 from __future__ import annotations
 
 import argparse
-import os
 import platform
 import statistics
 import sys
@@ -122,6 +121,7 @@ def run_generated(K: float, repeats: int = 2, n: int = 12, size: int = 256) -> D
     """One record for ``n`` generated pairs (see the module doc) registered with the bound ``K``
     and without it (NCC, the defaults of :func:`benchmarks.registration.run_torchppm`), each
     pair ``repeats`` times alternating: sums of the per-pair median seconds, mean EPE, folds."""
+    from torchppm.batch.manifest import read_manifest
     from torchppm.images import read_image
     from torchppm.qc import qc_report
 
@@ -131,11 +131,9 @@ def run_generated(K: float, repeats: int = 2, n: int = 12, size: int = 256) -> D
         from batch import make_pairs
     per: Dict[str, List[Any]] = {"bounded": [], "unconstrained": []}
     with tempfile.TemporaryDirectory(prefix="torchppm_bound_cost_") as folder:
-        make_pairs(folder, n, size=size, seed=0, K=5.0)
-        for i in range(n):
-            fixed, moving = (read_image(os.path.join(folder, f"p{i:03d}_{s}.png"))[0].numpy().astype(np.float64)
-                             for s in ("fixed", "moving"))
-            gt = np.load(os.path.join(folder, f"p{i:03d}_gt.npy")).astype(np.float64)
+        for row in read_manifest(make_pairs(folder, n, size=size, seed=0, K=5.0)):
+            fixed, moving = (read_image(row[s])[0].numpy().astype(np.float64) for s in ("fixed", "moving"))
+            gt = np.load(row["ground_truth"]).astype(np.float64)
             mask = R.inside_mask(gt)
             runs: Dict[str, List[Tuple[Any, float, float]]] = {"bounded": [], "unconstrained": []}
             for _ in range(repeats):

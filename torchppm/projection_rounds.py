@@ -122,10 +122,11 @@ def _inexact_round(proj: Projector, state: ProjectionState, pts: PreparedPoints,
     # at K = 2 included; 12 bound-heavy generated 256^2 pairs (benchmarks/batch.py's make_pairs,
     # K = 5) registered at K = 1.1: 27.6 -> 15.0 s in all, one pair 11.2 -> 3.8 s, mean EPE
     # 0.0966 -> 0.0909 px)
-    JS, _ = similarity_parts(J)
-    state.active = proj.colloc.with_frames(state.active, JS)
     if after <= proj.K_accept:
-        state.theta_good = theta.clone()
+        proj._accept(state, theta, J)   # frames by eq. (27) and the last good map
+    else:
+        JS, _ = similarity_parts(J)
+        state.active = proj.colloc.with_frames(state.active, JS)   # frames, but not the last good map
     state.active = proj.colloc.update(state.active, D, proj.K, add_violated=True)
     return None, (theta, ProjectionReport(True, "inexact", 1, int(idx.numel()), before, after,
                                           time.perf_counter() - t0, solver="admm", inexact=True))

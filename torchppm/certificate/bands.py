@@ -102,12 +102,17 @@ def tight_bands(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Sca
     """
     dev = coeffs.device
     ny = grid.shape[0]
+
+    def local_scan(g: ScanGrid, **kw) -> Tuple[ScanStats, LocalField]:
+        """The map's scan of ``g`` with its local bound (``kw``: :func:`scan`'s) and that field."""
+        field = LocalField(cells_for_grid(basis, coeffs, g, cells), g)
+        return scan(basis, coeffs, aff, g, "iso", field, **kw), field
+
     if first is None:
         rows = (torch.full((1, ny), -math.inf, dtype=torch.float64, device=dev),
                 torch.full((1, ny), math.inf, dtype=torch.float64, device=dev))
-        field = LocalField(cells_for_grid(basis, coeffs, grid, cells), grid)
-        first = (scan(basis, coeffs, aff, grid, "iso", field, row_stats=rows), rows[0][0].cpu(), rows[1][0].cpu(),
-                 field.L_max.cpu())
+        st0, field = local_scan(grid, row_stats=rows)
+        first = (st0, rows[0][0].cpu(), rows[1][0].cpu(), field.L_max.cpu())
     coarse, up2, lo2, L = first
     margin = ROUND_MARGIN * max(1.0, 0.5 * float(coarse.S2max[0]))
     ny, nx = grid.shape
@@ -120,8 +125,7 @@ def tight_bands(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Sca
     def refine(r0: int, r1: int, c0: int, c1: int) -> None:
         x0, x1, y0, y1 = float(grid.xs[c0]), float(grid.xs[c1]), float(grid.ys[r0]), float(grid.ys[r1])
         bg = block_grid(x0, x1, y0, y1, step, dev)
-        st = scan(basis, coeffs, aff, bg, "iso", LocalField(cells_for_grid(basis, coeffs, bg, cells), bg))
-        fine.append((st, bg.npoints, (x1 - x0) * (y1 - y0), bg.h))
+        fine.append((local_scan(bg)[0], bg.npoints, (x1 - x0) * (y1 - y0), bg.h))
 
     ks = strip_bounds(up2, lo2, edges, margin)
     for j, k in enumerate(ks):
@@ -132,8 +136,7 @@ def tight_bands(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Sca
         # the band's columns at the first grid's spacing: column blocks above the aim refined
         r0, r1 = edges[a], edges[b + 1]
         sub = dataclasses.replace(grid, ys=grid.ys[r0:r1 + 1], npoints=nx * (r1 - r0 + 1))
-        cols = scan(basis, coeffs, aff, sub, "iso", LocalField(cells_for_grid(basis, coeffs, sub, cells), sub),
-                    per_column=True)
+        cols = local_scan(sub, per_column=True)[0]
         cu, cl = cols.up2max[0], cols.lo2min[0]
         cks = strip_bounds(cu, cl, cedges, margin)
         for i, k in enumerate(cks):
