@@ -289,6 +289,43 @@ def test_polish_declines_more_pieces_than_variables(monkeypatch):
     assert rep.solved and float(proj.distortion(t).max()) <= 1.2 * (1 + 1e-6)
 
 
+def test_polish_declines_an_iterate_with_many_pieces_on_the_boundary(monkeypatch):
+    """A uniform shear pressed on K = 1.3 at the 64 points of an 8 x 8 collocation grid of a 19 x
+    19 basis (722 variables): 128 pieces on the boundary, more than ``_MAX_PIECES``; the polish
+    declines before any KKT solve, the answer is the iterations' own (bitwise that of a solve
+    without the polish) and the optimum. With the limit lifted this iterate even polishes (every
+    point alike), at the cost of a KKT system of 128 pieces (12 against 7 ms measured)."""
+    import torchppm.socp.polish as P
+    from torchppm.collocation import normalized_frames
+
+    basis = BSplineBasis(DOM, (19, 19))
+    proj = Projector(basis, K=1.3, collocation=8, n_always=0)
+    th = PlanarMap(basis).theta().detach()[0].to(F64)
+    th[basis.n + 1, 0] += 0.6   # x += 0.6 y: iso distortion 1.81 everywhere
+    idx = torch.arange(proj.colloc.num_points)
+    pts = proj._prepared.subset(idx)
+    frames = normalized_frames(proj.socp.similarity(th, pts)[0])
+    sizes: list = []
+    kkt = Polish.kkt
+    monkeypatch.setattr(Polish, "kkt", lambda self, cols, vals, y0, xu, z, act, *a: (
+        sizes.append(int(act.sum())) or kkt(self, cols, vals, y0, xu, z, act, *a)))
+
+    def solve(**kw):
+        return ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta,
+                              ADMMSettings(**kw)).solve([pts], [frames], [th])[0]
+
+    r, plain = solve(), solve(polish=False)
+    assert sizes == [] and r.ok and not r.polished
+    assert r.iterations == plain.iterations and torch.equal(r.theta, plain.theta)
+    limit = P._MAX_PIECES
+    monkeypatch.setattr(P, "_MAX_PIECES", 10 ** 9)
+    lifted = solve()
+    assert lifted.ok and lifted.polished and min(sizes) == 128 > limit
+    ref = _tight(proj, "iso").solve([pts], [frames], [th])[0]
+    for a in (r, lifted):
+        assert float((_f(basis, a.theta) - _f(basis, ref.theta)).abs().max()) < 1e-4
+
+
 def test_solve_max_iter_caps_one_solve():
     basis, proj, idx, frames, th = _problem("iso", 0)
     pts = proj._prepared.subset(idx)

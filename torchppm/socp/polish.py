@@ -39,6 +39,16 @@ _POLISH_UNSETTLED = 0.5
 #: 79 that succeeded had at most 2 wrong per piece at their first solve where they had 7 pieces
 #: or fewer, at most 1 with more; 223 failures stop there instead of a solve or more later
 _FIRST_UNSETTLED, _FIRST_PIECES = 1.0, 16
+#: the polish declines an iterate with more than this many pieces on the boundary: of the
+#: polishes of the bundled pairs registered at K = 1.05, 1.1, 1.2, 1.5, 2 and 3, of 12 generated
+#: bound-heavy pairs (NCC and MI) at K = 1.1 and 1.2 and of ``benchmarks/solver.py``'s projections
+#: none that succeeded had more than 50 (at 361 functions: 9), while the 155 with more than 64 on
+#: the generated pairs at K = 1.1 failed at their first KKT solve, 0.65 s of the 12 registrations
+#: (the dense Schur complement of hundreds of pieces: 4-11 ms a solve; the answers the same, a
+#: failed polish leaves the iterates alone). Where one would succeed, the iterations are faster:
+#: a uniform shear on a 19 x 19 grid at K = 1.3 (128 pieces) polished at once in 12 ms, 7 ms by
+#: its 15 iterations
+_MAX_PIECES = 64
 
 
 def pieces(z: np.ndarray, kind: str, K: float, delta: float):
@@ -169,8 +179,9 @@ class Polish:
         it was linearised at (the linearisation error is of second order in that distance);
         ``None`` when that does not happen (the violation grows tenfold over the last violated
         round, the linearisation does not contract, more than :data:`_POLISH_UNSETTLED` of the pieces are wrong from the second
-        solve on or more than all of them at the first (:data:`_FIRST_UNSETTLED`), an active piece
-        at ``J_A = 0``, more active pieces than the ``2 nc`` variables, or ``rounds``)."""
+        solve on or more than all of them at the first (:data:`_FIRST_UNSETTLED`), more than
+        :data:`_MAX_PIECES` pieces at the start, an active piece at ``J_A = 0``, more active pieces
+        than the ``2 nc`` variables, or ``rounds``)."""
         S, m, nc = solver.settings, len(z), self.nc
         if not self.ok or mb == 0:
             return None
@@ -182,6 +193,9 @@ class Polish:
         c, n, apex = pieces(z, kind, K_in, d_in)
         un = np.abs(u).max(1)
         act = (c >= -1e-9 * max(1.0, solver.K)) & ((un > _POLISH_DUAL * max(float(un.max()), 1e-300)) & real)[:, None]
+        if int(act.sum()) > _MAX_PIECES:
+            log.debug("polish: %d pieces on the boundary (more than %d)", int(act.sum()), _MAX_PIECES)
+            return None
         prev = prev_step = math.inf
         for r in range(rounds):
             if int(act.sum()) > 2 * nc:
