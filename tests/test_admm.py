@@ -213,10 +213,17 @@ def test_polish_is_left_to_the_iterations_when_it_cannot_finish(monkeypatch):
                        ADMMSettings(polish=False)).solve([pts], [frames], [th])[0]
     assert a.ok and not a.polished and a.iterations == b.iterations
     assert torch.equal(a.theta, b.theta)
-    # the attempt after the first iteration has more wrong pieces than pieces at its first solve
-    # and gives up there (at its second before that rule, after all 10 before the one on the
-    # second solve), the later one stops on its own
-    assert solves[0] == 1 and 0 < solves[1] < 10
+    # the attempt after the first iteration has more pieces than a first guess gets
+    # (_FIRST_ITERATION_PIECES) and declines before a solve; the later one stops on its own
+    assert solves[0] == 0 and 0 < solves[1] < 10
+    # without that limit it has more wrong pieces than pieces at its first solve and gives up
+    # there (at its second before that rule, after all 10 before the one on the second solve)
+    import torchppm.socp.polish as P
+
+    monkeypatch.setattr(P, "_FIRST_ITERATION_PIECES", 10 ** 9)
+    solves.clear()
+    c = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta).solve([pts], [frames], [th])[0]
+    assert solves[0] == 1 and torch.equal(c.theta, a.theta)
 
 
 def _polish_rounds(caplog):
@@ -291,10 +298,11 @@ def test_polish_declines_more_pieces_than_variables(monkeypatch):
 
 def test_polish_declines_an_iterate_with_many_pieces_on_the_boundary(monkeypatch):
     """A uniform shear pressed on K = 1.3 at the 64 points of an 8 x 8 collocation grid of a 19 x
-    19 basis (722 variables): 128 pieces on the boundary, more than ``_MAX_PIECES``; the polish
-    declines before any KKT solve, the answer is the iterations' own (bitwise that of a solve
-    without the polish) and the optimum. With the limit lifted this iterate even polishes (every
-    point alike), at the cost of a KKT system of 128 pieces (12 against 7 ms measured)."""
+    19 basis (722 variables): 128 pieces on the boundary, more than ``_MAX_PIECES`` (and than
+    ``_FIRST_ITERATION_PIECES`` after the first iteration); the polish declines before any KKT
+    solve, the answer is the iterations' own (bitwise that of a solve without the polish) and the
+    optimum. With the limits lifted this iterate even polishes after one iteration (every point
+    alike), at the cost of a KKT system of 128 pieces (12 against 7 ms measured)."""
     import torchppm.socp.polish as P
     from torchppm.collocation import normalized_frames
 
@@ -317,8 +325,9 @@ def test_polish_declines_an_iterate_with_many_pieces_on_the_boundary(monkeypatch
     r, plain = solve(), solve(polish=False)
     assert sizes == [] and r.ok and not r.polished
     assert r.iterations == plain.iterations and torch.equal(r.theta, plain.theta)
-    limit = P._MAX_PIECES
+    limit = min(P._MAX_PIECES, P._FIRST_ITERATION_PIECES)
     monkeypatch.setattr(P, "_MAX_PIECES", 10 ** 9)
+    monkeypatch.setattr(P, "_FIRST_ITERATION_PIECES", 10 ** 9)
     lifted = solve()
     assert lifted.ok and lifted.polished and min(sizes) == 128 > limit
     ref = _tight(proj, "iso").solve([pts], [frames], [th])[0]

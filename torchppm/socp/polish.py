@@ -49,6 +49,14 @@ _FIRST_UNSETTLED, _FIRST_PIECES = 1.0, 16
 #: a uniform shear on a 19 x 19 grid at K = 1.3 (128 pieces) polished at once in 12 ms, 7 ms by
 #: its 15 iterations
 _MAX_PIECES = 64
+#: ... and, at the polish after an ADMM solve's first iteration (a cold start, or a warm start not
+#: polished on its own pieces), more than this many: its pieces are a first guess. None of those
+#: that succeeded had more than 9 (the bundled pairs at K = 1.05-3: 19 of 72, 39 failures above
+#: 16; the generated pairs at K = 1.1 and 1.5: 12 of 42 with at most 4, 23 failures above 16;
+#: ``benchmarks/solver.py``'s cold projections: 6 of 20 with at most 1, 12 failures above 16;
+#: the uniform shear above polished after one iteration with its 128 pieces, slower than its
+#: iterations)
+_FIRST_ITERATION_PIECES = 16
 
 
 def pieces(z: np.ndarray, kind: str, K: float, delta: float):
@@ -156,7 +164,8 @@ class Polish:
         e^2)`` of its multipliers (the next solve's warm start)."""
         nc = len(solver.fc)
         for b in np.nonzero(which)[0]:
-            P = self.run(solver, D, b, xu[b], solver._host(z[b]), solver._host(u[b]), len(points[b]))
+            P = self.run(solver, D, b, xu[b], solver._host(z[b]), solver._host(u[b]), len(points[b]),
+                         max_pieces=_FIRST_ITERATION_PIECES if it == 1 else _MAX_PIECES)
             if P is not None:
                 lam = P[2] / (rho[b] * np.where(D["e2"][b] > 0, D["e2"][b], 1.0))[:, None]
                 res["x"][b], res["z"][b] = solver._arr(P[0].reshape(2, nc)), solver._arr(P[1])
@@ -165,7 +174,7 @@ class Polish:
                 done[b] = polished[b] = True
 
     def run(self, solver: Any, D: dict, b: int, xu: np.ndarray, z: np.ndarray, u: np.ndarray, mb: int,
-            rounds: int = 10) -> Optional[tuple]:
+            rounds: int = 10, max_pieces: Optional[int] = None) -> Optional[tuple]:
         """The polish of map ``b`` of ``solver`` (a :class:`~torchppm.socp.ProjectionADMM`, data
         ``D`` of :func:`assemble` with host copies) from the pieces where its iterate ``(z, u)``
         (frame coordinates, ``(m, 4)``, host) lies on the boundary with a dual above
@@ -180,8 +189,8 @@ class Polish:
         ``None`` when that does not happen (the violation grows tenfold over the last violated
         round, the linearisation does not contract, more than :data:`_POLISH_UNSETTLED` of the pieces are wrong from the second
         solve on or more than all of them at the first (:data:`_FIRST_UNSETTLED`), more than
-        :data:`_MAX_PIECES` pieces at the start, an active piece at ``J_A = 0``, more active pieces
-        than the ``2 nc`` variables, or ``rounds``)."""
+        ``max_pieces`` pieces at the start (default :data:`_MAX_PIECES`), an active piece at ``J_A =
+        0``, more active pieces than the ``2 nc`` variables, or ``rounds``)."""
         S, m, nc = solver.settings, len(z), self.nc
         if not self.ok or mb == 0:
             return None
@@ -193,8 +202,9 @@ class Polish:
         c, n, apex = pieces(z, kind, K_in, d_in)
         un = np.abs(u).max(1)
         act = (c >= -1e-9 * max(1.0, solver.K)) & ((un > _POLISH_DUAL * max(float(un.max()), 1e-300)) & real)[:, None]
-        if int(act.sum()) > _MAX_PIECES:
-            log.debug("polish: %d pieces on the boundary (more than %d)", int(act.sum()), _MAX_PIECES)
+        limit = _MAX_PIECES if max_pieces is None else max_pieces
+        if int(act.sum()) > limit:
+            log.debug("polish: %d pieces on the boundary (more than %d)", int(act.sum()), limit)
             return None
         prev = prev_step = math.inf
         for r in range(rounds):
