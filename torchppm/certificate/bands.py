@@ -101,7 +101,7 @@ def tight_bands(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Sca
         grid's largest local constant ``(1,)`` and the rectangles' largest fill distance (0: none).
     """
     dev = coeffs.device
-    ny = grid.shape[0]
+    ny, nx = grid.shape
 
     def local_scan(g: ScanGrid, **kw) -> Tuple[ScanStats, LocalField]:
         """The map's scan of ``g`` with its local bound (``kw``: :func:`scan`'s) and that field."""
@@ -115,7 +115,6 @@ def tight_bands(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Sca
         first = (st0, rows[0][0].cpu(), rows[1][0].cpu(), field.L_max.cpu())
     coarse, up2, lo2, L = first
     margin = ROUND_MARGIN * max(1.0, 0.5 * float(coarse.S2max[0]))
-    ny, nx = grid.shape
     edges = _edges(ny, STRIPS)
     cedges = _edges(nx, STRIPS)
     # pieces kept at the first grid's spacing: (rows r0..r1, columns c0..c1, up2, lo2), inclusive
@@ -147,10 +146,10 @@ def tight_bands(basis: Basis, coeffs: torch.Tensor, aff: torch.Tensor, grid: Sca
             refine(r0, r1, cedges[c], cedges[d + 1])
     if fine:   # pieces kept whose bound exceeds the refined rectangles': refined too
         kf = max(local_iso_bound(float(st.up2max[0]), float(st.lo2min[0]), margin) for st, _, _, _ in fine)
-        above = [q for q in kept if local_iso_bound(q[4], q[5], margin) > kf]
-        kept = [q for q in kept if q not in above]
-        for r0, r1, c0, c1, _, _ in above:
-            refine(r0, r1, c0, c1)
+        over = [local_iso_bound(q[4], q[5], margin) > kf for q in kept]
+        for q in (q for q, o in zip(kept, over) if o):
+            refine(*q[:4])
+        kept = [q for q, o in zip(kept, over) if not o]
     up = [q[4] for q in kept] + [float(f[0].up2max[0]) for f in fine]
     lo = [q[5] for q in kept] + [float(f[0].lo2min[0]) for f in fine]
     # point extremes over every point scanned (the parts as columns of one reduction); the bound's

@@ -174,7 +174,7 @@ class Polish:
                 done[b] = polished[b] = True
 
     def run(self, solver: Any, D: dict, b: int, xu: np.ndarray, z: np.ndarray, u: np.ndarray, mb: int,
-            rounds: int = 10, max_pieces: Optional[int] = None) -> Optional[tuple]:
+            rounds: int = 10, max_pieces: int = _MAX_PIECES) -> Optional[tuple]:
         """The polish of map ``b`` of ``solver`` (a :class:`~torchppm.socp.ProjectionADMM`, data
         ``D`` of :func:`assemble` with host copies) from the pieces where its iterate ``(z, u)``
         (frame coordinates, ``(m, 4)``, host) lies on the boundary with a dual above
@@ -189,7 +189,8 @@ class Polish:
         ``None`` when that does not happen (the violation grows tenfold over the last violated
         round, the linearisation does not contract, more than :data:`_POLISH_UNSETTLED` of the pieces are wrong from the second
         solve on or more than all of them at the first (:data:`_FIRST_UNSETTLED`), more than
-        ``max_pieces`` pieces at the start (default :data:`_MAX_PIECES`), an active piece at ``J_A =
+        ``max_pieces`` pieces at the start (:meth:`apply` passes :data:`_MAX_PIECES` or, after the
+        first iteration, :data:`_FIRST_ITERATION_PIECES`), an active piece at ``J_A =
         0``, more active pieces than the ``2 nc`` variables, or ``rounds``)."""
         S, m, nc = solver.settings, len(z), self.nc
         if not self.ok or mb == 0:
@@ -202,9 +203,8 @@ class Polish:
         c, n, apex = pieces(z, kind, K_in, d_in)
         un = np.abs(u).max(1)
         act = (c >= -1e-9 * max(1.0, solver.K)) & ((un > _POLISH_DUAL * max(float(un.max()), 1e-300)) & real)[:, None]
-        limit = _MAX_PIECES if max_pieces is None else max_pieces
-        if int(act.sum()) > limit:
-            log.debug("polish: %d pieces on the boundary (more than %d)", int(act.sum()), limit)
+        if int(act.sum()) > max_pieces:
+            log.debug("polish: %d pieces on the boundary (more than %d)", int(act.sum()), max_pieces)
             return None
         prev = prev_step = math.inf
         for r in range(rounds):
