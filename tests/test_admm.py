@@ -190,9 +190,13 @@ def test_warm_polish_along_a_projected_descent():
         assert torch.equal(r.warm.theta_hat, thk)
 
 
-def test_polish_is_left_to_the_iterations_when_it_cannot_finish(monkeypatch):
-    # a strong correction: the linearised pieces do not settle early; the answer then comes from
-    # the iterations, as without the polish
+def test_polish_newton_term_finishes_where_the_linearisation_alone_cannot(monkeypatch):
+    # a strong correction: with the linearisation alone (no curvature, no apex rows) the pieces do
+    # not settle and the answer comes from the iterations, as without the polish; with the
+    # pieces' curvature (a Newton step of the SQP) and the apex rows the polish finishes, at the
+    # optimum, in fewer iterations
+    import torchppm.socp.polish as P
+
     solves: list = []
     kkt, run = Polish.kkt, Polish.run
 
@@ -208,22 +212,107 @@ def test_polish_is_left_to_the_iterations_when_it_cannot_finish(monkeypatch):
     monkeypatch.setattr(Polish, "kkt", counted_kkt)
     basis, proj, idx, frames, th = _problem("iso", 0)
     pts = proj._prepared.subset(idx)
-    a = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta).solve([pts], [frames], [th])[0]
-    b = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta,
-                       ADMMSettings(polish=False)).solve([pts], [frames], [th])[0]
-    assert a.ok and not a.polished and a.iterations == b.iterations
-    assert torch.equal(a.theta, b.theta)
-    # the attempt after the first iteration has more pieces than a first guess gets
-    # (_FIRST_ITERATION_PIECES) and declines before a solve; the later one stops on its own
-    assert solves[0] == 0 and 0 < solves[1] < 10
-    # without that limit it has more wrong pieces than pieces at its first solve and gives up
-    # there (at its second before that rule, after all 10 before the one on the second solve)
-    import torchppm.socp.polish as P
 
-    monkeypatch.setattr(P, "_FIRST_ITERATION_PIECES", 10 ** 9)
-    solves.clear()
-    c = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta).solve([pts], [frames], [th])[0]
-    assert solves[0] == 1 and torch.equal(c.theta, a.theta)
+    def solve(**kw):
+        return ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta,
+                              ADMMSettings(**kw)).solve([pts], [frames], [th])[0]
+
+    plain = solve(polish=False)
+    a = solve()
+    ref = _tight(proj, "iso").solve([pts], [frames], [th])[0]
+    assert a.ok and a.polished and a.iterations < plain.iterations and a.violation <= 1e-6 * 2.0
+    assert float((_f(basis, a.theta) - _f(basis, ref.theta)).abs().max()) < 1e-4
+    assert ref.objective <= a.objective <= ref.objective * (1 + 1e-3)
+    # the attempt after the first iteration has more pieces than a first guess gets
+    # (_FIRST_ITERATION_PIECES) and declines before a solve
+    assert solves[0] == 0 and solves[1] > 0
+    monkeypatch.setattr(P, "_CURVATURE", False)
+    monkeypatch.setattr(P, "_APEX", False)
+    b = solve()
+    assert b.ok and not b.polished and b.iterations == plain.iterations and torch.equal(b.theta, plain.theta)
+
+
+@pytest.mark.parametrize("kind", ["iso", "conf"])
+def test_polish_curvature_is_the_multiplier_weighted_hessian_of_the_pieces(kind):
+    """:func:`curvature`'s rank-one terms sum to ``sum_a nu_a hess c_a(z)`` of the pieces of
+    :func:`pieces`, by autograd (frame coordinates, points off the apex)."""
+    from torchppm.socp.polish import curvature, pieces
+
+    rng = np.random.default_rng(5)
+    m, K, delta = 12, 2.0, 0.1
+    z = rng.normal(size=(m, 4)) + np.array([1.5, 0.0, 0.0, 0.0])
+    nu = rng.uniform(0.0, 2.0, size=(m, 2))
+    nu[:3, 0] = 0.0   # a piece with a zero multiplier: no term
+    idx, t, kappa = curvature(z, kind, nu)
+    H = np.zeros((m, 4, 4))
+    np.add.at(H, idx, kappa[:, None, None] * t[:, :, None] * t[:, None, :])
+
+    def lagrangian_part(zi, i):
+        a, b, A = zi[0], zi[1], torch.linalg.vector_norm(zi[2:])
+        if kind == "iso":
+            c = torch.stack([torch.hypot(a, b) + A - K, 1.0 / K - a + A])
+        else:
+            kk = (K - 1.0) / (K + 1.0)
+            c = torch.stack([A - kk * a, A - a + delta])
+        return (torch.from_numpy(nu[i]) * c).sum()
+
+    for i in range(m):
+        zi = torch.from_numpy(z[i])
+        ref = torch.autograd.functional.hessian(lambda v: lagrangian_part(v, i), zi)
+        assert np.allclose(H[i], ref.numpy(), atol=1e-10)
+    # the pieces' values of pieces() are those the Hessian was taken of
+    c, _, _ = pieces(z, kind, K, delta)
+    zt = torch.from_numpy(z)
+    A = torch.linalg.vector_norm(zt[:, 2:], dim=1)
+    if kind == "iso":
+        assert np.allclose(c[:, 0], (torch.hypot(zt[:, 0], zt[:, 1]) + A - K).numpy())
+
+
+def test_polish_holds_an_apex_point_and_finishes(monkeypatch):
+    """A uniform scaling by 1.5 pressed on K = 1.3 (conformal: its projection clips ``|J_A|`` to
+    0, the apex of the pieces' cones, at all 16 points): the polish holds ``J_A = 0`` there by two
+    equality rows and finishes after one iteration, at the optimum; without those rows it declines
+    (no gradient at the apex) and the iterations take 20."""
+    import torchppm.socp.polish as P
+    from torchppm.collocation import normalized_frames
+
+    basis = BSplineBasis(DOM, (6, 6))
+    proj = Projector(basis, K=1.3, collocation=4, n_always=0)
+    th = PlanarMap(basis).theta().detach()[0].to(F64)
+    th[basis.n:basis.n + 2] *= 1.5
+    th[: basis.n] += 0.02 * torch.randn(basis.n, 2, generator=torch.Generator().manual_seed(3), dtype=F64)
+    pts = proj._prepared.subset(torch.arange(proj.colloc.num_points))
+    frames = normalized_frames(proj.socp.similarity(th, pts)[0])
+
+    def solve():
+        adm = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta)
+        return adm.solve([pts], [frames], [th])[0]
+
+    r = solve()
+    ref = _tight(proj, "iso").solve([pts], [frames], [th])[0]
+    assert r.ok and r.polished and r.iterations == 1 and r.violation <= 1e-6 * 1.3
+    assert float((_f(basis, r.theta) - _f(basis, ref.theta)).abs().max()) < 1e-4
+    monkeypatch.setattr(P, "_APEX", False)
+    q = solve()
+    assert q.ok and not q.polished and q.iterations > r.iterations
+    assert float((_f(basis, q.theta) - _f(basis, ref.theta)).abs().max()) < 2e-4
+
+
+def test_polish_lets_a_point_leave_the_apex(caplog):
+    """An apex point whose ``J_A = 0`` rows need a multiplier larger than its pieces' (outside the
+    dual cone of ``|J_A|``) leaves along it; the polish then finishes at the optimum."""
+    import logging
+
+    caplog.set_level(logging.DEBUG, logger="torchppm.socp.polish")
+    basis, proj, idx, frames, th = _problem("iso", 2, m=40, scale=0.2)
+    pts = proj._prepared.subset(idx)
+    r = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta).solve([pts], [frames], [th])[0]
+    msgs = [rec.getMessage() for rec in caplog.records if rec.name == "torchppm.socp.polish"]
+    assert any("leave J_A = 0" in msg for msg in msgs)
+    ref = _tight(proj, "iso").solve([pts], [frames], [th])[0]
+    assert r.ok and r.polished and r.violation <= 1e-6 * 2.0
+    assert float((_f(basis, r.theta) - _f(basis, ref.theta)).abs().max()) < 1e-4
+    assert ref.objective <= r.objective <= ref.objective * (1 + 1e-3)
 
 
 def _polish_rounds(caplog):

@@ -36,7 +36,9 @@ socp.cones.to_frame`, so the rows of ``G`` already hold the frames and the z-upd
   boundary with a dual above 1e-2 of the largest are linearised at ``z`` and the
   equality-constrained problem is solved through its Schur complement (``W^-1`` dense, a few
   dozen pieces); pieces with negative multipliers leave, violated points enter, and the
-  linearisation moves to the projection of the answer (a sequential QP, up to 10 solves,
+  linearisation moves to the projection of the answer, with the pieces' curvature weighted by
+  the last multipliers (a sequential QP with Newton steps, up to 10 solves; points at the apex
+  ``J_A = 0`` held there by equality rows until their multiplier says they leave;
   abandoned when the violation grows tenfold or when more than half of the pieces are still
   wrong at the second solve). Tried on the warm start itself, after the first iteration (only
   for maps without a warm start: on the bundled ``swirl`` at K=2 and the misaligned pair at
@@ -119,7 +121,11 @@ class ADMMSettings:
         margin: the bound inside the iterations is ``K (1 - margin)`` (``delta (1 + margin)``),
             in ``[0, 0.1]``.
         polish: try the KKT solve on the boundary pieces of the iterate (:class:`~torchppm.socp.
-            polish.Polish`) after the first iteration and every ``polish_every`` after it.
+            polish.Polish`) after the first iteration and every ``polish_every`` after it (15:
+            with the polish's Newton term, ``benchmarks/solver.py``'s 256-function projections
+            at amplitudes 0.03 and 0.04 polish at iteration 15 where 25 waited for the 25th;
+            12 generated bound-heavy registrations at K=1.1 and the bundled ``swirl`` at K=2
+            no slower, mean EPE 0.0909 -> 0.0881 px and 0.2322 -> 0.2314 px, one thread).
 
     >>> ADMMSettings().alpha, ADMMSettings(max_iter=50).max_iter
     (1.6, 50)
@@ -135,7 +141,7 @@ class ADMMSettings:
     anderson: int = 5
     margin: float = 1e-4
     polish: bool = True
-    polish_every: int = 25
+    polish_every: int = 15
 
     def __post_init__(self) -> None:
         if self.rho is not None:

@@ -1,6 +1,7 @@
 """The polish of an ADMM solve (:class:`~torchppm.socp.ProjectionADMM`): the equality-constrained
 KKT solve on the boundary pieces of an iterate (OSQP-style polishing, a sequential QP over the
-pieces of the point sets), and :func:`pieces`, those pieces' values and gradients.
+pieces of the point sets, Newton steps from its second solve), :func:`pieces`, those pieces'
+values and gradients, and :func:`curvature`, their multiplier-weighted Hessians.
 
 >>> import numpy as np
 >>> c, n, apex = pieces(np.array([[1.0, 0.0, 0.5, 0.0]]), "iso", 2.0, 0.1)
@@ -57,6 +58,19 @@ _MAX_PIECES = 64
 #: the uniform shear above polished after one iteration with its 128 pieces, slower than its
 #: iterations)
 _FIRST_ITERATION_PIECES = 16
+#: the solves after the first carry the curvature of the active pieces, weighted by the last
+#: solve's multipliers (:func:`curvature`): a Newton step of the SQP instead of the linearisation
+#: alone, whose rounds stalled or diverged where the multipliers are large against ``W`` (the
+#: step between linearisations shrank by less than half, or grew). ``benchmarks/solver.py``'s
+#: projections (256 functions, 400 points, 4 seeds at each amplitude, the piece limits lifted):
+#: 5 of 20 polished before, 18 after, at amplitudes 0.03-0.08, the same objectives (relative to
+#: Clarabel's within 1e-3 as before). ``False``: the linearisation alone
+_CURVATURE = True
+#: an active piece at ``J_A = 0`` (the apex of ``|J_A|``'s cone, where it has no gradient; a
+#: projection that clips ``|J_A|`` to 0 lands there) holds ``J_A = 0`` by two equality rows, and
+#: leaves the apex along the multiplier of those rows when that exceeds the pieces' (the dual
+#: cone of ``|J_A|``). ``False``: such an iterate is left to the iterations, as before
+_APEX = True
 
 
 def pieces(z: np.ndarray, kind: str, K: float, delta: float):
@@ -82,6 +96,33 @@ def pieces(z: np.ndarray, kind: str, K: float, delta: float):
     return c, n, apex
 
 
+def curvature(z: np.ndarray, kind: str, nu: np.ndarray):
+    """The curvature of the pieces of :func:`pieces` at ``z: (m, 4)`` weighted by their multipliers
+    ``nu: (m, 2)`` (``>= 0``), as rank-one terms: the Hessian of ``|v|`` for a 2-vector ``v`` is
+    ``t t^T / |v|`` with ``t`` the unit normal of ``v``, so ``sum_a nu_a hess c_a(z)`` is
+    ``sum_l kappa_l t_l t_l^T`` over the rows ``l`` (point ``idx_l``, unit direction ``t_l: (4,)``
+    in frame coordinates): ``(alpha, beta)`` of iso piece 0 (weight ``nu_0 / |(alpha, beta)|``) and
+    ``J_A`` of both pieces (``(nu_0 + nu_1) / |J_A|``). Returns ``idx (l,)``, ``t (l, 4)``,
+    ``kappa (l,)``."""
+    a, b, A1, A2 = z[:, 0], z[:, 1], z[:, 2], z[:, 3]
+    r = np.hypot(A1, A2)
+    kA = np.where(r > 1e-12, (nu[:, 0] + nu[:, 1]) / np.where(r > 1e-12, r, 1.0), 0.0)
+    tA = np.zeros((len(z), 4))
+    tA[:, 2], tA[:, 3] = -A2 / np.where(r > 1e-12, r, 1.0), A1 / np.where(r > 1e-12, r, 1.0)
+    ks, ts = [kA], [tA]
+    if kind == "iso":
+        s = np.hypot(a, b)
+        kS = np.where(s > 1e-12, nu[:, 0] / np.where(s > 1e-12, s, 1.0), 0.0)
+        tS = np.zeros((len(z), 4))
+        tS[:, 0], tS[:, 1] = -b / np.where(s > 1e-12, s, 1.0), a / np.where(s > 1e-12, s, 1.0)
+        ks.append(kS)
+        ts.append(tS)
+    kappa, t = np.concatenate(ks), np.concatenate(ts)
+    idx = np.tile(np.arange(len(z)), len(ks))
+    keep = kappa > 0
+    return idx[keep], t[keep], kappa[keep]
+
+
 class Polish:
     """The equality-constrained finish of an ADMM solve (OSQP-style polishing): with the pieces
     of the point sets an iterate has on its boundary (rows ``N`` of their linearisations at the
@@ -91,7 +132,9 @@ class Polish:
 
     through its Schur complement ``(N W^-1 N^T) nu = N W^-1 r - h`` (``W^-1`` by the host band
     or dense factor of ``W`` + a ``1e-12 trace / nc`` ridge, ``W`` block diagonal in ``u``,
-    ``v``). Host numpy throughout (the pieces are few).
+    ``v``); from the second solve on ``W`` carries the pieces' curvature times the last
+    multipliers (:func:`curvature`, as more rows of the Schur complement), and points at the apex
+    ``J_A = 0`` two equality rows (:meth:`kkt`). Host numpy throughout (the pieces are few).
 
     >>> import torch
     >>> Polish(XUpdate(np.eye(3), "numpy", torch.device("cpu"))).band
@@ -123,38 +166,60 @@ class Polish:
         return (lapack.dpbtrs if self.band else lapack.dpotrs)(self.F, R, lower=1)[0]
 
     def kkt(self, cols: np.ndarray, vals: np.ndarray, y0: np.ndarray, xu: np.ndarray, z: np.ndarray,
-            act: np.ndarray, c: np.ndarray, n: np.ndarray):
+            act: np.ndarray, c: np.ndarray, n: np.ndarray, fix: Optional[np.ndarray] = None,
+            curv: Optional[tuple] = None):
         """One KKT solve: the map's frame rows point by point, ``cols (m, k)`` and ``vals (m, 4,
         2k)`` (:func:`assemble`'s ``rows``), ``y0 (m, 4)``, ``xu (2 nc,)`` the unconstrained
         minimiser ``W^-1 r``, pieces ``act (m, 2)`` linearised at ``z (m, 4)`` with values ``c``
-        and gradients ``n`` (:func:`pieces`). Returns ``(x (2 nc,), nu (na,))`` or ``None`` (a
-        singular Schur complement)."""
+        and gradients ``n`` (:func:`pieces`); ``fix``: points held at ``J_A = 0`` (an active piece
+        at the apex of its cone, where ``|J_A|`` has no gradient); ``curv``: :func:`curvature`'s
+        rank-one terms at ``z`` (the last solve's multipliers times the pieces' Hessians), added
+        to the objective as ``1/2 sum_l kappa_l (t_l^T (G x + y0 - z))^2`` (a Newton step of the
+        SQP; ``None``: the linearisation alone). The rows of the system: the pieces' gradients,
+        ``J_A = 0`` at ``fix`` and the curvature's directions, whose multipliers ``w_l = kappa_l
+        t_l^T (G x + y0 - z)`` put ``1 / kappa_l`` on the Schur complement's diagonal.
+        Returns ``(x (2 nc,), nu (na,), mu (len(fix), 2))`` (``mu``: the multipliers of ``J_A =
+        0``) or ``None`` (a singular Schur complement)."""
         nc = self.nc
         pi, pj = np.nonzero(act)
         na = len(pi)
         if na == 0:
-            return xu.copy(), np.zeros(0)
-        g = n[pi, pj]                                                   # (na, 4)
-        k = cols.shape[1]
-        V = np.einsum("ar,arc->ac", g, vals[pi])                       # a piece's row: sum_r g_r G[4 i + r]
-        ptr = np.arange(0, na * k + 1, k)
+            return xu.copy(), np.zeros(0), np.zeros((0, 2))
+        fix = np.zeros(0, np.int64) if fix is None else fix
+        nf = len(fix)
+        e = np.zeros((2 * nf, 4))
+        e[:nf, 2] = e[nf:, 3] = 1.0
+        rows_i, g = [pi, fix, fix], [n[pi, pj], e]
+        h = [np.einsum("ak,ak->a", n[pi, pj], z[pi] - y0[pi]) - c[pi, pj], -y0[fix, 2], -y0[fix, 3]]
+        nl = 0
+        if curv is not None:
+            ci, ct, kap = curv
+            nl = len(ci)
+            rows_i.append(ci)
+            g.append(ct)
+            h.append(np.einsum("ak,ak->a", ct, z[ci] - y0[ci]))
+        rows_i, g, h = np.concatenate(rows_i), np.concatenate(g), np.concatenate(h)
+        nr, k = len(rows_i), cols.shape[1]
+        V = np.einsum("ar,arc->ac", g, vals[rows_i])                   # a row: sum_r g_r G[4 i + r]
+        ptr = np.arange(0, nr * k + 1, k)
         # (sparse products: single-threaded, where a threaded BLAS on these small blocks competes with torch)
-        Nu = sp.csr_matrix((V[:, :k].ravel(), cols[pi].ravel(), ptr), shape=(na, nc))
-        Nv = sp.csr_matrix((V[:, k:].ravel(), cols[pi].ravel(), ptr), shape=(na, nc))
-        h = np.einsum("ak,ak->a", g, z[pi] - y0[pi]) - c[pi, pj]
+        Nu = sp.csr_matrix((V[:, :k].ravel(), cols[rows_i].ravel(), ptr), shape=(nr, nc))
+        Nv = sp.csr_matrix((V[:, k:].ravel(), cols[rows_i].ravel(), ptr), shape=(nr, nc))
         if self.Winv is not None:                                       # W^-1 N^T (W symmetric)
             Yu, Yv = (Nu @ self.Winv).T, (Nv @ self.Winv).T
         else:
             Y = self._solve(np.concatenate([Nu.T.toarray(), Nv.T.toarray()], 1))
-            Yu, Yv = Y[:, :na], Y[:, na:]
+            Yu, Yv = Y[:, :nr], Y[:, nr:]
         Sc = Nu @ Yu + Nv @ Yv
         Sc = 0.5 * (Sc + Sc.T)
-        Sc[np.diag_indices(na)] += 1e-12 * max(float(np.trace(Sc)) / na, 1e-300)
+        Sc[np.diag_indices(nr)] += 1e-12 * max(float(np.trace(Sc)) / nr, 1e-300)
+        if nl:
+            Sc[np.arange(nr - nl, nr), np.arange(nr - nl, nr)] += 1.0 / kap
         Lc, info = lapack.dpotrf(Sc, lower=1, clean=0)
         if info != 0:
             return None
         nu = lapack.dpotrs(Lc, Nu @ xu[:nc] + Nv @ xu[nc:] - h, lower=1)[0]
-        return xu - np.concatenate([Yu @ nu, Yv @ nu]), nu
+        return xu - np.concatenate([Yu @ nu, Yv @ nu]), nu[:na], nu[na:na + 2 * nf].reshape(2, nf).T
 
     def apply(self, solver: Any, which: np.ndarray, D: dict, xu: list, z: Any, u: Any, rho: np.ndarray,
               points: Any, res: dict, done: np.ndarray, polished: np.ndarray, it: int) -> None:
@@ -190,8 +255,11 @@ class Polish:
         round, the linearisation does not contract, more than :data:`_POLISH_UNSETTLED` of the pieces are wrong from the second
         solve on or more than all of them at the first (:data:`_FIRST_UNSETTLED`), more than
         ``max_pieces`` pieces at the start (:meth:`apply` passes :data:`_MAX_PIECES` or, after the
-        first iteration, :data:`_FIRST_ITERATION_PIECES`), an active piece at ``J_A =
-        0``, more active pieces than the ``2 nc`` variables, or ``rounds``)."""
+        first iteration, :data:`_FIRST_ITERATION_PIECES`), more active pieces than the ``2 nc``
+        variables, or ``rounds``). From the second solve on, the pieces' curvature weighted by the
+        last multipliers enters (:data:`_CURVATURE`); a point on an active piece at ``J_A = 0``
+        is held there and leaves along the multiplier of ``J_A = 0`` when that exceeds its
+        pieces' (:data:`_APEX`)."""
         S, m, nc = solver.settings, len(z), self.nc
         if not self.ok or mb == 0:
             return None
@@ -207,6 +275,7 @@ class Polish:
             log.debug("polish: %d pieces on the boundary (more than %d)", int(act.sum()), max_pieces)
             return None
         prev = prev_step = math.inf
+        curv = None
         for r in range(rounds):
             if int(act.sum()) > 2 * nc:
                 # more active pieces than variables: their rows are dependent, the Schur complement
@@ -214,24 +283,32 @@ class Polish:
                 # the bound: 0.16 s a solve on a 7 x 7 grid); left to the iterations
                 log.debug("polish: %d pieces for %d variables", int(act.sum()), 2 * nc)
                 return None
-            if (act.any(1) & apex).any():      # J_A = 0 on an active piece: no gradient, leave it to the iterations
+            fix = np.flatnonzero(act.any(1) & apex) if _APEX else np.zeros(0, np.int64)
+            if not _APEX and (act.any(1) & apex).any():   # J_A = 0 on an active piece: no gradient
                 log.debug("polish: an active piece at J_A = 0")
                 return None
-            out = self.kkt(cols, vals, y0, xu, z, act, c, n)
+            out = self.kkt(cols, vals, y0, xu, z, act, c, n, fix, curv)
             if out is None:
                 log.debug("polish: singular Schur complement")
                 return None
-            x, nu = out
+            x, nu, mu = out
+            nu_pt = np.zeros((m, 2))
+            nu_pt[np.nonzero(act)] = np.maximum(nu, 0.0)
+            small = 1e-9 * max(float(np.abs(nu).max()) if nu.size else 0.0, 1e-300)
+            # an apex point whose J_A = 0 needs more than its pieces' multipliers (outside the dual cone)
+            mun = np.hypot(mu[:, 0], mu[:, 1])
+            leave = mun > nu_pt[fix].sum(1) + small
             y = np.einsum("irc,ic->ir", vals, np.concatenate([x[:nc][cols], x[nc:][cols]], 1)) + y0
-            neg = nu < -1e-9 * max(float(np.abs(nu).max()) if nu.size else 0.0, 1e-300)
+            neg = nu < -small
             viol = frame_violation(y, solver.kind, solver.K, solver.delta)
             bad = (viol > 0.5 * tol) & real
             pi, pj = np.nonzero(act)
             step = float(np.abs(y[pi] - z[pi]).max()) if pi.size else 0.0
-            settled = not neg.any() and not bad.any()
+            settled = not neg.any() and not bad.any() and not leave.any()
             if settled and step <= S.eps_prim:
                 lam = np.zeros((m, 4))
                 np.add.at(lam, pi, nu[:, None] * n[pi, pj])
+                lam[fix, 2:] += mu
                 return x, project_frame_set(y, kind, K_in, d_in), lam
             worst = float(viol[:mb].max())
             log.debug("polish: %d pieces, %d negative, %d points violated (max %.3g), step %.3g",
@@ -244,7 +321,7 @@ class Polish:
                 # the boundaries times the multipliers is not small against W): leave it to the iterations
                 log.debug("polish: the linearisation does not contract")
                 return None
-            wrong = int(neg.sum()) + int(bad.sum())
+            wrong = int(neg.sum()) + int(bad.sum()) + int(leave.sum())
             if (r >= 1 and wrong > _POLISH_UNSETTLED * pi.size) or \
                     (r == 0 and pi.size >= _FIRST_PIECES and wrong > _FIRST_UNSETTLED * pi.size):
                 # a second linearisation that still has most pieces wrong, or a first with more wrong
@@ -266,6 +343,10 @@ class Polish:
                 act[pi[j], pj[j]] = False
             act |= (pieces(y, kind, K_in, d_in)[0] > 0) & bad[:, None]   # violated points enter
             z = project_frame_set(y, kind, K_in, d_in)
+            if leave.any():   # off the apex, along the multiplier of J_A = 0
+                log.debug("polish: %d points leave J_A = 0", int(leave.sum()))
+                z[fix[leave], 2:] = 1e-6 * mu[leave] / mun[leave, None]
             c, n, apex = pieces(z, kind, K_in, d_in)
+            curv = curvature(z, kind, nu_pt) if _CURVATURE else None
         log.debug("polish: no answer in %d rounds", rounds)
         return None
