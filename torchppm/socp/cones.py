@@ -267,12 +267,38 @@ def project_frame_set(y: Array, kind: str, K: float, delta: float) -> Array:
     True
     """
     xp = ops(y)
+    if xp.name == "numpy" and y.size:
+        # the points inside their set are returned as they are: only the others are projected
+        # (the same operations on fewer entries; inside the ADMM iterations most points are inside)
+        flat = y.reshape(-1, 4)
+        out = ~_inside(flat, kind, float(K), float(delta))
+        res = flat.copy()
+        if out.any():
+            i = np.flatnonzero(out)
+            res[i] = _project(xp, flat[i], kind, float(K), float(delta))
+        return res.reshape(y.shape)
+    return _project(xp, y, kind, float(K), float(delta))
+
+
+def _inside(y: np.ndarray, kind: str, K: float, delta: float) -> np.ndarray:
+    """Per row of ``y: (n, 4)`` whether :func:`_project` leaves it as it is (the tests of
+    :func:`_iso` and :func:`_conf` that keep a point)."""
+    a, r = y[:, 0], np.hypot(y[:, 2], y[:, 3])
+    if kind == "iso":
+        tol = _TOL * max(1.0, K)
+        return (np.hypot(a, y[:, 1]) + r <= K + tol) & (a - r >= 1.0 / K - tol)
+    kk = (K - 1.0) / (K + 1.0)
+    return (r <= kk * a) & (r <= a - delta)
+
+
+def _project(xp: Ops, y: Array, kind: str, K: float, delta: float) -> Array:
+    """:func:`project_frame_set` on every row of ``y: (..., 4)``."""
     a, b, A1, A2 = y[..., 0], y[..., 1], y[..., 2], y[..., 3]
     r = xp.hypot(A1, A2)
     if kind == "iso":
-        a_, b_, r_ = _iso(xp, a, b, r, float(K))
+        a_, b_, r_ = _iso(xp, a, b, r, K)
     else:
-        a_, b_, r_ = _conf(xp, a, b, r, float(K), float(delta))
+        a_, b_, r_ = _conf(xp, a, b, r, K, delta)
     f = r_ / xp.clip(r, 1e-300)     # J_A's direction kept (rho = 0 stays 0)
     return xp.stack([a_, b_, A1 * f, A2 * f], -1)
 
