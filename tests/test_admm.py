@@ -40,6 +40,25 @@ def _problem(kind, seed, m=40, scale=0.3):
 
 # ---------------------------------------------------------------------- cone projections
 @pytest.mark.parametrize("kind", ["iso", "conf"])
+def test_frame_projection_of_the_outside_points_only_is_the_projection_of_all(kind):
+    """The numpy path projects only the points outside their set (the rest returned as they
+    are): bitwise what the projection of every point gives, and the torch path's answer."""
+    from torchppm.socp.cones import _project, ops, project_frame_set
+
+    rng = np.random.default_rng(2)
+    y = rng.normal(size=(3, 300, 4)) * rng.choice([0.01, 0.3, 1.0, 3.0], size=(3, 300, 1)) + np.array([1.0, 0, 0, 0])
+    y[0, :40, 2:] = 0.0   # J_A = 0
+    for K in (1.05, 2.0, 3.0):
+        part = project_frame_set(y, kind, K, 0.1)
+        full = _project(ops(y), y, kind, K, 0.1)
+        assert np.array_equal(part, full)
+        t = project_frame_set(torch.from_numpy(y), kind, K, 0.1).numpy()
+        assert np.allclose(part, t, rtol=0.0, atol=1e-12)
+        moved = ~(part == y).all(-1)
+        assert 0 < moved.sum() < moved.size   # some points inside, some outside
+
+
+@pytest.mark.parametrize("kind", ["iso", "conf"])
 @pytest.mark.parametrize("K", [1.0, 1.7, 3.0])
 def test_cone_projection_matches_cvxpy(kind, K):
     cp = pytest.importorskip("cvxpy")
