@@ -317,7 +317,7 @@ def test_polish_holds_an_apex_point_and_finishes(monkeypatch):
     assert float((_f(basis, q.theta) - _f(basis, ref.theta)).abs().max()) < 2e-4
 
 
-def test_polish_lets_a_point_leave_the_apex(caplog):
+def test_polish_lets_a_point_leave_the_apex(caplog, monkeypatch):
     """An apex point whose ``J_A = 0`` rows need a multiplier larger than its pieces' (outside the
     dual cone of ``|J_A|``) leaves along it; the polish then finishes at the optimum."""
     import logging
@@ -332,6 +332,14 @@ def test_polish_lets_a_point_leave_the_apex(caplog):
     assert r.ok and r.polished and r.violation <= 1e-6 * 2.0
     assert float((_f(basis, r.theta) - _f(basis, ref.theta)).abs().max()) < 1e-4
     assert ref.objective <= r.objective <= ref.objective * (1 + 1e-3)
+    # the same polish through the band factor of W instead of its dense inverse (bases of more
+    # than _DENSE_INVERSE functions), with its curvature and apex rows
+    import torchppm.socp.polish as P
+
+    monkeypatch.setattr(P, "_DENSE_INVERSE", 0)
+    b = ProjectionADMM(proj.socp.param, proj.gram, "iso", proj.socp.K, proj.delta).solve([pts], [frames], [th])[0]
+    assert b.polished and b.iterations == r.iterations
+    assert torch.allclose(b.theta, r.theta, rtol=0.0, atol=1e-9)
 
 
 def _polish_rounds(caplog):
