@@ -80,6 +80,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Any, List, Optional, Sequence
 
@@ -89,7 +90,7 @@ import torch
 
 from .._checks import check_bool, check_choice, check_int, check_number
 from .assembly import constraint_violation, similarity_at
-from .admm_parts import Anderson, XUpdate, assemble, host, torch_csr, warm_start, x_matrix
+from .admm_parts import Anderson, XUpdate, assemble, host, warm_start, x_matrix
 from .polish import Polish
 from .cones import frame_violation, from_frame, ops, project_frame_set
 from .objective import Parametrisation
@@ -461,4 +462,8 @@ class ProjectionADMM:
 
 def _torch_csr(A: sp.csr_matrix, device: torch.device) -> torch.Tensor:
     """A scipy CSR matrix as a torch sparse CSR tensor on ``device``."""
-    return torch_csr(A.indptr, A.indices, A.data, A.shape, device)
+    with warnings.catch_warnings():   # "sparse CSR support is in beta": mv / mm are all we use
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(torch.from_numpy(A.indptr.astype(np.int64)),
+                                       torch.from_numpy(A.indices.astype(np.int64)), torch.from_numpy(A.data),
+                                       size=A.shape, device=device, check_invariants=False)

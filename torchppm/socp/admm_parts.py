@@ -17,7 +17,6 @@ acceleration.
 from __future__ import annotations
 
 import logging
-import warnings
 from typing import Any, Optional, Sequence
 
 import numpy as np
@@ -28,7 +27,7 @@ from scipy.linalg import lapack
 from .cones import ops, project_frame_set, to_frame
 from .problem import PreparedPoints
 
-__all__ = ["assemble", "warm_start", "x_matrix", "XUpdate", "Anderson", "host", "torch_csr"]
+__all__ = ["assemble", "warm_start", "x_matrix", "XUpdate", "Anderson", "host"]
 
 log = logging.getLogger(__name__)
 
@@ -43,22 +42,6 @@ def host(a: Any) -> np.ndarray:
     [1.0, 1.0]
     """
     return a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else np.asarray(a)
-
-
-def torch_csr(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, shape: tuple, device: Any = None) -> torch.Tensor:
-    """A torch sparse CSR tensor of the CSR arrays ``indptr (rows + 1,)``, ``indices``, ``data``
-    (``nnz``) on ``device`` (CPU by default; host arrays are shared, not copied, where they can be).
-
-    >>> A = torch_csr(np.array([0, 1, 2]), np.array([1, 0]), np.array([2.0, 3.0]), (2, 2))
-    >>> A.to_dense().tolist()
-    [[0.0, 2.0], [3.0, 0.0]]
-    """
-    with warnings.catch_warnings():   # "sparse CSR support is in beta": mv / mm are all we use
-        warnings.simplefilter("ignore", UserWarning)
-        return torch.sparse_csr_tensor(torch.from_numpy(np.asarray(indptr, np.int64)),
-                                       torch.from_numpy(np.asarray(indices, np.int64)),
-                                       torch.from_numpy(np.ascontiguousarray(data)),
-                                       size=tuple(shape), device=device, check_invariants=False)
 
 
 def _match(old: torch.Tensor, new: torch.Tensor):

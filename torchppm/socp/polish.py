@@ -16,10 +16,9 @@ from typing import Any, Optional
 
 import numpy as np
 import scipy.sparse as sp
-import torch
 from scipy.linalg import lapack
 
-from .admm_parts import _BAND_FRACTION, XUpdate, torch_csr
+from .admm_parts import _BAND_FRACTION, XUpdate
 from .cones import frame_violation, project_frame_set
 
 __all__ = ["Polish", "pieces"]
@@ -157,7 +156,6 @@ class Polish:
         # (C order: scipy's sparse-times-dense product copies a Fortran-ordered operand, 1 MB per
         # product at nc = 361)
         self.Winv = np.ascontiguousarray(self._solve(np.eye(nc))) if self.ok and nc <= _DENSE_INVERSE else None
-        self._Winv_t = None if self.Winv is None else torch.from_numpy(self.Winv)
 
     def unconstrained(self, r: np.ndarray) -> np.ndarray:
         """``W^-1 r`` for ``r: (2, nc)`` -> ``(2 nc,)`` (``u`` then ``v``)."""
@@ -204,24 +202,15 @@ class Polish:
         nr, k = len(rows_i), cols.shape[1]
         V = np.einsum("ar,arc->ac", g, vals[rows_i])                   # a row: sum_r g_r G[4 i + r]
         ptr = np.arange(0, nr * k + 1, k)
-        C = cols[rows_i].ravel()
-        if self.Winv is not None:
-            # W^-1 N^T (W symmetric) and N W^-1 N^T by torch's sparse products (MKL; the same numbers
-            # as scipy's, 0.59 against 0.91 ms at 140 rows, 0.76 against 1.76 at 240)
-            Nu, Nv = (torch_csr(ptr, C, V[:, j].ravel(), (nr, nc)) for j in (slice(0, k), slice(k, 2 * k)))
-            Pu, Pv = Nu @ self._Winv_t, Nv @ self._Winv_t
-            Sc = (Nu @ Pu.T + Nv @ Pv.T).numpy()
-            Yu, Yv = Pu.numpy().T, Pv.numpy().T
-            xt = torch.from_numpy(xu)[:, None]   # (a product with a matrix: scipy's summation order, as mm)
-            Nxu = (Nu @ xt[:nc] + Nv @ xt[nc:]).numpy()[:, 0]
+        # (sparse products: single-threaded, where a threaded BLAS on these small blocks competes with torch)
+        Nu = sp.csr_matrix((V[:, :k].ravel(), cols[rows_i].ravel(), ptr), shape=(nr, nc))
+        Nv = sp.csr_matrix((V[:, k:].ravel(), cols[rows_i].ravel(), ptr), shape=(nr, nc))
+        if self.Winv is not None:                                       # W^-1 N^T (W symmetric)
+            Yu, Yv = (Nu @ self.Winv).T, (Nv @ self.Winv).T
         else:
-            # (sparse products: single-threaded, where a threaded BLAS on these small blocks competes with torch)
-            Nu = sp.csr_matrix((V[:, :k].ravel(), C, ptr), shape=(nr, nc))
-            Nv = sp.csr_matrix((V[:, k:].ravel(), C, ptr), shape=(nr, nc))
             Y = self._solve(np.concatenate([Nu.T.toarray(), Nv.T.toarray()], 1))
             Yu, Yv = Y[:, :nr], Y[:, nr:]
-            Sc = Nu @ Yu + Nv @ Yv
-            Nxu = Nu @ xu[:nc] + Nv @ xu[nc:]
+        Sc = Nu @ Yu + Nv @ Yv
         Sc = 0.5 * (Sc + Sc.T)
         Sc[np.diag_indices(nr)] += 1e-12 * max(float(np.trace(Sc)) / nr, 1e-300)
         if nl:
@@ -229,7 +218,7 @@ class Polish:
         Lc, info = lapack.dpotrf(Sc, lower=1, clean=0)
         if info != 0:
             return None
-        nu = lapack.dpotrs(Lc, Nxu - h, lower=1)[0]
+        nu = lapack.dpotrs(Lc, Nu @ xu[:nc] + Nv @ xu[nc:] - h, lower=1)[0]
         return xu - np.concatenate([Yu @ nu, Yv @ nu]), nu[:na], nu[na:na + 2 * nf].reshape(2, nf).T
 
     def apply(self, solver: Any, which: np.ndarray, D: dict, xu: list, z: Any, u: Any, rho: np.ndarray,
