@@ -153,11 +153,24 @@ def _closest(xp: Ops, a, b, r, A, B, R, feasible):
     return xp.argmin_take(xp.where(feasible, dist, math.inf), A, B, R)
 
 
+def _iso_keeps(a, r, s, K: float):
+    """The tests of :func:`_iso` that keep ``(alpha, rho)`` as it is, at ``s = |(alpha, beta)|``:
+    within ``s + rho <= K`` and within ``alpha - rho >= 1/K`` (to the projection's tolerance)."""
+    tol = _TOL * max(1.0, K)
+    return s + r <= K + tol, a - r >= 1.0 / K - tol
+
+
+def _conf_inside(a, r, K: float, delta: float):
+    """Whether ``(alpha, rho)`` lies in the set of :func:`_conf` (which then keeps it)."""
+    kk = (K - 1.0) / (K + 1.0)
+    return (r <= kk * a) & (r <= a - delta)
+
+
 def _conf(xp: Ops, a, b, r, K: float, delta: float):
     """Projection of ``(alpha, rho)`` onto ``{0 <= rho <= kk alpha, rho <= alpha - delta}`` (28a, b)."""
     kk = (K - 1.0) / (K + 1.0)
     a1 = delta / (1.0 - kk)                                   # where the two lines meet
-    inside = (r <= kk * a) & (r <= a - delta)
+    inside = _conf_inside(a, r, K, delta)
     # the ray rho = 0 (alpha >= delta), the segment rho = alpha - delta (delta <= alpha <= a1),
     # the ray rho = kk alpha (alpha >= a1): every piece is feasible, the closest wins
     A = xp.stack([xp.clip(a, delta), xp.clip(delta + 0.5 * (a - delta + r), delta, a1),
@@ -228,7 +241,7 @@ def _iso(xp: Ops, a, b, r, K: float):
     iK = 1.0 / K
     tol = _TOL * max(1.0, K)
     s = xp.hypot(a, b)
-    keep_a, keep_b = s + r <= K + tol, a - r >= iK - tol
+    keep_a, keep_b = _iso_keeps(a, r, s, K)
     # P_A: the triangle {s + rho <= K, s, rho >= 0} in (s, rho), the direction of (alpha, beta) kept
     s1 = xp.clip((s - r + K) * 0.5, 0.0, K)
     f1 = s1 / xp.clip(s, 1e-300)
@@ -285,10 +298,9 @@ def _inside(y: np.ndarray, kind: str, K: float, delta: float) -> np.ndarray:
     :func:`_iso` and :func:`_conf` that keep a point)."""
     a, r = y[:, 0], np.hypot(y[:, 2], y[:, 3])
     if kind == "iso":
-        tol = _TOL * max(1.0, K)
-        return (np.hypot(a, y[:, 1]) + r <= K + tol) & (a - r >= 1.0 / K - tol)
-    kk = (K - 1.0) / (K + 1.0)
-    return (r <= kk * a) & (r <= a - delta)
+        keep_a, keep_b = _iso_keeps(a, r, np.hypot(a, y[:, 1]), K)
+        return keep_a & keep_b
+    return _conf_inside(a, r, K, delta)
 
 
 def _project(xp: Ops, y: Array, kind: str, K: float, delta: float) -> Array:
