@@ -5,7 +5,9 @@ level) the registration runs with ``K`` and with ``K=None`` (unconstrained: no p
 certificate guarantee) in this process, alternating, ``--repeats`` times; one JSON line per
 case: the median wall and process-CPU seconds of both, ``time_ratio_vs_unconstrained`` (wall)
 and ``cpu_ratio_vs_unconstrained``, EPE against the known displacement, folds, the certified
-``k_max``, iterations and projections of the bounded run, and the machine::
+``k_max``, iterations and projections of the bounded run, where each run's time went
+(``bounded_timing``, ``unconstrained_timing``: per level steps, seconds and the bound's share,
+:meth:`~torchppm.registration.result.RegistrationResult.timing`), and the machine::
 
     .venv/bin/python benchmarks/bound_cost.py
     .venv/bin/python benchmarks/bound_cost.py --cases misaligned:1.2 swirl:2 --repeats 3
@@ -108,7 +110,7 @@ def run_case(pair: str, K: float, repeats: int = 2) -> Dict[str, Any]:
         rec.update({f"{name}_seconds": round(wall, 4), f"{name}_cpu_seconds": round(cpu, 4),
                     f"{name}_epe_mean_px": round(R.endpoint_error(r.displacement, gt, mask)["epe_mean_px"], 4),
                     f"{name}_folds": int(qc_report(r.displacement).as_dict()["folds"]),
-                    f"{name}_iterations": r.info["iterations"]})
+                    f"{name}_iterations": r.info["iterations"], f"{name}_timing": r.info["timing"]})
     b = runs["bounded"][-1][0].info
     rec.update(k_max=b["k_max"], certified=b["certified"], projections=b["projections"], checks=b["checks"],
                time_ratio_vs_unconstrained=round(rec["bounded_seconds"] / rec["unconstrained_seconds"], 3),
@@ -120,7 +122,8 @@ def run_case(pair: str, K: float, repeats: int = 2) -> Dict[str, Any]:
 def run_generated(K: float, repeats: int = 2, n: int = 12, size: int = 256) -> Dict[str, Any]:
     """One record for ``n`` generated pairs (see the module doc) registered with the bound ``K``
     and without it (NCC, the defaults of :func:`benchmarks.registration.run_torchppm`), each
-    pair ``repeats`` times alternating: sums of the per-pair median seconds, mean EPE, folds."""
+    pair ``repeats`` times alternating: sums of the per-pair median seconds, mean EPE, folds, and
+    the seconds of the bound (projections and checks) summed over the pairs' last runs."""
     from torchppm.batch.manifest import read_manifest
     from torchppm.images import read_image
     from torchppm.qc import qc_report
@@ -144,7 +147,8 @@ def run_generated(K: float, repeats: int = 2, n: int = 12, size: int = 256) -> D
                 per[name].append((statistics.median(x[1] for x in rs), statistics.median(x[2] for x in rs),
                                   R.endpoint_error(r.displacement, gt, mask)["epe_mean_px"],
                                   int(qc_report(r.displacement).as_dict()["folds"]),
-                                  r.info.get("k_max"), bool(r.info.get("certified"))))
+                                  r.info.get("k_max"), bool(r.info.get("certified")),
+                                  sum(lv["bound_seconds"] for lv in r.info["timing"]["levels"])))
     rec: Dict[str, Any] = {"bench": "bound_cost", "pair": GENERATED, "pairs": n, "size": size, "warp_K": 5.0,
                            "K": K, "repeats": repeats}
     for name, rows in per.items():
@@ -152,6 +156,7 @@ def run_generated(K: float, repeats: int = 2, n: int = 12, size: int = 256) -> D
                     f"{name}_cpu_seconds": round(sum(x[1] for x in rows), 4),
                     f"{name}_epe_mean_px": round(statistics.mean(x[2] for x in rows), 4),
                     f"{name}_folds": sum(x[3] for x in rows),
+                    f"{name}_bound_seconds": round(sum(x[6] for x in rows), 4),   # (of the last runs)
                     f"{name}_seconds_per_pair": [round(x[0], 3) for x in rows],
                     f"{name}_epe_per_pair": [round(x[2], 4) for x in rows]})
     rec.update(k_max=max(x[4] for x in per["bounded"]), certified=all(x[5] for x in per["bounded"]),

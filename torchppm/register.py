@@ -290,6 +290,7 @@ class Registration:
         # sub-sampled: the full loss of the map before the step every ``eval_every`` iterations
         # decides the best iterate and convergence (before the step, as the full path does)
         evaluate = sub is None or self._it % self.eval_every == 0
+        bound0 = [0.0] * self.B if self.projection is None else list(self.projection.seconds)
         lv, reps = step_items(self, sub, evaluate)
         end_converged(self, lv, reps, sub)
         sync_map(self)
@@ -297,6 +298,8 @@ class Registration:
         rec = {
             "level": self.level, "iteration": self._it, "loss": lv,
             "seconds": time.perf_counter() - t0,
+            "bound_seconds": [0.0] * self.B if self.projection is None else
+            [s - s0 for s, s0 in zip(self.projection.seconds, bound0)],
             "active_set": [] if self.projection is None else self.projection.active_sizes(),
             "projected": [bool(r is not None and r.status != "skipped") for r in reps],
             "max_distortion": [None if r is None else r.max_distortion_after for r in reps],

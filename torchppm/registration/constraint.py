@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import threading
+import time
 from typing import Any, List, Optional, Tuple
 
 import numpy as np
@@ -73,6 +74,8 @@ class LevelProjection:
         #: per pair: the last checked map and its max distortion on ``Z`` (the skip test's origin)
         self._checked: List[Optional[Tuple[torch.Tensor, float]]] = [None] * theta.shape[0]
         self.bound_skips = 0
+        #: per pair: wall seconds spent in :meth:`project` and :meth:`feasible` (the bound's cost)
+        self.seconds = [0.0] * theta.shape[0]
 
     def project(self, b: int, theta: torch.Tensor, slack: float = 0.0,
                 exact: bool = True) -> Tuple[Optional[torch.Tensor], Any]:
@@ -81,6 +84,13 @@ class LevelProjection:
         :class:`~torchppm.projection.ProjectionReport`; ``slack > 0``: an intermediate
         projection, within ``K (1 + slack)``, ``exact=False``: capped (:meth:`Projector.project
         <torchppm.projection.Projector.project>`; not with hard landmarks)."""
+        t0 = time.perf_counter()
+        try:
+            return self._project(b, theta, slack, exact)
+        finally:
+            self.seconds[b] += time.perf_counter() - t0
+
+    def _project(self, b: int, theta: torch.Tensor, slack: float, exact: bool) -> Tuple[Optional[torch.Tensor], Any]:
         theta = theta.detach().cpu()
         bound = None if self.handles is not None else self._proved(b, theta)
         if bound is not None:
@@ -118,12 +128,14 @@ class LevelProjection:
         """
         if self.handles is not None:
             raise ValueError("feasible: the projection has hard landmarks; use project")
+        t0 = time.perf_counter()
         theta = theta.detach().cpu()
-        if self._proved(b, theta) is not None:
-            return True
-        ok, worst = self.projector.check(theta, self.states[b])
-        if ok:
-            self._checked[b] = (theta.to(torch.float64).clone(), worst)
+        ok = self._proved(b, theta) is not None
+        if not ok:
+            ok, worst = self.projector.check(theta, self.states[b])
+            if ok:
+                self._checked[b] = (theta.to(torch.float64).clone(), worst)
+        self.seconds[b] += time.perf_counter() - t0
         return ok
 
     def _proved(self, b: int, theta: torch.Tensor) -> Optional[float]:

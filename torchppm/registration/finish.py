@@ -56,10 +56,12 @@ def assemble_result(reg: Any) -> RegistrationResult:
         kw["delta"] = reg.delta
     kw.update(reg.certify_kwargs)
     K = kw.pop("K", reg.K)
+    t0 = time.perf_counter()
     if reg.K is None:
         certs = certify_batch(pmap, reg.domain, K=10.0 if K is None else K, **kw)
     else:
         certs = certify_batch(pmap, reg.domain, K=K, tight=True, **kw)
+    cert_seconds = time.perf_counter() - t0
     # distortions of the physical map, like the certificates (det J and folds do not depend on it)
     qcs = [qc_report(disp[b].cpu(), spacing=reg.domain.spacing) for b in range(reg.B)]
     moved = disp.flatten(1).abs().amax(1)
@@ -79,4 +81,4 @@ def assemble_result(reg: Any) -> RegistrationResult:
     return RegistrationResult(map=pmap, warped=warped, displacement=disp, certificates=certs, qcs=qcs,
                               history=reg.history, seconds=time.perf_counter() - reg._t0,
                               settings=reg.settings, statuses=statuses, affine=reg.start_affine,
-                              landmarks=lms)
+                              landmarks=lms, certificate_seconds=cert_seconds)

@@ -28,8 +28,10 @@ class RegistrationResult:
             physical units, like the certificates); ``qcs`` has all.
         history: per iteration: level, iteration, loss per item, seconds, active-set size,
             ``projected`` and ``max_distortion`` on ``Z`` per item (``None`` on the free steps
-            between checks, :data:`~torchppm.registration.levels.PROJECT_EVERY`).
-        seconds: wall time of the whole registration.
+            between checks, :data:`~torchppm.registration.levels.PROJECT_EVERY`), and
+            ``bound_seconds`` per item (the step's wall time in projections and bound checks).
+        seconds: wall time of the whole registration; certificate_seconds: of its final
+            certificates (:meth:`timing` has the breakdown).
         settings: the arguments of the run.
         statuses: per map, how the run ended: ``"converged"`` (the finest level's loss
             stopped improving), ``"max_iter"`` (it was still improving when ``max_iter`` ran
@@ -56,6 +58,7 @@ class RegistrationResult:
     #: landmarks: per map the target registration errors (px) before and after, or ``None``
     landmarks: Optional[Dict[str, Any]] = None
     statuses: List[str] = field(default_factory=list)
+    certificate_seconds: float = 0.0
 
     @property
     def status(self) -> Optional[str]:
@@ -72,14 +75,42 @@ class RegistrationResult:
         """The quality report of the first (or only) map's displacement."""
         return self.qcs[0]
 
+    def timing(self) -> Dict[str, Any]:
+        """Where the wall time went: per level (in order) its ``steps`` (iterations), their
+        ``seconds``, of those the ``bound_seconds`` (projections onto the certified-distortion
+        set and bound checks, all pairs) and the ``projections`` that ran a cone program (over
+        the pairs); ``certificate_seconds`` of the final certificates; ``other_seconds`` the rest
+        (set-up, pyramids, level changes, warping, QC).
+
+        >>> from torchppm.register import register
+        >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+        >>> t = register(img, img.roll(1, -1), metric="ssd", grid=5, levels=2, max_iter=4).timing()
+        >>> [lv["level"] for lv in t["levels"]], sorted(t["levels"][0])
+        ([0, 1], ['bound_seconds', 'level', 'projections', 'seconds', 'steps'])
+        """
+        levels: List[Dict[str, Any]] = []
+        for rec in self.history:
+            if not levels or levels[-1]["level"] != rec["level"]:
+                levels.append({"level": rec["level"], "steps": 0, "seconds": 0.0, "bound_seconds": 0.0,
+                               "projections": 0})
+            lv = levels[-1]
+            lv["steps"] += 1
+            lv["seconds"] += rec["seconds"]
+            lv["bound_seconds"] += sum(rec.get("bound_seconds", ()))
+            lv["projections"] += sum(rec["projected"])
+        steps = sum(lv["seconds"] for lv in levels)
+        return {"levels": levels, "certificate_seconds": self.certificate_seconds,
+                "other_seconds": max(0.0, self.seconds - steps - self.certificate_seconds)}
+
     def report(self) -> Dict[str, Any]:
         """JSON-safe summary (:func:`torchppm._json.to_jsonable`, non-finite -> ``None``):
-        settings, certificates, QC, timings."""
+        settings, certificates, QC, timings (:meth:`timing`)."""
         return to_jsonable({
             "settings": self.settings,
             "status": self.status,
             "statuses": list(self.statuses),
             "seconds": self.seconds,
+            "timing": self.timing(),
             "iterations": len(self.history),
             "certificates": [c.as_dict() for c in self.certificates],
             "qc": [q.as_dict() for q in self.qcs],
