@@ -57,6 +57,11 @@ def _match(old: torch.Tensor, new: torch.Tensor):
     return torch.from_numpy(np.nonzero(hit)[0]), torch.from_numpy(order[loc[hit]])
 
 
+def _as_csr(D: Any) -> sp.csr_matrix:
+    """``D`` itself when it is a scipy CSR matrix (the point sets' design rows are), else as one."""
+    return D if sp.isspmatrix_csr(D) else sp.csr_matrix(D)
+
+
 def _ell(Dx: sp.csr_matrix, Dy: sp.csr_matrix, colmap: np.ndarray):
     """The free columns (``colmap``: column -> free index or -1) of two CSR ``(m, p)`` matrices
     as one padded pattern with increasing columns per row: ``idx (m, k)`` and the values of
@@ -252,8 +257,8 @@ def assemble(points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat:
     B = len(points)
     nc = len(solver.fc)
     m = max([len(pp) for pp in points] + [1])
-    ells = [_ell(sp.csr_matrix(pp.Dx), sp.csr_matrix(pp.Dy), solver._colmap) if len(pp) else None
-            for pp in points]
+    csr = [(_as_csr(pp.Dx), _as_csr(pp.Dy)) for pp in points]
+    ells = [_ell(Dx, Dy, solver._colmap) if len(pp) else None for pp, (Dx, Dy) in zip(points, csr)]
     k = max([e[0].shape[1] for e in ells if e is not None] + [1])
     idx = np.zeros((B, m, k), np.int64)
     vx, vy = np.zeros((B, m, k)), np.zeros((B, m, k))
@@ -261,13 +266,13 @@ def assemble(points: Sequence[PreparedPoints], frames: Sequence[Any], theta_hat:
     d = np.tile(np.array([1.0, 0.0]), (B, m, 1))
     rhs = np.zeros((B, 2, nc))
     ths = []
-    for b, (pp, e) in enumerate(zip(points, ells)):
+    for b, (pp, e, (Dx, Dy)) in enumerate(zip(points, ells, csr)):
         mb = len(pp)
         if mb:
             kb = e[0].shape[1]
             idx[b, :mb, :kb], vx[b, :mb, :kb], vy[b, :mb, :kb] = e
             idx[b, :mb, kb:] = e[0][:, -1:]
-            gx, gy = sp.csr_matrix(pp.Dx) @ solver.th0, sp.csr_matrix(pp.Dy) @ solver.th0
+            gx, gy = Dx @ solver.th0, Dy @ solver.th0
             g0[b, :mb] = np.stack([gx[:, 0], gy[:, 0], gx[:, 1], gy[:, 1]], 1)
             d[b, :mb] = host(frames[b]).reshape(mb, 2)
         th = host(theta_hat[b]).astype(np.float64)

@@ -201,10 +201,11 @@ class Polish:
         rows_i, g, h = np.concatenate(rows_i), np.concatenate(g), np.concatenate(h)
         nr, k = len(rows_i), cols.shape[1]
         V = np.einsum("ar,arc->ac", g, vals[rows_i])                   # a row: sum_r g_r G[4 i + r]
-        ptr = np.arange(0, nr * k + 1, k)
+        # (32-bit indices, as scipy keeps them: no check and copy of 64-bit ones per matrix)
+        ptr, ci = np.arange(0, nr * k + 1, k, dtype=np.int32), cols[rows_i].ravel().astype(np.int32)
         # (sparse products: single-threaded, where a threaded BLAS on these small blocks competes with torch)
-        Nu = sp.csr_matrix((V[:, :k].ravel(), cols[rows_i].ravel(), ptr), shape=(nr, nc))
-        Nv = sp.csr_matrix((V[:, k:].ravel(), cols[rows_i].ravel(), ptr), shape=(nr, nc))
+        Nu = sp.csr_matrix((V[:, :k].ravel(), ci, ptr), shape=(nr, nc))
+        Nv = sp.csr_matrix((V[:, k:].ravel(), ci, ptr), shape=(nr, nc))
         if self.Winv is not None:                                       # W^-1 N^T (W symmetric)
             Yu, Yv = (Nu @ self.Winv).T, (Nv @ self.Winv).T
         else:
