@@ -100,6 +100,11 @@ def test_demo_writes_outputs(tmp_path):
         assert (out / name).is_file(), name
     rep = json.loads((out / "report.json").read_text())
     assert "end_point_error_px" in rep and rep["certificates"][0]["locally_injective"] in (True, False)
+    # where the time went: the levels' steps are the report's iterations, within its seconds
+    timing = rep["timing"]
+    assert sum(lv["steps"] for lv in timing["levels"]) == rep["iterations"]
+    spent = sum(lv["seconds"] for lv in timing["levels"]) + timing["certificate_seconds"] + timing["other_seconds"]
+    assert spent == pytest.approx(rep["seconds"], rel=1e-6)
 
 
 def test_deform_writes_outputs_and_strict_json(tmp_path, capsys):
