@@ -42,6 +42,11 @@ def test_register_writes_all_outputs(tmp_path, capsys):
     for name in ("w.png", "r.json", "f.png", "d.npy", "m.pt"):
         assert (out / name).is_file(), name
     rep = json.loads((out / "r.json").read_text())
+    # the summary line: the time, with the bound's and the certificate's shares of the report's timing
+    timing, line = rep["timing"], capsys.readouterr().out.splitlines()[-1]
+    bound = sum(lv["bound_seconds"] for lv in timing["levels"])
+    assert line == (f"time: {rep['seconds']:.2f} s (the bound {bound:.2f} s, "
+                    f"the certificate {timing['certificate_seconds']:.2f} s)")
     cert = rep["certificates"][0]
     assert cert["locally_injective"] is True and cert["k_max"] is not None
     d = np.load(out / "d.npy")

@@ -169,7 +169,11 @@ def exit_status(cert, K_max: Optional[float] = None) -> int:
     return 0 if ok else 1
 
 
-def print_cert(cert, qc=None, seconds=None, status: Optional[str] = None) -> None:
+def print_cert(cert, qc=None, seconds=None, status: Optional[str] = None,
+               timing: Optional[Dict[str, Any]] = None) -> None:
+    """Print the certificate's summary, the registration's status, QC and time (with a
+    registration's ``timing``, :meth:`~torchppm.registration.result.RegistrationResult.timing`:
+    the seconds of the bound and of the certificate within it)."""
     msg = cert.summary()
     if status is not None:
         msg += f"\nregistration: {status}"
@@ -177,6 +181,9 @@ def print_cert(cert, qc=None, seconds=None, status: Optional[str] = None) -> Non
         msg += f"\nQC: folds={qc.folds} min det J={qc.min_det:.4f}"
     if seconds is not None:
         msg += f"\ntime: {seconds:.2f} s"
+        if timing is not None:
+            bound = sum(lv["bound_seconds"] for lv in timing["levels"])
+            msg += f" (the bound {bound:.2f} s, the certificate {timing['certificate_seconds']:.2f} s)"
     print(msg)
 
 

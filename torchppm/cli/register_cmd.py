@@ -69,7 +69,7 @@ def cmd_register(args) -> int:
 
         out.add(args.itk_transform, _itk_writer(res, image_suffix(args.itk_transform), fixed_meta, moving_meta))
     out.commit()
-    print_cert(res.certificate, res.qc, res.seconds, status=res.status)
+    print_cert(res.certificate, res.qc, res.seconds, status=res.status, timing=res.timing())
     return exit_status(res.certificate)
 
 
@@ -114,7 +114,7 @@ def cmd_demo(args) -> int:
     out.add(str(o / "certificate.png"),
             lambda p: certificate_figure(p, res.map, kind=args.kind, image=moving, title=title), "figure")
     written = out.commit()
-    print_cert(res.certificate, res.qc, res.seconds, status=res.status)
+    print_cert(res.certificate, res.qc, res.seconds, status=res.status, timing=res.timing())
     if "end_point_error_px" in extra:
         print(f"mean end-point error vs ground truth: {extra['end_point_error_px']['mean']:.3f} px")
     print("wrote: " + ", ".join(written))
