@@ -44,7 +44,7 @@ def test_timing_adds_up_and_holds_the_projections(swirl, monkeypatch):
     # the bound's seconds hold every solve of the projector (the end of the registration settles
     # nothing here: every level ended on a projected map), and the steps hold the bound's seconds
     bound = sum(lv["bound_seconds"] for lv in levels)
-    inside = sum(s for s, st in solves)
+    inside = sum(s for s, _ in solves)
     assert inside <= bound + 1e-6
     assert bound > 0.0 and inside > 0.0
     assert 0.0 < t["certificate_seconds"] and t["other_seconds"] >= 0.0
