@@ -29,7 +29,7 @@ one after the other, and one JSON line per (pair, method) goes to stdout:
 * torchppm only: ``certified``, ``locally_injective``, ``globally_injective``, ``k_max``
   from the certificate of the returned map; ``timing`` (of the last round): per level its
   steps, seconds and, of those, ``bound_seconds`` (projections and bound checks) and
-  projections, and the final certificate's seconds
+  projections, the affine stage's and the final certificate's seconds
   (:meth:`~torchppm.registration.result.RegistrationResult.timing`).
 * ``machine``: ``cpu_count``, ``torch_threads`` and ``torch_version`` of the run (also
   ``torch_threads`` at the top level); ``settings``: the method's settings.
@@ -201,9 +201,9 @@ def rounded_timing(timing: Dict[str, Any]) -> Dict[str, Any]:
     with its seconds rounded to milliseconds (for the JSON lines).
 
     >>> rounded_timing({"levels": [{"level": 0, "steps": 3, "seconds": 0.12345, "bound_seconds": 0.0,
-    ...                 "projections": 0}], "certificate_seconds": 0.01234, "other_seconds": 0.5})
+    ...                 "projections": 0}], "affine_seconds": 0.0, "certificate_seconds": 0.01234})
     {'levels': [{'level': 0, 'steps': 3, 'seconds': 0.123, 'bound_seconds': 0.0, 'projections': 0}], \
-'certificate_seconds': 0.012, 'other_seconds': 0.5}
+'affine_seconds': 0.0, 'certificate_seconds': 0.012}
     """
     def r(d: Dict[str, Any]) -> Dict[str, Any]:
         return {k: round(v, 3) if isinstance(v, float) else v for k, v in d.items()}

@@ -108,7 +108,8 @@ def test_demo_writes_outputs(tmp_path):
     # where the time went: the levels' steps are the report's iterations, within its seconds
     timing = rep["timing"]
     assert sum(lv["steps"] for lv in timing["levels"]) == rep["iterations"]
-    spent = sum(lv["seconds"] for lv in timing["levels"]) + timing["certificate_seconds"] + timing["other_seconds"]
+    spent = sum(lv["seconds"] for lv in timing["levels"]) + timing["affine_seconds"] + timing["certificate_seconds"] \
+        + timing["other_seconds"]
     assert spent == pytest.approx(rep["seconds"], rel=1e-6)
 
 

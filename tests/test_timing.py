@@ -48,7 +48,7 @@ def test_timing_adds_up_and_holds_the_projections(swirl, monkeypatch):
     assert inside <= bound + 1e-6
     assert bound > 0.0 and inside > 0.0
     assert 0.0 < t["certificate_seconds"] and t["other_seconds"] >= 0.0
-    total = sum(lv["seconds"] for lv in levels) + t["certificate_seconds"] + t["other_seconds"]
+    total = sum(lv["seconds"] for lv in levels) + t["affine_seconds"] + t["certificate_seconds"] + t["other_seconds"]
     assert total == pytest.approx(res.seconds, rel=1e-9) and res.seconds <= wall
     # in the report (and so in report.json), JSON-safe
     assert json.loads(json.dumps(res.report()["timing"])) == json.loads(json.dumps(t))
@@ -60,3 +60,26 @@ def test_unbounded_run_spends_nothing_on_the_bound(swirl):
     assert all(lv["bound_seconds"] == 0.0 and lv["projections"] == 0 for lv in t["levels"])
     assert all(h["bound_seconds"] == [0.0] for h in res.history)
     assert t["certificate_seconds"] > 0.0   # an unconstrained map is still certified
+
+
+def test_affine_stage_has_its_own_seconds(swirl, monkeypatch):
+    import sys
+
+    mod = sys.modules["torchppm.register"]
+    spent = []
+    initial = mod.initial_theta
+
+    def timed(*a, **k):
+        t0 = time.perf_counter()
+        out = initial(*a, **k)
+        spent.append(time.perf_counter() - t0)
+        return out
+
+    monkeypatch.setattr(mod, "initial_theta", timed)
+    res = register(*swirl, K=1.6, init="similarity", **_OPTS)
+    t = res.timing()
+    assert len(spent) == 1 and spent[0] <= t["affine_seconds"] <= spent[0] + 0.05
+    assert res.affine is not None and t["affine_seconds"] > 0.0
+    steps = sum(lv["seconds"] for lv in t["levels"])
+    assert steps + t["affine_seconds"] + t["certificate_seconds"] + t["other_seconds"] == \
+        pytest.approx(res.seconds, rel=1e-9)

@@ -248,10 +248,13 @@ class Registration:
         self.done = False
         self._t0 = time.perf_counter()
         self._objectives: Dict[int, Any] = {}   # the levels' losses the affine stage built (level_loss)
+        t_affine = time.perf_counter()
         self._theta0, self.start_affine, self.affine_history = initial_theta(
             self.init, self.levels, self.domain, self.B, functools.partial(level_loss, self), self.fixed,
             self.moving, (self.mask, self.moving_mask), self.lr_px,
             gauss_newton=affine_stage_metric(self.optimizer, self.metric_name, fx.shape[1]))
+        #: wall seconds of the start map (the affine stage of ``init``, with the level losses it builds)
+        self.affine_seconds = time.perf_counter() - t_affine
         self._next_level()
 
     # ------------------------------------------------------------------ level set-up

@@ -81,4 +81,5 @@ def assemble_result(reg: Any) -> RegistrationResult:
     return RegistrationResult(map=pmap, warped=warped, displacement=disp, certificates=certs, qcs=qcs,
                               history=reg.history, seconds=time.perf_counter() - reg._t0,
                               settings=reg.settings, statuses=statuses, affine=reg.start_affine,
-                              landmarks=lms, certificate_seconds=cert_seconds)
+                              landmarks=lms, certificate_seconds=cert_seconds,
+                              affine_seconds=reg.affine_seconds)

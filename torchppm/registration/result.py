@@ -31,7 +31,8 @@ class RegistrationResult:
             between checks, :data:`~torchppm.registration.levels.PROJECT_EVERY`), and
             ``bound_seconds`` per item (the step's wall time in projections and bound checks).
         seconds: wall time of the whole registration; certificate_seconds: of its final
-            certificates (:meth:`timing` has the breakdown).
+            certificates; affine_seconds: of its start map (the affine stage of ``init``);
+            :meth:`timing` has the breakdown.
         settings: the arguments of the run.
         statuses: per map, how the run ended: ``"converged"`` (the finest level's loss
             stopped improving), ``"max_iter"`` (it was still improving when ``max_iter`` ran
@@ -59,6 +60,7 @@ class RegistrationResult:
     landmarks: Optional[Dict[str, Any]] = None
     statuses: List[str] = field(default_factory=list)
     certificate_seconds: float = 0.0
+    affine_seconds: float = 0.0
 
     @property
     def status(self) -> Optional[str]:
@@ -79,8 +81,9 @@ class RegistrationResult:
         """Where the wall time went: per level (in order) its ``steps`` (iterations), their
         ``seconds``, of those the ``bound_seconds`` (projections onto the certified-distortion
         set and bound checks, all pairs) and the ``projections`` that ran a cone program (over
-        the pairs); ``certificate_seconds`` of the final certificates; ``other_seconds`` the rest
-        (set-up, pyramids, level changes, warping, QC).
+        the pairs); ``affine_seconds`` of the start map (the affine stage of ``init``, with the
+        level losses it builds); ``certificate_seconds`` of the final certificates;
+        ``other_seconds`` the rest (set-up, pyramids, level changes, warping, QC).
 
         >>> from torchppm.register import register
         >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
@@ -99,8 +102,9 @@ class RegistrationResult:
             lv["bound_seconds"] += sum(rec.get("bound_seconds", ()))
             lv["projections"] += sum(rec["projected"])
         steps = sum(lv["seconds"] for lv in levels)
-        return {"levels": levels, "certificate_seconds": self.certificate_seconds,
-                "other_seconds": max(0.0, self.seconds - steps - self.certificate_seconds)}
+        return {"levels": levels, "affine_seconds": self.affine_seconds,
+                "certificate_seconds": self.certificate_seconds,
+                "other_seconds": max(0.0, self.seconds - steps - self.affine_seconds - self.certificate_seconds)}
 
     def report(self) -> Dict[str, Any]:
         """JSON-safe summary (:func:`torchppm._json.to_jsonable`, non-finite -> ``None``):
