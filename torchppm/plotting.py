@@ -4,7 +4,7 @@ nothing; the figure is closed afterwards."""
 from __future__ import annotations
 
 import os
-from typing import Any, Optional
+from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 import torch
@@ -15,6 +15,7 @@ __all__ = [
     "deformation_figure",
     "certificate_figure",
     "qc_figure",
+    "timing_figure",
 ]
 
 
@@ -242,4 +243,49 @@ def qc_figure(path: str, det: np.ndarray, title: Optional[str] = None) -> None:
     axs[1].set_title("det J histogram")
     if title:
         fig.suptitle(title)
+    _save(fig, path)
+
+
+def timing_figure(path: str, timings: Sequence[Dict[str, Any]], labels: Sequence[str],
+                  title: Optional[str] = None) -> None:
+    """Where registrations' wall time went, one horizontal stacked bar per run: the affine stage,
+    per level its steps without the bound and the bound (projections and checks, hatched), the
+    certificate and the rest; ``timings`` are
+    :meth:`~torchppm.registration.result.RegistrationResult.timing` dicts, ``labels`` their names.
+
+    >>> import tempfile
+    >>> t = {"levels": [{"level": 0, "steps": 3, "seconds": 0.2, "bound_seconds": 0.05, "projections": 1}],
+    ...      "affine_seconds": 0.0, "certificate_seconds": 0.01, "other_seconds": 0.02}
+    >>> p = os.path.join(tempfile.mkdtemp(), "t.png"); timing_figure(p, [t, t], ["a", "b"])
+    >>> os.path.isfile(p)
+    True
+    """
+    if len(timings) != len(labels):
+        raise ValueError(f"labels: expected {len(timings)} (one per timing), got {len(labels)}")
+    plt = _plt()
+    colors = plt.get_cmap("tab10").colors
+    fig, ax = plt.subplots(figsize=(9, 0.6 * len(timings) + 1.6))
+    shown = set()
+
+    def bar(y: int, left: float, width: float, name: str, **kw: Any) -> float:
+        ax.barh(y, width, left=left, label=None if name in shown else name, **kw)
+        shown.add(name)
+        return left + width
+
+    for y, t in enumerate(timings):
+        left = bar(y, 0.0, t.get("affine_seconds", 0.0), "affine stage", color="tab:gray")
+        for lv in t["levels"]:
+            c = colors[lv["level"] % len(colors)]
+            left = bar(y, left, lv["seconds"] - lv["bound_seconds"], f"level {lv['level']} steps", color=c)
+            left = bar(y, left, lv["bound_seconds"], f"level {lv['level']} bound", color=c, hatch="//",
+                       edgecolor="k", alpha=0.6)
+        left = bar(y, left, t["certificate_seconds"], "certificate", color="k")
+        bar(y, left, t["other_seconds"], "rest", color="lightgray")
+    ax.set_yticks(range(len(timings)))
+    ax.set_yticklabels(labels)
+    ax.invert_yaxis()
+    ax.set_xlabel("wall seconds")
+    ax.legend(fontsize=7, ncol=4, loc="lower center", bbox_to_anchor=(0.5, 1.0))
+    if title:
+        ax.set_title(title, pad=40)
     _save(fig, path)
