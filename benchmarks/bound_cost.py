@@ -52,21 +52,25 @@ CASES: Tuple[str, ...] = ("swirl:2", "misaligned:1.2", "smooth:1.1", "multimodal
 GENERATED = "generated"
 
 
-def parse_case(text: str) -> Tuple[str, float]:
-    """``"pair:K"`` -> ``(pair, K)``.
+def parse_case(text: str, pairs: Optional[Sequence[str]] = None, none: bool = False) -> Tuple[str, Optional[float]]:
+    """``"pair:K"`` -> ``(pair, K)``: ``pair`` one of ``pairs`` (default the bundled pairs and
+    :data:`GENERATED`), ``K >= 1`` or, with ``none``, ``"none"`` (``K = None``: unconstrained).
 
-    >>> parse_case("swirl:2"), parse_case("generated:1.1")
-    (('swirl', 2.0), ('generated', 1.1))
+    >>> parse_case("swirl:2"), parse_case("generated:1.1"), parse_case("smooth:none", none=True)
+    (('swirl', 2.0), ('generated', 1.1), ('smooth', None))
     """
+    pairs = tuple(R.PAIRS + (GENERATED,) if pairs is None else pairs)
     if not isinstance(text, str) or text.count(":") != 1:
         raise ValueError(f"case: expected 'pair:K', got {text!r}")
     pair, k = text.split(":")
-    if pair not in R.PAIRS + (GENERATED,):
-        raise ValueError(f"case: unknown pair {pair!r}; expected one of {R.PAIRS + (GENERATED,)}")
+    if pair not in pairs:
+        raise ValueError(f"case: unknown pair {pair!r}; expected one of {pairs}")
+    if none and k == "none":
+        return pair, None
     try:
         K = float(k)
     except ValueError:
-        raise ValueError(f"case: K must be a number, got {k!r}") from None
+        raise ValueError(f"case: K must be a number{' or none' if none else ''}, got {k!r}") from None
     if not K >= 1.0:
         raise ValueError(f"case: K must be >= 1, got {K!r}")
     return pair, K

@@ -25,8 +25,10 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 from torchppm._json import dumps
 
 if __package__:  # imported as benchmarks.timing
+    from . import bound_cost as B
     from . import registration as R
 else:  # run as a script: benchmarks/ is the first entry of sys.path
+    import bound_cost as B
     import registration as R
 
 __all__ = ["CASES", "parse_case", "run_cases", "main"]
@@ -36,25 +38,13 @@ CASES: Tuple[str, ...] = ("swirl:none", "swirl:3", "swirl:2")
 
 
 def parse_case(text: str) -> Tuple[str, Optional[float]]:
-    """``"pair:K"`` -> ``(pair, K)`` (``K`` ``None`` for ``none``).
+    """``"pair:K"`` -> ``(pair, K)``, a bundled pair and ``K`` a number or ``none`` (``None``)
+    (:func:`benchmarks.bound_cost.parse_case`).
 
     >>> parse_case("swirl:none"), parse_case("smooth:1.1")
     (('swirl', None), ('smooth', 1.1))
     """
-    if not isinstance(text, str) or text.count(":") != 1:
-        raise ValueError(f"case: expected 'pair:K', got {text!r}")
-    pair, k = text.split(":")
-    if pair not in R.PAIRS:
-        raise ValueError(f"case: unknown pair {pair!r}; expected one of {R.PAIRS}")
-    if k == "none":
-        return pair, None
-    try:
-        K = float(k)
-    except ValueError:
-        raise ValueError(f"case: K must be a number or 'none', got {k!r}") from None
-    if not K >= 1.0:
-        raise ValueError(f"case: K must be >= 1, got {K!r}")
-    return pair, K
+    return B.parse_case(text, R.PAIRS, none=True)
 
 
 def run_cases(cases: Sequence[Tuple[str, Optional[float]]], repeats: int = 3,
