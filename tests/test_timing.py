@@ -83,3 +83,19 @@ def test_affine_stage_has_its_own_seconds(swirl, monkeypatch):
     steps = sum(lv["seconds"] for lv in t["levels"])
     assert steps + t["affine_seconds"] + t["certificate_seconds"] + t["other_seconds"] == \
         pytest.approx(res.seconds, rel=1e-9)
+
+
+def test_timing_figure_checks_its_arguments(swirl, tmp_path):
+    pytest.importorskip("matplotlib")
+    from torchppm.plotting import timing_figure
+
+    t = register(*swirl, K=None, **_OPTS).timing()
+    with pytest.raises(TypeError, match="timings"):
+        timing_figure(str(tmp_path / "a.png"), [{"seconds": 1.0}], ["a"])
+    with pytest.raises(TypeError, match="labels"):
+        timing_figure(str(tmp_path / "a.png"), [t], [1])
+    with pytest.raises(ValueError, match="labels"):
+        timing_figure(str(tmp_path / "a.png"), [t, t], ["a"])
+    assert not (tmp_path / "a.png").exists()
+    timing_figure(str(tmp_path / "b.png"), [t], ["unconstrained"])
+    assert (tmp_path / "b.png").stat().st_size > 1000

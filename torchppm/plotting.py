@@ -260,6 +260,10 @@ def timing_figure(path: str, timings: Sequence[Dict[str, Any]], labels: Sequence
     >>> os.path.isfile(p)
     True
     """
+    if not isinstance(timings, (list, tuple)) or not all(isinstance(t, dict) and "levels" in t for t in timings):
+        raise TypeError("timings: expected a list of RegistrationResult.timing() dicts")
+    if not isinstance(labels, (list, tuple)) or not all(isinstance(x, str) for x in labels):
+        raise TypeError("labels: expected a list of strings")
     if len(timings) != len(labels):
         raise ValueError(f"labels: expected {len(timings)} (one per timing), got {len(labels)}")
     plt = _plt()
