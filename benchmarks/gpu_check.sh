@@ -6,7 +6,9 @@
 #      batch of 8 maps, against the same problems on this machine's CPU in a second run;
 #   3. benchmarks/certify.py --batch-only --device cuda: batched certification of 8 maps;
 #   4. benchmarks/registration.py --methods torchppm on the bundled pairs, on cuda and on this
-#      machine's CPU (the peers' ratios are measured on the CPU machine's runs).
+#      machine's CPU (the peers' ratios are measured on the CPU machine's runs);
+#   5. benchmarks/timing.py --device cuda: where swirl's time goes at K=None, 3 and 2 (the bound's
+#      cost on the GPU, level by level).
 #
 # Usage (from the repository root):  bash benchmarks/gpu_check.sh [OUTPUT_FOLDER]
 # Output in OUTPUT_FOLDER (default: $OUT, else gpu_check/), seven files: results.jsonl (every
@@ -52,4 +54,5 @@ step certify_cuda "$PY" benchmarks/certify.py --batch-only --device cuda
 step certify_cpu "$PY" benchmarks/certify.py --batch-only
 step registration_cuda "$PY" benchmarks/registration.py --methods torchppm --device cuda --table "$O/registration_cuda.md"
 step registration_cpu "$PY" benchmarks/registration.py --methods torchppm --device cpu --table "$O/registration_cpu.md"
+step timing_cuda "$PY" benchmarks/timing.py --repeats 1 --device cuda
 cat "$O/status.txt"

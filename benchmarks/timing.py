@@ -7,7 +7,8 @@ the EPE against the known displacement, and
 :meth:`~torchppm.registration.result.RegistrationResult.timing` -- per level its steps, their
 seconds and of those the bound's (projections and checks) and the projections, the affine stage
 (``misaligned`` takes ``init="affine"`` as in :mod:`benchmarks.registration`), the certificate and
-the rest -- with every run's wall seconds and the machine. ``--figure`` draws the median runs as
+the rest -- with every run's wall seconds, the device (``--device cuda``: torchppm on a GPU) and
+the machine. ``--figure`` draws the median runs as
 stacked bars (:func:`torchppm.plotting.timing_figure`; the ``plot`` extra)::
 
     .venv/bin/python benchmarks/timing.py                       # swirl at K=None, 3 and 2
@@ -27,9 +28,11 @@ from torchppm._json import dumps
 if __package__:  # imported as benchmarks.timing
     from . import bound_cost as B
     from . import registration as R
+    from ._device import check_device
 else:  # run as a script: benchmarks/ is the first entry of sys.path
     import bound_cost as B
     import registration as R
+    from _device import check_device
 
 __all__ = ["CASES", "parse_case", "run_cases", "main"]
 
@@ -47,9 +50,11 @@ def parse_case(text: str) -> Tuple[str, Optional[float]]:
     return B.parse_case(text, R.PAIRS, none=True)
 
 
-def run_cases(cases: Sequence[Tuple[str, Optional[float]]], repeats: int = 3,
-              threads: int = 1) -> List[Dict[str, Any]]:
-    """One record per case (see the module doc), the cases alternating in each of ``repeats`` rounds."""
+def run_cases(cases: Sequence[Tuple[str, Optional[float]]], repeats: int = 3, threads: int = 1,
+              device: Optional[str] = None) -> List[Dict[str, Any]]:
+    """One record per case (see the module doc), the cases alternating in each of ``repeats``
+    rounds, torchppm on ``device`` (default the CPU)."""
+    dev = {} if device is None else {"device": device}
     pairs = {p: R.load_pair(p) for p in {c[0] for c in cases}}
     runs: List[List[Any]] = [[] for _ in cases]
     for _ in range(repeats):
@@ -57,7 +62,7 @@ def run_cases(cases: Sequence[Tuple[str, Optional[float]]], repeats: int = 3,
             fixed, moving, _gt, _ = pairs[pair]
             opts = dict(R.PAIR_OPTIONS.get(pair, {}).get("torchppm", {}))
             runs[i].append(R.run_torchppm(fixed, moving, multimodal=pair in R.MULTIMODAL, K=K, threads=threads,
-                                          **opts))
+                                          **opts, **dev))
     out = []
     for (pair, K), rs in zip(cases, runs):
         gt = pairs[pair][2]
@@ -67,7 +72,8 @@ def run_cases(cases: Sequence[Tuple[str, Optional[float]]], repeats: int = 3,
                     "seconds": round(med.seconds, 4), "seconds_runs": [round(s, 4) for s in secs],
                     "seconds_median": round(statistics.median(secs), 4),
                     "epe_mean_px": round(R.endpoint_error(med.displacement, gt, R.inside_mask(gt))["epe_mean_px"], 4),
-                    "k_max": med.info.get("k_max"), "timing": med.info["timing"], **R.machine_info()})
+                    "k_max": med.info.get("k_max"), "timing": med.info["timing"], "device": med.info["device"],
+                    **R.machine_info()})
     return out
 
 
@@ -84,7 +90,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--figure", default=None, help="also draw the breakdowns as stacked bars (PNG; extra 'plot')")
     p.add_argument("--jsonl", default=None, help="also append the JSON lines to this file")
+    p.add_argument("--device", default=None, help="torchppm's device, e.g. cuda (default: the CPU)")
     a = p.parse_args(argv)
+    check_device(p, a.device)
     try:
         cases = [parse_case(c) for c in a.cases]
     except ValueError as exc:
@@ -93,8 +101,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         p.error("--repeats and --threads: must be >= 1")
     if a.figure is not None and not a.figure.lower().endswith(".png"):
         p.error(f"--figure: expected a .png path, got {a.figure!r}")
-    R.warm_up(["torchppm"])
-    recs = run_cases(cases, a.repeats, a.threads)
+    R.warm_up(["torchppm"], a.device)
+    recs = run_cases(cases, a.repeats, a.threads, a.device)
     lines = [dumps(r) for r in recs]
     print("\n".join(lines), flush=True)
     if a.jsonl is not None:

@@ -27,5 +27,13 @@ def test_timing_benchmark_prints_the_breakdown_and_draws_it(tmp_path, capsys):
     assert recs[0]["timing"]["affine_seconds"] > 0.0 and recs[0]["epe_mean_px"] < 0.06   # init="affine"
     assert all(lv["bound_seconds"] == 0.0 for lv in recs[1]["timing"]["levels"])
     assert fig.is_file() and fig.stat().st_size > 1000
+    assert all(r["device"] == "cpu" for r in recs)
     with pytest.raises(SystemExit):
         T.main(["--cases", "smooth:3", "--figure", str(tmp_path / "t.pdf")])
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has CUDA")
+def test_timing_benchmark_refuses_cuda_without_a_gpu(capsys):
+    with pytest.raises(SystemExit) as exc:
+        T.main(["--cases", "smooth:3", "--device", "cuda"])
+    assert exc.value.code == 2 and "CUDA is not available" in capsys.readouterr().err
