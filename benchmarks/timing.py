@@ -8,13 +8,14 @@ the EPE against the known displacement, and
 seconds and of those the bound's (projections and checks) and the projections, the affine stage
 (``misaligned`` takes ``init="affine"`` as in :mod:`benchmarks.registration`), the certificate and
 the rest -- with every run's wall seconds, the device (``--device cuda``: torchppm on a GPU) and
-the machine. ``--figure`` draws the median runs as
-stacked bars (:func:`torchppm.plotting.timing_figure`; the ``plot`` extra)::
+the machine. ``--figure`` draws the median runs as stacked bars
+(:func:`torchppm.plotting.timing_figure`; the ``plot`` extra)::
 
     .venv/bin/python benchmarks/timing.py                       # swirl at K=None, 3 and 2
     .venv/bin/python benchmarks/timing.py --cases misaligned:3 smooth:1.1 --repeats 5 --figure t.png
 
-The README's "Where the time goes" table comes from the default cases.
+The README's "Where the time goes" table and ``docs/timing.png`` come from
+``--cases swirl:none swirl:3 swirl:2 misaligned:3 smooth:1.1 --figure docs/timing.png``.
 """
 from __future__ import annotations
 
