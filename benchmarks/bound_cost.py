@@ -152,7 +152,7 @@ def run_generated(K: float, repeats: int = 2, n: int = 12, size: int = 256) -> D
                                   R.endpoint_error(r.displacement, gt, mask)["epe_mean_px"],
                                   int(qc_report(r.displacement).as_dict()["folds"]),
                                   r.info.get("k_max"), bool(r.info.get("certified")),
-                                  sum(lv["bound_seconds"] for lv in r.info["timing"]["levels"])))
+                                  r.info["timing"]["bound_seconds"]))
     rec: Dict[str, Any] = {"bench": "bound_cost", "pair": GENERATED, "pairs": n, "size": size, "warp_K": 5.0,
                            "K": K, "repeats": repeats}
     for name, rows in per.items():

@@ -27,10 +27,8 @@ one after the other, and one JSON line per (pair, method) goes to stdout:
   the call (elastix and ANTs run their own threads inside it); ``loadavg_1min_before``: the 1-minute
   load average when the method first started (other processes inflate wall times).
 * torchppm only: ``certified``, ``locally_injective``, ``globally_injective``, ``k_max``
-  from the certificate of the returned map; ``timing`` (of the last round): per level its
-  steps, seconds and, of those, ``bound_seconds`` (projections and bound checks) and
-  projections, the affine stage's and the final certificate's seconds
-  (:meth:`~torchppm.registration.result.RegistrationResult.timing`).
+  from the certificate of the returned map; ``timing`` (of the last round): where the time went
+  (:meth:`~torchppm.registration.result.RegistrationResult.timing`, to the millisecond).
 * ``machine``: ``cpu_count``, ``torch_threads`` and ``torch_version`` of the run (also
   ``torch_threads`` at the top level); ``settings``: the method's settings.
 
@@ -196,21 +194,6 @@ def endpoint_error(displacement: np.ndarray, gt: np.ndarray, mask: np.ndarray) -
 
 
 # --------------------------------------------------------------------------- methods
-def rounded_timing(timing: Dict[str, Any]) -> Dict[str, Any]:
-    """:meth:`RegistrationResult.timing <torchppm.registration.result.RegistrationResult.timing>`
-    with its seconds rounded to milliseconds (for the JSON lines).
-
-    >>> rounded_timing({"levels": [{"level": 0, "steps": 3, "seconds": 0.12345, "bound_seconds": 0.0,
-    ...                 "projections": 0}], "affine_seconds": 0.0, "certificate_seconds": 0.01234})
-    {'levels': [{'level': 0, 'steps': 3, 'seconds': 0.123, 'bound_seconds': 0.0, 'projections': 0}], \
-'affine_seconds': 0.0, 'certificate_seconds': 0.012}
-    """
-    def r(d: Dict[str, Any]) -> Dict[str, Any]:
-        return {k: round(v, 3) if isinstance(v, float) else v for k, v in d.items()}
-    rest = {k: v for k, v in timing.items() if k != "levels"}
-    return {"levels": [r(lv) for lv in timing["levels"]], **r(rest)}
-
-
 def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False,
                  **kwargs: Any) -> C.CompetitorResult:
     """``torchppm.register`` (metric ``mi`` if ``multimodal`` else ``ncc``; ``kwargs`` go to it).
@@ -245,8 +228,7 @@ def run_torchppm(fixed: np.ndarray, moving: np.ndarray, multimodal: bool = False
         "projections": sum(any(h["projected"]) for h in res.history),
         "threads": choose_threads(int(np.asarray(fixed).size), settings.get("threads"),
                                   per_pixel=metric_work(settings.get("metric"), res.settings.get("optimizer"))),
-        "register_seconds": float(res.seconds),
-        "timing": rounded_timing(res.timing()),
+        "register_seconds": float(res.seconds), "timing": res.timing(digits=3),
         "device": str(res.warped.device),
     }
     return C.CompetitorResult("torchppm", disp, seconds, info)

@@ -20,7 +20,6 @@ The README's "Where the time goes" table and ``docs/timing.png`` come from
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -71,7 +70,6 @@ def run_cases(cases: Sequence[Tuple[str, Optional[float]]], repeats: int = 3, th
         med = sorted(rs, key=lambda r: r.seconds)[(len(rs) - 1) // 2]
         out.append({"bench": "timing", "pair": pair, "K": K, "repeats": repeats, "threads": threads,
                     "seconds": round(med.seconds, 4), "seconds_runs": [round(s, 4) for s in secs],
-                    "seconds_median": round(statistics.median(secs), 4),
                     "epe_mean_px": round(R.endpoint_error(med.displacement, gt, R.inside_mask(gt))["epe_mean_px"], 4),
                     "k_max": med.info.get("k_max"), "timing": med.info["timing"], "device": med.info["device"],
                     **R.machine_info()})

@@ -47,7 +47,8 @@ from .registration.images import image_pair, metric_function, registration_masks
 from .registration.initial import initial_theta
 from .registration.inputs import (check_channel_weights, check_hard_landmarks, check_init, check_landmark_weight,
                                   check_landmarks)
-from .registration.levels import build_level, end_converged, level_loss, settle, step_items, sync_map
+from .registration.levels import (bound_clock, build_level, end_converged, history_record, level_loss, settle,
+                                  step_items, sync_map)
 from .registration.result import RegistrationResult, settings_record
 from .registration.schedule import check_grid_fits, finest_collocation
 from .registration.validation import (check_certify_kwargs, check_memory, clamp_levels,
@@ -293,20 +294,12 @@ class Registration:
         # sub-sampled: the full loss of the map before the step every ``eval_every`` iterations
         # decides the best iterate and convergence (before the step, as the full path does)
         evaluate = sub is None or self._it % self.eval_every == 0
-        bound0 = [0.0] * self.B if self.projection is None else list(self.projection.seconds)
+        bound0 = bound_clock(self)
         lv, reps = step_items(self, sub, evaluate)
         end_converged(self, lv, reps, sub)
         sync_map(self)
         self._it += 1
-        rec = {
-            "level": self.level, "iteration": self._it, "loss": lv,
-            "seconds": time.perf_counter() - t0,
-            "bound_seconds": [0.0] * self.B if self.projection is None else
-            [s - s0 for s, s0 in zip(self.projection.seconds, bound0)],
-            "active_set": [] if self.projection is None else self.projection.active_sizes(),
-            "projected": [bool(r is not None and r.status != "skipped") for r in reps],
-            "max_distortion": [None if r is None else r.max_distortion_after for r in reps],
-        }
+        rec = history_record(self, lv, reps, t0, bound0)
         self.history.append(rec)
         if self.callback is not None:
             self.callback(rec)

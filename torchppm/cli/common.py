@@ -182,8 +182,8 @@ def print_cert(cert, qc=None, seconds=None, status: Optional[str] = None,
     if seconds is not None:
         msg += f"\ntime: {seconds:.2f} s"
         if timing is not None:
-            bound = sum(lv["bound_seconds"] for lv in timing["levels"])
-            msg += f" (the bound {bound:.2f} s, the certificate {timing['certificate_seconds']:.2f} s)"
+            msg += (f" (the bound {timing['bound_seconds']:.2f} s, "
+                    f"the certificate {timing['certificate_seconds']:.2f} s)")
     print(msg)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import math
+import time
 from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 
 import torch
@@ -29,8 +30,8 @@ from .sampling import SubLattice
 from .schedule import LevelSpec, level_collocation, level_landmark_weight, transfer
 
 __all__ = ["FLOAT32_METRICS", "Level", "MAX_NODAL_CONDITION", "MAX_PROJECTED", "PROJECT_EVERY", "STEP_SLACK",
-           "build_level", "checked", "end_converged", "end_pair", "ended_on_bound", "level_loss", "level_objective",
-           "nodal_matrix", "projected_fraction", "settle", "step_items", "sync_map"]
+           "bound_clock", "build_level", "checked", "end_converged", "end_pair", "ended_on_bound", "history_record",
+           "level_loss", "level_objective", "nodal_matrix", "projected_fraction", "settle", "step_items", "sync_map"]
 
 #: the projections between a level's steps are intermediate (:meth:`Projector.project
 #: <torchppm.projection.Projector.project>` with this ``slack``: at most
@@ -321,6 +322,44 @@ def step_items(reg: Any, sub: Any, evaluate: bool) -> Tuple[List[Optional[float]
         if own is not None and (reps[b] is None or reps[b].status == "skipped"):
             reps[b] = own
     return lv, reps
+
+
+def bound_clock(reg: Any) -> List[float]:
+    """Per pair of ``reg`` (a :class:`~torchppm.register.Registration`) the wall seconds its
+    level's projection has spent so far (:attr:`LevelProjection.seconds
+    <torchppm.registration.constraint.LevelProjection.seconds>`; zeros without a bound): the
+    start of :func:`history_record`'s ``bound_seconds``.
+
+    >>> from torchppm.register import Registration
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> bound_clock(Registration(img, img, metric="ssd", grid=5, levels=1, K=None))
+    [0.0]
+    """
+    return [0.0] * reg.B if reg.projection is None else list(reg.projection.seconds)
+
+
+def history_record(reg: Any, loss: List[Optional[float]], reports: List[Any], t0: float,
+                   bound0: List[float]) -> Dict[str, Any]:
+    """The :attr:`~torchppm.registration.result.RegistrationResult.history` record of ``reg``'s
+    iteration that started at ``t0`` (``time.perf_counter``) with the bound clocks ``bound0``
+    (:func:`bound_clock`): level, iteration, per pair its ``loss``, the seconds, the seconds of
+    the bound, the active-set sizes, whether a cone program ran and the distortion on ``Z``
+    after the check (``reports``: :func:`step_items`'s).
+
+    >>> from torchppm.register import Registration
+    >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
+    >>> reg = Registration(img, img, metric="ssd", grid=5, levels=1)
+    >>> sorted(history_record(reg, [0.5], [None], time.perf_counter(), bound_clock(reg)))[:4]
+    ['active_set', 'bound_seconds', 'iteration', 'level']
+    """
+    return {
+        "level": reg.level, "iteration": reg._it, "loss": loss,
+        "seconds": time.perf_counter() - t0,
+        "bound_seconds": [s - s0 for s, s0 in zip(bound_clock(reg), bound0)],
+        "active_set": [] if reg.projection is None else reg.projection.active_sizes(),
+        "projected": [bool(r is not None and r.status != "skipped") for r in reports],
+        "max_distortion": [None if r is None else r.max_distortion_after for r in reports],
+    }
 
 
 def end_pair(reg: Any, b: int) -> Any:

@@ -77,19 +77,22 @@ class RegistrationResult:
         """The quality report of the first (or only) map's displacement."""
         return self.qcs[0]
 
-    def timing(self) -> Dict[str, Any]:
+    def timing(self, digits: Optional[int] = None) -> Dict[str, Any]:
         """Where the wall time went: per level (in order) its ``steps`` (iterations), their
         ``seconds``, of those the ``bound_seconds`` (projections onto the certified-distortion
         set and bound checks, all pairs) and the ``projections`` that ran a cone program (over
-        the pairs); ``affine_seconds`` of the start map (the affine stage of ``init``, with the
-        level losses it builds); ``certificate_seconds`` of the final certificates;
-        ``other_seconds`` the rest (set-up, pyramids, level changes, warping, QC).
+        the pairs); ``bound_seconds`` of all levels; ``affine_seconds`` of the start map (the
+        affine stage of ``init``, with the level losses it builds); ``certificate_seconds`` of
+        the final certificates; ``other_seconds`` the rest (set-up, pyramids, level changes,
+        warping, QC). ``digits``: seconds rounded to that many decimals (``None``: as measured).
 
         >>> from torchppm.register import register
         >>> img = torch.rand(1, 16, 16, generator=torch.Generator().manual_seed(0))
         >>> t = register(img, img.roll(1, -1), metric="ssd", grid=5, levels=2, max_iter=4).timing()
         >>> [lv["level"] for lv in t["levels"]], sorted(t["levels"][0])
         ([0, 1], ['bound_seconds', 'level', 'projections', 'seconds', 'steps'])
+        >>> t["bound_seconds"] == sum(lv["bound_seconds"] for lv in t["levels"])
+        True
         """
         levels: List[Dict[str, Any]] = []
         for rec in self.history:
@@ -102,9 +105,13 @@ class RegistrationResult:
             lv["bound_seconds"] += sum(rec.get("bound_seconds", ()))
             lv["projections"] += sum(rec["projected"])
         steps = sum(lv["seconds"] for lv in levels)
-        return {"levels": levels, "affine_seconds": self.affine_seconds,
-                "certificate_seconds": self.certificate_seconds,
-                "other_seconds": max(0.0, self.seconds - steps - self.affine_seconds - self.certificate_seconds)}
+        out = {"levels": levels, "bound_seconds": sum(lv["bound_seconds"] for lv in levels),
+               "affine_seconds": self.affine_seconds, "certificate_seconds": self.certificate_seconds,
+               "other_seconds": max(0.0, self.seconds - steps - self.affine_seconds - self.certificate_seconds)}
+        if digits is None:
+            return out
+        r = lambda d: {k: round(v, digits) if isinstance(v, float) else v for k, v in d.items()}  # noqa: E731
+        return {**r(out), "levels": [r(lv) for lv in levels]}
 
     def report(self) -> Dict[str, Any]:
         """JSON-safe summary (:func:`torchppm._json.to_jsonable`, non-finite -> ``None``):
