@@ -235,3 +235,50 @@ def test_field_from_tables_equals_the_basis_grid_path_with_gradients(shape):
     ident = field_from_tables(c[:1].detach(), None, field_tables(basis, (H, W), dtype=DT), basis.grid)
     eye = torch.eye(2, 3, dtype=DT)[None]
     assert torch.allclose(ident, grid_field(basis, c[:1].detach(), eye, (H, W)), atol=1e-13, rtol=0)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+@pytest.mark.parametrize("shape,channels,mode,padding", [((256, 256), 1, "bicubic", "border"),
+                                                         ((129, 131), 3, "bilinear", "zeros"),
+                                                         ((77, 61), 2, "nearest", "border")])
+def test_sample_is_grid_sample_to_the_bit_on_every_thread_count(threads, shape, channels, mode, padding):
+    from torchppm._threads import torch_threads
+    from torchppm.warp import sample
+
+    g = torch.Generator().manual_seed(threads + channels)
+    img = torch.rand(1, channels, 64, 80, generator=g)
+    field = torch.rand(1, *shape, 2, generator=g) * 2.2 - 1.1     # some samples outside the image
+    weights = torch.rand(1, channels, *shape, generator=g)
+    with torch_threads(threads):
+        a, b = field.clone().requires_grad_(True), field.clone().requires_grad_(True)
+        ref = torch.nn.functional.grid_sample(img, a, mode=mode, padding_mode=padding, align_corners=ALIGN_CORNERS)
+        out = sample(img, b, mode, padding)
+        (ref * weights).sum().backward()
+        (out * weights).sum().backward()
+    assert out.shape == ref.shape and torch.equal(out, ref)
+    assert torch.equal(b.grad, a.grad)
+
+
+def test_sample_keeps_gradients_of_the_image_and_batches(monkeypatch):
+    import torchppm.warp as warp
+    from torchppm._threads import torch_threads
+    from torchppm.warp import sample
+
+    g = torch.Generator().manual_seed(0)
+    img = torch.rand(1, 1, 32, 32, generator=g, dtype=torch.float64, requires_grad=True)
+    field = (torch.rand(1, 90, 90, 2, generator=g, dtype=torch.float64) * 2 - 1).requires_grad_(True)
+    with torch_threads(2):
+        monkeypatch.setattr(warp, "SPLIT_PIXELS", 4)   # the banded path on a small field (5 rows: one repeated)
+        small = field[:, :5, :4].detach().clone().requires_grad_(True)
+        assert torch.autograd.gradcheck(lambda f: sample(img.detach(), f, "bicubic"), (small,))
+        monkeypatch.undo()
+        out = sample(img, field)
+        out.sum().backward()
+        ref_img = img.grad.clone()
+        img.grad = None
+        torch.nn.functional.grid_sample(img, field, align_corners=ALIGN_CORNERS, padding_mode="border").sum().backward()
+        assert torch.equal(img.grad, ref_img)   # an image that needs its gradient: torch's own call
+        two = torch.rand(2, 1, 16, 16, generator=g)
+        grid2 = torch.rand(2, 70, 70, 2, generator=g) * 2 - 1
+        assert torch.equal(sample(two, grid2), torch.nn.functional.grid_sample(
+            two, grid2, align_corners=ALIGN_CORNERS, padding_mode="border"))

@@ -14,11 +14,10 @@ import time
 from typing import Any, Dict
 
 import torch
-import torch.nn.functional as F
 
 from ..certificate import certify_batch
 from ..qc import qc_report
-from ..warp import ALIGN_CORNERS, displacement_and_grid
+from ..warp import displacement_and_grid, sample
 from .inputs import LandmarkError, landmark_errors, landmark_summary
 from .result import RegistrationResult
 
@@ -48,8 +47,7 @@ def assemble_result(reg: Any) -> RegistrationResult:
     pmap = reg.pmap.detached_copy()
     with torch.no_grad():
         disp, grid = displacement_and_grid(pmap, reg.domain.shape)   # one evaluation on every pixel
-        warped = F.grid_sample(reg.moving, grid.to(torch.float32), mode="bilinear", padding_mode="border",
-                               align_corners=ALIGN_CORNERS)
+        warped = sample(reg.moving, grid.to(torch.float32))
     # unconstrained runs (K=None) are still certified; K only plans the check grid there
     kw: Dict[str, Any] = dict(kind=reg.kind)
     if reg.delta is not None:

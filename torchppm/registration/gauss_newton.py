@@ -42,15 +42,13 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple, Union
 
 import torch
 
-from ..warp import ALIGN_CORNERS
+from ..warp import sample
 from .band_system import BlockTridiagonal
 from .sampling import crop
 
 __all__ = ["COARSE_LAMBDA0", "CR_BINS", "LAMBDA0", "affine_gauss_newton_matrix", "bending_matrix", "conditional_mean",
            "gauss_newton_matrix", "lm_step", "separable_gram", "surrogate_gradient"]
 
-_MODES = {"bilinear": 0, "nearest": 1, "bicubic": 2}
-_BORDER = 1  # grid_sample's padding_mode="border"
 #: Levenberg-Marquardt: the damping a level starts with, its growth on a rejected candidate and
 #: its decay on an accepted one, and the candidates tried per step
 LAMBDA0, GROW, SHRINK, TRIALS = 1e-2, 4.0, 3.0, 8
@@ -198,10 +196,12 @@ def _pixel_terms(objective: Any, coeffs: torch.Tensor, affine: torch.Tensor, ite
     C = mov.shape[1]
     # the channels as a batch: grid_sample's backward then gives each channel's own derivative
     movc, gridc = mov.transpose(0, 1), grid.expand(C, -1, -1, -1).contiguous()
-    warped = torch.nn.functional.grid_sample(movc, gridc, mode=objective.interp, padding_mode="border",
-                                             align_corners=ALIGN_CORNERS)
-    gg = torch.ops.aten.grid_sampler_2d_backward(torch.ones_like(warped), movc, gridc, _MODES[objective.interp],
-                                                 _BORDER, ALIGN_CORNERS, [False, True])[1]
+    # (on every thread: :func:`~torchppm.warp.sample`; the derivative is the field's gradient of the sum)
+    leaf = gridc.detach().requires_grad_(True)
+    with torch.enable_grad():
+        warped = sample(movc, leaf, objective.interp)
+        (gg,) = torch.autograd.grad(warped.sum(), leaf)
+    warped = warped.detach()
     ends = objective.basis.domain.model_to_normalized(
         torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=torch.float64, device=gg.device))
     g = (gg.to(torch.float64) * (ends[1] - ends[0])).permute(0, 3, 1, 2)    # (C, 2, h, w): da_c / dv_k

@@ -17,7 +17,6 @@ from typing import Any, Callable, Deque, Dict, Optional, Tuple
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from ..energies import biharmonic_form
 from ..mapping import evaluate
@@ -25,7 +24,7 @@ from ..metrics import mi_memberships, mutual_information, unchecked
 from ..metrics._common import _masked_range
 from ..socp.admm import _torch_csr
 from ..bases import on_lattice
-from ..warp import ALIGN_CORNERS, field_from_tables, field_tables, grid_field
+from ..warp import field_from_tables, field_tables, grid_field, sample
 from .sampling import crop
 from .schedule import LevelSpec, pyramid_level
 
@@ -159,8 +158,7 @@ class LevelObjective:
         with ``sub = (rows, cols)`` the similarity is evaluated on that sub-lattice of the level's
         pixels only (:class:`~torchppm.registration.sampling.SubLattice`)."""
         grid = self._field(coeffs, affine, sub).to(torch.float32)   # (float32 for grid_sample)
-        warped = F.grid_sample(self.moving[items], grid, mode=self.interp, padding_mode="border",
-                               align_corners=ALIGN_CORNERS)
+        warped = sample(self.moving[items], grid, self.interp)   # (on every thread, :func:`~torchppm.warp.sample`)
         warped, fixed = warped.to(self.metric_dtype), crop(self._fixed_metric[items], sub)
         m = self.weights(grid.detach(), items, sub)
         kw = {} if m is None else {"mask": m.to(self.metric_dtype)}
@@ -199,8 +197,7 @@ class LevelObjective:
             return inside[:, None] if m is None else inside[:, None] * m
         b = grid.shape[0]
         src = self.moving_mask if self.moving_mask.shape[0] == 1 else self.moving_mask[items]
-        inside = F.grid_sample(src.expand(b, -1, -1, -1).to(grid.dtype), grid, mode="bilinear",
-                               padding_mode="zeros", align_corners=ALIGN_CORNERS)
+        inside = sample(src.expand(b, -1, -1, -1).to(grid.dtype), grid, "bilinear", "zeros")
         return inside if m is None else inside * m
 
     def landmark_term(self, coeffs: torch.Tensor, affine: torch.Tensor, items: slice) -> torch.Tensor:
