@@ -1,8 +1,9 @@
 """Where torchppm's registration time goes: the per-level breakdown of bundled pairs at given bounds.
 
 Each case (``pair:K``, ``K`` a number or ``none`` for the unconstrained run) is registered
-``--repeats`` times, the cases alternating within each round (a load swing hits them alike), one
-torch thread by default; one JSON line per case from its median run (by wall time): the seconds,
+``--repeats`` times, the cases alternating within each round (a load swing hits them alike), with
+torchppm's own thread policy by default (as :mod:`benchmarks.registration`; ``--threads 1`` for
+one thread); one JSON line per case from its median run (by wall time): the seconds,
 the EPE against the known displacement, and
 :meth:`~torchppm.registration.result.RegistrationResult.timing` -- per level its steps, their
 seconds and of those the bound's (projections and checks) and the projections, the affine stage
@@ -50,10 +51,11 @@ def parse_case(text: str) -> Tuple[str, Optional[float]]:
     return B.parse_case(text, R.PAIRS, none=True)
 
 
-def run_cases(cases: Sequence[Tuple[str, Optional[float]]], repeats: int = 3, threads: int = 1,
+def run_cases(cases: Sequence[Tuple[str, Optional[float]]], repeats: int = 3, threads: Optional[int] = None,
               device: Optional[str] = None) -> List[Dict[str, Any]]:
     """One record per case (see the module doc), the cases alternating in each of ``repeats``
-    rounds, torchppm on ``device`` (default the CPU)."""
+    rounds, torchppm on ``device`` (default the CPU) with ``threads`` torch threads (``None``:
+    its own policy, :func:`torchppm._threads.choose_threads`)."""
     dev = {} if device is None else {"device": device}
     pairs = {p: R.load_pair(p) for p in {c[0] for c in cases}}
     runs: List[List[Any]] = [[] for _ in cases]
@@ -68,7 +70,8 @@ def run_cases(cases: Sequence[Tuple[str, Optional[float]]], repeats: int = 3, th
         gt = pairs[pair][2]
         secs = [r.seconds for r in rs]
         med = sorted(rs, key=lambda r: r.seconds)[(len(rs) - 1) // 2]
-        out.append({"bench": "timing", "pair": pair, "K": K, "repeats": repeats, "threads": threads,
+        out.append({"bench": "timing", "pair": pair, "K": K, "repeats": repeats,
+                    "threads": "auto" if threads is None else threads,
                     "seconds": round(med.seconds, 4), "seconds_runs": [round(s, 4) for s in secs],
                     "epe_mean_px": round(R.endpoint_error(med.displacement, gt, R.inside_mask(gt))["epe_mean_px"], 4),
                     "k_max": med.info.get("k_max"), "timing": med.info["timing"], "device": med.info["device"],
@@ -86,7 +89,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--cases", nargs="+", default=list(CASES), help="pair:K, K a number or none (default: %(default)s)")
     p.add_argument("--repeats", type=int, default=3, help="runs of each case (the median's breakdown; default 3)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", default="auto", help="torch threads, or auto: torchppm's policy (default)")
     p.add_argument("--figure", default=None, help="also draw the breakdowns as stacked bars (PNG; extra 'plot')")
     p.add_argument("--jsonl", default=None, help="also append the JSON lines to this file")
     p.add_argument("--device", default=None, help="torchppm's device, e.g. cuda (default: the CPU)")
@@ -96,12 +99,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         cases = [parse_case(c) for c in a.cases]
     except ValueError as exc:
         p.error(str(exc))
-    if a.repeats < 1 or a.threads < 1:
-        p.error("--repeats and --threads: must be >= 1")
+    threads = None if a.threads == "auto" else int(a.threads) if a.threads.isdigit() else 0
+    if a.repeats < 1 or threads == 0:
+        p.error(f"--repeats and --threads: must be >= 1 (--threads also auto), got {a.repeats} and {a.threads!r}")
     if a.figure is not None and not a.figure.lower().endswith(".png"):
         p.error(f"--figure: expected a .png path, got {a.figure!r}")
     R.warm_up(["torchppm"], a.device)
-    recs = run_cases(cases, a.repeats, a.threads, a.device)
+    recs = run_cases(cases, a.repeats, threads, a.device)
     lines = [dumps(r) for r in recs]
     print("\n".join(lines), flush=True)
     if a.jsonl is not None:
@@ -111,7 +115,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         from torchppm.plotting import timing_figure
 
         timing_figure(a.figure, [r["timing"] for r in recs], [_label(r) for r in recs],
-                      title=f"torchppm registration time by level ({a.threads} torch thread(s), median runs)")
+                      title=f"torchppm registration time by level ({a.threads} torch threads, median runs)")
     return 0
 
 

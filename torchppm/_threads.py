@@ -19,7 +19,11 @@ torch's default 2 threads than with 1 on a 2-core machine at load average 4-5). 
   (`smooth` 0.22-0.24 -> 0.19 s, `affine` 0.26-0.28 -> 0.23-0.24 s, `misaligned` 0.46-0.48 ->
   0.41 s) and `multimodal` 25-28 % (0.34-0.35 -> 0.25-0.26 s), the same maps. A registration
   applies the rule to each level's pixels for that level's steps (bundled ``swirl``: its 129^2
-  level 0.57 s on one thread, 0.66 s on two; its 257^2 level 0.53 s against 0.44 s).
+  level 0.57 s on one thread, 0.66 s on two; its 257^2 level 0.53 s against 0.44 s). The
+  moving image's ``grid_sample`` runs on every thread of the step (:func:`torchppm.warp.sample`;
+  torch's CPU kernel alone parallelises over the batch, one pair ran on one thread): ``swirl``'s
+  256^2 Adam steps on two threads 2.7-3.7 -> 1.8-2.1 ms, the registration 0.85 -> 0.75 s
+  (median of 5 alternated runs).
 
 :func:`torch_threads` applies a count for the duration of a block and restores the previous
 one, so library calls do not change the caller's setting; inside it (and in every projection)
