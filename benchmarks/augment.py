@@ -24,7 +24,6 @@ Usage: ``python benchmarks/augment.py [--batches 20] [--warmup 3] [--size 128] [
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 import warnings
@@ -36,13 +35,12 @@ from torchppm._json import dumps
 from torchppm.augment import RandomCertifiedWarp
 from torchppm.qc import jacobian_determinant, qc_report
 
+if __package__:  # imported as benchmarks.augment
+    from ._machine import machine_info
+else:  # run as a script: benchmarks/ is the first entry of sys.path
+    from _machine import machine_info
+
 SEED = 0
-
-
-def machine_info() -> Dict[str, Any]:
-    """CPU count, torch intra-op threads and torch version of this run."""
-    return {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-            "torch_version": torch.__version__}
 
 
 def emit(rec: Dict[str, Any]) -> None:

@@ -49,7 +49,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -63,6 +62,11 @@ import torch
 import torch.nn.functional as F
 
 from torchppm._json import dumps
+
+if __package__:  # imported as benchmarks.batch
+    from ._machine import machine_info as _machine_info
+else:  # run as a script: benchmarks/ is the first entry of sys.path
+    from _machine import machine_info as _machine_info
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "data")
@@ -104,26 +108,15 @@ def make_pairs(folder: str, n: int, size: int = 128, seed: int = 0, K: float = 1
     return path
 
 
-def _cpu_model() -> Optional[str]:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or None
-
-
 def machine_info() -> Dict[str, Any]:
+    """:func:`benchmarks._machine.machine_info` with the version of Dask's ``distributed``."""
     try:
         import distributed
 
         dist = distributed.__version__
     except ImportError:
         dist = None
-    return {"cpu_count": os.cpu_count(), "cpu_model": _cpu_model(), "python": platform.python_version(),
-            "torch_version": torch.__version__, "distributed_version": dist}
+    return _machine_info(distributed_version=dist)
 
 
 def _dist(secs: List[float]) -> Dict[str, Optional[float]]:

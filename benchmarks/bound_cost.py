@@ -27,7 +27,6 @@ the per-pair figures::
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import sys
 import tempfile
@@ -119,7 +118,7 @@ def run_case(pair: str, K: float, repeats: int = 2) -> Dict[str, Any]:
     rec.update(k_max=b["k_max"], certified=b["certified"], projections=b["projections"], checks=b["checks"],
                time_ratio_vs_unconstrained=round(rec["bounded_seconds"] / rec["unconstrained_seconds"], 3),
                cpu_ratio_vs_unconstrained=round(rec["bounded_cpu_seconds"] / rec["unconstrained_cpu_seconds"], 3),
-               machine=platform.processor() or platform.machine(), **R.machine_info())
+               **R.machine_info())
     return rec
 
 
@@ -166,7 +165,7 @@ def run_generated(K: float, repeats: int = 2, n: int = 12, size: int = 256) -> D
     rec.update(k_max=max(x[4] for x in per["bounded"]), certified=all(x[5] for x in per["bounded"]),
                time_ratio_vs_unconstrained=round(rec["bounded_seconds"] / rec["unconstrained_seconds"], 3),
                cpu_ratio_vs_unconstrained=round(rec["bounded_cpu_seconds"] / rec["unconstrained_cpu_seconds"], 3),
-               machine=platform.processor() or platform.machine(), **R.machine_info())
+               **R.machine_info())
     return rec
 
 

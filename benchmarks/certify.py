@@ -30,7 +30,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import statistics
 import resource
 import subprocess
@@ -46,11 +45,13 @@ from torchppm.certificate import certify, certify_adaptive, certify_batch, local
 
 if __package__:  # imported as benchmarks.certify
     from ._device import check_device
+    from ._machine import machine_info
 else:  # run as a script: benchmarks/ is the first entry of sys.path
     from _device import check_device
+    from _machine import machine_info
 
 __all__ = ["SEED", "BASES", "one_throughput", "bent_bar", "bar_lines", "twist_map", "adaptive_line",
-           "machine_info", "batch_line", "main"]
+           "batch_line", "main"]
 
 SEED = 1234
 BASES = ("bspline", "gaussian", "tps")
@@ -229,13 +230,6 @@ def adaptive_line() -> Dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------- batch
-def machine_info() -> Dict[str, Any]:
-    """CPU count, torch intra-op threads, versions and the 1-minute load average of this run."""
-    return {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-            "torch_version": torch.__version__, "python": platform.python_version(),
-            "machine": platform.machine(), "loadavg_1min": round(os.getloadavg()[0], 2)}
-
-
 def batch_line(repeats: int = 7, n_maps: int = 8, size: int = 128, grid: int = 10,
                device: Optional[str] = None) -> Dict[str, Any]:
     """The ``"batch"`` line: ``n_maps`` maps certified one call each vs one :func:`certify_batch`

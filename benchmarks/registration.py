@@ -70,12 +70,14 @@ from torchppm._json import dumps, to_jsonable
 if __package__:  # imported as benchmarks.registration
     from . import _competitors as C
     from ._device import check_device
+    from ._machine import machine_info
 else:  # run as a script: benchmarks/ is the first entry of sys.path
     import _competitors as C
     from _device import check_device
+    from _machine import machine_info
 
 __all__ = ["PAIRS", "METHODS", "load_pair", "inside_mask", "warp_moving", "similarity", "endpoint_error",
-           "run_torchppm", "run_method", "warm_up", "benchmark_pair", "markdown_table", "machine_info", "main"]
+           "run_torchppm", "run_method", "warm_up", "benchmark_pair", "markdown_table", "main"]
 
 log = logging.getLogger("benchmarks.registration")
 
@@ -293,12 +295,6 @@ def warm_up(methods: Sequence[str], device: Optional[str] = None) -> Dict[str, f
 
 
 # --------------------------------------------------------------------------- benchmark
-def machine_info() -> Dict[str, Any]:
-    """CPU count, torch intra-op threads and torch version of this run (in every record)."""
-    return {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-            "torch_version": torch.__version__}
-
-
 def benchmark_pair(pair: str, methods: Sequence[str], options: Optional[Dict[str, Dict[str, Any]]] = None,
                    data_dir: str = DATA, size: Optional[int] = None, repeats: int = 1) -> List[Dict[str, Any]]:
     """All ``methods`` on one pair (resampled to ``size`` pixels on its longer side when given),

@@ -149,7 +149,7 @@ def test_registration_records_carry_machine_info_and_seconds():
     assert R.METHODS == ("torchppm",) + tuple(C.COMPETITORS)
     (rec,) = R.benchmark_pair("identity", ["tvl1"])
     assert rec["pair"] == "identity" and rec["method"] == "tvl1" and "error" not in rec
-    assert set(rec["machine"]) == {"cpu_count", "torch_threads", "torch_version"}
+    assert {"cpu_count", "cpu_model", "torch_threads", "torch_version", "python", "machine"} <= set(rec["machine"])
     assert rec["machine"]["torch_threads"] == 1  # tests/conftest.py
     assert rec["seconds"] > 0 and rec["time_ratio_vs_tvl1"] == pytest.approx(1.0)
     assert rec["time_ratio_vs_elastix"] is None and rec["cpu_seconds"] >= 0
