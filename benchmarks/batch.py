@@ -157,8 +157,8 @@ def result_times() -> Iterator[List[float]]:
             setattr(backends, n, fn)
 
 
-def _record(backend: str, workers: int, summary: Any, t0: float, t1: float, stamps: List[float], load0: Tuple[float, ...],
-            cpu0: Tuple[float, float], cpu1: Tuple[float, float]) -> Dict[str, Any]:
+def _record(backend: str, workers: int, summary: Any, t0: float, t1: float, stamps: List[float],
+            load0: Tuple[float, ...], cpu0: Tuple[float, float], cpu1: Tuple[float, float]) -> Dict[str, Any]:
     recs = summary.records
     n = len(recs)
     ok = [r for r in recs if r["status"] == "ok"]
@@ -256,7 +256,8 @@ def main(argv: Optional[List[str]] = None) -> None:
                 rec.update(ratio_vs_pool_2=_ratio(rec["pairs_per_s"], p2["pairs_per_s"]),
                            steady_ratio_vs_pool_2=_ratio(rec["steady_pairs_per_s"], p2["steady_pairs_per_s"]),
                            cpu_ratio_vs_pool_2=_ratio(rec["cpu_s_per_pair"], p2["cpu_s_per_pair"]),
-                           task_cpu_ratio_vs_pool_2=_ratio(rec["per_pair_cpu_s"]["median"], p2["per_pair_cpu_s"]["median"]),
+                           task_cpu_ratio_vs_pool_2=_ratio(rec["per_pair_cpu_s"]["median"],
+                                                           p2["per_pair_cpu_s"]["median"]),
                            repeat=rep)
                 recs["dask"] = rec
                 emit(rec)

@@ -186,7 +186,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     out = None if a.jsonl is None else open(a.jsonl, "a", encoding="utf-8")
     try:
         for pair, K in cases:
-            rec = run_generated(K, a.repeats, a.generated, a.size) if pair == GENERATED else run_case(pair, K, a.repeats)
+            rec = (run_generated(K, a.repeats, a.generated, a.size) if pair == GENERATED
+                   else run_case(pair, K, a.repeats))
             line = dumps(rec)
             print(line, flush=True)
             if out is not None:

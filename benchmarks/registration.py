@@ -411,7 +411,8 @@ def markdown_table(records: Sequence[Dict[str, Any]], header: str = "") -> str:
             f"{_fmt(r['seconds'], '.2f')} | {_fmt(r.get('time_ratio_vs_elastix'), '.2f')} | "
             f"{_fmt(r.get('time_ratio_vs_sitk_bspline'), '.2f')} | {cert} |")
     lines += ["", f"EPE over {EPE_REGION}. Similarity: NCC (MI in nats for `multimodal`), {SIM_REGION}. "
-              "Folds: pixels with det J <= 0 (central differences, torchppm.qc); in brackets those inside the EPE region. "
+              "Folds: pixels with det J <= 0 (central differences, torchppm.qc); in brackets those inside the EPE "
+              "region. "
               "x elastix / x SITK: wall time divided by that method's on the same pair in this run. "
               "Every method was warmed up on a tiny pair first (not timed)."]
     return "\n".join(lines) + "\n"

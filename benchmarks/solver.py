@@ -246,7 +246,8 @@ def projection_config(n: int, m: int, amp: float, repeats: int, seed: int = 0, d
     return out
 
 
-def batch_config(n: int, m: int, amp: float, B: int, repeats: int, seed: int = 0, device: str = "cpu") -> Dict[str, Any]:
+def batch_config(n: int, m: int, amp: float, B: int, repeats: int, seed: int = 0,
+                 device: str = "cpu") -> Dict[str, Any]:
     """One ``"projection_batch"`` record: ``B`` maps by one batched ADMM call and by ``B`` single
     calls, on ``device`` (the ratios are of process CPU time on the CPU, of wall time on a GPU)."""
     from torchppm import Projector
@@ -372,7 +373,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         for r in lines[1:]:
             if "skipped" in r or r.get("bench") != "socp_step":
                 continue
-            rows.append(f"| {r['basis']} | {r['n']} | {r['m']} | {r['direct_ms_median']} | {r['direct_cpu_ms_median']} | "
+            rows.append(f"| {r['basis']} | {r['n']} | {r['m']} | {r['direct_ms_median']} | "
+                        f"{r['direct_cpu_ms_median']} | "
                         f"{r['direct_cold_ms']} | {r['direct_clarabel_solve_ms_median']} | {r['iterations_median']} | "
                         f"{r['cvxpy_ms_median']} | {r['speedup_vs_cvxpy']} | {r['speedup_vs_cvxpy_cpu']} |")
         with open(args.table, "w") as fh:

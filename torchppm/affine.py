@@ -338,7 +338,8 @@ def affine_align(objectives: Sequence[Callable[..., torch.Tensor]], bases: Seque
             # every start for a few steps; each pair goes on from its START_KEEP best (kept in
             # their order of the start list, so ties still prefer the smaller rotation)
             p0, v0, _ = run_level(0, torch.cat(starts, 0), START_PRUNE_AFTER, items=pairs.repeat(S))
-            order = torch.sort(v0.reshape(S, batch), dim=0, stable=True).indices[:START_KEEP].sort(0).values   # (keep, B)
+            order = torch.sort(v0.reshape(S, batch), dim=0, stable=True).indices[:START_KEEP]
+            order = order.sort(0).values   # (keep, B)
             p0 = p0.reshape(S, batch, P).to(dev)
             starts = [p0[order[i].to(dev), pairs] for i in range(START_KEEP)]
             S, iters, lr = START_KEEP, iters - START_PRUNE_AFTER, RESTART_STEP

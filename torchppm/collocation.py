@@ -197,7 +197,8 @@ class Collocation:
         return self.num_points
 
     def __repr__(self) -> str:
-        return f"Collocation(num_points={self.num_points}, shape={self.grid.shape}, h={self.fill_distance:.3g}, n_always={len(self.always)})"
+        return (f"Collocation(num_points={self.num_points}, shape={self.grid.shape}, h={self.fill_distance:.3g}, "
+                f"n_always={len(self.always)})")
 
     # ------------------------------------------------------------------ state
     def initial(self) -> ActiveSet:

@@ -34,7 +34,8 @@ def evaluate(basis: Basis, coeffs: torch.Tensor, affine: torch.Tensor, points: t
     >>> from torchppm import BSplineBasis, Domain
     >>> b = BSplineBasis(Domain.from_shape(8, 8), (4, 4))
     >>> A = torch.tensor([[[2.0, 0, 0.1], [0, 1.0, 0]]], dtype=torch.float64)
-    >>> v, J = evaluate(b, torch.zeros(1, b.n, 2, dtype=torch.float64), A, torch.tensor([[0.5, 0.5]], dtype=torch.float64))
+    >>> v, J = evaluate(b, torch.zeros(1, b.n, 2, dtype=torch.float64), A,
+    ...                 torch.tensor([[0.5, 0.5]], dtype=torch.float64))
     >>> v.tolist(), J[0, 0].tolist()
     ([[[1.1, 0.5]]], [[2.0, 0.0], [0.0, 1.0]])
     """

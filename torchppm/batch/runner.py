@@ -217,7 +217,8 @@ def register_many(pairs: Union[str, os.PathLike, Iterable[Mapping[str, Any]]], o
     >>> import os, tempfile, torch
     >>> from torchppm.images import write_image
     >>> d = tempfile.mkdtemp()
-    >>> img = torch.nn.functional.avg_pool2d(torch.rand(1, 1, 36, 36, generator=torch.Generator().manual_seed(0)), 5, 1)[0]
+    >>> noise = torch.rand(1, 1, 36, 36, generator=torch.Generator().manual_seed(0))
+    >>> img = torch.nn.functional.avg_pool2d(noise, 5, 1)[0]
     >>> write_image(os.path.join(d, "f.png"), img); write_image(os.path.join(d, "m.png"), img)
     >>> rows = [{"id": "a", "fixed": os.path.join(d, "f.png"), "moving": os.path.join(d, "m.png")}]
     >>> s = register_many(rows, os.path.join(d, "out"), workers=1, progress=False, grid=5, levels=1, max_iter=3)

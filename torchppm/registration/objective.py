@@ -237,6 +237,8 @@ class _Quadratic(torch.autograd.Function):
         return 2.0 * g[:, None, None] * Qth, None
 
 
+#: a memberships table of :class:`_FixedMemberships`: the memberships and the intensity range they were normalised by
+_Table = Tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 #: sub-lattices remembered by :class:`_FixedMemberships` (one asked for again among them gets a table)
 _ASKED = 4
 
@@ -263,11 +265,11 @@ class _FixedMemberships:
 
     def __init__(self, fixed: torch.Tensor) -> None:
         self.fixed = fixed
-        self._full: Optional[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = None
-        self._sub: Optional[Tuple[Tuple[torch.Tensor, torch.Tensor], Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]] = None
+        self._full: Optional[_Table] = None
+        self._sub: Optional[Tuple[Tuple[torch.Tensor, torch.Tensor], _Table]] = None
         self._asked: Deque[Tuple[torch.Tensor, torch.Tensor]] = deque(maxlen=_ASKED)
 
-    def _table(self, sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _table(self, sub: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> _Table:
         f = crop(self.fixed, sub)
         return mi_memberships(f), f.amin(dim=(-2, -1)), f.amax(dim=(-2, -1))
 

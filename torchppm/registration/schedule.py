@@ -105,8 +105,9 @@ def check_grid_fits(grid: int, height: int, width: int, name: str = "grid") -> i
     >>> try:
     ...     check_grid_fits(40, 64, 64)
     ... except ValueError as e:
-    ...     print(e)
-    grid: 40 control points per axis need at least 80 pixels per side; the 64x64 image is smaller than that (at most 32 points)
+    ...     print(str(e).replace("; ", ";\\n"))
+    grid: 40 control points per axis need at least 80 pixels per side;
+    the 64x64 image is smaller than that (at most 32 points)
     """
     g = check_int(grid, name, lo=2)
     most = min(int(height), int(width)) // 2

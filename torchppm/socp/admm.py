@@ -55,9 +55,9 @@ tolerance, and the relative dual residual is below ``eps_dual`` (and the primal 
 ``eps_prim``); or a polish answer has every multiplier ``>= 0``, the constraints at the points
 to half the acceptance tolerance, and lies within ``eps_prim`` of the points of its last
 linearisation (so it is the optimum of the problem at ``K (1 - margin)`` up to a second-order
-linearisation error, inside the true set by the margin). A batch of maps with different active sets is padded to a common point count
-(padded points have zero rows; their ``y`` stays the identity, inside every set) and
-iterated together with per-map ``rho``, factors, Anderson memory and stopping; a map's
+linearisation error, inside the true set by the margin). A batch of maps with different active
+sets is padded to a common point count (padded points have zero rows; their ``y`` stays the
+identity, inside every set) and iterated together with per-map ``rho``, factors, Anderson memory and stopping; a map's
 result is its iterate at its own stopping iteration, so a batch gives the same maps as one
 by one. Warm starts carry ``x``, ``z``, ``u`` (in gradient coordinates, so new frames are
 fine), ``rho`` and ``theta_hat`` of the previous solve, matched point by point through
@@ -194,7 +194,8 @@ class ADMMResult:
     Attributes:
         theta: ``(n + 3, 2)`` float64 (CPU); status: ``'solved'`` or ``'max_iterations'``;
         ok: converged and the constraints hold at the points (``violation <= 1e-6 max(1, K)``);
-        iterations (this map's; ``0``: polished from the warm start), seconds (the batch's); objective: ``w |theta - theta_hat|_M^2``;
+        iterations (this map's; ``0``: polished from the warm start), seconds (the batch's);
+        objective: ``w |theta - theta_hat|_M^2``;
         violation: as :func:`~torchppm.socp.constraint_violation`; warm: the iterates for the
         next solve; factorizations: Cholesky factorisations of the solve (batch-wide);
         polished: the answer is the KKT solve on the iterate's boundary pieces.
@@ -281,7 +282,8 @@ class ProjectionADMM:
         """Padded per-map data (:func:`~torchppm.socp.admm_parts.assemble`) in this solver's backend."""
         D = assemble(points, frames, theta_hat, self)
         D["y0_host"], D["rhs_host"] = D["y0"], D["rhs"]
-        D["G"], D["GT"], D["y0"], D["rhs"] = self._sparse(D["G"]), self._sparse(D["GT"]), self._arr(D["y0"]), self._arr(D["rhs"])
+        D["G"], D["GT"] = self._sparse(D["G"]), self._sparse(D["GT"])
+        D["y0"], D["rhs"] = self._arr(D["y0"]), self._arr(D["rhs"])
         return D
 
     def _x_matrix(self, D: dict) -> None:
@@ -388,7 +390,8 @@ class ProjectionADMM:
                 # cheap tests first; the dual residual (two more products) only when it can decide
                 rp = xp.amax(xp.abs(y - zn), (1, 2))
                 cand = self._host((self._violation(y) <= 0.5 * tol) & (rp <= S.eps_prim)) & ~done
-                adapt = S.adapt_rho and it < n_iter and it % S.check_every == 0 and (it // S.check_every) % _ADAPT_EVERY == 1
+                adapt = (S.adapt_rho and it < n_iter and it % S.check_every == 0
+                         and (it // S.check_every) % _ADAPT_EVERY == 1)
                 if cand.any() or adapt:
                     dual = self._mv(GT, xp.stack([(zn - z).reshape(-1), un.reshape(-1)], 1)).reshape(B, 2 * nc, 2)
                     rd = xp.amax(xp.abs(dual[..., 0]), 1)
@@ -422,7 +425,8 @@ class ProjectionADMM:
         left = ~done
         if left.any():
             lb = self._arr(left)[:, None, None]
-            res["x"], res["z"], res["u"] = xp.where(lb, x_it, res["x"]), xp.where(lb, zn, res["z"]), xp.where(lb, un, res["u"])
+            res["x"], res["z"] = xp.where(lb, x_it, res["x"]), xp.where(lb, zn, res["z"])
+            res["u"] = xp.where(lb, un, res["u"])
             res["it"][left] = it
         return self._results(res, done, rho, time.perf_counter() - t0, nfact, points, index, D, polished)
 

@@ -79,8 +79,8 @@ def _ell(Dx: sp.csr_matrix, Dy: sp.csr_matrix, colmap: np.ndarray):
     if np.array_equal(nx, ny) and np.array_equal(cx, cy) and m and (nx == nx[0]).all() and nx[0] > 0:
         k = int(nx[0])                                       # the common case: one pattern, as many per row
         return cx.reshape(m, k), vx.reshape(m, k), vy.reshape(m, k)
-    U = sp.csr_matrix((np.ones(cx.size + cy.size), (np.concatenate([np.repeat(np.arange(m), nx), np.repeat(np.arange(m), ny)]),
-                                                      np.concatenate([cx, cy]))), shape=(m, int(colmap.max()) + 1))
+    rows = np.concatenate([np.repeat(np.arange(m), nx), np.repeat(np.arange(m), ny)])
+    U = sp.csr_matrix((np.ones(cx.size + cy.size), (rows, np.concatenate([cx, cy]))), shape=(m, int(colmap.max()) + 1))
     U.sum_duplicates()
     cnt = np.diff(U.indptr)
     k = max(int(cnt.max()) if m else 1, 1)

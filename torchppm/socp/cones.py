@@ -38,7 +38,8 @@ from typing import Any, Union
 import numpy as np
 import torch
 
-__all__ = ["project_distortion_set", "project_frame_set", "frame_violation", "bound_violation", "to_frame", "from_frame", "Ops", "ops"]
+__all__ = ["project_distortion_set", "project_frame_set", "frame_violation", "bound_violation", "to_frame",
+           "from_frame", "Ops", "ops"]
 
 _TOL = 1e-12
 

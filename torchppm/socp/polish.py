@@ -253,14 +253,14 @@ class Polish:
         to half the acceptance tolerance and the answer lies within ``eps_prim`` of the points
         it was linearised at (the linearisation error is of second order in that distance);
         ``None`` when that does not happen (the violation grows tenfold over the last violated
-        round, the linearisation does not contract, more than :data:`_POLISH_UNSETTLED` of the pieces are wrong from the second
-        solve on or more than all of them at the first (:data:`_FIRST_UNSETTLED`), more than
-        ``max_pieces`` pieces at the start (:meth:`apply` passes :data:`_MAX_PIECES` or, after the
-        first iteration, :data:`_FIRST_ITERATION_PIECES`), more active pieces than the ``2 nc``
-        variables, or ``rounds``). From the second solve on, the pieces' curvature weighted by the
-        last multipliers enters (:data:`_CURVATURE`); a point on an active piece at ``J_A = 0``
-        is held there and leaves along the multiplier of ``J_A = 0`` when that exceeds its
-        pieces' (:data:`_APEX`)."""
+        round, the linearisation does not contract, more than :data:`_POLISH_UNSETTLED` of the
+        pieces are wrong from the second solve on or more than all of them at the first
+        (:data:`_FIRST_UNSETTLED`), more than ``max_pieces`` pieces at the start (:meth:`apply`
+        passes :data:`_MAX_PIECES` or, after the first iteration, :data:`_FIRST_ITERATION_PIECES`),
+        more active pieces than the ``2 nc`` variables, or ``rounds``). From the second solve on,
+        the pieces' curvature weighted by the last multipliers enters (:data:`_CURVATURE`); a
+        point on an active piece at ``J_A = 0`` is held there and leaves along the multiplier of
+        ``J_A = 0`` when that exceeds its pieces' (:data:`_APEX`)."""
         S, m, nc = solver.settings, len(z), self.nc
         if not self.ok or mb == 0:
             return None

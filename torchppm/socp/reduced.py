@@ -10,10 +10,10 @@ shared by ``u`` and ``v``; ``g_i = (u_x, u_y, v_x, v_y)(z_i)``; ``C_i`` the per-
 eqs. 23 + 26 or 28). Two exact reductions make it small:
 
 * **working set** (up to :data:`DENSE_MAX` points; with more points near their bound the whole
-  active set goes to Clarabel at once, as ``solver="clarabel"``): the problem restricted to a subset ``W`` of the points is a relaxation; if
-  its solution satisfies the constraints at every point, it solves the full problem. Start
-  with the points violated (or nearly) at ``x_hat``, add the points the solution violates,
-  repeat (the set only grows: at most ``m`` rounds, typically one or two);
+  active set goes to Clarabel at once, as ``solver="clarabel"``): the problem restricted to a
+  subset ``W`` of the points is a relaxation; if its solution satisfies the constraints at every
+  point, it solves the full problem. Start with the points violated (or nearly) at ``x_hat``,
+  add the points the solution violates, repeat (the set only grows: at most ``m`` rounds, typically one or two);
 * **elimination of x**: for fixed ``g_W``, the best ``x`` is
   ``x_hat + M^-1 R^T T^+ (g - g_hat)`` with ``R`` the gradient rows of ``W`` per component and
   ``T = R M^-1 R^T`` (``2|W| x 2|W|``), and the objective is ``(g - g_hat)^T T^+ (g - g_hat)``.
