@@ -64,6 +64,56 @@ def test_own_load_follows_this_process_cpu_use(monkeypatch):
     assert 0.35 <= _threads.own_load() <= 0.45                                         # 1 - exp(-1/2)
 
 
+def test_other_load_counts_the_other_processes_of_recent_seconds(monkeypatch):
+    """Busy time of all cores less this process's own, over the samples of the last seconds; a
+    stale window starts anew (None: the load average decides); choose_threads reads it first."""
+    from collections import deque
+
+    samples = iter([(12.0, 40.0, 3.0), (40.0, 80.0, 5.0), (40.5, 80.5, 5.5), (49.0, 88.0, 6.0), (52.0, 90.0, 6.2)])
+    monkeypatch.setattr(_threads, "_cpu_sample", lambda: next(samples))
+    monkeypatch.setattr(_threads, "_SAMPLES", deque([(10.0, 30.0, 2.0)], maxlen=64))
+    # (busy - own) / wall: 4.5 cores, at most the usable ones
+    assert _threads.other_load() == pytest.approx(min(_threads.usable_cores(), (40.0 - 30.0 - (3.0 - 2.0)) / 2.0))
+    assert _threads.other_load() is None                 # 28 s without a sample: a new window
+    assert _threads.other_load() == pytest.approx(0.0)   # 0.5 s busy, all of it this process's
+    assert _threads.other_load() == pytest.approx((88.0 - 80.0 - 1.0) / 9.0)
+    # at t = 52 the sample of t = 40 is more than 10 s older than the next one: the window starts at 40.5
+    assert _threads.other_load() == pytest.approx((90.0 - 80.5 - 0.7) / 11.5)
+    monkeypatch.setattr(_threads.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    monkeypatch.setattr(_threads, "own_load", lambda: 0.0)
+    monkeypatch.setattr(_threads, "other_load", lambda: 1.5)
+    assert _threads.choose_threads(1024 * 1024, cores=2) == 1   # the others keep a core busy
+    monkeypatch.setattr(_threads, "other_load", lambda: 0.2)
+    assert _threads.choose_threads(1024 * 1024, cores=2) == 2
+    monkeypatch.setattr(_threads, "other_load", lambda: None)   # no /proc/stat: the load average
+    monkeypatch.setattr(_threads.os, "getloadavg", lambda: (3.0, 0.0, 0.0))
+    assert _threads.choose_threads(1024 * 1024, cores=2) == 1
+
+
+@pytest.mark.skipif(_threads._cpu_sample() is None, reason="no /proc/stat on this system")
+def test_other_load_sees_a_busy_process_and_not_this_one(monkeypatch):
+    import subprocess
+    import sys
+    import time as _time
+    from collections import deque
+
+    monkeypatch.setattr(_threads, "_SAMPLES", deque([_threads._cpu_sample()], maxlen=64))
+    t0 = _time.perf_counter()
+    while _time.perf_counter() - t0 < 0.6:   # this process busy: not counted
+        pass
+    own = _threads.other_load()
+    spin = subprocess.Popen([sys.executable, "-c", "import time\nt = time.time()\nwhile time.time() - t < 5: pass"])
+    try:
+        _time.sleep(0.3)
+        monkeypatch.setattr(_threads, "_SAMPLES", deque([_threads._cpu_sample()], maxlen=64))
+        _time.sleep(0.8)
+        other = _threads.other_load()
+    finally:
+        spin.kill()
+        spin.wait()
+    assert other >= 0.5 and other - own >= 0.3
+
+
 def test_torch_threads_restores_the_setting_and_registration_uses_the_policy():
     before = torch.get_num_threads()
     seen = []
@@ -80,6 +130,7 @@ def test_registration_steps_take_the_thread_count_of_their_level(monkeypatch):
     on the whole image's count."""
     monkeypatch.setattr(_threads.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
     monkeypatch.setattr(_threads, "own_load", lambda: 0.0)
+    monkeypatch.setattr(_threads, "other_load", lambda: 0.0)
     img = torch.rand(1, 256, 256, generator=torch.Generator().manual_seed(0))
     seen = {}
     reg = Registration(img, torch.roll(img, 1, -1), metric="ncc", max_iter=2,

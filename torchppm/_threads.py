@@ -9,9 +9,10 @@ torch's default 2 threads than with 1 on a 2-core machine at load average 4-5). 
   :func:`set_threads` (the CLI's ``--threads``);
 * otherwise 1 thread below :data:`SMALL_PIXELS` pixels (all pairs of the batch together,
   times the metric's work per pixel: :data:`MI_WORK` for mutual information, whose Parzen
-  memberships are ``bins`` numbers a pixel) or when the machine is busy (the 1-minute load
-  average of the *other* processes at least the number of usable cores minus one: this
-  process's own share, :func:`own_load`, is taken off), ``min(cores, 2)`` above. Measured on the
+  memberships are ``bins`` numbers a pixel) or when the machine is busy (the *other* processes
+  used at least the number of usable cores minus one over the last seconds, :func:`other_load`;
+  where ``/proc/stat`` is not available, their 1-minute load average: the load average less this
+  process's own share, :func:`own_load`), ``min(cores, 2)`` above. Measured on the
   2-core development machine, idle: the bundled 256 x 256 multimodal pair (MI) 15-30 % less wall
   time with 2 threads (0.77-0.82 s against 0.95-1.14 s), the NCC pairs no gain (0.74-0.89 s
   against 0.75-0.82 s), MI at 128 x 128 8-20 %, all with Adam steps; with Gauss-Newton steps
@@ -40,14 +41,16 @@ import os
 import threading
 import time
 from contextlib import contextmanager
-from typing import Any, Iterator, Optional
+from collections import deque
+from typing import Any, Deque, Iterator, Optional, Tuple
 
 import torch
 
 from ._checks import check_int, check_number
 
-__all__ = ["SMALL_PIXELS", "MI_WORK", "GAUSS_NEWTON_WORK", "metric_work", "own_load", "usable_cores", "choose_threads",
-           "set_threads", "get_threads", "torch_threads", "single_blas", "in_forked_child", "fork_safe"]
+__all__ = ["SMALL_PIXELS", "MI_WORK", "GAUSS_NEWTON_WORK", "RECENT_SECONDS", "metric_work", "own_load", "other_load",
+           "usable_cores", "choose_threads", "set_threads", "get_threads", "torch_threads", "single_blas",
+           "in_forked_child", "fork_safe"]
 
 #: problems with fewer pixels than this run on one thread (a 512 x 512 image)
 SMALL_PIXELS = 512 * 512
@@ -73,6 +76,70 @@ def metric_work(metric: str, optimizer: str = "adam") -> float:
     return max(MI_WORK if metric == "mi" else 1.0, GAUSS_NEWTON_WORK if optimizer == "gauss-newton" else 1.0)
 
 _T0 = (time.perf_counter(), time.process_time())   # about the process start (torch is imported before)
+
+#: :func:`other_load` measures over the samples of the last this many seconds
+RECENT_SECONDS = 10.0
+
+
+def _cpu_sample() -> Optional[Tuple[float, float, float]]:
+    """``(wall s, busy CPU s of the machine, this process's CPU s)`` now, from ``/proc/stat``
+    (user, nice, system, irq, softirq and steal time of all cores); ``None`` where it cannot be
+    read (not Linux)."""
+    try:
+        with open("/proc/stat", encoding="ascii") as fh:
+            f = fh.readline().split()
+        v = [int(x) for x in f[1:9]]
+    except (OSError, ValueError):
+        return None
+    if f[0] != "cpu" or len(v) < 8:
+        return None
+    busy = v[0] + v[1] + v[2] + v[5] + v[6] + v[7]
+    return time.perf_counter(), busy / _TICKS, time.process_time()
+
+
+try:
+    _TICKS = float(os.sysconf("SC_CLK_TCK"))
+except (AttributeError, ValueError, OSError):   # pragma: no cover - not POSIX
+    _TICKS = 100.0
+_SAMPLES: Deque[Tuple[float, float, float]] = deque(maxlen=64)
+_first = _cpu_sample()
+if _first is not None:
+    _SAMPLES.append(_first)
+
+
+def other_load() -> Optional[float]:
+    """The cores' worth of CPU that the machine's *other* processes used over the last few
+    seconds: the busy time of all cores (``/proc/stat``) less this process's own CPU time, over
+    the wall time since the oldest sample of the last :data:`RECENT_SECONDS` (samples are taken
+    at the calls, the first when torchppm was imported). Unlike the load average it does not
+    count a process that has ended: a registration started right after another (a shell loop
+    of CLI calls) saw the first one's load for a minute and ran on one thread. ``None`` where
+    ``/proc/stat`` cannot be read, no time has passed, or the last sample is older than
+    :data:`RECENT_SECONDS` (this call starts a new window; :func:`choose_threads` then reads the
+    load average).
+
+    >>> load = other_load()
+    >>> load is None or 0.0 <= load <= usable_cores()
+    True
+    """
+    now = _cpu_sample()
+    if now is None:
+        return None
+    if not _SAMPLES or now[0] - _SAMPLES[-1][0] > RECENT_SECONDS:
+        # no sample of the last seconds (an idle process): this one starts a new window, and
+        # until the next call the load average tells
+        _SAMPLES.clear()
+        _SAMPLES.append(now)
+        return None
+    while len(_SAMPLES) > 1 and now[0] - _SAMPLES[1][0] >= RECENT_SECONDS:
+        _SAMPLES.popleft()
+    ref = _SAMPLES[0]
+    if now[0] - _SAMPLES[-1][0] >= 0.25:   # a sample every quarter second at most
+        _SAMPLES.append(now)
+    dt = now[0] - ref[0]
+    if dt <= 0.0:
+        return None
+    return min(float(usable_cores()), max(0.0, (now[1] - ref[1] - (now[2] - ref[2])) / dt))
 
 
 def own_load() -> float:
@@ -161,9 +228,9 @@ def choose_threads(n_pixels: int, threads: Optional[int] = None, cores: Optional
     Args:
         n_pixels: pixels of the problem (``B * H * W``).
         threads: explicit count (wins; then :func:`set_threads`'s).
-        cores: usable cores (default :func:`usable_cores`); load: 1-minute load average of
-            the other processes (default ``os.getloadavg()[0]`` less :func:`own_load`, 0 where
-            unavailable).
+        cores: usable cores (default :func:`usable_cores`); load: the other processes' load in
+            cores (default :func:`other_load`, else ``os.getloadavg()[0]`` less :func:`own_load`,
+            0 where neither is available).
         per_pixel: work per pixel relative to NCC (:data:`MI_WORK` for mutual information).
 
     >>> choose_threads(256 * 256, cores=8, load=0.0), choose_threads(1024 * 1024, cores=8, load=0.0)
@@ -180,6 +247,8 @@ def choose_threads(n_pixels: int, threads: Optional[int] = None, cores: Optional
     n_pixels = check_int(n_pixels, "n_pixels", lo=0)
     per_pixel = check_number(per_pixel, "per_pixel", lo=0.0)
     cores = usable_cores() if cores is None else check_int(cores, "cores", lo=1)
+    if load is None:
+        load = other_load()
     if load is None:
         try:
             load = max(0.0, os.getloadavg()[0] - own_load())
