@@ -102,9 +102,20 @@ try:
 except (AttributeError, ValueError, OSError):   # pragma: no cover - not POSIX
     _TICKS = 100.0
 _SAMPLES: Deque[Tuple[float, float, float]] = deque(maxlen=64)
-_first = _cpu_sample()
-if _first is not None:
-    _SAMPLES.append(_first)
+_SAMPLES_LOCK = threading.Lock()
+
+
+def _restart_samples() -> None:
+    """Start :func:`other_load`'s window now (at import; in a forked child, whose CPU time starts
+    anew, the parent's samples do not apply)."""
+    with _SAMPLES_LOCK:
+        _SAMPLES.clear()
+        first = _cpu_sample()
+        if first is not None:
+            _SAMPLES.append(first)
+
+
+_restart_samples()
 
 
 def other_load() -> Optional[float]:
@@ -125,17 +136,18 @@ def other_load() -> Optional[float]:
     now = _cpu_sample()
     if now is None:
         return None
-    if not _SAMPLES or now[0] - _SAMPLES[-1][0] > RECENT_SECONDS:
-        # no sample of the last seconds (an idle process): this one starts a new window, and
-        # until the next call the load average tells
-        _SAMPLES.clear()
-        _SAMPLES.append(now)
-        return None
-    while len(_SAMPLES) > 1 and now[0] - _SAMPLES[1][0] >= RECENT_SECONDS:
-        _SAMPLES.popleft()
-    ref = _SAMPLES[0]
-    if now[0] - _SAMPLES[-1][0] >= 0.25:   # a sample every quarter second at most
-        _SAMPLES.append(now)
+    with _SAMPLES_LOCK:
+        if not _SAMPLES or now[0] - _SAMPLES[-1][0] > RECENT_SECONDS:
+            # no sample of the last seconds (an idle process): this one starts a new window, and
+            # until the next call the load average tells
+            _SAMPLES.clear()
+            _SAMPLES.append(now)
+            return None
+        while len(_SAMPLES) > 1 and now[0] - _SAMPLES[1][0] >= RECENT_SECONDS:
+            _SAMPLES.popleft()
+        ref = _SAMPLES[0]
+        if now[0] - _SAMPLES[-1][0] >= 0.25:   # a sample every quarter second at most
+            _SAMPLES.append(now)
     dt = now[0] - ref[0]
     if dt <= 0.0:
         return None
@@ -157,8 +169,10 @@ def own_load() -> float:
 
 
 def _mark_forked() -> None:
-    global _forked
+    global _forked, _SAMPLES_LOCK
     _forked = True
+    _SAMPLES_LOCK = threading.Lock()   # a lock held by another thread of the parent stays held here
+    _restart_samples()
 
 
 if hasattr(os, "register_at_fork"):
