@@ -243,7 +243,7 @@ def test_field_from_tables_equals_the_basis_grid_path_with_gradients(shape):
                                                          ((77, 61), 2, "nearest", "border")])
 def test_sample_is_grid_sample_to_the_bit_on_every_thread_count(threads, shape, channels, mode, padding):
     from torchppm._threads import torch_threads
-    from torchppm.warp import sample
+    from torchppm.sampler import sample
 
     g = torch.Generator().manual_seed(threads + channels)
     img = torch.rand(1, channels, 64, 80, generator=g)
@@ -260,15 +260,15 @@ def test_sample_is_grid_sample_to_the_bit_on_every_thread_count(threads, shape, 
 
 
 def test_sample_keeps_gradients_of_the_image_and_batches(monkeypatch):
-    import torchppm.warp as warp
+    import torchppm.sampler as sampler
     from torchppm._threads import torch_threads
-    from torchppm.warp import sample
+    from torchppm.sampler import sample
 
     g = torch.Generator().manual_seed(0)
     img = torch.rand(1, 1, 32, 32, generator=g, dtype=torch.float64, requires_grad=True)
     field = (torch.rand(1, 90, 90, 2, generator=g, dtype=torch.float64) * 2 - 1).requires_grad_(True)
     with torch_threads(2):
-        monkeypatch.setattr(warp, "SPLIT_PIXELS", 4)   # the banded path on a small field (5 rows: one repeated)
+        monkeypatch.setattr(sampler, "SPLIT_PIXELS", 4)   # the banded path on a small field (5 rows: one repeated)
         small = field[:, :5, :4].detach().clone().requires_grad_(True)
         assert torch.autograd.gradcheck(lambda f: sample(img.detach(), f, "bicubic"), (small,))
         monkeypatch.undo()

@@ -21,7 +21,7 @@ torch's default 2 threads than with 1 on a 2-core machine at load average 4-5). 
   0.41 s) and `multimodal` 25-28 % (0.34-0.35 -> 0.25-0.26 s), the same maps. A registration
   applies the rule to each level's pixels for that level's steps (bundled ``swirl``: its 129^2
   level 0.57 s on one thread, 0.66 s on two; its 257^2 level 0.53 s against 0.44 s). The
-  moving image's ``grid_sample`` runs on every thread of the step (:func:`torchppm.warp.sample`;
+  moving image's ``grid_sample`` runs on every thread of the step (:func:`torchppm.sampler.sample`;
   torch's CPU kernel alone parallelises over the batch, one pair ran on one thread): ``swirl``'s
   256^2 Adam steps on two threads 2.7-3.7 -> 1.8-2.1 ms, the registration 0.85 -> 0.75 s
   (median of 5 alternated runs).

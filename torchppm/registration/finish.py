@@ -17,7 +17,8 @@ import torch
 
 from ..certificate import certify_batch
 from ..qc import qc_report
-from ..warp import displacement_and_grid, sample
+from ..sampler import sample
+from ..warp import displacement_and_grid
 from .inputs import LandmarkError, landmark_errors, landmark_summary
 from .result import RegistrationResult
 

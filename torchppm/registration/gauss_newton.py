@@ -42,7 +42,7 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple, Union
 
 import torch
 
-from ..warp import sample
+from ..sampler import sample
 from .band_system import BlockTridiagonal
 from .sampling import crop
 
@@ -196,7 +196,7 @@ def _pixel_terms(objective: Any, coeffs: torch.Tensor, affine: torch.Tensor, ite
     C = mov.shape[1]
     # the channels as a batch: grid_sample's backward then gives each channel's own derivative
     movc, gridc = mov.transpose(0, 1), grid.expand(C, -1, -1, -1).contiguous()
-    # (on every thread: :func:`~torchppm.warp.sample`; the derivative is the field's gradient of the sum)
+    # (on every thread: :func:`~torchppm.sampler.sample`; the derivative is the field's gradient of the sum)
     leaf = gridc.detach().requires_grad_(True)
     with torch.enable_grad():
         warped = sample(movc, leaf, objective.interp)

@@ -24,7 +24,8 @@ from ..metrics import mi_memberships, mutual_information, unchecked
 from ..metrics._common import _masked_range
 from ..socp.admm import _torch_csr
 from ..bases import on_lattice
-from ..warp import field_from_tables, field_tables, grid_field, sample
+from ..sampler import sample
+from ..warp import field_from_tables, field_tables, grid_field
 from .sampling import crop
 from .schedule import LevelSpec, pyramid_level
 
@@ -161,7 +162,7 @@ class LevelObjective:
         with ``sub = (rows, cols)`` the similarity is evaluated on that sub-lattice of the level's
         pixels only (:class:`~torchppm.registration.sampling.SubLattice`)."""
         grid = self._field(coeffs, affine, sub).to(torch.float32)   # (float32 for grid_sample)
-        warped = sample(self.moving[items], grid, self.interp)   # (on every thread, :func:`~torchppm.warp.sample`)
+        warped = sample(self.moving[items], grid, self.interp)   # (on every thread, :func:`~torchppm.sampler.sample`)
         warped, fixed = warped.to(self.metric_dtype), crop(self._fixed_metric[items], sub)
         m = self.weights(grid.detach(), items, sub)
         kw = {} if m is None else {"mask": m.to(self.metric_dtype)}
