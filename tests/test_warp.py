@@ -278,6 +278,10 @@ def test_sample_keeps_gradients_of_the_image_and_batches(monkeypatch):
         img.grad = None
         torch.nn.functional.grid_sample(img, field, align_corners=ALIGN_CORNERS, padding_mode="border").sum().backward()
         assert torch.equal(img.grad, ref_img)   # an image that needs its gradient: torch's own call
+        vol = torch.rand(1, 1, 6, 7, 8, generator=g)            # a volume: grid_sample's own call
+        vgrid = torch.rand(1, 20, 21, 22, 3, generator=g) * 2 - 1
+        assert torch.equal(sample(vol, vgrid), torch.nn.functional.grid_sample(
+            vol, vgrid, align_corners=ALIGN_CORNERS, padding_mode="border"))
         two = torch.rand(2, 1, 16, 16, generator=g)
         grid2 = torch.rand(2, 70, 70, 2, generator=g) * 2 - 1
         assert torch.equal(sample(two, grid2), torch.nn.functional.grid_sample(

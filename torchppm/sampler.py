@@ -32,7 +32,8 @@ def sample(image: torch.Tensor, grid: torch.Tensor, mode: str = "bilinear",
     bicubic forward + backward on 2 threads: 1.22 -> 0.64 ms).
 
     Args:
-        image: ``(N, C, H, W)``; grid: ``(N, h, w, 2)`` normalised (``align_corners=True``).
+        image: ``(N, C, H, W)``; grid: ``(N, h, w, 2)`` normalised (``align_corners=True``); a
+            volume ``(N, C, D, H, W)`` with ``(N, d, h, w, 3)`` is ``grid_sample``'s own call.
         mode, padding_mode: as in ``torch.nn.functional.grid_sample``.
     Returns:
         ``(N, C, h, w)``, differentiable as ``grid_sample`` is.
@@ -44,7 +45,7 @@ def sample(image: torch.Tensor, grid: torch.Tensor, mode: str = "bilinear",
     True
     """
     k = torch.get_num_threads()
-    h, w = grid.shape[1], grid.shape[2]
+    h, w = (grid.shape[1], grid.shape[2]) if grid.ndim == 4 else (0, 0)   # (volumes: torch's own call)
     if (k < 2 or grid.shape[0] != 1 or image.shape[0] != 1 or image.requires_grad or grid.device.type != "cpu"
             or h < 2 or h * w < SPLIT_PIXELS):
         return F.grid_sample(image, grid, mode=mode, padding_mode=padding_mode, align_corners=ALIGN_CORNERS)
