@@ -223,9 +223,18 @@ def sitk_bspline(fixed: Any, moving: Any, metric: str = "correlation", mesh: int
     R.SetSmoothingSigmasPerLevel([float(s) for s in smoothing])
     R.SmoothingSigmasAreSpecifiedInPhysicalUnitsOff()
     R.SetInitialTransform(tx, inPlace=True)
+    before = sitk.ProcessObject.GetGlobalDefaultNumberOfThreads()
     if int(threads) > 0:
+        # the method's threads and work units, and the global default of the filters it runs
+        # inside (its pyramid): with only the first, two single-thread runs of Mattes MI differed
+        # by ~1e-7 once in a while (partial sums merged in a varying order)
         R.SetNumberOfThreads(int(threads))
-    out_tx = R.Execute(f, m)
+        R.SetNumberOfWorkUnits(int(threads))
+        sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(int(threads))
+    try:
+        out_tx = R.Execute(f, m)
+    finally:
+        sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(before)
     field = sitk.TransformToDisplacementField(out_tx, sitk.sitkVectorFloat64, f.GetSize(),
                                               f.GetOrigin(), f.GetSpacing(), f.GetDirection())
     seconds = time.perf_counter() - t0

@@ -327,6 +327,43 @@ def test_pyramid_box_path_matches_the_gaussian_pyramid():
     assert all(s.sigma < FAST_SIGMA for s in level_schedule(ppm.Domain.from_shape(256, 256), "bspline", 19, 3))
 
 
+@pytest.mark.parametrize("shape", [(1, 1, 256, 256), (1, 1, 129, 131), (1, 3, 256, 256), (2, 1, 64, 80),
+                                   (1, 1, 512, 512)])
+def test_pyramid_blur_is_kornias_gaussian_to_the_bit(shape):
+    """The pyramid's Gaussian (``schedule._gauss``, without importing kornia) gives the numbers of
+    kornia's ``gaussian_blur2d`` with a replicated border on float32 images, and float64 to 1e-15."""
+    from kornia.filters import gaussian_blur2d
+
+    from torchppm.registration.schedule import _gauss
+
+    g = torch.Generator().manual_seed(shape[-1])
+    for dtype in (torch.float32, torch.float64):
+        img = torch.rand(shape, generator=g, dtype=dtype)
+        for sigma in (0.5, 1.0, 2.0, 3.3):
+            k = 2 * math.ceil(3 * sigma) + 1
+            ref = gaussian_blur2d(img, (k, k), (sigma, sigma), border_type="replicate")
+            out = _gauss(img, sigma)
+            if dtype == torch.float32:
+                assert torch.equal(out, ref), (shape, sigma)
+            else:
+                assert float((out - ref).abs().max()) < 1e-15
+
+
+def test_a_registration_does_not_import_kornia():
+    """kornia (0.15-0.17 s to import after torch) is not needed by a registration: a fresh interpreter
+    registers a small pair without importing it."""
+    import subprocess
+    import sys
+
+    code = ("import sys, torch; from torchppm import register; "
+            "img = torch.rand(1, 32, 32, generator=torch.Generator().manual_seed(0)); "
+            "register(img, torch.roll(img, 1, -1), metric='ncc', grid=5, levels=2, max_iter=3); "
+            "print('kornia' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "False"
+
+
 def test_coarse_levels_collocate_as_densely_per_knot_span_as_the_finest():
     """Coarser B-spline levels check the bound on as many points per knot span as the finest
     level (``level_collocation``): 16 / 32 / 64 points per side for grids 7 / 11 / 19."""
