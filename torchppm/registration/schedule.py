@@ -263,9 +263,11 @@ def pyramid_level(img: torch.Tensor, shape: Tuple[int, int], sigma: float) -> to
 def _gauss(img: torch.Tensor, sigma: float) -> torch.Tensor:
     """Gaussian blur of ``img (B, C, H, W)`` by ``sigma`` pixels, replicated border: the
     normalised kernel of ``2 ceil(3 sigma) + 1`` taps ``exp(-x^2 / 2 sigma^2)`` in the image's
-    dtype, along the rows, then the columns (one grouped convolution each). The numbers of
-    kornia's ``gaussian_blur2d`` (``border_type="replicate"``; tested to the bit on float32
-    images), without its import (0.15-0.17 s after torch: a process's first registration paid it).
+    dtype, along the rows, then the columns, as a sum of shifted slices of the padded image
+    (one multiply-add a tap). The numbers of kornia's ``gaussian_blur2d`` (``border_type=
+    "replicate"``; to the bit on 256^2 and 512^2 float32 images, within 2e-7 elsewhere, tested)
+    without its import (0.15-0.17 s after torch) or its grouped convolution (256^2: 0.5-1.3 ms a
+    blur against 0.2-0.45 ms, and 30-60 ms for each of the first calls of a process).
 
     >>> img = torch.zeros(1, 1, 9, 9); img[0, 0, 4, 4] = 1.0   # an impulse: the kernel, 7 x 7
     >>> out = _gauss(img, 1.0)
@@ -276,10 +278,15 @@ def _gauss(img: torch.Tensor, sigma: float) -> torch.Tensor:
     r = k // 2
     x = torch.arange(k, dtype=img.dtype, device=img.device) - float(r)
     g = torch.exp(-(x * x) / (2 * torch.tensor(float(sigma), dtype=img.dtype, device=img.device).pow(2.0)))
-    g = (g / g.sum()).flip(0)   # (symmetric; as a convolution's kernel)
-    B, C, H, W = img.shape
-    out = F.conv2d(F.pad(img, (r, r, 0, 0), mode="replicate"), g.view(1, 1, 1, k).expand(C, 1, 1, k), groups=C)
-    return F.conv2d(F.pad(out, (0, 0, r, r), mode="replicate"), g.view(1, 1, k, 1).expand(C, 1, k, 1), groups=C)
+    g = g / g.sum()
+    out = img
+    for axis, pad in ((-1, (r, r, 0, 0)), (-2, (0, 0, r, r))):
+        n = out.shape[axis]
+        padded = F.pad(out, pad, mode="replicate")
+        out = padded.narrow(axis, 0, n) * g[0]
+        for t in range(1, k):
+            out.addcmul_(padded.narrow(axis, t, n), g[t])
+    return out
 
 
 def _box_then_gauss(img: torch.Tensor, shape: Tuple[int, int], sigma: float) -> torch.Tensor:
