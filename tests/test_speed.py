@@ -145,6 +145,34 @@ def test_registration_steps_take_the_thread_count_of_their_level(monkeypatch):
     assert seen["explicit"] == 2   # an explicit count holds on every level (the coarsest too)
 
 
+def test_registration_set_up_runs_on_the_policy_threads(monkeypatch):
+    """The checks, pyramids and affine stage of ``Registration.__init__`` run on the policy's count
+    (here 1 for a small pair, whatever torch's own), an explicit ``threads`` on that; torch's own
+    count is restored after."""
+    import sys
+
+    reg_mod = sys.modules["torchppm.register"]   # (the package's ``register`` attribute is the function)
+    seen = []
+    real = reg_mod.initial_theta
+    def spy(*a, **k):
+        seen.append(torch.get_num_threads())
+        return real(*a, **k)
+
+    monkeypatch.setattr(reg_mod, "initial_theta", spy)
+    img = torch.rand(1, 32, 32, generator=torch.Generator().manual_seed(0))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        Registration(img, torch.roll(img, 1, -1), metric="ncc", grid=5, levels=1, init="rigid")
+        Registration(img, img, metric="ncc", grid=5, levels=1, threads=2)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [1, 2]
+    with pytest.raises(TypeError, match="threads"):
+        Registration(img, img, threads="2")
+
+
 def _blas_threads():
     from threadpoolctl import threadpool_info
     return {i["filepath"]: i["num_threads"] for i in threadpool_info()   # numpy's and scipy's own

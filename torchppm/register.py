@@ -43,7 +43,7 @@ from .mapping import PlanarMap
 from .registration import LevelSpec, level_schedule
 from .registration.finish import assemble_result
 from .registration.newton_optimizer import affine_stage_metric, choose_optimizer
-from .registration.images import image_pair, metric_function, registration_masks
+from .registration.images import image_pair, metric_function, on_policy_threads, registration_masks
 from .registration.initial import initial_theta
 from .registration.inputs import (check_channel_weights, check_hard_landmarks, check_init, check_landmark_weight,
                                   check_landmarks)
@@ -169,6 +169,7 @@ class Registration:
     True
     """
 
+    @on_policy_threads
     def __init__(self, fixed: Any, moving: Any, metric: str = "ncc", K: Optional[float] = 3.0, kind: str = "iso",
                  basis: str = "bspline", grid: int = 19, levels: int = 3, alpha: float = 1e-4,
                  lr: Optional[float] = None, max_iter: int = 150, tol: float = 1e-3, patience: int = 10,

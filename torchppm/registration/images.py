@@ -2,7 +2,9 @@
 
 * :func:`image_pair`: the fixed and moving images as one ``(B, C, H, W)`` batch pair;
 * :func:`as_mask`: a mask argument as float32 4D weights;
-* :func:`metric_function`: the metric by name with its extra arguments bound (checked).
+* :func:`metric_function`: the metric by name with its extra arguments bound (checked);
+* :func:`on_policy_threads`: a registration's set-up (checks, pyramids, the affine stage) on the
+  thread policy's count, as its steps and its result are.
 
 Shape checks against the images are in :mod:`.validation`.
 """
@@ -15,11 +17,41 @@ from typing import Any, Callable, Dict, Optional, Tuple
 import numpy as np
 import torch
 
+from .._threads import GAUSS_NEWTON_WORK, choose_threads, torch_threads
 from ..images import as_image_batch
 from ..metrics import get_metric
 from .validation import check_image, check_mask_shape
 
-__all__ = ["registration_masks", "image_pair", "as_mask", "metric_function"]
+__all__ = ["registration_masks", "image_pair", "as_mask", "metric_function", "on_policy_threads"]
+
+
+def on_policy_threads(init: Callable[..., None]) -> Callable[..., None]:
+    """Run a registration's ``__init__`` (arguments ``fixed``, ``threads``, ``init`` among them) in
+    a :func:`~torchppm._threads.torch_threads` block of :func:`~torchppm._threads.choose_threads`'s
+    count for the fixed image's pixels (an explicit ``threads`` wins; the work of Gauss-Newton
+    steps when an affine stage runs). Under torch's own count a set-up on a busy 2-core machine
+    took 40 ms per check of a 256^2 image on two threads (``isfinite``; 0.16 ms on one).
+
+    >>> class Toy:
+    ...     @on_policy_threads
+    ...     def __init__(self, fixed, threads=None, init="none"):
+    ...         self.seen = torch.get_num_threads()
+    >>> Toy(torch.zeros(8, 8), threads=3).seen, Toy(torch.zeros(8, 8)).seen
+    (3, 1)
+    """
+    sig = inspect.signature(init)
+
+    @functools.wraps(init)
+    def wrapper(self: Any, *args: Any, **kwargs: Any) -> None:
+        arg = sig.bind_partial(self, *args, **kwargs).arguments
+        shape = tuple(np.shape(arg["fixed"])) if hasattr(arg.get("fixed"), "shape") else ()
+        pixels = (shape[0] if len(shape) == 4 else 1) * int(np.prod(shape[-2:])) if len(shape) >= 2 else 0
+        start = arg.get("init", "none")
+        work = 1.0 if isinstance(start, str) and start.strip().lower() == "none" else GAUSS_NEWTON_WORK
+        with torch_threads(choose_threads(pixels, arg.get("threads"), per_pixel=work)):
+            init(self, *args, **kwargs)
+
+    return wrapper
 
 
 def image_pair(fixed: Any, moving: Any) -> Tuple[torch.Tensor, torch.Tensor]:
