@@ -29,8 +29,10 @@ def on_policy_threads(init: Callable[..., None]) -> Callable[..., None]:
     """Run a registration's ``__init__`` (arguments ``fixed``, ``threads``, ``init`` among them) in
     a :func:`~torchppm._threads.torch_threads` block of :func:`~torchppm._threads.choose_threads`'s
     count for the fixed image's pixels (an explicit ``threads`` wins; the work of Gauss-Newton
-    steps when an affine stage runs). Under torch's own count a set-up on a busy 2-core machine
-    took 40 ms per check of a 256^2 image on two threads (``isfinite``; 0.16 ms on one).
+    steps when an affine stage runs). Under torch's own count, on the 2-core machine with both
+    cores busy, one check of a 256^2 image took 40 ms on two threads (``isfinite``; 0.16 ms on
+    one); with one other busy process the affine stage's set-up of ``misaligned`` 0.34 s
+    against 0.31 s.
 
     >>> class Toy:
     ...     @on_policy_threads
