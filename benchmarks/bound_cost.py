@@ -39,8 +39,10 @@ from torchppm._json import dumps
 
 if __package__:  # imported as benchmarks.bound_cost
     from . import registration as R
+    from ._machine import machine_info
 else:  # run as a script: benchmarks/ is the first entry of sys.path
     import registration as R
+    from _machine import machine_info
 
 __all__ = ["CASES", "GENERATED", "parse_case", "parse_cases", "run_case", "run_generated", "main"]
 
@@ -118,7 +120,7 @@ def run_case(pair: str, K: float, repeats: int = 2) -> Dict[str, Any]:
     rec.update(k_max=b["k_max"], certified=b["certified"], projections=b["projections"], checks=b["checks"],
                time_ratio_vs_unconstrained=round(rec["bounded_seconds"] / rec["unconstrained_seconds"], 3),
                cpu_ratio_vs_unconstrained=round(rec["bounded_cpu_seconds"] / rec["unconstrained_cpu_seconds"], 3),
-               **R.machine_info())
+               **machine_info())
     return rec
 
 
@@ -165,7 +167,7 @@ def run_generated(K: float, repeats: int = 2, n: int = 12, size: int = 256) -> D
     rec.update(k_max=max(x[4] for x in per["bounded"]), certified=all(x[5] for x in per["bounded"]),
                time_ratio_vs_unconstrained=round(rec["bounded_seconds"] / rec["unconstrained_seconds"], 3),
                cpu_ratio_vs_unconstrained=round(rec["bounded_cpu_seconds"] / rec["unconstrained_cpu_seconds"], 3),
-               **R.machine_info())
+               **machine_info())
     return rec
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import platform
 import statistics
 import sys
 import time
@@ -36,9 +35,11 @@ from torchppm._json import dumps
 
 if __package__:  # imported as benchmarks.projection_replay
     from . import registration as R
+    from ._machine import machine_info
     from .bound_cost import parse_cases
 else:  # run as a script: benchmarks/ is the first entry of sys.path
     import registration as R
+    from _machine import machine_info
     from bound_cost import parse_cases
 
 __all__ = ["record", "replay", "main"]
@@ -125,8 +126,7 @@ def replay(pair: str, K: float) -> List[Dict[str, Any]]:
                     "clarabel_solved": sum(r[5] for r in rs),
                     "objective_ratio_median": round(statistics.median(ratios), 6) if ratios else None,
                     "map_max_diff_median": float(statistics.median(diffs)) if diffs else None,
-                    "clock": "process CPU", "machine": platform.processor() or platform.machine(),
-                    **R.machine_info()})
+                    "clock": "process CPU", **machine_info()})
     return out
 
 

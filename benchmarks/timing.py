@@ -30,10 +30,12 @@ if __package__:  # imported as benchmarks.timing
     from . import bound_cost as B
     from . import registration as R
     from ._device import check_device
+    from ._machine import machine_info
 else:  # run as a script: benchmarks/ is the first entry of sys.path
     import bound_cost as B
     import registration as R
     from _device import check_device
+    from _machine import machine_info
 
 __all__ = ["CASES", "parse_case", "run_cases", "main"]
 
@@ -75,7 +77,7 @@ def run_cases(cases: Sequence[Tuple[str, Optional[float]]], repeats: int = 3, th
                     "seconds": round(med.seconds, 4), "seconds_runs": [round(s, 4) for s in secs],
                     "epe_mean_px": round(R.endpoint_error(med.displacement, gt, R.inside_mask(gt))["epe_mean_px"], 4),
                     "k_max": med.info.get("k_max"), "timing": med.info["timing"], "device": med.info["device"],
-                    **R.machine_info()})
+                    **machine_info()})
     return out
 
 

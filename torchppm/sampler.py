@@ -1,7 +1,11 @@
-"""``grid_sample`` of one image on all of torch's threads (:func:`sample`).
+"""``grid_sample`` of one image on all of torch's threads (:func:`sample`), and the library's
+``align_corners`` convention (:data:`ALIGN_CORNERS`).
 
-Every sampling of an image at a field in the package goes through :func:`sample` or
-``grid_sample`` with :data:`ALIGN_CORNERS`; the fields themselves are built in
+The registration loss, its Gauss-Newton pixel terms, the result's warp and
+:func:`torchppm.warp.warp_image` sample through :func:`sample`; the batched, differentiable
+paths of training pipelines (:func:`torchppm.warp.warp_with_coeffs`, the augmentations) call
+``grid_sample`` with :data:`ALIGN_CORNERS` directly (a batch is parallel there already, and
+they stay traceable by ``torch.compile``). The fields themselves are built in
 :mod:`torchppm.warp`.
 """
 from __future__ import annotations
