@@ -91,7 +91,8 @@ def test_cone_projection_matches_cvxpy(kind, K):
 
 @pytest.mark.parametrize("kind", ["iso", "conf"])
 def test_cone_projection_is_idempotent(kind):
-    g = torch.randn(200, 4, dtype=F64, generator=torch.Generator().manual_seed(3)) + torch.tensor([1.0, 0, 0, 1], dtype=F64)
+    g = torch.randn(200, 4, dtype=F64, generator=torch.Generator().manual_seed(3))
+    g = g + torch.tensor([1.0, 0, 0, 1], dtype=F64)
     d = torch.nn.functional.normalize(torch.randn(200, 2, dtype=F64, generator=torch.Generator().manual_seed(4)), dim=1)
     P = project_distortion_set(g, d, kind, 2.0, 0.1)
     assert torch.allclose(project_distortion_set(P, d, kind, 2.0, 0.1), P, atol=1e-12)

@@ -176,7 +176,8 @@ def test_failing_pair_is_recorded(pairs, tmp_path):
     base = os.path.dirname(pairs)
     write_image(str(tmp_path / "flat.png"), torch.full((1, 48, 48), 0.5))
     (tmp_path / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(64))  # a truncated PNG
-    rows = [{"id": "good", "fixed": os.path.join(base, "p000_fixed.png"), "moving": os.path.join(base, "p000_moving.png")},
+    rows = [{"id": "good", "fixed": os.path.join(base, "p000_fixed.png"),
+             "moving": os.path.join(base, "p000_moving.png")},
             {"id": "flat", "fixed": str(tmp_path / "flat.png"), "moving": os.path.join(base, "p000_moving.png")},
             {"id": "broken", "fixed": str(tmp_path / "broken.png"), "moving": os.path.join(base, "p000_moving.png")}]
     s = register_many(rows, str(tmp_path / "out"), workers=1, progress=False, **OPTS)
@@ -190,7 +191,6 @@ def test_failing_pair_is_recorded(pairs, tmp_path):
 def test_benchmark_result_times(pairs, tmp_path):
     """benchmarks/batch.py times each result by wrapping the backend functions, then restores them."""
     from benchmarks.batch import result_times
-    from torchppm.batch import backends
 
     orig = backends.run_local
     with result_times() as stamps:
@@ -214,7 +214,8 @@ def test_dask_worker_killed_mid_run(pairs, reference, tmp_path):
         def killer():
             t0 = time.time()
             while time.time() - t0 < 120:
-                started = [n for n in os.listdir(out) if ".tmp-" in n or n.startswith("p0")] if os.path.isdir(out) else []
+                names = os.listdir(out) if os.path.isdir(out) else []
+                started = [n for n in names if ".tmp-" in n or n.startswith("p0")]
                 if started:  # the first pair is being written: both workers are busy
                     os.kill(pids[0], 9)
                     killed.append(pids[0])
@@ -345,8 +346,9 @@ def test_cli_scheduler_local_quiet_prints_only_the_summary(pairs, tmp_path):
     # --scheduler local run prints the summary line and no cluster start-up/shut-down log
     pytest.importorskip("distributed")
     out = tmp_path / "o"
-    proc = subprocess.run([sys.executable, "-m", "torchppm.cli", "batch", pairs, "--out", str(out), "--scheduler", "local",
-                           "--workers", "1", *CLI_OPTS], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run([sys.executable, "-m", "torchppm.cli", "batch", pairs, "--out", str(out),
+                           "--scheduler", "local", "--workers", "1", *CLI_OPTS],
+                          capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().startswith("3 pairs: 3 ok") and proc.stdout.strip().count("\n") == 0
     assert "INFO" not in proc.stderr and "INFO" not in proc.stdout
@@ -354,8 +356,6 @@ def test_cli_scheduler_local_quiet_prints_only_the_summary(pairs, tmp_path):
 
 def test_missing_distributed(monkeypatch):
     import builtins
-
-    from torchppm.batch import backends
 
     real = builtins.__import__
 

@@ -212,7 +212,8 @@ def test_update_sets_frames_of_inserted_points_eq27():
     assert torch.equal(st0.frames, col.initial().frames)
     # with_frames updates all frames by eq. (27)
     st_all = col.with_frames(st, JS)
-    assert torch.allclose(torch.linalg.vector_norm(st_all.frames, dim=-1), torch.ones(col.num_points, dtype=torch.float64))
+    norms = torch.linalg.vector_norm(st_all.frames, dim=-1)
+    assert torch.allclose(norms, torch.ones(col.num_points, dtype=torch.float64))
     assert torch.allclose(st_all.frames, normalized_frames(JS), atol=0)
 
 

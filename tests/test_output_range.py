@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from torchppm.cli import main
-from torchppm.images import display_range, read_image, write_image
+from torchppm.images import display_range, write_image
 
 H, W = 48, 56
 _YS, _XS = np.mgrid[0:H, 0:W].astype(np.float64)

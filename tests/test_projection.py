@@ -64,7 +64,8 @@ def test_projection_matches_cvxpy_reference(kind, solver, tol):
     f1, _ = _f(basis, t, G)
     f2, _ = _f(basis, ref.theta, G)
     assert float((f1 - f2).abs().max()) < tol
-    dist = lambda th: float(((th - th_hat).T @ torch.as_tensor(proj.gram.toarray()) @ (th - th_hat)).trace())  # noqa: E731
+    gram = torch.as_tensor(proj.gram.toarray())
+    dist = lambda th: float(((th - th_hat).T @ gram @ (th - th_hat)).trace())  # noqa: E731
     assert dist(t) == pytest.approx(ref.objective, rel=10 * tol, abs=1e-9)
     assert dist(t) >= ref.objective * (1 - 1e-6)  # no feasible map is closer than the optimum
 

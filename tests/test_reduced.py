@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchppm import BSplineBasis, Domain, GaussianBasis, PlanarMap, Projector
+from torchppm import BSplineBasis, Domain, GaussianBasis, Projector
 from torchppm.collocation import normalized_frames
 from torchppm.mapping import evaluate
 from torchppm.socp import Prox, ReducedProjection

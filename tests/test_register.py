@@ -164,7 +164,8 @@ def test_gradients_reach_coefficients():
         w = F.grid_sample(mov, reg.pmap.sampling_grid(), mode="bicubic", padding_mode="border",
                           align_corners=True)
         th = reg.pmap.theta().detach()
-        return float((((w - fix) ** 2).mean() + reg.alpha * torch.einsum("bki,kl,bli->b", th, reg.objective.Q, th).sum()).detach())
+        bend = torch.einsum("bki,kl,bli->b", th, reg.objective.Q, th).sum()
+        return float((((w - fix) ** 2).mean() + reg.alpha * bend).detach())
 
     assert loss64() == pytest.approx(float(loss), rel=1e-5)
     for b, k, i in [(0, 20, 0), (0, 24, 1), (0, 30, 0)]:

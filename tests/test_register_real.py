@@ -10,7 +10,7 @@ import torch
 from scipy import ndimage
 
 from torchppm.register import register
-from tests.test_affine import similarity_px, texture, warp_pair
+from tests.test_affine import similarity_px, warp_pair
 
 FAST = dict(grid=7, levels=2, max_iter=40, collocation=24)
 

@@ -33,7 +33,8 @@ from .bounds import BlockBounds, block_bounds
 from .._threads import choose_threads, torch_threads
 from .._checks import check_bool, check_K
 from .certifier import (Certificate, _Args, _certificate, _checked_args, _first_step, _injectivity, _plan_method,
-                        _refined_step, _scan_maps, _step_for_h, certify, scan_chunk)
+                        _refined_step, _scan_maps, _step_for_h, scan_chunk)
+from .certifier import certify  # noqa: F401  (the module docstring's example)
 from .local_bound import CellLipschitz
 from .bands import BAND_POINTS, tight_bands
 from .grid import grid_counts

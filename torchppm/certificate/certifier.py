@@ -30,7 +30,8 @@ from .bounds import BlockBounds, block_bounds, strategy2
 from .grid import LocalField, ScanGrid, build_grid, capped_step, cells_for_grid, grid_counts
 from .injectivity import global_injectivity_batch
 from ..bases import on_lattice
-from .local_bound import CellLipschitz, bspline_cell_lipschitz, cell_lipschitz
+from .local_bound import CellLipschitz, cell_lipschitz
+from .local_bound import bspline_cell_lipschitz  # noqa: F401  (the docstring examples)
 from .moduli import Modulus, jacobian_modulus, paper_modulus
 from .scan import ScanStats, scan
 

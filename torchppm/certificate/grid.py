@@ -15,7 +15,8 @@ from typing import Any, List, Optional, Tuple
 import torch
 
 from ..domain import Domain
-from .local_bound import CellLipschitz, bspline_cell_lipschitz, cell_lipschitz
+from .local_bound import CellLipschitz, cell_lipschitz
+from .local_bound import bspline_cell_lipschitz  # noqa: F401  (the docstring examples)
 
 __all__ = [
     "ScanGrid",
