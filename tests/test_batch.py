@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 import torch
 
+from skimage import io
+
 from benchmarks.batch import make_pairs
 from torchppm import BSplineBasis, Domain, PlanarMap, certify
 from torchppm.batch import SUMMARY_FIELDS, certify_tiled, read_manifest, register_many
@@ -423,3 +425,23 @@ def test_certify_tiled_arguments():
         certify_tiled(m, 2.0, tiles=(0, 2))
     with pytest.raises(TypeError, match="pmap"):
         certify_tiled("map", 2.0)
+
+
+def test_label_png_masks_in_a_manifest(pairs, tmp_path):
+    """A 0 / 1 label PNG (1 is 1/255 once read) in the fixed_mask column selects its pixels, as the
+    CLI's --fixed-mask does (torchppm.images.read_mask), and the pair's result is register's with it."""
+    from torchppm import register
+    from torchppm.images import read_image
+
+    lab = np.zeros((48, 48), np.uint8)
+    lab[4:44, 4:40] = 1
+    io.imsave(tmp_path / "m.png", lab, check_contrast=False)
+    base = os.path.dirname(pairs)
+    rows = [{"id": "p", "fixed": os.path.join(base, "p000_fixed.png"), "moving": os.path.join(base, "p000_moving.png"),
+             "fixed_mask": str(tmp_path / "m.png")}]
+    res = register_many(rows, str(tmp_path / "o"), workers=1, progress=False, **OPTS)
+    assert res.counts == {"ok": 1}, res.records
+    ref = register(read_image(rows[0]["fixed"]), read_image(rows[0]["moving"]),
+                   fixed_mask=torch.as_tensor(lab > 0, dtype=torch.float64), **OPTS)
+    got = np.load(tmp_path / "o" / "p" / "displacement.npy")
+    assert np.abs(got - ref.displacement[0].numpy()).max() < 1e-4

@@ -202,3 +202,34 @@ def test_certify_a_saved_batch_of_maps(tmp_path, capsys):
     assert [r["k_max"] for r in rep["certificates"]] == pytest.approx([r.k_max for r in ref], rel=1e-12)
     assert "(map 1/2)" in capsys.readouterr().out
     assert main(["certify", str(tmp_path / "m.pt"), "--K", "2"]) == 0
+
+
+def test_register_fixed_and_moving_mask_files(tmp_path, capsys):
+    """--fixed-mask / --moving-mask: a 0 / 1 label PNG and .npy weights give the API's result with
+    those masks (and not the unmasked one); a mask that selects nothing is an error naming the flag."""
+    from torchppm import register
+    from torchppm.images import read_image
+
+    pf, pm = _write_pair(tmp_path)
+    lab = np.zeros((48, 48), np.uint8)
+    lab[:, :30] = 1
+    io.imsave(tmp_path / "fm.png", lab, check_contrast=False)
+    mm = np.zeros((48, 48), bool)
+    mm[6:, :] = True
+    np.save(tmp_path / "mm.npy", mm)
+    opts = ["--grid", "7", "--levels", "1", "--max-iter", "30", "--threads", "1", "--quiet"]
+    rc = main(["register", str(pf), str(pm), "--out", str(tmp_path / "w.png"), "--field", str(tmp_path / "d.npy"),
+               "--fixed-mask", str(tmp_path / "fm.png"), "--moving-mask", str(tmp_path / "mm.npy"), *opts])
+    assert rc == 0
+    got = np.load(tmp_path / "d.npy")
+    kw = dict(grid=7, levels=1, max_iter=30, threads=1)
+    f, m = read_image(pf), read_image(pm)
+    ref = register(f, m, fixed_mask=torch.as_tensor(lab > 0, dtype=torch.float64),
+                   moving_mask=torch.as_tensor(mm, dtype=torch.float64), **kw)
+    plain = register(f, m, **kw)
+    assert np.abs(got - ref.displacement[0].numpy()).max() < 1e-5
+    assert np.abs(got - plain.displacement[0].numpy()).max() > 1e-3
+    np.save(tmp_path / "empty.npy", np.zeros((48, 48)))
+    rc = main(["register", str(pf), str(pm), "--out", str(tmp_path / "w2.png"),
+               "--fixed-mask", str(tmp_path / "empty.npy"), *opts])
+    assert rc == 2 and "--fixed-mask:" in capsys.readouterr().err and not (tmp_path / "w2.png").exists()

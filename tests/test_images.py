@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchppm.images import ImageMeta, read_image, write_image
+from torchppm.images import ImageMeta, read_image, read_mask, write_image
 
 
 def _ramp(h: int = 6, w: int = 7) -> np.ndarray:
@@ -166,3 +166,48 @@ def test_cli_medical_image_without_simpleitk(monkeypatch, tmp_path, capsys):
                  str(tmp_path / "w.png"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "torchppm[itk]" in err and "internal error" not in err
+
+
+# ----------------------------------------------------------------------------- masks
+def test_read_mask_images_nonzero_is_inside(tmp_path):
+    """0 / 1 label PNGs (1 is 1/255 after scaling), 0 / 255, 16-bit and multi-label masks: non-zero inside."""
+    from skimage import io
+
+    lab = np.zeros((5, 6), np.uint8)
+    lab[1:4, 2:5] = 1
+    lab[0, 0] = 3   # another label
+    want = (lab > 0).astype(np.float64)
+    for name, arr in (("l01.png", lab), ("l255.png", lab * 85), ("l16.png", lab.astype(np.uint16) * 1000)):
+        io.imsave(tmp_path / name, arr, check_contrast=False)
+        got = read_mask(tmp_path / name)
+        assert got.dtype == np.float64 and np.array_equal(got, want), name
+    rgba = np.zeros((5, 6, 4), np.uint8)
+    rgba[2, 3, 1] = 1   # one channel of one pixel
+    io.imsave(tmp_path / "c.png", rgba, check_contrast=False)
+    assert np.argwhere(read_mask(tmp_path / "c.png")).tolist() == [[2, 3]]
+
+
+def test_read_mask_npy_weights_and_errors(tmp_path):
+    w = np.linspace(0.0, 1.0, 12).reshape(1, 3, 4)
+    np.save(tmp_path / "w.npy", w)
+    assert np.array_equal(read_mask(tmp_path / "w.npy"), w[0])   # soft weights kept
+    np.save(tmp_path / "b.npy", w[0] > 0.5)
+    assert np.array_equal(read_mask(tmp_path / "b.npy"), (w[0] > 0.5).astype(np.float64))
+    np.save(tmp_path / "z.npy", np.zeros((3, 4)))
+    np.save(tmp_path / "v.npy", np.ones((2, 3, 4)))
+    np.save(tmp_path / "o.npy", np.array([None, 1], dtype=object))
+    for f, msg in (("z.npy", "--fixed-mask: .* selects no pixel"), ("v.npy", r"--fixed-mask: expected an \(H, W\)"),
+                   ("none.npy", "--fixed-mask: no such file"), ("none.png", "--fixed-mask: no such file"),
+                   ("o.npy", "--fixed-mask: cannot read")):
+        with pytest.raises(ValueError, match=msg):
+            read_mask(tmp_path / f, "--fixed-mask")
+
+
+def test_read_mask_nifti_segmentation(sitk, tmp_path):
+    """A NIfTI segmentation (labels 0, 1, 2 as integers) through SimpleITK: every label inside."""
+    lab = np.zeros((6, 7), np.int16)
+    lab[1:3, 1:4], lab[4, 5] = 1, 2
+    img = sitk.GetImageFromArray(lab)
+    img.SetSpacing((0.5, 2.0))
+    sitk.WriteImage(img, str(tmp_path / "seg.nii.gz"))
+    assert np.array_equal(read_mask(tmp_path / "seg.nii.gz"), (lab > 0).astype(np.float64))

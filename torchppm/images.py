@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 __all__ = ["ImageMeta", "ITK_EXTENSIONS", "READ_EXTENSIONS", "WRITE_EXTENSIONS", "as_image_batch", "read_image",
-           "write_image", "display_range", "image_suffix", "pair_spacing"]
+           "read_mask", "write_image", "display_range", "image_suffix", "pair_spacing"]
 
 log = logging.getLogger(__name__)
 
@@ -286,6 +286,49 @@ def read_image(path: Union[str, "os.PathLike[str]"], with_meta: bool = False,
     if not with_meta:
         return img
     return img, ImageMeta(intensity_scale=scale, **geometry)
+
+
+def read_mask(path: Union[str, "os.PathLike[str]"], name: str = "mask",
+              slice_index: Optional[int] = None) -> np.ndarray:
+    """Read a mask file as ``(H, W)`` float64 weights.
+
+    An image file (any format of :func:`read_image`) is a mask by the ITK convention: a pixel
+    is inside (1) where any channel is non-zero, outside (0) elsewhere, so 0 / 1 and 0 / 255
+    label images and multi-label segmentations all work. A ``.npy`` array (read without
+    pickles) is taken as the weights it holds (``bool`` as 0 / 1; ``(H, W)`` or ``(1, H, W)``).
+
+    Raises:
+        ValueError: naming ``name``: an unreadable file, an array that is not 2-D, or one
+            without a positive weight.
+
+    >>> import tempfile
+    >>> p = os.path.join(tempfile.mkdtemp(), "m.png")
+    >>> write_image(p, torch.tensor([[[0.0, 1 / 255, 1.0]]]))   # a label 1 is inside too
+    >>> read_mask(p).tolist()
+    [[0.0, 1.0, 1.0]]
+    """
+    path = os.fspath(path)
+    if path.lower().endswith(".npy"):
+        if not os.path.isfile(path):
+            raise ValueError(f"{name}: no such file {path!r}")
+        try:
+            m = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{name}: cannot read {path!r} as a .npy array ({exc})") from exc
+        m = np.asarray(m, dtype=np.float64)
+    else:
+        try:
+            m = (read_image(path, slice_index=slice_index).numpy() != 0).any(0).astype(np.float64)
+        except ValueError as exc:
+            msg = str(exc)
+            raise ValueError(f"{name}: {msg[len('image: '):] if msg.startswith('image: ') else msg}") from exc
+    if m.ndim == 3 and m.shape[0] == 1:
+        m = m[0]
+    if m.ndim != 2:
+        raise ValueError(f"{name}: expected an (H, W) mask in {path!r}, got shape {m.shape}")
+    if not np.isfinite(m).all() or not (m > 0).any():
+        raise ValueError(f"{name}: {path!r} has no positive weight (or a NaN / inf): it selects no pixel")
+    return m
 
 
 def _colour(t: torch.Tensor) -> torch.Tensor:

@@ -27,8 +27,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["REQUIRED", "OPTIONAL", "read_manifest", "check_id", "register_arguments", "read_landmarks",
-           "read_mask"]
+__all__ = ["REQUIRED", "OPTIONAL", "read_manifest", "check_id", "register_arguments", "read_landmarks"]
 
 #: columns every row has
 REQUIRED = ("id", "fixed", "moving")
@@ -183,29 +182,6 @@ def read_manifest(pairs: Union[str, os.PathLike, Iterable[Mapping[str, Any]]]) -
             row[col] = p
         out.append(row)
     return out
-
-
-def read_mask(path: str) -> np.ndarray:
-    """A mask file (``.npy`` array or an image) as an ``(H, W)`` float array (image masks: any
-    channel above 0.5).
-
-    >>> import tempfile
-    >>> p = os.path.join(tempfile.mkdtemp(), "m.npy"); np.save(p, np.ones((3, 4), bool))
-    >>> read_mask(p).shape
-    (3, 4)
-    """
-    if path.lower().endswith(".npy"):
-        m = np.load(path, allow_pickle=False)
-    else:
-        from ..images import read_image
-
-        m = (read_image(path).numpy() > 0.5).any(0)
-    m = np.asarray(m, dtype=np.float64)
-    if m.ndim == 3 and m.shape[0] == 1:
-        m = m[0]
-    if m.ndim != 2:
-        raise ValueError(f"mask: expected an (H, W) array in {path!r}, got shape {m.shape}")
-    return m
 
 
 def read_landmarks(path: str) -> Tuple[np.ndarray, np.ndarray]:

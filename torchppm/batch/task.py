@@ -38,7 +38,8 @@ import torch
 
 from .._json import to_jsonable, write_json
 from .._threads import torch_threads
-from .manifest import _column_argument, read_landmarks, read_mask, register_arguments
+from ..images import read_mask
+from .manifest import _column_argument, read_landmarks, register_arguments
 
 __all__ = ["SUMMARY_FIELDS", "OUTPUT_FILES", "run_pair", "read_record", "pair_complete", "error_record"]
 
@@ -107,7 +108,7 @@ def _inputs(row: Mapping[str, Any]) -> Dict[str, Any]:
     kw: Dict[str, Any] = {}
     for col in ("fixed_mask", "moving_mask"):
         if row.get(col):
-            kw[_column_argument(col, supported)] = read_mask(row[col])
+            kw[_column_argument(col, supported)] = read_mask(row[col], col)
     if row.get("landmarks"):
         kw["landmarks"] = read_landmarks(row["landmarks"])
     return kw

@@ -149,7 +149,11 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--landmark-weight", dest="landmark_weight", default="100",
                    help="weight of the soft landmark term (model units), or 'hard': positional constraints "
                         "met to 0.1 px in every projection (an error when K cannot meet them)")
-    p.add_argument("--moving-mask", dest="moving_mask", help="mask image of the moving image (non-zero: used)")
+    p.add_argument("--fixed-mask", dest="fixed_mask",
+                   help="mask of the fixed image: an image (non-zero in any channel: used; replaces the fixed "
+                        "image's alpha) or .npy weights; the metric counts only the pixels it selects")
+    p.add_argument("--moving-mask", dest="moving_mask",
+                   help="mask of the moving image, as --fixed-mask, sampled at f(x)")
     add_reg_options(p)
     p.set_defaults(func=cmd_register)
 
@@ -175,7 +179,7 @@ def _landmarks_csv(path: str):
 
 
 def _real_pair_options(args) -> Dict[str, Any]:
-    """The ``init``, landmark and moving-mask arguments of ``register``."""
+    """The ``init``, landmark and mask arguments of ``register`` (a mask file replaces an image's alpha)."""
     kw: Dict[str, Any] = {"init": args.init}
     if args.landmarks:
         kw["landmarks"] = _landmarks_csv(args.landmarks)
@@ -184,8 +188,14 @@ def _real_pair_options(args) -> Dict[str, Any]:
             kw["landmark_weight"] = "hard" if w.strip().lower() == "hard" else float(w)
         except ValueError as exc:
             raise CLIError(f"--landmark-weight: expected a number or 'hard', got {w!r}") from exc
-    if args.moving_mask:
-        m = read(args.moving_mask, "--moving-mask")
-        kw["moving_mask"] = (m.amax(0) if m.ndim == 3 else m) > 0
+    from ..images import read_mask
+
+    for key, flag in (("fixed_mask", "--fixed-mask"), ("moving_mask", "--moving-mask")):
+        path = getattr(args, key)
+        if path:
+            try:
+                kw[key] = read_mask(path, flag)
+            except (ValueError, ImportError) as exc:   # ImportError: a medical format without SimpleITK
+                raise CLIError(str(exc)) from exc
     return kw
 
