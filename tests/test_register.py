@@ -230,8 +230,10 @@ def test_project_after_own_step():
 def test_bad_input(bad):
     f, m = _swirl_pair(size=32, angle_deg=10)
     if bad == "shape":
-        with pytest.raises(ValueError, match="moving"):
+        with pytest.raises(ValueError, match="moving: shape .* resample the moving image"):
             register(f, m[:, :20])
+        with pytest.raises(ValueError, match="moving: 3 channels where fixed has 1"):
+            register(f, m.expand(3, -1, -1))
     elif bad == "nan":
         m2 = m.clone()
         m2[0, 3, 3] = float("nan")

@@ -66,8 +66,13 @@ def image_pair(fixed: Any, moving: Any) -> Tuple[torch.Tensor, torch.Tensor]:
     """
     fx, _ = as_image_batch(check_image(fixed, "fixed"), "fixed")
     mv, _ = as_image_batch(check_image(moving, "moving"), "moving")
-    if fx.shape[-2:] != mv.shape[-2:] or fx.shape[1] != mv.shape[1]:
-        raise ValueError(f"moving: shape {tuple(mv.shape)} does not match fixed {tuple(fx.shape)}")
+    if fx.shape[-2:] != mv.shape[-2:]:
+        raise ValueError(f"moving: shape {tuple(mv.shape)} does not match fixed {tuple(fx.shape)}: the two images "
+                         "are registered on one pixel grid; resample the moving image onto the fixed image's "
+                         "first (e.g. SimpleITK.Resample(moving, fixed) for medical images)")
+    if fx.shape[1] != mv.shape[1]:
+        raise ValueError(f"moving: {mv.shape[1]} channels where fixed has {fx.shape[1]} (shapes {tuple(mv.shape)} "
+                         f"and {tuple(fx.shape)}); convert one, e.g. to grey by its mean over channels")
     if fx.shape[0] != mv.shape[0]:
         if fx.shape[0] == 1:
             fx = fx.expand(mv.shape[0], -1, -1, -1)
