@@ -107,7 +107,8 @@ def test_cli_landmark_weight_hard(tmp_path):
 
     csv = tmp_path / "pairs.csv"
     csv.write_text("fixed_x,fixed_y,moving_x,moving_y\n10,12,11,12\n")
-    ns = argparse.Namespace(init="none", landmarks=str(csv), landmark_weight="hard", moving_mask=None)
+    ns = argparse.Namespace(init="none", landmarks=str(csv), landmark_weight="hard", fixed_mask=None,
+                            moving_mask=None)
     kw = _real_pair_options(ns)
     assert kw["landmark_weight"] == "hard" and kw["landmarks"][1].tolist() == [[11.0, 12.0]]
     ns.landmark_weight = "strong"
