@@ -114,6 +114,16 @@ def _inputs(row: Mapping[str, Any]) -> Dict[str, Any]:
     return kw
 
 
+def _onto_grid_displacement(gt: np.ndarray, moving_meta: Any, fixed_meta: Any) -> np.ndarray:
+    """A ground-truth displacement ``(H, W, 2)`` from fixed pixels to the moving image's pixels as
+    one to the pixels of the fixed grid the moving image was resampled on (through the physical
+    points, :mod:`torchppm.resample`)."""
+    H, W = gt.shape[:2]
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    grid = np.stack([xs, ys], -1)
+    return fixed_meta.physical_to_pixel(moving_meta.pixel_to_physical(grid + gt)) - grid
+
+
 def _tre(pmap, landmarks) -> np.ndarray:
     """``|f(p_fixed) - p_moving|`` in pixels per landmark (``(N,)``)."""
     fp, mp = landmarks
@@ -163,6 +173,7 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
     (See the module example.)
     """
     from ..images import pair_spacing
+    from ..resample import onto_fixed_grid_inputs
     from ..register import register
 
     t0, c0 = time.perf_counter(), time.process_time()
@@ -176,7 +187,10 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
     tmp = None
     try:
         fixed, moving, fixed_meta, moving_meta = _images(row)
+        read_meta = moving_meta
         extra = _inputs(row)
+        # another grid: the moving image resampled onto the fixed one's (as `torchppm register`)
+        moving, moving_meta = onto_fixed_grid_inputs(tuple(fixed.shape[-2:]), fixed_meta, moving, moving_meta, extra)
         spacing = pair_spacing(fixed_meta, moving_meta)
         if spacing is not None and opts.get("spacing") is None:   # as `torchppm register`
             extra["spacing"] = spacing
@@ -197,6 +211,8 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
             gt = np.load(row["ground_truth"], allow_pickle=False).astype(np.float64)
             if gt.shape != disp.shape:
                 raise ValueError(f"ground_truth: shape {gt.shape} differs from the displacement's {disp.shape}")
+            if moving_meta is not read_meta:   # the moving image was resampled: its pixels are the fixed grid's
+                gt = _onto_grid_displacement(gt, read_meta, fixed_meta)
             epe = np.linalg.norm(disp - gt, axis=-1)
             rec.update(epe_mean=float(epe.mean()), epe_max=float(epe.max()))
         if "landmarks" in extra:

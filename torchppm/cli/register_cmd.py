@@ -56,11 +56,14 @@ def cmd_register(args) -> int:
     (fixed, fixed_meta), (moving, moving_meta) = read(args.fixed, "fixed", True), read(args.moving, "moving", True)
     fixed, moving, masks = registration_inputs(fixed, moving)
     from ..images import pair_spacing
+    from ..resample import onto_fixed_grid_inputs
 
+    masks.update(_real_pair_options(args))
+    # another grid (size, spacing, origin, direction): the moving image resampled onto the fixed one's
+    moving, moving_meta = onto_fixed_grid_inputs(tuple(fixed.shape[-2:]), fixed_meta, moving, moving_meta, masks)
     spacing = pair_spacing(fixed_meta, moving_meta)
     if spacing is not None:
         masks["spacing"] = spacing
-    masks.update(_real_pair_options(args))
     res = run_registration(fixed, moving, args, "register", **masks)
     register_outputs(out, res, fixed, moving, args.out, args.report, args.figure, args.field, args.save_map,
                      meta=fixed_meta, moving_meta=moving_meta)
@@ -132,7 +135,10 @@ def add_parsers(sub: Any) -> None:
     add_reg_options(p)
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("register", help="register MOVING to FIXED", epilog=EXIT_STATUS_HELP)
+    p = sub.add_parser("register", help="register MOVING to FIXED", epilog=EXIT_STATUS_HELP,
+                       description="Register MOVING to FIXED with a certified map. A MOVING image of another "
+                                   "size is first resampled onto FIXED's grid in physical space (spacing, origin "
+                                   "and direction of medical files; plain images: unit pixels from the top-left).")
     p.add_argument("fixed")
     p.add_argument("moving")
     p.add_argument("--out", required=True, help="warped image (PNG)")
