@@ -69,7 +69,8 @@ def image_pair(fixed: Any, moving: Any) -> Tuple[torch.Tensor, torch.Tensor]:
     if fx.shape[-2:] != mv.shape[-2:]:
         raise ValueError(f"moving: shape {tuple(mv.shape)} does not match fixed {tuple(fx.shape)}: the two images "
                          "are registered on one pixel grid; resample the moving image onto the fixed image's "
-                         "first (e.g. SimpleITK.Resample(moving, fixed) for medical images)")
+                         "first (torchppm.resample.onto_fixed_grid with their geometry, as torchppm register "
+                         "does, or SimpleITK.Resample(moving, fixed))")
     if fx.shape[1] != mv.shape[1]:
         raise ValueError(f"moving: {mv.shape[1]} channels where fixed has {fx.shape[1]} (shapes {tuple(mv.shape)} "
                          f"and {tuple(fx.shape)}); convert one, e.g. to grey by its mean over channels")
