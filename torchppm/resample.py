@@ -22,6 +22,7 @@ from typing import Any, Optional, Tuple
 import numpy as np
 import torch
 
+from .domain import Domain
 from .images import ImageMeta
 from .sampler import sample
 
@@ -75,7 +76,8 @@ def resample_onto(image: torch.Tensor, coords: np.ndarray, mode: str = "bilinear
     C, h, w = image.shape
     c = torch.as_tensor(coords, dtype=torch.float64)
     inside = ((c[..., 0] >= -0.5) & (c[..., 0] <= w - 0.5) & (c[..., 1] >= -0.5) & (c[..., 1] <= h - 0.5))
-    g = torch.stack([2.0 * c[..., 0] / max(w - 1, 1) - 1.0, 2.0 * c[..., 1] / max(h - 1, 1) - 1.0], -1)
+    dom = Domain.from_shape(h, w)   # the one pixel -> grid_sample conversion (align_corners=True)
+    g = dom.model_to_normalized(dom.pixel_to_model(c))
     out = sample(image[None].to(torch.float32), g[None].to(torch.float32), mode, "border")[0]
     out = (out * inside.to(out.dtype)).to(image.dtype)
     return out, inside.to(torch.float64)
