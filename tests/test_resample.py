@@ -91,19 +91,23 @@ def _write(sitk, path, arr, meta: ImageMeta):
     return str(path)
 
 
-@pytest.mark.parametrize("moving_meta", MOVINGS[:2])
-def test_cli_and_batch_register_images_on_other_grids(tmp_path, caplog, moving_meta):
-    """The same physical image on two grids of other sizes: `register` resamples the moving one
-    (it raised a shape mismatch before), finds about the identity and writes an ITK transform that
-    maps the fixed image's physical points onto themselves; a batch run does the same, its ground
-    truth (fixed pixels -> moving pixels) brought onto the fixed grid for the EPE."""
+@pytest.mark.parametrize("moving_meta, shape", [(MOVINGS[0], (70, 76)), (MOVINGS[1], (70, 76)),
+                                                 (MOVINGS[1], (48, 56))])
+def test_cli_and_batch_register_images_on_other_grids(tmp_path, caplog, moving_meta, shape):
+    """The same physical image on two grids (another size; another spacing of the same size):
+    `register` resamples the moving one (another size raised a shape mismatch before; another
+    spacing was registered pixel to pixel from the pixel identity: EPE 26 px here, a 12.5 px
+    shift and a 1.25 / 0.8 stretch in pixels, which K = 1.2 cannot hold either), finds
+    about the identity and writes an ITK transform that maps the fixed image's physical points
+    onto themselves; a batch run does the same, its ground truth (fixed pixels -> moving pixels)
+    brought onto the fixed grid for the EPE."""
     sitk = pytest.importorskip("SimpleITK", reason="SimpleITK (torchppm[itk]) is not installed")
     from torchppm.batch.task import run_pair
     from torchppm.cli import main
 
     f = _write(sitk, tmp_path / "f.mha", 1000 * _on((48, 56), FIXED), FIXED)
-    m = _write(sitk, tmp_path / "m.nii.gz", 1000 * _on((70, 76), moving_meta), moving_meta)
-    opts = ["--grid", "7", "--levels", "2", "--max-iter", "40", "--threads", "1", "--quiet"]
+    m = _write(sitk, tmp_path / "m.nii.gz", 1000 * _on(shape, moving_meta), moving_meta)
+    opts = ["--grid", "7", "--levels", "2", "--max-iter", "40", "--K", "1.2", "--quiet"]
     with caplog.at_level(logging.INFO, logger="torchppm"):
         rc = main(["register", f, m, "--out", str(tmp_path / "w.png"), "--field", str(tmp_path / "d.npy"),
                    "--itk-transform", str(tmp_path / "t.mha"), *opts])
@@ -120,6 +124,18 @@ def test_cli_and_batch_register_images_on_other_grids(tmp_path, caplog, moving_m
     gt = moving_meta.physical_to_pixel(FIXED.pixel_to_physical(grid)) - grid
     np.save(tmp_path / "gt.npy", gt)
     rec = run_pair({"id": "p", "fixed": f, "moving": m, "ground_truth": str(tmp_path / "gt.npy")},
-                   str(tmp_path / "out"), dict(grid=7, levels=2, max_iter=40, threads=1))
+                   str(tmp_path / "out"), dict(grid=7, levels=2, max_iter=40, K=1.2, threads=1))
     assert rec["status"] == "ok", rec
     assert rec["epe_mean"] < 0.1 and np.abs(gt).max() > 5   # (the grids are far apart in pixels)
+
+
+def test_grids_that_differ_by_their_origin_stay_pixel_to_pixel():
+    """Same size, spacing and direction, another origin: the moving image as it is (the pixel
+    steps are the same physical steps; the geometry goes to the outputs)."""
+    mv = torch.rand(1, 6, 8, generator=torch.Generator().manual_seed(2))
+    kw = {"landmarks": (np.zeros((1, 2)), np.array([[3.0, 1.0]]))}
+    meta = ImageMeta(spacing=(0.5, 2.0), origin=(3.0, 1.0))
+    out, got = onto_fixed_grid_inputs((6, 8), ImageMeta(spacing=(0.5, 2.0), origin=(-4.0, 9.0)), mv, meta, kw)
+    assert out is mv and got is meta and kw["landmarks"][1].tolist() == [[3.0, 1.0]]
+    out, got = onto_fixed_grid_inputs((6, 8), ImageMeta(spacing=(0.5, 1.0)), mv, meta, kw)
+    assert tuple(out.shape) == (1, 6, 8) and got.spacing == (0.5, 1.0)   # another spacing: resampled

@@ -351,7 +351,9 @@ def pair_spacing(fixed_meta: ImageMeta, moving_meta: ImageMeta) -> Optional[Tupl
     """The ``spacing=`` of a registration of two images read with their geometry: the fixed
     image's pixel size ``(sx, sy)`` when it is not the unit (medical images: the model frame in
     physical units), else ``None``; a moving image of another spacing is registered on the
-    fixed image's (its pixel grid is resampled as it is), with a logged warning.
+    fixed image's (its pixel grid is resampled as it is), with a logged warning (``torchppm
+    register`` and batch runs first resample such an image onto the fixed grid in physical
+    space, :mod:`torchppm.resample`).
 
     >>> pair_spacing(ImageMeta(spacing=(0.5, 0.5)), ImageMeta(spacing=(0.5, 0.5)))
     (0.5, 0.5)

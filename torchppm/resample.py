@@ -1,17 +1,18 @@
 """A moving image brought onto the fixed image's pixel grid in physical space (:func:`onto_fixed_grid`).
 
-torchppm registers two images on one pixel grid. A moving image of another size than the fixed
-one (read with its geometry, :class:`~torchppm.images.ImageMeta`: a medical file's spacing,
-origin and direction, or a plain image's unit pixels with the top-left pixel at the origin) is
-first put on the fixed image's grid (:func:`onto_fixed_grid`): it is resampled at the physical
-points of the fixed image's pixels (the physical identity, linear interpolation), as
-``SimpleITK.Resample(moving, fixed)`` does, and the pixels whose point lies outside the moving
-image leave the metric (a moving mask). The registration then starts from the physical
-identity; its map, displacement and pixel-unit outputs refer to the fixed grid the moving image
-was resampled on, and the physical outputs (ITK transforms, points in physical units) are the
-moving image's physical points, since that grid carries the fixed image's geometry. Images of
-one size are registered pixel to pixel as they are, their geometry carried to the outputs
-(:func:`onto_fixed_grid_inputs`, :func:`~torchppm.images.pair_spacing`).
+torchppm registers two images on one pixel grid, in the fixed image's physical units. A moving
+image of another size, spacing or direction than the fixed one (read with its geometry,
+:class:`~torchppm.images.ImageMeta`: a medical file's, or a plain image's unit pixels with the
+top-left pixel at the origin) is first put on the fixed image's grid (:func:`onto_fixed_grid`):
+it is resampled at the physical points of the fixed image's pixels (the physical identity,
+linear interpolation), as ``SimpleITK.Resample(moving, fixed)`` does, and the pixels whose point
+lies outside the moving image leave the metric (a moving mask). The registration then starts
+from the physical identity and its distortion is the physical one; its map, displacement and
+pixel-unit outputs refer to the fixed grid the moving image was resampled on, and the physical
+outputs (ITK transforms, points in physical units) are the moving image's physical points, since
+that grid carries the fixed image's geometry. Grids that differ by their origin alone (a
+translation: pixel steps are the same physical steps) are registered pixel to pixel as they are,
+their geometry carried to the outputs (:func:`onto_fixed_grid_inputs`).
 """
 from __future__ import annotations
 
@@ -128,8 +129,9 @@ def onto_fixed_grid(fixed_shape: Tuple[int, int], fixed_meta: ImageMeta, moving:
 def onto_fixed_grid_inputs(fixed_shape: Tuple[int, int], fixed_meta: ImageMeta, moving: torch.Tensor,
                            moving_meta: ImageMeta, kwargs: dict) -> Tuple[torch.Tensor, ImageMeta]:
     """:func:`onto_fixed_grid` for the arguments of a registration, where the moving image
-    ``(C, h, w)`` has another size than the fixed grid ``(H, W)`` (one of the same size is returned
-    as it is: pixel-to-pixel registration, the module docstring): ``kwargs`` (of
+    ``(C, h, w)`` has another size, spacing or direction than the fixed grid ``(H, W)`` (one that
+    differs by its origin alone is returned as it is: pixel-to-pixel registration, the module
+    docstring): ``kwargs`` (of
     :func:`torchppm.register`) has its ``moving_mask`` and the moving points of its ``landmarks``
     (``(fixed (L, 2), moving (L, 2))`` pixels) brought onto the fixed grid in place (and a
     ``moving_mask`` added where the moving image does not cover the fixed one); returns the
@@ -140,7 +142,8 @@ def onto_fixed_grid_inputs(fixed_shape: Tuple[int, int], fixed_meta: ImageMeta, 
     >>> tuple(mv.shape), kw["landmarks"][1].tolist(), "moving_mask" in kw
     ((1, 2, 3), [[2.0, 1.0]], False)
     """
-    if tuple(moving.shape[-2:]) == tuple(int(v) for v in fixed_shape):
+    if same_grid(fixed_shape, fixed_meta, tuple(moving.shape[-2:]),
+                 dataclasses.replace(moving_meta, origin=fixed_meta.origin)):
         return moving, moving_meta
     lm = kwargs.get("landmarks")
     out, mask, pts, meta = onto_fixed_grid(fixed_shape, fixed_meta, moving, moving_meta, kwargs.get("moving_mask"),

@@ -59,7 +59,7 @@ def cmd_register(args) -> int:
     from ..resample import onto_fixed_grid_inputs
 
     masks.update(_real_pair_options(args))
-    # another grid (size, spacing, origin, direction): the moving image resampled onto the fixed one's
+    # another grid (size, spacing, direction): the moving image resampled onto the fixed one's
     moving, moving_meta = onto_fixed_grid_inputs(tuple(fixed.shape[-2:]), fixed_meta, moving, moving_meta, masks)
     spacing = pair_spacing(fixed_meta, moving_meta)
     if spacing is not None:
@@ -137,8 +137,9 @@ def add_parsers(sub: Any) -> None:
 
     p = sub.add_parser("register", help="register MOVING to FIXED", epilog=EXIT_STATUS_HELP,
                        description="Register MOVING to FIXED with a certified map. A MOVING image of another "
-                                   "size is first resampled onto FIXED's grid in physical space (spacing, origin "
-                                   "and direction of medical files; plain images: unit pixels from the top-left).")
+                                   "size, spacing or direction is first resampled onto FIXED's grid in physical "
+                                   "space (the geometry of medical files; plain images: unit pixels from the "
+                                   "top-left).")
     p.add_argument("fixed")
     p.add_argument("moving")
     p.add_argument("--out", required=True, help="warped image (PNG)")
