@@ -181,10 +181,21 @@ def test_read_mask_images_nonzero_is_inside(tmp_path):
         io.imsave(tmp_path / name, arr, check_contrast=False)
         got = read_mask(tmp_path / name)
         assert got.dtype == np.float64 and np.array_equal(got, want), name
-    rgba = np.zeros((5, 6, 4), np.uint8)
-    rgba[2, 3, 1] = 1   # one channel of one pixel
-    io.imsave(tmp_path / "c.png", rgba, check_contrast=False)
+    rgb = np.zeros((5, 6, 3), np.uint8)
+    rgb[2, 3, 1] = 1   # one channel of one pixel
+    io.imsave(tmp_path / "c.png", rgb, check_contrast=False)
     assert np.argwhere(read_mask(tmp_path / "c.png")).tolist() == [[2, 3]]
+    # with alpha: a colour channel and the alpha non-zero (black on opaque, white on transparent)
+    rgba = np.zeros((5, 6, 4), np.uint8)
+    rgba[..., 3] = 255
+    rgba[1, 2, :3] = 200
+    io.imsave(tmp_path / "a.png", rgba, check_contrast=False)
+    assert np.argwhere(read_mask(tmp_path / "a.png")).tolist() == [[1, 2]]
+    la = np.zeros((5, 6, 2), np.uint8)
+    la[..., 0] = 255
+    la[4, 5, 1] = 255
+    io.imsave(tmp_path / "la.png", la, check_contrast=False)
+    assert np.argwhere(read_mask(tmp_path / "la.png")).tolist() == [[4, 5]]
 
 
 def test_read_mask_npy_weights_and_errors(tmp_path):

@@ -294,8 +294,10 @@ def read_mask(path: Union[str, "os.PathLike[str]"], name: str = "mask",
 
     An image file (any format of :func:`read_image`) is a mask by the ITK convention: a pixel
     is inside (1) where any channel is non-zero, outside (0) elsewhere, so 0 / 1 and 0 / 255
-    label images and multi-label segmentations all work. A ``.npy`` array (read without
-    pickles) is taken as the weights it holds (``bool`` as 0 / 1; ``(H, W)`` or ``(1, H, W)``).
+    label images and multi-label segmentations all work; an image with alpha (grey + alpha,
+    RGBA) is inside where a colour channel and its alpha are both non-zero (a black mask drawn
+    opaque, or a white one on a transparent ground). A ``.npy`` array (read without pickles) is
+    taken as the weights it holds (``bool`` as 0 / 1; ``(H, W)`` or ``(1, H, W)``).
 
     Raises:
         ValueError: naming ``name``: an unreadable file, an array that is not 2-D, or one
@@ -318,7 +320,9 @@ def read_mask(path: Union[str, "os.PathLike[str]"], name: str = "mask",
         m = np.asarray(m, dtype=np.float64)
     else:
         try:
-            m = (read_image(path, slice_index=slice_index).numpy() != 0).any(0).astype(np.float64)
+            img = read_image(path, slice_index=slice_index).numpy() != 0
+            m = img.any(0) if img.shape[0] not in (2, 4) else img[:-1].any(0) & img[-1]
+            m = m.astype(np.float64)
         except ValueError as exc:
             msg = str(exc)
             raise ValueError(f"{name}: {msg[len('image: '):] if msg.startswith('image: ') else msg}") from exc
