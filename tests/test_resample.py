@@ -78,8 +78,16 @@ def test_same_grid_is_a_no_op_and_masks_points_follow():
     want = np.zeros((10, 12))
     want[:, :8] = 1.0   # fixed x -> moving x / 2 - 0.125: the nearest of x <= 7 is a column < 4; all inside
     np.testing.assert_array_equal(kw["moving_mask"].numpy(), want)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="mode"):
         resample_onto(mv, np.zeros((2, 2, 2)), "nope")
+    with pytest.raises(ValueError, match="coords"):
+        resample_onto(mv, np.zeros((2, 2)))
+    with pytest.raises(TypeError, match="moving"):
+        onto_fixed_grid((6, 8), FIXED, mv.numpy(), FIXED)
+    with pytest.raises(TypeError, match="moving_meta"):
+        onto_fixed_grid((6, 8), FIXED, mv, None)
+    with pytest.raises(ValueError, match="moving_mask"):
+        onto_fixed_grid((6, 8), FIXED, mv, ImageMeta(), np.ones((3, 3)))
 
 
 def _write(sitk, path, arr, meta: ImageMeta):

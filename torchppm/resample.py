@@ -23,6 +23,7 @@ from typing import Any, Optional, Tuple
 import numpy as np
 import torch
 
+from ._checks import check_choice, check_int_pair
 from .domain import Domain
 from .images import ImageMeta
 from .sampler import sample
@@ -30,6 +31,14 @@ from .sampler import sample
 __all__ = ["same_grid", "source_coordinates", "resample_onto", "onto_fixed_grid", "onto_fixed_grid_inputs"]
 
 log = logging.getLogger(__name__)
+
+
+def _check_image(t: Any, name: str) -> None:
+    """A ``(C, h, w)`` floating-point tensor of at least 2 x 2 pixels."""
+    if not isinstance(t, torch.Tensor) or not t.is_floating_point():
+        raise TypeError(f"{name}: expected a floating-point tensor, got {type(t).__name__}")
+    if t.ndim != 3 or min(t.shape[-2:]) < 2:
+        raise ValueError(f"{name}: expected a (C, h, w) image of at least 2 x 2 pixels, got shape {tuple(t.shape)}")
 
 
 def same_grid(shape_a: Tuple[int, int], meta_a: ImageMeta, shape_b: Tuple[int, int], meta_b: ImageMeta,
@@ -74,8 +83,12 @@ def resample_onto(image: torch.Tensor, coords: np.ndarray, mode: str = "bilinear
     >>> out[0].tolist(), inside.tolist()
     ([[0.5, 5.0, 0.0]], [[1.0, 1.0, 0.0]])
     """
+    _check_image(image, "image")
+    mode = check_choice(mode, "mode", ("bilinear", "nearest"))
+    c = torch.as_tensor(np.asarray(coords, dtype=np.float64))
+    if c.ndim != 3 or c.shape[-1] != 2:
+        raise ValueError(f"coords: expected (H, W, 2) pixel coordinates, got shape {tuple(c.shape)}")
     C, h, w = image.shape
-    c = torch.as_tensor(coords, dtype=torch.float64)
     inside = ((c[..., 0] >= -0.5) & (c[..., 0] <= w - 0.5) & (c[..., 1] >= -0.5) & (c[..., 1] <= h - 0.5))
     dom = Domain.from_shape(h, w)   # the one pixel -> grid_sample conversion (align_corners=True)
     g = dom.model_to_normalized(dom.pixel_to_model(c))
@@ -106,7 +119,15 @@ def onto_fixed_grid(fixed_shape: Tuple[int, int], fixed_meta: ImageMeta, moving:
     >>> tuple(out.shape), torch.allclose(out[0, 1], mv[0, 2, ::2], atol=1e-6), p.tolist(), m is None, meta.spacing
     ((1, 2, 3), True, [[2.0, 1.0]], True, (2.0, 2.0))
     """
+    _check_image(moving, "moving")
+    for name, m in (("fixed_meta", fixed_meta), ("moving_meta", moving_meta)):
+        if not isinstance(m, ImageMeta):
+            raise TypeError(f"{name}: expected an ImageMeta, got {type(m).__name__}")
+    fixed_shape = check_int_pair(fixed_shape, "fixed_shape", lo=2)
     h, w = int(moving.shape[-2]), int(moving.shape[-1])
+    if moving_mask is not None and tuple(np.shape(moving_mask)) != (h, w):
+        raise ValueError(f"moving_mask: expected shape {(h, w)} like the moving image, "
+                         f"got {tuple(np.shape(moving_mask))}")
     if same_grid(fixed_shape, fixed_meta, (h, w), moving_meta):
         return moving, moving_mask, moving_points, moving_meta
     log.info("moving: resampled onto the fixed image's grid in physical space (%dx%d, spacing %s -> %dx%d, "
@@ -131,17 +152,21 @@ def onto_fixed_grid_inputs(fixed_shape: Tuple[int, int], fixed_meta: ImageMeta, 
     """:func:`onto_fixed_grid` for the arguments of a registration, where the moving image
     ``(C, h, w)`` has another size, spacing or direction than the fixed grid ``(H, W)`` (one that
     differs by its origin alone is returned as it is: pixel-to-pixel registration, the module
-    docstring): ``kwargs`` (of
-    :func:`torchppm.register`) has its ``moving_mask`` and the moving points of its ``landmarks``
-    (``(fixed (L, 2), moving (L, 2))`` pixels) brought onto the fixed grid in place (and a
-    ``moving_mask`` added where the moving image does not cover the fixed one); returns the
-    moving image on the fixed grid and the geometry of its grid.
+    docstring): ``kwargs`` (of :func:`torchppm.register`) has its ``moving_mask`` and the moving
+    points of its ``landmarks`` (``(fixed (L, 2), moving (L, 2))`` pixels) brought onto the fixed
+    grid in place (and a ``moving_mask`` added where the moving image does not cover the fixed
+    one); returns the moving image on the fixed grid and the geometry of its grid.
 
     >>> kw = {"landmarks": (np.zeros((1, 2)), np.array([[4.0, 2.0]]))}
     >>> mv, meta = onto_fixed_grid_inputs((2, 3), ImageMeta(spacing=(2.0, 2.0)), torch.rand(1, 4, 6), ImageMeta(), kw)
     >>> tuple(mv.shape), kw["landmarks"][1].tolist(), "moving_mask" in kw
     ((1, 2, 3), [[2.0, 1.0]], False)
     """
+    if not isinstance(kwargs, dict):
+        raise TypeError(f"kwargs: expected a dict of registration arguments, got {type(kwargs).__name__}")
+    _check_image(moving, "moving")
+    if not isinstance(moving_meta, ImageMeta):
+        raise TypeError(f"moving_meta: expected an ImageMeta, got {type(moving_meta).__name__}")
     if same_grid(fixed_shape, fixed_meta, tuple(moving.shape[-2:]),
                  dataclasses.replace(moving_meta, origin=fixed_meta.origin)):
         return moving, moving_meta
