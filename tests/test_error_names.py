@@ -148,3 +148,23 @@ def test_npy_image_says_which_formats_are_read(tmp_path, capsys):
     with pytest.raises(ValueError, match="cannot read") as ei:
         read_image(tmp_path / "b.png")
     assert "supported:" not in str(ei.value)
+
+
+# ----------------------------------------------------------------------------- devices
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is there: 'cuda' is valid")
+def test_a_device_torch_does_not_have_is_a_value_error_naming_it():
+    """A CPU build asked for 'cuda': a ValueError naming the argument, before any work (torch's
+    own is an AssertionError at the first tensor)."""
+    from torchppm import BSplineBasis, Domain, PlanarMap, certify
+    from torchppm._checks import check_device
+
+    img = _image()
+    with pytest.raises(ValueError, match="device: 'cuda' asked for, but torch has no CUDA device here"):
+        register(img, img, device="cuda", grid=5, levels=1)
+    with pytest.raises(ValueError, match="device: 'cuda:0' asked for"):
+        certify(PlanarMap(BSplineBasis(Domain.from_shape(16, 16), (5, 5))), device="cuda:0")
+    with pytest.raises(ValueError, match="device: not a torch device: 'gpu'"):
+        register(img, img, device="gpu")
+    with pytest.raises(TypeError, match="device: expected a torch.device"):
+        check_device(0)
+    assert check_device(torch.device("cpu")) == torch.device("cpu")

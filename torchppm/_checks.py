@@ -37,6 +37,7 @@ __all__ = [
     "check_choice",
     "check_kind",
     "check_bool",
+    "check_device",
 ]
 
 #: the two distortion kinds of the paper: isometric (eq. 23) and conformal (eq. 24)
@@ -225,3 +226,36 @@ def check_bool(value: Any, name: str) -> bool:
     if not isinstance(value, (bool, np.bool_)):
         raise TypeError(f"{name}: expected True or False, got {value!r}")
     return bool(value)
+
+
+def check_device(device: Any, name: str = "device") -> torch.device:
+    """A torch device that this process can use: a :class:`torch.device` or its string
+    (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"mps"``); a CUDA or MPS device where torch has none
+    (a CPU build, no GPU, an index past the last GPU) is a ``ValueError`` naming ``name``, not the
+    assertion torch raises at the first tensor.
+
+    >>> check_device("cpu")
+    device(type='cpu')
+    >>> try:
+    ...     check_device("gpu")
+    ... except ValueError as e:
+    ...     print(str(e)[:33])
+    device: not a torch device: 'gpu'
+    """
+    if not isinstance(device, (str, torch.device)):
+        raise TypeError(f"{name}: expected a torch.device or a string such as 'cpu' or 'cuda', "
+                        f"got {type(device).__name__}")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError) as exc:
+        raise ValueError(f"{name}: not a torch device: {device!r} ({exc})") from exc
+    if dev.type == "cuda":
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if n == 0:
+            raise ValueError(f"{name}: {device!r} asked for, but torch has no CUDA device here (torch "
+                             f"{torch.__version__}; torch.cuda.is_available() is False); use 'cpu'")
+        if dev.index is not None and dev.index >= n:
+            raise ValueError(f"{name}: {device!r} asked for, but torch sees {n} CUDA device(s)")
+    elif dev.type == "mps" and not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
+        raise ValueError(f"{name}: {device!r} asked for, but torch has no MPS device here; use 'cpu'")
+    return dev

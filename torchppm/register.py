@@ -35,7 +35,7 @@ from typing import Any, Callable, Dict, List, Optional, Union
 
 import torch
 
-from ._checks import (check_choice, check_int, check_K, check_kind, check_nonneg, check_number,
+from ._checks import (check_choice, check_device, check_int, check_K, check_kind, check_nonneg, check_number,
                       check_positive)
 from ._threads import choose_threads, metric_work, torch_threads
 from .domain import Domain
@@ -184,7 +184,7 @@ class Registration:
                  device: Optional[Union[str, torch.device]] = None, threads: Optional[int] = None,
                  samples: Union[int, str, None] = "auto", eval_every: int = 5, seed: int = 0) -> None:
         fx, mv = image_pair(fixed, moving)
-        self.device = torch.device(device) if device is not None else fx.device
+        self.device = check_device(device) if device is not None else fx.device
         self.fixed = fx.to(self.device, torch.float32)
         self.moving = mv.to(self.device, torch.float32)
         self.K = None if K is None else check_K(K)

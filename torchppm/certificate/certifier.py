@@ -20,7 +20,7 @@ from typing import Any, Dict, List, Optional, Tuple, Union
 
 import torch
 
-from .._checks import check_bool, check_choice, check_int, check_K, check_kind, check_positive
+from .._checks import check_bool, check_choice, check_device, check_int, check_K, check_kind, check_positive
 from .._json import to_jsonable
 from ..bases.base import Basis
 from ..bases.bspline import BSplineBasis
@@ -166,10 +166,7 @@ def _map_on_device(pmap: Any, device: Optional[Union[str, torch.device]]
     """Check ``pmap`` and return ``(device, coeffs (B, n, 2), affine (B, 2, 3))``, detached float64."""
     if not isinstance(pmap, PlanarMap):
         raise TypeError(f"pmap: expected a torchppm PlanarMap, got {type(pmap).__name__}")
-    try:
-        dev = torch.device(device) if device is not None else pmap.coeffs.device
-    except Exception as exc:
-        raise ValueError(f"device: not a torch device: {device!r}") from exc
+    dev = check_device(device) if device is not None else pmap.coeffs.device
     coeffs = pmap.coeffs.detach().to(device=dev, dtype=torch.float64)
     aff = pmap.affine.detach().to(device=dev, dtype=torch.float64)
     if not (bool(torch.isfinite(coeffs).all()) and bool(torch.isfinite(aff).all())):

@@ -88,7 +88,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .._checks import check_bool, check_choice, check_int, check_number
+from .._checks import check_bool, check_choice, check_device, check_int, check_number
 from .assembly import constraint_violation, similarity_at
 from .admm_parts import Anderson, XUpdate, assemble, host, warm_start, x_matrix
 from .polish import Polish
@@ -244,7 +244,7 @@ class ProjectionADMM:
         self.param = param
         self.kind, self.K, self.delta = kind, float(K), float(delta)
         self.settings = S = settings or ADMMSettings()
-        self.device = torch.device("cpu") if device is None else torch.device(device)
+        self.device = torch.device("cpu") if device is None else check_device(device)
         if backend is None:
             backend = "numpy" if self.device.type == "cpu" else "torch"
         self.backend = check_choice(backend, "backend", ("numpy", "torch"))
