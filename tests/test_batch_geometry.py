@@ -13,6 +13,7 @@ import torch
 from torchppm import PlanarMap, register
 from torchppm.batch.task import run_pair
 from torchppm.images import ImageMeta, pair_spacing, read_image
+from torchppm.resample import origin_shift
 
 sitk = pytest.importorskip("SimpleITK", reason="SimpleITK (torchppm[itk]) is not installed")
 
@@ -51,18 +52,24 @@ def pair(tmp_path_factory):
 
 
 def test_pair_registers_in_physical_units(pair):
+    """In the fixed image's physical units, from the physical identity (the grids' origins differ
+    by (1, 1), a shift of (-2, -0.5) px: the start map, :func:`torchppm.resample.origin_shift`)."""
     f, m, folder = pair
     fixed, moving = read_image(f), read_image(m)
     torch.set_num_threads(1)
-    with_spacing = register(fixed, moving, spacing=FIXED_META.spacing, threads=1, **OPTIONS)
-    in_pixels = register(fixed, moving, threads=1, **OPTIONS)
+    start = origin_shift(FIXED_META, MOVING_META)
+    assert start[:, 2].tolist() == [-2.0, -0.5]
+    with_spacing = register(fixed, moving, spacing=FIXED_META.spacing, threads=1, init=start, **OPTIONS)
+    in_pixels = register(fixed, moving, threads=1, init=start, **OPTIONS)
     got = np.load(os.path.join(folder, "displacement.npy"))
     want = with_spacing.displacement[0].detach().numpy()
     np.testing.assert_allclose(got, want, atol=1e-4)
     # the spacing matters here (anisotropic): the pixel-unit registration is another map
     assert np.abs(in_pixels.displacement[0].detach().numpy() - want).max() > 1e-2
     with open(os.path.join(folder, "report.json")) as fh:
-        assert json.load(fh)["settings"]["spacing"] == list(FIXED_META.spacing)
+        settings = json.load(fh)["settings"]
+    assert settings["spacing"] == list(FIXED_META.spacing)
+    assert np.allclose(settings["init"], start.numpy()[None])
 
 
 def test_saved_map_keeps_both_geometries(pair):

@@ -147,3 +147,33 @@ def test_grids_that_differ_by_their_origin_stay_pixel_to_pixel():
     assert out is mv and got is meta and kw["landmarks"][1].tolist() == [[3.0, 1.0]]
     out, got = onto_fixed_grid_inputs((6, 8), ImageMeta(spacing=(0.5, 1.0)), mv, meta, kw)
     assert tuple(out.shape) == (1, 6, 8) and got.spacing == (0.5, 1.0)   # another spacing: resampled
+
+
+def test_grids_that_differ_by_their_origin_start_from_the_physical_identity(tmp_path, caplog):
+    """Same size, spacing and direction, the moving image's origin 10.5 px / 7 px away: the CLI
+    starts from the shift between the grids (the physical identity) and finds it, where from the
+    pixel identity (and with init="affine") it ended at a median (-3.7, -11.6) px, a wrong
+    alignment; the ITK transform maps physical points onto themselves."""
+    sitk = pytest.importorskip("SimpleITK", reason="SimpleITK (torchppm[itk]) is not installed")
+    from torchppm.cli import main
+    from torchppm.resample import origin_shift
+
+    meta_m = ImageMeta(spacing=(1.0, 1.0), origin=(1.5, 3.0))
+    f = _write(sitk, tmp_path / "f.mha", 1000 * _on((48, 56), FIXED), FIXED)
+    m = _write(sitk, tmp_path / "m.mha", 1000 * _on((48, 56), meta_m), meta_m)
+    start = origin_shift(FIXED, meta_m)
+    assert start[:, 2].tolist() == [10.5, 7.0]
+    args = ["register", f, m, "--field", str(tmp_path / "d.npy"), "--itk-transform", str(tmp_path / "t.mha"),
+            "--grid", "7", "--levels", "2", "--max-iter", "40", "--quiet"]
+    with caplog.at_level(logging.INFO, logger="torchppm"):
+        assert main([*args, "--out", str(tmp_path / "w.png")]) == 0
+    assert "starts from the physical identity" in caplog.text
+    d = np.load(tmp_path / "d.npy")
+    np.testing.assert_allclose(np.median(d[8:-8, 8:-8].reshape(-1, 2), 0), [10.5, 7.0], atol=0.05)
+    T = sitk.DisplacementFieldTransform(sitk.ReadImage(str(tmp_path / "t.mha"), sitk.sitkVectorFloat64))
+    p = FIXED.pixel_to_physical(np.array([25.0, 22.0]))
+    assert np.abs(np.array(T.TransformPoint(tuple(p))) - p).max() < 0.05
+    # an affine stage asked for keeps its own start
+    kw = {"init": "affine"}
+    onto_fixed_grid_inputs((48, 56), FIXED, torch.zeros(1, 48, 56) + 1.0, meta_m, kw)
+    assert kw == {"init": "affine"}

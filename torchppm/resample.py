@@ -12,7 +12,9 @@ pixel-unit outputs refer to the fixed grid the moving image was resampled on, an
 outputs (ITK transforms, points in physical units) are the moving image's physical points, since
 that grid carries the fixed image's geometry. Grids that differ by their origin alone (a
 translation: pixel steps are the same physical steps) are registered pixel to pixel as they are,
-their geometry carried to the outputs (:func:`onto_fixed_grid_inputs`).
+their geometry carried to the outputs, and the registration starts from the physical identity
+there too: the shift between the grids (:func:`origin_shift`) is its start map where it has no
+other (:func:`onto_fixed_grid_inputs`).
 """
 from __future__ import annotations
 
@@ -28,7 +30,8 @@ from .domain import Domain
 from .images import ImageMeta
 from .sampler import sample
 
-__all__ = ["same_grid", "source_coordinates", "resample_onto", "onto_fixed_grid", "onto_fixed_grid_inputs"]
+__all__ = ["same_grid", "source_coordinates", "origin_shift", "resample_onto", "onto_fixed_grid",
+           "onto_fixed_grid_inputs"]
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +72,22 @@ def source_coordinates(shape: Tuple[int, int], meta: ImageMeta, source: ImageMet
     H, W = int(shape[0]), int(shape[1])
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
     return source.physical_to_pixel(meta.pixel_to_physical(np.stack([xs, ys], -1)))
+
+
+def origin_shift(fixed_meta: ImageMeta, moving_meta: ImageMeta) -> torch.Tensor:
+    """The physical identity between two grids of one spacing and direction as a map of pixels,
+    fixed -> moving: ``[I | t]`` ``(2, 3)`` float64 with ``t = (D diag(spacing))^-1 (o_f - o_m)``
+    (a start map for ``register(init=...)``).
+
+    >>> f, m = ImageMeta(spacing=(0.5, 2.0), origin=(3.0, -7.0)), ImageMeta(spacing=(0.5, 2.0), origin=(4.0, -6.0))
+    >>> origin_shift(f, m)
+    tensor([[ 1.0000,  0.0000, -2.0000],
+            [ 0.0000,  1.0000, -0.5000]], dtype=torch.float64)
+    """
+    t = moving_meta.physical_to_pixel(fixed_meta.pixel_to_physical(np.zeros((1, 2))))[0]
+    out = torch.eye(2, 3, dtype=torch.float64)
+    out[:, 2] = torch.as_tensor(t)
+    return out
 
 
 def resample_onto(image: torch.Tensor, coords: np.ndarray, mode: str = "bilinear") -> Tuple[torch.Tensor, torch.Tensor]:
@@ -155,7 +174,9 @@ def onto_fixed_grid_inputs(fixed_shape: Tuple[int, int], fixed_meta: ImageMeta, 
     docstring): ``kwargs`` (of :func:`torchppm.register`) has its ``moving_mask`` and the moving
     points of its ``landmarks`` (``(fixed (L, 2), moving (L, 2))`` pixels) brought onto the fixed
     grid in place (and a ``moving_mask`` added where the moving image does not cover the fixed
-    one); returns the moving image on the fixed grid and the geometry of its grid.
+    one); returns the moving image on the fixed grid and the geometry of its grid. Grids that
+    differ by their origin alone get :func:`origin_shift` as ``kwargs["init"]`` where that is
+    ``"none"`` or absent (an affine stage asked for keeps its own start).
 
     >>> kw = {"landmarks": (np.zeros((1, 2)), np.array([[4.0, 2.0]]))}
     >>> mv, meta = onto_fixed_grid_inputs((2, 3), ImageMeta(spacing=(2.0, 2.0)), torch.rand(1, 4, 6), ImageMeta(), kw)
@@ -169,6 +190,12 @@ def onto_fixed_grid_inputs(fixed_shape: Tuple[int, int], fixed_meta: ImageMeta, 
         raise TypeError(f"moving_meta: expected an ImageMeta, got {type(moving_meta).__name__}")
     if same_grid(fixed_shape, fixed_meta, tuple(moving.shape[-2:]),
                  dataclasses.replace(moving_meta, origin=fixed_meta.origin)):
+        init = kwargs.get("init", "none")
+        if (not same_grid(fixed_shape, fixed_meta, tuple(moving.shape[-2:]), moving_meta)
+                and isinstance(init, str) and init.strip().lower() == "none"):
+            kwargs["init"] = origin_shift(fixed_meta, moving_meta)
+            log.info("moving: another origin; the registration starts from the physical identity (a shift "
+                     "of (%.4g, %.4g) px)", float(kwargs["init"][0, 2]), float(kwargs["init"][1, 2]))
         return moving, moving_meta
     lm = kwargs.get("landmarks")
     out, mask, pts, meta = onto_fixed_grid(fixed_shape, fixed_meta, moving, moving_meta, kwargs.get("moving_mask"),

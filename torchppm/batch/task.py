@@ -188,14 +188,15 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
     try:
         fixed, moving, fixed_meta, moving_meta = _images(row)
         read_meta = moving_meta
-        extra = _inputs(row)
-        # another grid: the moving image resampled onto the fixed one's (as `torchppm register`)
+        extra = {**opts, **_inputs(row)}   # the pair's arguments: the options and its files
+        # another grid: the moving image resampled onto the fixed one's, or another origin's
+        # physical-identity start (as `torchppm register`)
         moving, moving_meta = onto_fixed_grid_inputs(tuple(fixed.shape[-2:]), fixed_meta, moving, moving_meta, extra)
         spacing = pair_spacing(fixed_meta, moving_meta)
         if spacing is not None and opts.get("spacing") is None:   # as `torchppm register`
             extra["spacing"] = spacing
         metric = _metric_fn(opts)
-        res = register(fixed, moving, **opts, **extra)
+        res = register(fixed, moving, **extra)
         with torch.no_grad():
             fx, mv = fixed[None].double(), moving[None].double()
             before = float(metric(mv, fx)[0])

@@ -59,7 +59,8 @@ def cmd_register(args) -> int:
     from ..resample import onto_fixed_grid_inputs
 
     masks.update(_real_pair_options(args))
-    # another grid (size, spacing, direction): the moving image resampled onto the fixed one's
+    # another grid (size, spacing, direction): the moving image resampled onto the fixed one's;
+    # another origin alone: the physical identity as the start map
     moving, moving_meta = onto_fixed_grid_inputs(tuple(fixed.shape[-2:]), fixed_meta, moving, moving_meta, masks)
     spacing = pair_spacing(fixed_meta, moving_meta)
     if spacing is not None:
@@ -139,7 +140,7 @@ def add_parsers(sub: Any) -> None:
                        description="Register MOVING to FIXED with a certified map. A MOVING image of another "
                                    "size, spacing or direction is first resampled onto FIXED's grid in physical "
                                    "space (the geometry of medical files; plain images: unit pixels from the "
-                                   "top-left).")
+                                   "top-left); one of another origin alone starts from the shift between them.")
     p.add_argument("fixed")
     p.add_argument("moving")
     p.add_argument("--out", required=True, help="warped image (PNG)")

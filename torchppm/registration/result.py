@@ -182,7 +182,9 @@ def settings_record(reg: Any, metric: str, kind: str, basis: str, grid: int, lev
                     alpha=reg.alpha, lr=reg.lr_px, optimizer=optimizer,
                     metric_kwargs=dict(metric_kwargs or {}), max_iter=reg.max_iter, tol=reg.tol,
                     collocation=reg.collocation)
-    settings.update(init=reg.init if isinstance(reg.init, str) else type(reg.init).__name__,
+    init = reg.init   # a name, a (B, 2, 3) start affine in pixels (recorded as numbers), or a map
+    settings.update(init=init if isinstance(init, str) else init.tolist() if isinstance(init, torch.Tensor)
+                    else type(init).__name__,
                     overlap=reg.overlap, spacing=list(reg.domain.spacing),
                     channel_weights=None if cw is None else list(cw),
                     landmarks=0 if reg.landmarks is None else len(reg.landmarks[0]),
