@@ -186,6 +186,10 @@ def test_projection_layer_batch_certificates_and_errors():
         layer(torch.zeros(1, 15, 2))
     with pytest.raises(TypeError, match="coeffs"):
         layer(torch.zeros(1, 16, 2, dtype=torch.long))
+    with pytest.raises(ValueError, match="coeffs: contains NaN"):
+        layer(torch.full((1, 16, 2), float("nan")))
+    with pytest.raises(ValueError, match="affine: contains NaN"):
+        layer(torch.zeros(1, 16, 2), torch.full((1, 2, 3), float("inf")))
     with pytest.raises(ValueError, match="projector"):  # the implicit derivative needs an exact solver
         CertifiedProjection(b, K=1.5, collocation=6, solver="admm")(c)
     assert CertifiedProjection(b, K=1.5, collocation=6, solver="admm", mode="straight_through")(c).solved.all()

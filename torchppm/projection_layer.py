@@ -400,6 +400,9 @@ def certified_projection(coeffs: torch.Tensor, affine: Optional[torch.Tensor], p
         raise ValueError(f"affine: expected ({B}, 2, 3), got {tuple(affine.shape)}")
     if states is not None and len(states) != B:
         raise ValueError(f"states: one state per batch item is needed ({B}), got {len(states)}")
+    for name, t in (("coeffs", coeffs), ("affine", affine)):
+        if not bool(torch.isfinite(t.detach()).all()):
+            raise ValueError(f"{name}: contains NaN or inf values")
     theta_hat = torch.cat([coeffs, affine.to(coeffs.dtype).transpose(1, 2)], dim=1)  # (B, n + 3, 2)
     run: Dict[str, Any] = {"projector": projector, "states": states, "mode": mode, "polish": polish}
     theta = _ProjectFn.apply(theta_hat, run)
