@@ -6,21 +6,21 @@ from typing import Optional
 
 import torch
 
+from torchppm._checks import check_device as _check_device
+
 __all__ = ["check_device", "synchronize"]
 
 
 def check_device(parser: argparse.ArgumentParser, device: Optional[str]) -> Optional[torch.device]:
     """``device`` (a ``--device`` value, ``None``: not given) as a ``torch.device``; an unknown
-    one, or CUDA on a machine without it, is the parser's usage error (exit 2)."""
+    one, or one torch does not have here (CUDA on a CPU build), is the parser's usage error (exit
+    2), in the words of the library's own check (:func:`torchppm._checks.check_device`)."""
     if device is None:
         return None
     try:
-        dev = torch.device(device)
-    except RuntimeError as exc:
-        parser.error(f"--device: {exc}")
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        parser.error(f"--device {device}: CUDA is not available on this machine")
-    return dev
+        return _check_device(device, "--device")
+    except (TypeError, ValueError) as exc:
+        parser.error(str(exc))
 
 
 def synchronize(device: Optional[str]) -> None:

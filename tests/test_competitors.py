@@ -172,7 +172,7 @@ def test_benchmark_device_option_without_cuda_is_a_usage_error(script, capsys):
         mod.main(argv + ["--device", "cuda"])
     assert exc.value.code == 2
     err = capsys.readouterr()
-    assert "--device cuda: CUDA is not available" in err.err and err.out == ""
+    assert "--device: 'cuda' asked for, but torch has no CUDA device here" in err.err and err.out == ""
 
 
 def test_torchppm_record_names_its_device_and_certificate():

@@ -36,4 +36,4 @@ def test_timing_benchmark_prints_the_breakdown_and_draws_it(tmp_path, capsys):
 def test_timing_benchmark_refuses_cuda_without_a_gpu(capsys):
     with pytest.raises(SystemExit) as exc:
         T.main(["--cases", "smooth:3", "--device", "cuda"])
-    assert exc.value.code == 2 and "CUDA is not available" in capsys.readouterr().err
+    assert exc.value.code == 2 and "torch has no CUDA device here" in capsys.readouterr().err
