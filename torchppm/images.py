@@ -335,6 +335,13 @@ def read_mask(path: Union[str, "os.PathLike[str]"], name: str = "mask",
     return m
 
 
+def _pixel_grid(h: int, w: int) -> np.ndarray:
+    """``(h, w, 2)`` float64 pixel coordinates ``(x, y)`` of an ``(h, w)`` grid's pixel centres
+    (the points :meth:`ImageMeta.pixel_to_physical` takes)."""
+    ys, xs = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
+    return np.stack([xs, ys], -1)
+
+
 def _colour(t: torch.Tensor) -> torch.Tensor:
     """The intensity channels of ``(H, W)``, ``(C, H, W)`` or ``(B, C, H, W)``: all but the last
     (alpha) of grey + alpha (``C = 2``) and RGBA (``C = 4``) images."""

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from ._checks import as_tensor, check_finite
-from .images import ITK_EXTENSIONS, ImageMeta, _pick, image_suffix
+from .images import ITK_EXTENSIONS, ImageMeta, _pick, _pixel_grid, image_suffix
 
 __all__ = ["import_sitk", "read_itk_image", "displacement_to_physical", "physical_to_displacement",
            "write_itk_displacement", "read_itk_displacement", "ITK_FIELD_EXTENSIONS"]
@@ -104,11 +104,6 @@ def _field(displacement: Any, name: str = "displacement") -> torch.Tensor:
     if d.ndim != 3 or d.shape[-1] != 2 or min(d.shape[:2]) < 2:
         raise ValueError(f"{name}: expected shape (H, W, 2) in pixels, (x, y) order, got {tuple(d.shape)}")
     return d
-
-
-def _pixel_grid(h: int, w: int) -> np.ndarray:
-    ys, xs = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
-    return np.stack([xs, ys], -1)
 
 
 def displacement_to_physical(displacement: Any, fixed: Optional[ImageMeta] = None,

@@ -27,7 +27,7 @@ import torch
 
 from ._checks import check_choice, check_int_pair
 from .domain import Domain
-from .images import ImageMeta
+from .images import ImageMeta, _pixel_grid
 from .sampler import sample
 
 __all__ = ["same_grid", "source_coordinates", "origin_shift", "resample_onto", "onto_fixed_grid",
@@ -69,9 +69,7 @@ def source_coordinates(shape: Tuple[int, int], meta: ImageMeta, source: ImageMet
     >>> c[1, 2].tolist()   # pixel (2, 1) at the physical point (4, 2): source pixel (3, 2)
     [3.0, 2.0]
     """
-    H, W = int(shape[0]), int(shape[1])
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
-    return source.physical_to_pixel(meta.pixel_to_physical(np.stack([xs, ys], -1)))
+    return source.physical_to_pixel(meta.pixel_to_physical(_pixel_grid(int(shape[0]), int(shape[1]))))
 
 
 def origin_shift(fixed_meta: ImageMeta, moving_meta: ImageMeta) -> torch.Tensor:

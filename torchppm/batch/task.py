@@ -114,16 +114,6 @@ def _inputs(row: Mapping[str, Any]) -> Dict[str, Any]:
     return kw
 
 
-def _onto_grid_displacement(gt: np.ndarray, moving_meta: Any, fixed_meta: Any) -> np.ndarray:
-    """A ground-truth displacement ``(H, W, 2)`` from fixed pixels to the moving image's pixels as
-    one to the pixels of the fixed grid the moving image was resampled on (through the physical
-    points, :mod:`torchppm.resample`)."""
-    H, W = gt.shape[:2]
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
-    grid = np.stack([xs, ys], -1)
-    return fixed_meta.physical_to_pixel(moving_meta.pixel_to_physical(grid + gt)) - grid
-
-
 def _tre(pmap, landmarks) -> np.ndarray:
     """``|f(p_fixed) - p_moving|`` in pixels per landmark (``(N,)``)."""
     fp, mp = landmarks
@@ -213,7 +203,10 @@ def run_pair(row: Mapping[str, Any], out_dir: str, options: Optional[Mapping[str
             if gt.shape != disp.shape:
                 raise ValueError(f"ground_truth: shape {gt.shape} differs from the displacement's {disp.shape}")
             if moving_meta is not read_meta:   # the moving image was resampled: its pixels are the fixed grid's
-                gt = _onto_grid_displacement(gt, read_meta, fixed_meta)
+                from ..itk_io import displacement_to_physical, physical_to_displacement
+
+                gt = physical_to_displacement(displacement_to_physical(gt, fixed_meta, read_meta), fixed_meta,
+                                              moving_meta)
             epe = np.linalg.norm(disp - gt, axis=-1)
             rec.update(epe_mean=float(epe.mean()), epe_max=float(epe.max()))
         if "landmarks" in extra:
