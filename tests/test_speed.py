@@ -420,3 +420,15 @@ def test_bending_energy_and_gradient_match_the_dense_quadratic_form():
     (gc,) = torch.autograd.grad(obj.bending(c, a).sum(), c, create_graph=True)
     with pytest.raises(RuntimeError):
         torch.autograd.grad(gc.sum(), c)
+
+
+def test_cli_threads_hold_for_the_command_only(tmp_path):
+    """`main([... --threads 2 ...])` in a process leaves its explicit choice and torch's count as they were."""
+    from torchppm import _threads
+    from torchppm.cli import main
+
+    np.save(tmp_path / "f.npy", np.zeros((8, 8, 2)))
+    before = torch.get_num_threads()
+    assert _threads.get_threads() is None
+    assert main(["qc", str(tmp_path / "f.npy"), "--threads", "2"]) == 0
+    assert _threads.get_threads() is None and torch.get_num_threads() == before

@@ -17,7 +17,9 @@ import traceback
 from typing import Optional, Sequence
 
 
-from .._threads import set_threads
+import torch
+
+from .._threads import get_threads, set_threads
 from .common import CLIError
 
 __all__ = ["main", "run", "build_parser", "COMMAND_MODULES"]
@@ -76,7 +78,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.threads < 1:
             print("torchppm: error: --threads must be >= 1", file=sys.stderr)
             return 2
+    # the explicit thread count holds for this command only: a caller's (a notebook's, a test's)
+    # process keeps its own thread choice after main returns
+    threads_before, torch_before = get_threads(), torch.get_num_threads()
     set_threads(args.threads)
+    try:
+        return _dispatch(args)
+    finally:
+        set_threads(threads_before)
+        if torch.get_num_threads() != torch_before:
+            torch.set_num_threads(torch_before)
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    """Run the parsed sub-command: its status, or 2 (130 on an interrupt) with one line on stderr."""
     try:
         return int(args.func(args) or 0)
     except CLIError as exc:
